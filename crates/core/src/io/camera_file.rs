@@ -1,0 +1,95 @@
+//! `camera.toml`: intrinsics (and optionally the depth factor) stored beside a sequence.
+//!
+//! ```toml
+//! fx = 525.0
+//! fy = 525.0
+//! cx = 319.5
+//! cy = 239.5
+//! width = 640
+//! height = 480
+//! depth_factor = 5000.0   # optional: raw depth units per metre
+//! ```
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::PinholeCamera;
+use crate::error::{Error, Result};
+use crate::io::text::{read_text, write_atomic};
+
+/// The file name pvmap looks for beside a sequence.
+pub const CAMERA_FILE_NAME: &str = "camera.toml";
+
+/// The contents of a `camera.toml`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraFile {
+    /// Focal length along u, in pixels.
+    pub fx: f64,
+    /// Focal length along v, in pixels.
+    pub fy: f64,
+    /// Principal point u, in pixels.
+    pub cx: f64,
+    /// Principal point v, in pixels.
+    pub cy: f64,
+    /// Image width in pixels.
+    pub width: u32,
+    /// Image height in pixels.
+    pub height: u32,
+    /// Raw depth units per metre, if the file says.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_factor: Option<f32>,
+}
+
+impl CameraFile {
+    /// The camera, validated.
+    pub fn camera(&self) -> Result<PinholeCamera> {
+        PinholeCamera::new(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+    }
+
+    /// Reads and validates a camera file.
+    pub fn read(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let text = read_text(path)?;
+        let file: CameraFile = toml::from_str(&text).map_err(|e| {
+            let line = e
+                .span()
+                .map(|s| text[..s.start.min(text.len())].lines().count().max(1))
+                .unwrap_or(0);
+            Error::parse(path, line, e.message().to_string())
+        })?;
+        file.camera().map_err(|e| Error::format(path, e.to_string()))?;
+        if let Some(f) = file.depth_factor {
+            if !(f.is_finite() && f > 0.0) {
+                return Err(Error::format(
+                    path,
+                    format!("depth_factor = {f} must be finite and positive"),
+                ));
+            }
+        }
+        Ok(file)
+    }
+
+    /// Writes the camera file atomically.
+    pub fn write(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        let text = toml::to_string(self)
+            .map_err(|e| Error::format(path, format!("cannot encode camera: {e}")))?;
+        write_atomic(path, text.as_bytes())
+    }
+}
+
+impl From<&PinholeCamera> for CameraFile {
+    fn from(c: &PinholeCamera) -> Self {
+        Self {
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            width: c.width,
+            height: c.height,
+            depth_factor: None,
+        }
+    }
+}

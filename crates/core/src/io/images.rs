@@ -1,0 +1,116 @@
+//! Reading and writing colour, depth and label images.
+//!
+//! Colour: any PNG or JPEG the `image` crate decodes, converted to 8-bit RGB.
+//! Depth: 16-bit greyscale PNG of raw sensor units, divided by a depth factor (units per
+//! metre) on reading; anything else is refused with [`Error::DepthNotSixteenBit`].
+//! Labels: 16-bit or 8-bit greyscale PNG of class ids.
+
+use std::io::Cursor;
+use std::path::Path;
+
+use image::{DynamicImage, ImageFormat, ImageReader};
+
+use crate::error::{Error, Result};
+use crate::image::{DepthImage, Image, LabelImage, RgbImage};
+use crate::io::text::write_atomic;
+
+fn decode(path: &Path) -> Result<DynamicImage> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    if bytes.is_empty() {
+        return Err(Error::Decode {
+            path: path.to_path_buf(),
+            message: "the file is empty".into(),
+        });
+    }
+    let reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?;
+    if reader.format().is_none() {
+        return Err(Error::Decode {
+            path: path.to_path_buf(),
+            message: "not a PNG or JPEG image".into(),
+        });
+    }
+    reader.decode().map_err(|e| Error::Decode {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+fn color_type_name(img: &DynamicImage) -> String {
+    format!("{:?}", img.color())
+}
+
+/// Reads a colour image as 8-bit RGB (grey is replicated, alpha dropped, 16-bit rounded).
+pub fn read_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
+    let path = path.as_ref();
+    Ok(match decode(path)? {
+        DynamicImage::ImageRgb8(img) => img.into(),
+        other => other.to_rgb8().into(),
+    })
+}
+
+/// Reads a 16-bit depth PNG as raw sensor units.
+pub fn read_depth_raw(path: impl AsRef<Path>) -> Result<Image<u16>> {
+    let path = path.as_ref();
+    match decode(path)? {
+        DynamicImage::ImageLuma16(img) => {
+            let (w, h) = img.dimensions();
+            Image::from_vec(w, h, img.into_raw())
+        }
+        other => Err(Error::DepthNotSixteenBit {
+            path: path.to_path_buf(),
+            found: color_type_name(&other),
+        }),
+    }
+}
+
+/// Reads a 16-bit depth PNG and converts it to metres with `depth_factor` units per metre.
+pub fn read_depth(path: impl AsRef<Path>, depth_factor: f32) -> Result<DepthImage> {
+    let raw = read_depth_raw(path)?;
+    DepthImage::from_raw_u16(raw.width(), raw.height(), raw.as_slice(), depth_factor)
+}
+
+/// Reads a label image: 16-bit or 8-bit greyscale PNG of ids.
+pub fn read_labels(path: impl AsRef<Path>) -> Result<LabelImage> {
+    let path = path.as_ref();
+    match decode(path)? {
+        DynamicImage::ImageLuma16(img) => Ok(img.into()),
+        DynamicImage::ImageLuma8(img) => {
+            let (w, h) = img.dimensions();
+            Image::from_vec(w, h, img.into_raw().into_iter().map(u16::from).collect())
+        }
+        other => Err(Error::Format {
+            path: path.to_path_buf(),
+            message: format!(
+                "a label image must be 8- or 16-bit greyscale, but this one is {}",
+                color_type_name(&other)
+            ),
+        }),
+    }
+}
+
+fn encode_png(path: &Path, img: DynamicImage) -> Result<()> {
+    let mut bytes = Vec::new();
+    img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png)
+        .map_err(|e| Error::format(path, format!("cannot encode PNG: {e}")))?;
+    write_atomic(path, &bytes)
+}
+
+/// Writes an 8-bit RGB PNG.
+pub fn write_rgb_png(path: impl AsRef<Path>, rgb: &RgbImage) -> Result<()> {
+    encode_png(path.as_ref(), DynamicImage::ImageRgb8(rgb.into()))
+}
+
+/// Writes a 16-bit depth PNG with `depth_factor` units per metre (invalid depth → 0).
+pub fn write_depth_png(path: impl AsRef<Path>, depth_m: &DepthImage, depth_factor: f32) -> Result<()> {
+    let raw = depth_m.to_raw_u16(depth_factor);
+    let buffer = image::ImageBuffer::from_raw(depth_m.width(), depth_m.height(), raw)
+        .ok_or_else(|| Error::InvalidArgument("depth buffer has the wrong size".into()))?;
+    encode_png(path.as_ref(), DynamicImage::ImageLuma16(buffer))
+}
+
+/// Writes a 16-bit label PNG.
+pub fn write_labels_png(path: impl AsRef<Path>, labels: &LabelImage) -> Result<()> {
+    encode_png(path.as_ref(), DynamicImage::ImageLuma16(labels.into()))
+}

@@ -1,0 +1,9 @@
+//! Readers and writers for the files users hand to pvmap.
+
+pub mod camera_file;
+pub mod images;
+pub mod sequence;
+pub(crate) mod text;
+pub mod tum;
+
+pub use text::write_atomic;

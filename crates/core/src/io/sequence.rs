@@ -1,0 +1,784 @@
+//! RGB-D sequences on disk, in the layouts users have, read lazily frame by frame.
+//!
+//! | layout | recognised by | timestamps | depth factor | ground truth |
+//! |---|---|---|---|---|
+//! | TUM RGB-D | `rgb.txt` + `depth.txt` | from the lists | 5000 | `groundtruth.txt` |
+//! | Redwood / ICL-NUIM | `color/` + `depth/` | synthesised at the frame rate | 1000 | `trajectory.log`, or `pose.txt` (`tx ty tz qx qy qz qw` a line) |
+//! | 3DMatch / 7-Scenes | `frame-NNNNNN.color.png` in `seq-NN/` | synthesised | 1000 | `frame-NNNNNN.pose.txt` |
+//!
+//! Intrinsics come from, in order: the caller's explicit choice, a `camera.toml` beside the
+//! sequence, the layout's own file (3DMatch `camera-intrinsics.txt`), a TUM preset named by the
+//! sequence (`…freiburg1…`), and finally the PrimeSense default. A `camera.toml` may also set
+//! the depth factor.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use nalgebra::Matrix4;
+
+use crate::camera::{CameraPreset, PinholeCamera};
+use crate::error::{Error, Result};
+use crate::frame::RgbdFrame;
+use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
+use crate::io::images::{read_depth, read_rgb};
+use crate::io::text::{data_lines, parse_numbers, read_text};
+use crate::io::tum::{
+    associate, parse_associations, read_image_list, DEFAULT_MAX_TIME_DIFFERENCE_S,
+    TUM_DEPTH_FACTOR,
+};
+use crate::se3::{self, Se3};
+use crate::trajectory::{read_log, StampedPose, Trajectory};
+
+/// Raw depth units per metre in the Redwood and 3DMatch layouts (millimetres).
+pub const MILLIMETRE_DEPTH_FACTOR: f32 = 1000.0;
+/// Frame rate assumed for layouts that store no timestamps, in Hz (Kinect-class sensors).
+pub const DEFAULT_FRAME_RATE_HZ: f64 = 30.0;
+
+/// The on-disk layout of a sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SequenceLayout {
+    /// TUM RGB-D benchmark.
+    Tum,
+    /// Redwood / Open3D (and the ICL-NUIM folders of the same shape).
+    Redwood,
+    /// 3DMatch / 7-Scenes.
+    ThreeDMatch,
+}
+
+impl fmt::Display for SequenceLayout {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            SequenceLayout::Tum => "TUM RGB-D",
+            SequenceLayout::Redwood => "Redwood / ICL-NUIM",
+            SequenceLayout::ThreeDMatch => "3DMatch / 7-Scenes",
+        })
+    }
+}
+
+/// How the caller wants the intrinsics chosen.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub enum CameraChoice {
+    /// camera.toml, then the layout's file, then a preset from the name, then PrimeSense.
+    #[default]
+    Auto,
+    /// This preset.
+    Preset(CameraPreset),
+    /// This camera file.
+    File(PathBuf),
+    /// These intrinsics.
+    Camera(PinholeCamera),
+}
+
+/// Where a sequence's intrinsics came from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CameraSource {
+    /// Given by the caller.
+    Explicit,
+    /// A preset the caller chose.
+    ChosenPreset(CameraPreset),
+    /// A camera file (`camera.toml` beside the sequence, or one the caller named).
+    CameraFile(PathBuf),
+    /// The layout's own intrinsics file (3DMatch `camera-intrinsics.txt`).
+    LayoutFile(PathBuf),
+    /// A TUM preset implied by the sequence's name.
+    PresetFromName(CameraPreset),
+    /// Nothing said otherwise: the PrimeSense default.
+    Default,
+}
+
+impl fmt::Display for CameraSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            CameraSource::Explicit => write!(f, "given explicitly"),
+            CameraSource::ChosenPreset(p) => write!(f, "preset {} (chosen)", p.name()),
+            CameraSource::CameraFile(p) => write!(f, "{}", p.display()),
+            CameraSource::LayoutFile(p) => write!(f, "{}", p.display()),
+            CameraSource::PresetFromName(p) => {
+                write!(f, "preset {} (from the sequence name)", p.name())
+            }
+            CameraSource::Default => write!(
+                f,
+                "PrimeSense default (no camera.toml and no sensor in the name; pass --camera)"
+            ),
+        }
+    }
+}
+
+/// Options for [`Sequence::open`]; `Default` gives the documented defaults.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SequenceOptions {
+    /// How intrinsics are chosen (default: [`CameraChoice::Auto`]).
+    pub camera: CameraChoice,
+    /// Raw depth units per metre; `None` takes camera.toml's, else the layout's default.
+    pub depth_factor: Option<f32>,
+    /// Largest colour–depth time difference for TUM association (default 0.02 s).
+    pub max_time_difference_s: f64,
+    /// Frame rate for layouts without timestamps (default 30 Hz).
+    pub frame_rate_hz: f64,
+}
+
+impl Default for SequenceOptions {
+    fn default() -> Self {
+        Self {
+            camera: CameraChoice::Auto,
+            depth_factor: None,
+            max_time_difference_s: DEFAULT_MAX_TIME_DIFFERENCE_S,
+            frame_rate_hz: DEFAULT_FRAME_RATE_HZ,
+        }
+    }
+}
+
+/// One frame of a sequence, not yet loaded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameEntry {
+    /// The frame's timestamp in seconds (the colour image's).
+    pub timestamp_s: f64,
+    /// Depth image timestamp, where the layout has one.
+    pub depth_timestamp_s: Option<f64>,
+    /// Absolute path of the colour image.
+    pub rgb_path: PathBuf,
+    /// Absolute path of the depth image.
+    pub depth_path: PathBuf,
+}
+
+/// An opened sequence: its frame list, camera, depth factor and ground truth. Frames are
+/// loaded on demand by [`Sequence::load_frame`] or [`Sequence::frames`].
+#[derive(Debug, Clone)]
+pub struct Sequence {
+    root: PathBuf,
+    layout: SequenceLayout,
+    camera: PinholeCamera,
+    camera_source: CameraSource,
+    depth_factor: f32,
+    entries: Vec<FrameEntry>,
+    ground_truth: Option<Trajectory>,
+    timestamps_synthesised: bool,
+    unpaired: usize,
+}
+
+/// What a layout scanner finds before the camera is resolved.
+struct Scan {
+    root: PathBuf,
+    layout: SequenceLayout,
+    entries: Vec<FrameEntry>,
+    ground_truth: Option<Trajectory>,
+    layout_camera: Option<(PathBuf, nalgebra::Matrix3<f64>)>,
+    default_depth_factor: f32,
+    timestamps_synthesised: bool,
+    unpaired: usize,
+}
+
+impl Sequence {
+    /// Opens the sequence at `path`, recognising its layout.
+    ///
+    /// Checks that every listed image exists (naming the list and line of a missing one), that
+    /// timestamps increase, and that the sequence is not empty. Images are not decoded.
+    pub fn open(path: impl AsRef<Path>, options: &SequenceOptions) -> Result<Self> {
+        let path = path.as_ref();
+        if !(options.frame_rate_hz.is_finite() && options.frame_rate_hz > 0.0) {
+            return Err(Error::InvalidArgument(format!(
+                "frame rate must be positive, got {}",
+                options.frame_rate_hz
+            )));
+        }
+        let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+        if !meta.is_dir() {
+            return Err(Error::UnknownLayout {
+                path: path.to_path_buf(),
+                reason: "it is not a folder".into(),
+            });
+        }
+        let scan = if path.join("rgb.txt").is_file() || path.join("associations.txt").is_file() {
+            scan_tum(path, options)?
+        } else if path.join("color").is_dir() && path.join("depth").is_dir() {
+            scan_redwood(path, options)?
+        } else if let Some(seq_dir) = find_threedmatch_sequence(path)? {
+            scan_threedmatch(&seq_dir, options)?
+        } else {
+            return Err(Error::UnknownLayout {
+                path: path.to_path_buf(),
+                reason: "found no rgb.txt, no color/ and depth/ folders, no frame-*.color.png"
+                    .into(),
+            });
+        };
+        Self::from_scan(scan, options)
+    }
+
+    fn from_scan(scan: Scan, options: &SequenceOptions) -> Result<Self> {
+        let Some(first) = scan.entries.first() else {
+            return Err(Error::EmptySequence {
+                path: scan.root,
+                reason: if scan.unpaired > 0 {
+                    format!(
+                        "{} images but no colour–depth pair within {} s",
+                        scan.unpaired, options.max_time_difference_s
+                    )
+                } else {
+                    "no frames are listed".into()
+                },
+            });
+        };
+        let (width, height) = image::image_dimensions(&first.rgb_path).map_err(|e| Error::Decode {
+            path: first.rgb_path.clone(),
+            message: e.to_string(),
+        })?;
+
+        let camera_file_path = scan.root.join(CAMERA_FILE_NAME);
+        let beside = if camera_file_path.is_file() {
+            Some(CameraFile::read(&camera_file_path)?)
+        } else {
+            None
+        };
+        let name = scan
+            .root
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+
+        let mut file_depth_factor = beside.and_then(|f| f.depth_factor);
+        let (camera, camera_source, scalable) = match &options.camera {
+            CameraChoice::Camera(c) => (*c, CameraSource::Explicit, false),
+            CameraChoice::Preset(p) => (p.camera(), CameraSource::ChosenPreset(*p), true),
+            CameraChoice::File(path) => {
+                let file = CameraFile::read(path)?;
+                file_depth_factor = file.depth_factor.or(file_depth_factor);
+                (file.camera()?, CameraSource::CameraFile(path.clone()), false)
+            }
+            CameraChoice::Auto => {
+                if let Some(file) = beside {
+                    (file.camera()?, CameraSource::CameraFile(camera_file_path), false)
+                } else if let Some((path, k)) = &scan.layout_camera {
+                    let camera =
+                        PinholeCamera::new(k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)], width, height)
+                            .map_err(|e| Error::format(path, e.to_string()))?;
+                    (camera, CameraSource::LayoutFile(path.clone()), false)
+                } else if let Some(p) = CameraPreset::from_sequence_name(&name) {
+                    (p.camera(), CameraSource::PresetFromName(p), true)
+                } else {
+                    (CameraPreset::PrimeSense.camera(), CameraSource::Default, true)
+                }
+            }
+        };
+        camera.validate()?;
+        let camera = if (camera.width, camera.height) == (width, height) {
+            camera
+        } else if scalable {
+            // A preset describes the sensor, not the resolution a user resized to.
+            camera.scaled_to(width, height)?
+        } else {
+            return Err(Error::CameraSizeMismatch {
+                path: first.rgb_path.clone(),
+                width,
+                height,
+                camera_width: camera.width,
+                camera_height: camera.height,
+            });
+        };
+        let depth_factor = options
+            .depth_factor
+            .or(file_depth_factor)
+            .unwrap_or(scan.default_depth_factor);
+        if !(depth_factor.is_finite() && depth_factor > 0.0) {
+            return Err(Error::InvalidArgument(format!(
+                "depth factor must be finite and positive, got {depth_factor}"
+            )));
+        }
+        Ok(Self {
+            root: scan.root,
+            layout: scan.layout,
+            camera,
+            camera_source,
+            depth_factor,
+            entries: scan.entries,
+            ground_truth: scan.ground_truth,
+            timestamps_synthesised: scan.timestamps_synthesised,
+            unpaired: scan.unpaired,
+        })
+    }
+
+    /// The sequence folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The layout it was read in.
+    pub fn layout(&self) -> SequenceLayout {
+        self.layout
+    }
+
+    /// The intrinsics, at the images' resolution.
+    pub fn camera(&self) -> &PinholeCamera {
+        &self.camera
+    }
+
+    /// Where the intrinsics came from.
+    pub fn camera_source(&self) -> &CameraSource {
+        &self.camera_source
+    }
+
+    /// Raw depth units per metre.
+    pub fn depth_factor(&self) -> f32 {
+        self.depth_factor
+    }
+
+    /// The frames, in time order.
+    pub fn entries(&self) -> &[FrameEntry] {
+        &self.entries
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Whether there are no frames (never true for an opened sequence).
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Ground-truth camera poses, if the sequence has them.
+    pub fn ground_truth(&self) -> Option<&Trajectory> {
+        self.ground_truth.as_ref()
+    }
+
+    /// Whether the timestamps were synthesised from the frame rate (the layout has none).
+    pub fn timestamps_synthesised(&self) -> bool {
+        self.timestamps_synthesised
+    }
+
+    /// Images that found no partner (TUM: colour or depth without a match in time).
+    pub fn unpaired_images(&self) -> usize {
+        self.unpaired
+    }
+
+    /// Time from the first to the last frame, in seconds.
+    pub fn duration_s(&self) -> f64 {
+        match (self.entries.first(), self.entries.last()) {
+            (Some(a), Some(b)) => b.timestamp_s - a.timestamp_s,
+            _ => 0.0,
+        }
+    }
+
+    /// The median frame rate in Hz (from the median time between frames), if there are two
+    /// frames or more.
+    pub fn frame_rate_hz(&self) -> Option<f64> {
+        let mut gaps: Vec<f64> = self
+            .entries
+            .windows(2)
+            .map(|w| w[1].timestamp_s - w[0].timestamp_s)
+            .collect();
+        if gaps.is_empty() {
+            return None;
+        }
+        gaps.sort_by(f64::total_cmp);
+        let median = gaps[gaps.len() / 2];
+        (median > 0.0).then(|| 1.0 / median)
+    }
+
+    /// Loads and decodes frame `index`. Colour and depth must have the same size, and the size
+    /// of the camera.
+    pub fn load_frame(&self, index: usize) -> Result<RgbdFrame> {
+        let entry = self.entries.get(index).ok_or_else(|| {
+            Error::InvalidArgument(format!(
+                "frame {index} does not exist: the sequence has {} frames",
+                self.entries.len()
+            ))
+        })?;
+        let (rgb, depth_m) = rayon::join(
+            || read_rgb(&entry.rgb_path),
+            || read_depth(&entry.depth_path, self.depth_factor),
+        );
+        let (rgb, depth_m) = (rgb?, depth_m?);
+        if rgb.dimensions() != depth_m.dimensions() {
+            return Err(Error::SizeMismatch {
+                rgb_path: entry.rgb_path.clone(),
+                rgb_width: rgb.width(),
+                rgb_height: rgb.height(),
+                depth_path: entry.depth_path.clone(),
+                depth_width: depth_m.width(),
+                depth_height: depth_m.height(),
+            });
+        }
+        if rgb.dimensions() != (self.camera.width, self.camera.height) {
+            return Err(Error::CameraSizeMismatch {
+                path: entry.rgb_path.clone(),
+                width: rgb.width(),
+                height: rgb.height(),
+                camera_width: self.camera.width,
+                camera_height: self.camera.height,
+            });
+        }
+        RgbdFrame::new(entry.timestamp_s, rgb, depth_m)
+    }
+
+    /// The frames in order, each loaded when the iterator reaches it.
+    pub fn frames(&self) -> impl ExactSizeIterator<Item = Result<RgbdFrame>> + '_ {
+        (0..self.entries.len()).map(|i| self.load_frame(i))
+    }
+
+    /// The ground-truth pose of frame `index`: interpolated (TUM, ground truth at ~100 Hz) over
+    /// gaps up to `max_gap_s`, or exact for layouts with one pose a frame.
+    pub fn ground_truth_pose(&self, index: usize, max_gap_s: f64) -> Option<Se3> {
+        let t = self.entries.get(index)?.timestamp_s;
+        self.ground_truth.as_ref()?.interpolate(t, max_gap_s)
+    }
+}
+
+fn check_exists(path: &Path, list: &Path, line: usize) -> Result<()> {
+    if path.is_file() {
+        Ok(())
+    } else {
+        Err(Error::MissingFile {
+            path: path.to_path_buf(),
+            referenced_by: Some((list.to_path_buf(), line)),
+        })
+    }
+}
+
+fn scan_tum(root: &Path, options: &SequenceOptions) -> Result<Scan> {
+    let assoc_path = root.join("associations.txt");
+    let rgb_path = root.join("rgb.txt");
+    let depth_path = root.join("depth.txt");
+    let mut entries = Vec::new();
+    let mut unpaired = 0;
+    if assoc_path.is_file() {
+        for a in parse_associations(&read_text(&assoc_path)?, &assoc_path)? {
+            let rgb = root.join(&a.rgb.relative_path);
+            let depth = root.join(&a.depth.relative_path);
+            check_exists(&rgb, &assoc_path, a.rgb.line)?;
+            check_exists(&depth, &assoc_path, a.depth.line)?;
+            entries.push(FrameEntry {
+                timestamp_s: a.rgb.timestamp_s,
+                depth_timestamp_s: Some(a.depth.timestamp_s),
+                rgb_path: rgb,
+                depth_path: depth,
+            });
+        }
+    } else {
+        if !depth_path.is_file() {
+            return Err(Error::MissingFile {
+                path: depth_path,
+                referenced_by: None,
+            });
+        }
+        let rgb_list = read_image_list(&rgb_path)?;
+        let depth_list = read_image_list(&depth_path)?;
+        let pairs = associate(&rgb_list, &depth_list, options.max_time_difference_s);
+        unpaired = rgb_list.len() + depth_list.len() - 2 * pairs.len();
+        for (i, j) in pairs {
+            let (r, d) = (&rgb_list[i], &depth_list[j]);
+            let rgb = root.join(&r.relative_path);
+            let depth = root.join(&d.relative_path);
+            check_exists(&rgb, &rgb_path, r.line)?;
+            check_exists(&depth, &depth_path, d.line)?;
+            entries.push(FrameEntry {
+                timestamp_s: r.timestamp_s,
+                depth_timestamp_s: Some(d.timestamp_s),
+                rgb_path: rgb,
+                depth_path: depth,
+            });
+        }
+    }
+    let gt_path = root.join("groundtruth.txt");
+    let ground_truth = if gt_path.is_file() {
+        Some(Trajectory::read_tum(&gt_path)?)
+    } else {
+        None
+    };
+    Ok(Scan {
+        root: root.to_path_buf(),
+        layout: SequenceLayout::Tum,
+        entries,
+        ground_truth,
+        layout_camera: None,
+        default_depth_factor: TUM_DEPTH_FACTOR,
+        timestamps_synthesised: false,
+        unpaired,
+    })
+}
+
+/// The number in a file name (`00012.png` → 12, `frame-000003.color.png` → 3), for ordering.
+fn frame_number(name: &str) -> Option<u64> {
+    let digits: String = name
+        .chars()
+        .skip_while(|c| !c.is_ascii_digit())
+        .take_while(|c| c.is_ascii_digit())
+        .collect();
+    digits.parse().ok()
+}
+
+/// Image files in `dir` with one of `extensions`, ordered by the number in their name, then
+/// by name.
+fn numbered_images(dir: &Path, extensions: &[&str]) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    for item in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let item = item.map_err(|e| Error::io(dir, e))?;
+        let path = item.path();
+        let matches = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| extensions.iter().any(|x| x.eq_ignore_ascii_case(e)));
+        if matches && path.is_file() {
+            files.push(path);
+        }
+    }
+    files.sort_by_cached_key(|p| {
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        (frame_number(&name), name)
+    });
+    Ok(files)
+}
+
+fn scan_redwood(root: &Path, options: &SequenceOptions) -> Result<Scan> {
+    let match_path = root.join("rgbd.match");
+    let pairs: Vec<(PathBuf, PathBuf)> = if match_path.is_file() {
+        // Lines `depth/NNNNN.png color/NNNNN.jpg`.
+        let text = read_text(&match_path)?;
+        let mut pairs = Vec::new();
+        for (line_no, line) in data_lines(&text) {
+            let fields: Vec<&str> = line.split_whitespace().collect();
+            let [depth, color] = fields.as_slice() else {
+                return Err(Error::parse(
+                    &match_path,
+                    line_no,
+                    "expected 2 columns (depth_path color_path)",
+                ));
+            };
+            let (depth, color) = (root.join(depth), root.join(color));
+            check_exists(&depth, &match_path, line_no)?;
+            check_exists(&color, &match_path, line_no)?;
+            pairs.push((color, depth));
+        }
+        pairs
+    } else {
+        let colors = numbered_images(&root.join("color"), &["png", "jpg", "jpeg"])?;
+        let depths = numbered_images(&root.join("depth"), &["png"])?;
+        if colors.len() != depths.len() {
+            return Err(Error::format(
+                root,
+                format!(
+                    "color/ has {} images but depth/ has {}; pair them in rgbd.match",
+                    colors.len(),
+                    depths.len()
+                ),
+            ));
+        }
+        colors.into_iter().zip(depths).collect()
+    };
+    let entries: Vec<FrameEntry> = pairs
+        .into_iter()
+        .enumerate()
+        .map(|(i, (rgb_path, depth_path))| FrameEntry {
+            timestamp_s: i as f64 / options.frame_rate_hz,
+            depth_timestamp_s: None,
+            rgb_path,
+            depth_path,
+        })
+        .collect();
+
+    let log_path = root.join("trajectory.log");
+    let pose_path = root.join("pose.txt");
+    let poses: Option<Vec<(usize, Se3)>> = if log_path.is_file() {
+        let mut poses = Vec::new();
+        for e in read_log(&log_path)? {
+            let frame = e.metadata[1];
+            if frame < 0 {
+                return Err(Error::format(
+                    &log_path,
+                    format!("frame id {frame} is negative"),
+                ));
+            }
+            poses.push((frame as usize, e.world_from_camera));
+        }
+        Some(poses)
+    } else if pose_path.is_file() {
+        let text = read_text(&pose_path)?;
+        let mut poses = Vec::new();
+        for (i, (line_no, line)) in data_lines(&text).enumerate() {
+            let v = parse_numbers::<7>(&pose_path, line_no, line, "tx ty tz qx qy qz qw")?;
+            let pose = se3::pose_from_tum(v).map_err(|m| Error::parse(&pose_path, line_no, m))?;
+            poses.push((i, pose));
+        }
+        Some(poses)
+    } else {
+        None
+    };
+    let ground_truth = poses
+        .map(|p| per_frame_trajectory(&p, options.frame_rate_hz, root))
+        .transpose()?;
+    Ok(Scan {
+        root: root.to_path_buf(),
+        layout: SequenceLayout::Redwood,
+        entries,
+        ground_truth,
+        layout_camera: None,
+        default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
+        timestamps_synthesised: true,
+        unpaired: 0,
+    })
+}
+
+/// A trajectory from per-frame poses, stamped at the synthesised frame times.
+fn per_frame_trajectory(poses: &[(usize, Se3)], frame_rate_hz: f64, root: &Path) -> Result<Trajectory> {
+    let mut sorted: Vec<(usize, Se3)> = poses.to_vec();
+    sorted.sort_by_key(|p| p.0);
+    if let Some(w) = sorted.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(Error::format(
+            root,
+            format!("ground truth lists frame {} twice", w[0].0),
+        ));
+    }
+    Trajectory::new(
+        sorted
+            .into_iter()
+            .map(|(i, pose)| StampedPose {
+                timestamp_s: i as f64 / frame_rate_hz,
+                world_from_camera: pose,
+            })
+            .collect(),
+    )
+}
+
+/// The `seq-NN` folder to read: `path` itself if it holds frames, else its only `seq-*` child.
+fn find_threedmatch_sequence(path: &Path) -> Result<Option<PathBuf>> {
+    let has_frames = |dir: &Path| -> Result<bool> {
+        Ok(std::fs::read_dir(dir)
+            .map_err(|e| Error::io(dir, e))?
+            .filter_map(|e| e.ok())
+            .any(|e| e.file_name().to_string_lossy().ends_with(".color.png")))
+    };
+    if has_frames(path)? {
+        return Ok(Some(path.to_path_buf()));
+    }
+    let mut seqs: Vec<PathBuf> = std::fs::read_dir(path)
+        .map_err(|e| Error::io(path, e))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| {
+            p.is_dir()
+                && p
+                    .file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with("seq-"))
+        })
+        .collect();
+    seqs.sort();
+    match seqs.len() {
+        0 => Ok(None),
+        1 => Ok(seqs.pop()),
+        _ => Err(Error::UnknownLayout {
+            path: path.to_path_buf(),
+            reason: format!(
+                "a 3DMatch scene with {} sequences ({}); open one seq-NN folder",
+                seqs.len(),
+                seqs.iter()
+                    .filter_map(|s| s.file_name().map(|n| n.to_string_lossy().into_owned()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        }),
+    }
+}
+
+/// Reads a whitespace-separated matrix of `R × C` numbers.
+fn read_matrix<const R: usize, const C: usize>(path: &Path) -> Result<[[f64; C]; R]> {
+    let text = read_text(path)?;
+    let rows: Vec<(usize, &str)> = data_lines(&text).collect();
+    if rows.len() != R {
+        return Err(Error::format(
+            path,
+            format!("expected a {R}x{C} matrix, found {} rows", rows.len()),
+        ));
+    }
+    let mut out = [[0.0; C]; R];
+    for (slot, (line_no, line)) in out.iter_mut().zip(rows) {
+        *slot = parse_numbers::<C>(path, line_no, line, "one matrix row")?;
+    }
+    Ok(out)
+}
+
+fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
+    let mut colors: Vec<PathBuf> = numbered_images(seq_dir, &["png"])?
+        .into_iter()
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().ends_with(".color.png"))
+        })
+        .collect();
+    colors.dedup();
+    let mut entries = Vec::with_capacity(colors.len());
+    let mut poses = Vec::new();
+    let mut any_pose_file = false;
+    for (i, rgb_path) in colors.into_iter().enumerate() {
+        let name = rgb_path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let stem = name.trim_end_matches(".color.png");
+        let depth_path = seq_dir.join(format!("{stem}.depth.png"));
+        if !depth_path.is_file() {
+            return Err(Error::MissingFile {
+                path: depth_path,
+                referenced_by: None,
+            });
+        }
+        let pose_path = seq_dir.join(format!("{stem}.pose.txt"));
+        if pose_path.is_file() {
+            any_pose_file = true;
+            let rows = read_matrix::<4, 4>(&pose_path)?;
+            let m = Matrix4::from_fn(|r, c| rows[r][c]);
+            // 3DMatch marks frames without a pose by non-finite matrices: skip those.
+            if m.iter().all(|v| v.is_finite()) {
+                let pose = se3::pose_from_matrix(&m).map_err(|msg| Error::format(&pose_path, msg))?;
+                poses.push((i, pose));
+            }
+        }
+        entries.push(FrameEntry {
+            timestamp_s: i as f64 / options.frame_rate_hz,
+            depth_timestamp_s: None,
+            rgb_path,
+            depth_path,
+        });
+    }
+    let intrinsics = [seq_dir.join("camera-intrinsics.txt")]
+        .into_iter()
+        .chain(seq_dir.parent().map(|p| p.join("camera-intrinsics.txt")))
+        .find(|p| p.is_file());
+    let layout_camera = match intrinsics {
+        Some(path) => {
+            let k = read_matrix::<3, 3>(&path)?;
+            Some((path, nalgebra::Matrix3::from_fn(|r, c| k[r][c])))
+        }
+        None => None,
+    };
+    let ground_truth = if any_pose_file {
+        Some(per_frame_trajectory(&poses, options.frame_rate_hz, seq_dir)?)
+    } else {
+        None
+    };
+    Ok(Scan {
+        root: seq_dir.to_path_buf(),
+        layout: SequenceLayout::ThreeDMatch,
+        entries,
+        ground_truth,
+        layout_camera,
+        default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
+        timestamps_synthesised: true,
+        unpaired: 0,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Numbers in file names order frames numerically, not lexically.
+    #[test]
+    fn frame_numbers() {
+        assert_eq!(frame_number("10.png"), Some(10));
+        assert_eq!(frame_number("frame-000003.color.png"), Some(3));
+        assert_eq!(frame_number("x.png"), None);
+    }
+}

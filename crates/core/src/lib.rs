@@ -1,0 +1,45 @@
+//! pvmap-core: the types every part of pvmap shares, and the files they come from.
+//!
+//! - [`image`]: colour, depth (metres) and label images;
+//! - [`camera`]: the pinhole model and sensor presets;
+//! - [`frame`]: registered RGB-D frames;
+//! - [`se3`]: SE(3) conventions and helpers on nalgebra (pose naming, quaternion order);
+//! - [`trajectory`]: timestamped poses, TUM and Redwood `.log` files;
+//! - [`cloud`]: point clouds and parallel depth back-projection;
+//! - [`ply`]: PLY read/write;
+//! - [`io`]: image files, `camera.toml`, and RGB-D sequences in the TUM, Redwood/ICL-NUIM and
+//!   3DMatch/7-Scenes layouts.
+//!
+//! ```
+//! use pvmap_core::{back_project, BackProjectOptions, CameraPreset, DepthImage};
+//!
+//! let camera = CameraPreset::PrimeSense.camera();
+//! let depth_m = DepthImage::filled(camera.width, camera.height, 1.5);
+//! let cloud = back_project(&depth_m, None, &camera, &BackProjectOptions::default())?;
+//! assert_eq!(cloud.len(), 640 * 480);
+//! # Ok::<(), pvmap_core::Error>(())
+//! ```
+#![deny(missing_docs)]
+
+pub mod camera;
+pub mod cloud;
+pub mod error;
+pub mod frame;
+pub mod image;
+pub mod io;
+pub mod ply;
+pub mod se3;
+pub mod trajectory;
+
+pub use camera::{CameraPreset, PinholeCamera};
+pub use cloud::{back_project, BackProjectOptions, PointCloud, PointProperty, ScalarKind};
+pub use error::{Error, Result};
+pub use frame::RgbdFrame;
+pub use image::{is_valid_depth, DepthImage, Image, LabelImage, RgbImage};
+pub use io::sequence::{
+    CameraChoice, CameraSource, FrameEntry, Sequence, SequenceLayout, SequenceOptions,
+};
+pub use io::tum::TumWriter;
+pub use ply::{read_ply, write_ply, PlyEncoding};
+pub use se3::Se3;
+pub use trajectory::{StampedPose, Trajectory};
