@@ -1,1 +1,32 @@
-//! x
+//! pvmap: dense RGB-D semantic mapping in Rust.
+//!
+//! The umbrella crate. Each part of the system is its own crate, re-exported here:
+//!
+//! | module | crate | what |
+//! |---|---|---|
+//! | [`core`] | `pvmap-core` | images, cameras, frames, SE(3), point clouds, sequence and file IO |
+//! | [`slam`] | `pvmap-slam` | graph-based RGB-D SLAM (not implemented yet) |
+//! | [`semantics`] | `pvmap-semantics` | label sets, the `Segmenter` trait, metrics (not implemented yet) |
+//! | [`map`] | `pvmap-map` | the semantic voxel map (not implemented yet) |
+//! | [`pvnet`] | `pvmap-pvnet` | the Pixel-Voxel network (not implemented yet) |
+//! | [`sim`] | `pvmap-sim` | synthetic indoor worlds (not implemented yet) |
+//!
+//! ```no_run
+//! use pvmap::core::{Sequence, SequenceOptions};
+//!
+//! let sequence = Sequence::open("rgbd_dataset_freiburg1_xyz", &SequenceOptions::default())?;
+//! println!("{} frames, camera {:?}", sequence.len(), sequence.camera());
+//! for frame in sequence.frames() {
+//!     let frame = frame?;
+//!     println!("{} s: {:.0} % valid depth", frame.timestamp_s, 100.0 * frame.depth_m.valid_fraction());
+//! }
+//! # Ok::<(), pvmap::core::Error>(())
+//! ```
+#![deny(missing_docs)]
+
+pub use pvmap_core as core;
+pub use pvmap_map as map;
+pub use pvmap_pvnet as pvnet;
+pub use pvmap_semantics as semantics;
+pub use pvmap_sim as sim;
+pub use pvmap_slam as slam;

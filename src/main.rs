@@ -1,1 +1,52 @@
-fn main() {}
+//! The `pvmap` command-line tool.
+
+mod cli;
+
+use clap::{Parser, Subcommand};
+
+/// Dense RGB-D semantic mapping.
+#[derive(Debug, Parser)]
+#[command(name = "pvmap", version, about, long_about = None)]
+struct Args {
+    /// More log output (-v info, -vv debug).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Describe an RGB-D sequence: frames, timing, resolution, intrinsics, depth, ground truth.
+    Info(cli::info::InfoArgs),
+    /// Measure pvmap's own speed on a sequence.
+    #[command(subcommand)]
+    Bench(cli::bench::BenchCommand),
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    let filter = match args.verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(filter)),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let result = match args.command {
+        Command::Info(a) => cli::info::run(&a),
+        Command::Bench(b) => cli::bench::run(&b),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

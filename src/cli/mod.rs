@@ -1,0 +1,5 @@
+//! Subcommands of the `pvmap` tool.
+
+pub mod bench;
+pub mod info;
+pub mod sequence_args;

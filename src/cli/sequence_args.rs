@@ -1,0 +1,58 @@
+//! Arguments shared by every command that opens a sequence.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use pvmap::core::{CameraChoice, CameraPreset, Sequence, SequenceOptions};
+
+/// How to open a sequence.
+#[derive(Debug, Clone, Args)]
+pub struct SequenceArgs {
+    /// The sequence folder (TUM, Redwood/ICL-NUIM, or 3DMatch/7-Scenes layout).
+    pub sequence: PathBuf,
+    /// Intrinsics: a preset (freiburg1, freiburg2, freiburg3, primesense) or a camera.toml
+    /// path. Default: camera.toml beside the sequence, the layout's own file, a preset named
+    /// by the sequence, then primesense.
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Raw depth units per metre (default: camera.toml's, else 5000 for TUM, 1000 otherwise).
+    #[arg(long)]
+    pub depth_factor: Option<f32>,
+    /// Largest colour-depth time difference when pairing TUM images, in seconds.
+    #[arg(long, default_value_t = 0.02)]
+    pub max_time_difference_s: f64,
+    /// Frame rate for layouts without timestamps, in Hz.
+    #[arg(long, default_value_t = 30.0)]
+    pub frame_rate_hz: f64,
+}
+
+impl SequenceArgs {
+    /// Opens the sequence these arguments describe.
+    pub fn open(&self) -> Result<Sequence> {
+        let camera = match &self.camera {
+            None => CameraChoice::Auto,
+            Some(name) => match CameraPreset::from_name(name) {
+                Some(preset) => CameraChoice::Preset(preset),
+                None => {
+                    let path = PathBuf::from(name);
+                    if !path.is_file() {
+                        bail!(
+                            "--camera {name}: neither a preset (freiburg1, freiburg2, freiburg3, \
+                             primesense) nor an existing camera file"
+                        );
+                    }
+                    CameraChoice::File(path)
+                }
+            },
+        };
+        let options = SequenceOptions {
+            camera,
+            depth_factor: self.depth_factor,
+            max_time_difference_s: self.max_time_difference_s,
+            frame_rate_hz: self.frame_rate_hz,
+        };
+        Sequence::open(&self.sequence, &options)
+            .with_context(|| format!("cannot open sequence {}", self.sequence.display()))
+    }
+}
