@@ -463,6 +463,14 @@ fn scan_tum(root: &Path, options: &SequenceOptions) -> Result<Scan> {
         }
         let rgb_list = read_image_list(&rgb_path)?;
         let depth_list = read_image_list(&depth_path)?;
+        for (list, entries) in [(&rgb_path, &rgb_list), (&depth_path, &depth_list)] {
+            if entries.is_empty() {
+                return Err(Error::EmptySequence {
+                    path: root.to_path_buf(),
+                    reason: format!("{} lists no images", list.display()),
+                });
+            }
+        }
         let pairs = associate(&rgb_list, &depth_list, options.max_time_difference_s);
         unpaired = rgb_list.len() + depth_list.len() - 2 * pairs.len();
         for (i, j) in pairs {
