@@ -9,7 +9,8 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use pvmap::core::{back_project, BackProjectOptions, Sequence, SequenceOptions};
 
 fn fixture() -> Sequence {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/rgbd_dataset_freiburg2_desk_pair");
+    let root =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/rgbd_dataset_freiburg2_desk_pair");
     match Sequence::open(&root, &SequenceOptions::default()) {
         Ok(s) => s,
         Err(e) => panic!("bench fixture {}: {e}", root.display()),
@@ -31,12 +32,26 @@ fn back_projection(c: &mut Criterion) {
     };
     let options = BackProjectOptions::default();
     c.bench_function("back_project_640x480_coloured", |b| {
-        b.iter(|| back_project(&frame.depth_m, Some(&frame.rgb), sequence.camera(), &options).map(|c| c.len()))
+        b.iter(|| {
+            back_project(
+                &frame.depth_m,
+                Some(&frame.rgb),
+                sequence.camera(),
+                &options,
+            )
+            .map(|c| c.len())
+        })
     });
     c.bench_function("back_project_640x480_positions", |b| {
         b.iter(|| back_project(&frame.depth_m, None, sequence.camera(), &options).map(|c| c.len()))
     });
 }
 
-criterion_group!(benches, read_decode, back_projection);
+// criterion_group! generates an undocumented function.
+#[allow(missing_docs)]
+mod group {
+    use super::*;
+    criterion_group!(benches, read_decode, back_projection);
+}
+use group::benches;
 criterion_main!(benches);

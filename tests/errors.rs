@@ -26,9 +26,15 @@ fn first_depth(root: &Path) -> std::path::PathBuf {
 #[test]
 fn bad_number() {
     let (_g, root) = common::scratch_copy(TUM);
-    write(&root.join("rgb.txt"), "# c\n1000.0 rgb/1000.000000.png\n10x0.1 rgb/1000.033333.png\n");
+    write(
+        &root.join("rgb.txt"),
+        "# c\n1000.0 rgb/1000.000000.png\n10x0.1 rgb/1000.033333.png\n",
+    );
     let e = open(&root).unwrap_err();
-    assert!(matches!(&e, Error::Parse { line: 3, path, .. } if path.ends_with("rgb.txt")), "{e}");
+    assert!(
+        matches!(&e, Error::Parse { line: 3, path, .. } if path.ends_with("rgb.txt")),
+        "{e}"
+    );
     assert!(e.to_string().contains("\"10x0.1\" is not a number"), "{e}");
 }
 
@@ -36,9 +42,15 @@ fn bad_number() {
 #[test]
 fn missing_column() {
     let (_g, root) = common::scratch_copy(TUM);
-    write(&root.join("groundtruth.txt"), "# gt\n1000.0 0 0 0 0 0 0 1\n1000.1 0 0 0 0 0 1\n");
+    write(
+        &root.join("groundtruth.txt"),
+        "# gt\n1000.0 0 0 0 0 0 0 1\n1000.1 0 0 0 0 0 1\n",
+    );
     let e = open(&root).unwrap_err();
-    assert!(matches!(&e, Error::Parse { line: 3, path, .. } if path.ends_with("groundtruth.txt")), "{e}");
+    assert!(
+        matches!(&e, Error::Parse { line: 3, path, .. } if path.ends_with("groundtruth.txt")),
+        "{e}"
+    );
     assert!(e.to_string().contains("missing column 8 of 8"), "{e}");
 }
 
@@ -59,7 +71,10 @@ fn missing_image_file() {
     std::fs::remove_file(root.join("depth/1000.037000.png")).unwrap();
     let e = open(&root).unwrap_err();
     match &e {
-        Error::MissingFile { path, referenced_by: Some((list, line)) } => {
+        Error::MissingFile {
+            path,
+            referenced_by: Some((list, line)),
+        } => {
             assert!(path.ends_with("depth/1000.037000.png"));
             assert!(list.ends_with("depth.txt"));
             assert_eq!(*line, 5);
@@ -86,17 +101,27 @@ fn truncated_png() {
     let seq = open(&root).unwrap();
     assert!(seq.load_frame(0).is_ok());
     let e = seq.load_frame(1).unwrap_err();
-    assert!(matches!(&e, Error::Decode { path, .. } if path == &target), "{e}");
+    assert!(
+        matches!(&e, Error::Decode { path, .. } if path == &target),
+        "{e}"
+    );
 }
 
 /// Random bytes and an empty file in place of a PNG are decode errors naming the file.
 #[test]
 fn corrupt_and_empty_png() {
     let (_g, root) = common::scratch_copy(TUM);
-    std::fs::write(first_depth(&root), b"\x89PNG\r\n\x1a\nthis is not really a png").unwrap();
+    std::fs::write(
+        first_depth(&root),
+        b"\x89PNG\r\n\x1a\nthis is not really a png",
+    )
+    .unwrap();
     let seq = open(&root).unwrap();
     let e = seq.load_frame(0).unwrap_err();
-    assert!(matches!(&e, Error::Decode { path, .. } if path.ends_with("depth/1000.004000.png")), "{e}");
+    assert!(
+        matches!(&e, Error::Decode { path, .. } if path.ends_with("depth/1000.004000.png")),
+        "{e}"
+    );
     std::fs::write(first_depth(&root), b"").unwrap();
     let e = seq.load_frame(0).unwrap_err();
     assert!(e.to_string().contains("the file is empty"), "{e}");
@@ -106,9 +131,14 @@ fn corrupt_and_empty_png() {
 #[test]
 fn depth_not_sixteen_bit() {
     let (_g, root) = common::scratch_copy(TUM);
-    image::GrayImage::new(640, 480).save(first_depth(&root)).unwrap();
+    image::GrayImage::new(640, 480)
+        .save(first_depth(&root))
+        .unwrap();
     let e = open(&root).unwrap().load_frame(0).unwrap_err();
-    assert!(matches!(&e, Error::DepthNotSixteenBit { found, .. } if found == "L8"), "{e}");
+    assert!(
+        matches!(&e, Error::DepthNotSixteenBit { found, .. } if found == "L8"),
+        "{e}"
+    );
     assert!(e.to_string().contains("16-bit"), "{e}");
 }
 
@@ -116,31 +146,68 @@ fn depth_not_sixteen_bit() {
 #[test]
 fn colour_depth_size_mismatch() {
     let (_g, root) = common::scratch_copy(TUM);
-    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(320, 240).save(first_depth(&root)).unwrap();
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(320, 240)
+        .save(first_depth(&root))
+        .unwrap();
     let e = open(&root).unwrap().load_frame(0).unwrap_err();
-    assert!(matches!(e, Error::SizeMismatch { depth_width: 320, rgb_width: 640, .. }), "{e}");
-    assert!(e.to_string().contains("640x480") && e.to_string().contains("320x240"), "{e}");
+    assert!(
+        matches!(
+            e,
+            Error::SizeMismatch {
+                depth_width: 320,
+                rgb_width: 640,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    assert!(
+        e.to_string().contains("640x480") && e.to_string().contains("320x240"),
+        "{e}"
+    );
 }
 
 /// Images of another size than camera.toml says are refused (a preset would be scaled).
 #[test]
 fn camera_size_mismatch() {
     let (_g, root) = common::scratch_copy(TUM);
-    write(&root.join("camera.toml"), "fx = 260.0\nfy = 260.0\ncx = 159.5\ncy = 119.5\nwidth = 320\nheight = 240\n");
+    write(
+        &root.join("camera.toml"),
+        "fx = 260.0\nfy = 260.0\ncx = 159.5\ncy = 119.5\nwidth = 320\nheight = 240\n",
+    );
     let e = open(&root).unwrap_err();
-    assert!(matches!(e, Error::CameraSizeMismatch { camera_width: 320, width: 640, .. }), "{e}");
+    assert!(
+        matches!(
+            e,
+            Error::CameraSizeMismatch {
+                camera_width: 320,
+                width: 640,
+                ..
+            }
+        ),
+        "{e}"
+    );
 }
 
 /// A camera.toml with a zero focal length, or a syntax error, names the file.
 #[test]
 fn bad_camera_file() {
     let (_g, root) = common::scratch_copy(TUM);
-    write(&root.join("camera.toml"), "fx = 0.0\nfy = 260.0\ncx = 159.5\ncy = 119.5\nwidth = 640\nheight = 480\n");
+    write(
+        &root.join("camera.toml"),
+        "fx = 0.0\nfy = 260.0\ncx = 159.5\ncy = 119.5\nwidth = 640\nheight = 480\n",
+    );
     let e = open(&root).unwrap_err();
-    assert!(matches!(&e, Error::Format { path, .. } if path.ends_with("camera.toml")), "{e}");
+    assert!(
+        matches!(&e, Error::Format { path, .. } if path.ends_with("camera.toml")),
+        "{e}"
+    );
     write(&root.join("camera.toml"), "fx = 520.0\nfy = = 260.0\n");
     let e = open(&root).unwrap_err();
-    assert!(matches!(&e, Error::Parse { line: 2, path, .. } if path.ends_with("camera.toml")), "{e}");
+    assert!(
+        matches!(&e, Error::Parse { line: 2, path, .. } if path.ends_with("camera.toml")),
+        "{e}"
+    );
 }
 
 /// Lists with only comments give an empty sequence, not an empty success.
@@ -157,17 +224,29 @@ fn empty_sequence() {
 #[test]
 fn timestamps_out_of_order() {
     let (_g, root) = common::scratch_copy(TUM);
-    write(&root.join("depth.txt"), "1000.037000 depth/1000.037000.png\n1000.004000 depth/1000.004000.png\n");
+    write(
+        &root.join("depth.txt"),
+        "1000.037000 depth/1000.037000.png\n1000.004000 depth/1000.004000.png\n",
+    );
     let e = open(&root).unwrap_err();
-    assert!(matches!(&e, Error::TimestampOrder { line: 2, path, .. } if path.ends_with("depth.txt")), "{e}");
+    assert!(
+        matches!(&e, Error::TimestampOrder { line: 2, path, .. } if path.ends_with("depth.txt")),
+        "{e}"
+    );
 }
 
 /// A duplicated timestamp is out of order too.
 #[test]
 fn duplicated_timestamps() {
     let (_g, root) = common::scratch_copy(TUM);
-    write(&root.join("rgb.txt"), "1000.0 rgb/1000.000000.png\n1000.0 rgb/1000.033333.png\n");
-    assert!(matches!(open(&root).unwrap_err(), Error::TimestampOrder { line: 2, .. }));
+    write(
+        &root.join("rgb.txt"),
+        "1000.0 rgb/1000.000000.png\n1000.0 rgb/1000.033333.png\n",
+    );
+    assert!(matches!(
+        open(&root).unwrap_err(),
+        Error::TimestampOrder { line: 2, .. }
+    ));
 }
 
 /// A folder of unrelated files is not a sequence, and the error says what was looked for.
@@ -186,7 +265,10 @@ fn binary_garbage_list() {
     let (_g, root) = common::scratch_copy(TUM);
     std::fs::write(root.join("rgb.txt"), [0xff, 0xfe, 0x00, 0x41]).unwrap();
     let e = open(&root).unwrap_err();
-    assert!(matches!(&e, Error::Format { path, .. } if path.ends_with("rgb.txt")), "{e}");
+    assert!(
+        matches!(&e, Error::Format { path, .. } if path.ends_with("rgb.txt")),
+        "{e}"
+    );
 }
 
 /// Redwood folders with unequal colour and depth counts are refused.
@@ -196,7 +278,11 @@ fn redwood_unpaired_images() {
     std::fs::remove_file(root.join("rgbd.match")).unwrap();
     std::fs::remove_file(root.join("depth/00004.png")).unwrap();
     let e = open(&root).unwrap_err();
-    assert!(e.to_string().contains("color/ has 5 images but depth/ has 4"), "{e}");
+    assert!(
+        e.to_string()
+            .contains("color/ has 5 images but depth/ has 4"),
+        "{e}"
+    );
 }
 
 /// A truncated .log trajectory names the file.
@@ -207,7 +293,10 @@ fn truncated_log() {
     let cut: Vec<&str> = text.lines().take(7).collect();
     write(&root.join("trajectory.log"), &cut.join("\n"));
     let e = open(&root).unwrap_err();
-    assert!(matches!(&e, Error::Parse { path, .. } if path.ends_with("trajectory.log")), "{e}");
+    assert!(
+        matches!(&e, Error::Parse { path, .. } if path.ends_with("trajectory.log")),
+        "{e}"
+    );
 }
 
 /// A 3DMatch colour frame without its depth names the missing depth file.
@@ -216,14 +305,20 @@ fn threedmatch_missing_depth() {
     let (_g, root) = common::scratch_copy("threedmatch_mini");
     std::fs::remove_file(root.join("seq-01/frame-000001.depth.png")).unwrap();
     let e = open(&root).unwrap_err();
-    assert!(matches!(&e, Error::MissingFile { path, .. } if path.ends_with("frame-000001.depth.png")), "{e}");
+    assert!(
+        matches!(&e, Error::MissingFile { path, .. } if path.ends_with("frame-000001.depth.png")),
+        "{e}"
+    );
 }
 
 /// A 3DMatch pose that is not a rigid transform names the pose file.
 #[test]
 fn threedmatch_bad_pose() {
     let (_g, root) = common::scratch_copy("threedmatch_mini");
-    write(&root.join("seq-01/frame-000002.pose.txt"), "2 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n");
+    write(
+        &root.join("seq-01/frame-000002.pose.txt"),
+        "2 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n",
+    );
     let e = open(&root).unwrap_err();
     assert!(e.to_string().contains("frame-000002.pose.txt"), "{e}");
 }
@@ -235,7 +330,10 @@ fn truncated_ply() {
     let path = dir.path().join("c.ply");
     std::fs::write(&path, b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x00\x00").unwrap();
     let e = read_ply(&path).unwrap_err();
-    assert!(e.to_string().starts_with(&path.display().to_string()), "{e}");
+    assert!(
+        e.to_string().starts_with(&path.display().to_string()),
+        "{e}"
+    );
 }
 
 /// Zero and NaN depths are "no measurement": they back-project to nothing.

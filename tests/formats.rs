@@ -45,12 +45,17 @@ fn tum_trajectory_round_trip_exact() {
 fn ground_truth_interpolation_on_real_data() {
     let gt = Trajectory::read_tum(common::fixture("tum_fr1_xyz_groundtruth.txt")).unwrap();
     let (a, b) = (gt.poses()[100], gt.poses()[101]);
-    let mid = gt.interpolate((a.timestamp_s + b.timestamp_s) / 2.0, 0.05).unwrap();
+    let mid = gt
+        .interpolate((a.timestamp_s + b.timestamp_s) / 2.0, 0.05)
+        .unwrap();
     let ta = a.world_from_camera.translation.vector;
     let tb = b.world_from_camera.translation.vector;
     // f64 resolves epoch seconds (~1.3e9) to 2.4e-7 s: at < 1 m/s that is < 1e-6 m.
     assert!((mid.translation.vector - (ta + tb) / 2.0).norm() < 1e-6);
-    let angle_ab = a.world_from_camera.rotation.angle_to(&b.world_from_camera.rotation);
+    let angle_ab = a
+        .world_from_camera
+        .rotation
+        .angle_to(&b.world_from_camera.rotation);
     let angle_am = a.world_from_camera.rotation.angle_to(&mid.rotation);
     assert!((angle_am - angle_ab / 2.0).abs() < 1e-6);
 }
@@ -67,7 +72,9 @@ fn redwood_log_round_trip() {
     let back = read_log(&path).unwrap();
     for (a, b) in entries.iter().zip(&back) {
         assert_eq!(a.metadata, b.metadata);
-        let diff = (a.world_from_camera.to_homogeneous() - b.world_from_camera.to_homogeneous()).abs().max();
+        let diff = (a.world_from_camera.to_homogeneous() - b.world_from_camera.to_homogeneous())
+            .abs()
+            .max();
         assert!(diff < 1e-12, "{diff}");
     }
 }
@@ -77,7 +84,13 @@ fn redwood_log_round_trip() {
 fn ply_round_trip_on_a_real_cloud() {
     let seq = Sequence::open(common::fixture("redwood_5"), &SequenceOptions::default()).unwrap();
     let frame = seq.load_frame(0).unwrap();
-    let mut cloud = back_project(&frame.depth_m, Some(&frame.rgb), seq.camera(), &BackProjectOptions::default()).unwrap();
+    let mut cloud = back_project(
+        &frame.depth_m,
+        Some(&frame.rgb),
+        seq.camera(),
+        &BackProjectOptions::default(),
+    )
+    .unwrap();
     let n = cloud.len();
     assert!(n > 200_000);
     cloud.properties.push(PointProperty {
@@ -88,7 +101,9 @@ fn ply_round_trip_on_a_real_cloud() {
     cloud.properties.push(PointProperty {
         name: "confidence".into(),
         kind: ScalarKind::F32,
-        values: (0..n).map(|i| f64::from((i % 1000) as f32 / 999.0)).collect(),
+        values: (0..n)
+            .map(|i| f64::from((i % 1000) as f32 / 999.0))
+            .collect(),
     });
     let dir = tempfile::tempdir().unwrap();
     for encoding in [PlyEncoding::BinaryLittleEndian, PlyEncoding::Ascii] {
@@ -103,12 +118,23 @@ fn ply_round_trip_on_a_real_cloud() {
 fn depth_and_label_png_round_trip_exact() {
     let depth_path = common::fixture("redwood_5/depth/00000.png");
     let raw = read_depth_raw(&depth_path).unwrap();
-    let depth_m = pvmap::core::DepthImage::from_raw_u16(raw.width(), raw.height(), raw.as_slice(), MILLIMETRE_DEPTH_FACTOR).unwrap();
+    let depth_m = pvmap::core::DepthImage::from_raw_u16(
+        raw.width(),
+        raw.height(),
+        raw.as_slice(),
+        MILLIMETRE_DEPTH_FACTOR,
+    )
+    .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("d.png");
     write_depth_png(&out, &depth_m, MILLIMETRE_DEPTH_FACTOR).unwrap();
     assert_eq!(read_depth_raw(&out).unwrap(), raw);
-    let labels = LabelImage::from_vec(raw.width(), raw.height(), raw.as_slice().iter().map(|v| v % 40).collect()).unwrap();
+    let labels = LabelImage::from_vec(
+        raw.width(),
+        raw.height(),
+        raw.as_slice().iter().map(|v| v % 40).collect(),
+    )
+    .unwrap();
     let out = dir.path().join("l.png");
     write_labels_png(&out, &labels).unwrap();
     assert_eq!(pvmap::core::io::images::read_labels(&out).unwrap(), labels);
@@ -140,5 +166,8 @@ fn tum_sequence_write_read_round_trip() {
         assert_eq!(g.depth_m.to_raw_u16(1000.0), f.depth_m.to_raw_u16(1000.0));
     }
     // The colour written is the decoded JPEG, unchanged.
-    assert_eq!(read_rgb(&back.entries()[0].rgb_path).unwrap(), frames[0].rgb);
+    assert_eq!(
+        read_rgb(&back.entries()[0].rgb_path).unwrap(),
+        frames[0].rgb
+    );
 }

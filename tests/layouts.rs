@@ -5,8 +5,8 @@ mod common;
 
 use nalgebra::Point2;
 use pvmap::core::{
-    back_project, BackProjectOptions, CameraPreset, CameraSource, Sequence, SequenceLayout,
-    SequenceOptions, Se3,
+    back_project, BackProjectOptions, CameraPreset, CameraSource, Se3, Sequence, SequenceLayout,
+    SequenceOptions,
 };
 
 /// Median |depth difference| (m) when frame `b`'s points, moved by `a_from_b`, are projected
@@ -23,7 +23,9 @@ fn reprojection_error(seq: &Sequence, a: usize, b: usize, a_from_b: &Se3) -> (f6
             continue;
         }
         let (u, v) = (px.x.round() as u32, px.y.round() as u32);
-        let Some(&d) = fa.depth_m.get(u, v) else { continue };
+        let Some(&d) = fa.depth_m.get(u, v) else {
+            continue;
+        };
         if d > 0.0 {
             errors.push((f64::from(d) - q.z).abs());
         }
@@ -36,10 +38,17 @@ fn reprojection_error(seq: &Sequence, a: usize, b: usize, a_from_b: &Se3) -> (f6
 /// TUM fixture: two frames paired across a 4 ms offset, freiburg2 preset from the name.
 #[test]
 fn tum_desk_pair() {
-    let seq = Sequence::open(common::fixture("rgbd_dataset_freiburg2_desk_pair"), &SequenceOptions::default()).unwrap();
+    let seq = Sequence::open(
+        common::fixture("rgbd_dataset_freiburg2_desk_pair"),
+        &SequenceOptions::default(),
+    )
+    .unwrap();
     assert_eq!(seq.layout(), SequenceLayout::Tum);
     assert_eq!(seq.len(), 2);
-    assert_eq!(seq.camera_source(), &CameraSource::PresetFromName(CameraPreset::Freiburg2));
+    assert_eq!(
+        seq.camera_source(),
+        &CameraSource::PresetFromName(CameraPreset::Freiburg2)
+    );
     assert_eq!(*seq.camera(), CameraPreset::Freiburg2.camera());
     assert_eq!(seq.depth_factor(), 5000.0);
     assert_eq!(seq.entries()[1].depth_timestamp_s, Some(1000.037));
@@ -49,11 +58,20 @@ fn tum_desk_pair() {
     // Depth is raw / 5000: a Kinect desk scene lies between 0.4 and 8 m.
     let valid = frame.depth_m.valid_fraction();
     assert!(valid > 0.5 && valid < 0.95, "{valid}");
-    let max = frame.depth_m.as_slice().iter().copied().fold(0.0f32, f32::max);
+    let max = frame
+        .depth_m
+        .as_slice()
+        .iter()
+        .copied()
+        .fold(0.0f32, f32::max);
     assert!(max > 1.0 && max < 10.0, "{max}");
     // With a 1 ms limit the 4 ms offset pairs nothing: the sequence is empty.
-    let strict = SequenceOptions { max_time_difference_s: 0.001, ..Default::default() };
-    let e = Sequence::open(common::fixture("rgbd_dataset_freiburg2_desk_pair"), &strict).unwrap_err();
+    let strict = SequenceOptions {
+        max_time_difference_s: 0.001,
+        ..Default::default()
+    };
+    let e =
+        Sequence::open(common::fixture("rgbd_dataset_freiburg2_desk_pair"), &strict).unwrap_err();
     assert!(e.to_string().contains("no colour–depth pair"), "{e}");
 }
 
@@ -69,13 +87,19 @@ fn redwood_ground_truth_is_consistent_with_depth() {
     let gt = seq.ground_truth().unwrap();
     assert_eq!(gt.len(), 5);
     // First matrix of trajectory.log, row 0 column 3.
-    assert_eq!(gt.poses()[0].world_from_camera.translation.vector.x, -0.31057997014702826);
+    assert_eq!(
+        gt.poses()[0].world_from_camera.translation.vector.x,
+        -0.31057997014702826
+    );
     let w0 = seq.ground_truth_pose(0, 0.1).unwrap();
     let w4 = seq.ground_truth_pose(4, 0.1).unwrap();
     let (with_gt, landed) = reprojection_error(&seq, 0, 4, &(w0.inverse() * w4));
     let (without, _) = reprojection_error(&seq, 0, 4, &Se3::identity());
     assert!(landed > 0.8, "{landed}");
-    assert!(with_gt < 0.01, "median depth error with ground truth {with_gt} m");
+    assert!(
+        with_gt < 0.01,
+        "median depth error with ground truth {with_gt} m"
+    );
     assert!(with_gt < 0.5 * without, "{with_gt} vs {without}");
 }
 
@@ -84,7 +108,11 @@ fn redwood_ground_truth_is_consistent_with_depth() {
 #[test]
 fn icl_nuim_negative_fy_and_poses_agree() {
     use pvmap::core::{CameraChoice, PinholeCamera};
-    let seq = Sequence::open(common::fixture("icl_nuim_livingroom_2"), &SequenceOptions::default()).unwrap();
+    let seq = Sequence::open(
+        common::fixture("icl_nuim_livingroom_2"),
+        &SequenceOptions::default(),
+    )
+    .unwrap();
     assert_eq!(seq.camera().fy, -480.0);
     assert_eq!(seq.depth_factor(), 5000.0);
     assert!(matches!(seq.camera_source(), CameraSource::CameraFile(_)));
@@ -93,29 +121,42 @@ fn icl_nuim_negative_fy_and_poses_agree() {
     let (with_gt, landed) = reprojection_error(&seq, 0, 1, &(w1.inverse() * w2));
     let (without, _) = reprojection_error(&seq, 0, 1, &Se3::identity());
     assert!(landed > 0.2, "{landed}");
-    assert!(with_gt < 0.05, "median depth error with ground truth {with_gt} m");
+    assert!(
+        with_gt < 0.05,
+        "median depth error with ground truth {with_gt} m"
+    );
     assert!(with_gt < 0.1 * without, "{with_gt} vs {without}");
     let flipped = SequenceOptions {
-        camera: CameraChoice::Camera(PinholeCamera::new(481.2, 480.0, 319.5, 239.5, 640, 480).unwrap()),
+        camera: CameraChoice::Camera(
+            PinholeCamera::new(481.2, 480.0, 319.5, 239.5, 640, 480).unwrap(),
+        ),
         ..Default::default()
     };
     let seq_flipped = Sequence::open(common::fixture("icl_nuim_livingroom_2"), &flipped).unwrap();
     let (with_flipped, _) = reprojection_error(&seq_flipped, 0, 1, &(w1.inverse() * w2));
-    assert!(with_gt < 0.25 * with_flipped, "{with_gt} vs {with_flipped} with +fy");
+    assert!(
+        with_gt < 0.25 * with_flipped,
+        "{with_gt} vs {with_flipped} with +fy"
+    );
 }
 
 /// 3DMatch: the scene folder resolves to its one seq-NN, intrinsics from camera-intrinsics.txt,
 /// poses per frame; the quarter-size frames agree with the full-size Redwood frames they came from.
 #[test]
 fn threedmatch_layout() {
-    let seq = Sequence::open(common::fixture("threedmatch_mini"), &SequenceOptions::default()).unwrap();
+    let seq = Sequence::open(
+        common::fixture("threedmatch_mini"),
+        &SequenceOptions::default(),
+    )
+    .unwrap();
     assert_eq!(seq.layout(), SequenceLayout::ThreeDMatch);
     assert_eq!(seq.len(), 3);
     assert!(seq.root().ends_with("seq-01"));
     assert_eq!((seq.camera().width, seq.camera().height), (160, 120));
     assert_eq!(seq.camera().fx, 131.25);
     assert!(matches!(seq.camera_source(), CameraSource::LayoutFile(_)));
-    let redwood = Sequence::open(common::fixture("redwood_5"), &SequenceOptions::default()).unwrap();
+    let redwood =
+        Sequence::open(common::fixture("redwood_5"), &SequenceOptions::default()).unwrap();
     let scaled = redwood.camera().scaled_to(160, 120).unwrap();
     assert!((scaled.cx - seq.camera().cx).abs() < 1e-12);
     for i in 0..3 {
@@ -137,12 +178,24 @@ fn threedmatch_layout() {
 /// Every layout's frame iterator yields all frames, in time order, with matching sizes.
 #[test]
 fn frames_iterate_lazily_in_order() {
-    for name in ["rgbd_dataset_freiburg2_desk_pair", "redwood_5", "icl_nuim_livingroom_2", "threedmatch_mini"] {
+    for name in [
+        "rgbd_dataset_freiburg2_desk_pair",
+        "redwood_5",
+        "icl_nuim_livingroom_2",
+        "threedmatch_mini",
+    ] {
         let seq = Sequence::open(common::fixture(name), &SequenceOptions::default()).unwrap();
         let frames: Vec<_> = seq.frames().map(|f| f.unwrap()).collect();
         assert_eq!(frames.len(), seq.len(), "{name}");
-        assert!(frames.windows(2).all(|w| w[1].timestamp_s > w[0].timestamp_s), "{name}");
-        assert!(frames.iter().all(|f| (f.width(), f.height()) == (seq.camera().width, seq.camera().height)));
+        assert!(
+            frames
+                .windows(2)
+                .all(|w| w[1].timestamp_s > w[0].timestamp_s),
+            "{name}"
+        );
+        assert!(frames
+            .iter()
+            .all(|f| (f.width(), f.height()) == (seq.camera().width, seq.camera().height)));
     }
 }
 
@@ -157,5 +210,11 @@ fn explicit_camera_choice() {
     let seq = Sequence::open(common::fixture("icl_nuim_livingroom_2"), &options).unwrap();
     assert_eq!(*seq.camera(), CameraPreset::Freiburg1.camera());
     let seq = Sequence::open(common::fixture("threedmatch_mini"), &options).unwrap();
-    assert_eq!(*seq.camera(), CameraPreset::Freiburg1.camera().scaled_to(160, 120).unwrap());
+    assert_eq!(
+        *seq.camera(),
+        CameraPreset::Freiburg1
+            .camera()
+            .scaled_to(160, 120)
+            .unwrap()
+    );
 }

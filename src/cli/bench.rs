@@ -44,7 +44,12 @@ fn run_io(args: &IoArgs) -> Result<ExitCode> {
     let options = BackProjectOptions::default();
     // Warm up caches and the thread pool.
     let frame = sequence.load_frame(0)?;
-    back_project(&frame.depth_m, Some(&frame.rgb), sequence.camera(), &options)?;
+    back_project(
+        &frame.depth_m,
+        Some(&frame.rgb),
+        sequence.camera(),
+        &options,
+    )?;
 
     let mut read = Vec::with_capacity(args.repeats);
     let mut project = Vec::with_capacity(args.repeats);
@@ -54,7 +59,12 @@ fn run_io(args: &IoArgs) -> Result<ExitCode> {
         let frame = sequence.load_frame(k % sequence.len())?;
         read.push(start.elapsed().as_secs_f64());
         let start = Instant::now();
-        let cloud = back_project(&frame.depth_m, Some(&frame.rgb), sequence.camera(), &options)?;
+        let cloud = back_project(
+            &frame.depth_m,
+            Some(&frame.rgb),
+            sequence.camera(),
+            &options,
+        )?;
         project.push(start.elapsed().as_secs_f64());
         points = cloud.len();
     }
@@ -67,6 +77,9 @@ fn run_io(args: &IoArgs) -> Result<ExitCode> {
         rayon::current_num_threads()
     );
     println!("read_decode_ms_median {:.3}", median_ms(read));
-    println!("back_project_ms_median {:.3} ({points} points)", median_ms(project));
+    println!(
+        "back_project_ms_median {:.3} ({points} points)",
+        median_ms(project)
+    );
     Ok(ExitCode::SUCCESS)
 }

@@ -41,7 +41,11 @@ fn depth_stats(sequence: &Sequence, max_frames: usize) -> DepthStats {
         .map(|&i| {
             sequence.load_frame(i).map(|frame| {
                 let depth = frame.depth_m.as_slice();
-                let valid: Vec<f32> = depth.iter().copied().filter(|&d| is_valid_depth(d)).collect();
+                let valid: Vec<f32> = depth
+                    .iter()
+                    .copied()
+                    .filter(|&d| is_valid_depth(d))
+                    .collect();
                 (valid.len(), depth.len(), valid)
             })
         })
@@ -65,7 +69,11 @@ fn depth_stats(sequence: &Sequence, max_frames: usize) -> DepthStats {
     sample.sort_by(f32::total_cmp);
     DepthStats {
         frames_read,
-        valid_fraction: if total > 0 { valid as f64 / total as f64 } else { 0.0 },
+        valid_fraction: if total > 0 {
+            valid as f64 / total as f64
+        } else {
+            0.0
+        },
         median_depth_m: sample.get(sample.len() / 2).copied(),
         failures,
     }
@@ -79,7 +87,10 @@ pub fn run(args: &InfoArgs) -> Result<ExitCode> {
     println!("layout        {}", sequence.layout());
     let unpaired = sequence.unpaired_images();
     if unpaired > 0 {
-        println!("frames        {} ({unpaired} images without a partner)", sequence.len());
+        println!(
+            "frames        {} ({unpaired} images without a partner)",
+            sequence.len()
+        );
     } else {
         println!("frames        {}", sequence.len());
     }

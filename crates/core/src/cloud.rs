@@ -268,19 +268,26 @@ mod tests {
         let mut data = Vec::new();
         for v in 0..5 {
             for u in 0..7 {
-                data.push(if (u + v) % 3 == 0 { 0.0 } else { 0.5 + 0.1 * (u * v) as f32 });
+                data.push(if (u + v) % 3 == 0 {
+                    0.0
+                } else {
+                    0.5 + 0.1 * (u * v) as f32
+                });
             }
         }
         data[3] = f32::NAN;
         let depth = DepthImage::from_vec(7, 5, data.clone()).unwrap();
         let rgb = RgbImage::from_vec(7, 5, (0..35).map(|i| [i as u8, 0, 0]).collect()).unwrap();
-        let cloud = back_project(&depth, Some(&rgb), &camera, &BackProjectOptions::default())
-            .unwrap();
+        let cloud =
+            back_project(&depth, Some(&rgb), &camera, &BackProjectOptions::default()).unwrap();
         let mut expected = Vec::new();
         for (i, &d) in data.iter().enumerate() {
             if is_valid_depth(d) {
                 let (u, v) = ((i % 7) as f64, (i / 7) as f64);
-                expected.push((camera.back_project(&Point2::new(u, v), f64::from(d)), i as u8));
+                expected.push((
+                    camera.back_project(&Point2::new(u, v), f64::from(d)),
+                    i as u8,
+                ));
             }
         }
         assert_eq!(cloud.len(), expected.len());

@@ -86,7 +86,10 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<(PlyEncoding, Vec<ElementHe
             .trim();
         if line_no == 1 {
             if line != "ply" {
-                return Err(Error::format(path, "not a PLY file (first line is not `ply`)"));
+                return Err(Error::format(
+                    path,
+                    "not a PLY file (first line is not `ply`)",
+                ));
             }
             continue;
         }
@@ -110,7 +113,11 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<(PlyEncoding, Vec<ElementHe
             }
             ["element", name, count] => {
                 let count = count.parse::<usize>().map_err(|_| {
-                    Error::parse(path, line_no, format!("element count {count:?} is not a count"))
+                    Error::parse(
+                        path,
+                        line_no,
+                        format!("element count {count:?} is not a count"),
+                    )
                 })?;
                 elements.push(ElementHeader {
                     name: (*name).to_string(),
@@ -119,9 +126,9 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<(PlyEncoding, Vec<ElementHe
                 });
             }
             ["property", "list", count, item, name] => {
-                let element = elements.last_mut().ok_or_else(|| {
-                    Error::parse(path, line_no, "property before any element")
-                })?;
+                let element = elements
+                    .last_mut()
+                    .ok_or_else(|| Error::parse(path, line_no, "property before any element"))?;
                 let (Some(count), Some(item)) = (scalar_kind(count), scalar_kind(item)) else {
                     return Err(Error::parse(path, line_no, "unknown list property type"));
                 };
@@ -130,9 +137,9 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<(PlyEncoding, Vec<ElementHe
                     .push(((*name).to_string(), PropertyType::List { count, item }));
             }
             ["property", ty, name] => {
-                let element = elements.last_mut().ok_or_else(|| {
-                    Error::parse(path, line_no, "property before any element")
-                })?;
+                let element = elements
+                    .last_mut()
+                    .ok_or_else(|| Error::parse(path, line_no, "property before any element"))?;
                 let kind = scalar_kind(ty).ok_or_else(|| {
                     Error::parse(path, line_no, format!("unknown property type {ty:?}"))
                 })?;
@@ -150,8 +157,7 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<(PlyEncoding, Vec<ElementHe
             }
         }
     }
-    let encoding =
-        encoding.ok_or_else(|| Error::format(path, "PLY header has no format line"))?;
+    let encoding = encoding.ok_or_else(|| Error::format(path, "PLY header has no format line"))?;
     Ok((encoding, elements, offset))
 }
 
@@ -168,7 +174,8 @@ struct Body<'a> {
 impl<'a> Body<'a> {
     fn new(bytes: &'a [u8], encoding: PlyEncoding, path: &'a Path) -> Result<Self> {
         let text = if encoding == PlyEncoding::Ascii {
-            std::str::from_utf8(bytes).map_err(|_| Error::format(path, "ASCII PLY body is not text"))?
+            std::str::from_utf8(bytes)
+                .map_err(|_| Error::format(path, "ASCII PLY body is not text"))?
         } else {
             ""
         };
@@ -182,12 +189,18 @@ impl<'a> Body<'a> {
     }
 
     fn truncated(&self) -> Error {
-        Error::format(self.path, "PLY body ends before all declared elements were read (truncated file?)")
+        Error::format(
+            self.path,
+            "PLY body ends before all declared elements were read (truncated file?)",
+        )
     }
 
     fn take<const N: usize>(&mut self) -> Result<[u8; N]> {
         let end = self.pos + N;
-        let slice = self.bytes.get(self.pos..end).ok_or_else(|| self.truncated())?;
+        let slice = self
+            .bytes
+            .get(self.pos..end)
+            .ok_or_else(|| self.truncated())?;
         self.pos = end;
         let mut out = [0u8; N];
         out.copy_from_slice(slice);
@@ -237,7 +250,10 @@ impl<'a> Body<'a> {
                     PropertyType::List { count, item } => {
                         let n = self.read(count)?;
                         if !(n >= 0.0 && n.fract() == 0.0) {
-                            return Err(Error::format(self.path, format!("PLY list length {n} is invalid")));
+                            return Err(Error::format(
+                                self.path,
+                                format!("PLY list length {n} is invalid"),
+                            ));
                         }
                         for _ in 0..n as usize {
                             self.read(item)?;
@@ -267,7 +283,9 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
             PropertyType::List { .. } => {
                 return Err(Error::format(
                     path,
-                    format!("vertex property {name:?} is a list; pvmap reads scalar vertex properties only"),
+                    format!(
+                    "vertex property {name:?} is a list; pvmap reads scalar vertex properties only"
+                ),
                 ))
             }
         }
@@ -415,7 +433,11 @@ pub fn encode_ply(cloud: &PointCloud, encoding: PlyEncoding) -> Result<Vec<u8>> 
         _ => {
             let stride = 12
                 + if cloud.colors.is_some() { 3 } else { 0 }
-                + cloud.properties.iter().map(|p| p.kind.size_bytes()).sum::<usize>();
+                + cloud
+                    .properties
+                    .iter()
+                    .map(|p| p.kind.size_bytes())
+                    .sum::<usize>();
             out.reserve(stride * cloud.len());
             for i in 0..cloud.len() {
                 let p = cloud.positions[i];
@@ -456,7 +478,10 @@ mod tests {
 
     fn sample() -> PointCloud {
         PointCloud {
-            positions: vec![Point3::new(0.1, -2.5, 3.0), Point3::new(1e-7, 4.0, f32::MAX)],
+            positions: vec![
+                Point3::new(0.1, -2.5, 3.0),
+                Point3::new(1e-7, 4.0, f32::MAX),
+            ],
             colors: Some(vec![[255, 0, 7], [1, 2, 3]]),
             properties: vec![
                 PointProperty {

@@ -75,8 +75,7 @@ pub fn pose_from_matrix(m: &Matrix4<f64>) -> Result<Se3, String> {
     let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
     let orthogonality = (r.transpose() * r - Matrix3::identity()).abs().max();
     let det = r.determinant();
-    if orthogonality > ROTATION_MATRIX_TOLERANCE || (det - 1.0).abs() > ROTATION_MATRIX_TOLERANCE
-    {
+    if orthogonality > ROTATION_MATRIX_TOLERANCE || (det - 1.0).abs() > ROTATION_MATRIX_TOLERANCE {
         return Err(format!(
             "rotation block is not a rotation (|RᵀR − I| = {orthogonality:.2e}, det = {det:.6})"
         ));
@@ -113,7 +112,10 @@ mod tests {
             prop::array::uniform3(-3.2..3.2f64),
         )
             .prop_map(|(t, w)| {
-                Isometry3::new(Vector3::new(t[0], t[1], t[2]), Vector3::new(w[0], w[1], w[2]))
+                Isometry3::new(
+                    Vector3::new(t[0], t[1], t[2]),
+                    Vector3::new(w[0], w[1], w[2]),
+                )
             })
     }
 
@@ -184,7 +186,10 @@ mod tests {
     #[test]
     fn slerp_known_value() {
         let a = Se3::identity();
-        let b = Isometry3::new(Vector3::zeros(), Vector3::new(0.0, 0.0, std::f64::consts::FRAC_PI_2));
+        let b = Isometry3::new(
+            Vector3::zeros(),
+            Vector3::new(0.0, 0.0, std::f64::consts::FRAC_PI_2),
+        );
         let mid = interpolate(&a, &b, 0.5);
         assert!((rotation_angle_rad(&mid) - std::f64::consts::FRAC_PI_4).abs() < 1e-12);
     }

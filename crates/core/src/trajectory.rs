@@ -31,8 +31,14 @@ pub struct Trajectory {
 impl Trajectory {
     /// A trajectory from poses; fails unless timestamps are finite and strictly increasing.
     pub fn new(poses: Vec<StampedPose>) -> Result<Self> {
+        if let Some(p) = poses.iter().find(|p| !p.timestamp_s.is_finite()) {
+            return Err(Error::InvalidArgument(format!(
+                "trajectory timestamp {} is not finite",
+                p.timestamp_s
+            )));
+        }
         for (i, pair) in poses.windows(2).enumerate() {
-            if !(pair[1].timestamp_s > pair[0].timestamp_s) {
+            if pair[1].timestamp_s <= pair[0].timestamp_s {
                 return Err(Error::InvalidArgument(format!(
                     "trajectory timestamps must increase: pose {} at {} s follows {} s",
                     i + 1,
@@ -40,12 +46,6 @@ impl Trajectory {
                     pair[0].timestamp_s
                 )));
             }
-        }
-        if let Some(p) = poses.iter().find(|p| !p.timestamp_s.is_finite()) {
-            return Err(Error::InvalidArgument(format!(
-                "trajectory timestamp {} is not finite",
-                p.timestamp_s
-            )));
         }
         Ok(Self { poses })
     }
@@ -76,9 +76,7 @@ impl Trajectory {
     /// The pose at `timestamp_s`, interpolated between its neighbours; `None` outside the
     /// trajectory's time span, or across a gap longer than `max_gap_s` between the neighbours.
     pub fn interpolate(&self, timestamp_s: f64, max_gap_s: f64) -> Option<Se3> {
-        let next = self
-            .poses
-            .partition_point(|p| p.timestamp_s < timestamp_s);
+        let next = self.poses.partition_point(|p| p.timestamp_s < timestamp_s);
         let after = self.poses.get(next)?;
         if after.timestamp_s == timestamp_s {
             return Some(after.world_from_camera);
@@ -98,9 +96,7 @@ impl Trajectory {
 
     /// The pose nearest in time to `timestamp_s`, if within `max_difference_s`.
     pub fn nearest(&self, timestamp_s: f64, max_difference_s: f64) -> Option<&StampedPose> {
-        let next = self
-            .poses
-            .partition_point(|p| p.timestamp_s < timestamp_s);
+        let next = self.poses.partition_point(|p| p.timestamp_s < timestamp_s);
         let candidates = [next.checked_sub(1), Some(next)];
         candidates
             .into_iter()
@@ -116,12 +112,8 @@ impl Trajectory {
     pub fn parse_tum(text: &str, path: &Path) -> Result<Self> {
         let mut poses: Vec<StampedPose> = Vec::new();
         for (line_no, line) in data_lines(text) {
-            let [t, tx, ty, tz, qx, qy, qz, qw] = parse_numbers::<8>(
-                path,
-                line_no,
-                line,
-                "timestamp tx ty tz qx qy qz qw",
-            )?;
+            let [t, tx, ty, tz, qx, qy, qz, qw] =
+                parse_numbers::<8>(path, line_no, line, "timestamp tx ty tz qx qy qz qw")?;
             if let Some(prev) = poses.last() {
                 if t <= prev.timestamp_s {
                     return Err(Error::TimestampOrder {
@@ -284,8 +276,14 @@ mod tests {
         assert!((p.rotation.angle() - 0.125).abs() < 1e-12);
         assert!(t.interpolate(-0.1, 2.0).is_none());
         assert!(t.interpolate(2.1, 2.0).is_none());
-        assert!(t.interpolate(0.5, 0.5).is_none(), "gap of 1 s exceeds 0.5 s");
-        assert_eq!(t.interpolate(2.0, 2.0), Some(t.poses()[2].world_from_camera));
+        assert!(
+            t.interpolate(0.5, 0.5).is_none(),
+            "gap of 1 s exceeds 0.5 s"
+        );
+        assert_eq!(
+            t.interpolate(2.0, 2.0),
+            Some(t.poses()[2].world_from_camera)
+        );
     }
 
     /// Nearest pose respects the maximum difference.
@@ -300,7 +298,9 @@ mod tests {
     /// Timestamps out of order are refused in `new` and in files, naming the line.
     #[test]
     fn out_of_order_timestamps() {
-        assert!(Trajectory::new(traj(&[1.0, 2.0]).poses().iter().rev().copied().collect()).is_err());
+        assert!(
+            Trajectory::new(traj(&[1.0, 2.0]).poses().iter().rev().copied().collect()).is_err()
+        );
         let text = "# c\n1 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n";
         let e = Trajectory::parse_tum(text, Path::new("gt.txt")).unwrap_err();
         assert!(matches!(e, Error::TimestampOrder { line: 3, .. }), "{e}");

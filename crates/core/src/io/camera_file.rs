@@ -59,7 +59,8 @@ impl CameraFile {
                 .unwrap_or(0);
             Error::parse(path, line, e.message().to_string())
         })?;
-        file.camera().map_err(|e| Error::format(path, e.to_string()))?;
+        file.camera()
+            .map_err(|e| Error::format(path, e.to_string()))?;
         if let Some(f) = file.depth_factor {
             if !(f.is_finite() && f > 0.0) {
                 return Err(Error::format(

@@ -103,7 +103,11 @@ pub fn write_rgb_png(path: impl AsRef<Path>, rgb: &RgbImage) -> Result<()> {
 }
 
 /// Writes a 16-bit depth PNG with `depth_factor` units per metre (invalid depth → 0).
-pub fn write_depth_png(path: impl AsRef<Path>, depth_m: &DepthImage, depth_factor: f32) -> Result<()> {
+pub fn write_depth_png(
+    path: impl AsRef<Path>,
+    depth_m: &DepthImage,
+    depth_factor: f32,
+) -> Result<()> {
     let raw = depth_m.to_raw_u16(depth_factor);
     let buffer = image::ImageBuffer::from_raw(depth_m.width(), depth_m.height(), raw)
         .ok_or_else(|| Error::InvalidArgument("depth buffer has the wrong size".into()))?;

@@ -23,8 +23,7 @@ use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
 use crate::io::images::{read_depth, read_rgb};
 use crate::io::text::{data_lines, parse_numbers, read_text};
 use crate::io::tum::{
-    associate, parse_associations, read_image_list, DEFAULT_MAX_TIME_DIFFERENCE_S,
-    TUM_DEPTH_FACTOR,
+    associate, parse_associations, read_image_list, DEFAULT_MAX_TIME_DIFFERENCE_S, TUM_DEPTH_FACTOR,
 };
 use crate::se3::{self, Se3};
 use crate::trajectory::{read_log, StampedPose, Trajectory};
@@ -218,10 +217,11 @@ impl Sequence {
                 },
             });
         };
-        let (width, height) = image::image_dimensions(&first.rgb_path).map_err(|e| Error::Decode {
-            path: first.rgb_path.clone(),
-            message: e.to_string(),
-        })?;
+        let (width, height) =
+            image::image_dimensions(&first.rgb_path).map_err(|e| Error::Decode {
+                path: first.rgb_path.clone(),
+                message: e.to_string(),
+            })?;
 
         let camera_file_path = scan.root.join(CAMERA_FILE_NAME);
         let beside = if camera_file_path.is_file() {
@@ -242,20 +242,38 @@ impl Sequence {
             CameraChoice::File(path) => {
                 let file = CameraFile::read(path)?;
                 file_depth_factor = file.depth_factor.or(file_depth_factor);
-                (file.camera()?, CameraSource::CameraFile(path.clone()), false)
+                (
+                    file.camera()?,
+                    CameraSource::CameraFile(path.clone()),
+                    false,
+                )
             }
             CameraChoice::Auto => {
                 if let Some(file) = beside {
-                    (file.camera()?, CameraSource::CameraFile(camera_file_path), false)
+                    (
+                        file.camera()?,
+                        CameraSource::CameraFile(camera_file_path),
+                        false,
+                    )
                 } else if let Some((path, k)) = &scan.layout_camera {
-                    let camera =
-                        PinholeCamera::new(k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)], width, height)
-                            .map_err(|e| Error::format(path, e.to_string()))?;
+                    let camera = PinholeCamera::new(
+                        k[(0, 0)],
+                        k[(1, 1)],
+                        k[(0, 2)],
+                        k[(1, 2)],
+                        width,
+                        height,
+                    )
+                    .map_err(|e| Error::format(path, e.to_string()))?;
                     (camera, CameraSource::LayoutFile(path.clone()), false)
                 } else if let Some(p) = CameraPreset::from_sequence_name(&name) {
                     (p.camera(), CameraSource::PresetFromName(p), true)
                 } else {
-                    (CameraPreset::PrimeSense.camera(), CameraSource::Default, true)
+                    (
+                        CameraPreset::PrimeSense.camera(),
+                        CameraSource::Default,
+                        true,
+                    )
                 }
             }
         };
@@ -630,7 +648,11 @@ fn scan_redwood(root: &Path, options: &SequenceOptions) -> Result<Scan> {
 }
 
 /// A trajectory from per-frame poses, stamped at the synthesised frame times.
-fn per_frame_trajectory(poses: &[(usize, Se3)], frame_rate_hz: f64, root: &Path) -> Result<Trajectory> {
+fn per_frame_trajectory(
+    poses: &[(usize, Se3)],
+    frame_rate_hz: f64,
+    root: &Path,
+) -> Result<Trajectory> {
     let mut sorted: Vec<(usize, Se3)> = poses.to_vec();
     sorted.sort_by_key(|p| p.0);
     if let Some(w) = sorted.windows(2).find(|w| w[0].0 == w[1].0) {
@@ -667,8 +689,7 @@ fn find_threedmatch_sequence(path: &Path) -> Result<Option<PathBuf>> {
         .map(|e| e.path())
         .filter(|p| {
             p.is_dir()
-                && p
-                    .file_name()
+                && p.file_name()
                     .is_some_and(|n| n.to_string_lossy().starts_with("seq-"))
         })
         .collect();
@@ -739,7 +760,8 @@ fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
             let m = Matrix4::from_fn(|r, c| rows[r][c]);
             // 3DMatch marks frames without a pose by non-finite matrices: skip those.
             if m.iter().all(|v| v.is_finite()) {
-                let pose = se3::pose_from_matrix(&m).map_err(|msg| Error::format(&pose_path, msg))?;
+                let pose =
+                    se3::pose_from_matrix(&m).map_err(|msg| Error::format(&pose_path, msg))?;
                 poses.push((i, pose));
             }
         }
@@ -762,7 +784,11 @@ fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
         None => None,
     };
     let ground_truth = if any_pose_file {
-        Some(per_frame_trajectory(&poses, options.frame_rate_hz, seq_dir)?)
+        Some(per_frame_trajectory(
+            &poses,
+            options.frame_rate_hz,
+            seq_dir,
+        )?)
     } else {
         None
     };

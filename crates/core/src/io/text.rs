@@ -11,7 +11,10 @@ pub(crate) fn read_text(path: &Path) -> Result<String> {
     String::from_utf8(bytes).map_err(|e| {
         Error::format(
             path,
-            format!("not UTF-8 text (byte {} is invalid)", e.utf8_error().valid_up_to()),
+            format!(
+                "not UTF-8 text (byte {} is invalid)",
+                e.utf8_error().valid_up_to()
+            ),
         )
     })
 }
@@ -117,11 +120,17 @@ mod tests {
     fn number_errors_name_the_line() {
         let p = Path::new("f.txt");
         assert!(parse_numbers::<2>(p, 7, "1 2", "x").is_ok());
-        let e = parse_numbers::<3>(p, 7, "1 2", "x").unwrap_err().to_string();
+        let e = parse_numbers::<3>(p, 7, "1 2", "x")
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with("f.txt:7: missing column 3"), "{e}");
-        let e = parse_numbers::<1>(p, 8, "1 2", "x").unwrap_err().to_string();
+        let e = parse_numbers::<1>(p, 8, "1 2", "x")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("f.txt:8: unexpected extra column"), "{e}");
-        let e = parse_numbers::<1>(p, 9, "abc", "x").unwrap_err().to_string();
+        let e = parse_numbers::<1>(p, 9, "abc", "x")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("f.txt:9: \"abc\" is not a number"), "{e}");
         assert!(parse_numbers::<1>(p, 9, "nan", "x").is_err());
     }

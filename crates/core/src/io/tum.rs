@@ -80,7 +80,11 @@ pub fn read_image_list(path: impl AsRef<Path>) -> Result<Vec<ListEntry>> {
 
 /// Pairs colour and depth entries (both sorted by time) by nearest timestamp, at most
 /// `max_difference_s` apart; returns `(rgb_index, depth_index)` sorted by colour time.
-pub fn associate(rgb: &[ListEntry], depth: &[ListEntry], max_difference_s: f64) -> Vec<(usize, usize)> {
+pub fn associate(
+    rgb: &[ListEntry],
+    depth: &[ListEntry],
+    max_difference_s: f64,
+) -> Vec<(usize, usize)> {
     let mut candidates: Vec<(f64, usize, usize)> = Vec::new();
     for (i, r) in rgb.iter().enumerate() {
         let lo = depth.partition_point(|d| d.timestamp_s < r.timestamp_s - max_difference_s);
@@ -183,7 +187,11 @@ pub struct TumWriter {
 
 impl TumWriter {
     /// Creates the folder (and `rgb/`, `depth/`) and prepares to write frames.
-    pub fn create(root: impl AsRef<Path>, camera: PinholeCamera, depth_factor: f32) -> Result<Self> {
+    pub fn create(
+        root: impl AsRef<Path>,
+        camera: PinholeCamera,
+        depth_factor: f32,
+    ) -> Result<Self> {
         let root = root.as_ref().to_path_buf();
         camera.validate()?;
         if !(depth_factor.is_finite() && depth_factor > 0.0) {
@@ -211,8 +219,13 @@ impl TumWriter {
     /// Writes one frame's images; timestamps must increase and sizes match the camera.
     pub fn push(&mut self, frame: &RgbdFrame) -> Result<()> {
         let t = frame.timestamp_s;
+        if !t.is_finite() {
+            return Err(Error::InvalidArgument(format!(
+                "frame timestamp {t} is not finite"
+            )));
+        }
         if let Some(prev) = self.last_timestamp_s {
-            if !(t > prev) {
+            if t <= prev {
                 return Err(Error::InvalidArgument(format!(
                     "frame timestamp {t} does not follow {prev}"
                 )));
@@ -231,7 +244,11 @@ impl TumWriter {
         let rgb_rel = format!("rgb/{name}");
         let depth_rel = format!("depth/{name}");
         write_rgb_png(self.root.join(&rgb_rel), &frame.rgb)?;
-        write_depth_png(self.root.join(&depth_rel), &frame.depth_m, self.depth_factor)?;
+        write_depth_png(
+            self.root.join(&depth_rel),
+            &frame.depth_m,
+            self.depth_factor,
+        )?;
         // The listed timestamp is the one the file name shows; keep full precision in lists.
         let _ = writeln!(self.rgb_lines, "{t} {rgb_rel}");
         let _ = writeln!(self.depth_lines, "{t} {depth_rel}");
@@ -301,7 +318,9 @@ mod tests {
     fn association_matches_brute_force() {
         let mut state = 12345u64;
         let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (state >> 11) as f64 / (1u64 << 53) as f64
         };
         let mut rgb_t = vec![0.0];

@@ -1,0 +1,127 @@
+//! The `pvmap` binary: `info` on every layout prints the right figures, and bad input exits
+//! non-zero with a message naming the file.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::process::Command;
+
+fn pvmap(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_pvmap"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8(out.stdout).unwrap(),
+        String::from_utf8(out.stderr).unwrap(),
+    )
+}
+
+fn line<'a>(stdout: &'a str, key: &str) -> &'a str {
+    stdout
+        .lines()
+        .find(|l| l.starts_with(key))
+        .unwrap_or_else(|| panic!("no {key} in\n{stdout}"))
+}
+
+/// `info` on the TUM fixture: 2 frames, 30 Hz, freiburg2 preset, no ground truth.
+#[test]
+fn info_tum() {
+    let path = common::fixture("rgbd_dataset_freiburg2_desk_pair");
+    let (ok, out, err) = pvmap(&["info", path.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(line(&out, "layout").ends_with("TUM RGB-D"));
+    assert_eq!(line(&out, "frames"), "frames        2");
+    assert!(line(&out, "frame rate").contains("30.00 Hz"));
+    assert!(line(&out, "resolution").ends_with("640x480"));
+    assert!(line(&out, "intrinsics").ends_with("fx 520.9 fy 521 cx 325.1 cy 249.7"));
+    assert!(line(&out, "  from").contains("preset freiburg2 (from the sequence name)"));
+    assert!(line(&out, "valid depth").contains("over 2 of 2 frames"));
+    assert_eq!(line(&out, "ground truth"), "ground truth  none");
+}
+
+/// `info` on Redwood, ICL-NUIM and 3DMatch: frame counts, intrinsics and ground truth.
+#[test]
+fn info_other_layouts() {
+    let cases = [
+        (
+            "redwood_5",
+            "frames        5",
+            "fx 525 fy 525 cx 319.5 cy 239.5",
+            "5 of 5 frames covered",
+        ),
+        (
+            "icl_nuim_livingroom_2",
+            "frames        2",
+            "fx 481.2 fy -480 cx 319.5 cy 239.5",
+            "2 of 2 frames covered",
+        ),
+        (
+            "threedmatch_mini",
+            "frames        3",
+            "fx 131.25 fy 131.25 cx 79.5 cy 59.5",
+            "3 of 3 frames covered",
+        ),
+    ];
+    for (name, frames, intrinsics, gt) in cases {
+        let path = common::fixture(name);
+        let (ok, out, err) = pvmap(&["info", path.to_str().unwrap()]);
+        assert!(ok, "{name}: {err}");
+        assert_eq!(line(&out, "frames"), frames, "{name}");
+        assert!(
+            line(&out, "intrinsics").ends_with(intrinsics),
+            "{name}: {out}"
+        );
+        assert!(line(&out, "ground truth").ends_with(gt), "{name}: {out}");
+    }
+}
+
+/// An explicit preset and depth factor override the defaults.
+#[test]
+fn info_explicit_camera() {
+    let path = common::fixture("redwood_5");
+    let (ok, out, _) = pvmap(&[
+        "info",
+        path.to_str().unwrap(),
+        "--camera",
+        "fr3",
+        "--depth-factor",
+        "5000",
+    ]);
+    assert!(ok);
+    assert!(line(&out, "intrinsics").ends_with("fx 535.4 fy 539.2 cx 320.1 cy 247.6"));
+    assert!(line(&out, "depth factor").contains("5000"));
+    let (ok, _, err) = pvmap(&["info", path.to_str().unwrap(), "--camera", "nosuchcamera"]);
+    assert!(!ok);
+    assert!(err.contains("--camera nosuchcamera"), "{err}");
+}
+
+/// A corrupt frame: the figures are still printed, the failure is named, the exit code is 1.
+#[test]
+fn info_reports_unreadable_frames() {
+    let (_g, root) = common::scratch_copy("rgbd_dataset_freiburg2_desk_pair");
+    std::fs::write(root.join("rgb/1000.033333.png"), b"garbage").unwrap();
+    let (ok, out, err) = pvmap(&["info", root.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(
+        line(&out, "valid depth").contains("over 1 of 2 frames"),
+        "{out}"
+    );
+    assert!(err.contains("1000.033333.png"), "{err}");
+}
+
+/// A broken list: exit code 1 and the file and line in the message, no panic.
+#[test]
+fn info_on_bad_input_names_the_file() {
+    let (_g, root) = common::scratch_copy("rgbd_dataset_freiburg2_desk_pair");
+    std::fs::write(
+        root.join("depth.txt"),
+        "1000.004 depth/1000.004000.png extra\n",
+    )
+    .unwrap();
+    let (ok, _, err) = pvmap(&["info", root.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(err.contains("depth.txt:1:"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
