@@ -30,3 +30,8 @@ pub use pvmap_pvnet as pvnet;
 pub use pvmap_semantics as semantics;
 pub use pvmap_sim as sim;
 pub use pvmap_slam as slam;
+
+/// The README's Rust examples, compiled as doctests.
+#[doc = include_str!("../README.md")]
+#[cfg(doctest)]
+pub struct ReadmeDoctests;
