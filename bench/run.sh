@@ -8,6 +8,15 @@ set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(dirname "$here")"
 venv="$here/.venv"
+# Open3D's wheel links libusb; Debian ships it as libusb-1.0-0.
+if ! ldconfig -p | grep -q libusb-1.0.so.0; then
+  if [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && apt-get install -y -qq libusb-1.0-0
+  else
+    echo "bench/run.sh: Open3D needs libusb (Debian: sudo apt-get install libusb-1.0-0)" >&2
+    exit 1
+  fi
+fi
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi

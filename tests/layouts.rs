@@ -218,3 +218,46 @@ fn explicit_camera_choice() {
             .unwrap()
     );
 }
+
+/// The real TUM fr3/long_office_household first frame (from `../shared/data`, skipped when
+/// absent), laid out as a one-frame TUM sequence: fr3 preset from the name, depth at factor
+/// 5000 within the Kinect's range, and a back-projected cloud of every valid pixel.
+#[test]
+fn tum_single_real_frame() {
+    let Some(frames) = common::shared_data("rgbd/single_frames") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir
+        .path()
+        .join("rgbd_dataset_freiburg3_long_office_household");
+    std::fs::create_dir_all(root.join("rgb")).unwrap();
+    std::fs::create_dir_all(root.join("depth")).unwrap();
+    std::fs::copy(frames.join("TUM_color.png"), root.join("rgb/1.000000.png")).unwrap();
+    std::fs::copy(
+        frames.join("TUM_depth.png"),
+        root.join("depth/1.010000.png"),
+    )
+    .unwrap();
+    std::fs::write(root.join("rgb.txt"), "1.000000 rgb/1.000000.png\n").unwrap();
+    std::fs::write(root.join("depth.txt"), "1.010000 depth/1.010000.png\n").unwrap();
+    let seq = Sequence::open(&root, &SequenceOptions::default()).unwrap();
+    assert_eq!(*seq.camera(), CameraPreset::Freiburg3.camera());
+    assert_eq!(seq.frame_rate_hz(), None);
+    let frame = seq.load_frame(0).unwrap();
+    let depth = frame.depth_m.as_slice();
+    let valid: Vec<f32> = depth.iter().copied().filter(|&d| d > 0.0).collect();
+    assert!(valid.len() as f64 > 0.5 * depth.len() as f64);
+    let (min, max) = valid
+        .iter()
+        .fold((f32::MAX, 0.0f32), |(a, b), &d| (a.min(d), b.max(d)));
+    assert!(min > 0.3 && max < 10.0, "{min} {max}");
+    let cloud = back_project(
+        &frame.depth_m,
+        Some(&frame.rgb),
+        seq.camera(),
+        &BackProjectOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(cloud.len(), valid.len());
+}

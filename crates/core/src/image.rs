@@ -209,6 +209,24 @@ impl From<&LabelImage> for image::ImageBuffer<image::Luma<u16>, Vec<u16>> {
     }
 }
 
+impl From<image::ImageBuffer<image::Luma<f32>, Vec<f32>>> for DepthImage {
+    fn from(img: image::ImageBuffer<image::Luma<f32>, Vec<f32>>) -> Self {
+        let (width, height) = img.dimensions();
+        Self {
+            width,
+            height,
+            data: img.into_raw(),
+        }
+    }
+}
+
+impl From<&DepthImage> for image::ImageBuffer<image::Luma<f32>, Vec<f32>> {
+    fn from(img: &DepthImage) -> Self {
+        image::ImageBuffer::from_raw(img.width, img.height, img.data.clone())
+            .unwrap_or_else(|| image::ImageBuffer::new(img.width, img.height))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,5 +265,8 @@ mod tests {
         let labels = LabelImage::from_vec(1, 2, vec![7, 65535]).unwrap();
         let other: image::ImageBuffer<image::Luma<u16>, Vec<u16>> = (&labels).into();
         assert_eq!(LabelImage::from(other), labels);
+        let depth = DepthImage::from_vec(2, 1, vec![1.5, 0.0]).unwrap();
+        let other: image::ImageBuffer<image::Luma<f32>, Vec<f32>> = (&depth).into();
+        assert_eq!(DepthImage::from(other), depth);
     }
 }
