@@ -33,6 +33,21 @@ impl<T: Clone> Image<T> {
 }
 
 impl<T> Image<T> {
+    /// An image whose pixel `(x, y)` is `f(x, y)`, filled row by row.
+    pub fn from_fn(width: u32, height: u32, mut f: impl FnMut(u32, u32) -> T) -> Self {
+        let mut data = Vec::with_capacity(width as usize * height as usize);
+        for y in 0..height {
+            for x in 0..width {
+                data.push(f(x, y));
+            }
+        }
+        Self {
+            width,
+            height,
+            data,
+        }
+    }
+
     /// Wraps row-major pixel data; fails if `data.len() != width * height`.
     pub fn from_vec(width: u32, height: u32, data: Vec<T>) -> Result<Self> {
         let expected = width as usize * height as usize;

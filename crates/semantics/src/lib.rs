@@ -1,5 +1,34 @@
-//! pvmap-semantics: label sets, probability images, the `Segmenter` trait, an oracle
-//! segmenter and segmentation metrics.
+//! pvmap-semantics: label sets, probability images, the [`Segmenter`] trait and segmentation
+//! metrics.
 //!
-//! Not implemented yet: this crate holds only its documentation until the semantic-map issue
-//! lands. See `ARCHITECTURE.md` at the repository root.
+//! ```
+//! use pvmap_semantics::{FnSegmenter, LabelSet, ProbabilityImage, Segmenter};
+//! use pvmap_core::{CameraPreset, DepthImage, RgbImage, RgbdFrame};
+//!
+//! // A user's model in one line: here, "everything is uniform".
+//! let labels = LabelSet::sun_rgbd_37();
+//! let classes = labels.len();
+//! let mut segmenter = FnSegmenter::new("uniform", labels, move |frame: &RgbdFrame, _camera: &_| {
+//!     ProbabilityImage::uniform(frame.width(), frame.height(), classes)
+//! });
+//! let camera = CameraPreset::PrimeSense.camera().scaled_to(64, 48)?;
+//! let frame = RgbdFrame::new(0.0, RgbImage::filled(64, 48, [0; 3]), DepthImage::filled(64, 48, 1.0))?;
+//! let probabilities = segmenter.segment(&frame, &camera)?;
+//! assert_eq!(probabilities.classes(), 38);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
+//! Not yet here (semantic-map issue): the oracle segmenter and label remapping tables.
+#![deny(missing_docs)]
+
+pub mod error;
+pub mod labels;
+pub mod metrics;
+pub mod probability;
+pub mod segmenter;
+
+pub use error::{Result, SemanticsError};
+pub use labels::{LabelClass, LabelSet};
+pub use metrics::{class_weights, ConfusionMatrix, CLASS_WEIGHT_DELTA};
+pub use probability::ProbabilityImage;
+pub use segmenter::{check_output, FnSegmenter, Segmenter};

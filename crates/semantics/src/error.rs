@@ -1,0 +1,39 @@
+//! The error type of `pvmap-semantics`.
+
+use std::path::PathBuf;
+
+/// Result alias for `pvmap-semantics`.
+pub type Result<T, E = SemanticsError> = std::result::Result<T, E>;
+
+/// Everything that can go wrong in `pvmap-semantics`.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SemanticsError {
+    /// A label-set file line could not be parsed.
+    #[error("{path}:{line}: {message}")]
+    Parse {
+        /// The file (or a built-in set's name).
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// A file could not be read.
+    #[error(transparent)]
+    Core(#[from] pvmap_core::Error),
+    /// A probability image is malformed.
+    #[error("invalid probability image: {0}")]
+    InvalidProbabilities(String),
+    /// Sizes or class counts do not agree.
+    #[error("shape mismatch: {0}")]
+    Shape(String),
+    /// A segmenter failed.
+    #[error("segmenter {name} failed: {message}")]
+    Segmenter {
+        /// The segmenter's name.
+        name: String,
+        /// What went wrong.
+        message: String,
+    },
+}

@@ -1,0 +1,94 @@
+//! The `Segmenter` trait: anything that turns an RGB-D frame into class probabilities.
+
+use pvmap_core::{PinholeCamera, RgbdFrame};
+
+use crate::error::{Result, SemanticsError};
+use crate::labels::LabelSet;
+use crate::probability::ProbabilityImage;
+
+/// A semantic segmentation model.
+///
+/// Contract: `segment` returns a [`ProbabilityImage`] of the frame's width and height with
+/// `label_set().len()` channels; channel `i` is the probability of class id `i`.
+pub trait Segmenter: Send {
+    /// A short name for reports and errors.
+    fn name(&self) -> &str {
+        "segmenter"
+    }
+
+    /// The classes this segmenter predicts.
+    fn label_set(&self) -> &LabelSet;
+
+    /// Class probabilities for every pixel of `frame`.
+    fn segment(&mut self, frame: &RgbdFrame, camera: &PinholeCamera) -> Result<ProbabilityImage>;
+}
+
+/// Checks a segmenter's output against its contract, naming the segmenter on failure.
+pub fn check_output(
+    segmenter: &dyn Segmenter,
+    frame: &RgbdFrame,
+    output: &ProbabilityImage,
+) -> Result<()> {
+    let wrong = |message: String| SemanticsError::Segmenter {
+        name: segmenter.name().to_string(),
+        message,
+    };
+    if (output.width(), output.height()) != (frame.width(), frame.height()) {
+        return Err(wrong(format!(
+            "returned {}x{} probabilities for a {}x{} frame",
+            output.width(),
+            output.height(),
+            frame.width(),
+            frame.height()
+        )));
+    }
+    if output.classes() != segmenter.label_set().len() {
+        return Err(wrong(format!(
+            "returned {} classes but its label set {} has {}",
+            output.classes(),
+            segmenter.label_set().name(),
+            segmenter.label_set().len()
+        )));
+    }
+    Ok(())
+}
+
+/// A closure as a segmenter: `FnSegmenter::new("mine", labels, |frame, camera| …)`.
+pub struct FnSegmenter<F> {
+    name: String,
+    labels: LabelSet,
+    f: F,
+}
+
+impl<F> FnSegmenter<F>
+where
+    F: FnMut(&RgbdFrame, &PinholeCamera) -> Result<ProbabilityImage> + Send,
+{
+    /// Wraps `f`, which predicts over `labels`.
+    pub fn new(name: impl Into<String>, labels: LabelSet, f: F) -> Self {
+        Self {
+            name: name.into(),
+            labels,
+            f,
+        }
+    }
+}
+
+impl<F> Segmenter for FnSegmenter<F>
+where
+    F: FnMut(&RgbdFrame, &PinholeCamera) -> Result<ProbabilityImage> + Send,
+{
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn label_set(&self) -> &LabelSet {
+        &self.labels
+    }
+
+    fn segment(&mut self, frame: &RgbdFrame, camera: &PinholeCamera) -> Result<ProbabilityImage> {
+        let out = (self.f)(frame, camera)?;
+        check_output(self, frame, &out)?;
+        Ok(out)
+    }
+}
