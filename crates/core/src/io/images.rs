@@ -8,7 +8,7 @@
 use std::io::Cursor;
 use std::path::Path;
 
-use image::{DynamicImage, ImageFormat, ImageReader};
+use image::{DynamicImage, ImageReader};
 
 use crate::error::{Error, Result};
 use crate::image::{DepthImage, Image, LabelImage, RgbImage};
@@ -90,9 +90,14 @@ pub fn read_labels(path: impl AsRef<Path>) -> Result<LabelImage> {
     }
 }
 
+/// Encodes PNGs with fast compression and adaptive filtering: about 3× faster to write than
+/// the default level, for files ~10 % larger; every PNG reader decodes them.
 fn encode_png(path: &Path, img: DynamicImage) -> Result<()> {
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
     let mut bytes = Vec::new();
-    img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png)
+    let encoder =
+        PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Adaptive);
+    img.write_with_encoder(encoder)
         .map_err(|e| Error::format(path, format!("cannot encode PNG: {e}")))?;
     write_atomic(path, &bytes)
 }

@@ -218,18 +218,24 @@ impl TumWriter {
 
     /// Writes one frame's images; timestamps must increase and sizes match the camera.
     pub fn push(&mut self, frame: &RgbdFrame) -> Result<()> {
+        let name = self.write_images(frame)?;
+        self.record(frame.timestamp_s, &name)
+    }
+
+    /// The image file name of a frame at `timestamp_s` (the same in `rgb/` and `depth/`).
+    pub fn image_name(timestamp_s: f64) -> String {
+        format!("{timestamp_s:.6}.png")
+    }
+
+    /// Writes a frame's colour and depth images without listing them, and returns their file
+    /// name; safe to call from several threads at once. Follow with [`TumWriter::record`] in
+    /// time order.
+    pub fn write_images(&self, frame: &RgbdFrame) -> Result<String> {
         let t = frame.timestamp_s;
         if !t.is_finite() {
             return Err(Error::InvalidArgument(format!(
                 "frame timestamp {t} is not finite"
             )));
-        }
-        if let Some(prev) = self.last_timestamp_s {
-            if t <= prev {
-                return Err(Error::InvalidArgument(format!(
-                    "frame timestamp {t} does not follow {prev}"
-                )));
-            }
         }
         if (frame.width(), frame.height()) != (self.camera.width, self.camera.height) {
             return Err(Error::InvalidArgument(format!(
@@ -240,22 +246,38 @@ impl TumWriter {
                 self.camera.height
             )));
         }
-        let name = format!("{t:.6}.png");
-        let rgb_rel = format!("rgb/{name}");
-        let depth_rel = format!("depth/{name}");
-        write_rgb_png(self.root.join(&rgb_rel), &frame.rgb)?;
+        let name = Self::image_name(t);
+        write_rgb_png(self.root.join("rgb").join(&name), &frame.rgb)?;
         write_depth_png(
-            self.root.join(&depth_rel),
+            self.root.join("depth").join(&name),
             &frame.depth_m,
             self.depth_factor,
         )?;
-        // The listed timestamp is the one the file name shows; keep full precision in lists.
-        let _ = writeln!(self.rgb_lines, "{t} {rgb_rel}");
-        let _ = writeln!(self.depth_lines, "{t} {depth_rel}");
-        let _ = writeln!(self.association_lines, "{t} {rgb_rel} {t} {depth_rel}");
+        Ok(name)
+    }
+
+    /// Lists a frame whose images [`TumWriter::write_images`] wrote; timestamps must increase.
+    pub fn record(&mut self, timestamp_s: f64, name: &str) -> Result<()> {
+        let t = timestamp_s;
+        if let Some(prev) = self.last_timestamp_s {
+            if t.is_nan() || t <= prev {
+                return Err(Error::InvalidArgument(format!(
+                    "frame timestamp {t} does not follow {prev}"
+                )));
+            }
+        }
+        // The listed timestamp keeps full precision; the file name has six decimals.
+        let _ = writeln!(self.rgb_lines, "{t} rgb/{name}");
+        let _ = writeln!(self.depth_lines, "{t} depth/{name}");
+        let _ = writeln!(self.association_lines, "{t} rgb/{name} {t} depth/{name}");
         self.last_timestamp_s = Some(t);
         self.frames += 1;
         Ok(())
+    }
+
+    /// The sequence folder.
+    pub fn root(&self) -> &Path {
+        &self.root
     }
 
     /// Number of frames written so far.

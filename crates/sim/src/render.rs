@@ -1,0 +1,215 @@
+//! The ray-cast renderer: exact depth, labels, instances and Lambertian-shaded colour.
+//!
+//! One ray per pixel centre, `direction = R · ((u − cx)/fx, (v − cy)/fy, 1)`, so the hit
+//! parameter is the depth along the optical axis. Shading: albedo × (ambient + Σ lights
+//! `intensity · max(0, n·l) / (1 + d²/4)`), no shadows. Rows render in parallel (rayon).
+
+use nalgebra::Isometry3;
+use pvmap_core::{DepthImage, Image, LabelImage, PinholeCamera, RgbImage};
+use rayon::prelude::*;
+
+use crate::geometry::{Ray, Vec3};
+use crate::scene::Scene;
+
+/// Ambient light level.
+const AMBIENT: f32 = 0.32;
+/// Light falloff scale, m²: intensity / (1 + d² / FALLOFF_M2).
+const FALLOFF_M2: f32 = 4.0;
+
+/// What one render produces, all at the camera's resolution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderedFrame {
+    /// Shaded colour.
+    pub rgb: RgbImage,
+    /// Exact depth along the optical axis, metres (0 where nothing is hit).
+    pub depth_m: DepthImage,
+    /// SUN RGB-D class of the surface seen (0 = void where nothing is hit).
+    pub labels: LabelImage,
+    /// Instance id of the object seen (0 where nothing is hit).
+    pub instances: LabelImage,
+    /// |cos| of the angle between the viewing ray and the surface normal (1 = head-on).
+    pub incidence_cos: Image<f32>,
+    /// Linear (unclamped, before 8-bit conversion) colour, for sensor models.
+    pub linear_rgb: Image<[f32; 3]>,
+}
+
+#[derive(Clone, Copy, Default)]
+struct Sample {
+    rgb: [f32; 3],
+    depth: f32,
+    label: u16,
+    instance: u16,
+    cos: f32,
+}
+
+/// Renders `scene` through `camera` at `world_from_camera`.
+pub fn render(
+    scene: &Scene,
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+) -> RenderedFrame {
+    let (w, h) = (camera.width, camera.height);
+    let rotation = world_from_camera
+        .rotation
+        .to_rotation_matrix()
+        .matrix()
+        .cast::<f32>();
+    let origin: Vec3 = world_from_camera.translation.vector.cast::<f32>();
+    let inv_fx = (1.0 / camera.fx) as f32;
+    let inv_fy = (1.0 / camera.fy) as f32;
+    let (cx, cy) = (camera.cx as f32, camera.cy as f32);
+
+    let rows: Vec<Vec<Sample>> = (0..h)
+        .into_par_iter()
+        .map(|v| {
+            let dy = (v as f32 - cy) * inv_fy;
+            (0..w)
+                .map(|u| {
+                    let dir_cam = Vec3::new((u as f32 - cx) * inv_fx, dy, 1.0);
+                    let direction = rotation * dir_cam;
+                    let ray = Ray::new(origin, direction);
+                    shade(scene, &ray)
+                })
+                .collect()
+        })
+        .collect();
+
+    let samples: Vec<Sample> = rows.into_iter().flatten().collect();
+    let at = |i: usize| samples[i];
+    let image =
+        |f: &dyn Fn(&Sample) -> u16| Image::from_fn(w, h, |x, y| f(&at((y * w + x) as usize)));
+    RenderedFrame {
+        rgb: Image::from_fn(w, h, |x, y| {
+            let c = at((y * w + x) as usize).rgb;
+            [to_u8(c[0]), to_u8(c[1]), to_u8(c[2])]
+        }),
+        depth_m: Image::from_fn(w, h, |x, y| at((y * w + x) as usize).depth),
+        labels: image(&|s| s.label),
+        instances: image(&|s| s.instance),
+        incidence_cos: Image::from_fn(w, h, |x, y| at((y * w + x) as usize).cos),
+        linear_rgb: Image::from_fn(w, h, |x, y| at((y * w + x) as usize).rgb),
+    }
+}
+
+/// Linear `[0, 1]` to 8 bits with a display gamma of 2.2.
+pub fn to_u8(linear: f32) -> u8 {
+    (linear.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0 + 0.5) as u8
+}
+
+fn shade(scene: &Scene, ray: &Ray) -> Sample {
+    let Some((index, hit)) = scene.intersect(ray) else {
+        return Sample::default();
+    };
+    let object = &scene.objects()[index];
+    let albedo = object.material.albedo(hit.uv, object.texture_seed);
+    let p = ray.at(hit.t);
+    let mut light = AMBIENT;
+    for l in scene.lights() {
+        let to_light = l.position - p;
+        let d2 = to_light.norm_squared();
+        let ndotl = hit.normal.dot(&to_light) / d2.sqrt();
+        if ndotl > 0.0 {
+            light += l.intensity * ndotl / (1.0 + d2 / FALLOFF_M2);
+        }
+    }
+    let view = ray.direction.normalize();
+    // Albedos are authored in display space; shade in linear space.
+    let linear = |c: f32| c.max(0.0).powf(2.2) * light;
+    Sample {
+        rgb: [linear(albedo[0]), linear(albedo[1]), linear(albedo[2])],
+        depth: hit.t,
+        label: object.label,
+        instance: object.instance,
+        cos: hit.normal.dot(&view).abs(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::presets::ScenePreset;
+    use crate::trajectory::look_pose;
+    use nalgebra::{Point2, Vector3};
+    use pvmap_core::CameraPreset;
+
+    /// Depth at chosen pixels equals the analytic distance to the wall it hits (1e-4 m), and
+    /// the label is the wall's.
+    #[test]
+    fn depth_is_analytic_on_an_empty_room() {
+        use crate::scene::{class, colors, SceneBuilder};
+        use crate::texture::Material;
+        let scene = SceneBuilder::room(
+            "empty",
+            [5.0, 4.0, 2.6],
+            colors::WHITE,
+            Material::Tiles {
+                color: [0.7; 3],
+                size_m: 0.3,
+            },
+            1,
+        )
+        .build(crate::geometry::Aabb {
+            min: Vec3::new(1.0, 1.0, 1.0),
+            max: Vec3::new(4.0, 3.0, 1.8),
+        });
+        let camera = CameraPreset::PrimeSense.camera();
+        // At (2, 2, 1.3) facing +x: the wall x = 5 is 3 m ahead.
+        let pose = look_pose(Vector3::new(2.0, 2.0, 1.3), 0.0, 0.0);
+        let frame = render(&scene, &camera, &pose);
+        for (u, v) in [(319.5f64, 239.5f64), (100.0, 200.0), (600.0, 300.0)] {
+            let d = f64::from(*frame.depth_m.get(u as u32, v as u32).unwrap());
+            // The ray through pixel (u, v) meets x = 5 at depth 3 m exactly (the camera's z is +x),
+            // unless it leaves through the floor or ceiling first.
+            let p = camera.back_project(&Point2::new(u.floor(), v.floor()), 3.0);
+            let world = pose * nalgebra::Point3::from(p.coords);
+            if world.z > 0.0 && world.z < 2.6 && world.y > 0.0 && world.y < 4.0 {
+                assert!((d - 3.0).abs() < 1e-4, "pixel ({u}, {v}): {d}");
+                assert_eq!(*frame.labels.get(u as u32, v as u32).unwrap(), class::WALL);
+            }
+        }
+        // Looking straight down from 1.3 m: the floor is 1.3 m away at the centre.
+        let down = look_pose(
+            Vector3::new(2.0, 2.0, 1.3),
+            0.0,
+            -std::f64::consts::FRAC_PI_2 + 1e-9,
+        );
+        let frame = render(&scene, &camera, &down);
+        let d = *frame.depth_m.get(320, 240).unwrap();
+        assert!((d - 1.3).abs() < 1e-4, "{d}");
+        assert_eq!(*frame.labels.get(320, 240).unwrap(), class::FLOOR);
+    }
+
+    /// Every pixel's label and instance are those of the object its ray hits first.
+    #[test]
+    fn labels_match_the_primitive_hit() {
+        let scene = ScenePreset::LivingRoom.build(1);
+        let camera = CameraPreset::PrimeSense.camera().scaled_to(80, 60).unwrap();
+        let pose = look_pose(Vector3::new(2.5, 2.0, 1.4), 2.6, -0.2);
+        let frame = render(&scene, &camera, &pose);
+        let rotation = pose.rotation.to_rotation_matrix().matrix().cast::<f32>();
+        for v in 0..60u32 {
+            for u in 0..80u32 {
+                let d = Vec3::new(
+                    ((f64::from(u) - camera.cx) / camera.fx) as f32,
+                    ((f64::from(v) - camera.cy) / camera.fy) as f32,
+                    1.0,
+                );
+                let ray = Ray::new(pose.translation.vector.cast::<f32>(), rotation * d);
+                let brute = scene
+                    .objects()
+                    .iter()
+                    .filter_map(|o| o.shape.intersect(&ray, f32::INFINITY).map(|h| (o, h.t)))
+                    .min_by(|a, b| a.1.total_cmp(&b.1))
+                    .unwrap();
+                assert_eq!(
+                    *frame.labels.get(u, v).unwrap(),
+                    brute.0.label,
+                    "({u}, {v})"
+                );
+                assert_eq!(*frame.instances.get(u, v).unwrap(), brute.0.instance);
+                // Same ray, built in another order: f32 rounding only.
+                assert!((frame.depth_m.get(u, v).unwrap() - brute.1).abs() < 1e-5);
+            }
+        }
+    }
+}
