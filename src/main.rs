@@ -19,6 +19,8 @@ struct Args {
 enum Command {
     /// Describe an RGB-D sequence: frames, timing, resolution, intrinsics, depth, ground truth.
     Info(cli::info::InfoArgs),
+    /// Render a synthetic RGB-D sequence with exact poses, labels and a labelled 3D reference.
+    Synth(cli::synth::SynthArgs),
     /// Measure pvmap's own speed on a sequence.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
@@ -40,6 +42,7 @@ fn main() -> std::process::ExitCode {
         .init();
     let result = match args.command {
         Command::Info(a) => cli::info::run(&a),
+        Command::Synth(a) => cli::synth::run(&a),
         Command::Bench(b) => cli::bench::run(&b),
     };
     match result {

@@ -1,8 +1,8 @@
 //! A bounding-volume hierarchy over solid shapes, for closest-hit ray queries and point
 //! containment.
 //!
-//! Built top-down by splitting at the median centroid along the longest axis of the centroid
-//! bounds, down to leaves of at most [`LEAF_SIZE`] shapes; stored flat, children after parents.
+//! Built top-down with the binned surface-area heuristic, leaves holding at most
+//! [`LEAF_SIZE`] shapes; stored flat, the first child right after its parent.
 //! Traversal visits the nearer child first and prunes boxes beyond the closest hit so far.
 
 use crate::geometry::{Aabb, Hit, Ray, Shape, Vec3};
@@ -51,19 +51,23 @@ impl Bvh {
 
     /// The closest hit before `t_max`, with the index of the shape.
     pub fn intersect(&self, ray: &Ray, t_max: f32) -> Option<(usize, Hit)> {
-        if self.nodes.is_empty() {
-            return None;
-        }
+        let root = self.nodes.first()?;
         let mut best: Option<(usize, Hit)> = None;
         let mut limit = t_max;
-        let mut stack = [0u32; 64];
-        let mut top = 1;
+        // (node, entry distance); each box is tested once, when its parent is opened.
+        let mut stack = [(0u32, 0.0f32); 64];
+        let mut top = 0;
+        if let Some(t) = root.bounds.hit_within(ray, limit) {
+            stack[0] = (0, t);
+            top = 1;
+        }
         while top > 0 {
             top -= 1;
-            let node = &self.nodes[stack[top] as usize];
-            if node.bounds.hit_within(ray, limit).is_none() {
+            let (index, entry) = stack[top];
+            if entry >= limit {
                 continue;
             }
+            let node = &self.nodes[index as usize];
             if node.count > 0 {
                 let start = node.index as usize;
                 for &s in &self.order[start..start + node.count as usize] {
@@ -72,35 +76,32 @@ impl Bvh {
                         best = Some((s as usize, hit));
                     }
                 }
-            } else {
-                let first = stack[top] + 1;
-                let second = node.index;
-                let d1 = self.nodes[first as usize].bounds.hit_within(ray, limit);
-                let d2 = self.nodes[second as usize].bounds.hit_within(ray, limit);
-                // Push the farther child first so the nearer is visited first.
-                match (d1, d2) {
-                    (Some(a), Some(b)) => {
-                        let (near, far) = if a <= b {
-                            (first, second)
-                        } else {
-                            (second, first)
-                        };
-                        if top + 2 <= stack.len() {
-                            stack[top] = far;
-                            stack[top + 1] = near;
-                            top += 2;
-                        }
-                    }
-                    (Some(_), None) => {
-                        stack[top] = first;
-                        top += 1;
-                    }
-                    (None, Some(_)) => {
-                        stack[top] = second;
-                        top += 1;
-                    }
-                    (None, None) => {}
+                continue;
+            }
+            let first = index + 1;
+            let second = node.index;
+            let d1 = self.nodes[first as usize].bounds.hit_within(ray, limit);
+            let d2 = self.nodes[second as usize].bounds.hit_within(ray, limit);
+            // Push the farther child first so the nearer is opened first.
+            let mut push = |node: u32, t: f32| {
+                if top < stack.len() {
+                    stack[top] = (node, t);
+                    top += 1;
                 }
+            };
+            match (d1, d2) {
+                (Some(a), Some(b)) => {
+                    if a <= b {
+                        push(second, b);
+                        push(first, a);
+                    } else {
+                        push(first, a);
+                        push(second, b);
+                    }
+                }
+                (Some(a), None) => push(first, a),
+                (None, Some(b)) => push(second, b),
+                (None, None) => {}
             }
         }
         best
@@ -134,6 +135,16 @@ impl Bvh {
     }
 }
 
+/// Number of bins of the surface-area-heuristic split search.
+const SAH_BINS: usize = 12;
+/// Cost of testing one shape relative to one box, for the SAH.
+const SHAPE_COST: f32 = 1.5;
+
+fn surface_area(b: &Aabb) -> f32 {
+    let e = (b.max - b.min).sup(&Vec3::zeros());
+    2.0 * (e.x * e.y + e.y * e.z + e.z * e.x)
+}
+
 fn build(
     nodes: &mut Vec<Node>,
     order: &mut [u32],
@@ -150,25 +161,68 @@ fn build(
         index: start as u32,
         count: (end - start) as u32,
     });
-    if end - start <= LEAF_SIZE {
+    let n = end - start;
+    if n <= 1 {
         return node_index;
     }
     let centroids = order[start..end].iter().fold(Aabb::empty(), |acc, &i| {
         let c = bounds[i as usize].centre();
         acc.union(&Aabb { min: c, max: c })
     });
-    let extent = centroids.max - centroids.min;
-    let axis = if extent.x >= extent.y && extent.x >= extent.z {
-        0
-    } else if extent.y >= extent.z {
-        1
-    } else {
-        2
+    // Binned SAH (Wald 2007): the split plane minimising
+    // area(left)·count(left) + area(right)·count(right), over SAH_BINS bins per axis.
+    let mut best: Option<(f32, usize, f32)> = None; // (cost, axis, plane)
+    for axis in 0..3 {
+        let (lo, hi) = (centroids.min[axis], centroids.max[axis]);
+        if hi - lo <= 1e-6 {
+            continue;
+        }
+        let mut bin_bounds = [Aabb::empty(); SAH_BINS];
+        let mut bin_counts = [0usize; SAH_BINS];
+        let bin_of = |c: f32| (((c - lo) / (hi - lo) * SAH_BINS as f32) as usize).min(SAH_BINS - 1);
+        for &i in &order[start..end] {
+            let b = bin_of(bounds[i as usize].centre()[axis]);
+            bin_counts[b] += 1;
+            bin_bounds[b] = bin_bounds[b].union(&bounds[i as usize]);
+        }
+        for split in 1..SAH_BINS {
+            let (mut lb, mut lc, mut rb, mut rc) = (Aabb::empty(), 0, Aabb::empty(), 0);
+            for b in 0..split {
+                lb = lb.union(&bin_bounds[b]);
+                lc += bin_counts[b];
+            }
+            for b in split..SAH_BINS {
+                rb = rb.union(&bin_bounds[b]);
+                rc += bin_counts[b];
+            }
+            if lc == 0 || rc == 0 {
+                continue;
+            }
+            let cost = surface_area(&lb) * lc as f32 + surface_area(&rb) * rc as f32;
+            if best.is_none_or(|(c, _, _)| cost < c) {
+                best = Some((cost, axis, lo + (hi - lo) * split as f32 / SAH_BINS as f32));
+            }
+        }
+    }
+    let leaf_cost = surface_area(&node_bounds) * n as f32 * SHAPE_COST;
+    let mid = match best {
+        Some((cost, axis, plane))
+            if n > LEAF_SIZE || cost + surface_area(&node_bounds) < leaf_cost =>
+        {
+            let slice = &mut order[start..end];
+            let mut left = 0;
+            for k in 0..slice.len() {
+                if bounds[slice[k] as usize].centre()[axis] < plane {
+                    slice.swap(left, k);
+                    left += 1;
+                }
+            }
+            start + left.clamp(1, n - 1)
+        }
+        // All centroids coincide but too many shapes for one leaf: split the list in half.
+        None if n > LEAF_SIZE => start + n / 2,
+        _ => return node_index,
     };
-    let mid = (start + end) / 2;
-    order[start..end].select_nth_unstable_by(mid - start, |&a, &b| {
-        bounds[a as usize].centre()[axis].total_cmp(&bounds[b as usize].centre()[axis])
-    });
     build(nodes, order, bounds, start, mid);
     let second = build(nodes, order, bounds, mid, end);
     nodes[node_index].index = second as u32;

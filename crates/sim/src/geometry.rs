@@ -76,17 +76,22 @@ impl Aabb {
     }
 
     /// Entry and exit parameters of the ray's line through the box (`t_near > t_far`: a miss).
-    #[inline]
+    #[inline(always)]
     pub fn slab(&self, ray: &Ray) -> (f32, f32) {
-        let t1 = (self.min - ray.origin).component_mul(&ray.inverse_direction);
-        let t2 = (self.max - ray.origin).component_mul(&ray.inverse_direction);
-        let near = t1.inf(&t2);
-        let far = t1.sup(&t2);
-        (near.x.max(near.y).max(near.z), far.x.min(far.y).min(far.z))
+        let (o, inv) = (&ray.origin, &ray.inverse_direction);
+        let tx1 = (self.min.x - o.x) * inv.x;
+        let tx2 = (self.max.x - o.x) * inv.x;
+        let ty1 = (self.min.y - o.y) * inv.y;
+        let ty2 = (self.max.y - o.y) * inv.y;
+        let tz1 = (self.min.z - o.z) * inv.z;
+        let tz2 = (self.max.z - o.z) * inv.z;
+        let near = tx1.min(tx2).max(ty1.min(ty2)).max(tz1.min(tz2));
+        let far = tx1.max(tx2).min(ty1.max(ty2)).min(tz1.max(tz2));
+        (near, far)
     }
 
     /// Whether the ray hits the box for some `t` in `[T_MIN, t_max]`.
-    #[inline]
+    #[inline(always)]
     pub fn hit_within(&self, ray: &Ray, t_max: f32) -> Option<f32> {
         let (near, far) = self.slab(ray);
         (near <= far && far >= T_MIN && near <= t_max).then_some(near)
@@ -153,6 +158,19 @@ impl Shape {
                 min: Vec3::new(centre_xy[0] - radius, centre_xy[1] - radius, z_min),
                 max: Vec3::new(centre_xy[0] + radius, centre_xy[1] + radius, z_max),
             },
+        }
+    }
+
+    /// The distance of the nearest hit with `T_MIN ≤ t < t_max`, without the surface details
+    /// (cheaper than [`Shape::intersect`] for boxes).
+    #[inline]
+    pub fn hit_distance(&self, ray: &Ray, t_max: f32) -> Option<f32> {
+        match self {
+            Shape::Cuboid(b) => {
+                let (near, far) = b.slab(ray);
+                (near <= far && near >= T_MIN && near < t_max).then_some(near)
+            }
+            Shape::Cylinder { .. } => self.intersect(ray, t_max).map(|h| h.t),
         }
     }
 

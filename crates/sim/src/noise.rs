@@ -113,16 +113,18 @@ impl SensorModel {
                         &mut rng,
                     );
                     let lin = frame.linear_rgb.as_slice()[i];
+                    let clean_rgb = [to_u8(lin[0]), to_u8(lin[1]), to_u8(lin[2])];
                     *out_c = if self.rgb_noise_sigma > 0.0 {
+                        let n = rng.normal4();
                         let mut c = [0u8; 3];
                         for k in 0..3 {
-                            let value = f32::from(to_u8(lin[k]))
-                                + self.rgb_noise_sigma * rng.normal() as f32;
-                            c[k] = value.round().clamp(0.0, 255.0) as u8;
+                            let value = f32::from(clean_rgb[k]) + self.rgb_noise_sigma * n[k];
+                            // Clamped to [0, 255] first, so adding 0.5 and truncating rounds.
+                            c[k] = (value.clamp(0.0, 255.0) + 0.5) as u8;
                         }
                         c
                     } else {
-                        [to_u8(lin[0]), to_u8(lin[1]), to_u8(lin[2])]
+                        clean_rgb
                     };
                 }
             });
@@ -151,7 +153,9 @@ impl SensorModel {
         }
         // Always draw the same number of random values per pixel, so switching one effect
         // does not reshuffle the others' noise.
-        let (r_noise, r_edge) = (rng.normal() as f32, rng.uniform() as f32);
+        let draw = rng.next_u64();
+        let r_noise = rng.normal4()[0];
+        let r_edge = (draw >> 40) as f32 * (1.0 / (1u64 << 24) as f32);
         if let Some(limit) = cos_limit {
             if cos < limit {
                 return 0.0;
@@ -175,7 +179,9 @@ impl SensorModel {
         }
         if self.quantisation && d > 0.0 {
             let disparity = KINECT_FOCAL_BASELINE_PX_M / d;
-            let snapped = (disparity / KINECT_DISPARITY_STEP_PX).round() * KINECT_DISPARITY_STEP_PX;
+            // Disparity is positive: +0.5 and truncation rounds without a libm call.
+            let snapped = ((disparity / KINECT_DISPARITY_STEP_PX + 0.5) as i64) as f32
+                * KINECT_DISPARITY_STEP_PX;
             d = if snapped > 0.0 {
                 KINECT_FOCAL_BASELINE_PX_M / snapped
             } else {

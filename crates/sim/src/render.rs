@@ -1,14 +1,15 @@
 //! The ray-cast renderer: exact depth, labels, instances and Lambertian-shaded colour.
 //!
 //! One ray per pixel centre, `direction = R · ((u − cx)/fx, (v − cy)/fy, 1)`, so the hit
-//! parameter is the depth along the optical axis. Shading: albedo × (ambient + Σ lights
+//! parameter is the depth along the optical axis. Primary rays test the room's shell
+//! analytically and then only the objects whose projected bounds cover their pixel. Shading, in linear light (albedos are display values, squared): albedo² × (ambient + Σ lights
 //! `intensity · max(0, n·l) / (1 + d²/4)`), no shadows. Rows render in parallel (rayon).
 
 use nalgebra::Isometry3;
 use pvmap_core::{DepthImage, Image, LabelImage, PinholeCamera, RgbImage};
 use rayon::prelude::*;
 
-use crate::geometry::{Ray, Vec3};
+use crate::geometry::{Hit, Ray, Vec3};
 use crate::scene::Scene;
 
 /// Ambient light level.
@@ -59,45 +60,163 @@ pub fn render(
     let inv_fy = (1.0 / camera.fy) as f32;
     let (cx, cy) = (camera.cx as f32, camera.cy as f32);
 
-    let rows: Vec<Vec<Sample>> = (0..h)
-        .into_par_iter()
-        .map(|v| {
-            let dy = (v as f32 - cy) * inv_fy;
-            (0..w)
-                .map(|u| {
-                    let dir_cam = Vec3::new((u as f32 - cx) * inv_fx, dy, 1.0);
-                    let direction = rotation * dir_cam;
-                    let ray = Ray::new(origin, direction);
-                    shade(scene, &ray)
-                })
-                .collect()
-        })
-        .collect();
+    let mut boxes = screen_boxes(scene, camera, world_from_camera);
+    // Nearest first: once a hit is closer than a box's nearest corner, no later box can win.
+    boxes.sort_by(|a, b| a.z_min.total_cmp(&b.z_min));
+    let mut samples = vec![Sample::default(); w as usize * h as usize];
+    samples
+        .par_chunks_mut(w.max(1) as usize)
+        .enumerate()
+        .for_each(|(v, row)| {
+            let vf = v as f32;
+            let row_boxes: Vec<&ScreenBox> =
+                boxes.iter().filter(|b| vf >= b.v0 && vf <= b.v1).collect();
+            let dy = (vf - cy) * inv_fy;
+            for (u, out) in row.iter_mut().enumerate() {
+                let uf = u as f32;
+                let dir_cam = Vec3::new((uf - cx) * inv_fx, dy, 1.0);
+                let ray = Ray::new(origin, rotation * dir_cam);
+                let shell = scene.shell_hit(&ray);
+                let mut limit = shell.map_or(f32::INFINITY, |(_, h)| h.t);
+                let mut nearest_object = None;
+                for b in &row_boxes {
+                    if b.z_min >= limit {
+                        break;
+                    }
+                    if uf < b.u0 || uf > b.u1 {
+                        continue;
+                    }
+                    if let Some(t) = scene.objects()[b.object].shape.hit_distance(&ray, limit) {
+                        limit = t;
+                        nearest_object = Some(b.object);
+                    }
+                }
+                // Surface details only for the winner.
+                let nearest = match nearest_object {
+                    Some(o) => scene.objects()[o]
+                        .shape
+                        .intersect(&ray, limit * (1.0 + 1e-6) + 1e-6)
+                        .map(|hit| (o, hit))
+                        .or(shell),
+                    None => shell,
+                };
+                *out = shade(scene, &ray, nearest);
+            }
+        });
 
-    let samples: Vec<Sample> = rows.into_iter().flatten().collect();
-    let at = |i: usize| samples[i];
-    let image =
-        |f: &dyn Fn(&Sample) -> u16| Image::from_fn(w, h, |x, y| f(&at((y * w + x) as usize)));
+    let channel = |f: fn(&Sample) -> u16| -> LabelImage {
+        Image::from_vec(w, h, samples.iter().map(f).collect())
+            .unwrap_or_else(|_| Image::filled(w, h, 0))
+    };
+    let rgb: Vec<[u8; 3]> = samples
+        .iter()
+        .map(|s| [to_u8(s.rgb[0]), to_u8(s.rgb[1]), to_u8(s.rgb[2])])
+        .collect();
+    let depth: Vec<f32> = samples.iter().map(|s| s.depth).collect();
+    let cos: Vec<f32> = samples.iter().map(|s| s.cos).collect();
+    let linear: Vec<[f32; 3]> = samples.iter().map(|s| s.rgb).collect();
+    // Every buffer has w·h entries, so `from_vec` cannot fail; fall back to blank images.
     RenderedFrame {
-        rgb: Image::from_fn(w, h, |x, y| {
-            let c = at((y * w + x) as usize).rgb;
-            [to_u8(c[0]), to_u8(c[1]), to_u8(c[2])]
-        }),
-        depth_m: Image::from_fn(w, h, |x, y| at((y * w + x) as usize).depth),
-        labels: image(&|s| s.label),
-        instances: image(&|s| s.instance),
-        incidence_cos: Image::from_fn(w, h, |x, y| at((y * w + x) as usize).cos),
-        linear_rgb: Image::from_fn(w, h, |x, y| at((y * w + x) as usize).rgb),
+        rgb: Image::from_vec(w, h, rgb).unwrap_or_else(|_| Image::filled(w, h, [0; 3])),
+        depth_m: Image::from_vec(w, h, depth).unwrap_or_else(|_| Image::filled(w, h, 0.0)),
+        labels: channel(|s| s.label),
+        instances: channel(|s| s.instance),
+        incidence_cos: Image::from_vec(w, h, cos).unwrap_or_else(|_| Image::filled(w, h, 0.0)),
+        linear_rgb: Image::from_vec(w, h, linear).unwrap_or_else(|_| Image::filled(w, h, [0.0; 3])),
     }
 }
 
-/// Linear `[0, 1]` to 8 bits with a display gamma of 2.2.
+/// Linear `[0, 1]` to 8 bits with a display gamma of 2 (a square root: close to sRGB's 2.2
+/// and ten times cheaper than `powf`).
+#[inline]
 pub fn to_u8(linear: f32) -> u8 {
-    (linear.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0 + 0.5) as u8
+    (linear.clamp(0.0, 1.0).sqrt() * 255.0 + 0.5) as u8
 }
 
-fn shade(scene: &Scene, ray: &Ray) -> Sample {
-    let Some((index, hit)) = scene.intersect(ray) else {
+/// The conservative image-space bounds of one object in this frame.
+struct ScreenBox {
+    /// A lower bound on the depth of any point of the object (its nearest corner's z).
+    z_min: f32,
+    u0: f32,
+    u1: f32,
+    v0: f32,
+    v1: f32,
+    object: usize,
+}
+
+/// Projects every object's bounding box into the image: primary rays only test the objects
+/// whose screen box holds their pixel (a per-frame image-space acceleration structure; the
+/// projected corners of a box in front of the camera bound its whole projection). Boxes that
+/// straddle the camera plane cover the whole image; boxes behind it are dropped.
+fn screen_boxes(
+    scene: &Scene,
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+) -> Vec<ScreenBox> {
+    let camera_from_world = world_from_camera.inverse().cast::<f32>();
+    let (fx, fy, cx, cy) = (
+        camera.fx as f32,
+        camera.fy as f32,
+        camera.cx as f32,
+        camera.cy as f32,
+    );
+    let everywhere = (
+        f32::NEG_INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::INFINITY,
+    );
+    scene
+        .interior_objects()
+        .iter()
+        .filter_map(|&object| {
+            let b = scene.objects()[object].shape.bounds();
+            let (mut u0, mut u1, mut v0, mut v1) = (
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+            );
+            let (mut in_front, mut behind) = (0, 0);
+            let mut z_min = f32::INFINITY;
+            for corner in 0..8 {
+                let p = Vec3::new(
+                    if corner & 1 == 0 { b.min.x } else { b.max.x },
+                    if corner & 2 == 0 { b.min.y } else { b.max.y },
+                    if corner & 4 == 0 { b.min.z } else { b.max.z },
+                );
+                let q = camera_from_world * nalgebra::Point3::from(p);
+                z_min = z_min.min(q.z);
+                if q.z > 1e-3 {
+                    in_front += 1;
+                    let (u, v) = (fx * q.x / q.z + cx, fy * q.y / q.z + cy);
+                    u0 = u0.min(u);
+                    u1 = u1.max(u);
+                    v0 = v0.min(v);
+                    v1 = v1.max(v);
+                } else {
+                    behind += 1;
+                }
+            }
+            let (u0, u1, v0, v1) = match (in_front, behind) {
+                (0, _) => return None,
+                (_, 0) => (u0 - 1.0, u1 + 1.0, v0 - 1.0, v1 + 1.0),
+                _ => everywhere,
+            };
+            Some(ScreenBox {
+                z_min,
+                u0,
+                u1,
+                v0,
+                v1,
+                object,
+            })
+        })
+        .collect()
+}
+
+fn shade(scene: &Scene, ray: &Ray, nearest: Option<(usize, Hit)>) -> Sample {
+    let Some((index, hit)) = nearest else {
         return Sample::default();
     };
     let object = &scene.objects()[index];
@@ -114,7 +233,7 @@ fn shade(scene: &Scene, ray: &Ray) -> Sample {
     }
     let view = ray.direction.normalize();
     // Albedos are authored in display space; shade in linear space.
-    let linear = |c: f32| c.max(0.0).powf(2.2) * light;
+    let linear = |c: f32| c.max(0.0) * c.max(0.0) * light;
     Sample {
         rgb: [linear(albedo[0]), linear(albedo[1]), linear(albedo[2])],
         depth: hit.t,

@@ -71,7 +71,13 @@ pub struct Light {
 pub struct Scene {
     name: String,
     objects: Vec<SceneObject>,
+    /// The six room slabs, indexed by the face of the interior box a ray leaves through
+    /// (0 −x, 1 +x, 2 −y, 3 +y, 4 floor, 5 ceiling). They are tested analytically, not in
+    /// the BVH, since they bound everything.
+    shell: [usize; 6],
+    /// BVH over every other object; `bvh_objects[i]` is the object of BVH shape `i`.
     bvh: Bvh,
+    bvh_objects: Vec<usize>,
     lights: Vec<Light>,
     interior: Aabb,
     free_space: Aabb,
@@ -105,7 +111,60 @@ impl Scene {
 
     /// The nearest object the ray hits, and where.
     pub fn intersect(&self, ray: &Ray) -> Option<(usize, Hit)> {
-        self.bvh.intersect(ray, f32::INFINITY)
+        let shell = self.shell_hit(ray);
+        let limit = shell.map_or(f32::INFINITY, |(_, h)| h.t);
+        match self.bvh.intersect(ray, limit) {
+            Some((i, hit)) => Some((self.bvh_objects[i], hit)),
+            None => shell,
+        }
+    }
+
+    /// Where a ray from inside the room leaves the interior box: the wall, floor or ceiling.
+    pub(crate) fn shell_hit(&self, ray: &Ray) -> Option<(usize, Hit)> {
+        let b = &self.interior;
+        let mut best = (f32::INFINITY, 0usize);
+        for k in 0..3 {
+            let d = ray.direction[k];
+            if d == 0.0 {
+                continue;
+            }
+            let (plane, face) = if d > 0.0 {
+                (b.max[k], 2 * k + 1)
+            } else {
+                (b.min[k], 2 * k)
+            };
+            let t = (plane - ray.origin[k]) * ray.inverse_direction[k];
+            if t < best.0 {
+                best = (t, face);
+            }
+        }
+        let (t, face) = best;
+        if !(t.is_finite() && t > 0.0) {
+            return None;
+        }
+        let axis = face / 2;
+        let mut normal = Vec3::zeros();
+        normal[axis] = if face % 2 == 0 { 1.0 } else { -1.0 };
+        let p = ray.at(t);
+        let uv = match axis {
+            0 => [p.y, p.z],
+            1 => [p.x, p.z],
+            _ => [p.x, p.y],
+        };
+        Some((
+            self.shell[face],
+            Hit {
+                t,
+                normal,
+                uv,
+                face: face as u8,
+            },
+        ))
+    }
+
+    /// The objects inside the room (everything but the six slabs).
+    pub(crate) fn interior_objects(&self) -> &[usize] {
+        &self.bvh_objects
     }
 
     /// Whether `p` is inside a solid object (more than `margin` deep) or outside the room.
@@ -563,10 +622,15 @@ impl SceneBuilder {
 
     /// Finishes the scene; `free_space` is where cameras may move.
     pub fn build(self, free_space: Aabb) -> Scene {
-        let shapes = self.objects.iter().map(|o| o.shape).collect();
+        // `room` pushed the slabs first: walls −x, +x, −y, +y, then floor and ceiling.
+        let shell = [0, 1, 2, 3, 4, 5];
+        let bvh_objects: Vec<usize> = (shell.len()..self.objects.len()).collect();
+        let shapes = bvh_objects.iter().map(|&i| self.objects[i].shape).collect();
         Scene {
             name: self.name,
+            shell,
             bvh: Bvh::new(shapes),
+            bvh_objects,
             objects: self.objects,
             lights: self.lights,
             interior: self.interior,

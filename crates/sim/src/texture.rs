@@ -50,6 +50,30 @@ pub enum Material {
     Window,
 }
 
+/// `x.floor()` without a libm call (the baseline x86-64 target has no rounding instruction).
+#[inline(always)]
+fn floor(x: f32) -> f32 {
+    let i = x as i32 as f32;
+    if i > x {
+        i - 1.0
+    } else {
+        i
+    }
+}
+
+/// The fractional part `x − ⌊x⌋`, in `[0, 1)`.
+#[inline(always)]
+fn fract(x: f32) -> f32 {
+    x - floor(x)
+}
+
+/// A smooth periodic wave in `[0, 1]` with period 1 (a cheap stand-in for `0.5 + 0.5 sin`).
+#[inline]
+fn wave(x: f32) -> f32 {
+    let t = (fract(x) - 0.5).abs() * 2.0; // triangle in [0, 1]
+    t * t * (3.0 - 2.0 * t)
+}
+
 fn lerp(a: f32, b: f32, t: f32) -> f32 {
     a + (b - a) * t
 }
@@ -69,7 +93,7 @@ fn scale(c: Rgb, s: f32) -> Rgb {
 /// Smooth 2D value noise in `[0, 1]` with lattice spacing `1 / frequency`.
 pub fn value_noise(u: f32, v: f32, frequency: f32, seed: u64) -> f32 {
     let (x, y) = (u * frequency, v * frequency);
-    let (xi, yi) = (x.floor(), y.floor());
+    let (xi, yi) = (floor(x), floor(y));
     let (fx, fy) = (x - xi, y - yi);
     let (sx, sy) = (fx * fx * (3.0 - 2.0 * fx), fy * fy * (3.0 - 2.0 * fy));
     let (i, j) = (xi as i64, yi as i64);
@@ -106,26 +130,27 @@ impl Material {
                 scale(color, 0.82 + 0.22 * mottle + 0.10 * speckle)
             }
             Material::Wood { light, dark } => {
-                let plank = (v * 6.0).floor();
+                let plank = floor(v * 6.0);
                 let tint = hash3(plank as i64, 0, 1, seed);
                 let warp = value_noise(u, v, 4.0, seed ^ 2);
-                let grain = ((v * 90.0 + warp * 6.0 + tint * 10.0).sin() * 0.5 + 0.5).powf(2.0);
-                let seam = if (v * 6.0).fract() < 0.03 { 0.6 } else { 1.0 };
+                let w = wave((v * 90.0 + warp * 6.0 + tint * 10.0) / std::f32::consts::TAU);
+                let grain = w * w;
+                let seam = if fract(v * 6.0) < 0.03 { 0.6 } else { 1.0 };
                 scale(mix(light, dark, 0.7 * grain + 0.3 * tint), seam)
             }
             Material::Fabric { color } => {
-                let weave = ((u * 400.0).sin() * (v * 400.0).sin()) * 0.5 + 0.5;
+                let weave = wave(u * 64.0) * wave(v * 64.0);
                 let slub = value_noise(u, v, 25.0, seed);
                 let pattern = value_noise(u, v, 5.0, seed ^ 3);
                 scale(color, 0.65 + 0.15 * weave + 0.2 * slub + 0.15 * pattern)
             }
             Material::Tiles { color, size_m } => {
                 let (tu, tv) = (u / size_m, v / size_m);
-                let (fu, fv) = (tu.fract().abs(), tv.fract().abs());
+                let (fu, fv) = (fract(tu), fract(tv));
                 if fu < 0.03 || fv < 0.03 {
                     return [0.35, 0.33, 0.30];
                 }
-                let tint = hash3(tu.floor() as i64, tv.floor() as i64, 2, seed);
+                let tint = hash3(floor(tu) as i64, floor(tv) as i64, 2, seed);
                 let speck = value_noise(u, v, 40.0, seed ^ 4);
                 scale(color, 0.75 + 0.25 * tint + 0.12 * speck)
             }
@@ -134,8 +159,8 @@ impl Material {
                 let mut c: Rgb = [0.92, 0.9, 0.85];
                 for layer in 0..3u64 {
                     let cell = 0.12 + 0.08 * layer as f32;
-                    let (cu, cv) = ((u / cell).floor(), (v / cell).floor());
-                    let (fu, fv) = ((u / cell).fract().abs(), (v / cell).fract().abs());
+                    let (cu, cv) = (floor(u / cell), floor(v / cell));
+                    let (fu, fv) = (fract(u / cell), fract(v / cell));
                     let h = hash3(cu as i64, cv as i64, layer as i64, seed);
                     if h < 0.55 {
                         let shape = hash3(cu as i64, cv as i64, 10 + layer as i64, seed);
@@ -153,11 +178,11 @@ impl Material {
             }
             Material::Books => {
                 // Spines 2–5 cm wide along u, each with a title band.
-                let slot = (u / 0.035).floor();
+                let slot = floor(u / 0.035);
                 let h = hash3(slot as i64, 0, 3, seed);
                 let spine = palette(h);
-                let band = (v * 7.0 + h * 3.0).fract();
-                let edge = (u / 0.035).fract() < 0.08;
+                let band = fract(v * 7.0 + h * 3.0);
+                let edge = fract(u / 0.035) < 0.08;
                 if edge {
                     [0.08, 0.06, 0.05]
                 } else if band < 0.12 {
@@ -171,11 +196,11 @@ impl Material {
                 scale(color, 0.85 + 0.2 * streak)
             }
             Material::Screen => {
-                let g = 0.05 + 0.08 * (u * 0.7 + v * 0.3).fract();
+                let g = 0.05 + 0.08 * fract(u * 0.7 + v * 0.3);
                 [g, g, g * 1.2]
             }
             Material::Window => {
-                let (fu, fv) = ((u / 0.45).fract().abs(), (v / 0.55).fract().abs());
+                let (fu, fv) = (fract(u / 0.45), fract(v / 0.55));
                 if fu < 0.06 || fv < 0.06 {
                     [0.92, 0.92, 0.9]
                 } else {

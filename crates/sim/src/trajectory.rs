@@ -2,7 +2,7 @@
 //!
 //! A closed (or back-and-forth) Catmull–Rom spline through seeded waypoints carries the camera
 //! at a constant path speed, slowed wherever the heading would turn faster than the configured
-//! angular rate; the camera looks outward from the room's centre (at the furniture) with a
+//! angular rate; the camera looks across the room, past its centre, at the furniture on the far side with a
 //! slight downward pitch; a sum of sinusoids adds small high-frequency jitter. Poses follow
 //! the pvmap convention `world_from_camera` with the camera's optical frame (x right, y down,
 //! z forward); the world is z up.
@@ -215,8 +215,9 @@ fn loop_waypoints(free: &Aabb, rng: &mut Rng) -> Vec<(Vector3<f64>, f64)> {
                 c.y + half.y * r * angle.sin(),
                 z,
             );
-            // Look outward, a little ahead along the direction of travel.
-            (p, angle + 0.35 + rng.range(-0.2, 0.2))
+            // Look across the room, past its centre and ahead along the direction of travel,
+            // so views hold the furniture on the far side at 1.5–4 m.
+            (p, angle + std::f64::consts::PI + 0.7 + rng.range(-0.2, 0.2))
         })
         .collect()
 }

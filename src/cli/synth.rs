@@ -1,0 +1,92 @@
+//! `pvmap synth`: render a synthetic RGB-D sequence with exact ground truth.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{anyhow, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use pvmap::sim::{synthesize, ScenePreset, SensorModel, SynthConfig, TrajectoryKind};
+
+/// Arguments of `pvmap synth`.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Room: living-room, bedroom, office, or random (laid out from the seed).
+    #[arg(long, default_value = "living-room")]
+    scene: String,
+    /// Number of frames (30 per second).
+    #[arg(long, default_value_t = 900)]
+    frames: usize,
+    /// Seed of everything random.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Output folder (a TUM-format sequence).
+    #[arg(long)]
+    out: PathBuf,
+    /// Sensor model: kinect or none (exact depth and colour).
+    #[arg(long, default_value = "kinect")]
+    noise: String,
+    /// Camera path: loop, sweep, or hard (fast spin, blank view, too close to a wall).
+    #[arg(long, default_value = "loop")]
+    trajectory: String,
+    /// Ground-truth cloud spacing in metres (0: no cloud).
+    #[arg(long, default_value_t = 0.01)]
+    gt_spacing_m: f32,
+}
+
+/// The config these arguments describe.
+pub fn config(args: &SynthArgs) -> Result<SynthConfig> {
+    let scene = ScenePreset::from_name(&args.scene).ok_or_else(|| {
+        anyhow!(
+            "--scene {}: choose living-room, bedroom, office or random",
+            args.scene
+        )
+    })?;
+    let sensor = match args.noise.as_str() {
+        "kinect" => SensorModel::kinect(),
+        "none" => SensorModel::none(),
+        other => return Err(anyhow!("--noise {other}: choose kinect or none")),
+    };
+    let trajectory = TrajectoryKind::from_name(&args.trajectory).ok_or_else(|| {
+        anyhow!(
+            "--trajectory {}: choose loop, sweep or hard",
+            args.trajectory
+        )
+    })?;
+    Ok(SynthConfig {
+        scene,
+        frames: args.frames,
+        seed: args.seed,
+        sensor,
+        trajectory,
+        gt_cloud_spacing_m: (args.gt_spacing_m > 0.0).then_some(args.gt_spacing_m),
+        ..SynthConfig::default()
+    })
+}
+
+/// Runs `pvmap synth`.
+pub fn run(args: &SynthArgs) -> Result<ExitCode> {
+    let config = config(args)?;
+    let bar = ProgressBar::new(config.frames as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} frames, {per_sec}, eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let start = Instant::now();
+    let summary = synthesize(&config, &args.out, &mut |done, _| {
+        bar.set_position(done as u64)
+    })
+    .with_context(|| format!("writing {}", args.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "{} frames of {} ({} objects) written to {} in {:.1} s; gt_cloud.ply has {} points",
+        summary.frames,
+        config.scene.name(),
+        summary.objects,
+        summary.root.display(),
+        start.elapsed().as_secs_f64(),
+        summary.gt_points
+    );
+    Ok(ExitCode::SUCCESS)
+}
