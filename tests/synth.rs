@@ -1,0 +1,242 @@
+//! Synthetic sequences: readable by the TUM reader without options, geometrically exact,
+//! consistently labelled, and deterministic.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::Path;
+
+use pvmap::core::{
+    back_project, read_ply, BackProjectOptions, CameraPreset, Sequence, SequenceOptions,
+};
+use pvmap::sim::{synthesize, ScenePreset, SensorModel, SynthConfig, TrajectoryKind};
+
+fn small_config(scene: ScenePreset, sensor: SensorModel) -> SynthConfig {
+    SynthConfig {
+        scene,
+        frames: 12,
+        seed: 11,
+        sensor,
+        camera: CameraPreset::PrimeSense
+            .camera()
+            .scaled_to(160, 120)
+            .unwrap(),
+        gt_cloud_spacing_m: Some(0.03),
+        ..SynthConfig::default()
+    }
+}
+
+/// The written folder opens as a TUM sequence with camera.toml, factor 5000 and ground truth.
+#[test]
+fn output_is_a_tum_sequence() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_config(ScenePreset::Office, SensorModel::kinect());
+    let summary = synthesize(&config, dir.path(), &mut |_, _| {}).unwrap();
+    assert_eq!(summary.frames, 12);
+    let seq = Sequence::open(dir.path(), &SequenceOptions::default()).unwrap();
+    assert_eq!(seq.len(), 12);
+    assert_eq!(*seq.camera(), config.camera);
+    assert_eq!(seq.depth_factor(), 5000.0);
+    assert!((seq.frame_rate_hz().unwrap() - 30.0).abs() < 1e-6);
+    assert_eq!(seq.ground_truth().unwrap().len(), 12);
+    for name in [
+        "labels.tsv",
+        "gt_cloud.ply",
+        "associations.txt",
+        "camera.toml",
+    ] {
+        assert!(dir.path().join(name).is_file(), "{name}");
+    }
+    let labels_png = dir
+        .path()
+        .join("labels")
+        .join(seq.entries()[3].rgb_path.file_name().unwrap());
+    assert!(labels_png.is_file());
+    let frame = seq.load_frame(5).unwrap();
+    let valid = frame.depth_m.valid_fraction();
+    assert!(
+        valid > 0.5 && valid < 1.0,
+        "kinect model keeps most but not all depth: {valid}"
+    );
+}
+
+/// Back-projecting a clean frame with its ground-truth pose lands on the scene's surfaces:
+/// mean point-to-surface distance < 1 mm.
+#[test]
+fn clean_depth_lands_on_surfaces() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_config(ScenePreset::LivingRoom, SensorModel::none());
+    synthesize(&config, dir.path(), &mut |_, _| {}).unwrap();
+    let seq = Sequence::open(dir.path(), &SequenceOptions::default()).unwrap();
+    let scene = config.scene.build(config.seed);
+    let mut total = 0.0f64;
+    let mut count = 0usize;
+    for i in [0, 6, 11] {
+        let frame = seq.load_frame(i).unwrap();
+        let world_from_camera = seq.ground_truth_pose(i, 0.01).unwrap();
+        let cloud = back_project(
+            &frame.depth_m,
+            None,
+            seq.camera(),
+            &BackProjectOptions::default(),
+        )
+        .unwrap()
+        .transformed(&world_from_camera);
+        for p in cloud.positions.iter().step_by(5) {
+            let d = scene
+                .objects()
+                .iter()
+                .map(|o| o.shape.surface_distance(&p.coords))
+                .fold(f32::INFINITY, f32::min);
+            total += f64::from(d);
+            count += 1;
+        }
+    }
+    let mean = total / count as f64;
+    // Depth is stored at 0.2 mm steps (factor 5000): the mean error is about 0.05 mm.
+    assert!(
+        mean < 0.001,
+        "mean point-to-surface distance {mean} m over {count} points"
+    );
+}
+
+/// Ground-truth cloud points seen in a clean frame carry the label the frame shows there.
+#[test]
+fn gt_cloud_labels_agree_with_label_images() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_config(ScenePreset::Bedroom, SensorModel::none());
+    synthesize(&config, dir.path(), &mut |_, _| {}).unwrap();
+    let seq = Sequence::open(dir.path(), &SequenceOptions::default()).unwrap();
+    let cloud = read_ply(dir.path().join("gt_cloud.ply")).unwrap();
+    let labels = cloud.property("label").unwrap();
+    let cam = *seq.camera();
+    let (mut agree, mut seen) = (0usize, 0usize);
+    for i in [0, 11] {
+        let frame = seq.load_frame(i).unwrap();
+        let name = seq.entries()[i].rgb_path.file_name().unwrap().to_owned();
+        let label_image =
+            pvmap::core::io::images::read_labels(dir.path().join("labels").join(name)).unwrap();
+        let camera_from_world = seq.ground_truth_pose(i, 0.01).unwrap().inverse();
+        for (k, p) in cloud.positions.iter().enumerate() {
+            let q = camera_from_world * p.cast::<f64>();
+            let Some(px) = cam.project(&q) else { continue };
+            if !cam.contains(&px) {
+                continue;
+            }
+            let (u, v) = (px.x.round() as u32, px.y.round() as u32);
+            let d = f64::from(*frame.depth_m.get(u, v).unwrap());
+            // Visible: the frame's depth at that pixel is this point's depth.
+            if (d - q.z).abs() < 0.005 {
+                seen += 1;
+                agree +=
+                    usize::from(f64::from(*label_image.get(u, v).unwrap()) == labels.values[k]);
+            }
+        }
+    }
+    assert!(seen > 500, "{seen}");
+    // Disagreement only where a pixel straddles an object boundary.
+    assert!(agree as f64 > 0.97 * seen as f64, "{agree} of {seen}");
+}
+
+fn files(root: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((
+                    p.strip_prefix(root).unwrap().display().to_string(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The same config writes byte-identical files; another seed writes different ones.
+#[test]
+fn deterministic_by_seed() {
+    let config = SynthConfig {
+        frames: 6,
+        trajectory: TrajectoryKind::Hard,
+        ..small_config(ScenePreset::Random, SensorModel::kinect())
+    };
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    synthesize(&config, a.path(), &mut |_, _| {}).unwrap();
+    synthesize(&config, b.path(), &mut |_, _| {}).unwrap();
+    synthesize(
+        &SynthConfig {
+            seed: 12,
+            ..config.clone()
+        },
+        c.path(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let (fa, fb, fc) = (files(a.path()), files(b.path()), files(c.path()));
+    assert_eq!(fa.len(), fb.len());
+    for (x, y) in fa.iter().zip(&fb) {
+        assert!(x == y, "{} differs between two runs of one seed", x.0);
+    }
+    let gt = |f: &[(String, Vec<u8>)]| {
+        f.iter()
+            .find(|(n, _)| n == "gt_cloud.ply")
+            .unwrap()
+            .1
+            .clone()
+    };
+    assert_ne!(
+        gt(&fa),
+        gt(&fc),
+        "seed 12 should lay out another random room"
+    );
+}
+
+/// `pvmap synth` then `pvmap info` on its output.
+#[test]
+fn synth_then_info() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("seq");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_pvmap"))
+        .args([
+            "synth",
+            "--scene",
+            "bedroom",
+            "--frames",
+            "4",
+            "--gt-spacing-m",
+            "0.05",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let info = std::process::Command::new(env!("CARGO_BIN_EXE_pvmap"))
+        .arg("info")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let text = String::from_utf8(info.stdout).unwrap();
+    assert!(info.status.success());
+    assert!(text.contains("frames        4"), "{text}");
+    assert!(text.contains("ground truth  yes: 4 poses"), "{text}");
+    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_pvmap"))
+        .args(["synth", "--scene", "castle", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--scene castle"));
+}
