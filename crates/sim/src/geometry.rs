@@ -165,12 +165,17 @@ impl Shape {
     /// (cheaper than [`Shape::intersect`] for boxes).
     #[inline]
     pub fn hit_distance(&self, ray: &Ray, t_max: f32) -> Option<f32> {
-        match self {
+        match *self {
             Shape::Cuboid(b) => {
                 let (near, far) = b.slab(ray);
                 (near <= far && near >= T_MIN && near < t_max).then_some(near)
             }
-            Shape::Cylinder { .. } => self.intersect(ray, t_max).map(|h| h.t),
+            Shape::Cylinder {
+                centre_xy,
+                radius,
+                z_min,
+                z_max,
+            } => cylinder_distance(ray, centre_xy, radius, z_min, z_max, t_max),
         }
     }
 
@@ -272,6 +277,47 @@ fn entering_axis(b: &Aabb, ray: &Ray, t: f32) -> usize {
         }
     }
     best
+}
+
+/// The nearest hit distance on a vertical cylinder (side or caps), without surface details.
+fn cylinder_distance(
+    ray: &Ray,
+    c: [f32; 2],
+    r: f32,
+    z_min: f32,
+    z_max: f32,
+    t_max: f32,
+) -> Option<f32> {
+    let mut best = t_max;
+    let (ox, oy) = (ray.origin.x - c[0], ray.origin.y - c[1]);
+    let (dx, dy) = (ray.direction.x, ray.direction.y);
+    let a = dx * dx + dy * dy;
+    if a > 1e-12 {
+        let b = ox * dx + oy * dy;
+        let disc = b * b - a * (ox * ox + oy * oy - r * r);
+        if disc < 0.0 {
+            // The ray's line misses the infinite cylinder, so it misses the caps' discs too.
+            return None;
+        }
+        let t = (-b - disc.sqrt()) / a;
+        if t >= T_MIN && t < best {
+            let z = ray.origin.z + t * ray.direction.z;
+            if z >= z_min && z <= z_max {
+                best = t;
+            }
+        }
+    }
+    if ray.direction.z.abs() > 1e-12 {
+        let z = if ray.direction.z < 0.0 { z_max } else { z_min };
+        let t = (z - ray.origin.z) * ray.inverse_direction.z;
+        if t >= T_MIN && t < best {
+            let (px, py) = (ox + t * dx, oy + t * dy);
+            if px * px + py * py <= r * r {
+                best = t;
+            }
+        }
+    }
+    (best < t_max).then_some(best)
 }
 
 fn intersect_cylinder(

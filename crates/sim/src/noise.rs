@@ -129,7 +129,7 @@ impl SensorModel {
                 }
             });
         (
-            Image::from_vec(w, h, rgb).unwrap_or_else(|_| frame.rgb.clone()),
+            Image::from_vec(w, h, rgb).unwrap_or_else(|_| frame.rgb()),
             Image::from_vec(w, h, depth).unwrap_or_else(|_| frame.depth_m.clone()),
         )
     }

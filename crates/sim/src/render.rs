@@ -9,7 +9,7 @@ use nalgebra::Isometry3;
 use pvmap_core::{DepthImage, Image, LabelImage, PinholeCamera, RgbImage};
 use rayon::prelude::*;
 
-use crate::geometry::{Hit, Ray, Vec3};
+use crate::geometry::{Hit, Ray, Shape, Vec3};
 use crate::scene::Scene;
 
 /// Ambient light level.
@@ -20,8 +20,6 @@ const FALLOFF_M2: f32 = 4.0;
 /// What one render produces, all at the camera's resolution.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RenderedFrame {
-    /// Shaded colour.
-    pub rgb: RgbImage,
     /// Exact depth along the optical axis, metres (0 where nothing is hit).
     pub depth_m: DepthImage,
     /// SUN RGB-D class of the surface seen (0 = void where nothing is hit).
@@ -30,8 +28,22 @@ pub struct RenderedFrame {
     pub instances: LabelImage,
     /// |cos| of the angle between the viewing ray and the surface normal (1 = head-on).
     pub incidence_cos: Image<f32>,
-    /// Linear (unclamped, before 8-bit conversion) colour, for sensor models.
+    /// Shaded colour in linear light (before clamping and 8-bit conversion).
     pub linear_rgb: Image<[f32; 3]>,
+}
+
+impl RenderedFrame {
+    /// The exact colour image (no sensor noise), 8 bits with display gamma.
+    pub fn rgb(&self) -> RgbImage {
+        let (w, h) = self.linear_rgb.dimensions();
+        let data = self
+            .linear_rgb
+            .as_slice()
+            .par_iter()
+            .map(|c| [to_u8(c[0]), to_u8(c[1]), to_u8(c[2])])
+            .collect();
+        Image::from_vec(w, h, data).unwrap_or_else(|_| Image::filled(w, h, [0; 3]))
+    }
 }
 
 #[derive(Clone, Copy, Default)]
@@ -64,60 +76,51 @@ pub fn render(
     // Nearest first: once a hit is closer than a box's nearest corner, no later box can win.
     boxes.sort_by(|a, b| a.z_min.total_cmp(&b.z_min));
     let mut samples = vec![Sample::default(); w as usize * h as usize];
+    let wu = w.max(1) as usize;
+    // Bands of TILE rows render in parallel; each band walks its TILE×TILE tiles, testing only
+    // the boxes that overlap the tile, nearest first.
     samples
-        .par_chunks_mut(w.max(1) as usize)
+        .par_chunks_mut(wu * TILE)
         .enumerate()
-        .for_each(|(v, row)| {
-            let vf = v as f32;
-            let row_boxes: Vec<&ScreenBox> =
-                boxes.iter().filter(|b| vf >= b.v0 && vf <= b.v1).collect();
-            let dy = (vf - cy) * inv_fy;
-            for (u, out) in row.iter_mut().enumerate() {
-                let uf = u as f32;
-                let dir_cam = Vec3::new((uf - cx) * inv_fx, dy, 1.0);
-                let ray = Ray::new(origin, rotation * dir_cam);
-                let shell = scene.shell_hit(&ray);
-                let mut limit = shell.map_or(f32::INFINITY, |(_, h)| h.t);
-                let mut nearest_object = None;
-                for b in &row_boxes {
-                    if b.z_min >= limit {
-                        break;
-                    }
-                    if uf < b.u0 || uf > b.u1 {
-                        continue;
-                    }
-                    if let Some(t) = scene.objects()[b.object].shape.hit_distance(&ray, limit) {
-                        limit = t;
-                        nearest_object = Some(b.object);
+        .for_each(|(band, band_samples)| {
+            let v_start = band * TILE;
+            let rows = band_samples.len() / wu;
+            let (bv0, bv1) = (v_start as f32, (v_start + rows) as f32 - 1.0);
+            let band_boxes: Vec<&ScreenBox> = boxes
+                .iter()
+                .filter(|b| bv1 >= b.v0 && bv0 <= b.v1)
+                .collect();
+            for u_start in (0..wu).step_by(TILE) {
+                let u_end = (u_start + TILE).min(wu);
+                let (tu0, tu1) = (u_start as f32, u_end as f32 - 1.0);
+                let tile_boxes: Vec<&ScreenBox> = band_boxes
+                    .iter()
+                    .copied()
+                    .filter(|b| tu1 >= b.u0 && tu0 <= b.u1)
+                    .collect();
+                for r in 0..rows {
+                    let v = v_start + r;
+                    let vf = v as f32;
+                    let dy = (vf - cy) * inv_fy;
+                    for u in u_start..u_end {
+                        let uf = u as f32;
+                        let dir_cam = Vec3::new((uf - cx) * inv_fx, dy, 1.0);
+                        let ray = Ray::new(origin, rotation * dir_cam);
+                        band_samples[r * wu + u] = trace(scene, &ray, &tile_boxes, uf, vf);
                     }
                 }
-                // Surface details only for the winner.
-                let nearest = match nearest_object {
-                    Some(o) => scene.objects()[o]
-                        .shape
-                        .intersect(&ray, limit * (1.0 + 1e-6) + 1e-6)
-                        .map(|hit| (o, hit))
-                        .or(shell),
-                    None => shell,
-                };
-                *out = shade(scene, &ray, nearest);
             }
         });
 
     let channel = |f: fn(&Sample) -> u16| -> LabelImage {
-        Image::from_vec(w, h, samples.iter().map(f).collect())
+        Image::from_vec(w, h, samples.par_iter().map(f).collect())
             .unwrap_or_else(|_| Image::filled(w, h, 0))
     };
-    let rgb: Vec<[u8; 3]> = samples
-        .iter()
-        .map(|s| [to_u8(s.rgb[0]), to_u8(s.rgb[1]), to_u8(s.rgb[2])])
-        .collect();
-    let depth: Vec<f32> = samples.iter().map(|s| s.depth).collect();
-    let cos: Vec<f32> = samples.iter().map(|s| s.cos).collect();
-    let linear: Vec<[f32; 3]> = samples.iter().map(|s| s.rgb).collect();
+    let depth: Vec<f32> = samples.par_iter().map(|s| s.depth).collect();
+    let cos: Vec<f32> = samples.par_iter().map(|s| s.cos).collect();
+    let linear: Vec<[f32; 3]> = samples.par_iter().map(|s| s.rgb).collect();
     // Every buffer has w·h entries, so `from_vec` cannot fail; fall back to blank images.
     RenderedFrame {
-        rgb: Image::from_vec(w, h, rgb).unwrap_or_else(|_| Image::filled(w, h, [0; 3])),
         depth_m: Image::from_vec(w, h, depth).unwrap_or_else(|_| Image::filled(w, h, 0.0)),
         labels: channel(|s| s.label),
         instances: channel(|s| s.instance),
@@ -133,6 +136,40 @@ pub fn to_u8(linear: f32) -> u8 {
     (linear.clamp(0.0, 1.0).sqrt() * 255.0 + 0.5) as u8
 }
 
+/// Tile edge in pixels for the per-tile candidate lists.
+const TILE: usize = 16;
+
+/// The nearest surface along a primary ray: the room shell, then the candidate boxes in
+/// depth order, stopping once a box's nearest corner is beyond the hit so far.
+#[inline]
+fn trace(scene: &Scene, ray: &Ray, candidates: &[&ScreenBox], uf: f32, vf: f32) -> Sample {
+    let shell = scene.shell_hit(ray);
+    let mut limit = shell.map_or(f32::INFINITY, |(_, h)| h.t);
+    let mut nearest_object = None;
+    for b in candidates {
+        if b.z_min >= limit {
+            break;
+        }
+        if uf < b.u0 || uf > b.u1 || vf < b.v0 || vf > b.v1 {
+            continue;
+        }
+        if let Some(t) = b.shape.hit_distance(ray, limit) {
+            limit = t;
+            nearest_object = Some(b.object);
+        }
+    }
+    // Surface details only for the winner.
+    let nearest = match nearest_object {
+        Some(o) => scene.objects()[o]
+            .shape
+            .intersect(ray, limit * (1.0 + 1e-6) + 1e-6)
+            .map(|hit| (o, hit))
+            .or(shell),
+        None => shell,
+    };
+    shade(scene, ray, nearest)
+}
+
 /// The conservative image-space bounds of one object in this frame.
 struct ScreenBox {
     /// A lower bound on the depth of any point of the object (its nearest corner's z).
@@ -142,6 +179,7 @@ struct ScreenBox {
     v0: f32,
     v1: f32,
     object: usize,
+    shape: Shape,
 }
 
 /// Projects every object's bounding box into the image: primary rays only test the objects
@@ -210,6 +248,7 @@ fn screen_boxes(
                 v0,
                 v1,
                 object,
+                shape: scene.objects()[object].shape,
             })
         })
         .collect()

@@ -104,6 +104,18 @@ pub fn value_noise(u: f32, v: f32, frequency: f32, seed: u64) -> f32 {
     lerp(lerp(a, b, sx), lerp(c, d, sx), sy)
 }
 
+/// Blocky cell noise in `[0, 1]`: one hash per cell of size `1 / frequency` (for fine grain,
+/// where smooth interpolation is invisible and four times dearer).
+#[inline]
+pub fn cell_noise(u: f32, v: f32, frequency: f32, seed: u64) -> f32 {
+    hash3(
+        floor(u * frequency) as i64,
+        floor(v * frequency) as i64,
+        7,
+        seed,
+    )
+}
+
 /// A random colour from a fixed, pleasant palette.
 fn palette(h: f32) -> Rgb {
     const COLORS: [Rgb; 8] = [
@@ -126,7 +138,7 @@ impl Material {
         match *self {
             Material::Paint { color } => {
                 let mottle = value_noise(u, v, 3.0, seed);
-                let speckle = value_noise(u, v, 60.0, seed ^ 1);
+                let speckle = cell_noise(u, v, 60.0, seed ^ 1);
                 scale(color, 0.82 + 0.22 * mottle + 0.10 * speckle)
             }
             Material::Wood { light, dark } => {
@@ -140,7 +152,7 @@ impl Material {
             }
             Material::Fabric { color } => {
                 let weave = wave(u * 64.0) * wave(v * 64.0);
-                let slub = value_noise(u, v, 25.0, seed);
+                let slub = cell_noise(u, v, 25.0, seed);
                 let pattern = value_noise(u, v, 5.0, seed ^ 3);
                 scale(color, 0.65 + 0.15 * weave + 0.2 * slub + 0.15 * pattern)
             }
@@ -151,7 +163,7 @@ impl Material {
                     return [0.35, 0.33, 0.30];
                 }
                 let tint = hash3(floor(tu) as i64, floor(tv) as i64, 2, seed);
-                let speck = value_noise(u, v, 40.0, seed ^ 4);
+                let speck = cell_noise(u, v, 40.0, seed ^ 4);
                 scale(color, 0.75 + 0.25 * tint + 0.12 * speck)
             }
             Material::Poster => {
@@ -188,7 +200,7 @@ impl Material {
                 } else if band < 0.12 {
                     mix(spine, [0.95, 0.9, 0.6], 0.7)
                 } else {
-                    scale(spine, 0.8 + 0.2 * value_noise(u, v, 80.0, seed))
+                    scale(spine, 0.8 + 0.2 * cell_noise(u, v, 80.0, seed))
                 }
             }
             Material::Metal { color } => {
