@@ -29,6 +29,7 @@ doc:
 
 bench:
 	$(CARGO) bench --bench io
+	$(CARGO) bench -p pvmap-sim --bench render
 
 # Side-by-side with Python peers (creates bench/.venv from PyPI; not part of CI).
 compare:

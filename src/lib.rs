@@ -9,7 +9,7 @@
 //! | [`semantics`] | `pvmap-semantics` | label sets, probability images, the `Segmenter` trait, metrics |
 //! | [`map`] | `pvmap-map` | the semantic voxel map (not implemented yet) |
 //! | [`pvnet`] | `pvmap-pvnet` | the Pixel-Voxel network (not implemented yet) |
-//! | [`sim`] | `pvmap-sim` | synthetic indoor worlds (not implemented yet) |
+//! | [`sim`] | `pvmap-sim` | synthetic indoor worlds with exact ground truth |
 //!
 //! ```no_run
 //! use pvmap::core::{Sequence, SequenceOptions};

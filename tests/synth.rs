@@ -240,3 +240,26 @@ fn synth_then_info() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--scene castle"));
 }
+
+/// The hard trajectory includes a stretch too close to a surface for the sensor: some frames
+/// have (almost) no valid depth, while the loop's frames all have plenty.
+#[test]
+fn hard_trajectory_loses_depth_when_too_close() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = SynthConfig {
+        frames: 60,
+        trajectory: TrajectoryKind::Hard,
+        gt_cloud_spacing_m: None,
+        camera: CameraPreset::PrimeSense.camera().scaled_to(80, 60).unwrap(),
+        ..small_config(ScenePreset::LivingRoom, SensorModel::kinect())
+    };
+    synthesize(&config, dir.path(), &mut |_, _| {}).unwrap();
+    let seq = Sequence::open(dir.path(), &SequenceOptions::default()).unwrap();
+    let valid: Vec<f64> = seq
+        .frames()
+        .map(|f| f.unwrap().depth_m.valid_fraction())
+        .collect();
+    let worst = valid.iter().copied().fold(1.0, f64::min);
+    assert!(worst < 0.05, "least valid depth in a frame: {worst}");
+    assert!(valid[..10].iter().all(|&v| v > 0.7), "{:?}", &valid[..10]);
+}

@@ -2,7 +2,7 @@
 //!
 //! Rooms built from labelled primitives ([`scene`], [`presets`]) with procedural textures
 //! ([`texture`]), handheld-like camera paths ([`trajectory`]), a BVH ray caster ([`bvh`],
-//! [`render`]) producing colour, exact depth, labels and instances, a Kinect-like sensor model
+//! [`mod@render`]) producing colour, exact depth, labels and instances, a Kinect-like sensor model
 //! ([`noise`]), and a writer of TUM-format sequences with labels and a labelled ground-truth
 //! cloud ([`synth`]).
 //!
@@ -45,4 +45,6 @@ pub use presets::ScenePreset;
 pub use render::{render, RenderedFrame};
 pub use scene::{Scene, SceneBuilder, SceneObject};
 pub use synth::{render_with_sensor, synthesize, SynthConfig, SynthSummary};
-pub use trajectory::{generate as generate_trajectory, look_pose, MotionConfig, TrajectoryKind};
+pub use trajectory::{
+    generate as generate_trajectory, interior_raycast, look_pose, MotionConfig, TrajectoryKind,
+};

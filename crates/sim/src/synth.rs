@@ -138,6 +138,11 @@ pub fn synthesize(
     }
     config.camera.validate()?;
     let scene = config.scene.build(config.seed);
+    let raycast = |p: &nalgebra::Vector3<f64>, d: &nalgebra::Vector3<f64>| {
+        scene
+            .intersect(&crate::geometry::Ray::new(p.cast::<f32>(), d.cast::<f32>()))
+            .map(|(_, hit)| f64::from(hit.t) * d.norm())
+    };
     let poses = generate(
         config.trajectory,
         &scene.free_space(),
@@ -146,6 +151,7 @@ pub fn synthesize(
         config.frame_rate_hz,
         &config.motion,
         config.seed,
+        &raycast,
     );
     let mut writer = TumWriter::create(out, config.camera, TUM_DEPTH_FACTOR)?;
     for sub in ["labels", "instances"] {

@@ -253,7 +253,12 @@ fn sweep_waypoints(free: &Aabb, rng: &mut Rng) -> Vec<(Vector3<f64>, f64)> {
         .collect()
 }
 
-/// Generates `frames` poses at `frame_rate_hz` for `kind` through `free` space.
+/// Distance from a point along a unit direction to the first surface, if any.
+pub type Raycast<'a> = &'a (dyn Fn(&Vector3<f64>, &Vector3<f64>) -> Option<f64> + Sync);
+
+/// Generates `frames` poses at `frame_rate_hz` for `kind` through `free` space; `raycast`
+/// finds surfaces for the hard case that approaches one.
+#[allow(clippy::too_many_arguments)]
 pub fn generate(
     kind: TrajectoryKind,
     free: &Aabb,
@@ -262,6 +267,7 @@ pub fn generate(
     frame_rate_hz: f64,
     motion: &MotionConfig,
     seed: u64,
+    raycast: Raycast<'_>,
 ) -> Vec<Isometry3<f64>> {
     let mut rng = Rng::stream(seed, 0x7EA7);
     let (waypoints, closed) = match kind {
@@ -320,9 +326,12 @@ pub fn generate(
                 // Blank stretch: tilt up at the bare ceiling.
                 frame_pitch = pitch + w * (80f64.to_radians() - pitch);
             } else if let Some(w) = stretch_weight(phase, 0.7, 0.8) {
-                // Too close: glide to 0.25 m from the nearest wall, facing it.
-                let (p, wall_yaw) = near_wall(&position, interior, 0.25);
-                position += (p - position) * w;
+                // Too close: turn to the nearest wall and glide to 0.25 m from the first
+                // surface in that direction (the wall, or furniture in front of it).
+                let wall_yaw = nearest_wall_yaw(&position, interior);
+                let ahead = Vector3::new(wall_yaw.cos(), wall_yaw.sin(), 0.0);
+                let distance = raycast(&position, &ahead).unwrap_or(0.25);
+                position += ahead * ((distance - TOO_CLOSE_M).max(0.0) * w);
                 yaw += w * wrap_angle(wall_yaw - yaw);
             }
         }
@@ -368,32 +377,37 @@ fn stretch_weight(phase: f64, start: f64, end: f64) -> Option<f64> {
     Some(ramp * ramp * (3.0 - 2.0 * ramp))
 }
 
-/// The point `distance` from the wall nearest to `p`, and the yaw that faces that wall.
-fn near_wall(p: &Vector3<f64>, interior: &Aabb, distance: f64) -> (Vector3<f64>, f64) {
+/// How near the hard case brings the camera to a surface, metres (below the Kinect's 0.4 m
+/// minimum range, so depth vanishes).
+pub const TOO_CLOSE_M: f64 = 0.25;
+
+/// The yaw that faces the wall nearest to `p`.
+fn nearest_wall_yaw(p: &Vector3<f64>, interior: &Aabb) -> f64 {
     let (min, max) = (interior.min.cast::<f64>(), interior.max.cast::<f64>());
     let options = [
-        (
-            p.x - min.x,
-            Vector3::new(min.x + distance, p.y, p.z),
-            std::f64::consts::PI,
-        ),
-        (max.x - p.x, Vector3::new(max.x - distance, p.y, p.z), 0.0),
-        (
-            p.y - min.y,
-            Vector3::new(p.x, min.y + distance, p.z),
-            -std::f64::consts::FRAC_PI_2,
-        ),
-        (
-            max.y - p.y,
-            Vector3::new(p.x, max.y - distance, p.z),
-            std::f64::consts::FRAC_PI_2,
-        ),
+        (p.x - min.x, std::f64::consts::PI),
+        (max.x - p.x, 0.0),
+        (p.y - min.y, -std::f64::consts::FRAC_PI_2),
+        (max.y - p.y, std::f64::consts::FRAC_PI_2),
     ];
-    let best = options
+    options
         .iter()
         .min_by(|a, b| a.0.total_cmp(&b.0))
-        .map(|o| (o.1, o.2));
-    best.unwrap_or((*p, 0.0))
+        .map_or(0.0, |o| o.1)
+}
+
+/// A raycast against the walls of `interior` only (for scenes without furniture, and tests).
+pub fn interior_raycast(
+    interior: Aabb,
+) -> impl Fn(&Vector3<f64>, &Vector3<f64>) -> Option<f64> + Sync {
+    move |p: &Vector3<f64>, d: &Vector3<f64>| {
+        let (min, max) = (interior.min.cast::<f64>(), interior.max.cast::<f64>());
+        (0..3)
+            .filter(|&k| d[k] != 0.0)
+            .map(|k| ((if d[k] > 0.0 { max[k] } else { min[k] }) - p[k]) / d[k])
+            .filter(|t| *t > 0.0)
+            .min_by(f64::total_cmp)
+    }
 }
 
 #[cfg(test)]
@@ -431,7 +445,16 @@ mod tests {
     fn motion_within_bounds() {
         let motion = MotionConfig::default();
         for kind in [TrajectoryKind::Loop, TrajectoryKind::Sweep] {
-            let poses = generate(kind, &free(), &interior(), 900, 30.0, &motion, 7);
+            let poses = generate(
+                kind,
+                &free(),
+                &interior(),
+                900,
+                30.0,
+                &motion,
+                7,
+                &interior_raycast(interior()),
+            );
             let speed_bound = motion.speed_mps + motion.jitter_speed_bound_mps();
             let rate_bound = motion.max_angular_rate_dps + motion.jitter_angular_bound_dps();
             let (mut max_speed, mut max_rate, mut travelled) = (0.0f64, 0.0f64, 0.0);
@@ -472,6 +495,7 @@ mod tests {
             30.0,
             &MotionConfig::default(),
             3,
+            &interior_raycast(interior()),
         );
         let start = poses[0].translation.vector;
         let closest_later = poses[300..]
@@ -493,6 +517,7 @@ mod tests {
             30.0,
             &motion,
             7,
+            &interior_raycast(interior()),
         );
         let max_rate = poses
             .windows(2)
