@@ -263,3 +263,41 @@ fn hard_trajectory_loses_depth_when_too_close() {
     assert!(worst < 0.05, "least valid depth in a frame: {worst}");
     assert!(valid[..10].iter().all(|&v| v > 0.7), "{:?}", &valid[..10]);
 }
+
+/// Motion blur averages sub-frames: a blurred frame differs from the sharp one in colour only,
+/// and is smoother (lower mean horizontal gradient).
+#[test]
+fn motion_blur_smooths_colour() {
+    use pvmap::sim::render_with_sensor;
+    let sharp_config = small_config(ScenePreset::Office, SensorModel::none());
+    let blur_config = SynthConfig {
+        sensor: SensorModel {
+            motion_blur_samples: 4,
+            ..SensorModel::none()
+        },
+        ..sharp_config.clone()
+    };
+    let scene = sharp_config.scene.build(sharp_config.seed);
+    let a = pvmap::sim::look_pose(nalgebra::Vector3::new(3.0, 2.2, 1.4), 1.0, -0.2);
+    let b = pvmap::sim::look_pose(nalgebra::Vector3::new(3.0, 2.2, 1.4), 1.15, -0.2);
+    let (_, sharp) = render_with_sensor(&sharp_config, &scene, &a, &b, 1);
+    let (_, blurred) = render_with_sensor(&blur_config, &scene, &a, &b, 1);
+    assert_eq!(sharp.depth_m, blurred.depth_m);
+    let gradient = |f: &pvmap::core::RgbdFrame| -> f64 {
+        let w = f.width() as usize;
+        let px = f.rgb.as_slice();
+        let mut sum = 0.0;
+        for (i, p) in px.iter().enumerate() {
+            if (i + 1) % w != 0 {
+                sum += (f64::from(p[1]) - f64::from(px[i + 1][1])).abs();
+            }
+        }
+        sum / px.len() as f64
+    };
+    assert!(
+        gradient(&blurred) < 0.9 * gradient(&sharp),
+        "{} vs {}",
+        gradient(&blurred),
+        gradient(&sharp)
+    );
+}

@@ -30,6 +30,9 @@ pub struct SynthArgs {
     /// Camera path: loop, sweep, or hard (fast spin, blank view, too close to a wall).
     #[arg(long, default_value = "loop")]
     trajectory: String,
+    /// Motion blur: colour averaged over this many sub-frames of the motion (1: none).
+    #[arg(long, default_value_t = 1)]
+    motion_blur: u32,
     /// Ground-truth cloud spacing in metres (0: no cloud).
     #[arg(long, default_value_t = 0.01)]
     gt_spacing_m: f32,
@@ -43,11 +46,15 @@ pub fn config(args: &SynthArgs) -> Result<SynthConfig> {
             args.scene
         )
     })?;
-    let sensor = match args.noise.as_str() {
+    let mut sensor = match args.noise.as_str() {
         "kinect" => SensorModel::kinect(),
         "none" => SensorModel::none(),
         other => return Err(anyhow!("--noise {other}: choose kinect or none")),
     };
+    if args.motion_blur == 0 {
+        return Err(anyhow!("--motion-blur must be at least 1"));
+    }
+    sensor.motion_blur_samples = args.motion_blur;
     let trajectory = TrajectoryKind::from_name(&args.trajectory).ok_or_else(|| {
         anyhow!(
             "--trajectory {}: choose loop, sweep or hard",
