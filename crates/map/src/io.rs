@@ -1,0 +1,374 @@
+//! Export to PLY and the native map file.
+//!
+//! Native file, version 1, little-endian:
+//!
+//! ```text
+//! "PVMAPVOX" u32 version
+//! f32 voxel_size_m, f32 min_depth_m, f32 max_depth_m, f32 likelihood_floor, u32 pixel_stride
+//! u32 classes, u8 storage (0 Full, 1 TopK), u32 k
+//! u64 blocks, then per block: 3 × i32 key, 8 × u64 mask, then for its n = popcount(mask)
+//!   voxels: n × (3 × u16 offset, 3 × u8 colour, u16 count), then the labels
+//!   (Full: n × C f32; TopK: n × k × (u16 class, i16 log-probability), n × i16 residual)
+//! u64 keyframes, then per keyframe: u64 id, 7 × f64 pose (tx ty tz qx qy qz qw), u64 cells,
+//!   cells × 3 f32 point, cells × 3 u8 colour, cells × u32 pixels, cells × C f32 probabilities
+//! u32 CRC-32 of everything before it
+//! ```
+//!
+//! Saving writes a temporary file, syncs it and renames it over the target, so a crash never
+//! leaves a half-written map. Loading checks the magic, version and checksum before parsing,
+//! and every count against the bytes that remain before allocating.
+
+use std::path::Path;
+
+use pvmap_core::se3::{pose_from_tum, tum_from_pose};
+use pvmap_core::{PointCloud, PointProperty, ScalarKind};
+use pvmap_semantics::LabelSet;
+
+use crate::error::{MapError, Result};
+use crate::fusion::TopKEntry;
+use crate::map::{Block, LabelStorage, MapConfig, SemanticVoxelMap, VoxelGeometry};
+use crate::observation::Observation;
+
+const MAGIC: &[u8; 8] = b"PVMAPVOX";
+/// The native format version this build writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// How exported points are coloured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PointColors {
+    /// The colour of the most probable class.
+    Label,
+    /// The mean observed colour.
+    Observed,
+}
+
+impl SemanticVoxelMap {
+    /// The map as a point cloud: one point per voxel at its mean position, coloured by label
+    /// or observed colour, with `label` (ushort) and `confidence` (float) properties.
+    pub fn to_point_cloud(&self, labels: &LabelSet, colors: PointColors) -> PointCloud {
+        let voxels = self.voxels();
+        let color = |v: &crate::map::VoxelInfo| match colors {
+            PointColors::Observed => v.color,
+            PointColors::Label => labels.class(v.label).map_or([0, 0, 0], |c| c.color),
+        };
+        PointCloud {
+            positions: voxels.iter().map(|v| v.position).collect(),
+            colors: Some(voxels.iter().map(color).collect()),
+            properties: vec![
+                PointProperty {
+                    name: "label".into(),
+                    kind: ScalarKind::U16,
+                    values: voxels.iter().map(|v| f64::from(v.label)).collect(),
+                },
+                PointProperty {
+                    name: "confidence".into(),
+                    kind: ScalarKind::F32,
+                    values: voxels.iter().map(|v| f64::from(v.confidence)).collect(),
+                },
+            ],
+        }
+    }
+
+    /// Writes the map as a binary PLY (readable by Open3D, MeshLab, CloudCompare).
+    pub fn write_ply(
+        &self,
+        path: impl AsRef<Path>,
+        labels: &LabelSet,
+        colors: PointColors,
+    ) -> Result<()> {
+        pvmap_core::write_ply(
+            path,
+            &self.to_point_cloud(labels, colors),
+            pvmap_core::PlyEncoding::BinaryLittleEndian,
+        )?;
+        Ok(())
+    }
+
+    /// The native encoding of the map (see the module documentation).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut w = Vec::with_capacity(64 + self.voxel_memory_bytes() + self.observation_bytes());
+        w.extend_from_slice(MAGIC);
+        w.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        let c = &self.config;
+        for f in [
+            c.voxel_size_m,
+            c.min_depth_m,
+            c.max_depth_m,
+            c.likelihood_floor,
+        ] {
+            w.extend_from_slice(&f.to_le_bytes());
+        }
+        w.extend_from_slice(&(c.pixel_stride as u32).to_le_bytes());
+        w.extend_from_slice(&(self.classes as u32).to_le_bytes());
+        let (kind, k) = match c.storage {
+            LabelStorage::Full => (0u8, 0u32),
+            LabelStorage::TopK(k) => (1, k as u32),
+        };
+        w.push(kind);
+        w.extend_from_slice(&k.to_le_bytes());
+        let mut keys: Vec<&[i32; 3]> = self.blocks.keys().collect();
+        keys.sort();
+        w.extend_from_slice(&(keys.len() as u64).to_le_bytes());
+        for key in keys {
+            let b = &self.blocks[key];
+            for v in key {
+                w.extend_from_slice(&v.to_le_bytes());
+            }
+            for m in &b.mask {
+                w.extend_from_slice(&m.to_le_bytes());
+            }
+            for g in &b.geometry {
+                for o in g.offset {
+                    w.extend_from_slice(&o.to_le_bytes());
+                }
+                w.extend_from_slice(&g.color);
+                w.extend_from_slice(&g.count.to_le_bytes());
+            }
+            for f in &b.full {
+                w.extend_from_slice(&f.to_le_bytes());
+            }
+            for e in &b.topk {
+                w.extend_from_slice(&e.label.to_le_bytes());
+                w.extend_from_slice(&e.log_prob.to_le_bytes());
+            }
+            for r in &b.residual {
+                w.extend_from_slice(&r.to_le_bytes());
+            }
+        }
+        w.extend_from_slice(&(self.keyframes.len() as u64).to_le_bytes());
+        for (id, (pose, obs)) in &self.keyframes {
+            w.extend_from_slice(&id.to_le_bytes());
+            for v in tum_from_pose(pose) {
+                w.extend_from_slice(&v.to_le_bytes());
+            }
+            w.extend_from_slice(&(obs.len() as u64).to_le_bytes());
+            for p in &obs.points_in_camera {
+                for v in p {
+                    w.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            for c in &obs.colors {
+                w.extend_from_slice(c);
+            }
+            for p in &obs.pixels {
+                w.extend_from_slice(&p.to_le_bytes());
+            }
+            for p in &obs.probabilities {
+                w.extend_from_slice(&p.to_le_bytes());
+            }
+        }
+        let crc = crc32fast::hash(&w);
+        w.extend_from_slice(&crc.to_le_bytes());
+        w
+    }
+
+    /// Saves the map atomically.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        pvmap_core::io::write_atomic(path.as_ref(), &self.to_bytes())?;
+        Ok(())
+    }
+
+    /// Loads a map saved by [`SemanticVoxelMap::save`].
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|e| pvmap_core::Error::io(path, e))?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Decodes the native encoding; `path` names the source in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self> {
+        let err = |message: String| MapError::File {
+            path: path.to_path_buf(),
+            message,
+        };
+        if bytes.len() < MAGIC.len() + 8 || &bytes[..8] != MAGIC {
+            return Err(err("not a pvmap map file (bad magic)".into()));
+        }
+        let (body, tail) = bytes.split_at(bytes.len() - 4);
+        let stored = u32::from_le_bytes([tail[0], tail[1], tail[2], tail[3]]);
+        let version = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+        if version != FORMAT_VERSION {
+            return Err(err(format!(
+                "format version {version}; this pvmap reads version {FORMAT_VERSION}"
+            )));
+        }
+        if crc32fast::hash(body) != stored {
+            return Err(err(
+                "checksum mismatch: the file is corrupt or truncated".into()
+            ));
+        }
+        let mut r = Reader {
+            bytes: body,
+            pos: 12,
+            path,
+        };
+        let voxel_size_m = r.f32()?;
+        let min_depth_m = r.f32()?;
+        let max_depth_m = r.f32()?;
+        let likelihood_floor = r.f32()?;
+        let pixel_stride = r.u32()? as usize;
+        let classes = r.u32()? as usize;
+        let storage = match (r.u8()?, r.u32()? as usize) {
+            (0, _) => LabelStorage::Full,
+            (1, k) => LabelStorage::TopK(k),
+            (other, _) => return Err(err(format!("unknown label storage {other}"))),
+        };
+        let config = MapConfig {
+            voxel_size_m,
+            storage,
+            min_depth_m,
+            max_depth_m,
+            likelihood_floor,
+            pixel_stride,
+        };
+        let mut map = SemanticVoxelMap::new(config, classes).map_err(|e| err(e.to_string()))?;
+        let label_bytes = match storage {
+            LabelStorage::Full => 4 * classes,
+            LabelStorage::TopK(k) => 4 * k + 2,
+        };
+        let blocks = r.count(12 + 64)?;
+        for _ in 0..blocks {
+            let key = [r.i32()?, r.i32()?, r.i32()?];
+            let mut mask = [0u64; 8];
+            for m in &mut mask {
+                *m = r.u64()?;
+            }
+            let n = mask.iter().map(|m| m.count_ones() as usize).sum::<usize>();
+            r.need(n * (10 + label_bytes))?;
+            let mut block = Block {
+                mask,
+                ..Block::default()
+            };
+            for _ in 0..n {
+                let offset = [r.u16()?, r.u16()?, r.u16()?];
+                let color = [r.u8()?, r.u8()?, r.u8()?];
+                block.geometry.push(VoxelGeometry {
+                    offset,
+                    color,
+                    count: r.u16()?,
+                });
+            }
+            match storage {
+                LabelStorage::Full => {
+                    for _ in 0..n * classes {
+                        block.full.push(r.f32()?);
+                    }
+                }
+                LabelStorage::TopK(k) => {
+                    for _ in 0..n * k {
+                        block.topk.push(TopKEntry {
+                            label: r.u16()?,
+                            log_prob: r.i16()?,
+                        });
+                    }
+                    for _ in 0..n {
+                        block.residual.push(r.i16()?);
+                    }
+                }
+            }
+            if map.blocks.insert(key, block).is_some() {
+                return Err(err(format!("block {key:?} appears twice")));
+            }
+        }
+        let keyframes = r.count(8 + 56 + 8)?;
+        for _ in 0..keyframes {
+            let id = r.u64()?;
+            let mut v = [0.0f64; 7];
+            for x in &mut v {
+                *x = r.f64()?;
+            }
+            let pose = pose_from_tum(v).map_err(|m| err(format!("keyframe {id}: {m}")))?;
+            let cells = r.count(12 + 3 + 4 + 4 * classes)?;
+            let mut obs = Observation {
+                classes,
+                ..Observation::default()
+            };
+            for _ in 0..cells {
+                obs.points_in_camera.push([r.f32()?, r.f32()?, r.f32()?]);
+            }
+            for _ in 0..cells {
+                obs.colors.push([r.u8()?, r.u8()?, r.u8()?]);
+            }
+            for _ in 0..cells {
+                obs.pixels.push(r.u32()?);
+            }
+            for _ in 0..cells * classes {
+                obs.probabilities.push(r.f32()?);
+            }
+            map.keyframes.insert(id, (pose, obs));
+        }
+        if r.pos != body.len() {
+            return Err(err(format!(
+                "{} unexpected bytes after the keyframes",
+                body.len() - r.pos
+            )));
+        }
+        Ok(map)
+    }
+}
+
+struct Reader<'a> {
+    bytes: &'a [u8],
+    pos: usize,
+    path: &'a Path,
+}
+
+impl Reader<'_> {
+    fn need(&self, n: usize) -> Result<()> {
+        if self.bytes.len().saturating_sub(self.pos) < n {
+            return Err(MapError::File {
+                path: self.path.to_path_buf(),
+                message: format!("truncated: {n} more bytes needed at offset {}", self.pos),
+            });
+        }
+        Ok(())
+    }
+
+    /// A count of items of at least `item_bytes` each, checked against the remaining bytes.
+    fn count(&mut self, item_bytes: usize) -> Result<usize> {
+        let n = self.u64()?;
+        let remaining = self.bytes.len() - self.pos;
+        if n as u128 * item_bytes as u128 > remaining as u128 {
+            return Err(MapError::File {
+                path: self.path.to_path_buf(),
+                message: format!(
+                    "claims {n} items of ≥ {item_bytes} bytes but only {remaining} bytes remain"
+                ),
+            });
+        }
+        Ok(n as usize)
+    }
+
+    fn take<const N: usize>(&mut self) -> Result<[u8; N]> {
+        self.need(N)?;
+        let mut out = [0u8; N];
+        out.copy_from_slice(&self.bytes[self.pos..self.pos + N]);
+        self.pos += N;
+        Ok(out)
+    }
+
+    fn u8(&mut self) -> Result<u8> {
+        Ok(self.take::<1>()?[0])
+    }
+    fn u16(&mut self) -> Result<u16> {
+        Ok(u16::from_le_bytes(self.take()?))
+    }
+    fn i16(&mut self) -> Result<i16> {
+        Ok(i16::from_le_bytes(self.take()?))
+    }
+    fn u32(&mut self) -> Result<u32> {
+        Ok(u32::from_le_bytes(self.take()?))
+    }
+    fn i32(&mut self) -> Result<i32> {
+        Ok(i32::from_le_bytes(self.take()?))
+    }
+    fn u64(&mut self) -> Result<u64> {
+        Ok(u64::from_le_bytes(self.take()?))
+    }
+    fn f32(&mut self) -> Result<f32> {
+        Ok(f32::from_le_bytes(self.take()?))
+    }
+    fn f64(&mut self) -> Result<f64> {
+        Ok(f64::from_le_bytes(self.take()?))
+    }
+}

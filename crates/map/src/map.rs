@@ -1,0 +1,599 @@
+//! `SemanticVoxelMap`: hashed 8³ voxel blocks with per-voxel geometry and label distributions.
+//!
+//! Blocks are keyed by integer block coordinates `⌊p / (8 · voxel_size)⌋`. A block keeps a
+//! 512-bit occupancy mask and its observed voxels only, in mask order (a voxel's slot is the
+//! popcount of the mask below it), so memory follows the observed surface, not the volume.
+//! 8³ rather than 16³: indoor surfaces are thin shells, and a plane crosses about 1/8 of an
+//! 8³ block's voxels but only 1/16 of a 16³ block's, so smaller blocks waste less on masks and
+//! hash entries per observed voxel while keeping the table small (a 5 × 4 m room: ~10⁴ blocks).
+//!
+//! Per voxel: the mean position (3 × u16 within the voxel, 0.3 µm steps at 2 cm), the mean
+//! colour (3 × u8) and an observation count (u16) — 12 bytes — plus the labels: `Full`, C
+//! f32 log-probabilities; `TopK(k)`, k × (u16 class, i16 log-probability) and an i16 residual.
+//! `TopK(4)`: 12 + 16 + 2 = 30 bytes a voxel, plus the block's mask and table entry.
+//!
+//! Frames are integrated in parallel without locks: the observation's cells are grouped by the
+//! world block they land in, each group updates only its block, and groups run on the rayon pool.
+//! Within a block cells are fused in observation order, so results do not depend on threads.
+
+use std::collections::BTreeMap;
+
+use rustc_hash::FxHashMap as HashMap;
+
+use nalgebra::Point3;
+use pvmap_core::{PinholeCamera, RgbdFrame, Se3};
+use pvmap_semantics::ProbabilityImage;
+use rayon::prelude::*;
+
+use crate::error::{MapError, Result};
+use crate::fusion::{self, TopKEntry};
+use crate::observation::{observe, Observation};
+
+/// Voxels per block edge.
+pub const BLOCK_EDGE: i32 = 8;
+/// Voxels per block.
+pub const BLOCK_VOXELS: usize = 512;
+
+/// How each voxel stores its label distribution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LabelStorage {
+    /// All C log-probabilities (f32).
+    Full,
+    /// The k most probable classes plus the residual mass (memory-bounded).
+    TopK(usize),
+}
+
+/// Configuration of a map; `Default` gives the documented defaults.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapConfig {
+    /// Voxel edge, metres (default 0.02).
+    pub voxel_size_m: f32,
+    /// Label storage (default `TopK(4)`).
+    pub storage: LabelStorage,
+    /// Nearest depth integrated, metres (default 0.1).
+    pub min_depth_m: f32,
+    /// Farthest depth integrated, metres (default 4.0; Kinect-class noise grows beyond).
+    pub max_depth_m: f32,
+    /// Likelihood floor ε: observations are mixed with ε of a uniform distribution (default 1e-3).
+    pub likelihood_floor: f32,
+    /// Integrate every `pixel_stride`-th pixel in each direction (default 1: all).
+    pub pixel_stride: usize,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        Self {
+            voxel_size_m: 0.02,
+            storage: LabelStorage::TopK(4),
+            min_depth_m: 0.1,
+            max_depth_m: 4.0,
+            likelihood_floor: 1e-3,
+            pixel_stride: 1,
+        }
+    }
+}
+
+/// Identifies a keyframe.
+pub type KeyframeId = u64;
+
+/// Geometry of one voxel: 12 bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub(crate) struct VoxelGeometry {
+    /// Mean position within the voxel, in 1/65536 of the voxel edge.
+    pub offset: [u16; 3],
+    /// Mean colour.
+    pub color: [u8; 3],
+    /// Observations fused (saturating).
+    pub count: u16,
+}
+
+/// One 8³ block.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub(crate) struct Block {
+    pub mask: [u64; 8],
+    pub geometry: Vec<VoxelGeometry>,
+    /// Full: `voxels × C` log-probabilities.
+    pub full: Vec<f32>,
+    /// TopK: `voxels × k` entries.
+    pub topk: Vec<TopKEntry>,
+    /// TopK: one residual per voxel.
+    pub residual: Vec<i16>,
+}
+
+impl Block {
+    fn slot(&self, local: usize) -> Option<usize> {
+        let (word, bit) = (local / 64, local % 64);
+        if self.mask[word] >> bit & 1 == 0 {
+            return None;
+        }
+        Some(self.rank(local))
+    }
+
+    fn rank(&self, local: usize) -> usize {
+        let (word, bit) = (local / 64, local % 64);
+        let below: u32 = self.mask[..word].iter().map(|m| m.count_ones()).sum();
+        let partial = if bit == 0 {
+            0
+        } else {
+            (self.mask[word] & ((1u64 << bit) - 1)).count_ones()
+        };
+        (below + partial) as usize
+    }
+
+    /// The slot of `local`, inserting an unobserved voxel (uniform labels) if needed.
+    fn slot_or_insert(&mut self, local: usize, classes: usize, storage: LabelStorage) -> usize {
+        if let Some(s) = self.slot(local) {
+            return s;
+        }
+        let s = self.rank(local);
+        self.mask[local / 64] |= 1 << (local % 64);
+        self.geometry.insert(s, VoxelGeometry::default());
+        match storage {
+            LabelStorage::Full => {
+                let uniform = -(classes as f32).ln();
+                let at = s * classes;
+                self.full
+                    .splice(at..at, std::iter::repeat_n(uniform, classes));
+            }
+            LabelStorage::TopK(k) => {
+                let mut entries = [TopKEntry::default(); fusion::MAX_TOPK];
+                let r = fusion::uniform_topk(k, classes, &mut entries[..k]);
+                let at = s * k;
+                self.topk.splice(at..at, entries[..k].iter().copied());
+                self.residual.insert(s, r);
+            }
+        }
+        s
+    }
+
+    fn voxels(&self) -> usize {
+        self.geometry.len()
+    }
+}
+
+/// What one integration did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct IntegrationStats {
+    /// Camera-frame cells fused.
+    pub cells: usize,
+    /// Pixels those cells hold.
+    pub pixels: usize,
+    /// Voxels created.
+    pub new_voxels: usize,
+}
+
+/// A voxel as seen through queries.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VoxelInfo {
+    /// Mean observed position, world frame.
+    pub position: Point3<f32>,
+    /// Mean colour.
+    pub color: [u8; 3],
+    /// Observations fused.
+    pub count: u16,
+    /// Most probable class.
+    pub label: u16,
+    /// Its probability.
+    pub confidence: f32,
+    /// Entropy of the distribution, nats.
+    pub entropy: f32,
+}
+
+/// The semantic voxel map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SemanticVoxelMap {
+    pub(crate) config: MapConfig,
+    pub(crate) classes: usize,
+    pub(crate) blocks: HashMap<[i32; 3], Block>,
+    pub(crate) keyframes: BTreeMap<KeyframeId, (Se3, Observation)>,
+}
+
+/// A cell placed in the world: (block, voxel within the block, offset within the voxel, cell).
+type PlacedCell = ([i32; 3], usize, [u16; 3], usize);
+
+fn split_key(voxel: [i64; 3]) -> ([i32; 3], usize) {
+    let e = i64::from(BLOCK_EDGE);
+    let block = [
+        voxel[0].div_euclid(e) as i32,
+        voxel[1].div_euclid(e) as i32,
+        voxel[2].div_euclid(e) as i32,
+    ];
+    let l = [
+        voxel[0].rem_euclid(e),
+        voxel[1].rem_euclid(e),
+        voxel[2].rem_euclid(e),
+    ];
+    (block, (l[0] + e * (l[1] + e * l[2])) as usize)
+}
+
+impl SemanticVoxelMap {
+    /// An empty map over `classes` labels.
+    pub fn new(config: MapConfig, classes: usize) -> Result<Self> {
+        if !(config.voxel_size_m.is_finite() && config.voxel_size_m > 0.0) {
+            return Err(MapError::Config(format!(
+                "voxel size {} must be positive",
+                config.voxel_size_m
+            )));
+        }
+        if classes == 0 || classes > usize::from(u16::MAX) {
+            return Err(MapError::Config(format!(
+                "{classes} classes: need 1 to 65535"
+            )));
+        }
+        let mut config = config;
+        if let LabelStorage::TopK(k) = config.storage {
+            if k == 0 {
+                return Err(MapError::Config("TopK(0) keeps no class; use k ≥ 1".into()));
+            }
+            // Tracking more classes than exist is tracking them all.
+            let k = k.min(classes);
+            if k > fusion::MAX_TOPK {
+                return Err(MapError::Config(format!(
+                    "TopK({k}) tracks more than {} classes; use LabelStorage::Full",
+                    fusion::MAX_TOPK
+                )));
+            }
+            config.storage = LabelStorage::TopK(k);
+        }
+        if !(config.likelihood_floor > 0.0 && config.likelihood_floor < 1.0) {
+            return Err(MapError::Config(format!(
+                "likelihood floor {} must be in (0, 1)",
+                config.likelihood_floor
+            )));
+        }
+        if !(config.min_depth_m >= 0.0 && config.max_depth_m > config.min_depth_m) {
+            return Err(MapError::Config(
+                "depth range must satisfy 0 ≤ min < max".into(),
+            ));
+        }
+        Ok(Self {
+            config,
+            classes,
+            blocks: HashMap::default(),
+            keyframes: BTreeMap::new(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &MapConfig {
+        &self.config
+    }
+
+    /// Number of classes.
+    pub fn classes(&self) -> usize {
+        self.classes
+    }
+
+    /// Number of observed voxels.
+    pub fn voxel_count(&self) -> usize {
+        self.blocks.values().map(Block::voxels).sum()
+    }
+
+    /// Number of allocated blocks.
+    pub fn block_count(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// The keyframes integrated, with their current poses.
+    pub fn keyframe_poses(&self) -> BTreeMap<KeyframeId, Se3> {
+        self.keyframes
+            .iter()
+            .map(|(id, (pose, _))| (*id, *pose))
+            .collect()
+    }
+
+    /// Bytes of label storage per voxel in this map's mode.
+    pub fn label_bytes_per_voxel(&self) -> usize {
+        match self.config.storage {
+            LabelStorage::Full => 4 * self.classes,
+            LabelStorage::TopK(k) => 4 * k + 2,
+        }
+    }
+
+    /// Heap bytes held by voxels, blocks and the block table (not the stored keyframe
+    /// observations; see [`SemanticVoxelMap::observation_bytes`]).
+    pub fn voxel_memory_bytes(&self) -> usize {
+        // A hashbrown entry: key (12) + value + ~1 control byte, at the table's capacity.
+        let entry = 12 + std::mem::size_of::<Block>() + 1;
+        let table = self.blocks.capacity() * entry;
+        let payload: usize = self
+            .blocks
+            .values()
+            .map(|b| {
+                b.geometry.capacity() * std::mem::size_of::<VoxelGeometry>()
+                    + b.full.capacity() * 4
+                    + b.topk.capacity() * std::mem::size_of::<TopKEntry>()
+                    + b.residual.capacity() * 2
+            })
+            .sum();
+        table + payload
+    }
+
+    /// Bytes held by the keyframe observations kept for re-anchoring.
+    pub fn observation_bytes(&self) -> usize {
+        self.keyframes.values().map(|(_, o)| o.memory_bytes()).sum()
+    }
+
+    /// Integrates a keyframe: aggregates its labelled pixels, keeps them for re-anchoring, and
+    /// fuses them at `world_from_camera`. A keyframe id seen before is replaced (its old
+    /// contribution removed by rebuilding).
+    pub fn integrate(
+        &mut self,
+        keyframe: KeyframeId,
+        world_from_camera: &Se3,
+        frame: &RgbdFrame,
+        camera: &PinholeCamera,
+        probabilities: &ProbabilityImage,
+    ) -> Result<IntegrationStats> {
+        if probabilities.classes() != self.classes {
+            return Err(MapError::Shape(format!(
+                "probabilities have {} classes but the map has {}",
+                probabilities.classes(),
+                self.classes
+            )));
+        }
+        let obs = observe(
+            frame,
+            camera,
+            probabilities,
+            self.config.voxel_size_m,
+            self.config.min_depth_m,
+            self.config.max_depth_m,
+            self.config.pixel_stride,
+        )?;
+        if let Some(entry) = self.keyframes.get_mut(&keyframe) {
+            // A keyframe integrated again replaces its old contribution.
+            let stats = IntegrationStats {
+                cells: obs.len(),
+                pixels: obs.pixels.iter().map(|&p| p as usize).sum(),
+                new_voxels: 0,
+            };
+            *entry = (*world_from_camera, obs);
+            self.rebuild();
+            return Ok(stats);
+        }
+        let stats = self.fuse(&obs, world_from_camera);
+        self.keyframes.insert(keyframe, (*world_from_camera, obs));
+        Ok(stats)
+    }
+
+    /// Moves keyframes to new poses (e.g. after pose-graph optimisation) and rebuilds the map
+    /// from the kept observations, in keyframe order: the result equals integrating the same
+    /// frames from scratch at the new poses. Keyframes not in `poses` keep theirs. Returns how
+    /// many keyframes moved.
+    pub fn reanchor(&mut self, poses: &BTreeMap<KeyframeId, Se3>) -> Result<usize> {
+        if let Some(bad) = poses.keys().find(|id| !self.keyframes.contains_key(id)) {
+            return Err(MapError::UnknownKeyframe(*bad));
+        }
+        let mut moved = 0;
+        for (id, pose) in poses {
+            if let Some(entry) = self.keyframes.get_mut(id) {
+                if entry.0 != *pose {
+                    entry.0 = *pose;
+                    moved += 1;
+                }
+            }
+        }
+        if moved > 0 {
+            self.rebuild();
+        }
+        Ok(moved)
+    }
+
+    /// Removes a keyframe's contribution.
+    pub fn remove_keyframe(&mut self, keyframe: KeyframeId) -> Result<()> {
+        self.keyframes
+            .remove(&keyframe)
+            .ok_or(MapError::UnknownKeyframe(keyframe))?;
+        self.rebuild();
+        Ok(())
+    }
+
+    fn rebuild(&mut self) {
+        self.blocks.clear();
+        let keyframes = std::mem::take(&mut self.keyframes);
+        for (pose, obs) in keyframes.values() {
+            self.fuse(obs, pose);
+        }
+        self.keyframes = keyframes;
+    }
+
+    /// Fuses an observation at a pose.
+    fn fuse(&mut self, obs: &Observation, world_from_camera: &Se3) -> IntegrationStats {
+        let classes = self.classes;
+        let storage = self.config.storage;
+        let floor = self.config.likelihood_floor;
+        let inv_voxel = 1.0 / self.config.voxel_size_m;
+        let pose = world_from_camera.cast::<f32>();
+        // (block, local voxel, offset within voxel, cell) for every cell, grouped by block.
+        let mut placed: Vec<PlacedCell> = obs
+            .points_in_camera
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let w = pose * Point3::new(p[0], p[1], p[2]);
+                let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
+                let voxel = [
+                    scaled[0].floor() as i64,
+                    scaled[1].floor() as i64,
+                    scaled[2].floor() as i64,
+                ];
+                let offset = std::array::from_fn(|k| {
+                    ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
+                });
+                let (block, local) = split_key(voxel);
+                (block, local, offset, i)
+            })
+            .collect();
+        // Cell indices are unique, so an unstable sort is deterministic.
+        placed.par_sort_unstable_by_key(|e| (e.0, e.3));
+        let mut groups: Vec<([i32; 3], std::ops::Range<usize>)> = Vec::new();
+        let mut start = 0;
+        for i in 1..=placed.len() {
+            if i == placed.len() || placed[i].0 != placed[start].0 {
+                groups.push((placed[start].0, start..i));
+                start = i;
+            }
+        }
+        let mut work: Vec<(Block, &[PlacedCell], [i32; 3])> = groups
+            .iter()
+            .map(|(key, range)| {
+                (
+                    self.blocks.remove(key).unwrap_or_default(),
+                    &placed[range.clone()],
+                    *key,
+                )
+            })
+            .collect();
+        let new_voxels: usize = work
+            .par_iter_mut()
+            .map(|(block, cells, _)| {
+                let mut log_q = vec![0.0f32; classes];
+                let mut scratch = vec![0.0f32; classes];
+                let mut created = 0;
+                for &(_, local, offset, cell) in cells.iter() {
+                    let before = block.voxels();
+                    let slot = block.slot_or_insert(local, classes, storage);
+                    created += block.voxels() - before;
+                    let g = &mut block.geometry[slot];
+                    let (n, wgt) = (f32::from(g.count), 1.0f32);
+                    let blend = wgt / (n + wgt);
+                    #[allow(clippy::needless_range_loop)] // three arrays indexed together
+                    for k in 0..3 {
+                        let o = f32::from(g.offset[k]);
+                        g.offset[k] = (o + (f32::from(offset[k]) - o) * blend + 0.5) as u16;
+                        let c = f32::from(g.color[k]);
+                        g.color[k] = (c + (f32::from(obs.colors[cell][k]) - c) * blend + 0.5)
+                            .clamp(0.0, 255.0) as u8;
+                    }
+                    g.count = g.count.saturating_add(1);
+                    let p = &obs.probabilities[cell * classes..(cell + 1) * classes];
+                    match storage {
+                        LabelStorage::Full => {
+                            fusion::log_likelihood(p, floor, &mut log_q);
+                            fusion::update_full(
+                                &mut block.full[slot * classes..(slot + 1) * classes],
+                                &log_q,
+                            );
+                        }
+                        LabelStorage::TopK(k) => fusion::update_topk(
+                            &mut block.topk[slot * k..(slot + 1) * k],
+                            &mut block.residual[slot],
+                            p,
+                            floor,
+                            &mut scratch,
+                        ),
+                    }
+                }
+                created
+            })
+            .sum();
+        for (block, _, key) in work {
+            self.blocks.insert(key, block);
+        }
+        IntegrationStats {
+            cells: obs.len(),
+            pixels: obs.pixels.iter().map(|&p| p as usize).sum(),
+            new_voxels,
+        }
+    }
+
+    /// The distribution of the voxel holding `point_in_world`, if observed.
+    pub fn distribution(&self, point_in_world: &Point3<f32>) -> Option<Vec<f32>> {
+        let (block, slot) = self.locate(point_in_world)?;
+        Some(self.distribution_at(block, slot))
+    }
+
+    fn locate(&self, p: &Point3<f32>) -> Option<(&Block, usize)> {
+        let inv = 1.0 / self.config.voxel_size_m;
+        let voxel = [
+            (p.x * inv).floor() as i64,
+            (p.y * inv).floor() as i64,
+            (p.z * inv).floor() as i64,
+        ];
+        let (key, local) = split_key(voxel);
+        let block = self.blocks.get(&key)?;
+        Some((block, block.slot(local)?))
+    }
+
+    fn distribution_at(&self, block: &Block, slot: usize) -> Vec<f32> {
+        let c = self.classes;
+        match self.config.storage {
+            LabelStorage::Full => block.full[slot * c..(slot + 1) * c]
+                .iter()
+                .map(|l| l.exp())
+                .collect(),
+            LabelStorage::TopK(k) => {
+                let mut out = vec![0.0; c];
+                fusion::topk_distribution(
+                    &block.topk[slot * k..(slot + 1) * k],
+                    block.residual[slot],
+                    &mut out,
+                );
+                out
+            }
+        }
+    }
+
+    fn info_at(&self, key: &[i32; 3], local: usize, block: &Block, slot: usize) -> VoxelInfo {
+        let g = block.geometry[slot];
+        let v = self.config.voxel_size_m;
+        let e = BLOCK_EDGE as usize;
+        let l = [local % e, (local / e) % e, local / (e * e)];
+        let coord = |k: usize| {
+            let voxel = i64::from(key[k]) * i64::from(BLOCK_EDGE) + l[k] as i64;
+            (voxel as f32 + f32::from(g.offset[k]) / 65535.0) * v
+        };
+        let dist = self.distribution_at(block, slot);
+        let (mut label, mut confidence) = (0usize, f32::MIN);
+        for (i, &p) in dist.iter().enumerate() {
+            if p > confidence {
+                confidence = p;
+                label = i;
+            }
+        }
+        let entropy = -dist
+            .iter()
+            .filter(|&&p| p > 0.0)
+            .map(|&p| p * p.ln())
+            .sum::<f32>();
+        VoxelInfo {
+            position: Point3::new(coord(0), coord(1), coord(2)),
+            color: g.color,
+            count: g.count,
+            label: label as u16,
+            confidence,
+            entropy,
+        }
+    }
+
+    /// The voxel holding `point_in_world`, if observed.
+    pub fn query(&self, point_in_world: &Point3<f32>) -> Option<VoxelInfo> {
+        let inv = 1.0 / self.config.voxel_size_m;
+        let voxel = [
+            (point_in_world.x * inv).floor() as i64,
+            (point_in_world.y * inv).floor() as i64,
+            (point_in_world.z * inv).floor() as i64,
+        ];
+        let (key, local) = split_key(voxel);
+        let block = self.blocks.get(&key)?;
+        let slot = block.slot(local)?;
+        Some(self.info_at(&key, local, block, slot))
+    }
+
+    /// Every observed voxel, in a deterministic order (by block key, then voxel).
+    pub fn voxels(&self) -> Vec<VoxelInfo> {
+        let mut keys: Vec<&[i32; 3]> = self.blocks.keys().collect();
+        keys.sort();
+        keys.par_iter()
+            .flat_map_iter(|key| {
+                let block = &self.blocks[*key];
+                (0..BLOCK_VOXELS).filter_map(move |local| {
+                    block
+                        .slot(local)
+                        .map(|slot| self.info_at(key, local, block, slot))
+                })
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,236 @@
+//! A keyframe's observation: its labelled pixels aggregated into camera-frame cells.
+//!
+//! Pixels are binned in the camera frame at the map's voxel size; each cell keeps the mean
+//! position, mean colour, pixel count and mean class distribution of its pixels. The map fuses
+//! each cell as one observation, and keeps the cells so a keyframe can be re-anchored under a
+//! corrected pose (the map is a function of the stored observations and their poses).
+//!
+//! Aggregating per cell rather than fusing every pixel also treats the ~25 pixels that see one
+//! 2 cm voxel from 2 m as one measurement, not 25 independent ones (which would make the
+//! posterior overconfident after a single frame).
+
+use rustc_hash::FxHashMap as HashMap;
+
+use pvmap_core::{is_valid_depth, PinholeCamera, RgbdFrame};
+use pvmap_semantics::ProbabilityImage;
+use rayon::prelude::*;
+
+use crate::error::{MapError, Result};
+
+/// One keyframe's aggregated cells, all in the camera frame.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Observation {
+    /// Mean point of each cell, camera frame, metres.
+    pub points_in_camera: Vec<[f32; 3]>,
+    /// Mean colour of each cell.
+    pub colors: Vec<[u8; 3]>,
+    /// Pixels in each cell.
+    pub pixels: Vec<u32>,
+    /// Mean class distribution of each cell, `cells × classes`.
+    pub probabilities: Vec<f32>,
+    /// Number of classes.
+    pub classes: usize,
+}
+
+impl Observation {
+    /// Number of cells.
+    pub fn len(&self) -> usize {
+        self.pixels.len()
+    }
+
+    /// Whether there are no cells.
+    pub fn is_empty(&self) -> bool {
+        self.pixels.is_empty()
+    }
+
+    /// Bytes held.
+    pub fn memory_bytes(&self) -> usize {
+        self.len() * (12 + 3 + 4) + self.probabilities.len() * 4
+    }
+}
+
+/// Accumulator of one cell.
+#[derive(Clone)]
+struct Cell {
+    sum_point: [f32; 3],
+    sum_color: [u32; 3],
+    pixels: u32,
+    first_prob: usize,
+}
+
+/// `⌊x⌋` as an integer without a libm call.
+#[inline(always)]
+pub(crate) fn floor_i32(x: f32) -> i32 {
+    let t = x as i32;
+    if (t as f32) > x {
+        t - 1
+    } else {
+        t
+    }
+}
+
+/// Rows per parallel band.
+const BAND_ROWS: usize = 32;
+
+/// Aggregates a frame's valid pixels (depth in `[min_depth_m, max_depth_m]`, every `stride`-th
+/// pixel in each direction) into cells of `cell_m`.
+#[allow(clippy::too_many_arguments)]
+pub fn observe(
+    frame: &RgbdFrame,
+    camera: &PinholeCamera,
+    probabilities: &ProbabilityImage,
+    cell_m: f32,
+    min_depth_m: f32,
+    max_depth_m: f32,
+    stride: usize,
+) -> Result<Observation> {
+    let (w, h) = (frame.width(), frame.height());
+    if (camera.width, camera.height) != (w, h) {
+        return Err(MapError::Shape(format!(
+            "frame is {w}x{h} but the camera is {}x{}",
+            camera.width, camera.height
+        )));
+    }
+    if (probabilities.width(), probabilities.height()) != (w, h) {
+        return Err(MapError::Shape(format!(
+            "probabilities are {}x{} but the frame is {w}x{h}",
+            probabilities.width(),
+            probabilities.height()
+        )));
+    }
+    let classes = probabilities.classes();
+    let stride = stride.max(1);
+    let inv_cell = 1.0 / cell_m;
+    let (wu, hu) = (w as usize, h as usize);
+    let ray_x: Vec<f32> = (0..w)
+        .map(|u| ((f64::from(u) - camera.cx) / camera.fx) as f32)
+        .collect();
+    let ray_y: Vec<f32> = (0..h)
+        .map(|v| ((f64::from(v) - camera.cy) / camera.fy) as f32)
+        .collect();
+    let depth = frame.depth_m.as_slice();
+    let rgb = frame.rgb.as_slice();
+    let probs = probabilities.as_slice();
+
+    // Each band of rows aggregates into its own table; bands merge in order afterwards.
+    type Band = (Vec<([i32; 3], Cell)>, Vec<f32>);
+    let bands: Vec<Band> = (0..hu.div_ceil(BAND_ROWS))
+        .into_par_iter()
+        .map(|band| {
+            // Sized for about one cell per 4 pixels, so tables rarely grow.
+            let expected = wu * BAND_ROWS / (4 * stride * stride);
+            let mut index: HashMap<[i32; 3], usize> =
+                HashMap::with_capacity_and_hasher(expected, Default::default());
+            let mut cells: Vec<([i32; 3], Cell)> = Vec::with_capacity(expected);
+            let mut sums: Vec<f32> = Vec::with_capacity(expected * classes);
+            let mut last: Option<([i32; 3], usize)> = None;
+            for v in
+                (band * BAND_ROWS..((band + 1) * BAND_ROWS).min(hu)).filter(|v| v % stride == 0)
+            {
+                for u in (0..wu).step_by(stride) {
+                    let i = v * wu + u;
+                    let d = depth[i];
+                    if !is_valid_depth(d) || d < min_depth_m || d > max_depth_m {
+                        continue;
+                    }
+                    let p = [ray_x[u] * d, ray_y[v] * d, d];
+                    let key = [
+                        floor_i32(p[0] * inv_cell),
+                        floor_i32(p[1] * inv_cell),
+                        floor_i32(p[2] * inv_cell),
+                    ];
+                    let slot = match last {
+                        Some((k, s)) if k == key => s,
+                        _ => {
+                            let s = *index.entry(key).or_insert_with(|| {
+                                cells.push((
+                                    key,
+                                    Cell {
+                                        sum_point: [0.0; 3],
+                                        sum_color: [0; 3],
+                                        pixels: 0,
+                                        first_prob: sums.len(),
+                                    },
+                                ));
+                                sums.resize(sums.len() + classes, 0.0);
+                                cells.len() - 1
+                            });
+                            last = Some((key, s));
+                            s
+                        }
+                    };
+                    let cell = &mut cells[slot].1;
+                    for k in 0..3 {
+                        cell.sum_point[k] += p[k];
+                        cell.sum_color[k] += u32::from(rgb[i][k]);
+                    }
+                    cell.pixels += 1;
+                    let acc = &mut sums[cell.first_prob..cell.first_prob + classes];
+                    for (a, &q) in acc.iter_mut().zip(&probs[i * classes..(i + 1) * classes]) {
+                        *a += q;
+                    }
+                }
+            }
+            (cells, sums)
+        })
+        .collect();
+
+    // Merge bands: a cell may straddle two bands. Duplicates are added into their first
+    // occurrence (in band order, for determinism); sums stay in the band buffers.
+    let total: usize = bands.iter().map(|b| b.0.len()).sum();
+    let mut index: HashMap<[i32; 3], (usize, usize)> =
+        HashMap::with_capacity_and_hasher(total, Default::default());
+    let mut order: Vec<(usize, usize)> = Vec::with_capacity(total);
+    let mut bands = bands;
+    for b in 0..bands.len() {
+        for c in 0..bands[b].0.len() {
+            let key = bands[b].0[c].0;
+            match index.get(&key) {
+                Some(&(fb, fc)) => {
+                    let cell = bands[b].0[c].1.clone();
+                    let src: Vec<f32> =
+                        bands[b].1[cell.first_prob..cell.first_prob + classes].to_vec();
+                    let (first_cells, first_sums) = &mut bands[fb];
+                    let m = &mut first_cells[fc].1;
+                    for k in 0..3 {
+                        m.sum_point[k] += cell.sum_point[k];
+                        m.sum_color[k] += cell.sum_color[k];
+                    }
+                    m.pixels += cell.pixels;
+                    let first = m.first_prob;
+                    for (a, x) in first_sums[first..first + classes].iter_mut().zip(&src) {
+                        *a += x;
+                    }
+                }
+                None => {
+                    index.insert(key, (b, c));
+                    order.push((b, c));
+                }
+            }
+        }
+    }
+
+    let mut obs = Observation {
+        points_in_camera: Vec::with_capacity(order.len()),
+        colors: Vec::with_capacity(order.len()),
+        pixels: Vec::with_capacity(order.len()),
+        probabilities: Vec::with_capacity(order.len() * classes),
+        classes,
+    };
+    for &(b, c) in &order {
+        let cell = &bands[b].0[c].1;
+        let n = cell.pixels as f32;
+        obs.points_in_camera.push([
+            cell.sum_point[0] / n,
+            cell.sum_point[1] / n,
+            cell.sum_point[2] / n,
+        ]);
+        let color = |k: usize| ((cell.sum_color[k] as f32 / n) + 0.5) as u8;
+        obs.colors.push([color(0), color(1), color(2)]);
+        obs.pixels.push(cell.pixels);
+        let dist = &bands[b].1[cell.first_prob..cell.first_prob + classes];
+        let inv_total = 1.0 / dist.iter().sum::<f32>();
+        obs.probabilities.extend(dist.iter().map(|p| p * inv_total));
+    }
+    Ok(obs)
+}
