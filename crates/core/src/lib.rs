@@ -7,6 +7,7 @@
 //! - [`trajectory`]: timestamped poses, TUM and Redwood `.log` files;
 //! - [`cloud`]: point clouds and parallel depth back-projection;
 //! - [`ply`]: PLY read/write;
+//! - [`rng`]: the frozen, seedable random number generator every pvmap component uses;
 //! - [`io`]: image files, `camera.toml`, and RGB-D sequences in the TUM, Redwood/ICL-NUIM and
 //!   3DMatch/7-Scenes layouts.
 //!
@@ -28,6 +29,7 @@ pub mod frame;
 pub mod image;
 pub mod io;
 pub mod ply;
+pub mod rng;
 pub mod se3;
 pub mod trajectory;
 

@@ -149,6 +149,17 @@ impl Block {
     fn voxels(&self) -> usize {
         self.geometry.len()
     }
+
+    fn reserve_exact(&mut self, voxels: usize, classes: usize, storage: LabelStorage) {
+        self.geometry.reserve_exact(voxels);
+        match storage {
+            LabelStorage::Full => self.full.reserve_exact(voxels * classes),
+            LabelStorage::TopK(k) => {
+                self.topk.reserve_exact(voxels * k);
+                self.residual.reserve_exact(voxels);
+            }
+        }
+    }
 }
 
 /// What one integration did.
@@ -451,6 +462,18 @@ impl SemanticVoxelMap {
                 let mut log_q = vec![0.0f32; classes];
                 let mut scratch = vec![0.0f32; classes];
                 let mut created = 0;
+                // Reserve exactly for the voxels this frame adds, so vectors carry no growth
+                // slack (the memory per voxel stays at its payload).
+                let mut seen = [0u64; 8];
+                let mut adding = 0;
+                for &(_, local, _, _) in cells.iter() {
+                    let (word, bit) = (local / 64, 1u64 << (local % 64));
+                    if block.mask[word] & bit == 0 && seen[word] & bit == 0 {
+                        seen[word] |= bit;
+                        adding += 1;
+                    }
+                }
+                block.reserve_exact(adding, classes, storage);
                 for &(_, local, offset, cell) in cells.iter() {
                     let before = block.voxels();
                     let slot = block.slot_or_insert(local, classes, storage);

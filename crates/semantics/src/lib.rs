@@ -18,17 +18,20 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 //!
-//! Not yet here (semantic-map issue): the oracle segmenter and label remapping tables.
 #![deny(missing_docs)]
 
 pub mod error;
 pub mod labels;
 pub mod metrics;
+pub mod oracle;
 pub mod probability;
+pub mod remap;
 pub mod segmenter;
 
 pub use error::{Result, SemanticsError};
 pub use labels::{LabelClass, LabelSet};
 pub use metrics::{class_weights, ConfusionMatrix, CLASS_WEIGHT_DELTA};
+pub use oracle::{OracleConfig, OracleSegmenter, TruthProvider};
 pub use probability::ProbabilityImage;
+pub use remap::LabelMap;
 pub use segmenter::{check_output, FnSegmenter, Segmenter};

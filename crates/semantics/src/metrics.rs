@@ -146,6 +146,19 @@ impl ConfusionMatrix {
         mean_defined(&self.class_accuracy())
     }
 
+    /// Mean IoU over the classes present in the ground truth only (a class predicted but
+    /// absent does not count): the convention of many mapping papers, next to FCN's.
+    pub fn mean_iou_present(&self) -> Option<f64> {
+        let ious = self.class_iou();
+        mean_defined(
+            &self
+                .scored_classes()
+                .filter(|&i| self.row_sum(i) > 0)
+                .map(|i| ious[i])
+                .collect::<Vec<_>>(),
+        )
+    }
+
     /// Mean of the defined per-class IoUs.
     pub fn mean_iou(&self) -> Option<f64> {
         let ious = self.class_iou();
@@ -203,6 +216,13 @@ mod tests {
         assert_eq!(m.pixel_accuracy(), Some(0.6));
         assert!((m.mean_accuracy().unwrap() - (2.0 / 3.0 + 0.5) / 2.0).abs() < 1e-12);
         assert!((m.mean_iou().unwrap() - (2.0 / 3.0 + 1.0 / 3.0) / 2.0).abs() < 1e-12);
+        // A class predicted but absent from the ground truth counts for FCN's mean only.
+        let mut h = ConfusionMatrix::new(4, Some(0));
+        h.add_images(&gt, &pred).unwrap();
+        h.add_pixel(1, 3).unwrap();
+        let (iou1, iou2) = (2.0 / 4.0, 1.0 / 3.0);
+        assert!((h.mean_iou().unwrap() - (iou1 + iou2 + 0.0) / 3.0).abs() < 1e-12);
+        assert!((h.mean_iou_present().unwrap() - (iou1 + iou2) / 2.0).abs() < 1e-12);
         assert_eq!(m.class_iou()[0], None);
     }
 

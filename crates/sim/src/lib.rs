@@ -32,7 +32,8 @@ pub mod gt_cloud;
 pub mod noise;
 pub mod presets;
 pub mod render;
-pub mod rng;
+/// The shared random number generator (re-exported from `pvmap-core`).
+pub use pvmap_core::rng;
 pub mod scene;
 pub mod synth;
 pub mod texture;
