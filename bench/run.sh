@@ -25,3 +25,5 @@ export CARGO_BUILD_JOBS="${CARGO_BUILD_JOBS:-2}"
 (cd "$root" && cargo build --release -q --bin pvmap)
 sequence="${1:-$root/tests/data/rgbd_dataset_freiburg2_desk_pair}"
 "$venv/bin/python" "$here/compare_io.py" --pvmap "$root/target/release/pvmap" --sequence "$sequence"
+echo
+"$venv/bin/python" "$here/compare_map.py" --pvmap "$root/target/release/pvmap"

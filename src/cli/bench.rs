@@ -40,6 +40,9 @@ pub struct MapArgs {
     /// Oracle boundary blobs per frame.
     #[arg(long, default_value_t = 200)]
     boundary_blobs: usize,
+    /// Also write the TopK(4) map as a PLY here (x y z, label colour, label, confidence).
+    #[arg(long)]
+    write_ply: Option<std::path::PathBuf>,
 }
 
 /// Arguments of `pvmap bench render`.
@@ -270,6 +273,9 @@ fn run_map(args: &MapArgs) -> Result<ExitCode> {
         confusion_2d.mean_iou_present().unwrap_or(0.0)
     );
     for ((name, _), (map, t)) in storages.iter().zip(maps.iter().zip(times)) {
+        if let (Some(path), LabelStorage::TopK(_)) = (&args.write_ply, map.config().storage) {
+            map.write_ply(path, &labels, pvmap::map::PointColors::Label)?;
+        }
         let eval = evaluate(map, &gt, labels.void())?;
         // mIoU over the ground truth the map observed (a missed point is not a label error).
         let observed: pvmap::core::PointCloud = {
