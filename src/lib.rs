@@ -6,8 +6,8 @@
 //! |---|---|---|
 //! | [`core`] | `pvmap-core` | images, cameras, frames, SE(3), point clouds, sequence and file IO |
 //! | [`slam`] | `pvmap-slam` | graph-based RGB-D SLAM (not implemented yet) |
-//! | [`semantics`] | `pvmap-semantics` | label sets, probability images, the `Segmenter` trait, metrics |
-//! | [`map`] | `pvmap-map` | the semantic voxel map (not implemented yet) |
+//! | [`semantics`] | `pvmap-semantics` | label sets, probability images, the `Segmenter` trait, the oracle, metrics |
+//! | [`map`] | `pvmap-map` | the semantic voxel map with Bayesian label fusion |
 //! | [`pvnet`] | `pvmap-pvnet` | the Pixel-Voxel network (not implemented yet) |
 //! | [`sim`] | `pvmap-sim` | synthetic indoor worlds with exact ground truth |
 //!
