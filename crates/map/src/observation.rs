@@ -62,11 +62,8 @@ struct Cell {
 #[inline(always)]
 pub(crate) fn floor_i32(x: f32) -> i32 {
     let t = x as i32;
-    if (t as f32) > x {
-        t - 1
-    } else {
-        t
-    }
+    // Branchless: coordinates change sign across the image, so a branch would mispredict.
+    t - i32::from((t as f32) > x)
 }
 
 /// Rows per parallel band.
