@@ -523,11 +523,12 @@ impl SemanticVoxelMap {
 
     /// The distribution of the voxel holding `point_in_world`, if observed.
     pub fn distribution(&self, point_in_world: &Point3<f32>) -> Option<Vec<f32>> {
-        let (block, slot) = self.locate(point_in_world)?;
+        let (_, _, block, slot) = self.locate(point_in_world)?;
         Some(self.distribution_at(block, slot))
     }
 
-    fn locate(&self, p: &Point3<f32>) -> Option<(&Block, usize)> {
+    /// The block key, voxel within the block, block and slot holding `p`, if observed.
+    fn locate(&self, p: &Point3<f32>) -> Option<([i32; 3], usize, &Block, usize)> {
         let inv = 1.0 / self.config.voxel_size_m;
         let voxel = [
             (p.x * inv).floor() as i64,
@@ -536,7 +537,7 @@ impl SemanticVoxelMap {
         ];
         let (key, local) = split_key(voxel);
         let block = self.blocks.get(&key)?;
-        Some((block, block.slot(local)?))
+        Some((key, local, block, block.slot(local)?))
     }
 
     fn distribution_at(&self, block: &Block, slot: usize) -> Vec<f32> {
@@ -592,15 +593,7 @@ impl SemanticVoxelMap {
 
     /// The voxel holding `point_in_world`, if observed.
     pub fn query(&self, point_in_world: &Point3<f32>) -> Option<VoxelInfo> {
-        let inv = 1.0 / self.config.voxel_size_m;
-        let voxel = [
-            (point_in_world.x * inv).floor() as i64,
-            (point_in_world.y * inv).floor() as i64,
-            (point_in_world.z * inv).floor() as i64,
-        ];
-        let (key, local) = split_key(voxel);
-        let block = self.blocks.get(&key)?;
-        let slot = block.slot(local)?;
+        let (key, local, block, slot) = self.locate(point_in_world)?;
         Some(self.info_at(&key, local, block, slot))
     }
 
