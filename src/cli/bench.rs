@@ -16,9 +16,28 @@ pub enum BenchCommand {
     Io(IoArgs),
     /// Rendering synthetic frames along a trajectory, and the sensor model.
     Render(RenderArgs),
+    /// Optimise a g2o pose graph: iterations, time, and the final cost in g2o's and pvmap's
+    /// conventions.
+    Posegraph(PosegraphArgs),
     /// The semantic map on a synthetic sequence with the oracle segmenter: integration time,
     /// bytes per voxel, and 2D (per frame) against 3D (fused) mIoU, Full and TopK(4).
     Map(MapArgs),
+}
+
+/// Arguments of `pvmap bench posegraph`.
+#[derive(Debug, Args)]
+pub struct PosegraphArgs {
+    /// The g2o file (VERTEX_SE3:QUAT, EDGE_SE3:QUAT, FIX).
+    file: std::path::PathBuf,
+    /// Repair information matrices that are not positive definite instead of refusing them.
+    #[arg(long)]
+    repair: bool,
+    /// Iteration cap.
+    #[arg(long, default_value_t = 100)]
+    max_iterations: usize,
+    /// Write the optimised graph here.
+    #[arg(long)]
+    out: Option<std::path::PathBuf>,
 }
 
 /// Arguments of `pvmap bench map`.
@@ -80,6 +99,7 @@ pub fn run(command: &BenchCommand) -> Result<ExitCode> {
         BenchCommand::Io(args) => run_io(args),
         BenchCommand::Render(args) => run_render(args),
         BenchCommand::Map(args) => run_map(args),
+        BenchCommand::Posegraph(args) => run_posegraph(args),
     }
 }
 
@@ -348,6 +368,49 @@ fn run_map(args: &MapArgs) -> Result<ExitCode> {
             eval.completeness,
             eval.accuracy_m * 1e3
         );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
+    use anyhow::Context;
+    use pvmap::slam::g2o::{read_g2o, InformationPolicy};
+    use pvmap::slam::SolverConfig;
+    let policy = if args.repair {
+        InformationPolicy::Repair
+    } else {
+        InformationPolicy::Reject
+    };
+    let start = Instant::now();
+    let mut g =
+        read_g2o(&args.file, policy).with_context(|| format!("reading {}", args.file.display()))?;
+    let read_s = start.elapsed().as_secs_f64();
+    let (chi2_before, cost_before) = (g.g2o_chi2(), g.graph.cost());
+    let start = Instant::now();
+    let report = g.graph.optimize(&SolverConfig {
+        max_iterations: args.max_iterations,
+        ..SolverConfig::default()
+    })?;
+    let solve_s = start.elapsed().as_secs_f64();
+    println!(
+        "{}: {} poses, {} edges ({} repaired), read in {:.3} s",
+        args.file.display(),
+        g.graph.poses.len(),
+        g.graph.edges.len(),
+        g.repaired,
+        read_s
+    );
+    println!(
+        "status {:?}, iterations {}, solve_s {:.3}",
+        report.status, report.iterations, solve_s
+    );
+    println!(
+        "g2o_chi2 {chi2_before:.6} -> {:.6} (sum e'We, e = [dt; q_vec])",
+        g.g2o_chi2()
+    );
+    println!("pvmap_cost {cost_before:.6} -> {:.6} (1/2 sum r'Wr, r = Log(Z^-1 Ti^-1 Tj) = [rho; omega])", g.graph.cost());
+    if let Some(out) = &args.out {
+        g.write(out)?;
     }
     Ok(ExitCode::SUCCESS)
 }

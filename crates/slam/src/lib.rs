@@ -1,5 +1,26 @@
-//! pvmap-slam: graph-based RGB-D SLAM (ORB + RANSAC front end, pose-graph back end on a
-//! faer sparse Cholesky solver, loop closure, trajectory evaluation).
+//! pvmap-slam: graph-based RGB-D SLAM.
 //!
-//! Not implemented yet: this crate holds only its documentation until the front-end and
-//! back-end issues land. See `ARCHITECTURE.md` at the repository root.
+//! Implemented so far: the back end — SE(3) Lie maps ([`lie`]), pose graphs with robust kernels
+//! and a Levenberg–Marquardt solver on faer's sparse Cholesky ([`pose_graph`]), and g2o files
+//! ([`g2o`]). The front end (ORB, RANSAC, tracking) and loop closure are not implemented yet.
+//!
+//! ```
+//! use pvmap_slam::g2o::{parse_g2o, InformationPolicy};
+//! use pvmap_slam::pose_graph::SolverConfig;
+//!
+//! let text = "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1.1 0 0 0 0 0 1\n\
+//!             EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1\n";
+//! let mut g = parse_g2o(text, "inline.g2o".as_ref(), InformationPolicy::Reject)?;
+//! g.graph.optimize(&SolverConfig::default())?;
+//! assert!((g.graph.poses[1].translation.x - 1.0).abs() < 1e-9);
+//! # Ok::<(), pvmap_slam::error::SlamError>(())
+//! ```
+#![deny(missing_docs)]
+
+pub mod error;
+pub mod g2o;
+pub mod lie;
+pub mod pose_graph;
+
+pub use error::{Result, SlamError};
+pub use pose_graph::{Edge, PoseGraph, RobustKernel, SolverConfig, SolverReport, SolverStatus};

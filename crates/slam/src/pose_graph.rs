@@ -1,0 +1,497 @@
+//! SE(3) pose graphs and their Levenberg–Marquardt solver on faer's sparse Cholesky.
+//!
+//! Nodes are `world_from_node` poses; an edge `(i, j, Z_ij, Ω_ij)` measures `T_i⁻¹ · T_j`.
+//! The residual is `r_ij = Log(Z_ij⁻¹ · T_i⁻¹ · T_j)` in `[ρ; ω]` order (see [`crate::lie`]),
+//! with right perturbations `T ⊕ δ = T · Exp(δ)`, so
+//!
+//! ```text
+//! ∂r/∂δ_j = J_r⁻¹(r),        ∂r/∂δ_i = −J_r⁻¹(r) · Ad(T_j⁻¹ T_i).
+//! ```
+//!
+//! The cost is `½ Σ ρ(r_ijᵀ Ω_ij r_ij)` with a robust kernel ρ (iteratively reweighted).
+//! The normal equations are assembled in parallel over edges into a block-sparse upper
+//! triangle whose pattern, and symbolic factorisation, are computed once; each iteration only
+//! refactorises numerically (supernodal Cholesky with a fill-reducing ordering, from faer).
+
+use std::collections::BTreeSet;
+
+use faer::prelude::Solve;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::{Pair, SparseColMat, SymbolicSparseColMat};
+use faer::Side;
+use nalgebra::{Matrix6, Vector6};
+use rayon::prelude::*;
+
+use crate::error::{Result, SlamError};
+use crate::lie::{self, Se3};
+
+/// A robust kernel on the squared Mahalanobis error `s = rᵀΩr`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RobustKernel {
+    /// Plain least squares.
+    None,
+    /// Huber with threshold `δ` (on √s).
+    Huber(f64),
+    /// Cauchy with scale `c`.
+    Cauchy(f64),
+}
+
+impl RobustKernel {
+    /// `ρ(s)`.
+    pub fn cost(&self, s: f64) -> f64 {
+        match *self {
+            RobustKernel::None => s,
+            RobustKernel::Huber(d) => {
+                if s <= d * d {
+                    s
+                } else {
+                    2.0 * d * s.sqrt() - d * d
+                }
+            }
+            RobustKernel::Cauchy(c) => c * c * (1.0 + s / (c * c)).ln(),
+        }
+    }
+
+    /// The IRLS weight `ρ'(s)`.
+    pub fn weight(&self, s: f64) -> f64 {
+        match *self {
+            RobustKernel::None => 1.0,
+            RobustKernel::Huber(d) => {
+                if s <= d * d {
+                    1.0
+                } else {
+                    d / s.sqrt()
+                }
+            }
+            RobustKernel::Cauchy(c) => 1.0 / (1.0 + s / (c * c)),
+        }
+    }
+}
+
+/// A relative-pose measurement between two nodes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Edge {
+    /// Index of node i.
+    pub from: usize,
+    /// Index of node j.
+    pub to: usize,
+    /// The measured `T_i⁻¹ · T_j`.
+    pub measurement: Se3,
+    /// Information matrix in `[ρ; ω]` tangent coordinates (symmetric positive definite).
+    pub information: Matrix6<f64>,
+    /// Robust kernel.
+    pub kernel: RobustKernel,
+}
+
+/// A pose graph.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PoseGraph {
+    /// `world_from_node` of every node.
+    pub poses: Vec<Se3>,
+    /// Whether each node is held fixed.
+    pub fixed: Vec<bool>,
+    /// Measurements.
+    pub edges: Vec<Edge>,
+}
+
+/// Solver settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SolverConfig {
+    /// Iteration cap.
+    pub max_iterations: usize,
+    /// Stop when an accepted step lowers the cost by less than this fraction.
+    pub relative_tolerance: f64,
+    /// Initial damping λ (relative to the Hessian's diagonal).
+    pub initial_lambda: f64,
+}
+
+impl Default for SolverConfig {
+    fn default() -> Self {
+        Self {
+            max_iterations: 100,
+            relative_tolerance: 1e-9,
+            initial_lambda: 1e-5,
+        }
+    }
+}
+
+/// Why the solver stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SolverStatus {
+    /// The relative cost decrease fell below the tolerance.
+    Converged,
+    /// The iteration cap was reached; the state is the best found.
+    MaxIterations,
+    /// No damping lowered the cost (typically a minimum to numerical precision); the state is
+    /// the best found.
+    Stalled,
+}
+
+/// What the solver did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SolverReport {
+    /// Why it stopped.
+    pub status: SolverStatus,
+    /// Iterations (linear solves) performed.
+    pub iterations: usize,
+    /// Cost `½ Σ ρ(rᵀΩr)` before each accepted step, and at the end.
+    pub cost_history: Vec<f64>,
+}
+
+impl PoseGraph {
+    /// Adds a node; returns its index.
+    pub fn add_node(&mut self, world_from_node: Se3, fixed: bool) -> usize {
+        self.poses.push(world_from_node);
+        self.fixed.push(fixed);
+        self.poses.len() - 1
+    }
+
+    /// Adds an edge after checking its indices and information.
+    pub fn add_edge(&mut self, edge: Edge) -> Result<()> {
+        if edge.from >= self.poses.len() || edge.to >= self.poses.len() || edge.from == edge.to {
+            return Err(SlamError::Graph(format!(
+                "edge {} → {} does not join two distinct nodes of {}",
+                edge.from,
+                edge.to,
+                self.poses.len()
+            )));
+        }
+        if edge.information.cholesky().is_none() {
+            return Err(SlamError::Graph(format!(
+                "edge {} → {}: information matrix is not positive definite",
+                edge.from, edge.to
+            )));
+        }
+        self.edges.push(edge);
+        Ok(())
+    }
+
+    /// The residual of one edge.
+    pub fn residual(&self, e: &Edge) -> Vector6<f64> {
+        let error = e.measurement.inverse() * self.poses[e.from].inverse() * self.poses[e.to];
+        lie::log(&error)
+    }
+
+    /// `½ Σ ρ(rᵀΩr)`.
+    pub fn cost(&self) -> f64 {
+        self.edges
+            .par_iter()
+            .map(|e| {
+                let r = self.residual(e);
+                0.5 * e.kernel.cost((r.transpose() * e.information * r)[0])
+            })
+            .sum()
+    }
+
+    /// Minimises the cost by Levenberg–Marquardt. With no fixed node, node 0 is held fixed
+    /// (the gauge). Returns the report; the graph holds the best state found.
+    pub fn optimize(&mut self, config: &SolverConfig) -> Result<SolverReport> {
+        let mut fixed = self.fixed.clone();
+        if !fixed.iter().any(|&f| f) {
+            if let Some(first) = fixed.first_mut() {
+                *first = true;
+            }
+        }
+        // Variable index of each free node.
+        let mut var = vec![usize::MAX; self.poses.len()];
+        let mut n_vars = 0;
+        for (i, f) in fixed.iter().enumerate() {
+            if !f {
+                var[i] = n_vars;
+                n_vars += 1;
+            }
+        }
+        let dim = 6 * n_vars;
+        if dim == 0 {
+            let cost = self.cost();
+            return Ok(SolverReport {
+                status: SolverStatus::Converged,
+                iterations: 0,
+                cost_history: vec![cost],
+            });
+        }
+        // Block pattern (upper triangle): diagonal blocks and one block per joined pair.
+        let mut pairs: BTreeSet<(usize, usize)> = (0..n_vars).map(|v| (v, v)).collect();
+        for e in &self.edges {
+            let (a, b) = (var[e.from], var[e.to]);
+            if a != usize::MAX && b != usize::MAX {
+                pairs.insert((a.min(b), a.max(b)));
+            }
+        }
+        let pairs: Vec<(usize, usize)> = pairs.into_iter().collect();
+        let mut indices: Vec<Pair<usize, usize>> = Vec::with_capacity(pairs.len() * 36);
+        for &(a, b) in &pairs {
+            for c in 0..6 {
+                for r in 0..6 {
+                    let (row, col) = (6 * a + r, 6 * b + c);
+                    if row <= col {
+                        indices.push(Pair { row, col });
+                    }
+                }
+            }
+        }
+        let slot_of = |a: usize, b: usize| pairs.binary_search(&(a.min(b), a.max(b))).ok();
+        // Offsets of each pair's entries in `indices` (diagonal blocks hold 21, others 36).
+        let mut offsets = Vec::with_capacity(pairs.len());
+        let mut acc = 0;
+        for &(a, b) in &pairs {
+            offsets.push(acc);
+            acc += if a == b { 21 } else { 36 };
+        }
+        let (symbolic, argsort) = SymbolicSparseColMat::try_new_from_indices(dim, dim, &indices)
+            .map_err(|e| SlamError::Solver(format!("sparsity pattern: {e:?}")))?;
+        let symbolic_llt = SymbolicLlt::try_new(symbolic.as_ref(), Side::Upper)
+            .map_err(|e| SlamError::Solver(format!("symbolic Cholesky: {e:?}")))?;
+
+        let add_block = |values: &mut [f64], a: usize, b: usize, block: &Matrix6<f64>| {
+            let Some(p) = slot_of(a, b) else { return };
+            let base = offsets[p];
+            if a == b {
+                let mut k = 0;
+                for c in 0..6 {
+                    for r in 0..6 {
+                        if r <= c {
+                            values[base + k] += block[(r, c)];
+                            k += 1;
+                        }
+                    }
+                }
+            } else {
+                // Stored block is (min, max); transpose when a > b.
+                let m = if a < b { *block } else { block.transpose() };
+                for c in 0..6 {
+                    for r in 0..6 {
+                        values[base + 6 * c + r] += m[(r, c)];
+                    }
+                }
+            }
+        };
+
+        let mut lambda = config.initial_lambda;
+        let mut cost = self.cost();
+        let mut history = vec![cost];
+        let mut status = SolverStatus::MaxIterations;
+        let mut iterations = 0;
+        let mut rejections = 0;
+        while iterations < config.max_iterations {
+            // Linearise every edge in parallel.
+            type Linearised = (
+                usize,
+                usize,
+                Matrix6<f64>,
+                Matrix6<f64>,
+                Vector6<f64>,
+                Matrix6<f64>,
+            );
+            let lin: Vec<Linearised> = self
+                .edges
+                .par_iter()
+                .map(|e| {
+                    let r = self.residual(e);
+                    let jr = lie::right_jacobian_inverse(&r);
+                    let jj = jr;
+                    let ji = -jr * lie::adjoint(&(self.poses[e.to].inverse() * self.poses[e.from]));
+                    let s = (r.transpose() * e.information * r)[0];
+                    let w = e.kernel.weight(s);
+                    (e.from, e.to, ji, jj, r, e.information * w)
+                })
+                .collect();
+            let mut values = vec![0.0; indices.len()];
+            let mut gradient = vec![0.0; dim];
+            for (i, j, ji, jj, r, omega) in &lin {
+                let (a, b) = (var[*i], var[*j]);
+                let gi = ji.transpose() * omega * r;
+                let gj = jj.transpose() * omega * r;
+                if a != usize::MAX {
+                    add_block(&mut values, a, a, &(ji.transpose() * omega * ji));
+                    for k in 0..6 {
+                        gradient[6 * a + k] += gi[k];
+                    }
+                }
+                if b != usize::MAX {
+                    add_block(&mut values, b, b, &(jj.transpose() * omega * jj));
+                    for k in 0..6 {
+                        gradient[6 * b + k] += gj[k];
+                    }
+                }
+                if a != usize::MAX && b != usize::MAX {
+                    add_block(&mut values, a, b, &(ji.transpose() * omega * jj));
+                }
+            }
+            // Marquardt damping on the diagonal.
+            let diagonal: Vec<usize> = (0..indices.len())
+                .filter(|&k| indices[k].row == indices[k].col)
+                .collect();
+            let base_diag: Vec<f64> = diagonal.iter().map(|&k| values[k]).collect();
+            let mut accepted = false;
+            while rejections < 20 {
+                let mut damped = values.clone();
+                for (&k, &d) in diagonal.iter().zip(&base_diag) {
+                    damped[k] = d + lambda * d.max(1e-9);
+                }
+                let h = SparseColMat::<usize, f64>::new_from_argsort(
+                    symbolic.clone(),
+                    &argsort,
+                    &damped,
+                )
+                .map_err(|e| SlamError::Solver(format!("assembly: {e:?}")))?;
+                let step =
+                    match Llt::try_new_with_symbolic(symbolic_llt.clone(), h.as_ref(), Side::Upper)
+                    {
+                        Ok(llt) => {
+                            let mut rhs = faer::Mat::<f64>::from_fn(dim, 1, |i, _| -gradient[i]);
+                            llt.solve_in_place(rhs.as_mut());
+                            Some(rhs)
+                        }
+                        Err(_) => None,
+                    };
+                iterations += 1;
+                let Some(step) = step else {
+                    lambda *= 10.0;
+                    rejections += 1;
+                    continue;
+                };
+                let previous = self.poses.clone();
+                for (node, &v) in var.iter().enumerate() {
+                    if v != usize::MAX {
+                        let delta = Vector6::from_fn(|k, _| step[(6 * v + k, 0)]);
+                        self.poses[node] *= lie::exp(&delta);
+                    }
+                }
+                let new_cost = self.cost();
+                if new_cost.is_finite() && new_cost < cost {
+                    let decrease = (cost - new_cost) / cost.max(1e-300);
+                    cost = new_cost;
+                    history.push(cost);
+                    lambda = (lambda / 3.0).max(1e-12);
+                    rejections = 0;
+                    accepted = true;
+                    if decrease < config.relative_tolerance {
+                        status = SolverStatus::Converged;
+                    }
+                    break;
+                }
+                self.poses = previous;
+                lambda *= 4.0;
+                rejections += 1;
+                if iterations >= config.max_iterations {
+                    break;
+                }
+            }
+            if status == SolverStatus::Converged {
+                break;
+            }
+            if !accepted {
+                // Either the cap was reached mid-search, or no damping lowers the cost: the
+                // state is the best found (for the latter, a minimum to numerical precision).
+                if rejections >= 20 {
+                    status = SolverStatus::Stalled;
+                }
+                break;
+            }
+        }
+        Ok(SolverReport {
+            status,
+            iterations,
+            cost_history: history,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pvmap_core::rng::Rng;
+
+    fn random_pose(rng: &mut Rng, scale: f64) -> Se3 {
+        lie::exp(&Vector6::from_fn(|_, _| rng.range(-scale, scale)))
+    }
+
+    /// Analytic Jacobians of the residual agree with central differences (small residuals).
+    #[test]
+    fn jacobians_match_finite_differences() {
+        let mut rng = Rng::new(3);
+        for _ in 0..20 {
+            let ti = random_pose(&mut rng, 1.0);
+            let tj = random_pose(&mut rng, 1.0);
+            let truth = ti.inverse() * tj;
+            let z = truth * lie::exp(&Vector6::from_fn(|_, _| rng.range(-0.05, 0.05)));
+            let r_of = |a: &Se3, b: &Se3| lie::log(&(z.inverse() * a.inverse() * b));
+            let r = r_of(&ti, &tj);
+            let jr = lie::right_jacobian_inverse(&r);
+            let jj = jr;
+            let ji = -jr * lie::adjoint(&(tj.inverse() * ti));
+            let h = 1e-6;
+            for k in 0..6 {
+                let mut d = Vector6::zeros();
+                d[k] = h;
+                let num_j = (r_of(&ti, &(tj * lie::exp(&d))) - r_of(&ti, &(tj * lie::exp(&-d))))
+                    / (2.0 * h);
+                let num_i = (r_of(&(ti * lie::exp(&d)), &tj) - r_of(&(ti * lie::exp(&-d)), &tj))
+                    / (2.0 * h);
+                assert!((num_j - jj.column(k)).norm() < 1e-4, "∂r/∂δj column {k}");
+                assert!((num_i - ji.column(k)).norm() < 1e-4, "∂r/∂δi column {k}");
+            }
+        }
+    }
+
+    /// A noisy chain with one loop closure converges to the ground truth it was made from.
+    #[test]
+    fn recovers_a_loop() {
+        let mut rng = Rng::new(5);
+        let truth: Vec<Se3> = (0..20)
+            .map(|k| {
+                let a = k as f64 * std::f64::consts::TAU / 20.0;
+                Se3::new(
+                    nalgebra::Vector3::new(3.0 * a.cos(), 3.0 * a.sin(), 0.0),
+                    nalgebra::Vector3::new(0.0, 0.0, a),
+                )
+            })
+            .collect();
+        let mut graph = PoseGraph::default();
+        let mut drift = truth[0];
+        for (k, t) in truth.iter().enumerate() {
+            if k > 0 {
+                drift = drift
+                    * (truth[k - 1].inverse() * t)
+                    * lie::exp(&Vector6::from_fn(|_, _| rng.range(-0.02, 0.02)));
+            }
+            graph.add_node(if k == 0 { *t } else { drift }, k == 0);
+        }
+        let info = Matrix6::identity() * 100.0;
+        for k in 0..20 {
+            let (i, j) = (k, (k + 1) % 20);
+            graph
+                .add_edge(Edge {
+                    from: i,
+                    to: j,
+                    measurement: truth[i].inverse() * truth[j],
+                    information: info,
+                    kernel: RobustKernel::None,
+                })
+                .unwrap();
+        }
+        let before = graph.cost();
+        let report = graph.optimize(&SolverConfig::default()).unwrap();
+        assert_eq!(report.status, SolverStatus::Converged);
+        assert!(
+            graph.cost() < 1e-12 * before.max(1.0),
+            "{} → {}",
+            before,
+            graph.cost()
+        );
+        for (p, t) in graph.poses.iter().zip(&truth) {
+            assert!((p.translation.vector - t.translation.vector).norm() < 1e-6);
+        }
+        assert!(report.cost_history.windows(2).all(|w| w[1] <= w[0]));
+    }
+
+    /// Robust kernels down-weight large errors and agree with least squares for small ones.
+    #[test]
+    fn kernels() {
+        assert_eq!(RobustKernel::Huber(1.0).cost(0.25), 0.25);
+        assert!((RobustKernel::Huber(1.0).cost(100.0) - 19.0).abs() < 1e-12);
+        assert!(RobustKernel::Cauchy(1.0).weight(100.0) < 0.01);
+        assert_eq!(RobustKernel::None.weight(1e6), 1.0);
+    }
+}

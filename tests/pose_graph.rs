@@ -1,0 +1,121 @@
+//! Pose graphs from g2o files: the standard benchmarks reach their published optima, files
+//! round trip, and bad input is named.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use pvmap::slam::g2o::{parse_g2o, read_g2o, InformationPolicy};
+use pvmap::slam::{SolverConfig, SolverStatus};
+
+/// sphere2500 and parking-garage reach the optima SE-Sync reports (g2o χ² 727.149 and 1.2387).
+#[test]
+fn benchmark_graphs_reach_published_optima() {
+    for (name, optimum, tolerance) in [
+        ("sphere2500.g2o", 727.149, 0.01),
+        ("parking-garage.g2o", 1.2387, 1e-3),
+    ] {
+        let Some(path) = common::shared_data(&format!("posegraphs/{name}")) else {
+            return;
+        };
+        let mut g = read_g2o(&path, InformationPolicy::Reject).unwrap();
+        let report = g.graph.optimize(&SolverConfig::default()).unwrap();
+        assert_eq!(report.status, SolverStatus::Converged, "{name}");
+        let chi2 = g.g2o_chi2();
+        assert!(
+            (chi2 - optimum).abs() < tolerance,
+            "{name}: χ² {chi2} vs {optimum}"
+        );
+        assert!(
+            report.cost_history.windows(2).all(|w| w[1] <= w[0]),
+            "{name}: cost rose"
+        );
+    }
+}
+
+/// The bundled tiny grid optimises, and write → read keeps every pose to 1e-12.
+#[test]
+fn tiny_grid_round_trip() {
+    let mut g = read_g2o(common::fixture("tinyGrid3D.g2o"), InformationPolicy::Reject).unwrap();
+    assert_eq!((g.graph.poses.len(), g.graph.edges.len()), (9, 11));
+    let before = g.g2o_chi2();
+    g.graph.optimize(&SolverConfig::default()).unwrap();
+    assert!(g.g2o_chi2() < 0.1 * before);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("out.g2o");
+    g.write(&path).unwrap();
+    let back = read_g2o(&path, InformationPolicy::Reject).unwrap();
+    assert_eq!(back.ids, g.ids);
+    for (a, b) in back.graph.poses.iter().zip(&g.graph.poses) {
+        assert!((a.to_homogeneous() - b.to_homogeneous()).abs().max() < 1e-12);
+    }
+    assert_eq!(back.g2o_information, g.g2o_information);
+}
+
+const IDENTITY_INFO: &str = "1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1";
+
+/// An information matrix that is not positive definite is refused naming file, line and edge,
+/// or repaired on request.
+#[test]
+fn non_positive_definite_information() {
+    let text = format!(
+        "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1 0 0 0 0 0 1\nEDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 {}\n",
+        "1 0 0 0 0 0 1 0 0 0 0 -1 0 0 0 1 0 0 1 0 1"
+    );
+    let e = parse_g2o(&text, "bad.g2o".as_ref(), InformationPolicy::Reject)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.starts_with("bad.g2o:3:") && e.contains("edge 0 → 1") && e.contains("positive definite"),
+        "{e}"
+    );
+    let g = parse_g2o(&text, "bad.g2o".as_ref(), InformationPolicy::Repair).unwrap();
+    assert_eq!(g.repaired, 1);
+    assert!(g.graph.edges[0].information.cholesky().is_some());
+}
+
+/// Edges before vertices, missing vertices composed from odometry, FIX, and bad lines.
+#[test]
+fn file_variants_and_errors() {
+    let text = format!(
+        "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 {IDENTITY_INFO}\nEDGE_SE3:QUAT 1 2 1 0 0 0 0 0 1 {IDENTITY_INFO}\nVERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nFIX 0\n"
+    );
+    let g = parse_g2o(&text, "v.g2o".as_ref(), InformationPolicy::Reject).unwrap();
+    assert_eq!(g.graph.poses.len(), 3);
+    assert!(
+        (g.graph.poses[2].translation.x - 2.0).abs() < 1e-12,
+        "vertex 2 composed from odometry"
+    );
+    assert!(g.graph.fixed[0]);
+    let e = parse_g2o(
+        "VERTEX_SE3:QUAT 0 0 0 x 0 0 0 1\n",
+        "b.g2o".as_ref(),
+        InformationPolicy::Reject,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.starts_with("b.g2o:1:") && e.contains("\"x\""), "{e}");
+    let e = parse_g2o(
+        "VERTEX_SE3:QUAT 0 0 0 0\n",
+        "c.g2o".as_ref(),
+        InformationPolicy::Reject,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("needs 8 values"), "{e}");
+    let e = parse_g2o(
+        "VERTEX_SE2 0 0 0 0\n",
+        "d.g2o".as_ref(),
+        InformationPolicy::Reject,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("unsupported"), "{e}");
+    let e = parse_g2o(
+        &format!("EDGE_SE3:QUAT 5 6 1 0 0 0 0 0 1 {IDENTITY_INFO}\n"),
+        "e.g2o".as_ref(),
+        InformationPolicy::Reject,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("neither declared nor reachable"), "{e}");
+}
