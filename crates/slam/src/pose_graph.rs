@@ -103,6 +103,8 @@ pub struct SolverConfig {
     pub relative_tolerance: f64,
     /// Initial damping λ (relative to the Hessian's diagonal).
     pub initial_lambda: f64,
+    /// Stop when every gradient component is below this (the cost is stationary).
+    pub gradient_tolerance: f64,
 }
 
 impl Default for SolverConfig {
@@ -111,6 +113,7 @@ impl Default for SolverConfig {
             max_iterations: 100,
             relative_tolerance: 1e-9,
             initial_lambda: 1e-5,
+            gradient_tolerance: 1e-10,
         }
     }
 }
@@ -118,7 +121,7 @@ impl Default for SolverConfig {
 /// Why the solver stopped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SolverStatus {
-    /// The relative cost decrease fell below the tolerance.
+    /// The relative cost decrease or the gradient fell below its tolerance.
     Converged,
     /// The iteration cap was reached; the state is the best found.
     MaxIterations,
@@ -317,6 +320,10 @@ impl PoseGraph {
                 if a != usize::MAX && b != usize::MAX {
                     add_block(&mut values, a, b, &(ji.transpose() * omega * jj));
                 }
+            }
+            if gradient.iter().all(|g| g.abs() < config.gradient_tolerance) {
+                status = SolverStatus::Converged;
+                break;
             }
             // Marquardt damping on the diagonal.
             let diagonal: Vec<usize> = (0..indices.len())
