@@ -27,3 +27,9 @@ sequence="${1:-$root/tests/data/rgbd_dataset_freiburg2_desk_pair}"
 "$venv/bin/python" "$here/compare_io.py" --pvmap "$root/target/release/pvmap" --sequence "$sequence"
 echo
 "$venv/bin/python" "$here/compare_map.py" --pvmap "$root/target/release/pvmap"
+graphs="$root/../shared/data/posegraphs"
+if [ -d "$graphs" ]; then
+  echo
+  "$venv/bin/python" "$here/compare_posegraph.py" --pvmap "$root/target/release/pvmap" \
+    "$graphs/smallGrid3D.g2o" "$graphs/parking-garage.g2o" "$graphs/sphere2500.g2o"
+fi

@@ -5,7 +5,7 @@
 //! | module | crate | what |
 //! |---|---|---|
 //! | [`core`] | `pvmap-core` | images, cameras, frames, SE(3), point clouds, sequence and file IO |
-//! | [`slam`] | `pvmap-slam` | graph-based RGB-D SLAM (not implemented yet) |
+//! | [`slam`] | `pvmap-slam` | graph-based RGB-D SLAM: the pose-graph back end (front end not implemented yet) |
 //! | [`semantics`] | `pvmap-semantics` | label sets, probability images, the `Segmenter` trait, the oracle, metrics |
 //! | [`map`] | `pvmap-map` | the semantic voxel map with Bayesian label fusion |
 //! | [`pvnet`] | `pvmap-pvnet` | the Pixel-Voxel network (not implemented yet) |
