@@ -38,6 +38,9 @@ pub struct PosegraphArgs {
     /// Write the optimised graph here.
     #[arg(long)]
     out: Option<std::path::PathBuf>,
+    /// Start from the chordal initialisation instead of the file's poses.
+    #[arg(long)]
+    chordal: bool,
 }
 
 /// Arguments of `pvmap bench map`.
@@ -387,6 +390,14 @@ fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
     let read_s = start.elapsed().as_secs_f64();
     let (chi2_before, cost_before) = (g.g2o_chi2(), g.graph.cost());
     let start = Instant::now();
+    if args.chordal {
+        pvmap::slam::chordal_initialize(&mut g.graph)?;
+        println!(
+            "chordal initialisation {:.3} s, g2o_chi2 {:.6}",
+            start.elapsed().as_secs_f64(),
+            g.g2o_chi2()
+        );
+    }
     let report = g.graph.optimize(&SolverConfig {
         max_iterations: args.max_iterations,
         ..SolverConfig::default()

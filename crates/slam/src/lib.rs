@@ -1,8 +1,8 @@
 //! pvmap-slam: graph-based RGB-D SLAM.
 //!
 //! Implemented so far: the back end — SE(3) Lie maps ([`lie`]), pose graphs with robust kernels
-//! and a Levenberg–Marquardt solver on faer's sparse Cholesky ([`pose_graph`]), and g2o files
-//! ([`g2o`]). The front end (ORB, RANSAC, tracking) and loop closure are not implemented yet.
+//! and a Levenberg–Marquardt solver on faer's sparse Cholesky ([`pose_graph`]), chordal
+//! initialisation ([`chordal`]), and g2o files ([`g2o`]). The front end (ORB, RANSAC, tracking) and loop closure are not implemented yet.
 //!
 //! ```
 //! use pvmap_slam::g2o::{parse_g2o, InformationPolicy};
@@ -17,10 +17,12 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod chordal;
 pub mod error;
 pub mod g2o;
 pub mod lie;
 pub mod pose_graph;
 
+pub use chordal::chordal_initialize;
 pub use error::{Result, SlamError};
 pub use pose_graph::{Edge, PoseGraph, RobustKernel, SolverConfig, SolverReport, SolverStatus};
