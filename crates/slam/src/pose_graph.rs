@@ -370,7 +370,7 @@ impl PoseGraph {
                     let decrease = (cost - new_cost) / cost.max(1e-300);
                     cost = new_cost;
                     history.push(cost);
-                    lambda = (lambda / 3.0).max(1e-12);
+                    lambda = (lambda / 10.0).max(1e-12);
                     rejections = 0;
                     accepted = true;
                     if decrease < config.relative_tolerance {
