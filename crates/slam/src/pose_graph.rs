@@ -15,10 +15,13 @@
 
 use std::collections::BTreeSet;
 
-use faer::prelude::Solve;
-use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, CholeskySymbolicParams, SymmetricOrdering,
+};
+use faer::sparse::linalg::SupernodalThreshold;
 use faer::sparse::{Pair, SparseColMat, SymbolicSparseColMat};
-use faer::Side;
+use faer::{Conj, Side};
 use nalgebra::{Matrix6, Vector6};
 use rayon::prelude::*;
 
@@ -243,8 +246,24 @@ impl PoseGraph {
         }
         let (symbolic, argsort) = SymbolicSparseColMat::try_new_from_indices(dim, dim, &indices)
             .map_err(|e| SlamError::Solver(format!("sparsity pattern: {e:?}")))?;
-        let symbolic_llt = SymbolicLlt::try_new(symbolic.as_ref(), Side::Upper)
-            .map_err(|e| SlamError::Solver(format!("symbolic Cholesky: {e:?}")))?;
+        // Supernodal: pose-graph Hessians have dense 6×6 blocks, which supernodes turn into
+        // dense kernels (faer's heuristic picks simplicial for them, 2× slower here).
+        let symbolic_llt = factorize_symbolic_cholesky(
+            symbolic.as_ref(),
+            Side::Upper,
+            SymmetricOrdering::Amd,
+            CholeskySymbolicParams {
+                supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
+                ..Default::default()
+            },
+        )
+        .map_err(|e| SlamError::Solver(format!("symbolic Cholesky: {e:?}")))?;
+        let par = faer::get_global_parallelism();
+        let mut l_values = vec![0.0f64; symbolic_llt.len_val()];
+        let mut factor_mem = MemBuffer::new(
+            symbolic_llt.factorize_numeric_llt_scratch::<f64>(par, Default::default()),
+        );
+        let mut solve_mem = MemBuffer::new(symbolic_llt.solve_in_place_scratch::<f64>(1, par));
 
         let add_block = |values: &mut [f64], a: usize, b: usize, block: &Matrix6<f64>| {
             let Some(p) = slot_of(a, b) else { return };
@@ -342,16 +361,27 @@ impl PoseGraph {
                     &damped,
                 )
                 .map_err(|e| SlamError::Solver(format!("assembly: {e:?}")))?;
-                let step =
-                    match Llt::try_new_with_symbolic(symbolic_llt.clone(), h.as_ref(), Side::Upper)
-                    {
-                        Ok(llt) => {
-                            let mut rhs = faer::Mat::<f64>::from_fn(dim, 1, |i, _| -gradient[i]);
-                            llt.solve_in_place(rhs.as_mut());
-                            Some(rhs)
-                        }
-                        Err(_) => None,
-                    };
+                let step = match symbolic_llt.factorize_numeric_llt(
+                    &mut l_values,
+                    h.as_ref(),
+                    Side::Upper,
+                    Default::default(),
+                    par,
+                    MemStack::new(&mut factor_mem),
+                    Default::default(),
+                ) {
+                    Ok(llt) => {
+                        let mut rhs = faer::Mat::<f64>::from_fn(dim, 1, |i, _| -gradient[i]);
+                        llt.solve_in_place_with_conj(
+                            Conj::No,
+                            rhs.as_mut(),
+                            par,
+                            MemStack::new(&mut solve_mem),
+                        );
+                        Some(rhs)
+                    }
+                    Err(_) => None,
+                };
                 iterations += 1;
                 let Some(step) = step else {
                     lambda *= 10.0;
