@@ -37,6 +37,10 @@ pub enum RobustKernel {
     Huber(f64),
     /// Cauchy with scale `c`.
     Cauchy(f64),
+    /// Dynamic covariance scaling with parameter Φ (Agarwal et al., ICRA 2013): the residual
+    /// is scaled by `min(1, 2Φ / (Φ + s))`, so a wrong loop closure's pull saturates instead of
+    /// growing with its error.
+    Dcs(f64),
 }
 
 impl RobustKernel {
@@ -52,6 +56,14 @@ impl RobustKernel {
                 }
             }
             RobustKernel::Cauchy(c) => c * c * (1.0 + s / (c * c)).ln(),
+            RobustKernel::Dcs(phi) => {
+                // The closed-form cost of DCS: s for s ≤ Φ, else Φ(3s − Φ)/(s + Φ).
+                if s <= phi {
+                    s
+                } else {
+                    phi * (3.0 * s - phi) / (s + phi)
+                }
+            }
         }
     }
 
@@ -67,6 +79,10 @@ impl RobustKernel {
                 }
             }
             RobustKernel::Cauchy(c) => 1.0 / (1.0 + s / (c * c)),
+            RobustKernel::Dcs(phi) => {
+                let scale = (2.0 * phi / (phi + s)).min(1.0);
+                scale * scale
+            }
         }
     }
 }
@@ -523,6 +539,54 @@ mod tests {
         assert!(report.cost_history.windows(2).all(|w| w[1] <= w[0]));
     }
 
+    /// With a wrong loop closure (5 m off), least squares drags the chain; DCS keeps it within
+    /// centimetres of the truth.
+    #[test]
+    fn dcs_rejects_a_wrong_loop_closure() {
+        let truth: Vec<Se3> = (0..15)
+            .map(|k| Se3::translation(0.5 * k as f64, 0.0, 0.0))
+            .collect();
+        let solve = |kernel: RobustKernel| {
+            let mut graph = PoseGraph::default();
+            for (k, t) in truth.iter().enumerate() {
+                graph.add_node(*t, k == 0);
+            }
+            let info = Matrix6::identity() * 100.0;
+            for k in 0..14 {
+                graph
+                    .add_edge(Edge {
+                        from: k,
+                        to: k + 1,
+                        measurement: truth[k].inverse() * truth[k + 1],
+                        information: info,
+                        kernel,
+                    })
+                    .unwrap();
+            }
+            // Claims node 14 sits at node 0 + 2 m, while it is at 7 m.
+            graph
+                .add_edge(Edge {
+                    from: 0,
+                    to: 14,
+                    measurement: Se3::translation(2.0, 0.0, 0.0),
+                    information: info,
+                    kernel,
+                })
+                .unwrap();
+            graph.optimize(&SolverConfig::default()).unwrap();
+            graph
+                .poses
+                .iter()
+                .zip(&truth)
+                .map(|(p, t)| (p.translation.vector - t.translation.vector).norm())
+                .fold(0.0, f64::max)
+        };
+        let plain = solve(RobustKernel::None);
+        let dcs = solve(RobustKernel::Dcs(1.0));
+        assert!(plain > 1.0, "least squares should be wrecked: {plain}");
+        assert!(dcs < 0.05, "DCS error {dcs}");
+    }
+
     /// Robust kernels down-weight large errors and agree with least squares for small ones.
     #[test]
     fn kernels() {
@@ -530,5 +594,11 @@ mod tests {
         assert!((RobustKernel::Huber(1.0).cost(100.0) - 19.0).abs() < 1e-12);
         assert!(RobustKernel::Cauchy(1.0).weight(100.0) < 0.01);
         assert_eq!(RobustKernel::None.weight(1e6), 1.0);
+        assert_eq!(RobustKernel::Dcs(1.0).weight(0.5), 1.0);
+        assert!((RobustKernel::Dcs(1.0).weight(99.0) - 0.0004).abs() < 1e-12);
+        // DCS's cost is continuous at Φ and its slope there is 1 (the weight).
+        let (phi, h) = (2.0, 1e-6);
+        let k = RobustKernel::Dcs(phi);
+        assert!(((k.cost(phi + h) - k.cost(phi - h)) / (2.0 * h) - 1.0).abs() < 1e-4);
     }
 }
