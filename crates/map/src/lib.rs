@@ -18,7 +18,7 @@
 //! let probabilities = ProbabilityImage::new(64, 48, 3, probabilities)?;
 //! let mut map = SemanticVoxelMap::new(MapConfig::default(), 3)?;
 //! map.integrate(0, &Se3::identity(), &frame, &camera, &probabilities)?;
-//! let voxel = map.query(&nalgebra::Point3::new(0.0, 0.0, 1.5)).expect("observed");
+//! let voxel = map.query(&nalgebra::Point3::new(0.0, 0.0, 1.5)).ok_or("not observed")?;
 //! assert_eq!(voxel.label, 1);
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
