@@ -2,7 +2,8 @@
 //!
 //! Implemented so far: the back end — SE(3) Lie maps ([`lie`]), pose graphs with robust kernels
 //! and a Levenberg–Marquardt solver on faer's sparse Cholesky ([`pose_graph`]), chordal
-//! initialisation ([`chordal`]), and g2o files ([`g2o`]). The front end (ORB, RANSAC, tracking) and loop closure are not implemented yet.
+//! initialisation ([`chordal`]), g2o files ([`g2o`]); Umeyama alignment ([`align`]) and
+//! trajectory evaluation, ATE and RPE ([`eval`]). The front end (ORB, RANSAC, tracking) and loop closure are not implemented yet.
 //!
 //! ```
 //! use pvmap_slam::g2o::{parse_g2o, InformationPolicy};
@@ -17,8 +18,10 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod align;
 pub mod chordal;
 pub mod error;
+pub mod eval;
 pub mod g2o;
 pub mod lie;
 pub mod pose_graph;
