@@ -3,7 +3,8 @@
 //! Implemented so far: the back end — SE(3) Lie maps ([`lie`]), pose graphs with robust kernels
 //! and a Levenberg–Marquardt solver on faer's sparse Cholesky ([`pose_graph`]), chordal
 //! initialisation ([`chordal`]), g2o files ([`g2o`]); Umeyama alignment ([`align`]) and
-//! trajectory evaluation, ATE and RPE ([`eval`]). The front end (ORB, RANSAC, tracking) and loop closure are not implemented yet.
+//! trajectory evaluation, ATE and RPE ([`eval`]); RANSAC with a rigid 3-point estimator
+//! ([`ransac`]). The front end (ORB, RANSAC, tracking) and loop closure are not implemented yet.
 //!
 //! ```
 //! use pvmap_slam::g2o::{parse_g2o, InformationPolicy};
@@ -25,6 +26,7 @@ pub mod eval;
 pub mod g2o;
 pub mod lie;
 pub mod pose_graph;
+pub mod ransac;
 
 pub use chordal::chordal_initialize;
 pub use error::{Result, SlamError};
