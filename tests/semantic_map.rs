@@ -217,6 +217,15 @@ fn ply_export_reads_back() {
             labels.class(v.label).unwrap().color
         );
     }
+    // Downsampling to 8 cm keeps fewer points, each with a label its voxels carry.
+    let coarse = map.to_point_cloud_downsampled(&labels, PointColors::Label, 0.08);
+    assert!(coarse.len() < map.voxel_count() / 4 && !coarse.is_empty());
+    let coarse_labels = coarse.property("label").unwrap();
+    let present: std::collections::BTreeSet<u16> = map.voxels().iter().map(|v| v.label).collect();
+    assert!(coarse_labels
+        .values
+        .iter()
+        .all(|l| present.contains(&(*l as u16))));
     // A voxel's centre queries back to that voxel.
     let v = &map.voxels()[0];
     let size = map.config().voxel_size_m;

@@ -69,6 +69,87 @@ impl SemanticVoxelMap {
         }
     }
 
+    /// A downsampled labelled cloud: voxels merged into cubes of `cell_m` (≥ the voxel size),
+    /// one point per cube at the mean position, with the label most voxels in it carry (ties:
+    /// higher summed confidence) and that label's mean confidence.
+    pub fn to_point_cloud_downsampled(
+        &self,
+        labels: &LabelSet,
+        colors: PointColors,
+        cell_m: f32,
+    ) -> PointCloud {
+        use std::collections::BTreeMap;
+        let inv = 1.0 / cell_m.max(self.config.voxel_size_m);
+        // cube → (position sum, colour sum, count, per-label (votes, confidence sum))
+        type Cube = (
+            nalgebra::Vector3<f32>,
+            [u32; 3],
+            u32,
+            BTreeMap<u16, (u32, f32)>,
+        );
+        let mut cubes: BTreeMap<[i64; 3], Cube> = BTreeMap::new();
+        for v in self.voxels() {
+            let key = [
+                (v.position.x * inv).floor() as i64,
+                (v.position.y * inv).floor() as i64,
+                (v.position.z * inv).floor() as i64,
+            ];
+            let c = cubes
+                .entry(key)
+                .or_insert_with(|| (nalgebra::Vector3::zeros(), [0; 3], 0, BTreeMap::new()));
+            c.0 += v.position.coords;
+            for k in 0..3 {
+                c.1[k] += u32::from(v.color[k]);
+            }
+            c.2 += 1;
+            let vote = c.3.entry(v.label).or_insert((0, 0.0));
+            vote.0 += 1;
+            vote.1 += v.confidence;
+        }
+        let mut cloud = PointCloud {
+            colors: Some(Vec::new()),
+            ..PointCloud::default()
+        };
+        let (mut label_values, mut confidence_values) = (Vec::new(), Vec::new());
+        for (position, color, n, votes) in cubes.into_values() {
+            let Some((&label, &(count, confidence))) = votes
+                .iter()
+                .max_by(|a, b| a.1 .0.cmp(&b.1 .0).then(a.1 .1.total_cmp(&b.1 .1)))
+            else {
+                continue;
+            };
+            cloud
+                .positions
+                .push(nalgebra::Point3::from(position / n as f32));
+            let rgb = match colors {
+                PointColors::Observed => [
+                    (color[0] / n) as u8,
+                    (color[1] / n) as u8,
+                    (color[2] / n) as u8,
+                ],
+                PointColors::Label => labels.class(label).map_or([0, 0, 0], |c| c.color),
+            };
+            if let Some(c) = cloud.colors.as_mut() {
+                c.push(rgb);
+            }
+            label_values.push(f64::from(label));
+            confidence_values.push(f64::from(confidence / count as f32));
+        }
+        cloud.properties = vec![
+            PointProperty {
+                name: "label".into(),
+                kind: ScalarKind::U16,
+                values: label_values,
+            },
+            PointProperty {
+                name: "confidence".into(),
+                kind: ScalarKind::F32,
+                values: confidence_values,
+            },
+        ];
+        cloud
+    }
+
     /// Writes the map as a binary PLY (readable by Open3D, MeshLab, CloudCompare).
     pub fn write_ply(
         &self,
