@@ -364,6 +364,10 @@ fn run_map(args: &MapArgs) -> Result<ExitCode> {
             map.voxel_memory_bytes() as f64 / voxels.max(1) as f64
         );
         println!(
+            "{name}: kept observations {:.2} MB per keyframe (for re-anchoring)",
+            map.observation_bytes() as f64 / 1e6 / args.keyframes as f64
+        );
+        println!(
             "{name}: mIoU_3d_observed {:.3} (present {:.3}), mIoU_3d_all {:.3}, completeness {:.3}, accuracy_mm {:.2}",
             eval_observed.mean_iou.unwrap_or(0.0),
             eval_observed.confusion.mean_iou_present().unwrap_or(0.0),

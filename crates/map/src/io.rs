@@ -10,7 +10,8 @@
 //!   voxels: n × (3 × u16 offset, 3 × u8 colour, u16 count), then the labels
 //!   (Full: n × C f32; TopK: n × k × (u16 class, i16 log-probability), n × i16 residual)
 //! u64 keyframes, then per keyframe: u64 id, 7 × f64 pose (tx ty tz qx qy qz qw), u64 cells,
-//!   cells × 3 f32 point, cells × 3 u8 colour, cells × u32 pixels, cells × C f32 probabilities
+//!   cells × 3 f32 point, cells × 3 u8 colour, cells × u32 pixels, cells × C u8 probabilities
+//!   (quantised to 1/255)
 //! u32 CRC-32 of everything before it
 //! ```
 //!
@@ -234,9 +235,7 @@ impl SemanticVoxelMap {
             for p in &obs.pixels {
                 w.extend_from_slice(&p.to_le_bytes());
             }
-            for p in &obs.probabilities {
-                w.extend_from_slice(&p.to_le_bytes());
-            }
+            w.extend_from_slice(&obs.probabilities);
         }
         let crc = crc32fast::hash(&w);
         w.extend_from_slice(&crc.to_le_bytes());
@@ -359,7 +358,7 @@ impl SemanticVoxelMap {
                 *x = r.f64()?;
             }
             let pose = pose_from_tum(v).map_err(|m| err(format!("keyframe {id}: {m}")))?;
-            let cells = r.count(12 + 3 + 4 + 4 * classes)?;
+            let cells = r.count(12 + 3 + 4 + classes)?;
             let mut obs = Observation {
                 classes,
                 ..Observation::default()
@@ -374,7 +373,7 @@ impl SemanticVoxelMap {
                 obs.pixels.push(r.u32()?);
             }
             for _ in 0..cells * classes {
-                obs.probabilities.push(r.f32()?);
+                obs.probabilities.push(r.u8()?);
             }
             map.keyframes.insert(id, (pose, obs));
         }

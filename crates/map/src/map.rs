@@ -460,6 +460,7 @@ impl SemanticVoxelMap {
             .par_iter_mut()
             .map(|(block, cells, _)| {
                 let mut log_q = vec![0.0f32; classes];
+                let mut p_cell = vec![0.0f32; classes];
                 let mut scratch = vec![0.0f32; classes];
                 let mut created = 0;
                 // Reserve exactly for the voxels this frame adds, so vectors carry no growth
@@ -490,7 +491,8 @@ impl SemanticVoxelMap {
                             .clamp(0.0, 255.0) as u8;
                     }
                     g.count = g.count.saturating_add(1);
-                    let p = &obs.probabilities[cell * classes..(cell + 1) * classes];
+                    obs.distribution(cell, &mut p_cell);
+                    let p = &p_cell[..];
                     match storage {
                         LabelStorage::Full => {
                             fusion::log_likelihood(p, floor, &mut log_q);

@@ -26,8 +26,10 @@ pub struct Observation {
     pub colors: Vec<[u8; 3]>,
     /// Pixels in each cell.
     pub pixels: Vec<u32>,
-    /// Mean class distribution of each cell, `cells × classes`.
-    pub probabilities: Vec<f32>,
+    /// Mean class distribution of each cell, `cells × classes`, quantised to 1/255 (see
+    /// [`Observation::distribution`]): a quarter of the memory of f32, and the map always
+    /// fuses the quantised values, so re-anchoring reproduces integration exactly.
+    pub probabilities: Vec<u8>,
     /// Number of classes.
     pub classes: usize,
 }
@@ -45,7 +47,23 @@ impl Observation {
 
     /// Bytes held.
     pub fn memory_bytes(&self) -> usize {
-        self.len() * (12 + 3 + 4) + self.probabilities.len() * 4
+        self.len() * (12 + 3 + 4) + self.probabilities.len()
+    }
+
+    /// The dequantised, renormalised distribution of cell `cell`, written into `out`
+    /// (length = classes).
+    pub fn distribution(&self, cell: usize, out: &mut [f32]) {
+        let c = self.classes;
+        let q = &self.probabilities[cell * c..(cell + 1) * c];
+        let total: u32 = q.iter().map(|&v| u32::from(v)).sum();
+        if total == 0 {
+            out.iter_mut().for_each(|o| *o = 1.0 / c as f32);
+            return;
+        }
+        let inv = 1.0 / total as f32;
+        for (o, &v) in out.iter_mut().zip(q) {
+            *o = f32::from(v) * inv;
+        }
     }
 }
 
@@ -227,7 +245,10 @@ pub fn observe(
         obs.pixels.push(cell.pixels);
         let dist = &bands[b].1[cell.first_prob..cell.first_prob + classes];
         let inv_total = 1.0 / dist.iter().sum::<f32>();
-        obs.probabilities.extend(dist.iter().map(|p| p * inv_total));
+        obs.probabilities.extend(
+            dist.iter()
+                .map(|p| (p * inv_total * 255.0 + 0.5).min(255.0) as u8),
+        );
     }
     Ok(obs)
 }
