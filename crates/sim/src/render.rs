@@ -75,20 +75,28 @@ pub fn render(
     let mut boxes = screen_boxes(scene, camera, world_from_camera);
     // Nearest first: once a hit is closer than a box's nearest corner, no later box can win.
     boxes.sort_by(|a, b| a.z_min.total_cmp(&b.z_min));
-    let mut samples = vec![Sample::default(); w as usize * h as usize];
+    let n = w as usize * h as usize;
     let wu = w.max(1) as usize;
-    // Bands of TILE rows render in parallel; each band walks its TILE×TILE tiles, testing only
-    // the boxes that overlap the tile, nearest first.
-    samples
-        .par_chunks_mut(wu * TILE)
+    let (mut depth, mut cos) = (vec![0.0f32; n], vec![0.0f32; n]);
+    let (mut labels, mut instances) = (vec![0u16; n], vec![0u16; n]);
+    let mut linear = vec![[0.0f32; 3]; n];
+    // Bands of TILE rows render in parallel straight into the output buffers; each band walks
+    // its TILE×TILE tiles, testing only the boxes that overlap the tile, nearest first.
+    let band = wu * TILE;
+    depth
+        .par_chunks_mut(band)
+        .zip(cos.par_chunks_mut(band))
+        .zip(labels.par_chunks_mut(band))
+        .zip(instances.par_chunks_mut(band))
+        .zip(linear.par_chunks_mut(band))
         .enumerate()
-        .for_each(|(band, band_samples)| {
-            let v_start = band * TILE;
-            let rows = band_samples.len() / wu;
+        .for_each(|(b, ((((depth, cos), labels), instances), linear))| {
+            let v_start = b * TILE;
+            let rows = depth.len() / wu;
             let (bv0, bv1) = (v_start as f32, (v_start + rows) as f32 - 1.0);
             let band_boxes: Vec<&ScreenBox> = boxes
                 .iter()
-                .filter(|b| bv1 >= b.v0 && bv0 <= b.v1)
+                .filter(|x| bv1 >= x.v0 && bv0 <= x.v1)
                 .collect();
             for u_start in (0..wu).step_by(TILE) {
                 let u_end = (u_start + TILE).min(wu);
@@ -96,34 +104,31 @@ pub fn render(
                 let tile_boxes: Vec<&ScreenBox> = band_boxes
                     .iter()
                     .copied()
-                    .filter(|b| tu1 >= b.u0 && tu0 <= b.u1)
+                    .filter(|x| tu1 >= x.u0 && tu0 <= x.u1)
                     .collect();
                 for r in 0..rows {
-                    let v = v_start + r;
-                    let vf = v as f32;
+                    let vf = (v_start + r) as f32;
                     let dy = (vf - cy) * inv_fy;
                     for u in u_start..u_end {
                         let uf = u as f32;
                         let dir_cam = Vec3::new((uf - cx) * inv_fx, dy, 1.0);
                         let ray = Ray::new(origin, rotation * dir_cam);
-                        band_samples[r * wu + u] = trace(scene, &ray, &tile_boxes, uf, vf);
+                        let s = trace(scene, &ray, &tile_boxes, uf, vf);
+                        let i = r * wu + u;
+                        depth[i] = s.depth;
+                        cos[i] = s.cos;
+                        labels[i] = s.label;
+                        instances[i] = s.instance;
+                        linear[i] = s.rgb;
                     }
                 }
             }
         });
-
-    let channel = |f: fn(&Sample) -> u16| -> LabelImage {
-        Image::from_vec(w, h, samples.par_iter().map(f).collect())
-            .unwrap_or_else(|_| Image::filled(w, h, 0))
-    };
-    let depth: Vec<f32> = samples.par_iter().map(|s| s.depth).collect();
-    let cos: Vec<f32> = samples.par_iter().map(|s| s.cos).collect();
-    let linear: Vec<[f32; 3]> = samples.par_iter().map(|s| s.rgb).collect();
     // Every buffer has w·h entries, so `from_vec` cannot fail; fall back to blank images.
     RenderedFrame {
         depth_m: Image::from_vec(w, h, depth).unwrap_or_else(|_| Image::filled(w, h, 0.0)),
-        labels: channel(|s| s.label),
-        instances: channel(|s| s.instance),
+        labels: Image::from_vec(w, h, labels).unwrap_or_else(|_| Image::filled(w, h, 0)),
+        instances: Image::from_vec(w, h, instances).unwrap_or_else(|_| Image::filled(w, h, 0)),
         incidence_cos: Image::from_vec(w, h, cos).unwrap_or_else(|_| Image::filled(w, h, 0.0)),
         linear_rgb: Image::from_vec(w, h, linear).unwrap_or_else(|_| Image::filled(w, h, [0.0; 3])),
     }
