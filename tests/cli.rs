@@ -125,3 +125,25 @@ fn info_on_bad_input_names_the_file() {
     assert!(err.contains("depth.txt:1:"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// The bench commands run and print their figures (smoke test on small inputs).
+#[test]
+fn bench_commands_print_figures() {
+    let g2o = common::fixture("tinyGrid3D.g2o");
+    let (ok, out, err) = pvmap(&["bench", "posegraph", g2o.to_str().unwrap(), "--chordal"]);
+    assert!(ok, "{err}");
+    assert!(
+        line(&out, "status").starts_with("status Converged"),
+        "{out}"
+    );
+    assert!(out.contains("g2o_chi2"), "{out}");
+    let (ok, out, err) = pvmap(&["bench", "render", "--scene", "bedroom", "--frames", "2"]);
+    assert!(ok, "{err}");
+    assert!(line(&out, "render_ms_median").len() > 17, "{out}");
+    let (ok, out, err) = pvmap(&["bench", "map", "--keyframes", "2", "--scene", "bedroom"]);
+    assert!(ok, "{err}");
+    assert!(line(&out, "oracle_2d").contains("pixel_accuracy"), "{out}");
+    assert!(out.contains("topk4: integrate_ms_median"), "{out}");
+    let (ok, _, err) = pvmap(&["bench", "posegraph", "/nonexistent.g2o"]);
+    assert!(!ok && err.contains("/nonexistent.g2o"), "{err}");
+}
