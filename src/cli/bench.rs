@@ -62,6 +62,9 @@ pub struct MapArgs {
     /// Oracle boundary blobs per frame.
     #[arg(long, default_value_t = 200)]
     boundary_blobs: usize,
+    /// Also print each class's 2D and fused 3D IoU.
+    #[arg(long)]
+    per_class: bool,
     /// Also write the TopK(4) map as a PLY here (x y z, label colour, label, confidence).
     #[arg(long)]
     write_ply: Option<std::path::PathBuf>,
@@ -94,6 +97,11 @@ pub struct IoArgs {
 fn median_ms(mut samples: Vec<f64>) -> f64 {
     samples.sort_by(f64::total_cmp);
     samples[samples.len() / 2] * 1e3
+}
+
+fn p90_ms(mut samples: Vec<f64>) -> f64 {
+    samples.sort_by(f64::total_cmp);
+    samples[(samples.len() * 9 / 10).min(samples.len() - 1)] * 1e3
 }
 
 /// Runs `pvmap bench ...`.
@@ -189,11 +197,6 @@ fn run_render(args: &RenderArgs) -> Result<ExitCode> {
         let _ = sensor.apply(&frame, args.seed, i as u64);
         sensor_s.push(start.elapsed().as_secs_f64());
     }
-    let p90 = |v: &[f64]| {
-        let mut v = v.to_vec();
-        v.sort_by(f64::total_cmp);
-        v[(v.len() * 9 / 10).min(v.len() - 1)] * 1e3
-    };
     println!(
         "{} frames of {} at 640x480 ({} objects), {} threads",
         poses.len(),
@@ -204,12 +207,12 @@ fn run_render(args: &RenderArgs) -> Result<ExitCode> {
     println!(
         "render_ms_median {:.2} (p90 {:.2})",
         median_ms(render_s.clone()),
-        p90(&render_s)
+        p90_ms(render_s)
     );
     println!(
         "sensor_ms_median {:.2} (p90 {:.2})",
         median_ms(sensor_s.clone()),
-        p90(&sensor_s)
+        p90_ms(sensor_s)
     );
     Ok(ExitCode::SUCCESS)
 }
@@ -333,7 +336,7 @@ fn run_map(args: &MapArgs) -> Result<ExitCode> {
             }
         };
         let eval_observed = evaluate(map, &observed, labels.void())?;
-        if std::env::var_os("PVMAP_BENCH_PER_CLASS").is_some() {
+        if args.per_class {
             let iou2 = confusion_2d.class_iou();
             for (c, (a, b)) in iou2
                 .iter()
@@ -355,11 +358,7 @@ fn run_map(args: &MapArgs) -> Result<ExitCode> {
             "{name}: integrate_ms_median {:.2} (p90 {:.2}); voxels {voxels}; label_bytes_per_voxel {}; \
              voxel_bytes_per_voxel {:.1} (geometry, labels, blocks, table)",
             median_ms(t.clone()),
-            {
-                let mut s = t.clone();
-                s.sort_by(f64::total_cmp);
-                s[(s.len() * 9 / 10).min(s.len() - 1)] * 1e3
-            },
+            p90_ms(t.clone()),
             map.label_bytes_per_voxel(),
             map.voxel_memory_bytes() as f64 / voxels.max(1) as f64
         );

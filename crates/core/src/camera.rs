@@ -177,6 +177,18 @@ impl PinholeCamera {
         )
     }
 
+    /// Per-column `(u − cx) / fx` and per-row `(v − cy) / fy` at pixel centres, as f32: the
+    /// camera-frame point of pixel `(u, v)` at depth `d` is `(x[u]·d, y[v]·d, d)`.
+    pub fn ray_tables(&self) -> (Vec<f32>, Vec<f32>) {
+        let x = (0..self.width)
+            .map(|u| ((f64::from(u) - self.cx) / self.fx) as f32)
+            .collect();
+        let y = (0..self.height)
+            .map(|v| ((f64::from(v) - self.cy) / self.fy) as f32)
+            .collect();
+        (x, y)
+    }
+
     /// Whether pixel coordinates fall inside the image (pixel centres span `[-0.5, size - 0.5)`).
     pub fn contains(&self, pixel: &Point2<f64>) -> bool {
         pixel.x >= -0.5

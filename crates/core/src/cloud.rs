@@ -190,12 +190,7 @@ pub fn back_project(
         }
     }
     let keep = |d: f32| is_valid_depth(d) && d >= options.min_depth_m && d <= options.max_depth_m;
-    let ray_x: Vec<f32> = (0..width)
-        .map(|u| ((f64::from(u) - camera.cx) / camera.fx) as f32)
-        .collect();
-    let ray_y: Vec<f32> = (0..height)
-        .map(|v| ((f64::from(v) - camera.cy) / camera.fy) as f32)
-        .collect();
+    let (ray_x, ray_y) = camera.ray_tables();
 
     let w = width as usize;
     let depth = depth_m.as_slice();

@@ -206,8 +206,10 @@ impl From<&RgbImage> for image::RgbImage {
     }
 }
 
-impl From<image::ImageBuffer<image::Luma<u16>, Vec<u16>>> for LabelImage {
-    fn from(img: image::ImageBuffer<image::Luma<u16>, Vec<u16>>) -> Self {
+/// Single-channel images (labels u16, depth f32, …) convert to and from the `image` crate's
+/// greyscale buffers without reinterpretation.
+impl<T: image::Primitive> From<image::ImageBuffer<image::Luma<T>, Vec<T>>> for Image<T> {
+    fn from(img: image::ImageBuffer<image::Luma<T>, Vec<T>>) -> Self {
         let (width, height) = img.dimensions();
         Self {
             width,
@@ -217,26 +219,9 @@ impl From<image::ImageBuffer<image::Luma<u16>, Vec<u16>>> for LabelImage {
     }
 }
 
-impl From<&LabelImage> for image::ImageBuffer<image::Luma<u16>, Vec<u16>> {
-    fn from(img: &LabelImage) -> Self {
-        image::ImageBuffer::from_raw(img.width, img.height, img.data.clone())
-            .unwrap_or_else(|| image::ImageBuffer::new(img.width, img.height))
-    }
-}
-
-impl From<image::ImageBuffer<image::Luma<f32>, Vec<f32>>> for DepthImage {
-    fn from(img: image::ImageBuffer<image::Luma<f32>, Vec<f32>>) -> Self {
-        let (width, height) = img.dimensions();
-        Self {
-            width,
-            height,
-            data: img.into_raw(),
-        }
-    }
-}
-
-impl From<&DepthImage> for image::ImageBuffer<image::Luma<f32>, Vec<f32>> {
-    fn from(img: &DepthImage) -> Self {
+impl<T: image::Primitive> From<&Image<T>> for image::ImageBuffer<image::Luma<T>, Vec<T>> {
+    fn from(img: &Image<T>) -> Self {
+        // The buffer length is width * height by construction of `Image`.
         image::ImageBuffer::from_raw(img.width, img.height, img.data.clone())
             .unwrap_or_else(|| image::ImageBuffer::new(img.width, img.height))
     }

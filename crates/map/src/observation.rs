@@ -117,12 +117,7 @@ pub fn observe(
     let stride = stride.max(1);
     let inv_cell = 1.0 / cell_m;
     let (wu, hu) = (w as usize, h as usize);
-    let ray_x: Vec<f32> = (0..w)
-        .map(|u| ((f64::from(u) - camera.cx) / camera.fx) as f32)
-        .collect();
-    let ray_y: Vec<f32> = (0..h)
-        .map(|v| ((f64::from(v) - camera.cy) / camera.fy) as f32)
-        .collect();
+    let (ray_x, ray_y) = camera.ray_tables();
     let depth = frame.depth_m.as_slice();
     let rgb = frame.rgb.as_slice();
     let probs = probabilities.as_slice();

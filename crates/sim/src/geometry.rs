@@ -320,6 +320,8 @@ fn cylinder_distance(
     (best < t_max).then_some(best)
 }
 
+/// The nearest hit on a vertical cylinder with its surface details: the distance from
+/// [`cylinder_distance`], then whether that point is on a cap or on the side.
 fn intersect_cylinder(
     ray: &Ray,
     c: [f32; 2],
@@ -328,55 +330,37 @@ fn intersect_cylinder(
     z_max: f32,
     t_max: f32,
 ) -> Option<Hit> {
-    let mut best: Option<Hit> = None;
-    let (ox, oy) = (ray.origin.x - c[0], ray.origin.y - c[1]);
-    let (dx, dy) = (ray.direction.x, ray.direction.y);
-    let a = dx * dx + dy * dy;
-    if a > 1e-12 {
-        let b = ox * dx + oy * dy;
-        let cc = ox * ox + oy * oy - r * r;
-        let disc = b * b - a * cc;
-        if disc >= 0.0 {
-            let t = (-b - disc.sqrt()) / a;
-            if t >= T_MIN && t < t_max {
-                let p = ray.at(t);
-                if p.z >= z_min && p.z <= z_max {
-                    let n = Vec3::new(p.x - c[0], p.y - c[1], 0.0) / r;
-                    let angle = n.y.atan2(n.x);
-                    best = Some(Hit {
-                        t,
-                        normal: n,
-                        uv: [angle * r, p.z],
-                        face: 0,
-                    });
-                }
-            }
+    let t = cylinder_distance(ray, c, r, z_min, z_max, t_max)?;
+    let p = ray.at(t);
+    let (px, py) = (p.x - c[0], p.y - c[1]);
+    // A cap hit lies on a cap plane (to rounding); the side is everything else.
+    let on_cap = |z: f32| {
+        (p.z - z).abs() <= 1e-5 * (1.0 + z.abs()) && px * px + py * py <= r * r * (1.0 + 1e-4)
+    };
+    let hit = if ray.direction.z < 0.0 && on_cap(z_max) {
+        Hit {
+            t,
+            normal: Vec3::new(0.0, 0.0, 1.0),
+            uv: [p.x, p.y],
+            face: 5,
         }
-    }
-    for (z, sign, face) in [(z_max, 1.0f32, 5u8), (z_min, -1.0, 4)] {
-        if ray.direction.z.abs() < 1e-12 {
-            continue;
+    } else if ray.direction.z > 0.0 && on_cap(z_min) {
+        Hit {
+            t,
+            normal: Vec3::new(0.0, 0.0, -1.0),
+            uv: [p.x, p.y],
+            face: 4,
         }
-        // Only the cap facing the ray can be hit from outside.
-        if (ray.direction.z > 0.0) == (sign > 0.0) {
-            continue;
+    } else {
+        let n = Vec3::new(px, py, 0.0) / r;
+        Hit {
+            t,
+            normal: n,
+            uv: [n.y.atan2(n.x) * r, p.z],
+            face: 0,
         }
-        let t = (z - ray.origin.z) / ray.direction.z;
-        let limit = best.map_or(t_max, |h| h.t);
-        if t >= T_MIN && t < limit {
-            let p = ray.at(t);
-            let (px, py) = (p.x - c[0], p.y - c[1]);
-            if px * px + py * py <= r * r {
-                best = Some(Hit {
-                    t,
-                    normal: Vec3::new(0.0, 0.0, sign),
-                    uv: [p.x, p.y],
-                    face,
-                });
-            }
-        }
-    }
-    best
+    };
+    Some(hit)
 }
 
 #[cfg(test)]

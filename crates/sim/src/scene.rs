@@ -173,6 +173,19 @@ impl Scene {
     }
 }
 
+/// Four legs of a table or chair.
+#[derive(Debug, Clone, Copy)]
+struct Legs {
+    /// Distance of each leg's axis from the footprint's edges, metres.
+    inset: f32,
+    /// Leg radius, metres.
+    radius: f32,
+    /// Leg height, metres.
+    height: f32,
+    /// Leg colour.
+    color: Rgb,
+}
+
 /// Builds scenes from furniture helpers.
 #[derive(Debug, Clone)]
 pub struct SceneBuilder {
@@ -297,26 +310,13 @@ impl SceneBuilder {
         };
         self.push(cuboid([x, y, h - 0.04], [x + w, y + d, h]), label, id, wood);
         let r = 0.025;
-        for (lx, ly) in [
-            (x + 0.06, y + 0.06),
-            (x + w - 0.06, y + 0.06),
-            (x + 0.06, y + d - 0.06),
-            (x + w - 0.06, y + d - 0.06),
-        ] {
-            self.push(
-                Shape::Cylinder {
-                    centre_xy: [lx, ly],
-                    radius: r,
-                    z_min: 0.0,
-                    z_max: h - 0.04,
-                },
-                label,
-                id,
-                Material::Metal {
-                    color: colors::STEEL,
-                },
-            );
-        }
+        let legs = Legs {
+            inset: 0.06,
+            radius: r,
+            height: h - 0.04,
+            color: colors::STEEL,
+        };
+        self.legs([x, y, x + w, y + d], legs, label, id);
     }
 
     /// A chair: seat, back (on the side `back` = 0 −x, 1 +x, 2 −y, 3 +y) and four thin legs.
@@ -337,24 +337,35 @@ impl SceneBuilder {
             _ => cuboid([x, y + w - 0.05, seat_h], [x + w, y + w, seat_h + 0.45]),
         };
         self.push(back_box, class::CHAIR, id, cloth);
+        let legs = Legs {
+            inset: 0.03,
+            radius: 0.015,
+            height: seat_h - 0.05,
+            color: colors::BLACK,
+        };
+        self.legs([x, y, x + w, y + w], legs, class::CHAIR, id);
+    }
+
+    /// Four metal legs standing at the corners of the footprint `[x0, y0, x1, y1]`.
+    fn legs(&mut self, footprint: [f32; 4], legs: Legs, label: u16, id: u16) {
+        let [x0, y0, x1, y1] = footprint;
+        let i = legs.inset;
         for (lx, ly) in [
-            (x + 0.03, y + 0.03),
-            (x + w - 0.03, y + 0.03),
-            (x + 0.03, y + w - 0.03),
-            (x + w - 0.03, y + w - 0.03),
+            (x0 + i, y0 + i),
+            (x1 - i, y0 + i),
+            (x0 + i, y1 - i),
+            (x1 - i, y1 - i),
         ] {
             self.push(
                 Shape::Cylinder {
                     centre_xy: [lx, ly],
-                    radius: 0.015,
+                    radius: legs.radius,
                     z_min: 0.0,
-                    z_max: seat_h - 0.05,
+                    z_max: legs.height,
                 },
-                class::CHAIR,
+                label,
                 id,
-                Material::Metal {
-                    color: colors::BLACK,
-                },
+                Material::Metal { color: legs.color },
             );
         }
     }

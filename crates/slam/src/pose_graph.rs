@@ -305,6 +305,10 @@ impl PoseGraph {
             }
         };
 
+        // Entries of the value array that lie on the Hessian's diagonal (for damping).
+        let diagonal: Vec<usize> = (0..indices.len())
+            .filter(|&k| indices[k].row == indices[k].col)
+            .collect();
         let mut lambda = config.initial_lambda;
         let mut cost = self.cost();
         let mut history = vec![cost];
@@ -361,9 +365,6 @@ impl PoseGraph {
                 break;
             }
             // Marquardt damping on the diagonal.
-            let diagonal: Vec<usize> = (0..indices.len())
-                .filter(|&k| indices[k].row == indices[k].col)
-                .collect();
             let base_diag: Vec<f64> = diagonal.iter().map(|&k| values[k]).collect();
             let mut accepted = false;
             while rejections < 20 {

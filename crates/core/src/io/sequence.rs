@@ -729,14 +729,13 @@ fn read_matrix<const R: usize, const C: usize>(path: &Path) -> Result<[[f64; C];
 }
 
 fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
-    let mut colors: Vec<PathBuf> = numbered_images(seq_dir, &["png"])?
+    let colors: Vec<PathBuf> = numbered_images(seq_dir, &["png"])?
         .into_iter()
         .filter(|p| {
             p.file_name()
                 .is_some_and(|n| n.to_string_lossy().ends_with(".color.png"))
         })
         .collect();
-    colors.dedup();
     let mut entries = Vec::with_capacity(colors.len());
     let mut poses = Vec::new();
     let mut any_pose_file = false;
