@@ -22,6 +22,10 @@ pub enum BenchCommand {
     /// The semantic map on a synthetic sequence with the oracle segmenter: integration time,
     /// bytes per voxel, and 2D (per frame) against 3D (fused) mIoU, Full and TopK(4).
     Map(MapArgs),
+    /// The SLAM front end on synthetic (default: three rooms, 900 frames each) or real
+    /// sequences: ATE, RPE over 1 s, lost/relocalised frames, keyframes, loop closures, and
+    /// tracking time per frame.
+    Track(super::track::TrackArgs),
 }
 
 /// Arguments of `pvmap bench posegraph`.
@@ -111,6 +115,7 @@ pub fn run(command: &BenchCommand) -> Result<ExitCode> {
         BenchCommand::Render(args) => run_render(args),
         BenchCommand::Map(args) => run_map(args),
         BenchCommand::Posegraph(args) => run_posegraph(args),
+        BenchCommand::Track(args) => super::track::run(args),
     }
 }
 

@@ -4,3 +4,4 @@ pub mod bench;
 pub mod info;
 pub mod sequence_args;
 pub mod synth;
+pub mod track;

@@ -25,6 +25,9 @@ pub enum SlamError {
         /// What is wrong.
         message: String,
     },
+    /// A frame does not fit the system (for example its size differs from the camera's).
+    #[error("unusable frame: {0}")]
+    Frame(String),
     /// Reading or writing failed.
     #[error(transparent)]
     Core(#[from] pvmap_core::Error),

@@ -23,11 +23,20 @@ pub mod align;
 pub mod chordal;
 pub mod error;
 pub mod eval;
+pub mod features;
 pub mod g2o;
 pub mod lie;
+pub mod matching;
+pub mod place;
 pub mod pose_graph;
 pub mod ransac;
+pub mod refine;
+pub mod system;
 
 pub use chordal::chordal_initialize;
 pub use error::{Result, SlamError};
+pub use system::{
+    Keyframe, KeyframePolicy, LoopClosure, LoopConfig, LostReason, Slam, SlamConfig, SlamStats,
+    TrackOutcome, TrackingState,
+};
 pub use pose_graph::{Edge, PoseGraph, RobustKernel, SolverConfig, SolverReport, SolverStatus};

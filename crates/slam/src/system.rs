@@ -1,0 +1,933 @@
+//! The SLAM system: frame-to-keyframe tracking with a constant-velocity prior, a keyframe
+//! policy, relocalisation when lost, loop closure, and a keyframe pose graph.
+//!
+//! Per frame ([`Slam::track`]): ORB features lifted to 3D with the frame's depth; guided
+//! matching against the reference keyframe around where the predicted pose projects its points
+//! (brute force when that finds too few); RANSAC on the 3D–3D matches (3-point Umeyama, an
+//! inlier bound growing with z²); a robust Gauss–Newton refinement on reprojection and depth
+//! errors over all matches ([`crate::refine`]). A frame that cannot be tracked is reported as
+//! [`TrackingState::Lost`] with its reason; the system then tries to relocalise every later
+//! frame against all keyframes (appearance ranking with [`crate::place::PlaceIndex`], then
+//! geometric verification) and never resets the map.
+//!
+//! Keyframes are the nodes of a [`PoseGraph`]: each new keyframe gets an edge from its
+//! reference keyframe. After each new keyframe the loop closer looks for candidates among
+//! older keyframes — near it under the current estimate (a kiddo kd-tree over keyframe
+//! positions) and similar in appearance — verifies them with the same matching, RANSAC and
+//! refinement, adds accepted closures as edges with a dynamic-covariance-scaling kernel (so a
+//! wrong one cannot wreck the graph), and optimises the graph within the frame (a keyframe graph
+//! of a few hundred nodes solves in milliseconds). The [`LoopClosure`] event carries the
+//! corrected keyframe poses so a map can re-anchor.
+//!
+//! Every frame's pose is stored relative to its keyframe, so the trajectory follows the graph's
+//! corrections. Runs are deterministic: RANSAC draws from a generator seeded with the config's
+//! seed and the frame index.
+
+use std::time::Instant;
+
+use kiddo::{KdTree, SquaredEuclidean};
+use nalgebra::{Matrix6, Point3};
+use pvmap_core::image::is_valid_depth;
+use pvmap_core::trajectory::StampedPose;
+use pvmap_core::{PinholeCamera, RgbdFrame, Trajectory};
+
+use crate::error::{Result, SlamError};
+use crate::features::{DepthRange, FeatureExtractor, FrameFeatures, OrbConfig, OrbExtractor};
+use crate::lie::Se3;
+use crate::matching::{match_brute_force, match_guided, Match, MatchConfig};
+use crate::place::PlaceIndex;
+use crate::pose_graph::{Edge, PoseGraph, RobustKernel, SolverConfig};
+use crate::ransac::{
+    ransac, Correspondence, DepthScaledThreshold, RansacConfig, RigidEstimator, UniformSampler,
+};
+use crate::refine::{refine_pose, Observation};
+
+/// When a tracked frame becomes a keyframe.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyframePolicy {
+    /// Translation from the reference keyframe, metres (default 0.15).
+    pub max_translation_m: f64,
+    /// Rotation from the reference keyframe, degrees (default 12).
+    pub max_rotation_deg: f64,
+    /// Inliers below this fraction of the reference keyframe's 3D points (default 0.35).
+    pub min_inlier_ratio: f64,
+    /// Inliers below this count (default 80).
+    pub min_inliers: usize,
+}
+
+impl Default for KeyframePolicy {
+    fn default() -> Self {
+        Self {
+            max_translation_m: 0.15,
+            max_rotation_deg: 12.0,
+            min_inlier_ratio: 0.35,
+            min_inliers: 80,
+        }
+    }
+}
+
+/// Loop-closure settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopConfig {
+    /// Whether loop closure runs (default true).
+    pub enabled: bool,
+    /// Spatial candidates lie within this distance of the new keyframe, metres (default 1.0).
+    pub search_radius_m: f64,
+    /// ... and their optical axes within this angle, degrees (default 45).
+    pub max_view_angle_deg: f64,
+    /// Candidates are at least this many keyframes older than the new one (default 10).
+    pub min_keyframe_gap: usize,
+    /// Appearance candidates checked per keyframe (default 2).
+    pub appearance_candidates: usize,
+    /// Verified closures need this many refined inliers (default 60).
+    pub min_inliers: usize,
+    /// Most candidates verified per keyframe (default 3).
+    pub max_verifications: usize,
+    /// DCS kernel parameter Φ on loop edges (default 5).
+    pub dcs_phi: f64,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            search_radius_m: 1.0,
+            max_view_angle_deg: 45.0,
+            min_keyframe_gap: 10,
+            appearance_candidates: 2,
+            min_inliers: 60,
+            max_verifications: 3,
+            dcs_phi: 5.0,
+        }
+    }
+}
+
+/// Everything [`Slam`] can be tuned with; every default is documented on its field.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SlamConfig {
+    /// ORB settings (default: 1000 features, 8 levels, scale 1.2).
+    pub orb: OrbConfig,
+    /// Depth range and edge rejection for keypoints.
+    pub depth: DepthRange,
+    /// Matching thresholds.
+    pub matching: MatchConfig,
+    /// RANSAC settings.
+    pub ransac: RansacConfig,
+    /// RANSAC inlier bound.
+    pub threshold: DepthScaledThreshold,
+    /// A frame needs this many features with depth to be tracked or start the map (default 30).
+    pub min_features: usize,
+    /// A tracked frame needs this many refined inliers (default 20).
+    pub min_inliers: usize,
+    /// Relocalisation needs this many refined inliers (default 40).
+    pub relocalisation_inliers: usize,
+    /// Keyframes tried when relocalising, best appearance first (default 6).
+    pub relocalisation_candidates: usize,
+    /// A tracked frame moving more than this from the previous one is a jump, metres (default 0.5).
+    pub max_jump_m: f64,
+    /// ... or turning more than this, degrees (default 40).
+    pub max_jump_deg: f64,
+    /// The keyframe policy.
+    pub keyframe: KeyframePolicy,
+    /// Loop closure.
+    pub loop_closure: LoopConfig,
+    /// The first keyframe's `world_from_camera` (default identity).
+    pub initial_world_from_camera: Se3,
+    /// Seed of RANSAC sampling.
+    pub seed: u64,
+}
+
+impl Default for SlamConfig {
+    fn default() -> Self {
+        Self {
+            orb: OrbConfig::default(),
+            depth: DepthRange::default(),
+            matching: MatchConfig::default(),
+            ransac: RansacConfig {
+                max_iterations: 300,
+                confidence: 0.999,
+                min_inliers: 8,
+            },
+            threshold: DepthScaledThreshold::default(),
+            min_features: 30,
+            min_inliers: 20,
+            relocalisation_inliers: 40,
+            relocalisation_candidates: 6,
+            max_jump_m: 0.5,
+            max_jump_deg: 40.0,
+            keyframe: KeyframePolicy::default(),
+            loop_closure: LoopConfig::default(),
+            initial_world_from_camera: Se3::identity(),
+            seed: 0,
+        }
+    }
+}
+
+/// Why a frame was not tracked.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LostReason {
+    /// No pixel has valid depth.
+    NoDepth,
+    /// Too few features with depth (black, saturated or textureless image).
+    TooFewFeatures {
+        /// Features with depth found.
+        found: usize,
+    },
+    /// Too few descriptor matches with the reference keyframe.
+    TooFewMatches {
+        /// Matches found.
+        matches: usize,
+    },
+    /// Too few inliers after RANSAC and refinement.
+    TooFewInliers {
+        /// Inliers found.
+        inliers: usize,
+    },
+    /// The pose jumped implausibly far from the previous frame.
+    Jump {
+        /// Translation, metres.
+        translation_m: f64,
+        /// Rotation, degrees.
+        rotation_deg: f64,
+    },
+    /// Lost earlier and no keyframe verified a relocalisation yet.
+    NotRelocalised,
+}
+
+impl std::fmt::Display for LostReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LostReason::NoDepth => write!(f, "no valid depth"),
+            LostReason::TooFewFeatures { found } => write!(f, "too few features with depth ({found})"),
+            LostReason::TooFewMatches { matches } => write!(f, "too few matches ({matches})"),
+            LostReason::TooFewInliers { inliers } => write!(f, "too few inliers ({inliers})"),
+            LostReason::Jump {
+                translation_m,
+                rotation_deg,
+            } => write!(f, "implausible jump ({translation_m:.2} m, {rotation_deg:.1}°)"),
+            LostReason::NotRelocalised => write!(f, "not relocalised yet"),
+        }
+    }
+}
+
+/// The tracking state after a frame.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TrackingState {
+    /// The first keyframe was created from this frame.
+    Initialised,
+    /// Tracked against the reference keyframe.
+    Tracking,
+    /// Recovered after being lost, against this keyframe.
+    Relocalised {
+        /// The keyframe it was relocalised against.
+        keyframe: usize,
+    },
+    /// Not tracked; the run goes on.
+    Lost(LostReason),
+}
+
+/// A verified loop closure.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopClosure {
+    /// The new keyframe.
+    pub keyframe: usize,
+    /// The older keyframe it closed a loop with.
+    pub matched: usize,
+    /// Refined inliers of the verification.
+    pub inliers: usize,
+    /// Keyframe poses (`world_from_camera`, by keyframe id) after optimisation.
+    pub corrected: Vec<Se3>,
+    /// Time spent verifying and optimising, milliseconds.
+    pub optimise_ms: f64,
+}
+
+/// Per-stage times of one frame, milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TrackTimings {
+    /// Feature extraction and lifting.
+    pub features_ms: f64,
+    /// Matching, RANSAC and refinement.
+    pub tracking_ms: f64,
+    /// Keyframe insertion, loop detection and graph optimisation.
+    pub mapping_ms: f64,
+}
+
+/// What [`Slam::track`] says about a frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackOutcome {
+    /// Index of the frame among those given to this system.
+    pub frame_index: usize,
+    /// Its timestamp.
+    pub timestamp_s: f64,
+    /// Its estimated pose (`None` when lost).
+    pub world_from_camera: Option<Se3>,
+    /// The state.
+    pub state: TrackingState,
+    /// The keyframe this frame became, if any.
+    pub keyframe: Option<usize>,
+    /// Matches with the reference keyframe.
+    pub matches: usize,
+    /// Inliers after refinement.
+    pub inliers: usize,
+    /// Loop closures accepted on this frame.
+    pub loop_closures: Vec<LoopClosure>,
+    /// Stage times.
+    pub timings: TrackTimings,
+}
+
+/// A keyframe.
+#[derive(Debug, Clone)]
+pub struct Keyframe {
+    /// Its id (index into [`Slam::keyframes`] and node of the pose graph).
+    pub id: usize,
+    /// The frame it was made from.
+    pub frame_index: usize,
+    /// The frame's timestamp.
+    pub timestamp_s: f64,
+    /// Its features.
+    pub features: FrameFeatures,
+}
+
+/// Counters over a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SlamStats {
+    /// Frames given.
+    pub frames: usize,
+    /// Frames tracked (including the first and relocalised ones).
+    pub tracked: usize,
+    /// Frames lost.
+    pub lost: usize,
+    /// Relocalisations.
+    pub relocalisations: usize,
+    /// Keyframes.
+    pub keyframes: usize,
+    /// Loop closures accepted.
+    pub loop_closures: usize,
+}
+
+struct FrameRecord {
+    timestamp_s: f64,
+    keyframe: usize,
+    keyframe_from_camera: Se3,
+}
+
+/// A relative-pose registration of the current frame against a keyframe.
+struct Registration {
+    current_from_keyframe: Se3,
+    matches: usize,
+    inliers: usize,
+    information: Matrix6<f64>,
+}
+
+/// The SLAM system.
+pub struct Slam {
+    camera: PinholeCamera,
+    config: SlamConfig,
+    extractor: Box<dyn FeatureExtractor>,
+    keyframes: Vec<Keyframe>,
+    graph: PoseGraph,
+    places: PlaceIndex,
+    positions: KdTree<f64, 3>,
+    frames: Vec<FrameRecord>,
+    loops: Vec<LoopClosure>,
+    reference: usize,
+    /// `world_from_camera` of the last tracked frame and the motion into it.
+    last: Option<(Se3, Se3)>,
+    lost: bool,
+    stats: SlamStats,
+}
+
+impl std::fmt::Debug for Slam {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Slam")
+            .field("camera", &self.camera)
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
+    }
+}
+
+fn angle_deg(t: &Se3) -> f64 {
+    t.rotation.angle().to_degrees()
+}
+
+fn to_f64(p: &Point3<f32>) -> Point3<f64> {
+    Point3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z))
+}
+
+impl Slam {
+    /// A system with the pure-Rust ORB extractor.
+    pub fn new(camera: PinholeCamera, config: SlamConfig) -> Result<Self> {
+        let extractor = Box::new(OrbExtractor::new(config.orb));
+        Self::with_extractor(camera, config, extractor)
+    }
+
+    /// A system with another feature extractor (for example OpenCV's ORB).
+    pub fn with_extractor(
+        camera: PinholeCamera,
+        config: SlamConfig,
+        extractor: Box<dyn FeatureExtractor>,
+    ) -> Result<Self> {
+        camera.validate()?;
+        Ok(Self {
+            camera,
+            config,
+            extractor,
+            keyframes: Vec::new(),
+            graph: PoseGraph::default(),
+            places: PlaceIndex::new(),
+            positions: KdTree::new(),
+            frames: Vec::new(),
+            loops: Vec::new(),
+            reference: 0,
+            last: None,
+            lost: false,
+            stats: SlamStats::default(),
+        })
+    }
+
+    /// The camera.
+    pub fn camera(&self) -> &PinholeCamera {
+        &self.camera
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &SlamConfig {
+        &self.config
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> SlamStats {
+        self.stats
+    }
+
+    /// The keyframes, by id.
+    pub fn keyframes(&self) -> &[Keyframe] {
+        &self.keyframes
+    }
+
+    /// A keyframe's current `world_from_camera`.
+    pub fn keyframe_pose(&self, id: usize) -> Option<Se3> {
+        self.graph.poses.get(id).copied()
+    }
+
+    /// The keyframe pose graph.
+    pub fn graph(&self) -> &PoseGraph {
+        &self.graph
+    }
+
+    /// Loop closures accepted so far.
+    pub fn loop_closures(&self) -> &[LoopClosure] {
+        &self.loops
+    }
+
+    /// The trajectory of every tracked frame under the current keyframe poses.
+    pub fn trajectory(&self) -> Trajectory {
+        let poses = self
+            .frames
+            .iter()
+            .map(|f| StampedPose {
+                timestamp_s: f.timestamp_s,
+                world_from_camera: self.graph.poses[f.keyframe] * f.keyframe_from_camera,
+            })
+            .collect();
+        // Frames are pushed in input order; a sequence whose timestamps go backwards is
+        // reported by `Trajectory::new`, and then only increasing ones are kept.
+        Trajectory::new(poses).unwrap_or_else(|_| {
+            let mut kept: Vec<StampedPose> = Vec::new();
+            for f in &self.frames {
+                if kept.last().is_none_or(|l| f.timestamp_s > l.timestamp_s) {
+                    kept.push(StampedPose {
+                        timestamp_s: f.timestamp_s,
+                        world_from_camera: self.graph.poses[f.keyframe] * f.keyframe_from_camera,
+                    });
+                }
+            }
+            Trajectory::new(kept).unwrap_or_default()
+        })
+    }
+
+    /// The keyframe trajectory.
+    pub fn keyframe_trajectory(&self) -> Trajectory {
+        let poses = self
+            .keyframes
+            .iter()
+            .map(|k| StampedPose {
+                timestamp_s: k.timestamp_s,
+                world_from_camera: self.graph.poses[k.id],
+            })
+            .collect();
+        Trajectory::new(poses).unwrap_or_default()
+    }
+
+    /// Optimises the keyframe graph now (loop closure already does this when it adds an edge).
+    pub fn optimize(&mut self) -> Result<crate::pose_graph::SolverReport> {
+        self.graph.optimize(&SolverConfig::default())
+    }
+
+    /// Tracks one frame. Frames that cannot be tracked give `Ok` with a `Lost` state; an `Err`
+    /// means the frame does not fit this system (its size differs from the camera's) and
+    /// changes nothing.
+    pub fn track(&mut self, frame: &RgbdFrame) -> Result<TrackOutcome> {
+        if frame.width() != self.camera.width || frame.height() != self.camera.height {
+            return Err(SlamError::Frame(format!(
+                "frame at t = {} s is {}x{} but the camera is {}x{}",
+                frame.timestamp_s,
+                frame.width(),
+                frame.height(),
+                self.camera.width,
+                self.camera.height
+            )));
+        }
+        let frame_index = self.stats.frames;
+        self.stats.frames += 1;
+        let start = Instant::now();
+        let features = FrameFeatures::from_frame(
+            self.extractor.as_mut(),
+            &frame.rgb,
+            &frame.depth_m,
+            &self.camera,
+            &self.config.depth,
+        );
+        let features_ms = start.elapsed().as_secs_f64() * 1e3;
+        let mut outcome = TrackOutcome {
+            frame_index,
+            timestamp_s: frame.timestamp_s,
+            world_from_camera: None,
+            state: TrackingState::Tracking,
+            keyframe: None,
+            matches: 0,
+            inliers: 0,
+            loop_closures: Vec::new(),
+            timings: TrackTimings {
+                features_ms,
+                ..TrackTimings::default()
+            },
+        };
+        let with_depth = features.with_depth();
+        if with_depth < self.config.min_features {
+            let reason = if !frame.depth_m.as_slice().iter().any(|&d| is_valid_depth(d)) {
+                LostReason::NoDepth
+            } else {
+                LostReason::TooFewFeatures { found: with_depth }
+            };
+            return Ok(self.lose(outcome, reason));
+        }
+        if self.keyframes.is_empty() {
+            let pose = self.config.initial_world_from_camera;
+            let id = self.add_keyframe(frame_index, frame.timestamp_s, features, pose, None);
+            self.frames.push(FrameRecord {
+                timestamp_s: frame.timestamp_s,
+                keyframe: id,
+                keyframe_from_camera: Se3::identity(),
+            });
+            self.last = Some((pose, Se3::identity()));
+            self.stats.tracked += 1;
+            outcome.world_from_camera = Some(pose);
+            outcome.state = TrackingState::Initialised;
+            outcome.keyframe = Some(id);
+            return Ok(outcome);
+        }
+        let track_start = Instant::now();
+        let (registration, state) = if self.lost {
+            match self.relocalise(&features, frame_index) {
+                Some((kf, reg)) => {
+                    self.reference = kf;
+                    (reg, TrackingState::Relocalised { keyframe: kf })
+                }
+                None => {
+                    outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
+                    return Ok(self.lose(outcome, LostReason::NotRelocalised));
+                }
+            }
+        } else {
+            let (last_pose, velocity) = self.last.unwrap_or((Se3::identity(), Se3::identity()));
+            let predicted = last_pose * velocity;
+            let world_from_ref = self.graph.poses[self.reference];
+            let guess = predicted.inverse() * world_from_ref;
+            match self.register(self.reference, &features, Some(&guess), frame_index) {
+                Ok(reg) => {
+                    let world_from_camera = world_from_ref * reg.current_from_keyframe.inverse();
+                    let step = last_pose.inverse() * world_from_camera;
+                    let (dt, dr) = (step.translation.vector.norm(), angle_deg(&step));
+                    if dt > self.config.max_jump_m || dr > self.config.max_jump_deg {
+                        outcome.matches = reg.matches;
+                        outcome.inliers = reg.inliers;
+                        return Ok(self.lose(
+                            outcome,
+                            LostReason::Jump {
+                                translation_m: dt,
+                                rotation_deg: dr,
+                            },
+                        ));
+                    }
+                    (reg, TrackingState::Tracking)
+                }
+                Err(reason) => {
+                    outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
+                    return Ok(self.lose(outcome, reason));
+                }
+            }
+        };
+        outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
+        let map_start = Instant::now();
+        let world_from_ref = self.graph.poses[self.reference];
+        let ref_from_camera = registration.current_from_keyframe.inverse();
+        let world_from_camera = world_from_ref * ref_from_camera;
+        let relocalised = matches!(state, TrackingState::Relocalised { .. });
+        let velocity = match (&self.last, relocalised) {
+            (Some((last, _)), false) => last.inverse() * world_from_camera,
+            _ => Se3::identity(),
+        };
+        self.last = Some((world_from_camera, velocity));
+        self.lost = false;
+        self.stats.tracked += 1;
+        if relocalised {
+            self.stats.relocalisations += 1;
+        }
+        outcome.matches = registration.matches;
+        outcome.inliers = registration.inliers;
+        outcome.state = state;
+
+        let ref_points = self.keyframes[self.reference].features.with_depth().max(1);
+        let policy = &self.config.keyframe;
+        let make_keyframe = !relocalised
+            && (ref_from_camera.translation.vector.norm() > policy.max_translation_m
+                || angle_deg(&ref_from_camera) > policy.max_rotation_deg
+                || registration.inliers < policy.min_inliers
+                || (registration.inliers as f64) < policy.min_inlier_ratio * ref_points as f64);
+        if make_keyframe {
+            let reference = self.reference;
+            let id = self.add_keyframe(
+                frame_index,
+                frame.timestamp_s,
+                features,
+                world_from_camera,
+                Some((reference, &registration)),
+            );
+            outcome.keyframe = Some(id);
+            self.frames.push(FrameRecord {
+                timestamp_s: frame.timestamp_s,
+                keyframe: id,
+                keyframe_from_camera: Se3::identity(),
+            });
+            if self.config.loop_closure.enabled {
+                outcome.loop_closures = self.close_loops(id, frame_index)?;
+                if !outcome.loop_closures.is_empty() {
+                    // The corrected pose of this frame is its keyframe's.
+                    let corrected = self.graph.poses[id];
+                    self.last = Some((corrected, velocity));
+                }
+            }
+            self.reference = id;
+        } else {
+            self.frames.push(FrameRecord {
+                timestamp_s: frame.timestamp_s,
+                keyframe: self.reference,
+                keyframe_from_camera: ref_from_camera,
+            });
+        }
+        outcome.world_from_camera = self.last.map(|(p, _)| p);
+        outcome.timings.mapping_ms = map_start.elapsed().as_secs_f64() * 1e3;
+        Ok(outcome)
+    }
+
+    fn lose(&mut self, mut outcome: TrackOutcome, reason: LostReason) -> TrackOutcome {
+        self.stats.lost += 1;
+        self.lost = true;
+        outcome.state = TrackingState::Lost(reason);
+        outcome
+    }
+
+    fn add_keyframe(
+        &mut self,
+        frame_index: usize,
+        timestamp_s: f64,
+        features: FrameFeatures,
+        world_from_camera: Se3,
+        from: Option<(usize, &Registration)>,
+    ) -> usize {
+        let id = self.keyframes.len();
+        let fixed = id == 0;
+        self.graph.add_node(world_from_camera, fixed);
+        if let Some((reference, reg)) = from {
+            // The edge measures reference_from_new; the refinement's information about
+            // current_from_reference (left perturbation) is the same matrix for its inverse
+            // under a right perturbation.
+            let edge = Edge {
+                from: reference,
+                to: id,
+                measurement: reg.current_from_keyframe.inverse(),
+                information: edge_information(&reg.information),
+                kernel: RobustKernel::None,
+            };
+            // Indices are valid and the information is positive definite by construction.
+            let _ = self.graph.add_edge(edge);
+        }
+        self.places.add(&features.descriptors);
+        let t = world_from_camera.translation.vector;
+        self.positions.add(&[t.x, t.y, t.z], id as u64);
+        self.keyframes.push(Keyframe {
+            id,
+            frame_index,
+            timestamp_s,
+            features,
+        });
+        self.stats.keyframes += 1;
+        id
+    }
+
+    /// Registers `features` against keyframe `kf`; with a guess (`current_from_keyframe`)
+    /// matching is guided, else brute force.
+    fn register(
+        &self,
+        kf: usize,
+        features: &FrameFeatures,
+        guess: Option<&Se3>,
+        frame_index: usize,
+    ) -> std::result::Result<Registration, LostReason> {
+        let keyframe = &self.keyframes[kf].features;
+        let scale = self.extractor.scale_factor();
+        let mut matches: Vec<Match> = Vec::new();
+        if let Some(g) = guess {
+            matches = match_guided(keyframe, features, g, &self.camera, scale, &self.config.matching);
+            if matches.len() < 4 * self.config.min_inliers {
+                let wide = MatchConfig {
+                    radius_px: self.config.matching.radius_px * 3.0,
+                    ..self.config.matching
+                };
+                let more = match_guided(keyframe, features, g, &self.camera, scale, &wide);
+                if more.len() > matches.len() {
+                    matches = more;
+                }
+            }
+        }
+        if matches.len() < 2 * self.config.min_inliers {
+            let brute = match_brute_force(
+                &keyframe.descriptors,
+                &features.descriptors,
+                &self.config.matching,
+            );
+            if brute.len() > matches.len() {
+                matches = brute;
+            }
+        }
+        if matches.len() < self.config.min_inliers {
+            return Err(LostReason::TooFewMatches {
+                matches: matches.len(),
+            });
+        }
+        // RANSAC over matches with depth on both sides.
+        let (data, index): (Vec<Correspondence>, Vec<usize>) = matches
+            .iter()
+            .enumerate()
+            .filter_map(|(m, mt)| {
+                let a = keyframe.points_in_camera[mt.query]?;
+                let b = features.points_in_camera[mt.train]?;
+                Some((
+                    Correspondence {
+                        point_in_a: to_f64(&a),
+                        point_in_b: to_f64(&b),
+                    },
+                    m,
+                ))
+            })
+            .unzip();
+        let mut sampler = UniformSampler::new(
+            self.config.seed ^ (frame_index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ kf as u64,
+        );
+        let initial = match ransac(
+            &RigidEstimator,
+            &self.config.threshold,
+            &mut sampler,
+            &data,
+            &self.config.ransac,
+        ) {
+            Some(r) => {
+                let mut keep = vec![false; matches.len()];
+                for (&m, &inl) in index.iter().zip(&r.inliers) {
+                    keep[m] = inl;
+                }
+                Some((r.model, keep))
+            }
+            None => None,
+        };
+        let Some((initial, ransac_inliers)) = initial else {
+            return Err(LostReason::TooFewInliers { inliers: 0 });
+        };
+        let observations: Vec<Observation> = matches
+            .iter()
+            .zip(&ransac_inliers)
+            .filter_map(|(mt, &inl)| {
+                let p = keyframe.points_in_camera[mt.query]?;
+                let k = &features.keypoints[mt.train];
+                let depth = features.points_in_camera[mt.train].map(|q| f64::from(q.z));
+                let sigma = f64::from(scale).powi(i32::from(k.octave));
+                let obs = Observation {
+                    point_in_reference: to_f64(&p),
+                    pixel: [f64::from(k.x), f64::from(k.y)],
+                    depth_m: depth,
+                    sigma_px: sigma,
+                };
+                // RANSAC outliers with depth are dropped; matches without current depth are
+                // kept if they reproject near their keypoint under the RANSAC pose.
+                if depth.is_some() {
+                    return inl.then_some(obs);
+                }
+                let q = initial * obs.point_in_reference;
+                let px = self.camera.project(&q)?;
+                let e = ((px.x - obs.pixel[0]).powi(2) + (px.y - obs.pixel[1]).powi(2)).sqrt();
+                (e < 8.0 * sigma).then_some(obs)
+            })
+            .collect();
+        let refined = refine_pose(&observations, &initial, &self.camera, 3, 6);
+        let Some(refined) = refined else {
+            return Err(LostReason::TooFewInliers { inliers: 0 });
+        };
+        let inliers = refined.inlier_count();
+        if inliers < self.config.min_inliers {
+            return Err(LostReason::TooFewInliers { inliers });
+        }
+        Ok(Registration {
+            current_from_keyframe: refined.current_from_reference,
+            matches: matches.len(),
+            inliers,
+            information: refined.information,
+        })
+    }
+
+    /// Tries keyframes best appearance first; the one with most inliers above the bound wins.
+    fn relocalise(&self, features: &FrameFeatures, frame_index: usize) -> Option<(usize, Registration)> {
+        let mut candidates: Vec<usize> = self
+            .places
+            .query(&features.descriptors, self.config.relocalisation_candidates, |_| true)
+            .into_iter()
+            .map(|c| c.keyframe)
+            .collect();
+        if !candidates.contains(&self.reference) {
+            candidates.push(self.reference);
+        }
+        candidates
+            .into_iter()
+            .filter_map(|kf| {
+                self.register(kf, features, None, frame_index)
+                    .ok()
+                    .filter(|r| r.inliers >= self.config.relocalisation_inliers)
+                    .map(|r| (kf, r))
+            })
+            .max_by_key(|(kf, r)| (r.inliers, usize::MAX - kf))
+    }
+
+    /// Looks for, verifies and applies loop closures for the new keyframe `id`.
+    fn close_loops(&mut self, id: usize, frame_index: usize) -> Result<Vec<LoopClosure>> {
+        let start = Instant::now();
+        let cfg = self.config.loop_closure;
+        if id < cfg.min_keyframe_gap {
+            return Ok(Vec::new());
+        }
+        let newest_allowed = id - cfg.min_keyframe_gap;
+        let world_from_new = self.graph.poses[id];
+        let t = world_from_new.translation.vector;
+        let axis = world_from_new.rotation * nalgebra::Vector3::z();
+        let mut candidates: Vec<(usize, bool)> = Vec::new();
+        let mut near = self.positions.within::<SquaredEuclidean>(
+            &[t.x, t.y, t.z],
+            cfg.search_radius_m * cfg.search_radius_m,
+        );
+        near.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.item.cmp(&b.item)));
+        for n in near {
+            let k = n.item as usize;
+            if k > newest_allowed {
+                continue;
+            }
+            let other_axis = self.graph.poses[k].rotation * nalgebra::Vector3::z();
+            if axis.angle(&other_axis).to_degrees() <= cfg.max_view_angle_deg {
+                candidates.push((k, true));
+            }
+        }
+        let features = &self.keyframes[id].features;
+        for c in self
+            .places
+            .query(&features.descriptors, cfg.appearance_candidates, |k| k <= newest_allowed)
+        {
+            if !candidates.iter().any(|&(k, _)| k == c.keyframe) {
+                candidates.push((c.keyframe, false));
+            }
+        }
+        let mut accepted = Vec::new();
+        // Verify spatial candidates (closest first) and appearance ones; one closure per keyframe.
+        for &(k, spatial) in candidates.iter().take(cfg.max_verifications.max(1) + cfg.appearance_candidates) {
+            if self
+                .graph
+                .edges
+                .iter()
+                .any(|e| (e.from == k && e.to == id) || (e.from == id && e.to == k))
+            {
+                continue;
+            }
+            let guess = spatial.then(|| world_from_new.inverse() * self.graph.poses[k]);
+            let Ok(reg) = self.register(k, &self.keyframes[id].features, guess.as_ref(), frame_index)
+            else {
+                continue;
+            };
+            if reg.inliers < cfg.min_inliers {
+                continue;
+            }
+            accepted.push((k, reg));
+            break;
+        }
+        let mut out = Vec::new();
+        for (k, reg) in accepted {
+            self.graph.add_edge(Edge {
+                from: k,
+                to: id,
+                measurement: reg.current_from_keyframe.inverse(),
+                information: edge_information(&reg.information),
+                kernel: RobustKernel::Dcs(cfg.dcs_phi),
+            })?;
+            self.graph.optimize(&SolverConfig::default())?;
+            // Positions moved: rebuild the kd-tree.
+            let mut tree: KdTree<f64, 3> = KdTree::new();
+            for (i, p) in self.graph.poses.iter().enumerate() {
+                let v = p.translation.vector;
+                tree.add(&[v.x, v.y, v.z], i as u64);
+            }
+            self.positions = tree;
+            self.stats.loop_closures += 1;
+            let closure = LoopClosure {
+                keyframe: id,
+                matched: k,
+                inliers: reg.inliers,
+                corrected: self.graph.poses.clone(),
+                optimise_ms: start.elapsed().as_secs_f64() * 1e3,
+            };
+            self.loops.push(closure.clone());
+            out.push(closure);
+        }
+        Ok(out)
+    }
+}
+
+/// The information of a registration as a pose-graph edge: the Gauss–Newton information,
+/// symmetrised and floored so it is positive definite, and scaled down because it treats the
+/// keyframe's 3D points as exact.
+fn edge_information(gn: &Matrix6<f64>) -> Matrix6<f64> {
+    let mut info = (gn + gn.transpose()) * 0.25;
+    for i in 0..6 {
+        info[(i, i)] += 1.0;
+    }
+    info
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The default config's thresholds hang together.
+    #[test]
+    fn default_config_is_consistent() {
+        let c = SlamConfig::default();
+        assert!(c.relocalisation_inliers >= c.min_inliers);
+        assert!(c.loop_closure.min_inliers >= c.min_inliers);
+
+    }
+}

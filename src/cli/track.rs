@@ -1,0 +1,335 @@
+//! `pvmap bench track`: the SLAM front end (and loop closure) on synthetic or real sequences:
+//! accuracy against ground truth (ATE, RPE over 1 s, per-pair errors on short sequences) and
+//! time per frame.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, ensure, Context, Result};
+use clap::Args;
+use pvmap::core::trajectory::StampedPose;
+use pvmap::core::{PinholeCamera, RgbdFrame, Trajectory};
+use pvmap::slam::eval::{absolute_trajectory_error, associate, relative_pose_error};
+use pvmap::slam::{Slam, SlamConfig, TrackingState};
+
+use super::sequence_args::SequenceArgs;
+
+/// Arguments of `pvmap bench track`.
+#[derive(Debug, Args)]
+pub struct TrackArgs {
+    /// A real sequence folder; without it, synthetic sequences of --scenes are rendered.
+    #[arg(long)]
+    sequence: Option<PathBuf>,
+    /// Intrinsics for --sequence (preset or camera.toml; default as `pvmap info`).
+    #[arg(long)]
+    camera: Option<String>,
+    /// Synthetic rooms, comma separated.
+    #[arg(long, default_value = "living-room,bedroom,office")]
+    scenes: String,
+    /// Synthetic frames per sequence.
+    #[arg(long, default_value_t = 900)]
+    frames: usize,
+    /// Synthetic path: loop, sweep or hard.
+    #[arg(long, default_value = "loop")]
+    trajectory: String,
+    /// Seed of the synthetic worlds.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Replace frames FROM..FROM+COUNT by blank ones (black, no depth), e.g. `400:30`, to
+    /// exercise relocalisation.
+    #[arg(long)]
+    blank: Option<String>,
+    /// Also run with loop closure and report both.
+    #[arg(long)]
+    loop_closure: bool,
+}
+
+struct RunResult {
+    label: String,
+    frames: usize,
+    tracked: usize,
+    lost: usize,
+    relocalisations: usize,
+    keyframes: usize,
+    loops: usize,
+    false_loops: usize,
+    ate_m: Option<f64>,
+    rpe_median_m: Option<f64>,
+    track_ms: Vec<f64>,
+    mapping_ms: Vec<f64>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn p90(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[(v.len() * 9 / 10).min(v.len() - 1)]
+}
+
+fn parse_blank(spec: &Option<String>) -> Result<Option<(usize, usize)>> {
+    let Some(s) = spec else { return Ok(None) };
+    let (a, b) = s
+        .split_once(':')
+        .with_context(|| format!("--blank {s}: expected FROM:COUNT"))?;
+    Ok(Some((
+        a.parse().with_context(|| format!("--blank {s}: FROM is not a number"))?,
+        b.parse().with_context(|| format!("--blank {s}: COUNT is not a number"))?,
+    )))
+}
+
+fn blank_frame(frame: &RgbdFrame) -> RgbdFrame {
+    let (w, h) = (frame.width(), frame.height());
+    RgbdFrame {
+        timestamp_s: frame.timestamp_s,
+        rgb: pvmap::core::RgbImage::filled(w, h, [0, 0, 0]),
+        depth_m: pvmap::core::DepthImage::filled(w, h, 0.0),
+    }
+}
+
+/// Tracks `frames` (one thread for the front end; the measured times are per frame).
+fn run_slam(
+    label: &str,
+    camera: &PinholeCamera,
+    frames: &[RgbdFrame],
+    ground_truth: Option<&Trajectory>,
+    frame_rate_hz: f64,
+    loop_closure: bool,
+) -> Result<(RunResult, Trajectory)> {
+    let mut config = SlamConfig::default();
+    config.loop_closure.enabled = loop_closure;
+    if let Some(gt) = ground_truth {
+        // Start in the ground truth's frame so the per-pair and loop checks can compare.
+        if let Some(first) = frames.first().and_then(|f| gt.nearest(f.timestamp_s, 0.02)) {
+            config.initial_world_from_camera = first.world_from_camera;
+        }
+    }
+    let mut slam = Slam::new(camera.clone(), config)?;
+    let mut track_ms = Vec::new();
+    let mut mapping_ms = Vec::new();
+    for frame in frames {
+        let outcome = slam.track(frame)?;
+        track_ms.push(outcome.timings.features_ms + outcome.timings.tracking_ms);
+        mapping_ms.push(outcome.timings.mapping_ms);
+        if let TrackingState::Lost(reason) = &outcome.state {
+            tracing::info!("frame {}: lost ({reason})", outcome.frame_index);
+        }
+    }
+    let trajectory = slam.trajectory();
+    let stats = slam.stats();
+    let mut result = RunResult {
+        label: label.to_string(),
+        frames: stats.frames,
+        tracked: stats.tracked,
+        lost: stats.lost,
+        relocalisations: stats.relocalisations,
+        keyframes: stats.keyframes,
+        loops: stats.loop_closures,
+        false_loops: 0,
+        ate_m: None,
+        rpe_median_m: None,
+        track_ms,
+        mapping_ms,
+    };
+    if let Some(gt) = ground_truth {
+        let pairs = associate(gt, &trajectory, 0.01);
+        if pairs.len() >= 3 {
+            result.ate_m = absolute_trajectory_error(&pairs, false)
+                .ok()
+                .map(|(s, _)| s.rmse);
+            let delta = frame_rate_hz.round().max(1.0) as usize;
+            result.rpe_median_m = relative_pose_error(&pairs, delta).ok().map(|s| s.median);
+        }
+        // A loop closure is false when its measured relative pose is more than 10 cm or 5°
+        // from the ground truth's.
+        let keyframes = slam.keyframes();
+        for closure in slam.loop_closures() {
+            let (Some(a), Some(b)) = (
+                gt.nearest(keyframes[closure.matched].timestamp_s, 0.01),
+                gt.nearest(keyframes[closure.keyframe].timestamp_s, 0.01),
+            ) else {
+                continue;
+            };
+            let truth = a.world_from_camera.inverse() * b.world_from_camera;
+            let edge = slam.graph().edges.iter().find(|e| {
+                e.from == closure.matched && e.to == closure.keyframe
+            });
+            if let Some(e) = edge {
+                let err = truth.inverse() * e.measurement;
+                if err.translation.vector.norm() > 0.10 || err.rotation.angle().to_degrees() > 5.0 {
+                    result.false_loops += 1;
+                }
+            }
+        }
+        if frames.len() <= 20 {
+            print_pairs(&trajectory, gt);
+        }
+    }
+    Ok((result, trajectory))
+}
+
+fn print_pairs(estimate: &Trajectory, gt: &Trajectory) {
+    let pairs = associate(gt, estimate, 0.01);
+    for (i, w) in pairs.windows(2).enumerate() {
+        let truth = w[0].0.inverse() * w[1].0;
+        let est = w[0].1.inverse() * w[1].1;
+        let err = truth.inverse() * est;
+        println!(
+            "pair {i}->{}: motion {:.4} m {:.3} deg, error {:.2} mm {:.3} deg",
+            i + 1,
+            truth.translation.vector.norm(),
+            truth.rotation.angle().to_degrees(),
+            err.translation.vector.norm() * 1e3,
+            err.rotation.angle().to_degrees()
+        );
+    }
+}
+
+fn print_result(r: &RunResult) {
+    let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |x| format!("{:.4}", x));
+    println!(
+        "{}: frames {} tracked {} lost {} relocalised {} keyframes {} loops {} (false {}) \
+         ATE_m {} RPE1s_median_m {} track_ms median {:.2} p90 {:.2} mapping_ms median {:.3} max {:.2}",
+        r.label,
+        r.frames,
+        r.tracked,
+        r.lost,
+        r.relocalisations,
+        r.keyframes,
+        r.loops,
+        r.false_loops,
+        fmt(r.ate_m),
+        fmt(r.rpe_median_m),
+        median(r.track_ms.clone()),
+        p90(r.track_ms.clone()),
+        median(r.mapping_ms.clone()),
+        r.mapping_ms.iter().copied().fold(0.0, f64::max),
+    );
+}
+
+/// Runs `pvmap bench track`.
+pub fn run(args: &TrackArgs) -> Result<ExitCode> {
+    let blank = parse_blank(&args.blank)?;
+    let mut runs: Vec<(String, PinholeCamera, Vec<RgbdFrame>, Option<Trajectory>, f64)> = Vec::new();
+    if let Some(path) = &args.sequence {
+        let sequence = SequenceArgs {
+            sequence: path.clone(),
+            camera: args.camera.clone(),
+            depth_factor: None,
+            max_time_difference_s: 0.02,
+            frame_rate_hz: 30.0,
+        }
+        .open()?;
+        let mut frames = Vec::with_capacity(sequence.len());
+        for (i, f) in sequence.frames().enumerate() {
+            match f {
+                Ok(f) => frames.push(f),
+                Err(e) => eprintln!("skipping frame {i}: {e}"),
+            }
+        }
+        let rate = sequence.frame_rate_hz().unwrap_or(30.0);
+        runs.push((
+            path.display().to_string(),
+            sequence.camera().clone(),
+            frames,
+            sequence.ground_truth().cloned(),
+            rate,
+        ));
+    } else {
+        use pvmap::sim::{
+            generate_trajectory, render_with_sensor, ScenePreset, SynthConfig, TrajectoryKind,
+        };
+        use rayon::prelude::*;
+        ensure!(args.frames >= 2, "--frames must be at least 2");
+        let kind = TrajectoryKind::from_name(&args.trajectory).with_context(|| {
+            format!("--trajectory {}: choose loop, sweep or hard", args.trajectory)
+        })?;
+        for name in args.scenes.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            let Some(preset) = ScenePreset::from_name(name) else {
+                bail!("--scenes {name}: choose living-room, bedroom, office or random");
+            };
+            let config = SynthConfig {
+                scene: preset,
+                frames: args.frames,
+                seed: args.seed,
+                trajectory: kind,
+                ..SynthConfig::default()
+            };
+            let scene = preset.build(args.seed);
+            let poses = generate_trajectory(
+                kind,
+                &scene.free_space(),
+                &scene.interior(),
+                args.frames,
+                config.frame_rate_hz,
+                &config.motion,
+                args.seed,
+                &pvmap::sim::interior_raycast(scene.interior()),
+            );
+            let frames: Vec<RgbdFrame> = (0..poses.len())
+                .into_par_iter()
+                .map(|i| {
+                    let previous = poses[i.saturating_sub(1)];
+                    render_with_sensor(&config, &scene, &previous, &poses[i], i).1
+                })
+                .collect();
+            let gt = Trajectory::new(
+                frames
+                    .iter()
+                    .zip(&poses)
+                    .map(|(f, p)| StampedPose {
+                        timestamp_s: f.timestamp_s,
+                        world_from_camera: *p,
+                    })
+                    .collect(),
+            )?;
+            runs.push((
+                format!("{}/{}", preset.name(), args.trajectory),
+                config.camera.clone(),
+                frames,
+                Some(gt),
+                config.frame_rate_hz,
+            ));
+        }
+    }
+    println!(
+        "pvmap bench track: front end on one thread ({} rayon threads for the rest)",
+        rayon::current_num_threads()
+    );
+    for (label, camera, mut frames, gt, rate) in runs {
+        if let Some((from, count)) = blank {
+            for f in frames.iter_mut().skip(from).take(count) {
+                *f = blank_frame(f);
+            }
+        }
+        let (odometry, _) = run_slam(
+            &format!("{label} odometry"),
+            &camera,
+            &frames,
+            gt.as_ref(),
+            rate,
+            false,
+        )?;
+        print_result(&odometry);
+        if args.loop_closure {
+            let (closed, _) = run_slam(
+                &format!("{label} loop-closure"),
+                &camera,
+                &frames,
+                gt.as_ref(),
+                rate,
+                true,
+            )?;
+            print_result(&closed);
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
