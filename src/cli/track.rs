@@ -119,6 +119,14 @@ fn run_slam(
         let outcome = slam.track(frame)?;
         track_ms.push(outcome.timings.features_ms + outcome.timings.tracking_ms);
         mapping_ms.push(outcome.timings.mapping_ms);
+        tracing::debug!(
+            "frame {}: {} features ms, matches {} inliers {} keyframe {:?}",
+            outcome.frame_index,
+            outcome.timings.features_ms,
+            outcome.matches,
+            outcome.inliers,
+            outcome.keyframe
+        );
         if let TrackingState::Lost(reason) = &outcome.state {
             tracing::info!("frame {}: lost ({reason})", outcome.frame_index);
         }

@@ -120,9 +120,10 @@ impl GreyImage {
         }
     }
 
-    /// Gaussian blur, 7×7 separable, σ = 2 (8-bit fixed-point weights), borders clamped.
-    fn blurred_into(&self, tmp: &mut Vec<u16>, out: &mut Vec<u8>) {
-        const K: [u32; 7] = [18, 34, 49, 54, 49, 34, 18];
+    /// Gaussian blur, 7×7 separable, σ = 2 (8-bit fixed-point weights summing to 256, so
+    /// every sum fits a u16 and the passes vectorise), borders clamped.
+    fn blurred_into(&self, tmp: &mut Vec<u8>, out: &mut Vec<u8>) {
+        const K: [u16; 7] = [18, 34, 49, 54, 49, 34, 18];
         let (w, h) = (self.width, self.height);
         tmp.clear();
         tmp.resize(w * h, 0);
@@ -131,33 +132,35 @@ impl GreyImage {
         if w == 0 || h == 0 {
             return;
         }
+        let mut padded = vec![0u8; w + 6];
+        let mut acc = vec![0u16; w];
         for y in 0..h {
             let row = &self.data[y * w..(y + 1) * w];
-            let t = &mut tmp[y * w..(y + 1) * w];
-            for x in 0..w {
-                let mut s = 0u32;
-                if x >= 3 && x + 3 < w {
-                    for (k, &kw) in K.iter().enumerate() {
-                        s += kw * u32::from(row[x + k - 3]);
-                    }
-                } else {
-                    for (k, &kw) in K.iter().enumerate() {
-                        let xx = (x + k).saturating_sub(3).min(w - 1);
-                        s += kw * u32::from(row[xx]);
-                    }
+            padded[3..3 + w].copy_from_slice(row);
+            for k in 0..3 {
+                padded[k] = row[0];
+                padded[w + 3 + k] = row[w - 1];
+            }
+            acc.iter_mut().for_each(|a| *a = 128);
+            for (k, &kw) in K.iter().enumerate() {
+                for (a, &v) in acc.iter_mut().zip(&padded[k..k + w]) {
+                    *a += kw * u16::from(v);
                 }
-                t[x] = ((s + 128) >> 8) as u16;
+            }
+            for (t, &a) in tmp[y * w..(y + 1) * w].iter_mut().zip(&acc) {
+                *t = (a >> 8) as u8;
             }
         }
         for y in 0..h {
-            let rows: [usize; 7] = std::array::from_fn(|k| (y + k).saturating_sub(3).min(h - 1));
-            let o = &mut out[y * w..(y + 1) * w];
-            for (x, ov) in o.iter_mut().enumerate() {
-                let mut s = 0u32;
-                for (k, &kw) in K.iter().enumerate() {
-                    s += kw * u32::from(tmp[rows[k] * w + x]);
+            acc.iter_mut().for_each(|a| *a = 128);
+            for (k, &kw) in K.iter().enumerate() {
+                let yy = (y + k).saturating_sub(3).min(h - 1);
+                for (a, &v) in acc.iter_mut().zip(&tmp[yy * w..(yy + 1) * w]) {
+                    *a += kw * u16::from(v);
                 }
-                *ov = ((s + 128) >> 8).min(255) as u8;
+            }
+            for (o, &a) in out[y * w..(y + 1) * w].iter_mut().zip(&acc) {
+                *o = (a >> 8) as u8;
             }
         }
     }
@@ -240,7 +243,7 @@ pub struct OrbExtractor {
     /// Per row of the orientation disc, its half width.
     disc_half_width: Vec<i32>,
     scores: Vec<u8>,
-    blur_tmp: Vec<u16>,
+    blur_tmp: Vec<u8>,
     blurred: Vec<u8>,
 }
 
@@ -325,28 +328,40 @@ impl OrbExtractor {
         let cells_x = (x_hi - x_lo).div_ceil(cell);
         let cells_y = (y_hi - y_lo).div_ceil(cell);
         let offsets: [isize; 16] = CIRCLE.map(|(dx, dy)| dy as isize * w as isize + dx as isize);
-        for cy in 0..cells_y {
-            for cx in 0..cells_x {
-                let x0 = x_lo + cx * cell;
+        // The whole level at the main threshold (long rows vectorise), then cells where that
+        // found nothing again at the low threshold.
+        fast_region(
+            &image.data,
+            w,
+            &offsets,
+            (x_lo, y_lo, x_hi, y_hi),
+            self.config.fast_threshold,
+            &mut self.scores,
+        );
+        if self.config.min_fast_threshold < self.config.fast_threshold {
+            // Per band of cell rows: which columns lie in a cell that found nothing.
+            let mut allow = vec![false; w];
+            for cy in 0..cells_y {
                 let y0 = y_lo + cy * cell;
-                let x1 = (x0 + cell).min(x_hi);
                 let y1 = (y0 + cell).min(y_hi);
-                let found = fast_region(
-                    &image.data,
-                    w,
-                    &offsets,
-                    (x0, y0, x1, y1),
-                    self.config.fast_threshold,
-                    &mut self.scores,
-                );
-                if found == 0 && self.config.min_fast_threshold < self.config.fast_threshold {
-                    fast_region(
+                let mut any = false;
+                for cx in 0..cells_x {
+                    let x0 = x_lo + cx * cell;
+                    let x1 = (x0 + cell).min(x_hi);
+                    let empty = (y0..y1)
+                        .all(|y| self.scores[y * w + x0..y * w + x1].iter().all(|&s| s == 0));
+                    allow[x0..x1].iter_mut().for_each(|a| *a = empty);
+                    any |= empty;
+                }
+                if any {
+                    fast_region_masked(
                         &image.data,
                         w,
                         &offsets,
-                        (x0, y0, x1, y1),
+                        (x_lo, y0, x_hi, y1),
                         self.config.min_fast_threshold,
                         &mut self.scores,
+                        Some(&allow),
                     );
                 }
             }
@@ -405,19 +420,19 @@ impl OrbExtractor {
 
     /// Intensity-centroid orientation at `(x, y)` of `image`.
     fn orientation(&self, image: &GreyImage, x: usize, y: usize) -> f32 {
-        let mut m01 = 0i64;
-        let mut m10 = 0i64;
+        let mut m01 = 0i32;
+        let mut m10 = 0i32;
         for (row, &half) in self.disc_half_width.iter().enumerate() {
             let dy = row as i32 - HALF_PATCH;
             let yy = (y as i32 + dy) as usize;
-            let base = yy * image.width;
-            let mut sum_row = 0i64;
-            for dx in -half..=half {
-                let v = i64::from(image.data[base + (x as i32 + dx) as usize]);
-                m10 += i64::from(dx) * v;
-                sum_row += v;
+            let start = yy * image.width + x - half as usize;
+            let span = &image.data[start..start + 2 * half as usize + 1];
+            let mut sum_row = 0i32;
+            for (dx, &v) in (-half..=half).zip(span) {
+                m10 += dx * i32::from(v);
+                sum_row += i32::from(v);
             }
-            m01 += i64::from(dy) * sum_row;
+            m01 += dy * sum_row;
         }
         let a = (m01 as f32).atan2(m10 as f32);
         if a < 0.0 {
@@ -520,63 +535,109 @@ fn sample_pattern() -> Vec<(f64, f64, f64, f64)> {
 }
 
 /// FAST-9 in a region; writes scores (≥ 1) of corners into `scores`, returns how many.
+///
+/// A branch-free first pass over each row (which the compiler vectorises) looks at the eight
+/// even positions of the circle: any 9-arc holds four consecutive ones, so a pixel is a
+/// candidate only if four circularly consecutive even positions are all brighter, or all
+/// darker, than the centre by more than the threshold. Only candidates get the full test.
 fn fast_region(
+    data: &[u8],
+    width: usize,
+    offsets: &[isize; 16],
+    region: (usize, usize, usize, usize),
+    threshold: u8,
+    scores: &mut [u8],
+) -> usize {
+    fast_region_masked(data, width, offsets, region, threshold, scores, None)
+}
+
+/// [`fast_region`], testing only columns where `allow` (indexed by column) is true.
+fn fast_region_masked(
     data: &[u8],
     width: usize,
     offsets: &[isize; 16],
     (x0, y0, x1, y1): (usize, usize, usize, usize),
     threshold: u8,
     scores: &mut [u8],
+    allow: Option<&[bool]>,
 ) -> usize {
-    let t = i16::from(threshold.max(1));
+    let t = threshold.max(1);
+    let ti = i16::from(t);
     let mut found = 0;
+    let n = x1.saturating_sub(x0);
+    let mut candidate = vec![0u8; n];
+    let (mut hi, mut lo) = (vec![0u8; n], vec![0u8; n]);
+    let (mut bright, mut dark) = (vec![0u8; n], vec![0u8; n]);
+    // Even circle positions 0, 2, …, 14 as (dx, dy).
+    let even: [(isize, isize); 8] = [(0, -3), (2, -2), (3, 0), (2, 2), (0, 3), (-2, 2), (-3, 0), (-2, -2)];
     for y in y0..y1 {
-        for x in x0..x1 {
-            let i = y * width + x;
-            let p = i16::from(data[i]);
-            let at = |k: usize| i16::from(data[(i as isize + offsets[k]) as usize]);
-            let (hi, lo) = (p + t, p - t);
-            // Any 9-arc holds two neighbouring compass points.
-            let c: [i16; 4] = [at(0), at(4), at(8), at(12)];
-            let b: [bool; 4] = c.map(|v| v > hi);
-            let d: [bool; 4] = c.map(|v| v < lo);
-            let pair = |m: [bool; 4]| (m[0] && m[1]) || (m[1] && m[2]) || (m[2] && m[3]) || (m[3] && m[0]);
-            if !pair(b) && !pair(d) {
+        let centre_start = y * width + x0;
+        let centre = &data[centre_start..centre_start + n];
+        let ring: [&[u8]; 8] = even.map(|(dx, dy)| {
+            let start = (centre_start as isize + dy * width as isize + dx) as usize;
+            &data[start..start + n]
+        });
+        // Bit masks of the even positions brighter / darker than the centre, built one
+        // position at a time (each pass is a plain vectorisable loop).
+        for (h, &c) in hi.iter_mut().zip(centre) {
+            *h = c.saturating_add(t);
+        }
+        for (l, &c) in lo.iter_mut().zip(centre) {
+            *l = c.saturating_sub(t);
+        }
+        bright.iter_mut().for_each(|b| *b = 0);
+        dark.iter_mut().for_each(|d| *d = 0);
+        for (bit, r) in ring.iter().enumerate() {
+            let flag = 1u8 << bit;
+            for ((b, &v), &h) in bright.iter_mut().zip(&r[..n]).zip(&hi) {
+                *b |= if v > h { flag } else { 0 };
+            }
+            for ((d, &v), &l) in dark.iter_mut().zip(&r[..n]).zip(&lo) {
+                *d |= if v < l { flag } else { 0 };
+            }
+        }
+        for ((c, &b), &d) in candidate.iter_mut().zip(&bright).zip(&dark) {
+            let ab = b & b.rotate_right(1);
+            let ad = d & d.rotate_right(1);
+            *c = (ab & ab.rotate_right(2)) | (ad & ad.rotate_right(2));
+        }
+        for (k, &cand) in candidate.iter().enumerate() {
+            if cand == 0 || allow.is_some_and(|a| !a[x0 + k]) {
                 continue;
             }
+            let i = centre_start + k;
+            let p = i16::from(data[i]);
+            let (hi, lo) = (p + ti, p - ti);
             let mut ring = [0i16; 16];
             let mut bright = 0u32;
             let mut dark = 0u32;
-            for (k, r) in ring.iter_mut().enumerate() {
-                let v = at(k);
+            for (q, r) in ring.iter_mut().enumerate() {
+                let v = i16::from(data[(i as isize + offsets[q]) as usize]);
                 *r = v - p;
-                if v > hi {
-                    bright |= 1 << k;
-                }
-                if v < lo {
-                    dark |= 1 << k;
-                }
+                bright |= u32::from(v > hi) << q;
+                dark |= u32::from(v < lo) << q;
             }
             if !has_arc9(bright) && !has_arc9(dark) {
                 continue;
             }
-            // Score: the largest threshold for which it is still a corner.
-            let mut best = 0i16;
-            for start in 0..16 {
-                let mut min_b = i16::MAX;
-                let mut min_d = i16::MAX;
-                for k in 0..9 {
-                    let v = ring[(start + k) % 16];
-                    min_b = min_b.min(v);
-                    min_d = min_d.min(-v);
-                }
-                best = best.max(min_b).max(min_d);
-            }
+            // Score: the largest threshold for which it is still a corner, i.e. the largest
+            // over arcs of 9 of the smallest difference along the arc (sliding minima).
+            let neg: [i16; 16] = ring.map(|v| -v);
+            let best = arc9_max_min(&ring).max(arc9_max_min(&neg));
             scores[i] = best.clamp(1, 255) as u8;
             found += 1;
         }
     }
     found
+}
+
+/// The largest, over the 16 circular arcs of 9, of the smallest value on the arc.
+#[inline]
+fn arc9_max_min(r: &[i16; 16]) -> i16 {
+    let m2: [i16; 16] = std::array::from_fn(|k| r[k].min(r[(k + 1) & 15]));
+    let m4: [i16; 16] = std::array::from_fn(|k| m2[k].min(m2[(k + 2) & 15]));
+    let m8: [i16; 16] = std::array::from_fn(|k| m4[k].min(m4[(k + 4) & 15]));
+    (0..16).map(|k| m8[k].min(r[(k + 8) & 15])).max().unwrap_or(0)
 }
 
 /// Whether a 16-bit circular mask has 9 consecutive set bits.
@@ -824,6 +885,20 @@ mod tests {
         for &(x, y, _) in &corners {
             let near = |a: usize, b: usize| a.abs_diff(b) <= 2;
             assert!((near(x, 30) || near(x, 49)) && (near(y, 30) || near(y, 49)), "{x},{y}");
+        }
+    }
+
+    /// The sliding-minimum score equals the direct max-over-arcs of min-over-arc.
+    #[test]
+    fn arc_score_matches_brute_force() {
+        let mut rng = Rng::new(17);
+        for _ in 0..2000 {
+            let r: [i16; 16] = std::array::from_fn(|_| (rng.below(511) as i16) - 255);
+            let direct = (0..16)
+                .map(|s| (0..9).map(|q| r[(s + q) % 16]).min().unwrap())
+                .max()
+                .unwrap();
+            assert_eq!(arc9_max_min(&r), direct);
         }
     }
 

@@ -49,7 +49,8 @@ pub struct KeyframePolicy {
     pub max_translation_m: f64,
     /// Rotation from the reference keyframe, degrees (default 12).
     pub max_rotation_deg: f64,
-    /// Inliers below this fraction of the reference keyframe's 3D points (default 0.35).
+    /// Inliers below this fraction of those of the first frame tracked against the reference
+    /// keyframe (default 0.6).
     pub min_inlier_ratio: f64,
     /// Inliers below this count (default 80).
     pub min_inliers: usize,
@@ -60,7 +61,7 @@ impl Default for KeyframePolicy {
         Self {
             max_translation_m: 0.15,
             max_rotation_deg: 12.0,
-            min_inlier_ratio: 0.35,
+            min_inlier_ratio: 0.6,
             min_inliers: 80,
         }
     }
@@ -331,6 +332,8 @@ pub struct Slam {
     frames: Vec<FrameRecord>,
     loops: Vec<LoopClosure>,
     reference: usize,
+    /// Inliers of the first frame tracked against the reference keyframe.
+    reference_inliers: Option<usize>,
     /// `world_from_camera` of the last tracked frame and the motion into it.
     last: Option<(Se3, Se3)>,
     lost: bool,
@@ -379,6 +382,7 @@ impl Slam {
             frames: Vec::new(),
             loops: Vec::new(),
             reference: 0,
+            reference_inliers: None,
             last: None,
             lost: false,
             stats: SlamStats::default(),
@@ -532,6 +536,7 @@ impl Slam {
             match self.relocalise(&features, frame_index) {
                 Some((kf, reg)) => {
                     self.reference = kf;
+                    self.reference_inliers = None;
                     (reg, TrackingState::Relocalised { keyframe: kf })
                 }
                 None => {
@@ -588,13 +593,13 @@ impl Slam {
         outcome.inliers = registration.inliers;
         outcome.state = state;
 
-        let ref_points = self.keyframes[self.reference].features.with_depth().max(1);
+        let first_inliers = *self.reference_inliers.get_or_insert(registration.inliers);
         let policy = &self.config.keyframe;
         let make_keyframe = !relocalised
             && (ref_from_camera.translation.vector.norm() > policy.max_translation_m
                 || angle_deg(&ref_from_camera) > policy.max_rotation_deg
                 || registration.inliers < policy.min_inliers
-                || (registration.inliers as f64) < policy.min_inlier_ratio * ref_points as f64);
+                || (registration.inliers as f64) < policy.min_inlier_ratio * first_inliers as f64);
         if make_keyframe {
             let reference = self.reference;
             let id = self.add_keyframe(
@@ -619,6 +624,7 @@ impl Slam {
                 }
             }
             self.reference = id;
+            self.reference_inliers = None;
         } else {
             self.frames.push(FrameRecord {
                 timestamp_s: frame.timestamp_s,
