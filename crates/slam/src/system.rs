@@ -72,7 +72,7 @@ impl Default for KeyframePolicy {
 pub struct LoopConfig {
     /// Whether loop closure runs (default true).
     pub enabled: bool,
-    /// Spatial candidates lie within this distance of the new keyframe, metres (default 1.0).
+    /// Spatial candidates lie within this distance of the new keyframe, metres (default 1.5).
     pub search_radius_m: f64,
     /// ... and their optical axes within this angle, degrees (default 45).
     pub max_view_angle_deg: f64,
@@ -92,7 +92,7 @@ impl Default for LoopConfig {
     fn default() -> Self {
         Self {
             enabled: true,
-            search_radius_m: 1.0,
+            search_radius_m: 1.5,
             max_view_angle_deg: 45.0,
             min_keyframe_gap: 10,
             appearance_candidates: 2,
@@ -132,6 +132,9 @@ pub struct SlamConfig {
     pub keyframe: KeyframePolicy,
     /// Loop closure.
     pub loop_closure: LoopConfig,
+    /// Each new keyframe is also registered against this many keyframes before its reference,
+    /// adding an edge for each that registers (default 3).
+    pub covisibility_edges: usize,
     /// The first keyframe's `world_from_camera` (default identity).
     pub initial_world_from_camera: Se3,
     /// Seed of RANSAC sampling.
@@ -158,6 +161,7 @@ impl Default for SlamConfig {
             max_jump_deg: 40.0,
             keyframe: KeyframePolicy::default(),
             loop_closure: LoopConfig::default(),
+            covisibility_edges: 3,
             initial_world_from_camera: Se3::identity(),
             seed: 0,
         }
@@ -615,6 +619,7 @@ impl Slam {
                 keyframe: id,
                 keyframe_from_camera: Se3::identity(),
             });
+            self.add_covisibility_edges(id, reference, frame_index);
             if self.config.loop_closure.enabled {
                 outcome.loop_closures = self.close_loops(id, frame_index)?;
                 if !outcome.loop_closures.is_empty() {
@@ -823,6 +828,28 @@ impl Slam {
             .max_by_key(|(kf, r)| (r.inliers, usize::MAX - kf))
     }
 
+    /// Registers the new keyframe against the few keyframes before its reference and adds an
+    /// edge for each that registers: a chain with these extra links drifts less.
+    fn add_covisibility_edges(&mut self, id: usize, reference: usize, frame_index: usize) {
+        let world_from_new = self.graph.poses[id];
+        let count = self.config.covisibility_edges;
+        let earlier: Vec<usize> = (reference.saturating_sub(count)..reference).rev().collect();
+        for k in earlier {
+            let guess = world_from_new.inverse() * self.graph.poses[k];
+            let Ok(reg) = self.register(k, &self.keyframes[id].features, Some(&guess), frame_index)
+            else {
+                continue;
+            };
+            let _ = self.graph.add_edge(Edge {
+                from: k,
+                to: id,
+                measurement: reg.current_from_keyframe.inverse(),
+                information: edge_information(&reg.information),
+                kernel: RobustKernel::Huber(3.0),
+            });
+        }
+    }
+
     /// Looks for, verifies and applies loop closures for the new keyframe `id`.
     fn close_loops(&mut self, id: usize, frame_index: usize) -> Result<Vec<LoopClosure>> {
         let start = Instant::now();
@@ -913,15 +940,18 @@ impl Slam {
     }
 }
 
-/// The information of a registration as a pose-graph edge: the Gauss–Newton information,
-/// symmetrised and floored so it is positive definite, and scaled down because it treats the
-/// keyframe's 3D points as exact.
-fn edge_information(gn: &Matrix6<f64>) -> Matrix6<f64> {
-    let mut info = (gn + gn.transpose()) * 0.25;
-    for i in 0..6 {
-        info[(i, i)] += 1.0;
-    }
-    info
+/// The information of a registration as a pose-graph edge.
+///
+/// The Gauss–Newton information of one registration treats the keyframe's 3D points as exact
+/// and its errors as independent, so it is too confident by orders of magnitude, and the
+/// overconfidence varies with the number of inliers; a loop closure's residual (the drift of
+/// the chain) then looks like an outlier to the robust kernel. Every edge therefore gets the
+/// same information, σ = 1 cm per axis in translation and 0.5° in rotation, which is about the
+/// RPE of one keyframe step; the GN matrix only decides whether the registration is usable.
+fn edge_information(_gn: &Matrix6<f64>) -> Matrix6<f64> {
+    let t = 1.0 / (0.01f64 * 0.01);
+    let r = 1.0 / 0.5f64.to_radians().powi(2);
+    Matrix6::from_diagonal(&nalgebra::Vector6::new(t, t, t, r, r, r))
 }
 
 #[cfg(test)]
