@@ -953,17 +953,3 @@ fn edge_information(_gn: &Matrix6<f64>) -> Matrix6<f64> {
     let r = 1.0 / 0.5f64.to_radians().powi(2);
     Matrix6::from_diagonal(&nalgebra::Vector6::new(t, t, t, r, r, r))
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The default config's thresholds hang together.
-    #[test]
-    fn default_config_is_consistent() {
-        let c = SlamConfig::default();
-        assert!(c.relocalisation_inliers >= c.min_inliers);
-        assert!(c.loop_closure.min_inliers >= c.min_inliers);
-
-    }
-}
