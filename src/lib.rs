@@ -5,11 +5,13 @@
 //! | module | crate | what |
 //! |---|---|---|
 //! | [`core`] | `pvmap-core` | images, cameras, frames, SE(3), point clouds, sequence and file IO |
-//! | [`slam`] | `pvmap-slam` | graph-based RGB-D SLAM: the pose-graph back end (front end not implemented yet) |
+//! | [`slam`] | `pvmap-slam` | graph-based RGB-D SLAM: ORB front end, relocalisation, loop closure, pose graph |
 //! | [`semantics`] | `pvmap-semantics` | label sets, probability images, the `Segmenter` trait, the oracle, metrics |
 //! | [`map`] | `pvmap-map` | the semantic voxel map with Bayesian label fusion |
 //! | [`pvnet`] | `pvmap-pvnet` | the Pixel-Voxel network (not implemented yet) |
 //! | [`sim`] | `pvmap-sim` | synthetic indoor worlds with exact ground truth |
+//! | [`pipeline`] | `pvmap` | SLAM + any segmenter + the map, with a segmentation worker |
+//! | [`pictures`] | `pvmap` | PNG pictures of a run: trajectory, rendered map, confusion |
 //!
 //! ```no_run
 //! use pvmap::core::{Sequence, SequenceOptions};
@@ -23,6 +25,9 @@
 //! # Ok::<(), pvmap::core::Error>(())
 //! ```
 #![deny(missing_docs)]
+
+pub mod pipeline;
+pub mod pictures;
 
 pub use pvmap_core as core;
 pub use pvmap_map as map;

@@ -17,6 +17,11 @@ struct Args {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Map a sequence (default: the built-in synthetic living room): trajectory, semantic map,
+    /// pictures and a report.
+    Map(cli::map::MapArgs),
+    /// Score a finished run against ground truth.
+    Eval(cli::map::EvalArgs),
     /// Describe an RGB-D sequence: frames, timing, resolution, intrinsics, depth, ground truth.
     Info(cli::info::InfoArgs),
     /// Render a synthetic RGB-D sequence with exact poses, labels and a labelled 3D reference.
@@ -41,6 +46,8 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let result = match args.command {
+        Command::Map(a) => cli::map::run(&a),
+        Command::Eval(a) => cli::map::run_eval(&a),
         Command::Info(a) => cli::info::run(&a),
         Command::Synth(a) => cli::synth::run(&a),
         Command::Bench(b) => cli::bench::run(&b),

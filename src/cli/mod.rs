@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod info;
+pub mod map;
 pub mod sequence_args;
 pub mod synth;
 pub mod track;

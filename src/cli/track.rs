@@ -42,6 +42,23 @@ pub struct TrackArgs {
     /// Also run with loop closure and report both.
     #[arg(long)]
     loop_closure: bool,
+    /// Feature extractor: pvmap (pure Rust) or opencv (needs the `opencv` build feature).
+    #[arg(long, default_value = "pvmap")]
+    extractor: String,
+}
+
+fn make_slam(extractor: &str, camera: &PinholeCamera, config: SlamConfig) -> Result<Slam> {
+    match extractor {
+        "pvmap" => Ok(Slam::new(camera.clone(), config)?),
+        #[cfg(feature = "opencv")]
+        "opencv" => {
+            let orb = pvmap::slam::opencv_orb::OpencvOrb::new(&config.orb)?;
+            Ok(Slam::with_extractor(camera.clone(), config, Box::new(orb))?)
+        }
+        #[cfg(not(feature = "opencv"))]
+        "opencv" => bail!("--extractor opencv: this pvmap was built without the `opencv` feature"),
+        other => bail!("--extractor {other}: choose pvmap or opencv"),
+    }
 }
 
 struct RunResult {
@@ -97,6 +114,7 @@ fn blank_frame(frame: &RgbdFrame) -> RgbdFrame {
 
 /// Tracks `frames` (one thread for the front end; the measured times are per frame).
 fn run_slam(
+    extractor: &str,
     label: &str,
     camera: &PinholeCamera,
     frames: &[RgbdFrame],
@@ -112,7 +130,7 @@ fn run_slam(
             config.initial_world_from_camera = first.world_from_camera;
         }
     }
-    let mut slam = Slam::new(camera.clone(), config)?;
+    let mut slam = make_slam(extractor, camera, config)?;
     let mut track_ms = Vec::new();
     let mut mapping_ms = Vec::new();
     for frame in frames {
@@ -319,6 +337,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             }
         }
         let (odometry, _) = run_slam(
+            &args.extractor,
             &format!("{label} odometry"),
             &camera,
             &frames,
@@ -329,6 +348,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
         print_result(&odometry);
         if args.loop_closure {
             let (closed, _) = run_slam(
+                &args.extractor,
                 &format!("{label} loop-closure"),
                 &camera,
                 &frames,

@@ -27,6 +27,8 @@ pub mod features;
 pub mod g2o;
 pub mod lie;
 pub mod matching;
+#[cfg(feature = "opencv")]
+pub mod opencv_orb;
 pub mod place;
 pub mod pose_graph;
 pub mod ransac;

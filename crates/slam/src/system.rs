@@ -393,6 +393,16 @@ impl Slam {
         })
     }
 
+    /// Sets the first keyframe's pose (for example the ground truth's first pose, so the map
+    /// lives in its world); returns false, changing nothing, once a frame has been tracked.
+    pub fn set_initial_pose(&mut self, world_from_camera: Se3) -> bool {
+        if !self.keyframes.is_empty() {
+            return false;
+        }
+        self.config.initial_world_from_camera = world_from_camera;
+        true
+    }
+
     /// The camera.
     pub fn camera(&self) -> &PinholeCamera {
         &self.camera

@@ -1,0 +1,495 @@
+//! `pvmap map`: the main job — a sequence (or, with none, the built-in synthetic living room) in,
+//! a trajectory, a semantic map, pictures and a report out. `pvmap eval` scores a finished run.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use nalgebra::Vector3;
+use pvmap::core::{RgbdFrame, Sequence, Trajectory};
+use pvmap::map::{evaluate, PointColors, SemanticVoxelMap};
+use pvmap::pipeline::{Pipeline, PipelineConfig, PipelineOutput};
+use pvmap::semantics::{
+    ConfusionMatrix, FnSegmenter, LabelSet, OracleConfig, OracleSegmenter, ProbabilityImage,
+    Segmenter,
+};
+use pvmap::slam::eval::{absolute_trajectory_error, associate, relative_pose_error};
+use serde_json::{json, Value};
+
+use super::sequence_args::SequenceArgs;
+
+/// Arguments of `pvmap map`.
+#[derive(Debug, Args)]
+pub struct MapArgs {
+    /// The sequence folder; without it the built-in synthetic living room is rendered into
+    /// OUT/sequence and mapped.
+    sequence: Option<PathBuf>,
+    /// Segmenter: oracle (ground-truth labels with its default error model; needs labels/),
+    /// none (geometry only), or pvnet (the Pixel-Voxel network).
+    #[arg(long)]
+    segmenter: Option<String>,
+    /// Weights for --segmenter pvnet.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// A TOML config (see --print-config for every field and its default).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output folder.
+    #[arg(long, default_value = "pvmap_out")]
+    out: PathBuf,
+    /// Print the default config and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Frames of the built-in synthetic sequence.
+    #[arg(long, default_value_t = 900)]
+    frames: usize,
+    /// Intrinsics (preset or camera.toml) for a sequence without its own.
+    #[arg(long)]
+    camera: Option<String>,
+}
+
+/// Arguments of `pvmap eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A folder written by `pvmap map`.
+    #[arg(long)]
+    run: PathBuf,
+    /// Ground truth: a sequence folder (groundtruth.txt, labels/, gt_cloud.ply where present),
+    /// a folder holding only groundtruth.txt, or a bare TUM trajectory file.
+    #[arg(long)]
+    gt: PathBuf,
+}
+
+fn open_sequence(path: &Path, camera: &Option<String>) -> Result<Sequence> {
+    SequenceArgs {
+        sequence: path.to_path_buf(),
+        camera: camera.clone(),
+        depth_factor: None,
+        max_time_difference_s: 0.02,
+        frame_rate_hz: 30.0,
+    }
+    .open()
+}
+
+/// Label images of a sequence, by the colour image's timestamp (bits of the f64).
+fn label_index(sequence: &Sequence) -> Option<HashMap<u64, PathBuf>> {
+    let dir = sequence.root().join("labels");
+    if !dir.is_dir() {
+        return None;
+    }
+    Some(
+        sequence
+            .entries()
+            .iter()
+            .filter_map(|e| {
+                let name = e.rgb_path.file_name()?;
+                let p = dir.join(name);
+                p.is_file().then(|| (e.timestamp_s.to_bits(), p))
+            })
+            .collect(),
+    )
+}
+
+fn truth_lookup(index: HashMap<u64, PathBuf>) -> impl FnMut(&RgbdFrame) -> Option<pvmap::core::LabelImage> + Send {
+    move |frame: &RgbdFrame| {
+        let path = index.get(&frame.timestamp_s.to_bits())?;
+        match pvmap::core::io::images::read_labels(path) {
+            Ok(l) => Some(l),
+            Err(e) => {
+                tracing::warn!("{e}");
+                None
+            }
+        }
+    }
+}
+
+fn make_segmenter(
+    name: &str,
+    weights: &Option<PathBuf>,
+    labels_index: &Option<HashMap<u64, PathBuf>>,
+) -> Result<Box<dyn Segmenter>> {
+    let labels = LabelSet::sun_rgbd_37();
+    match name {
+        "oracle" => {
+            let Some(index) = labels_index.clone() else {
+                bail!("--segmenter oracle needs the sequence's labels/ folder, which is missing");
+            };
+            Ok(Box::new(OracleSegmenter::new(
+                labels,
+                OracleConfig::default(),
+                Box::new(truth_lookup(index)),
+            )))
+        }
+        "none" => {
+            let classes = labels.len();
+            Ok(Box::new(FnSegmenter::new("none", labels, move |f: &RgbdFrame, _: &_| {
+                ProbabilityImage::uniform(f.width(), f.height(), classes)
+            })))
+        }
+        "pvnet" => {
+            let w = weights
+                .as_ref()
+                .map_or("no --weights".to_string(), |p| p.display().to_string());
+            bail!(
+                "--segmenter pvnet ({w}): the Pixel-Voxel network is not implemented yet (issue #7); \
+                 use oracle or none"
+            )
+        }
+        other => bail!("--segmenter {other}: choose oracle, none or pvnet"),
+    }
+}
+
+/// Runs `pvmap map`.
+pub fn run(args: &MapArgs) -> Result<ExitCode> {
+    if args.print_config {
+        print!("{}", PipelineConfig::default_toml());
+        return Ok(ExitCode::SUCCESS);
+    }
+    let config = match &args.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read config {}", p.display()))?;
+            PipelineConfig::from_toml(&text, p)?
+        }
+        None => PipelineConfig::default(),
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let sequence_path = match &args.sequence {
+        Some(p) => p.clone(),
+        None => synthesize_default(&args.out.join("sequence"), args.frames)?,
+    };
+    let sequence = open_sequence(&sequence_path, &args.camera)?;
+    if sequence.is_empty() {
+        bail!("{}: the sequence has no frames", sequence_path.display());
+    }
+    let labels_index = label_index(&sequence);
+    let segmenter_name = args.segmenter.clone().unwrap_or_else(|| {
+        if labels_index.is_some() { "oracle" } else { "none" }.to_string()
+    });
+    let mut notes: Vec<String> = Vec::new();
+    if labels_index.is_none() {
+        notes.push("no labels/ folder: 2D segmentation scores are off".into());
+    }
+    let segmenter = make_segmenter(&segmenter_name, &args.weights, &labels_index)?;
+    let truth = labels_index
+        .clone()
+        .map(|i| Box::new(truth_lookup(i)) as pvmap::pipeline::LabelTruth);
+    let mut pipeline = Pipeline::with_truth(sequence.camera().clone(), config, segmenter, truth)?;
+    // Start at the ground truth's first pose so the map lives in the ground truth's world.
+    if let Some(pose) = sequence.ground_truth_pose(0, 0.02) {
+        pipeline.set_initial_pose(pose);
+    }
+
+    let interrupted = Arc::new(AtomicBool::new(false));
+    {
+        let flag = interrupted.clone();
+        // A second handler cannot be installed (e.g. in tests calling run twice): ignore.
+        let _ = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst));
+    }
+    // Frames are decoded on a second thread, a few ahead.
+    let (tx, rx) = std::sync::mpsc::sync_channel(8);
+    let loader_sequence = sequence.clone();
+    let loader = std::thread::spawn(move || {
+        for i in 0..loader_sequence.len() {
+            if tx.send((i, loader_sequence.load_frame(i))).is_err() {
+                break;
+            }
+        }
+    });
+    let progress = indicatif::ProgressBar::new(sequence.len() as u64);
+    progress.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} frames {per_sec} {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let start = Instant::now();
+    let mut skipped: Vec<String> = Vec::new();
+    for (i, frame) in rx {
+        if interrupted.load(Ordering::SeqCst) {
+            notes.push(format!("interrupted at frame {i}: outputs hold what was done"));
+            break;
+        }
+        match frame {
+            Ok(frame) => match pipeline.push(frame) {
+                Ok(_) => {}
+                Err(pvmap::pipeline::PipelineError::Slam(e)) => {
+                    skipped.push(format!("frame {i}: {e}"));
+                }
+                Err(e) => return Err(e.into()),
+            },
+            Err(e) => skipped.push(format!("frame {i}: {e}")),
+        }
+        let s = pipeline.stats();
+        progress.set_position(i as u64 + 1);
+        progress.set_message(format!("{} keyframes {} loops {} lost", s.keyframes, s.loop_closures, s.lost));
+    }
+    let _ = loader.join();
+    progress.finish_and_clear();
+    let output = pipeline.finish()?;
+    let wall_s = start.elapsed().as_secs_f64();
+    for s in &skipped {
+        eprintln!("skipped {s}");
+    }
+    let report = write_outputs(&args.out, &sequence, &output, wall_s, &segmenter_name, &skipped, &notes)?;
+    println!("{}", serde_json::to_string_pretty(&report["summary"])?);
+    println!("outputs in {}", args.out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn synthesize_default(out: &Path, frames: usize) -> Result<PathBuf> {
+    use pvmap::sim::{synthesize, SynthConfig};
+    if out.join("rgb.txt").is_file() && out.join("gt_cloud.ply").is_file() {
+        eprintln!("using the synthetic sequence already in {}", out.display());
+        return Ok(out.to_path_buf());
+    }
+    eprintln!("rendering the built-in synthetic living room ({frames} frames) into {}", out.display());
+    let config = SynthConfig {
+        frames,
+        ..SynthConfig::default()
+    };
+    let bar = indicatif::ProgressBar::new(frames as u64);
+    synthesize(&config, out, &mut |done, _| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    Ok(out.to_path_buf())
+}
+
+/// ATE/RPE of `estimate` against `gt` as JSON, with per-pose errors for the picture.
+fn trajectory_scores(estimate: &Trajectory, gt: &Trajectory, rate_hz: f64) -> (Value, Option<Vec<f64>>) {
+    let pairs = associate(gt, estimate, 0.01);
+    if pairs.len() < 3 {
+        return (json!({"note": "fewer than 3 poses associate with the ground truth"}), None);
+    }
+    let Ok((ate, align)) = absolute_trajectory_error(&pairs, false) else {
+        return (json!({"note": "cannot align the trajectory"}), None);
+    };
+    let errors: Vec<f64> = pairs
+        .iter()
+        .map(|(g, e)| {
+            (align.apply(&nalgebra::Point3::from(e.translation.vector))
+                - nalgebra::Point3::from(g.translation.vector))
+            .norm()
+        })
+        .collect();
+    let delta = rate_hz.round().max(1.0) as usize;
+    let rpe = relative_pose_error(&pairs, delta).ok();
+    (
+        json!({
+            "associated_poses": pairs.len(),
+            "ate_rmse_m": ate.rmse,
+            "ate_median_m": ate.median,
+            "ate_max_m": ate.max,
+            "rpe_delta_frames": delta,
+            "rpe_rmse_m": rpe.map(|r| r.rmse),
+            "rpe_median_m": rpe.map(|r| r.median),
+        }),
+        Some(errors),
+    )
+}
+
+fn map_scores(map: &SemanticVoxelMap, gt_cloud: &Path, labels: &LabelSet) -> Value {
+    match pvmap::core::read_ply(gt_cloud) {
+        Ok(cloud) => match evaluate(map, &cloud, labels.void()) {
+            Ok(e) => json!({
+                "mean_iou_3d": e.mean_iou,
+                "mean_iou_3d_present": e.confusion.mean_iou_present(),
+                "accuracy_3d": e.confusion.pixel_accuracy(),
+                "geometric_accuracy_m": e.accuracy_m,
+                "completeness": e.completeness,
+            }),
+            Err(e) => json!({"note": format!("3D evaluation failed: {e}")}),
+        },
+        Err(e) => json!({"note": format!("{e}")}),
+    }
+}
+
+fn confusion_scores(c: &ConfusionMatrix) -> Value {
+    json!({
+        "pixel_accuracy": c.pixel_accuracy(),
+        "mean_iou": c.mean_iou(),
+        "mean_iou_present": c.mean_iou_present(),
+    })
+}
+
+fn write_outputs(
+    out: &Path,
+    sequence: &Sequence,
+    output: &PipelineOutput,
+    wall_s: f64,
+    segmenter: &str,
+    skipped: &[String],
+    notes: &[String],
+) -> Result<Value> {
+    output.trajectory.write_tum(out.join("trajectory.tum"))?;
+    let keyframes = Trajectory::new(
+        output
+            .keyframes
+            .iter()
+            .map(|k| pvmap::core::StampedPose {
+                timestamp_s: k.timestamp_s,
+                world_from_camera: k.world_from_camera,
+            })
+            .collect(),
+    )?;
+    keyframes.write_tum(out.join("keyframes.tum"))?;
+    output.map.save(out.join("map.pvmap"))?;
+    output
+        .map
+        .write_ply(out.join("map.ply"), &output.labels, PointColors::Label)?;
+
+    let rate = sequence.frame_rate_hz().unwrap_or(30.0);
+    let gt = sequence.ground_truth();
+    let (trajectory_json, errors) = match gt {
+        Some(gt) => trajectory_scores(&output.trajectory, gt, rate),
+        None => (json!({"note": "no ground truth: trajectory metrics are off"}), None),
+    };
+    let gt_cloud = sequence.root().join("gt_cloud.ply");
+    let map_json = if gt_cloud.is_file() {
+        map_scores(&output.map, &gt_cloud, &output.labels)
+    } else {
+        json!({"note": "no gt_cloud.ply: 3D metrics are off"})
+    };
+    let seg_json = output
+        .confusion_2d
+        .as_ref()
+        .map_or(json!({"note": "no labels: 2D metrics are off"}), confusion_scores);
+
+    // Pictures.
+    let first = output
+        .keyframes
+        .first()
+        .map(|k| k.world_from_camera)
+        .unwrap_or_else(pvmap::core::Se3::identity);
+    let up = first.rotation * Vector3::new(0.0, -1.0, 0.0);
+    let forward = first.rotation * Vector3::z();
+    pvmap::pictures::trajectory_top_view(&output.trajectory, gt, errors.as_deref(), &up, &out.join("trajectory.png"))?;
+    pvmap::pictures::render_map(&output.map, &output.labels, &up, &forward, &out.join("map.png"))?;
+    let confusion_classes = match &output.confusion_2d {
+        Some(c) => Some(pvmap::pictures::confusion_picture(c, &out.join("confusion.png"))?),
+        None => None,
+    };
+
+    let s = output.stats;
+    let report = json!({
+        "summary": {
+            "sequence": sequence.root().display().to_string(),
+            "segmenter": segmenter,
+            "frames": s.frames,
+            "tracked": s.tracked,
+            "lost": s.lost,
+            "skipped_frames": skipped.len(),
+            "keyframes": s.keyframes,
+            "loop_closures": s.loop_closures,
+            "wall_s": wall_s,
+            "frames_per_s": s.frames as f64 / wall_s.max(1e-9),
+            "ate_rmse_m": trajectory_json.get("ate_rmse_m"),
+            "mean_iou_3d": map_json.get("mean_iou_3d"),
+            "mean_iou_3d_present": map_json.get("mean_iou_3d_present"),
+        },
+        "tracking": {
+            "relocalisations": s.relocalisations,
+            "trajectory": trajectory_json,
+        },
+        "segmentation": {
+            "segmented_keyframes": s.segmented,
+            "delayed_keyframes": s.delayed,
+            "map_reanchors": s.reanchors,
+            "scores_2d": seg_json,
+            "confusion_png_classes": confusion_classes,
+        },
+        "map": {
+            "voxels": output.map.voxel_count(),
+            "voxel_size_m": output.map.config().voxel_size_m,
+            "scores_3d": map_json,
+        },
+        "skipped": skipped,
+        "notes": notes,
+    });
+    pvmap::core::io::write_atomic(&out.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    let md = format!(
+        "# pvmap run\n\nSequence `{}`, segmenter `{}`.\n\n\
+         | | |\n|---|---|\n\
+         | frames / tracked / lost / skipped | {} / {} / {} / {} |\n\
+         | keyframes / loop closures / relocalisations | {} / {} / {} |\n\
+         | wall time | {:.1} s ({:.1} frames/s) |\n\
+         | ATE RMSE | {} |\n| RPE over 1 s (median) | {} |\n\
+         | 2D mIoU (keyframes, classes present) | {} |\n| 3D mIoU (classes present) | {} |\n\
+         | voxels | {} |\n| keyframes segmented / delayed | {} / {} |\n\n\
+         Pictures: `trajectory.png` (from above: ground truth grey, estimate green → red with \
+         its ATE error; the bar is 1 m), `map.png` (the map's voxels in label colours from a \
+         virtual camera), `confusion.png` (rows: truth, columns: prediction, over the classes \
+         listed in report.json).\n\n{}{}",
+        sequence.root().display(),
+        segmenter,
+        s.frames,
+        s.tracked,
+        s.lost,
+        skipped.len(),
+        s.keyframes,
+        s.loop_closures,
+        s.relocalisations,
+        wall_s,
+        s.frames as f64 / wall_s.max(1e-9),
+        fmt_m(trajectory_json.get("ate_rmse_m")),
+        fmt_m(trajectory_json.get("rpe_median_m")),
+        fmt_pct(seg_json.get("mean_iou_present")),
+        fmt_pct(map_json.get("mean_iou_3d_present")),
+        output.map.voxel_count(),
+        s.segmented,
+        s.delayed,
+        notes.iter().map(|n| format!("- {n}\n")).collect::<String>(),
+        skipped.iter().map(|n| format!("- skipped {n}\n")).collect::<String>(),
+    );
+    pvmap::core::io::write_atomic(&out.join("report.md"), md.as_bytes())?;
+    Ok(report)
+}
+
+fn fmt_m(v: Option<&Value>) -> String {
+    v.and_then(Value::as_f64)
+        .map_or("n/a".into(), |x| format!("{:.2} cm", x * 100.0))
+}
+
+fn fmt_pct(v: Option<&Value>) -> String {
+    v.and_then(Value::as_f64)
+        .map_or("n/a".into(), |x| format!("{:.1} %", x * 100.0))
+}
+
+/// Runs `pvmap eval`.
+pub fn run_eval(args: &EvalArgs) -> Result<ExitCode> {
+    let estimate = Trajectory::read_tum(args.run.join("trajectory.tum"))?;
+    let (gt, root) = if args.gt.is_file() {
+        (Some(Trajectory::read_tum(&args.gt)?), None)
+    } else if args.gt.join("rgb.txt").is_file() || args.gt.join("color").is_dir() {
+        let seq = open_sequence(&args.gt, &None)?;
+        (seq.ground_truth().cloned(), Some(args.gt.clone()))
+    } else if args.gt.join("groundtruth.txt").is_file() {
+        (Some(Trajectory::read_tum(args.gt.join("groundtruth.txt"))?), None)
+    } else {
+        bail!("--gt {}: neither a trajectory file nor a folder with groundtruth.txt", args.gt.display());
+    };
+    let mut result = json!({});
+    match &gt {
+        Some(gt) => result["trajectory"] = trajectory_scores(&estimate, gt, 30.0).0,
+        None => result["trajectory"] = json!({"note": "no ground truth trajectory"}),
+    }
+    if let Some(root) = root {
+        let cloud = root.join("gt_cloud.ply");
+        let map_path = args.run.join("map.pvmap");
+        if cloud.is_file() && map_path.is_file() {
+            let map = SemanticVoxelMap::load(&map_path)?;
+            result["map"] = map_scores(&map, &cloud, &LabelSet::sun_rgbd_37());
+        } else {
+            result["map"] = json!({"note": "no gt_cloud.ply or map.pvmap: 3D metrics are off"});
+        }
+    }
+    let text = serde_json::to_string_pretty(&result)?;
+    pvmap::core::io::write_atomic(&args.run.join("eval.json"), text.as_bytes())?;
+    println!("{text}");
+    Ok(ExitCode::SUCCESS)
+}
