@@ -37,7 +37,7 @@ fn track(c: &mut Criterion) {
     c.bench_function("track_second_frame_640x480", |b| {
         b.iter_batched(
             || {
-                let mut slam = Slam::new(sequence.camera().clone(), SlamConfig::default())
+                let mut slam = Slam::new(*sequence.camera(), SlamConfig::default())
                     .unwrap_or_else(|e| panic!("{e}"));
                 slam.track(&frames[0]).unwrap_or_else(|e| panic!("{e}"));
                 slam
@@ -48,9 +48,15 @@ fn track(c: &mut Criterion) {
     });
 }
 
-criterion_group! {
-    name = benches;
-    config = Criterion::default().sample_size(30);
-    targets = orb, track
+// criterion_group! generates an undocumented function.
+#[allow(missing_docs)]
+mod group {
+    use super::*;
+    criterion_group! {
+        name = benches;
+        config = Criterion::default().sample_size(30);
+        targets = orb, track
+    }
 }
+use group::benches;
 criterion_main!(benches);

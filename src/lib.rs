@@ -26,8 +26,8 @@
 //! ```
 #![deny(missing_docs)]
 
-pub mod pipeline;
 pub mod pictures;
+pub mod pipeline;
 
 pub use pvmap_core as core;
 pub use pvmap_map as map;

@@ -80,7 +80,11 @@ pub fn trajectory_top_view(
         let t = p.translation.vector;
         (t.dot(&ax), t.dot(&ay))
     };
-    let mut all: Vec<(f64, f64)> = estimate.poses().iter().map(|p| project(&p.world_from_camera)).collect();
+    let mut all: Vec<(f64, f64)> = estimate
+        .poses()
+        .iter()
+        .map(|p| project(&p.world_from_camera))
+        .collect();
     if let Some(gt) = ground_truth {
         all.extend(gt.poses().iter().map(|p| project(&p.world_from_camera)));
     }
@@ -197,7 +201,10 @@ pub fn render_map(
 
 /// The confusion matrix, rows (truth) normalised, over the classes present in truth or
 /// prediction: white 0 → dark blue 1, 16 px a cell; the class order is the label set's.
-pub fn confusion_picture(confusion: &ConfusionMatrix, path: &Path) -> Result<Vec<u16>, PictureError> {
+pub fn confusion_picture(
+    confusion: &ConfusionMatrix,
+    path: &Path,
+) -> Result<Vec<u16>, PictureError> {
     let k = confusion.classes();
     let present: Vec<u16> = (0..k as u16)
         .filter(|&c| (0..k as u16).any(|o| confusion.count(c, o) > 0 || confusion.count(o, c) > 0))

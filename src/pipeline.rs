@@ -361,7 +361,7 @@ impl Pipeline {
         mut truth: Option<LabelTruth>,
     ) -> Result<Self> {
         config.validate()?;
-        let slam = Slam::new(camera.clone(), config.slam_config())?;
+        let slam = Slam::new(camera, config.slam_config())?;
         let labels = segmenter.label_set().clone();
         let mut map = SemanticVoxelMap::new(config.map_config(), labels.len())?;
         let (jobs, job_rx) = mpsc::sync_channel::<Job>(config.queue);
@@ -394,8 +394,14 @@ impl Pipeline {
                                         .map_err(|e| e.to_string())?;
                                 }
                             }
-                            map.integrate(id as u64, &world_from_camera, &frame, &camera, &probabilities)
-                                .map_err(|e| e.to_string())?;
+                            map.integrate(
+                                id as u64,
+                                &world_from_camera,
+                                &frame,
+                                &camera,
+                                &probabilities,
+                            )
+                            .map_err(|e| e.to_string())?;
                             let _ = result_tx.send(Ok(WorkerResult { keyframe: id }));
                         }
                         Job::Reanchor(poses) => {

@@ -53,10 +53,13 @@ fn redwood_pairs_match_ground_truth() {
     let root = common::fixture("redwood_5");
     let sequence = Sequence::open(&root, &SequenceOptions::default()).unwrap();
     let gt = sequence.ground_truth().unwrap().clone();
-    let mut slam = Slam::new(sequence.camera().clone(), SlamConfig::default()).unwrap();
+    let mut slam = Slam::new(*sequence.camera(), SlamConfig::default()).unwrap();
     for frame in sequence.frames() {
         let outcome = slam.track(&frame.unwrap()).unwrap();
-        assert!(!matches!(outcome.state, TrackingState::Lost(_)), "{outcome:?}");
+        assert!(
+            !matches!(outcome.state, TrackingState::Lost(_)),
+            "{outcome:?}"
+        );
     }
     let pairs = associate(&gt, &slam.trajectory(), 0.01);
     assert_eq!(pairs.len(), 5);
@@ -76,7 +79,7 @@ fn redwood_pairs_match_ground_truth() {
 fn synthetic_odometry_is_accurate_and_deterministic() {
     let (config, frames, gt) = synthetic(150, 3);
     let run = || {
-        let mut slam = Slam::new(config.camera.clone(), SlamConfig::default()).unwrap();
+        let mut slam = Slam::new(config.camera, SlamConfig::default()).unwrap();
         for f in &frames {
             let o = slam.track(f).unwrap();
             assert!(!matches!(o.state, TrackingState::Lost(_)), "{o:?}");
@@ -98,7 +101,7 @@ fn synthetic_odometry_is_accurate_and_deterministic() {
 #[test]
 fn bad_frames_are_lost_then_relocalised() {
     let (config, frames, gt) = synthetic(60, 5);
-    let mut slam = Slam::new(config.camera.clone(), SlamConfig::default()).unwrap();
+    let mut slam = Slam::new(config.camera, SlamConfig::default()).unwrap();
     let (w, h) = (config.camera.width, config.camera.height);
     for (i, f) in frames.iter().enumerate() {
         if (30..35).contains(&i) {

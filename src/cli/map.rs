@@ -95,7 +95,9 @@ fn label_index(sequence: &Sequence) -> Option<HashMap<u64, PathBuf>> {
     )
 }
 
-fn truth_lookup(index: HashMap<u64, PathBuf>) -> impl FnMut(&RgbdFrame) -> Option<pvmap::core::LabelImage> + Send {
+fn truth_lookup(
+    index: HashMap<u64, PathBuf>,
+) -> impl FnMut(&RgbdFrame) -> Option<pvmap::core::LabelImage> + Send {
     move |frame: &RgbdFrame| {
         let path = index.get(&frame.timestamp_s.to_bits())?;
         match pvmap::core::io::images::read_labels(path) {
@@ -127,9 +129,13 @@ fn make_segmenter(
         }
         "none" => {
             let classes = labels.len();
-            Ok(Box::new(FnSegmenter::new("none", labels, move |f: &RgbdFrame, _: &_| {
-                ProbabilityImage::uniform(f.width(), f.height(), classes)
-            })))
+            Ok(Box::new(FnSegmenter::new(
+                "none",
+                labels,
+                move |f: &RgbdFrame, _: &_| {
+                    ProbabilityImage::uniform(f.width(), f.height(), classes)
+                },
+            )))
         }
         "pvnet" => {
             let w = weights
@@ -170,7 +176,12 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     }
     let labels_index = label_index(&sequence);
     let segmenter_name = args.segmenter.clone().unwrap_or_else(|| {
-        if labels_index.is_some() { "oracle" } else { "none" }.to_string()
+        if labels_index.is_some() {
+            "oracle"
+        } else {
+            "none"
+        }
+        .to_string()
     });
     let mut notes: Vec<String> = Vec::new();
     if labels_index.is_none() {
@@ -180,7 +191,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     let truth = labels_index
         .clone()
         .map(|i| Box::new(truth_lookup(i)) as pvmap::pipeline::LabelTruth);
-    let mut pipeline = Pipeline::with_truth(sequence.camera().clone(), config, segmenter, truth)?;
+    let mut pipeline = Pipeline::with_truth(*sequence.camera(), config, segmenter, truth)?;
     // Start at the ground truth's first pose so the map lives in the ground truth's world.
     if let Some(pose) = sequence.ground_truth_pose(0, 0.02) {
         pipeline.set_initial_pose(pose);
@@ -204,16 +215,16 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     });
     let progress = indicatif::ProgressBar::new(sequence.len() as u64);
     progress.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} frames {per_sec} {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames {per_sec} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let start = Instant::now();
     let mut skipped: Vec<String> = Vec::new();
     for (i, frame) in rx {
         if interrupted.load(Ordering::SeqCst) {
-            notes.push(format!("interrupted at frame {i}: outputs hold what was done"));
+            notes.push(format!(
+                "interrupted at frame {i}: outputs hold what was done"
+            ));
             break;
         }
         match frame {
@@ -228,7 +239,10 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         }
         let s = pipeline.stats();
         progress.set_position(i as u64 + 1);
-        progress.set_message(format!("{} keyframes {} loops {} lost", s.keyframes, s.loop_closures, s.lost));
+        progress.set_message(format!(
+            "{} keyframes {} loops {} lost",
+            s.keyframes, s.loop_closures, s.lost
+        ));
     }
     let _ = loader.join();
     progress.finish_and_clear();
@@ -237,7 +251,15 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     for s in &skipped {
         eprintln!("skipped {s}");
     }
-    let report = write_outputs(&args.out, &sequence, &output, wall_s, &segmenter_name, &skipped, &notes)?;
+    let report = write_outputs(
+        &args.out,
+        &sequence,
+        &output,
+        wall_s,
+        &segmenter_name,
+        &skipped,
+        &notes,
+    )?;
     println!("{}", serde_json::to_string_pretty(&report["summary"])?);
     println!("outputs in {}", args.out.display());
     Ok(ExitCode::SUCCESS)
@@ -249,7 +271,10 @@ fn synthesize_default(out: &Path, frames: usize) -> Result<PathBuf> {
         eprintln!("using the synthetic sequence already in {}", out.display());
         return Ok(out.to_path_buf());
     }
-    eprintln!("rendering the built-in synthetic living room ({frames} frames) into {}", out.display());
+    eprintln!(
+        "rendering the built-in synthetic living room ({frames} frames) into {}",
+        out.display()
+    );
     let config = SynthConfig {
         frames,
         ..SynthConfig::default()
@@ -261,10 +286,17 @@ fn synthesize_default(out: &Path, frames: usize) -> Result<PathBuf> {
 }
 
 /// ATE/RPE of `estimate` against `gt` as JSON, with per-pose errors for the picture.
-fn trajectory_scores(estimate: &Trajectory, gt: &Trajectory, rate_hz: f64) -> (Value, Option<Vec<f64>>) {
+fn trajectory_scores(
+    estimate: &Trajectory,
+    gt: &Trajectory,
+    rate_hz: f64,
+) -> (Value, Option<Vec<f64>>) {
     let pairs = associate(gt, estimate, 0.01);
     if pairs.len() < 3 {
-        return (json!({"note": "fewer than 3 poses associate with the ground truth"}), None);
+        return (
+            json!({"note": "fewer than 3 poses associate with the ground truth"}),
+            None,
+        );
     }
     let Ok((ate, align)) = absolute_trajectory_error(&pairs, false) else {
         return (json!({"note": "cannot align the trajectory"}), None);
@@ -300,6 +332,8 @@ fn map_scores(map: &SemanticVoxelMap, gt_cloud: &Path, labels: &LabelSet) -> Val
                 "mean_iou_3d": e.mean_iou,
                 "mean_iou_3d_present": e.confusion.mean_iou_present(),
                 "accuracy_3d": e.confusion.pixel_accuracy(),
+                "mean_iou_3d_observed": e.observed_confusion.mean_iou_present(),
+                "accuracy_3d_observed": e.observed_confusion.pixel_accuracy(),
                 "geometric_accuracy_m": e.accuracy_m,
                 "completeness": e.completeness,
             }),
@@ -347,7 +381,10 @@ fn write_outputs(
     let gt = sequence.ground_truth();
     let (trajectory_json, errors) = match gt {
         Some(gt) => trajectory_scores(&output.trajectory, gt, rate),
-        None => (json!({"note": "no ground truth: trajectory metrics are off"}), None),
+        None => (
+            json!({"note": "no ground truth: trajectory metrics are off"}),
+            None,
+        ),
     };
     let gt_cloud = sequence.root().join("gt_cloud.ply");
     let map_json = if gt_cloud.is_file() {
@@ -355,10 +392,10 @@ fn write_outputs(
     } else {
         json!({"note": "no gt_cloud.ply: 3D metrics are off"})
     };
-    let seg_json = output
-        .confusion_2d
-        .as_ref()
-        .map_or(json!({"note": "no labels: 2D metrics are off"}), confusion_scores);
+    let seg_json = output.confusion_2d.as_ref().map_or(
+        json!({"note": "no labels: 2D metrics are off"}),
+        confusion_scores,
+    );
 
     // Pictures.
     let first = output
@@ -368,10 +405,25 @@ fn write_outputs(
         .unwrap_or_else(pvmap::core::Se3::identity);
     let up = first.rotation * Vector3::new(0.0, -1.0, 0.0);
     let forward = first.rotation * Vector3::z();
-    pvmap::pictures::trajectory_top_view(&output.trajectory, gt, errors.as_deref(), &up, &out.join("trajectory.png"))?;
-    pvmap::pictures::render_map(&output.map, &output.labels, &up, &forward, &out.join("map.png"))?;
+    pvmap::pictures::trajectory_top_view(
+        &output.trajectory,
+        gt,
+        errors.as_deref(),
+        &up,
+        &out.join("trajectory.png"),
+    )?;
+    pvmap::pictures::render_map(
+        &output.map,
+        &output.labels,
+        &up,
+        &forward,
+        &out.join("map.png"),
+    )?;
     let confusion_classes = match &output.confusion_2d {
-        Some(c) => Some(pvmap::pictures::confusion_picture(c, &out.join("confusion.png"))?),
+        Some(c) => Some(pvmap::pictures::confusion_picture(
+            c,
+            &out.join("confusion.png"),
+        )?),
         None => None,
     };
 
@@ -391,6 +443,8 @@ fn write_outputs(
             "ate_rmse_m": trajectory_json.get("ate_rmse_m"),
             "mean_iou_3d": map_json.get("mean_iou_3d"),
             "mean_iou_3d_present": map_json.get("mean_iou_3d_present"),
+            "mean_iou_3d_observed": map_json.get("mean_iou_3d_observed"),
+            "completeness": map_json.get("completeness"),
         },
         "tracking": {
             "relocalisations": s.relocalisations,
@@ -411,7 +465,10 @@ fn write_outputs(
         "skipped": skipped,
         "notes": notes,
     });
-    pvmap::core::io::write_atomic(&out.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    pvmap::core::io::write_atomic(
+        &out.join("report.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
     let md = format!(
         "# pvmap run\n\nSequence `{}`, segmenter `{}`.\n\n\
          | | |\n|---|---|\n\
@@ -420,6 +477,7 @@ fn write_outputs(
          | wall time | {:.1} s ({:.1} frames/s) |\n\
          | ATE RMSE | {} |\n| RPE over 1 s (median) | {} |\n\
          | 2D mIoU (keyframes, classes present) | {} |\n| 3D mIoU (classes present) | {} |\n\
+         | 3D mIoU over observed surfaces / completeness | {} / {} |\n\
          | voxels | {} |\n| keyframes segmented / delayed | {} / {} |\n\n\
          Pictures: `trajectory.png` (from above: ground truth grey, estimate green → red with \
          its ATE error; the bar is 1 m), `map.png` (the map's voxels in label colours from a \
@@ -440,11 +498,16 @@ fn write_outputs(
         fmt_m(trajectory_json.get("rpe_median_m")),
         fmt_pct(seg_json.get("mean_iou_present")),
         fmt_pct(map_json.get("mean_iou_3d_present")),
+        fmt_pct(map_json.get("mean_iou_3d_observed")),
+        fmt_pct(map_json.get("completeness")),
         output.map.voxel_count(),
         s.segmented,
         s.delayed,
         notes.iter().map(|n| format!("- {n}\n")).collect::<String>(),
-        skipped.iter().map(|n| format!("- skipped {n}\n")).collect::<String>(),
+        skipped
+            .iter()
+            .map(|n| format!("- skipped {n}\n"))
+            .collect::<String>(),
     );
     pvmap::core::io::write_atomic(&out.join("report.md"), md.as_bytes())?;
     Ok(report)
@@ -469,9 +532,15 @@ pub fn run_eval(args: &EvalArgs) -> Result<ExitCode> {
         let seq = open_sequence(&args.gt, &None)?;
         (seq.ground_truth().cloned(), Some(args.gt.clone()))
     } else if args.gt.join("groundtruth.txt").is_file() {
-        (Some(Trajectory::read_tum(args.gt.join("groundtruth.txt"))?), None)
+        (
+            Some(Trajectory::read_tum(args.gt.join("groundtruth.txt"))?),
+            None,
+        )
     } else {
-        bail!("--gt {}: neither a trajectory file nor a folder with groundtruth.txt", args.gt.display());
+        bail!(
+            "--gt {}: neither a trajectory file nor a folder with groundtruth.txt",
+            args.gt.display()
+        );
     };
     let mut result = json!({});
     match &gt {

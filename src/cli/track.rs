@@ -49,17 +49,26 @@ pub struct TrackArgs {
 
 fn make_slam(extractor: &str, camera: &PinholeCamera, config: SlamConfig) -> Result<Slam> {
     match extractor {
-        "pvmap" => Ok(Slam::new(camera.clone(), config)?),
+        "pvmap" => Ok(Slam::new(*camera, config)?),
         #[cfg(feature = "opencv")]
         "opencv" => {
             let orb = pvmap::slam::opencv_orb::OpencvOrb::new(&config.orb)?;
-            Ok(Slam::with_extractor(camera.clone(), config, Box::new(orb))?)
+            Ok(Slam::with_extractor(*camera, config, Box::new(orb))?)
         }
         #[cfg(not(feature = "opencv"))]
         "opencv" => bail!("--extractor opencv: this pvmap was built without the `opencv` feature"),
         other => bail!("--extractor {other}: choose pvmap or opencv"),
     }
 }
+
+/// A sequence to track: label, camera, frames, ground truth, frame rate.
+type Run = (
+    String,
+    PinholeCamera,
+    Vec<RgbdFrame>,
+    Option<Trajectory>,
+    f64,
+);
 
 struct RunResult {
     label: String,
@@ -98,8 +107,10 @@ fn parse_blank(spec: &Option<String>) -> Result<Option<(usize, usize)>> {
         .split_once(':')
         .with_context(|| format!("--blank {s}: expected FROM:COUNT"))?;
     Ok(Some((
-        a.parse().with_context(|| format!("--blank {s}: FROM is not a number"))?,
-        b.parse().with_context(|| format!("--blank {s}: COUNT is not a number"))?,
+        a.parse()
+            .with_context(|| format!("--blank {s}: FROM is not a number"))?,
+        b.parse()
+            .with_context(|| format!("--blank {s}: COUNT is not a number"))?,
     )))
 }
 
@@ -185,9 +196,11 @@ fn run_slam(
                 continue;
             };
             let truth = a.world_from_camera.inverse() * b.world_from_camera;
-            let edge = slam.graph().edges.iter().find(|e| {
-                e.from == closure.matched && e.to == closure.keyframe
-            });
+            let edge = slam
+                .graph()
+                .edges
+                .iter()
+                .find(|e| e.from == closure.matched && e.to == closure.keyframe);
             if let Some(e) = edge {
                 let err = truth.inverse() * e.measurement;
                 if err.translation.vector.norm() > 0.10 || err.rotation.angle().to_degrees() > 5.0 {
@@ -244,7 +257,7 @@ fn print_result(r: &RunResult) {
 /// Runs `pvmap bench track`.
 pub fn run(args: &TrackArgs) -> Result<ExitCode> {
     let blank = parse_blank(&args.blank)?;
-    let mut runs: Vec<(String, PinholeCamera, Vec<RgbdFrame>, Option<Trajectory>, f64)> = Vec::new();
+    let mut runs: Vec<Run> = Vec::new();
     if let Some(path) = &args.sequence {
         let sequence = SequenceArgs {
             sequence: path.clone(),
@@ -264,7 +277,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
         let rate = sequence.frame_rate_hz().unwrap_or(30.0);
         runs.push((
             path.display().to_string(),
-            sequence.camera().clone(),
+            *sequence.camera(),
             frames,
             sequence.ground_truth().cloned(),
             rate,
@@ -276,9 +289,17 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
         use rayon::prelude::*;
         ensure!(args.frames >= 2, "--frames must be at least 2");
         let kind = TrajectoryKind::from_name(&args.trajectory).with_context(|| {
-            format!("--trajectory {}: choose loop, sweep or hard", args.trajectory)
+            format!(
+                "--trajectory {}: choose loop, sweep or hard",
+                args.trajectory
+            )
         })?;
-        for name in args.scenes.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        for name in args
+            .scenes
+            .split(',')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+        {
             let Some(preset) = ScenePreset::from_name(name) else {
                 bail!("--scenes {name}: choose living-room, bedroom, office or random");
             };
@@ -319,7 +340,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             )?;
             runs.push((
                 format!("{}/{}", preset.name(), args.trajectory),
-                config.camera.clone(),
+                config.camera,
                 frames,
                 Some(gt),
                 config.frame_rate_hz,

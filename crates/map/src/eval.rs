@@ -3,6 +3,8 @@
 //! - **Semantics**: every ground-truth point takes the label of the map voxel holding it, or of
 //!   the nearest voxel centre within one voxel around it; a point with no voxel that near counts
 //!   as predicted void (a miss). Per-class IoU and mIoU over the confusion matrix.
+//!   The same confusion restricted to the points that have such a voxel measures how well
+//!   what was mapped is labelled, leaving coverage to completeness.
 //! - **Accuracy**: mean distance from each voxel's mean position to the nearest ground-truth
 //!   point (searched within [`SEARCH_RADIUS_VOXELS`] voxels; farther voxels count at that radius).
 //! - **Completeness**: the fraction of ground-truth points with a voxel within one voxel.
@@ -27,6 +29,10 @@ pub struct Evaluation3d {
     pub confusion: ConfusionMatrix,
     /// Mean IoU over classes present.
     pub mean_iou: Option<f64>,
+    /// The same confusion over only the ground-truth points the map observed (a voxel within
+    /// one voxel): the labelling quality of what was mapped, with coverage left to
+    /// `completeness`.
+    pub observed_confusion: ConfusionMatrix,
     /// Mean voxel-to-ground-truth distance, metres.
     pub accuracy_m: f64,
     /// Fraction of ground-truth points with a voxel within one voxel.
@@ -84,11 +90,17 @@ pub fn evaluate(
         })
         .collect();
     let mut confusion = ConfusionMatrix::new(map.classes(), void);
+    let mut observed_confusion = ConfusionMatrix::new(map.classes(), void);
     let miss_label = void.unwrap_or(0);
     for (gt, pred) in labels.values.iter().zip(&predictions) {
         confusion
             .add_pixel(*gt as u16, pred.unwrap_or(miss_label))
             .map_err(|e| MapError::Shape(e.to_string()))?;
+        if let Some(p) = pred {
+            observed_confusion
+                .add_pixel(*gt as u16, *p)
+                .map_err(|e| MapError::Shape(e.to_string()))?;
+        }
     }
     let found = predictions.iter().filter(|p| p.is_some()).count();
 
@@ -126,6 +138,7 @@ pub fn evaluate(
     Ok(Evaluation3d {
         mean_iou: confusion.mean_iou(),
         confusion,
+        observed_confusion,
         accuracy_m,
         completeness: if ground_truth.is_empty() {
             0.0

@@ -444,8 +444,8 @@ impl OrbExtractor {
 
     /// The steered descriptor at `(x, y)` of the blurred level.
     fn describe(&self, width: usize, x: usize, y: usize, angle_rad: f32) -> Descriptor {
-        let bin = ((angle_rad / std::f32::consts::TAU * ANGLE_BINS as f32).round() as usize)
-            % ANGLE_BINS;
+        let bin =
+            ((angle_rad / std::f32::consts::TAU * ANGLE_BINS as f32).round() as usize) % ANGLE_BINS;
         let pairs = &self.rotated[bin];
         let centre = (y * width + x) as isize;
         let w = width as isize;
@@ -514,7 +514,7 @@ impl FeatureExtractor for OrbExtractor {
 
 /// The frozen test-pair pattern: 256 pairs in a disc of radius 13, Gaussian σ = 31/5.
 fn sample_pattern() -> Vec<(f64, f64, f64, f64)> {
-    let mut rng = Rng::new(0x0_0b_5eed);
+    let mut rng = Rng::new(0x000b_5eed);
     let sigma = 31.0 / 5.0;
     let point = |rng: &mut Rng| loop {
         let (a, b) = rng.normal_pair();
@@ -569,7 +569,16 @@ fn fast_region_masked(
     let (mut hi, mut lo) = (vec![0u8; n], vec![0u8; n]);
     let (mut bright, mut dark) = (vec![0u8; n], vec![0u8; n]);
     // Even circle positions 0, 2, …, 14 as (dx, dy).
-    let even: [(isize, isize); 8] = [(0, -3), (2, -2), (3, 0), (2, 2), (0, 3), (-2, 2), (-3, 0), (-2, -2)];
+    let even: [(isize, isize); 8] = [
+        (0, -3),
+        (2, -2),
+        (3, 0),
+        (2, 2),
+        (0, 3),
+        (-2, 2),
+        (-3, 0),
+        (-2, -2),
+    ];
     for y in y0..y1 {
         let centre_start = y * width + x0;
         let centre = &data[centre_start..centre_start + n];
@@ -637,7 +646,10 @@ fn arc9_max_min(r: &[i16; 16]) -> i16 {
     let m2: [i16; 16] = std::array::from_fn(|k| r[k].min(r[(k + 1) & 15]));
     let m4: [i16; 16] = std::array::from_fn(|k| m2[k].min(m2[(k + 2) & 15]));
     let m8: [i16; 16] = std::array::from_fn(|k| m4[k].min(m4[(k + 4) & 15]));
-    (0..16).map(|k| m8[k].min(r[(k + 8) & 15])).max().unwrap_or(0)
+    (0..16)
+        .map(|k| m8[k].min(r[(k + 8) & 15]))
+        .max()
+        .unwrap_or(0)
 }
 
 /// Whether a 16-bit circular mask has 9 consecutive set bits.
@@ -848,7 +860,9 @@ mod tests {
         let block = 6;
         let bw = width / block + 2;
         let bh = height / block + 2;
-        let values: Vec<u8> = (0..bw * bh).map(|_| (rng.uniform() * 255.0) as u8).collect();
+        let values: Vec<u8> = (0..bw * bh)
+            .map(|_| (rng.uniform() * 255.0) as u8)
+            .collect();
         let data = (0..width * height)
             .map(|i| values[(i / width / block) * bw + (i % width) / block])
             .collect();
@@ -884,7 +898,10 @@ mod tests {
         assert_eq!(corners.len(), 4, "{corners:?}");
         for &(x, y, _) in &corners {
             let near = |a: usize, b: usize| a.abs_diff(b) <= 2;
-            assert!((near(x, 30) || near(x, 49)) && (near(y, 30) || near(y, 49)), "{x},{y}");
+            assert!(
+                (near(x, 30) || near(x, 49)) && (near(y, 30) || near(y, 49)),
+                "{x},{y}"
+            );
         }
     }
 

@@ -37,8 +37,8 @@ pub mod system;
 
 pub use chordal::chordal_initialize;
 pub use error::{Result, SlamError};
+pub use pose_graph::{Edge, PoseGraph, RobustKernel, SolverConfig, SolverReport, SolverStatus};
 pub use system::{
     Keyframe, KeyframePolicy, LoopClosure, LoopConfig, LostReason, Slam, SlamConfig, SlamStats,
     TrackOutcome, TrackingState,
 };
-pub use pose_graph::{Edge, PoseGraph, RobustKernel, SolverConfig, SolverReport, SolverStatus};

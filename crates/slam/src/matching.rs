@@ -61,7 +61,8 @@ fn best_two(
 }
 
 fn passes(best: u32, second: u32, config: &MatchConfig) -> bool {
-    best <= config.max_distance && (second == u32::MAX || (best as f32) < config.ratio * second as f32)
+    best <= config.max_distance
+        && (second == u32::MAX || (best as f32) < config.ratio * second as f32)
 }
 
 /// Brute-force matching of `query` against `train`: ratio test, then a cross-check (the train
@@ -108,7 +109,8 @@ pub fn match_guided(
     let mut candidates: Vec<usize> = Vec::with_capacity(32);
     for (i, point) in reference.points_in_camera.iter().enumerate() {
         let Some(p) = point else { continue };
-        let p = current_from_reference * Point3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z));
+        let p =
+            current_from_reference * Point3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z));
         let Some(pixel) = camera.project(&p) else {
             continue;
         };
@@ -121,7 +123,9 @@ pub fn match_guided(
         candidates.clear();
         current.grid.for_each_near(px, py, radius, |j| {
             let k = &current.keypoints[j];
-            if k.octave.abs_diff(octave) <= 1 && (k.x - px).abs() <= radius && (k.y - py).abs() <= radius
+            if k.octave.abs_diff(octave) <= 1
+                && (k.x - px).abs() <= radius
+                && (k.y - py).abs() <= radius
             {
                 candidates.push(j);
             }
@@ -158,7 +162,12 @@ mod tests {
     use pvmap_core::rng::Rng;
 
     fn random_descriptor(rng: &mut Rng) -> Descriptor {
-        [rng.next_u64(), rng.next_u64(), rng.next_u64(), rng.next_u64()]
+        [
+            rng.next_u64(),
+            rng.next_u64(),
+            rng.next_u64(),
+            rng.next_u64(),
+        ]
     }
 
     fn flip_bits(d: &Descriptor, n: usize, rng: &mut Rng) -> Descriptor {

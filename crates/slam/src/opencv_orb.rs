@@ -52,8 +52,12 @@ impl OpencvOrb {
         self.last_error.as_deref()
     }
 
-    fn try_extract(&mut self, image: &GreyImage) -> opencv::Result<(Vec<Keypoint>, Vec<Descriptor>)> {
-        let mat = Mat::new_rows_cols_with_data(image.height as i32, image.width as i32, &image.data)?;
+    fn try_extract(
+        &mut self,
+        image: &GreyImage,
+    ) -> opencv::Result<(Vec<Keypoint>, Vec<Descriptor>)> {
+        let mat =
+            Mat::new_rows_cols_with_data(image.height as i32, image.width as i32, &image.data)?;
         let mut keypoints: Vector<KeyPoint> = Vector::new();
         let mut descriptors = Mat::default();
         self.orb.detect_and_compute(

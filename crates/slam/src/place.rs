@@ -105,7 +105,11 @@ impl PlaceIndex {
                 score: s / f64::from(self.sizes[i].max(1)).sqrt(),
             })
             .collect();
-        ranked.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.keyframe.cmp(&b.keyframe)));
+        ranked.sort_by(|a, b| {
+            b.score
+                .total_cmp(&a.score)
+                .then(a.keyframe.cmp(&b.keyframe))
+        });
         ranked.truncate(k);
         ranked
     }
@@ -125,7 +129,14 @@ mod tests {
         let mut sets = Vec::new();
         for _ in 0..50 {
             let set: Vec<Descriptor> = (0..500)
-                .map(|_| [rng.next_u64(), rng.next_u64(), rng.next_u64(), rng.next_u64()])
+                .map(|_| {
+                    [
+                        rng.next_u64(),
+                        rng.next_u64(),
+                        rng.next_u64(),
+                        rng.next_u64(),
+                    ]
+                })
                 .collect();
             index.add(&set);
             sets.push(set);

@@ -140,7 +140,7 @@ fn whitened(
     camera: &PinholeCamera,
 ) -> Option<(Vector3<f64>, nalgebra::Matrix3x6<f64>, usize)> {
     let p = pose * o.point_in_reference;
-    if !(p.z > 1e-6) {
+    if p.z.is_nan() || p.z <= 1e-6 {
         return None;
     }
     let inv_z = 1.0 / p.z;
@@ -187,7 +187,11 @@ mod tests {
         let mut rng = Rng::new(8);
         let mut obs = Vec::new();
         for k in 0..200 {
-            let x = Point3::new(rng.range(-1.5, 1.5), rng.range(-1.0, 1.0), rng.range(1.0, 4.0));
+            let x = Point3::new(
+                rng.range(-1.5, 1.5),
+                rng.range(-1.0, 1.0),
+                rng.range(1.0, 4.0),
+            );
             let p = truth * x;
             let px = camera.project(&p).unwrap();
             let mut pixel = [px.x + rng.normal() * 0.5, px.y + rng.normal() * 0.5];
@@ -236,7 +240,10 @@ mod tests {
             let (em, _, _) = whitened(&o, &(lie::exp(&(-d)) * pose), &camera).unwrap();
             let num = (ep - em) / (2.0 * h);
             for r in 0..3 {
-                assert!((num[r] - j[(r, c)]).abs() < 1e-4 * (1.0 + j[(r, c)].abs()), "{r},{c}");
+                assert!(
+                    (num[r] - j[(r, c)]).abs() < 1e-4 * (1.0 + j[(r, c)].abs()),
+                    "{r},{c}"
+                );
             }
         }
     }

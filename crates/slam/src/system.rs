@@ -203,13 +203,18 @@ impl std::fmt::Display for LostReason {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             LostReason::NoDepth => write!(f, "no valid depth"),
-            LostReason::TooFewFeatures { found } => write!(f, "too few features with depth ({found})"),
+            LostReason::TooFewFeatures { found } => {
+                write!(f, "too few features with depth ({found})")
+            }
             LostReason::TooFewMatches { matches } => write!(f, "too few matches ({matches})"),
             LostReason::TooFewInliers { inliers } => write!(f, "too few inliers ({inliers})"),
             LostReason::Jump {
                 translation_m,
                 rotation_deg,
-            } => write!(f, "implausible jump ({translation_m:.2} m, {rotation_deg:.1}°)"),
+            } => write!(
+                f,
+                "implausible jump ({translation_m:.2} m, {rotation_deg:.1}°)"
+            ),
             LostReason::NotRelocalised => write!(f, "not relocalised yet"),
         }
     }
@@ -710,7 +715,14 @@ impl Slam {
         let scale = self.extractor.scale_factor();
         let mut matches: Vec<Match> = Vec::new();
         if let Some(g) = guess {
-            matches = match_guided(keyframe, features, g, &self.camera, scale, &self.config.matching);
+            matches = match_guided(
+                keyframe,
+                features,
+                g,
+                &self.camera,
+                scale,
+                &self.config.matching,
+            );
             if matches.len() < 4 * self.config.min_inliers {
                 let wide = MatchConfig {
                     radius_px: self.config.matching.radius_px * 3.0,
@@ -817,10 +829,18 @@ impl Slam {
     }
 
     /// Tries keyframes best appearance first; the one with most inliers above the bound wins.
-    fn relocalise(&self, features: &FrameFeatures, frame_index: usize) -> Option<(usize, Registration)> {
+    fn relocalise(
+        &self,
+        features: &FrameFeatures,
+        frame_index: usize,
+    ) -> Option<(usize, Registration)> {
         let mut candidates: Vec<usize> = self
             .places
-            .query(&features.descriptors, self.config.relocalisation_candidates, |_| true)
+            .query(
+                &features.descriptors,
+                self.config.relocalisation_candidates,
+                |_| true,
+            )
             .into_iter()
             .map(|c| c.keyframe)
             .collect();
@@ -890,7 +910,9 @@ impl Slam {
         let features = &self.keyframes[id].features;
         for c in self
             .places
-            .query(&features.descriptors, cfg.appearance_candidates, |k| k <= newest_allowed)
+            .query(&features.descriptors, cfg.appearance_candidates, |k| {
+                k <= newest_allowed
+            })
         {
             if !candidates.iter().any(|&(k, _)| k == c.keyframe) {
                 candidates.push((c.keyframe, false));
@@ -898,7 +920,10 @@ impl Slam {
         }
         let mut accepted = Vec::new();
         // Verify spatial candidates (closest first) and appearance ones; one closure per keyframe.
-        for &(k, spatial) in candidates.iter().take(cfg.max_verifications.max(1) + cfg.appearance_candidates) {
+        for &(k, spatial) in candidates
+            .iter()
+            .take(cfg.max_verifications.max(1) + cfg.appearance_candidates)
+        {
             if self
                 .graph
                 .edges
@@ -908,7 +933,8 @@ impl Slam {
                 continue;
             }
             let guess = spatial.then(|| world_from_new.inverse() * self.graph.poses[k]);
-            let Ok(reg) = self.register(k, &self.keyframes[id].features, guess.as_ref(), frame_index)
+            let Ok(reg) =
+                self.register(k, &self.keyframes[id].features, guess.as_ref(), frame_index)
             else {
                 continue;
             };
