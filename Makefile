@@ -1,17 +1,20 @@
 # The project's task runner: the README's two set-up commands and CI call these targets.
-#   make run   - the main job (until the mapping pipeline lands: `pvmap info` on a bundled
-#                real TUM-format fixture)
-#   make test  - everything CI checks: formatting, clippy with -D warnings, the tests, the docs
+#   make run   - the main job: `pvmap map` renders the built-in synthetic living room and maps
+#                it (outputs in pvmap_out/)
+#   make test  - everything CI checks on the default build: formatting, clippy with -D warnings,
+#                the tests, the docs (cargo alone, no system libraries)
+#   make test-opencv - the `opencv` feature (OpenCV's ORB); needs Debian libopencv-dev, clang,
+#                libclang-dev (`make deps-opencv` installs them); CI runs it after `make test`
 # One cargo profile (release) builds the tests and the benchmarks.
 
 export CARGO_BUILD_JOBS ?= 2
 export CARGO_TERM_COLOR ?= never
 CARGO ?= cargo
 
-.PHONY: run test fmt clippy unit doc bench compare
+.PHONY: run test fmt clippy unit doc bench compare test-opencv deps-opencv
 
 run:
-	$(CARGO) run --release -- info tests/data/rgbd_dataset_freiburg2_desk_pair
+	$(CARGO) run --release -- map
 
 test: fmt clippy unit doc
 
@@ -27,8 +30,17 @@ unit:
 doc:
 	RUSTDOCFLAGS="-D warnings" $(CARGO) doc --workspace --no-deps --release
 
+deps-opencv:
+	@dpkg -s libopencv-dev clang libclang-dev >/dev/null 2>&1 || \
+		(apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q libopencv-dev clang libclang-dev)
+
+test-opencv: deps-opencv
+	$(CARGO) clippy -p pvmap-slam -p pvmap --all-targets --release --features pvmap/opencv -- -D warnings
+	$(CARGO) test -p pvmap-slam --release --features opencv
+
 bench:
 	$(CARGO) bench --bench io
+	$(CARGO) bench --bench track
 	$(CARGO) bench -p pvmap-sim --bench render
 
 # Side-by-side with Python peers (creates bench/.venv from PyPI; not part of CI).

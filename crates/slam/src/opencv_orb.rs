@@ -112,3 +112,55 @@ impl FeatureExtractor for OpencvOrb {
         self.scale_factor
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::matching::{match_brute_force, MatchConfig};
+    use pvmap_core::rng::Rng;
+
+    /// Smoothed random blocks, shifted right by `shift` pixels.
+    fn texture(shift: usize) -> GreyImage {
+        let (w, h) = (640usize, 480usize);
+        let mut rng = Rng::new(3);
+        let block = 6;
+        let bw = w / block + 4;
+        let values: Vec<u8> = (0..bw * (h / block + 2))
+            .map(|_| (rng.uniform() * 255.0) as u8)
+            .collect();
+        let data = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w + 64 - shift), i / w);
+                values[(y / block) * bw + x / block]
+            })
+            .collect();
+        GreyImage {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    /// OpenCV's ORB finds about the requested count on a rich texture, and its descriptors
+    /// match a 5-pixel-shifted copy at positions 5 pixels apart.
+    #[test]
+    fn opencv_orb_extracts_and_matches() {
+        let mut orb = OpencvOrb::new(&OrbConfig::default()).unwrap();
+        let (ka, da) = orb.extract(&texture(0));
+        let (kb, db) = orb.extract(&texture(5));
+        assert!(ka.len() >= 800, "{}", ka.len());
+        let matches = match_brute_force(&da, &db, &MatchConfig::default());
+        let good = matches
+            .iter()
+            .filter(|m| {
+                let (a, b) = (&ka[m.query], &kb[m.train]);
+                ((b.x - a.x) - 5.0).abs() < 1.5 && (b.y - a.y).abs() < 1.5
+            })
+            .count();
+        assert!(
+            good * 10 >= matches.len() * 9 && good >= 300,
+            "{good} of {}",
+            matches.len()
+        );
+    }
+}

@@ -1,0 +1,159 @@
+//! The mapping pipeline end to end on a short synthetic sequence: the library API (trajectory
+//! accuracy, every keyframe segmented, a labelled map close to the ground truth), the
+//! `pvmap map` / `pvmap eval` commands and their outputs, and bad configs.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::process::Command;
+
+use pvmap::core::{Sequence, SequenceOptions};
+use pvmap::map::evaluate;
+use pvmap::pipeline::{Pipeline, PipelineConfig};
+use pvmap::semantics::{LabelSet, OracleConfig, OracleSegmenter};
+use pvmap::sim::{synthesize, SynthConfig};
+use pvmap::slam::eval::{absolute_trajectory_error, associate};
+
+fn synth(dir: &std::path::Path, frames: usize) -> Sequence {
+    let config = SynthConfig {
+        frames,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, dir, &mut |_, _| {}).unwrap();
+    Sequence::open(dir, &SequenceOptions::default()).unwrap()
+}
+
+/// 150 frames of the living room with the oracle: ATE under 1.5 cm, every keyframe segmented,
+/// and the fused map labels at least 60 % (mIoU) of the ground-truth surfaces it observed.
+#[test]
+fn pipeline_maps_a_synthetic_sequence() {
+    let dir = tempfile::tempdir().unwrap();
+    let sequence = synth(dir.path(), 150);
+    let labels_dir = dir.path().join("labels");
+    let truth = move |f: &pvmap::core::RgbdFrame| {
+        // Colour images are named by timestamp, as the labels.
+        let name = format!("{:.6}.png", f.timestamp_s);
+        pvmap::core::io::images::read_labels(labels_dir.join(name)).ok()
+    };
+    let oracle = OracleSegmenter::new(
+        LabelSet::sun_rgbd_37(),
+        OracleConfig::default(),
+        Box::new(truth),
+    );
+    let config = PipelineConfig {
+        queue: 1,
+        ..PipelineConfig::default()
+    };
+    let mut pipeline = Pipeline::new(*sequence.camera(), config, Box::new(oracle)).unwrap();
+    assert!(pipeline.set_initial_pose(sequence.ground_truth_pose(0, 0.02).unwrap()));
+    for frame in sequence.frames() {
+        pipeline.push(frame.unwrap()).unwrap();
+    }
+    let out = pipeline.finish().unwrap();
+    assert_eq!(out.stats.tracked, 150);
+    assert!(out.stats.keyframes >= 5, "{:?}", out.stats);
+    assert_eq!(out.stats.segmented, out.stats.keyframes, "{:?}", out.stats);
+    let pairs = associate(sequence.ground_truth().unwrap(), &out.trajectory, 0.01);
+    let (ate, _) = absolute_trajectory_error(&pairs, false).unwrap();
+    assert!(ate.rmse < 0.015, "ATE {}", ate.rmse);
+    let gt = pvmap::core::read_ply(dir.path().join("gt_cloud.ply")).unwrap();
+    let eval = evaluate(&out.map, &gt, out.labels.void()).unwrap();
+    let observed = eval.observed_confusion.mean_iou_present().unwrap();
+    assert!(observed > 0.6, "observed 3D mIoU {observed}");
+}
+
+/// `pvmap map SEQ` writes every output; `pvmap eval` scores it; a config with an unknown field
+/// is refused naming the field; `--print-config` parses back.
+#[test]
+fn map_and_eval_commands() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    synth(&seq, 60);
+    let out = dir.path().join("out");
+    let bin = env!("CARGO_BIN_EXE_pvmap");
+    let run = Command::new(bin)
+        .args(["map", seq.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    for f in [
+        "trajectory.tum",
+        "keyframes.tum",
+        "map.ply",
+        "map.pvmap",
+        "report.json",
+        "report.md",
+        "trajectory.png",
+        "map.png",
+        "confusion.png",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["summary"]["frames"], 60);
+    assert!(report["summary"]["ate_rmse_m"].as_f64().unwrap() < 0.02);
+
+    let eval = Command::new(bin)
+        .args([
+            "eval",
+            "--run",
+            out.to_str().unwrap(),
+            "--gt",
+            seq.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        eval.status.success(),
+        "{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
+    let scores: serde_json::Value =
+        serde_json::from_str(&String::from_utf8_lossy(&eval.stdout)).unwrap();
+    let ate = scores["trajectory"]["ate_rmse_m"].as_f64().unwrap();
+    let reported = report["summary"]["ate_rmse_m"].as_f64().unwrap();
+    assert!((ate - reported).abs() < 1e-9, "{ate} vs {reported}");
+    assert!(scores["map"]["mean_iou_3d_observed"].as_f64().unwrap() > 0.5);
+
+    // A bare trajectory file as ground truth.
+    let bare = Command::new(bin)
+        .args([
+            "eval",
+            "--run",
+            out.to_str().unwrap(),
+            "--gt",
+            seq.join("groundtruth.txt").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(bare.status.success());
+
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[mapping]\nvoxel_sise_m = 0.05\n").unwrap();
+    let refused = Command::new(bin)
+        .args([
+            "map",
+            seq.to_str().unwrap(),
+            "--config",
+            bad.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        err.contains("voxel_sise_m") && err.contains("bad.toml"),
+        "{err}"
+    );
+
+    let printed = Command::new(bin)
+        .args(["map", "--print-config"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&printed.stdout);
+    let parsed = PipelineConfig::from_toml(&text, "printed".as_ref()).unwrap();
+    assert_eq!(parsed, PipelineConfig::default());
+}
