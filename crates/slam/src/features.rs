@@ -2,7 +2,7 @@
 //! intensity-centroid orientation and steered binary (rBRIEF-style) 256-bit descriptors.
 //!
 //! The default extractor, [`OrbExtractor`], is pure Rust and single-threaded (tracking runs on
-//! one core). With the `opencv` cargo feature, [`crate::opencv_orb::OpencvOrb`] wraps OpenCV's
+//! one core). With the `opencv` cargo feature, `opencv_orb::OpencvOrb` wraps OpenCV's
 //! ORB behind the same [`FeatureExtractor`] trait.
 //!
 //! Conventions: keypoint coordinates are pixel centres of the full-resolution image (`(0, 0)`
