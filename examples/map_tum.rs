@@ -33,9 +33,9 @@ fn main() -> Result<()> {
         .write_ply("map.ply", &out.labels, PointColors::Observed)?;
     println!(
         "{} frames tracked, {} keyframes, {} loop closures, {} voxels → trajectory.tum, map.ply",
-        out.stats.tracked,
-        out.stats.keyframes,
-        out.stats.loop_closures,
+        out.stats.slam.tracked,
+        out.stats.slam.keyframes,
+        out.stats.slam.loop_closures,
         out.map.voxel_count()
     );
     Ok(())

@@ -250,20 +250,10 @@ pub enum Event {
 }
 
 /// Counters over a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct PipelineStats {
-    /// Frames pushed.
-    pub frames: usize,
-    /// Frames tracked.
-    pub tracked: usize,
-    /// Frames lost.
-    pub lost: usize,
-    /// Relocalisations.
-    pub relocalisations: usize,
-    /// Keyframes.
-    pub keyframes: usize,
-    /// Loop closures.
-    pub loop_closures: usize,
+    /// Tracking: frames, tracked, lost, relocalisations, keyframes, loop closures.
+    pub slam: SlamStats,
     /// Keyframes segmented.
     pub segmented: usize,
     /// Keyframes that waited in the backlog because the worker's queue was full.
@@ -437,14 +427,8 @@ impl Pipeline {
 
     /// Counters so far.
     pub fn stats(&self) -> PipelineStats {
-        let s: SlamStats = self.slam.stats();
         PipelineStats {
-            frames: s.frames,
-            tracked: s.tracked,
-            lost: s.lost,
-            relocalisations: s.relocalisations,
-            keyframes: s.keyframes,
-            loop_closures: s.loop_closures,
+            slam: self.slam.stats(),
             ..self.stats
         }
     }

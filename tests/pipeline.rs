@@ -48,9 +48,13 @@ fn pipeline_maps_a_synthetic_sequence() {
         pipeline.push(frame.unwrap()).unwrap();
     }
     let out = pipeline.finish().unwrap();
-    assert_eq!(out.stats.tracked, 150);
-    assert!(out.stats.keyframes >= 5, "{:?}", out.stats);
-    assert_eq!(out.stats.segmented, out.stats.keyframes, "{:?}", out.stats);
+    assert_eq!(out.stats.slam.tracked, 150);
+    assert!(out.stats.slam.keyframes >= 5, "{:?}", out.stats);
+    assert_eq!(
+        out.stats.segmented, out.stats.slam.keyframes,
+        "{:?}",
+        out.stats
+    );
     let pairs = associate(sequence.ground_truth().unwrap(), &out.trajectory, 0.01);
     let (ate, _) = absolute_trajectory_error(&pairs, false).unwrap();
     assert!(ate.rmse < 0.015, "ATE {}", ate.rmse);

@@ -241,7 +241,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         progress.set_position(i as u64 + 1);
         progress.set_message(format!(
             "{} keyframes {} loops {} lost",
-            s.keyframes, s.loop_closures, s.lost
+            s.slam.keyframes, s.slam.loop_closures, s.slam.lost
         ));
     }
     let _ = loader.join();
@@ -432,14 +432,14 @@ fn write_outputs(
         "summary": {
             "sequence": sequence.root().display().to_string(),
             "segmenter": segmenter,
-            "frames": s.frames,
-            "tracked": s.tracked,
-            "lost": s.lost,
+            "frames": s.slam.frames,
+            "tracked": s.slam.tracked,
+            "lost": s.slam.lost,
             "skipped_frames": skipped.len(),
-            "keyframes": s.keyframes,
-            "loop_closures": s.loop_closures,
+            "keyframes": s.slam.keyframes,
+            "loop_closures": s.slam.loop_closures,
             "wall_s": wall_s,
-            "frames_per_s": s.frames as f64 / wall_s.max(1e-9),
+            "frames_per_s": s.slam.frames as f64 / wall_s.max(1e-9),
             "ate_rmse_m": trajectory_json.get("ate_rmse_m"),
             "mean_iou_3d": map_json.get("mean_iou_3d"),
             "mean_iou_3d_present": map_json.get("mean_iou_3d_present"),
@@ -447,7 +447,7 @@ fn write_outputs(
             "completeness": map_json.get("completeness"),
         },
         "tracking": {
-            "relocalisations": s.relocalisations,
+            "relocalisations": s.slam.relocalisations,
             "trajectory": trajectory_json,
         },
         "segmentation": {
@@ -485,15 +485,15 @@ fn write_outputs(
          listed in report.json).\n\n{}{}",
         sequence.root().display(),
         segmenter,
-        s.frames,
-        s.tracked,
-        s.lost,
+        s.slam.frames,
+        s.slam.tracked,
+        s.slam.lost,
         skipped.len(),
-        s.keyframes,
-        s.loop_closures,
-        s.relocalisations,
+        s.slam.keyframes,
+        s.slam.loop_closures,
+        s.slam.relocalisations,
         wall_s,
-        s.frames as f64 / wall_s.max(1e-9),
+        s.slam.frames as f64 / wall_s.max(1e-9),
         fmt_m(trajectory_json.get("ate_rmse_m")),
         fmt_m(trajectory_json.get("rpe_median_m")),
         fmt_pct(seg_json.get("mean_iou_present")),
