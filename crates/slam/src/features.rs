@@ -337,6 +337,7 @@ impl OrbExtractor {
             (x_lo, y_lo, x_hi, y_hi),
             self.config.fast_threshold,
             &mut self.scores,
+            None,
         );
         if self.config.min_fast_threshold < self.config.fast_threshold {
             // Per band of cell rows: which columns lie in a cell that found nothing.
@@ -354,7 +355,7 @@ impl OrbExtractor {
                     any |= empty;
                 }
                 if any {
-                    fast_region_masked(
+                    fast_region(
                         &image.data,
                         w,
                         &offsets,
@@ -473,24 +474,22 @@ impl FeatureExtractor for OrbExtractor {
         let targets = self.per_level_targets();
         let mut keypoints = Vec::with_capacity(self.config.features);
         let mut descriptors = Vec::with_capacity(self.config.features);
-        let mut level_image = image.clone();
         let mut scale = 1.0f32;
         for (level, &target) in targets.iter().enumerate() {
-            if level > 0 {
+            // Level 0 is the image itself; each further level is resized from it.
+            let level_image = if level == 0 {
+                std::borrow::Cow::Borrowed(image)
+            } else {
                 scale *= self.config.scale_factor;
                 let w = (image.width as f32 / scale).round() as usize;
                 let h = (image.height as f32 / scale).round() as usize;
-                level_image = image.resized(w, h);
-            }
+                std::borrow::Cow::Owned(image.resized(w, h))
+            };
             let corners = self.detect_level(&level_image, target);
             if corners.is_empty() {
                 continue;
             }
-            let mut tmp = std::mem::take(&mut self.blur_tmp);
-            let mut blurred = std::mem::take(&mut self.blurred);
-            level_image.blurred_into(&mut tmp, &mut blurred);
-            self.blur_tmp = tmp;
-            self.blurred = blurred;
+            level_image.blurred_into(&mut self.blur_tmp, &mut self.blurred);
             for (x, y, score) in corners {
                 let angle_rad = self.orientation(&level_image, x, y);
                 descriptors.push(self.describe(level_image.width, x, y, angle_rad));
@@ -534,7 +533,8 @@ fn sample_pattern() -> Vec<(f64, f64, f64, f64)> {
     pairs
 }
 
-/// FAST-9 in a region; writes scores (≥ 1) of corners into `scores`, returns how many.
+/// FAST-9 in a region, testing only columns where `allow` (indexed by column) is true if it
+/// is given; writes the scores (≥ 1) of corners into `scores`.
 ///
 /// A branch-free first pass over each row (which the compiler vectorises) looks at the eight
 /// even positions of the circle: any 9-arc holds four consecutive ones, so a pixel is a
@@ -544,26 +544,13 @@ fn fast_region(
     data: &[u8],
     width: usize,
     offsets: &[isize; 16],
-    region: (usize, usize, usize, usize),
-    threshold: u8,
-    scores: &mut [u8],
-) -> usize {
-    fast_region_masked(data, width, offsets, region, threshold, scores, None)
-}
-
-/// [`fast_region`], testing only columns where `allow` (indexed by column) is true.
-fn fast_region_masked(
-    data: &[u8],
-    width: usize,
-    offsets: &[isize; 16],
     (x0, y0, x1, y1): (usize, usize, usize, usize),
     threshold: u8,
     scores: &mut [u8],
     allow: Option<&[bool]>,
-) -> usize {
+) {
     let t = threshold.max(1);
     let ti = i16::from(t);
-    let mut found = 0;
     let n = x1.saturating_sub(x0);
     let mut candidate = vec![0u8; n];
     let (mut hi, mut lo) = (vec![0u8; n], vec![0u8; n]);
@@ -634,10 +621,8 @@ fn fast_region_masked(
             let neg: [i16; 16] = ring.map(|v| -v);
             let best = arc9_max_min(&ring).max(arc9_max_min(&neg));
             scores[i] = best.clamp(1, 255) as u8;
-            found += 1;
         }
     }
-    found
 }
 
 /// The largest, over the 16 circular arcs of 9, of the smallest value on the arc.

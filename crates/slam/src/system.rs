@@ -82,7 +82,7 @@ pub struct LoopConfig {
     pub appearance_candidates: usize,
     /// Verified closures need this many refined inliers (default 60).
     pub min_inliers: usize,
-    /// Most candidates verified per keyframe (default 3).
+    /// Spatial candidates verified per keyframe, closest first (default 3).
     pub max_verifications: usize,
     /// DCS kernel parameter Φ on loop edges (default 5).
     pub dcs_phi: f64,
@@ -326,7 +326,6 @@ struct Registration {
     current_from_keyframe: Se3,
     matches: usize,
     inliers: usize,
-    information: Matrix6<f64>,
 }
 
 /// The SLAM system.
@@ -356,6 +355,18 @@ impl std::fmt::Debug for Slam {
             .field("stats", &self.stats)
             .finish_non_exhaustive()
     }
+}
+
+/// Keeps poses with finite timestamps that increase strictly on the last kept one, which is
+/// what a [`Trajectory`] holds.
+fn increasing(poses: impl Iterator<Item = StampedPose>) -> Trajectory {
+    let mut kept: Vec<StampedPose> = Vec::new();
+    for p in poses {
+        if p.timestamp_s.is_finite() && kept.last().is_none_or(|l| p.timestamp_s > l.timestamp_s) {
+            kept.push(p);
+        }
+    }
+    Trajectory::new(kept).unwrap_or_default()
 }
 
 fn angle_deg(t: &Se3) -> f64 {
@@ -443,48 +454,34 @@ impl Slam {
         &self.loops
     }
 
-    /// The trajectory of every tracked frame under the current keyframe poses.
+    /// The trajectory of every tracked frame under the current keyframe poses. Frames whose
+    /// timestamp is not finite or does not increase on the one before are left out.
     pub fn trajectory(&self) -> Trajectory {
-        let poses = self
-            .frames
-            .iter()
-            .map(|f| StampedPose {
-                timestamp_s: f.timestamp_s,
-                world_from_camera: self.graph.poses[f.keyframe] * f.keyframe_from_camera,
-            })
-            .collect();
-        // Frames are pushed in input order; a sequence whose timestamps go backwards is
-        // reported by `Trajectory::new`, and then only increasing ones are kept.
-        Trajectory::new(poses).unwrap_or_else(|_| {
-            let mut kept: Vec<StampedPose> = Vec::new();
-            for f in &self.frames {
-                if kept.last().is_none_or(|l| f.timestamp_s > l.timestamp_s) {
-                    kept.push(StampedPose {
-                        timestamp_s: f.timestamp_s,
-                        world_from_camera: self.graph.poses[f.keyframe] * f.keyframe_from_camera,
-                    });
-                }
-            }
-            Trajectory::new(kept).unwrap_or_default()
-        })
+        increasing(self.frames.iter().map(|f| StampedPose {
+            timestamp_s: f.timestamp_s,
+            world_from_camera: self.graph.poses[f.keyframe] * f.keyframe_from_camera,
+        }))
     }
 
-    /// The keyframe trajectory.
+    /// The keyframe trajectory (same rule for timestamps).
     pub fn keyframe_trajectory(&self) -> Trajectory {
-        let poses = self
-            .keyframes
-            .iter()
-            .map(|k| StampedPose {
-                timestamp_s: k.timestamp_s,
-                world_from_camera: self.graph.poses[k.id],
-            })
-            .collect();
-        Trajectory::new(poses).unwrap_or_default()
+        increasing(self.keyframes.iter().map(|k| StampedPose {
+            timestamp_s: k.timestamp_s,
+            world_from_camera: self.graph.poses[k.id],
+        }))
     }
 
-    /// Optimises the keyframe graph now (loop closure already does this when it adds an edge).
+    /// Optimises the keyframe graph now (loop closure already does this when it adds an edge),
+    /// and re-indexes the keyframe positions that loop-closure candidates are searched in.
     pub fn optimize(&mut self) -> Result<crate::pose_graph::SolverReport> {
-        self.graph.optimize(&SolverConfig::default())
+        let report = self.graph.optimize(&SolverConfig::default())?;
+        let mut tree: KdTree<f64, 3> = KdTree::new();
+        for (i, p) in self.graph.poses.iter().enumerate() {
+            let v = p.translation.vector;
+            tree.add(&[v.x, v.y, v.z], i as u64);
+        }
+        self.positions = tree;
+        Ok(report)
     }
 
     /// Tracks one frame. Frames that cannot be tracked give `Ok` with a `Lost` state; an `Err`
@@ -544,6 +541,8 @@ impl Slam {
                 keyframe_from_camera: Se3::identity(),
             });
             self.last = Some((pose, Se3::identity()));
+            // Frames lost before the map existed leave nothing to relocalise against.
+            self.lost = false;
             self.stats.tracked += 1;
             outcome.world_from_camera = Some(pose);
             outcome.state = TrackingState::Initialised;
@@ -676,14 +675,12 @@ impl Slam {
         let fixed = id == 0;
         self.graph.add_node(world_from_camera, fixed);
         if let Some((reference, reg)) = from {
-            // The edge measures reference_from_new; the refinement's information about
-            // current_from_reference (left perturbation) is the same matrix for its inverse
-            // under a right perturbation.
+            // The edge measures reference_from_new.
             let edge = Edge {
                 from: reference,
                 to: id,
                 measurement: reg.current_from_keyframe.inverse(),
-                information: edge_information(&reg.information),
+                information: edge_information(),
                 kernel: RobustKernel::None,
             };
             // Indices are valid and the information is positive definite by construction.
@@ -824,7 +821,6 @@ impl Slam {
             current_from_keyframe: refined.current_from_reference,
             matches: matches.len(),
             inliers,
-            information: refined.information,
         })
     }
 
@@ -874,7 +870,7 @@ impl Slam {
                 from: k,
                 to: id,
                 measurement: reg.current_from_keyframe.inverse(),
-                information: edge_information(&reg.information),
+                information: edge_information(),
                 kernel: RobustKernel::Huber(3.0),
             });
         }
@@ -891,22 +887,23 @@ impl Slam {
         let world_from_new = self.graph.poses[id];
         let t = world_from_new.translation.vector;
         let axis = world_from_new.rotation * nalgebra::Vector3::z();
-        let mut candidates: Vec<(usize, bool)> = Vec::new();
+        // Spatial candidates, closest first, then appearance ones: (keyframe, spatial?).
         let mut near = self.positions.within::<SquaredEuclidean>(
             &[t.x, t.y, t.z],
             cfg.search_radius_m * cfg.search_radius_m,
         );
         near.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.item.cmp(&b.item)));
-        for n in near {
-            let k = n.item as usize;
-            if k > newest_allowed {
-                continue;
-            }
-            let other_axis = self.graph.poses[k].rotation * nalgebra::Vector3::z();
-            if axis.angle(&other_axis).to_degrees() <= cfg.max_view_angle_deg {
-                candidates.push((k, true));
-            }
-        }
+        let mut candidates: Vec<(usize, bool)> = near
+            .iter()
+            .map(|n| n.item as usize)
+            .filter(|&k| {
+                let other_axis = self.graph.poses[k].rotation * nalgebra::Vector3::z();
+                k <= newest_allowed
+                    && axis.angle(&other_axis).to_degrees() <= cfg.max_view_angle_deg
+            })
+            .take(cfg.max_verifications)
+            .map(|k| (k, true))
+            .collect();
         let features = &self.keyframes[id].features;
         for c in self
             .places
@@ -918,61 +915,35 @@ impl Slam {
                 candidates.push((c.keyframe, false));
             }
         }
-        let mut accepted = Vec::new();
-        // Verify spatial candidates (closest first) and appearance ones; one closure per keyframe.
-        for &(k, spatial) in candidates
-            .iter()
-            .take(cfg.max_verifications.max(1) + cfg.appearance_candidates)
-        {
-            if self
-                .graph
-                .edges
-                .iter()
-                .any(|e| (e.from == k && e.to == id) || (e.from == id && e.to == k))
-            {
-                continue;
-            }
+        // The first candidate that verifies closes the loop (one closure per keyframe).
+        let accepted = candidates.into_iter().find_map(|(k, spatial)| {
             let guess = spatial.then(|| world_from_new.inverse() * self.graph.poses[k]);
-            let Ok(reg) =
-                self.register(k, &self.keyframes[id].features, guess.as_ref(), frame_index)
-            else {
-                continue;
-            };
-            if reg.inliers < cfg.min_inliers {
-                continue;
-            }
-            accepted.push((k, reg));
-            break;
-        }
-        let mut out = Vec::new();
-        for (k, reg) in accepted {
-            self.graph.add_edge(Edge {
-                from: k,
-                to: id,
-                measurement: reg.current_from_keyframe.inverse(),
-                information: edge_information(&reg.information),
-                kernel: RobustKernel::Dcs(cfg.dcs_phi),
-            })?;
-            self.graph.optimize(&SolverConfig::default())?;
-            // Positions moved: rebuild the kd-tree.
-            let mut tree: KdTree<f64, 3> = KdTree::new();
-            for (i, p) in self.graph.poses.iter().enumerate() {
-                let v = p.translation.vector;
-                tree.add(&[v.x, v.y, v.z], i as u64);
-            }
-            self.positions = tree;
-            self.stats.loop_closures += 1;
-            let closure = LoopClosure {
-                keyframe: id,
-                matched: k,
-                inliers: reg.inliers,
-                corrected: self.graph.poses.clone(),
-                optimise_ms: start.elapsed().as_secs_f64() * 1e3,
-            };
-            self.loops.push(closure.clone());
-            out.push(closure);
-        }
-        Ok(out)
+            self.register(k, features, guess.as_ref(), frame_index)
+                .ok()
+                .filter(|reg| reg.inliers >= cfg.min_inliers)
+                .map(|reg| (k, reg))
+        });
+        let Some((k, reg)) = accepted else {
+            return Ok(Vec::new());
+        };
+        self.graph.add_edge(Edge {
+            from: k,
+            to: id,
+            measurement: reg.current_from_keyframe.inverse(),
+            information: edge_information(),
+            kernel: RobustKernel::Dcs(cfg.dcs_phi),
+        })?;
+        self.optimize()?;
+        self.stats.loop_closures += 1;
+        let closure = LoopClosure {
+            keyframe: id,
+            matched: k,
+            inliers: reg.inliers,
+            corrected: self.graph.poses.clone(),
+            optimise_ms: start.elapsed().as_secs_f64() * 1e3,
+        };
+        self.loops.push(closure.clone());
+        Ok(vec![closure])
     }
 }
 
@@ -983,8 +954,8 @@ impl Slam {
 /// overconfidence varies with the number of inliers; a loop closure's residual (the drift of
 /// the chain) then looks like an outlier to the robust kernel. Every edge therefore gets the
 /// same information, σ = 1 cm per axis in translation and 0.5° in rotation, which is about the
-/// RPE of one keyframe step; the GN matrix only decides whether the registration is usable.
-fn edge_information(_gn: &Matrix6<f64>) -> Matrix6<f64> {
+/// RPE of one keyframe step.
+fn edge_information() -> Matrix6<f64> {
     let t = 1.0 / (0.01f64 * 0.01);
     let r = 1.0 / 0.5f64.to_radians().powi(2);
     Matrix6::from_diagonal(&nalgebra::Vector6::new(t, t, t, r, r, r))
