@@ -247,6 +247,13 @@ pub enum Event {
         /// Keyframe id.
         keyframe: usize,
     },
+    /// A keyframe could not be segmented or fused; it is left out of the map.
+    SegmentationFailed {
+        /// Keyframe id.
+        keyframe: usize,
+        /// What went wrong.
+        message: String,
+    },
 }
 
 /// Counters over a run.
@@ -254,8 +261,11 @@ pub enum Event {
 pub struct PipelineStats {
     /// Tracking: frames, tracked, lost, relocalisations, keyframes, loop closures.
     pub slam: SlamStats,
-    /// Keyframes segmented.
+    /// Keyframes segmented and fused.
     pub segmented: usize,
+    /// Keyframes the segmenter or the map could not take (named in
+    /// [`PipelineOutput::segmentation_failures`]).
+    pub segmentation_failures: usize,
     /// Keyframes that waited in the backlog because the worker's queue was full.
     pub delayed: usize,
     /// Map re-anchorings.
@@ -288,6 +298,8 @@ pub struct PipelineOutput {
     pub labels: LabelSet,
     /// 2D confusion of the segmenter on keyframes with ground-truth labels, if any had them.
     pub confusion_2d: Option<ConfusionMatrix>,
+    /// Each keyframe the segmenter or the map could not take, with the reason.
+    pub segmentation_failures: Vec<String>,
 }
 
 /// Ground-truth labels of a frame, for scoring the segmenter in 2D (optional).
@@ -304,6 +316,8 @@ enum Job {
 
 struct WorkerResult {
     keyframe: usize,
+    /// What went wrong segmenting or fusing it, if anything.
+    result: std::result::Result<(), String>,
 }
 
 /// The worker's state returned when it finishes.
@@ -316,8 +330,9 @@ struct WorkerOutput {
 pub struct Pipeline {
     slam: Slam,
     jobs: Option<SyncSender<Job>>,
-    results: Receiver<std::result::Result<WorkerResult, String>>,
-    worker: Option<JoinHandle<std::result::Result<WorkerOutput, String>>>,
+    results: Receiver<WorkerResult>,
+    worker: Option<JoinHandle<WorkerOutput>>,
+    failures: Vec<String>,
     backlog: VecDeque<Job>,
     labels: LabelSet,
     config: PipelineConfig,
@@ -360,7 +375,7 @@ impl Pipeline {
         let classes = labels.len();
         let worker = std::thread::Builder::new()
             .name("pvmap-segment".into())
-            .spawn(move || -> std::result::Result<WorkerOutput, String> {
+            .spawn(move || -> WorkerOutput {
                 let mut confusion: Option<ConfusionMatrix> = None;
                 for job in job_rx {
                     match job {
@@ -369,37 +384,52 @@ impl Pipeline {
                             world_from_camera,
                             frame,
                         } => {
-                            let probabilities = segmenter
-                                .segment(&frame, &camera)
-                                .and_then(|p| {
-                                    pvmap_semantics::check_output(segmenter.as_ref(), &frame, &p)?;
-                                    Ok(p)
-                                })
-                                .map_err(|e| e.to_string())?;
-                            if let Some(t) = truth.as_mut() {
-                                if let Some(gt) = t(&frame) {
-                                    let m = confusion
-                                        .get_or_insert_with(|| ConfusionMatrix::new(classes, void));
-                                    m.add_images(&gt, &probabilities.argmax())
-                                        .map_err(|e| e.to_string())?;
+                            // A keyframe the segmenter or the map cannot take is reported and
+                            // skipped; the run and the map built so far go on.
+                            let mut segment_and_fuse = || -> std::result::Result<(), String> {
+                                let probabilities = segmenter
+                                    .segment(&frame, &camera)
+                                    .and_then(|p| {
+                                        pvmap_semantics::check_output(
+                                            segmenter.as_ref(),
+                                            &frame,
+                                            &p,
+                                        )?;
+                                        Ok(p)
+                                    })
+                                    .map_err(|e| e.to_string())?;
+                                if let Some(gt) = truth.as_mut().and_then(|t| t(&frame)) {
+                                    confusion
+                                        .get_or_insert_with(|| ConfusionMatrix::new(classes, void))
+                                        .add_images(&gt, &probabilities.argmax())
+                                        .map_err(|e| format!("ground-truth labels: {e}"))?;
                                 }
-                            }
-                            map.integrate(
-                                id as u64,
-                                &world_from_camera,
-                                &frame,
-                                &camera,
-                                &probabilities,
-                            )
-                            .map_err(|e| e.to_string())?;
-                            let _ = result_tx.send(Ok(WorkerResult { keyframe: id }));
+                                map.integrate(
+                                    id as u64,
+                                    &world_from_camera,
+                                    &frame,
+                                    &camera,
+                                    &probabilities,
+                                )
+                                .map(|_| ())
+                                .map_err(|e| e.to_string())
+                            };
+                            let result = segment_and_fuse();
+                            let _ = result_tx.send(WorkerResult {
+                                keyframe: id,
+                                result,
+                            });
                         }
-                        Job::Reanchor(poses) => {
-                            map.reanchor(&poses).map_err(|e| e.to_string())?;
+                        Job::Reanchor(mut poses) => {
+                            // Keyframes whose segmentation failed are not in the map.
+                            let known = map.keyframe_poses();
+                            poses.retain(|id, _| known.contains_key(id));
+                            // Every id is known, so this cannot fail.
+                            let _ = map.reanchor(&poses);
                         }
                     }
                 }
-                Ok(WorkerOutput { map, confusion })
+                WorkerOutput { map, confusion }
             })
             .map_err(|e| PipelineError::Worker(e.to_string()))?;
         Ok(Self {
@@ -407,6 +437,7 @@ impl Pipeline {
             jobs: Some(jobs),
             results,
             worker: Some(worker),
+            failures: Vec::new(),
             backlog: VecDeque::new(),
             labels,
             config,
@@ -479,27 +510,22 @@ impl Pipeline {
             self.queue_reanchor();
         }
         self.feed(false)?;
-        self.drain(&mut events, false)?;
+        self.drain(&mut events);
         Ok(events)
     }
 
+    /// Queues a re-anchor of the keyframes the worker already has, ahead of those still in the
+    /// backlog (which take their corrected pose now, before they are integrated).
     fn queue_reanchor(&mut self) {
-        // Only keyframes already handed to the worker or waiting before this job are known to
-        // the map by the time it runs; later ones are integrated at their corrected pose.
-        let queued: Vec<usize> = self
-            .backlog
-            .iter()
-            .filter_map(|j| match j {
-                Job::Keyframe { id, .. } => Some(*id),
-                Job::Reanchor(_) => None,
-            })
-            .collect();
-        let poses: BTreeMap<u64, Se3> = (0..self.slam.keyframes().len())
-            .filter(|id| !queued.contains(id))
-            .filter(|&id| id < self.sent_keyframes())
+        // A re-anchor still waiting carries older poses: this one supersedes it.
+        let before = self.backlog.len();
+        self.backlog.retain(|j| matches!(j, Job::Keyframe { .. }));
+        self.stats.reanchors -= before - self.backlog.len();
+        // The backlog holds the newest keyframes, in order; the worker has all before them.
+        let sent = self.slam.keyframes().len() - self.backlog.len();
+        let poses: BTreeMap<u64, Se3> = (0..sent)
             .filter_map(|id| self.slam.keyframe_pose(id).map(|p| (id as u64, p)))
             .collect();
-        // Keyframes still waiting take their corrected pose now.
         for job in self.backlog.iter_mut() {
             if let Job::Keyframe {
                 id,
@@ -515,16 +541,6 @@ impl Pipeline {
         self.backlog.push_front(Job::Reanchor(poses));
         self.loops_since_reanchor = 0;
         self.stats.reanchors += 1;
-    }
-
-    /// Keyframe ids below this have been handed to the worker.
-    fn sent_keyframes(&self) -> usize {
-        let waiting = self
-            .backlog
-            .iter()
-            .filter(|j| matches!(j, Job::Keyframe { .. }))
-            .count();
-        self.slam.keyframes().len() - waiting
     }
 
     /// Hands backlog jobs to the worker; `block` waits for room.
@@ -556,23 +572,26 @@ impl Pipeline {
 
     fn worker_failure(&mut self) -> PipelineError {
         match self.worker.take().map(|h| h.join()) {
-            Some(Ok(Err(message))) => PipelineError::Worker(message),
             Some(Err(_)) => PipelineError::Worker("it panicked".into()),
             _ => PipelineError::Worker("it stopped".into()),
         }
     }
 
-    fn drain(&mut self, events: &mut Vec<Event>, _block: bool) -> Result<()> {
-        while let Ok(r) = self.results.try_recv() {
-            match r {
-                Ok(WorkerResult { keyframe }) => {
+    fn drain(&mut self, events: &mut Vec<Event>) {
+        while let Ok(WorkerResult { keyframe, result }) = self.results.try_recv() {
+            match result {
+                Ok(()) => {
                     self.stats.segmented += 1;
                     events.push(Event::Segmented { keyframe });
                 }
-                Err(message) => return Err(PipelineError::Worker(message)),
+                Err(message) => {
+                    self.stats.segmentation_failures += 1;
+                    self.failures
+                        .push(format!("keyframe {keyframe}: {message}"));
+                    events.push(Event::SegmentationFailed { keyframe, message });
+                }
             }
         }
-        Ok(())
     }
 
     /// Segments every keyframe still waiting, re-anchors the map to the final keyframe poses,
@@ -590,12 +609,11 @@ impl Pipeline {
         self.stats.reanchors += 1;
         self.jobs = None;
         let output = match self.worker.take().map(|h| h.join()) {
-            Some(Ok(Ok(out))) => out,
-            Some(Ok(Err(message))) => return Err(PipelineError::Worker(message)),
+            Some(Ok(out)) => out,
             _ => return Err(PipelineError::Worker("it panicked".into())),
         };
         let mut ignored = Vec::new();
-        self.drain(&mut ignored, false)?;
+        self.drain(&mut ignored);
         let keyframes = self
             .slam
             .keyframes()
@@ -614,6 +632,7 @@ impl Pipeline {
             stats,
             labels: self.labels,
             confusion_2d: output.confusion,
+            segmentation_failures: self.failures,
         })
     }
 }

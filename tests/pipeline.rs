@@ -64,6 +64,52 @@ fn pipeline_maps_a_synthetic_sequence() {
     assert!(observed > 0.6, "observed 3D mIoU {observed}");
 }
 
+/// A segmenter that fails on every second keyframe: the run finishes, the failures are counted
+/// and named, and the map holds exactly the keyframes that were segmented.
+#[test]
+fn a_failing_segmenter_loses_only_its_keyframes() {
+    let dir = tempfile::tempdir().unwrap();
+    let sequence = synth(dir.path(), 60);
+    let labels = LabelSet::sun_rgbd_37();
+    let classes = labels.len();
+    let mut calls = 0usize;
+    let flaky = pvmap::semantics::FnSegmenter::new(
+        "flaky",
+        labels,
+        move |f: &pvmap::core::RgbdFrame, _: &_| {
+            calls += 1;
+            if calls % 2 == 0 {
+                return Err(pvmap::semantics::SemanticsError::Segmenter {
+                    name: "flaky".into(),
+                    message: format!("call {calls} failed"),
+                });
+            }
+            pvmap::semantics::ProbabilityImage::uniform(f.width(), f.height(), classes)
+        },
+    );
+    let mut pipeline = Pipeline::new(
+        *sequence.camera(),
+        PipelineConfig::default(),
+        Box::new(flaky),
+    )
+    .unwrap();
+    for frame in sequence.frames() {
+        pipeline.push(frame.unwrap()).unwrap();
+    }
+    let out = pipeline.finish().unwrap();
+    let k = out.stats.slam.keyframes;
+    assert!(k >= 2, "{:?}", out.stats);
+    assert_eq!(out.stats.segmentation_failures, k / 2);
+    assert_eq!(out.stats.segmented, k - k / 2);
+    assert_eq!(out.segmentation_failures.len(), k / 2);
+    assert!(
+        out.segmentation_failures[0].contains("call 2 failed"),
+        "{:?}",
+        out.segmentation_failures
+    );
+    assert_eq!(out.map.keyframe_poses().len(), k - k / 2);
+}
+
 /// `pvmap map SEQ` writes every output; `pvmap eval` scores it; a config with an unknown field
 /// is refused naming the field; `--print-config` parses back.
 #[test]

@@ -452,6 +452,7 @@ fn write_outputs(
         },
         "segmentation": {
             "segmented_keyframes": s.segmented,
+            "failed_keyframes": output.segmentation_failures,
             "delayed_keyframes": s.delayed,
             "map_reanchors": s.reanchors,
             "scores_2d": seg_json,
@@ -503,7 +504,11 @@ fn write_outputs(
         output.map.voxel_count(),
         s.segmented,
         s.delayed,
-        notes.iter().map(|n| format!("- {n}\n")).collect::<String>(),
+        notes
+            .iter()
+            .chain(&output.segmentation_failures)
+            .map(|n| format!("- {n}\n"))
+            .collect::<String>(),
         skipped
             .iter()
             .map(|n| format!("- skipped {n}\n"))
