@@ -28,13 +28,10 @@ impl Segmenter for NearFar {
         let c = self.labels.len();
         let table = usize::from(self.labels.id_of("table").unwrap_or(7));
         let wall = usize::from(self.labels.id_of("wall").unwrap_or(1));
+        // 80 % on the chosen class, the rest spread evenly over the others.
         let mut data = vec![0.2 / (c as f32 - 1.0); frame.depth_m.as_slice().len() * c];
-        for (i, &d) in frame.depth_m.as_slice().iter().enumerate() {
-            let k = if d > 0.0 && d < 2.0 { table } else { wall };
-            let p = &mut data[i * c..(i + 1) * c];
-            let rest = 0.2 / (c as f32 - 1.0);
-            p.iter_mut().for_each(|v| *v = rest);
-            p[k] = 0.8;
+        for (p, &d) in data.chunks_exact_mut(c).zip(frame.depth_m.as_slice()) {
+            p[if d > 0.0 && d < 2.0 { table } else { wall }] = 0.8;
         }
         ProbabilityImage::new(frame.width(), frame.height(), c, data)
     }

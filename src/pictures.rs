@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use nalgebra::{Point3, Vector3};
-use pvmap_core::{Se3, Trajectory};
+use pvmap_core::Trajectory;
 use pvmap_map::SemanticVoxelMap;
 use pvmap_semantics::{ConfusionMatrix, LabelSet};
 
@@ -64,30 +64,29 @@ fn ground_axes(up: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
 }
 
 /// The trajectory seen from above (`up` is the world's up): ground truth in grey, the estimate
-/// coloured by its per-pose error (green 0 → red at `max_error_m`). `errors` pairs each
-/// estimated pose with its error, if known.
+/// (positions, in the ground truth's frame when there is one) coloured by its error, green at 0
+/// to red at the largest; `errors`, when given, holds one error per estimated position.
 pub fn trajectory_top_view(
-    estimate: &Trajectory,
-    ground_truth: Option<&Trajectory>,
+    estimate: &[Point3<f64>],
     errors: Option<&[f64]>,
+    ground_truth: Option<&Trajectory>,
     up: &Vector3<f64>,
     path: &Path,
 ) -> Result<(), PictureError> {
     let size = 800u32;
     let mut img = image::RgbImage::from_pixel(size, size, image::Rgb([255, 255, 255]));
     let (ax, ay) = ground_axes(up);
-    let project = |p: &Se3| {
-        let t = p.translation.vector;
-        (t.dot(&ax), t.dot(&ay))
-    };
-    let mut all: Vec<(f64, f64)> = estimate
-        .poses()
-        .iter()
-        .map(|p| project(&p.world_from_camera))
-        .collect();
-    if let Some(gt) = ground_truth {
-        all.extend(gt.poses().iter().map(|p| project(&p.world_from_camera)));
-    }
+    let project = |p: &Vector3<f64>| (p.dot(&ax), p.dot(&ay));
+    let gt_positions: Vec<Vector3<f64>> = ground_truth
+        .map(|g| {
+            g.poses()
+                .iter()
+                .map(|p| p.world_from_camera.translation.vector)
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut all: Vec<(f64, f64)> = estimate.iter().map(|p| project(&p.coords)).collect();
+    all.extend(gt_positions.iter().map(project));
     if all.is_empty() {
         return save(&img, path);
     }
@@ -100,20 +99,22 @@ pub fn trajectory_top_view(
     let margin = 40.0;
     let scale = (f64::from(size) - 2.0 * margin) / span;
     let to_px = |(x, y): (f64, f64)| (margin + (x - lo.0) * scale, margin + (hi.1 - y) * scale);
-    if let Some(gt) = ground_truth {
-        for w in gt.poses().windows(2) {
-            let a = to_px(project(&w[0].world_from_camera));
-            let b = to_px(project(&w[1].world_from_camera));
-            line(&mut img, a, b, [150, 150, 150], 3);
-        }
+    for w in gt_positions.windows(2) {
+        line(
+            &mut img,
+            to_px(project(&w[0])),
+            to_px(project(&w[1])),
+            [150, 150, 150],
+            3,
+        );
     }
     let max_error = errors
         .map(|e| e.iter().copied().fold(0.0f64, f64::max))
         .unwrap_or(0.0)
         .max(0.01);
-    for (i, w) in estimate.poses().windows(2).enumerate() {
-        let a = to_px(project(&w[0].world_from_camera));
-        let b = to_px(project(&w[1].world_from_camera));
+    for (i, w) in estimate.windows(2).enumerate() {
+        let a = to_px(project(&w[0].coords));
+        let b = to_px(project(&w[1].coords));
         let c = errors
             .and_then(|e| e.get(i))
             .map_or([30, 60, 200], |&e| ramp(e / max_error));

@@ -18,7 +18,9 @@ use pvmap::semantics::{
     ConfusionMatrix, FnSegmenter, LabelSet, OracleConfig, OracleSegmenter, ProbabilityImage,
     Segmenter,
 };
-use pvmap::slam::eval::{absolute_trajectory_error, associate, relative_pose_error};
+use pvmap::slam::eval::{
+    absolute_trajectory_error, aligned_errors, associate, relative_pose_error,
+};
 use serde_json::{json, Value};
 
 use super::sequence_args::SequenceArgs;
@@ -285,12 +287,16 @@ fn synthesize_default(out: &Path, frames: usize) -> Result<PathBuf> {
     Ok(out.to_path_buf())
 }
 
-/// ATE/RPE of `estimate` against `gt` as JSON, with per-pose errors for the picture.
+/// The estimate's positions after alignment to the ground truth, with their errors.
+type AlignedTrack = (Vec<nalgebra::Point3<f64>>, Vec<f64>);
+
+/// ATE/RPE of `estimate` against `gt` as JSON, and the aligned positions with their errors for
+/// the picture.
 fn trajectory_scores(
     estimate: &Trajectory,
     gt: &Trajectory,
     rate_hz: f64,
-) -> (Value, Option<Vec<f64>>) {
+) -> (Value, Option<AlignedTrack>) {
     let pairs = associate(gt, estimate, 0.01);
     if pairs.len() < 3 {
         return (
@@ -301,14 +307,11 @@ fn trajectory_scores(
     let Ok((ate, align)) = absolute_trajectory_error(&pairs, false) else {
         return (json!({"note": "cannot align the trajectory"}), None);
     };
-    let errors: Vec<f64> = pairs
+    let positions = pairs
         .iter()
-        .map(|(g, e)| {
-            (align.apply(&nalgebra::Point3::from(e.translation.vector))
-                - nalgebra::Point3::from(g.translation.vector))
-            .norm()
-        })
+        .map(|(_, e)| align.apply(&nalgebra::Point3::from(e.translation.vector)))
         .collect();
+    let errors = aligned_errors(&pairs, &align);
     let delta = rate_hz.round().max(1.0) as usize;
     let rpe = relative_pose_error(&pairs, delta).ok();
     (
@@ -321,7 +324,7 @@ fn trajectory_scores(
             "rpe_rmse_m": rpe.map(|r| r.rmse),
             "rpe_median_m": rpe.map(|r| r.median),
         }),
-        Some(errors),
+        Some((positions, errors)),
     )
 }
 
@@ -379,7 +382,7 @@ fn write_outputs(
 
     let rate = sequence.frame_rate_hz().unwrap_or(30.0);
     let gt = sequence.ground_truth();
-    let (trajectory_json, errors) = match gt {
+    let (trajectory_json, aligned) = match gt {
         Some(gt) => trajectory_scores(&output.trajectory, gt, rate),
         None => (
             json!({"note": "no ground truth: trajectory metrics are off"}),
@@ -405,10 +408,18 @@ fn write_outputs(
         .unwrap_or_else(pvmap::core::Se3::identity);
     let up = first.rotation * Vector3::new(0.0, -1.0, 0.0);
     let forward = first.rotation * Vector3::z();
+    let (positions, errors) = aligned.unwrap_or_else(|| {
+        let raw = output.trajectory.poses().iter();
+        (
+            raw.map(|p| nalgebra::Point3::from(p.world_from_camera.translation.vector))
+                .collect(),
+            Vec::new(),
+        )
+    });
     pvmap::pictures::trajectory_top_view(
-        &output.trajectory,
+        &positions,
+        (!errors.is_empty()).then_some(errors.as_slice()),
         gt,
-        errors.as_deref(),
         &up,
         &out.join("trajectory.png"),
     )?;

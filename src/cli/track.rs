@@ -132,7 +132,7 @@ fn run_slam(
     ground_truth: Option<&Trajectory>,
     frame_rate_hz: f64,
     loop_closure: bool,
-) -> Result<(RunResult, Trajectory)> {
+) -> Result<RunResult> {
     let mut config = SlamConfig::default();
     config.loop_closure.enabled = loop_closure;
     if let Some(gt) = ground_truth {
@@ -212,7 +212,7 @@ fn run_slam(
             print_pairs(&trajectory, gt);
         }
     }
-    Ok((result, trajectory))
+    Ok(result)
 }
 
 fn print_pairs(estimate: &Trajectory, gt: &Trajectory) {
@@ -357,7 +357,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
                 *f = blank_frame(f);
             }
         }
-        let (odometry, _) = run_slam(
+        let odometry = run_slam(
             &args.extractor,
             &format!("{label} odometry"),
             &camera,
@@ -368,7 +368,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
         )?;
         print_result(&odometry);
         if args.loop_closure {
-            let (closed, _) = run_slam(
+            let closed = run_slam(
                 &args.extractor,
                 &format!("{label} loop-closure"),
                 &camera,

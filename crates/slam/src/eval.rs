@@ -94,12 +94,19 @@ pub fn absolute_trajectory_error(
             pairs.len()
         ))
     })?;
-    let errors = est
+    Ok((stats(aligned_errors(pairs, &align)), align))
+}
+
+/// The translational error of each associated pose after `align` (as
+/// [`absolute_trajectory_error`] measures it), in the order of `pairs`.
+pub fn aligned_errors(pairs: &[(Se3, Se3)], align: &Similarity) -> Vec<f64> {
+    pairs
         .iter()
-        .zip(&gt)
-        .map(|(e, g)| (align.apply(e) - g).norm())
-        .collect();
-    Ok((stats(errors), align))
+        .map(|(g, e)| {
+            (align.apply(&Point3::from(e.translation.vector)) - Point3::from(g.translation.vector))
+                .norm()
+        })
+        .collect()
 }
 
 /// RPE (translation part): `‖trans((G_i⁻¹ G_{i+δ})⁻¹ (E_i⁻¹ E_{i+δ}))‖` over associated pairs
