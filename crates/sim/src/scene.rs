@@ -221,6 +221,19 @@ fn cuboid(min: [f32; 3], max: [f32; 3]) -> Shape {
     })
 }
 
+/// A slab `thickness` thick standing against one side of the footprint `[x, x + w] × [y, y + d]`
+/// from `z0` to `z1`: side 0 is x = x, 1 is x = x + w, 2 is y = y, anything else y = y + d
+/// (chair and sofa backs, headboards).
+#[allow(clippy::too_many_arguments)]
+fn side_slab(x: f32, y: f32, w: f32, d: f32, side: u8, thickness: f32, z0: f32, z1: f32) -> Shape {
+    match side {
+        0 => cuboid([x, y, z0], [x + thickness, y + d, z1]),
+        1 => cuboid([x + w - thickness, y, z0], [x + w, y + d, z1]),
+        2 => cuboid([x, y, z0], [x + w, y + thickness, z1]),
+        _ => cuboid([x, y + d - thickness, z0], [x + w, y + d, z1]),
+    }
+}
+
 impl SceneBuilder {
     /// An empty room of `size` (x, y, z) metres with the given wall, floor and ceiling looks.
     pub fn room(name: &str, size: [f32; 3], wall: Rgb, floor: Material, seed: u64) -> Self {
@@ -330,12 +343,7 @@ impl SceneBuilder {
             id,
             cloth,
         );
-        let back_box = match back {
-            0 => cuboid([x, y, seat_h], [x + 0.05, y + w, seat_h + 0.45]),
-            1 => cuboid([x + w - 0.05, y, seat_h], [x + w, y + w, seat_h + 0.45]),
-            2 => cuboid([x, y, seat_h], [x + w, y + 0.05, seat_h + 0.45]),
-            _ => cuboid([x, y + w - 0.05, seat_h], [x + w, y + w, seat_h + 0.45]),
-        };
+        let back_box = side_slab(x, y, w, w, back, 0.05, seat_h, seat_h + 0.45);
         self.push(back_box, class::CHAIR, id, cloth);
         let legs = Legs {
             inset: 0.03,
@@ -382,12 +390,7 @@ impl SceneBuilder {
             cloth,
         );
         let along_x = back >= 2;
-        let back_box = match back {
-            0 => cuboid([x, y, 0.42], [x + 0.2, y + d, 0.85]),
-            1 => cuboid([x + w - 0.2, y, 0.42], [x + w, y + d, 0.85]),
-            2 => cuboid([x, y, 0.42], [x + w, y + 0.2, 0.85]),
-            _ => cuboid([x, y + d - 0.2, 0.42], [x + w, y + d, 0.85]),
-        };
+        let back_box = side_slab(x, y, w, d, back, 0.2, 0.42, 0.85);
         self.push(back_box, class::SOFA, id, cloth);
         let (arm1, arm2) = if along_x {
             (
@@ -458,12 +461,7 @@ impl SceneBuilder {
                 color: [0.7, 0.75, 0.85],
             },
         );
-        let headboard = match head {
-            0 => cuboid([x, y, 0.3], [x + 0.06, y + l, 1.05]),
-            1 => cuboid([x + w - 0.06, y, 0.3], [x + w, y + l, 1.05]),
-            2 => cuboid([x, y, 0.3], [x + w, y + 0.06, 1.05]),
-            _ => cuboid([x, y + l - 0.06, 0.3], [x + w, y + l, 1.05]),
-        };
+        let headboard = side_slab(x, y, w, l, head, 0.06, 0.3, 1.05);
         self.push(headboard, class::BED, id, wood);
         let pid = self.new_instance();
         let pillow = match head {
