@@ -4,19 +4,7 @@
 
 mod common;
 
-use std::process::Command;
-
-fn pvmap(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_pvmap"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8(out.stdout).unwrap(),
-        String::from_utf8(out.stderr).unwrap(),
-    )
-}
+use common::pvmap;
 
 fn line<'a>(stdout: &'a str, key: &str) -> &'a str {
     stdout

@@ -3,8 +3,9 @@
 //! `pvmap map` / `pvmap eval` commands and their outputs, and bad configs.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::process::Command;
+mod common;
 
+use common::pvmap;
 use pvmap::core::{Sequence, SequenceOptions};
 use pvmap::map::evaluate;
 use pvmap::pipeline::{Pipeline, PipelineConfig};
@@ -118,16 +119,9 @@ fn map_and_eval_commands() {
     let seq = dir.path().join("seq");
     synth(&seq, 60);
     let out = dir.path().join("out");
-    let bin = env!("CARGO_BIN_EXE_pvmap");
-    let run = Command::new(bin)
-        .args(["map", seq.to_str().unwrap(), "--out", out.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    let (seq_s, out_s) = (seq.to_str().unwrap(), out.to_str().unwrap());
+    let (ok, _, err) = pvmap(&["map", seq_s, "--out", out_s]);
+    assert!(ok, "{err}");
     for f in [
         "trajectory.tum",
         "keyframes.tum",
@@ -146,64 +140,29 @@ fn map_and_eval_commands() {
     assert_eq!(report["summary"]["frames"], 60);
     assert!(report["summary"]["ate_rmse_m"].as_f64().unwrap() < 0.02);
 
-    let eval = Command::new(bin)
-        .args([
-            "eval",
-            "--run",
-            out.to_str().unwrap(),
-            "--gt",
-            seq.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        eval.status.success(),
-        "{}",
-        String::from_utf8_lossy(&eval.stderr)
-    );
-    let scores: serde_json::Value =
-        serde_json::from_str(&String::from_utf8_lossy(&eval.stdout)).unwrap();
+    let (ok, stdout, err) = pvmap(&["eval", "--run", out_s, "--gt", seq_s]);
+    assert!(ok, "{err}");
+    let scores: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     let ate = scores["trajectory"]["ate_rmse_m"].as_f64().unwrap();
     let reported = report["summary"]["ate_rmse_m"].as_f64().unwrap();
     assert!((ate - reported).abs() < 1e-9, "{ate} vs {reported}");
     assert!(scores["map"]["mean_iou_3d_observed"].as_f64().unwrap() > 0.5);
 
     // A bare trajectory file as ground truth.
-    let bare = Command::new(bin)
-        .args([
-            "eval",
-            "--run",
-            out.to_str().unwrap(),
-            "--gt",
-            seq.join("groundtruth.txt").to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(bare.status.success());
+    let gt_file = seq.join("groundtruth.txt");
+    let (ok, _, err) = pvmap(&["eval", "--run", out_s, "--gt", gt_file.to_str().unwrap()]);
+    assert!(ok, "{err}");
 
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "[mapping]\nvoxel_sise_m = 0.05\n").unwrap();
-    let refused = Command::new(bin)
-        .args([
-            "map",
-            seq.to_str().unwrap(),
-            "--config",
-            bad.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(!refused.status.success());
-    let err = String::from_utf8_lossy(&refused.stderr);
+    let (ok, _, err) = pvmap(&["map", seq_s, "--config", bad.to_str().unwrap()]);
+    assert!(!ok);
     assert!(
         err.contains("voxel_sise_m") && err.contains("bad.toml"),
         "{err}"
     );
 
-    let printed = Command::new(bin)
-        .args(["map", "--print-config"])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&printed.stdout);
+    let (_, text, _) = pvmap(&["map", "--print-config"]);
     let parsed = PipelineConfig::from_toml(&text, "printed".as_ref()).unwrap();
     assert_eq!(parsed, PipelineConfig::default());
 }

@@ -2,6 +2,8 @@
 //! consistently labelled, and deterministic.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::path::Path;
 
 use pvmap::core::{
@@ -204,41 +206,26 @@ fn deterministic_by_seed() {
 fn synth_then_info() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("seq");
-    let run = std::process::Command::new(env!("CARGO_BIN_EXE_pvmap"))
-        .args([
-            "synth",
-            "--scene",
-            "bedroom",
-            "--frames",
-            "4",
-            "--gt-spacing-m",
-            "0.05",
-            "--out",
-        ])
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let info = std::process::Command::new(env!("CARGO_BIN_EXE_pvmap"))
-        .arg("info")
-        .arg(&out)
-        .output()
-        .unwrap();
-    let text = String::from_utf8(info.stdout).unwrap();
-    assert!(info.status.success());
+    let out = out.to_str().unwrap();
+    let (ok, _, err) = common::pvmap(&[
+        "synth",
+        "--scene",
+        "bedroom",
+        "--frames",
+        "4",
+        "--gt-spacing-m",
+        "0.05",
+        "--out",
+        out,
+    ]);
+    assert!(ok, "{err}");
+    let (ok, text, _) = common::pvmap(&["info", out]);
+    assert!(ok);
     assert!(text.contains("frames        4"), "{text}");
     assert!(text.contains("ground truth  yes: 4 poses"), "{text}");
-    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_pvmap"))
-        .args(["synth", "--scene", "castle", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("--scene castle"));
+    let (ok, _, err) = common::pvmap(&["synth", "--scene", "castle", "--out", out]);
+    assert!(!ok);
+    assert!(err.contains("--scene castle"));
 }
 
 /// The hard trajectory includes a stretch too close to a surface for the sensor: some frames
