@@ -166,3 +166,40 @@ fn map_and_eval_commands() {
     let parsed = PipelineConfig::from_toml(&text, "printed".as_ref()).unwrap();
     assert_eq!(parsed, PipelineConfig::default());
 }
+
+/// Ctrl-C (SIGINT) during `pvmap map` stops reading frames and still writes every output,
+/// with the interruption noted in the report.
+#[test]
+fn interrupted_map_writes_what_it_has() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    synth(&seq, 300);
+    let out = dir.path().join("out");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_pvmap"))
+        .args(["map", seq.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(2000));
+    let killed = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    assert!(child.wait().unwrap().success());
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let frames = report["summary"]["frames"].as_u64().unwrap();
+    assert!(frames > 0 && frames < 300, "{frames} frames");
+    assert!(
+        report["notes"].to_string().contains("interrupted at frame"),
+        "{}",
+        report["notes"]
+    );
+    assert_eq!(
+        pvmap::core::Trajectory::read_tum(out.join("trajectory.tum")).unwrap().len() as u64,
+        report["summary"]["tracked"].as_u64().unwrap()
+    );
+    assert!(out.join("map.pvmap").is_file() && out.join("map.png").is_file());
+}
