@@ -191,11 +191,18 @@ impl PipelineConfig {
     }
 
     fn validate(&self) -> Result<()> {
-        let m = &self.mapping;
-        if !(m.voxel_size_m.is_finite() && m.voxel_size_m > 0.0) {
+        let (t, m) = (&self.tracking, &self.mapping);
+        let positive = [
+            ("mapping.voxel_size_m", f64::from(m.voxel_size_m)),
+            ("mapping.max_depth_m", f64::from(m.max_depth_m)),
+            ("tracking.max_depth_m", f64::from(t.max_depth_m)),
+            ("tracking.keyframe_translation_m", t.keyframe_translation_m),
+            ("tracking.keyframe_rotation_deg", t.keyframe_rotation_deg),
+            ("tracking.loop_search_radius_m", t.loop_search_radius_m),
+        ];
+        if let Some((name, value)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
             return Err(PipelineError::Config(format!(
-                "mapping.voxel_size_m = {} must be positive",
-                m.voxel_size_m
+                "{name} = {value} must be positive"
             )));
         }
         if m.top_k > 64 {

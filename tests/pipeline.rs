@@ -162,6 +162,15 @@ fn map_and_eval_commands() {
         "{err}"
     );
 
+    // A value out of range is refused naming the field.
+    std::fs::write(&bad, "[tracking]\nmax_depth_m = -1.0\n").unwrap();
+    let (ok, _, err) = pvmap(&["map", seq_s, "--config", bad.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(
+        err.contains("tracking.max_depth_m = -1 must be positive"),
+        "{err}"
+    );
+
     let (_, text, _) = pvmap(&["map", "--print-config"]);
     let parsed = PipelineConfig::from_toml(&text, "printed".as_ref()).unwrap();
     assert_eq!(parsed, PipelineConfig::default());
@@ -198,7 +207,9 @@ fn interrupted_map_writes_what_it_has() {
         report["notes"]
     );
     assert_eq!(
-        pvmap::core::Trajectory::read_tum(out.join("trajectory.tum")).unwrap().len() as u64,
+        pvmap::core::Trajectory::read_tum(out.join("trajectory.tum"))
+            .unwrap()
+            .len() as u64,
         report["summary"]["tracked"].as_u64().unwrap()
     );
     assert!(out.join("map.pvmap").is_file() && out.join("map.png").is_file());
