@@ -550,48 +550,43 @@ impl Slam {
             return Ok(outcome);
         }
         let track_start = Instant::now();
-        let (registration, state) = if self.lost {
-            match self.relocalise(&features, frame_index) {
-                Some((kf, reg)) => {
+        let tracked = if self.lost {
+            self.relocalise(&features, frame_index)
+                .map(|(kf, reg)| {
                     self.reference = kf;
                     self.reference_inliers = None;
                     (reg, TrackingState::Relocalised { keyframe: kf })
-                }
-                None => {
-                    outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
-                    return Ok(self.lose(outcome, LostReason::NotRelocalised));
-                }
-            }
+                })
+                .ok_or((LostReason::NotRelocalised, 0, 0))
         } else {
             let (last_pose, velocity) = self.last.unwrap_or((Se3::identity(), Se3::identity()));
-            let predicted = last_pose * velocity;
             let world_from_ref = self.graph.poses[self.reference];
-            let guess = predicted.inverse() * world_from_ref;
-            match self.register(self.reference, &features, Some(&guess), frame_index) {
-                Ok(reg) => {
+            let guess = (last_pose * velocity).inverse() * world_from_ref;
+            self.register(self.reference, &features, Some(&guess), frame_index)
+                .map_err(|reason| (reason, 0, 0))
+                .and_then(|reg| {
                     let world_from_camera = world_from_ref * reg.current_from_keyframe.inverse();
                     let step = last_pose.inverse() * world_from_camera;
                     let (dt, dr) = (step.translation.vector.norm(), angle_deg(&step));
                     if dt > self.config.max_jump_m || dr > self.config.max_jump_deg {
-                        outcome.matches = reg.matches;
-                        outcome.inliers = reg.inliers;
-                        return Ok(self.lose(
-                            outcome,
-                            LostReason::Jump {
-                                translation_m: dt,
-                                rotation_deg: dr,
-                            },
-                        ));
+                        let jump = LostReason::Jump {
+                            translation_m: dt,
+                            rotation_deg: dr,
+                        };
+                        return Err((jump, reg.matches, reg.inliers));
                     }
-                    (reg, TrackingState::Tracking)
-                }
-                Err(reason) => {
-                    outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
-                    return Ok(self.lose(outcome, reason));
-                }
-            }
+                    Ok((reg, TrackingState::Tracking))
+                })
         };
         outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
+        let (registration, state) = match tracked {
+            Ok(t) => t,
+            Err((reason, matches, inliers)) => {
+                outcome.matches = matches;
+                outcome.inliers = inliers;
+                return Ok(self.lose(outcome, reason));
+            }
+        };
         let map_start = Instant::now();
         let world_from_ref = self.graph.poses[self.reference];
         let ref_from_camera = registration.current_from_keyframe.inverse();
@@ -635,7 +630,7 @@ impl Slam {
             });
             self.add_covisibility_edges(id, reference, frame_index);
             if self.config.loop_closure.enabled {
-                outcome.loop_closures = self.close_loops(id, frame_index)?;
+                outcome.loop_closures = self.close_loops(id, frame_index);
                 if !outcome.loop_closures.is_empty() {
                     // The corrected pose of this frame is its keyframe's.
                     let corrected = self.graph.poses[id];
@@ -877,11 +872,12 @@ impl Slam {
     }
 
     /// Looks for, verifies and applies loop closures for the new keyframe `id`.
-    fn close_loops(&mut self, id: usize, frame_index: usize) -> Result<Vec<LoopClosure>> {
+    /// A closure whose optimisation fails is taken back (edge and poses), so tracking goes on.
+    fn close_loops(&mut self, id: usize, frame_index: usize) -> Vec<LoopClosure> {
         let start = Instant::now();
         let cfg = self.config.loop_closure;
         if id < cfg.min_keyframe_gap {
-            return Ok(Vec::new());
+            return Vec::new();
         }
         let newest_allowed = id - cfg.min_keyframe_gap;
         let world_from_new = self.graph.poses[id];
@@ -924,16 +920,24 @@ impl Slam {
                 .map(|reg| (k, reg))
         });
         let Some((k, reg)) = accepted else {
-            return Ok(Vec::new());
+            return Vec::new();
         };
-        self.graph.add_edge(Edge {
+        let before = self.graph.poses.clone();
+        let edge = Edge {
             from: k,
             to: id,
             measurement: reg.current_from_keyframe.inverse(),
             information: edge_information(),
             kernel: RobustKernel::Dcs(cfg.dcs_phi),
-        })?;
-        self.optimize()?;
+        };
+        if self.graph.add_edge(edge).is_err() {
+            return Vec::new();
+        }
+        if self.optimize().is_err() {
+            self.graph.edges.pop();
+            self.graph.poses = before;
+            return Vec::new();
+        }
         self.stats.loop_closures += 1;
         let closure = LoopClosure {
             keyframe: id,
@@ -943,7 +947,7 @@ impl Slam {
             optimise_ms: start.elapsed().as_secs_f64() * 1e3,
         };
         self.loops.push(closure.clone());
-        Ok(vec![closure])
+        vec![closure]
     }
 }
 
