@@ -134,4 +134,11 @@ fn bench_commands_print_figures() {
     assert!(out.contains("topk4: integrate_ms_median"), "{out}");
     let (ok, _, err) = pvmap(&["bench", "posegraph", "/nonexistent.g2o"]);
     assert!(!ok && err.contains("/nonexistent.g2o"), "{err}");
+    // The scaling table: one row per size, each converged to χ²/dof near 1.
+    let (ok, out, err) = pvmap(&["bench", "posegraph", "--synthetic", "200,400"]);
+    assert!(ok, "{err}");
+    for size in ["| 200 |", "| 400 |"] {
+        let row = line(&out, size);
+        assert!(row.ends_with("| Converged |"), "{out}");
+    }
 }

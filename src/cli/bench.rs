@@ -32,7 +32,13 @@ pub enum BenchCommand {
 #[derive(Debug, Args)]
 pub struct PosegraphArgs {
     /// The g2o file (VERTEX_SE3:QUAT, EDGE_SE3:QUAT, FIX).
-    file: std::path::PathBuf,
+    #[arg(required_unless_present = "synthetic")]
+    file: Option<std::path::PathBuf>,
+    /// Instead of a file: synthetic sphere graphs (g2o's create_sphere shape, 50 nodes a
+    /// ring) of these sizes, e.g. `1000,5000,10000,50000`; prints time per iteration against
+    /// size as a table.
+    #[arg(long, value_delimiter = ',', conflicts_with = "file")]
+    synthetic: Vec<usize>,
     /// Repair information matrices that are not positive definite instead of refusing them.
     #[arg(long)]
     repair: bool,
@@ -387,14 +393,16 @@ fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
     use anyhow::Context;
     use pvmap::slam::g2o::{read_g2o, InformationPolicy};
     use pvmap::slam::SolverConfig;
+    let Some(file) = &args.file else {
+        return run_posegraph_scaling(args);
+    };
     let policy = if args.repair {
         InformationPolicy::Repair
     } else {
         InformationPolicy::Reject
     };
     let start = Instant::now();
-    let mut g =
-        read_g2o(&args.file, policy).with_context(|| format!("reading {}", args.file.display()))?;
+    let mut g = read_g2o(file, policy).with_context(|| format!("reading {}", file.display()))?;
     let read_s = start.elapsed().as_secs_f64();
     let (chi2_before, cost_before) = (g.g2o_chi2(), g.graph.cost());
     let start = Instant::now();
@@ -413,7 +421,7 @@ fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
     let solve_s = start.elapsed().as_secs_f64();
     println!(
         "{}: {} poses, {} edges ({} repaired), read in {:.3} s",
-        args.file.display(),
+        file.display(),
         g.graph.poses.len(),
         g.graph.edges.len(),
         g.repaired,
@@ -430,6 +438,53 @@ fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
     println!("pvmap_cost {cost_before:.6} -> {:.6} (1/2 sum r'Wr, r = Log(Z^-1 Ti^-1 Tj) = [rho; omega])", g.graph.cost());
     if let Some(out) = &args.out {
         g.write(out)?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Time per iteration against graph size on synthetic sphere graphs.
+fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
+    use pvmap::slam::synthetic::{sphere_graph, SphereGraphConfig};
+    use pvmap::slam::SolverConfig;
+    println!(
+        "synthetic sphere graphs, 50 nodes a ring, noise 0.05 m / 0.01 rad, LM from the chained \
+         odometry, {} threads",
+        rayon::current_num_threads()
+    );
+    println!(
+        "| nodes | edges | iterations | setup s | per iteration ms | per iteration per node µs \
+         | factor entries | final χ²/dof | status |"
+    );
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---|");
+    for &nodes in &args.synthetic {
+        ensure!(
+            nodes >= 2,
+            "--synthetic: a graph needs at least 2 nodes, got {nodes}"
+        );
+        let mut g = sphere_graph(&SphereGraphConfig {
+            nodes,
+            ..SphereGraphConfig::default()
+        })
+        .graph;
+        let start = Instant::now();
+        let report = g.optimize(&SolverConfig {
+            max_iterations: args.max_iterations,
+            ..SolverConfig::default()
+        })?;
+        let total_s = start.elapsed().as_secs_f64();
+        let per_iteration_s = (total_s - report.setup_seconds) / report.iterations.max(1) as f64;
+        let dof = 6.0 * (g.edges.len() as f64 - (nodes as f64 - 1.0));
+        println!(
+            "| {nodes} | {} | {} | {:.3} | {:.2} | {:.2} | {} | {:.3} | {:?} |",
+            g.edges.len(),
+            report.iterations,
+            report.setup_seconds,
+            per_iteration_s * 1e3,
+            per_iteration_s * 1e6 / nodes as f64,
+            report.factor_entries,
+            2.0 * g.cost() / dof,
+            report.status
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

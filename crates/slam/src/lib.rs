@@ -1,10 +1,13 @@
 //! pvmap-slam: graph-based RGB-D SLAM.
 //!
-//! Implemented so far: the back end — SE(3) Lie maps ([`lie`]), pose graphs with robust kernels
-//! and a Levenberg–Marquardt solver on faer's sparse Cholesky ([`pose_graph`]), chordal
-//! initialisation ([`chordal`]), g2o files ([`g2o`]); Umeyama alignment ([`align`]) and
-//! trajectory evaluation, ATE and RPE ([`eval`]); RANSAC with a rigid 3-point estimator
-//! ([`ransac`]). The front end (ORB, RANSAC, tracking) and loop closure are not implemented yet.
+//! The back end: SE(3) Lie maps ([`lie`]), pose graphs with robust kernels and a
+//! Levenberg–Marquardt solver on faer's sparse Cholesky ([`pose_graph`]), chordal
+//! initialisation ([`chordal`]), g2o files ([`g2o`]), synthetic graphs of any size
+//! ([`synthetic`]). The front end: ORB features ([`features`], and OpenCV's behind the `opencv`
+//! feature), matching ([`matching`]), RANSAC with a rigid 3-point estimator ([`ransac`]),
+//! robust pose refinement ([`refine`]), a place index for relocalisation and loop candidates
+//! ([`place`]), and the streaming tracker with keyframes and loop closure ([`system`]).
+//! Evaluation: Umeyama alignment ([`align`]), ATE and RPE ([`eval`]).
 //!
 //! ```
 //! use pvmap_slam::g2o::{parse_g2o, InformationPolicy};
@@ -33,6 +36,7 @@ pub mod place;
 pub mod pose_graph;
 pub mod ransac;
 pub mod refine;
+pub mod synthetic;
 pub mod system;
 
 pub use chordal::chordal_initialize;

@@ -158,6 +158,11 @@ pub struct SolverReport {
     pub iterations: usize,
     /// Cost `½ Σ ρ(rᵀΩr)` before each accepted step, and at the end.
     pub cost_history: Vec<f64>,
+    /// Wall seconds spent once before the iterations: the block pattern and the symbolic
+    /// factorisation (ordering, elimination tree, supernodes).
+    pub setup_seconds: f64,
+    /// Stored entries of the Cholesky factor (its fill, fixed by the ordering).
+    pub factor_entries: usize,
 }
 
 impl PoseGraph {
@@ -230,8 +235,11 @@ impl PoseGraph {
                 status: SolverStatus::Converged,
                 iterations: 0,
                 cost_history: vec![cost],
+                setup_seconds: 0.0,
+                factor_entries: 0,
             });
         }
+        let setup_start = std::time::Instant::now();
         // Block pattern (upper triangle): diagonal blocks and one block per joined pair.
         let mut pairs: BTreeSet<(usize, usize)> = (0..n_vars).map(|v| (v, v)).collect();
         for e in &self.edges {
@@ -309,6 +317,7 @@ impl PoseGraph {
         let diagonal: Vec<usize> = (0..indices.len())
             .filter(|&k| indices[k].row == indices[k].col)
             .collect();
+        let setup_seconds = setup_start.elapsed().as_secs_f64();
         let mut lambda = config.initial_lambda;
         let mut cost = self.cost();
         let mut history = vec![cost];
@@ -448,6 +457,8 @@ impl PoseGraph {
             status,
             iterations,
             cost_history: history,
+            setup_seconds,
+            factor_entries: symbolic_llt.len_val(),
         })
     }
 }
