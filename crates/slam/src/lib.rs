@@ -24,6 +24,7 @@
 
 pub mod align;
 pub mod chordal;
+pub mod dense;
 pub mod error;
 pub mod eval;
 pub mod features;

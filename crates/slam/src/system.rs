@@ -19,6 +19,11 @@
 //! of a few hundred nodes solves in milliseconds). The [`LoopClosure`] event carries the
 //! corrected keyframe poses so a map can re-anchor.
 //!
+//! Dense refinement ([`crate::dense`], point-to-plane ICP on the depth images) then polishes
+//! the feature estimate: of every tracked frame, or only of the graph's edges, as
+//! [`DenseConfig::mode`] says; it is kept only where it is well conditioned and close to the
+//! feature estimate.
+//!
 //! Every frame's pose is stored relative to its keyframe, so the trajectory follows the graph's
 //! corrections. Runs are deterministic: RANSAC draws from a generator seeded with the config's
 //! seed and the frame index.
@@ -31,6 +36,9 @@ use pvmap_core::image::is_valid_depth;
 use pvmap_core::trajectory::StampedPose;
 use pvmap_core::{PinholeCamera, RgbdFrame, Trajectory};
 
+use crate::dense::{
+    acceptable, align_point_to_plane, DenseCloud, DenseConfig, DenseMode, DepthGrid,
+};
 use crate::error::{Result, SlamError};
 use crate::features::{DepthRange, FeatureExtractor, FrameFeatures, OrbConfig, OrbExtractor};
 use crate::lie::Se3;
@@ -84,6 +92,10 @@ pub struct LoopConfig {
     pub min_inliers: usize,
     /// Spatial candidates verified per keyframe, closest first (default 3).
     pub max_verifications: usize,
+    /// Verified candidates that become loop edges per keyframe, in candidate order (default
+    /// 3). More than one constrains the correction from several places at the cost of a
+    /// verification each.
+    pub max_closures_per_keyframe: usize,
     /// DCS kernel parameter Φ on loop edges (default 5).
     pub dcs_phi: f64,
 }
@@ -98,6 +110,7 @@ impl Default for LoopConfig {
             appearance_candidates: 2,
             min_inliers: 60,
             max_verifications: 3,
+            max_closures_per_keyframe: 3,
             dcs_phi: 5.0,
         }
     }
@@ -135,6 +148,8 @@ pub struct SlamConfig {
     /// Each new keyframe is also registered against this many keyframes before its reference,
     /// adding an edge for each that registers (default 3).
     pub covisibility_edges: usize,
+    /// Dense point-to-plane refinement (default: on every frame).
+    pub dense: DenseConfig,
     /// The first keyframe's `world_from_camera` (default identity).
     pub initial_world_from_camera: Se3,
     /// Seed of RANSAC sampling.
@@ -162,6 +177,7 @@ impl Default for SlamConfig {
             keyframe: KeyframePolicy::default(),
             loop_closure: LoopConfig::default(),
             covisibility_edges: 3,
+            dense: DenseConfig::default(),
             initial_world_from_camera: Se3::identity(),
             seed: 0,
         }
@@ -296,6 +312,8 @@ pub struct Keyframe {
     pub timestamp_s: f64,
     /// Its features.
     pub features: FrameFeatures,
+    /// Points kept for dense refinement (empty when it is off).
+    pub dense: DenseCloud,
 }
 
 /// Counters over a run.
@@ -313,6 +331,8 @@ pub struct SlamStats {
     pub keyframes: usize,
     /// Loop closures accepted.
     pub loop_closures: usize,
+    /// Registrations (frames and graph edges) whose pose the dense refinement replaced.
+    pub dense_refined: usize,
 }
 
 struct FrameRecord {
@@ -523,6 +543,14 @@ impl Slam {
                 ..TrackTimings::default()
             },
         };
+        let grid = (self.config.dense.mode != DenseMode::Off).then(|| {
+            DepthGrid::new(
+                &frame.depth_m,
+                &self.camera,
+                self.config.dense.target_stride,
+                self.config.dense.max_depth_m,
+            )
+        });
         let with_depth = features.with_depth();
         if with_depth < self.config.min_features {
             let reason = if !frame.depth_m.as_slice().iter().any(|&d| is_valid_depth(d)) {
@@ -534,7 +562,8 @@ impl Slam {
         }
         if self.keyframes.is_empty() {
             let pose = self.config.initial_world_from_camera;
-            let id = self.add_keyframe(frame_index, frame.timestamp_s, features, pose, None);
+            let dense = self.keyframe_cloud(grid.as_ref());
+            let id = self.add_keyframe(frame_index, frame.timestamp_s, features, dense, pose, None);
             self.frames.push(FrameRecord {
                 timestamp_s: frame.timestamp_s,
                 keyframe: id,
@@ -578,20 +607,24 @@ impl Slam {
                     Ok((reg, TrackingState::Tracking))
                 })
         };
-        outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
-        let (registration, state) = match tracked {
+        let (mut registration, state) = match tracked {
             Ok(t) => t,
             Err((reason, matches, inliers)) => {
+                outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
                 outcome.matches = matches;
                 outcome.inliers = inliers;
                 return Ok(self.lose(outcome, reason));
             }
         };
+        let relocalised = matches!(state, TrackingState::Relocalised { .. });
+        if self.config.dense.mode == DenseMode::EveryFrame && !relocalised {
+            self.densify(self.reference, &mut registration, grid.as_ref());
+        }
+        outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
         let map_start = Instant::now();
         let world_from_ref = self.graph.poses[self.reference];
-        let ref_from_camera = registration.current_from_keyframe.inverse();
-        let world_from_camera = world_from_ref * ref_from_camera;
-        let relocalised = matches!(state, TrackingState::Relocalised { .. });
+        let mut ref_from_camera = registration.current_from_keyframe.inverse();
+        let mut world_from_camera = world_from_ref * ref_from_camera;
         let velocity = match (&self.last, relocalised) {
             (Some((last, _)), false) => last.inverse() * world_from_camera,
             _ => Se3::identity(),
@@ -615,10 +648,18 @@ impl Slam {
                 || (registration.inliers as f64) < policy.min_inlier_ratio * first_inliers as f64);
         if make_keyframe {
             let reference = self.reference;
+            if self.config.dense.mode == DenseMode::Keyframes {
+                self.densify(reference, &mut registration, grid.as_ref());
+                ref_from_camera = registration.current_from_keyframe.inverse();
+                world_from_camera = world_from_ref * ref_from_camera;
+                self.last = Some((world_from_camera, velocity));
+            }
+            let dense = self.keyframe_cloud(grid.as_ref());
             let id = self.add_keyframe(
                 frame_index,
                 frame.timestamp_s,
                 features,
+                dense,
                 world_from_camera,
                 Some((reference, &registration)),
             );
@@ -628,9 +669,9 @@ impl Slam {
                 keyframe: id,
                 keyframe_from_camera: Se3::identity(),
             });
-            self.add_covisibility_edges(id, reference, frame_index);
+            self.add_covisibility_edges(id, reference, frame_index, grid.as_ref());
             if self.config.loop_closure.enabled {
-                outcome.loop_closures = self.close_loops(id, frame_index);
+                outcome.loop_closures = self.close_loops(id, frame_index, grid.as_ref());
                 if !outcome.loop_closures.is_empty() {
                     // The corrected pose of this frame is its keyframe's.
                     let corrected = self.graph.poses[id];
@@ -651,6 +692,41 @@ impl Slam {
         Ok(outcome)
     }
 
+    /// The points a new keyframe keeps for dense refinement.
+    fn keyframe_cloud(&self, grid: Option<&DepthGrid>) -> DenseCloud {
+        let step =
+            (self.config.dense.source_stride / self.config.dense.target_stride.max(1)).max(1);
+        grid.map(|g| g.sample(step)).unwrap_or_default()
+    }
+
+    /// Replaces the registration's pose against keyframe `kf` by the dense one where that is
+    /// acceptable (see [`crate::dense::acceptable`]).
+    fn densify(&mut self, kf: usize, reg: &mut Registration, grid: Option<&DepthGrid>) {
+        if let Some(pose) = self.dense_pose(kf, reg, grid) {
+            reg.current_from_keyframe = pose;
+            self.stats.dense_refined += 1;
+        }
+    }
+
+    /// The dense `current_from_keyframe` against keyframe `kf`, if acceptable.
+    fn dense_pose(&self, kf: usize, reg: &Registration, grid: Option<&DepthGrid>) -> Option<Se3> {
+        let grid = grid?;
+        let source = &self.keyframes[kf].dense;
+        if source.points.is_empty() {
+            return None;
+        }
+        let config = &self.config.dense;
+        align_point_to_plane(
+            source,
+            grid,
+            &self.camera,
+            &reg.current_from_keyframe,
+            config,
+        )
+        .filter(|a| acceptable(a, &reg.current_from_keyframe, config))
+        .map(|a| a.b_from_a)
+    }
+
     fn lose(&mut self, mut outcome: TrackOutcome, reason: LostReason) -> TrackOutcome {
         self.stats.lost += 1;
         self.lost = true;
@@ -663,6 +739,7 @@ impl Slam {
         frame_index: usize,
         timestamp_s: f64,
         features: FrameFeatures,
+        dense: DenseCloud,
         world_from_camera: Se3,
         from: Option<(usize, &Registration)>,
     ) -> usize {
@@ -689,6 +766,7 @@ impl Slam {
             frame_index,
             timestamp_s,
             features,
+            dense,
         });
         self.stats.keyframes += 1;
         id
@@ -851,16 +929,24 @@ impl Slam {
 
     /// Registers the new keyframe against the few keyframes before its reference and adds an
     /// edge for each that registers: a chain with these extra links drifts less.
-    fn add_covisibility_edges(&mut self, id: usize, reference: usize, frame_index: usize) {
+    fn add_covisibility_edges(
+        &mut self,
+        id: usize,
+        reference: usize,
+        frame_index: usize,
+        grid: Option<&DepthGrid>,
+    ) {
         let world_from_new = self.graph.poses[id];
         let count = self.config.covisibility_edges;
         let earlier: Vec<usize> = (reference.saturating_sub(count)..reference).rev().collect();
         for k in earlier {
             let guess = world_from_new.inverse() * self.graph.poses[k];
-            let Ok(reg) = self.register(k, &self.keyframes[id].features, Some(&guess), frame_index)
+            let Ok(mut reg) =
+                self.register(k, &self.keyframes[id].features, Some(&guess), frame_index)
             else {
                 continue;
             };
+            self.densify(k, &mut reg, grid);
             let _ = self.graph.add_edge(Edge {
                 from: k,
                 to: id,
@@ -873,7 +959,12 @@ impl Slam {
 
     /// Looks for, verifies and applies loop closures for the new keyframe `id`.
     /// A closure whose optimisation fails is taken back (edge and poses), so tracking goes on.
-    fn close_loops(&mut self, id: usize, frame_index: usize) -> Vec<LoopClosure> {
+    fn close_loops(
+        &mut self,
+        id: usize,
+        frame_index: usize,
+        grid: Option<&DepthGrid>,
+    ) -> Vec<LoopClosure> {
         let start = Instant::now();
         let cfg = self.config.loop_closure;
         if id < cfg.min_keyframe_gap {
@@ -911,43 +1002,58 @@ impl Slam {
                 candidates.push((c.keyframe, false));
             }
         }
-        // The first candidate that verifies closes the loop (one closure per keyframe).
-        let accepted = candidates.into_iter().find_map(|(k, spatial)| {
-            let guess = spatial.then(|| world_from_new.inverse() * self.graph.poses[k]);
-            self.register(k, features, guess.as_ref(), frame_index)
-                .ok()
-                .filter(|reg| reg.inliers >= cfg.min_inliers)
-                .map(|reg| (k, reg))
-        });
-        let Some((k, reg)) = accepted else {
-            return Vec::new();
-        };
-        let before = self.graph.poses.clone();
-        let edge = Edge {
-            from: k,
-            to: id,
-            measurement: reg.current_from_keyframe.inverse(),
-            information: edge_information(),
-            kernel: RobustKernel::Dcs(cfg.dcs_phi),
-        };
-        if self.graph.add_edge(edge).is_err() {
+        // Candidates that verify, in order, up to the per-keyframe cap, each becomes an edge;
+        // one optimisation applies them together.
+        let accepted: Vec<(usize, Registration)> = candidates
+            .into_iter()
+            .filter_map(|(k, spatial)| {
+                let guess = spatial.then(|| world_from_new.inverse() * self.graph.poses[k]);
+                self.register(k, features, guess.as_ref(), frame_index)
+                    .ok()
+                    .filter(|reg| reg.inliers >= cfg.min_inliers)
+                    .map(|reg| (k, reg))
+            })
+            .take(cfg.max_closures_per_keyframe.max(1))
+            .collect();
+        let mut accepted = accepted;
+        for (k, reg) in &mut accepted {
+            self.densify(*k, reg, grid);
+        }
+        if accepted.is_empty() {
             return Vec::new();
         }
+        let before = self.graph.poses.clone();
+        let edges_before = self.graph.edges.len();
+        for (k, reg) in &accepted {
+            let edge = Edge {
+                from: *k,
+                to: id,
+                measurement: reg.current_from_keyframe.inverse(),
+                information: edge_information(),
+                kernel: RobustKernel::Dcs(cfg.dcs_phi),
+            };
+            // Indices are valid and the information is positive definite by construction.
+            let _ = self.graph.add_edge(edge);
+        }
         if self.optimize().is_err() {
-            self.graph.edges.pop();
+            self.graph.edges.truncate(edges_before);
             self.graph.poses = before;
             return Vec::new();
         }
-        self.stats.loop_closures += 1;
-        let closure = LoopClosure {
-            keyframe: id,
-            matched: k,
-            inliers: reg.inliers,
-            corrected: self.graph.poses.clone(),
-            optimise_ms: start.elapsed().as_secs_f64() * 1e3,
-        };
-        self.loops.push(closure.clone());
-        vec![closure]
+        let optimise_ms = start.elapsed().as_secs_f64() * 1e3;
+        let closures: Vec<LoopClosure> = accepted
+            .iter()
+            .map(|(k, reg)| LoopClosure {
+                keyframe: id,
+                matched: *k,
+                inliers: reg.inliers,
+                corrected: self.graph.poses.clone(),
+                optimise_ms,
+            })
+            .collect();
+        self.stats.loop_closures += closures.len();
+        self.loops.extend(closures.iter().cloned());
+        closures
     }
 }
 

@@ -1,0 +1,502 @@
+//! Dense refinement of a relative pose: point-to-plane ICP with projective association.
+//!
+//! The feature front end registers frames from a few hundred keypoints; the depth images hold
+//! tens of thousands of points more. [`align_point_to_plane`] takes points sampled from frame A
+//! (a keyframe's [`DenseCloud`]), moves them into frame B with the current estimate of
+//! `b_from_a`, projects each into B's depth image, and pairs it with the point and normal
+//! found there ([`DepthGrid`]): no search structure, one projection per point, as KinectFusion
+//! and Open3D's RGB-D odometry associate. The residual `nᵀ(q − t)` (q the moved point, t and n
+//! the target point and normal) is whitened by the Kinect-class axial noise at t's depth and
+//! Huber-weighted; pairs farther apart than a gate that shrinks over the iterations are
+//! dropped.
+//!
+//! Convention (this module only, as in [`crate::refine`]): the update is on the left,
+//! `T ← Exp(δ) · T`, `δ = [ρ; ω]`, so `∂(nᵀ T p)/∂δ = [nᵀ, (Tp × n)ᵀ]`.
+//!
+//! A planar scene leaves the alignment free to slide along the plane; [`DenseAlignment`]
+//! therefore reports the conditioning of the normal equations, and the tracker keeps the
+//! feature estimate when the dense one is ill-conditioned or moves too far from it.
+
+use nalgebra::{Matrix6, Point3, SymmetricEigen, Vector3, Vector6};
+use pvmap_core::{is_valid_depth, DepthImage, PinholeCamera};
+
+use crate::lie::{self, Se3};
+use crate::refine::depth_sigma_m;
+
+/// When dense refinement runs in the tracker.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DenseMode {
+    /// Never: poses come from features alone.
+    Off,
+    /// On the edges of the pose graph: each new keyframe against its reference, the
+    /// covisibility and loop-closure edges.
+    Keyframes,
+    /// On every tracked frame too (the most accurate; about 2–4 ms a frame more).
+    EveryFrame,
+}
+
+/// Dense refinement settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DenseConfig {
+    /// When it runs (default [`DenseMode::EveryFrame`]).
+    pub mode: DenseMode,
+    /// Pixel stride of the target grid built from each frame's depth (default 2).
+    pub target_stride: u32,
+    /// Pixel stride of the points a keyframe keeps as ICP sources (default 6).
+    pub source_stride: u32,
+    /// Points deeper than this are not used, metres (default 4).
+    pub max_depth_m: f32,
+    /// Gauss–Newton iterations at most (default 8).
+    pub max_iterations: usize,
+    /// The association gate at the first iteration, metres (default 0.04); it shrinks to a
+    /// quarter of this by the last.
+    pub max_pair_distance_m: f64,
+    /// The dense pose is kept only if it moved this little from the feature pose, metres
+    /// (default 0.03) ...
+    pub max_correction_m: f64,
+    /// ... and degrees (default 1.5).
+    pub max_correction_deg: f64,
+    /// ... and at least this fraction of the source points paired (default 0.3) ...
+    pub min_inlier_fraction: f64,
+    /// ... and the smallest eigenvalue of its normal equations is at least this fraction of
+    /// the largest, after scaling rotation by 1 m (default 1e-3).
+    pub min_conditioning: f64,
+}
+
+impl Default for DenseConfig {
+    fn default() -> Self {
+        Self {
+            mode: DenseMode::EveryFrame,
+            target_stride: 2,
+            source_stride: 6,
+            max_depth_m: 4.0,
+            max_iterations: 8,
+            max_pair_distance_m: 0.04,
+            max_correction_m: 0.03,
+            max_correction_deg: 1.5,
+            min_inlier_fraction: 0.3,
+            min_conditioning: 1e-3,
+        }
+    }
+}
+
+/// Points and normals sampled from one depth image on a regular pixel grid, in that camera's
+/// frame. Cells without depth, at a depth discontinuity or beyond the depth limit hold no
+/// point.
+#[derive(Debug, Clone)]
+pub struct DepthGrid {
+    stride: u32,
+    width: u32,
+    height: u32,
+    points: Vec<Option<(Point3<f32>, Vector3<f32>)>>,
+}
+
+impl DepthGrid {
+    /// Samples `depth_m` every `stride` pixels (at least 1) and estimates each cell's normal
+    /// from grid neighbours two cells away, facing the camera.
+    pub fn new(
+        depth_m: &DepthImage,
+        camera: &PinholeCamera,
+        stride: u32,
+        max_depth_m: f32,
+    ) -> Self {
+        let stride = stride.max(1);
+        // Only pixels both the image and the camera have (they agree in the tracker).
+        let (width, height) = (
+            depth_m.width().min(camera.width) / stride,
+            depth_m.height().min(camera.height) / stride,
+        );
+        let (ray_x, ray_y) = camera.ray_tables();
+        let mut raw: Vec<Option<Point3<f32>>> = Vec::with_capacity((width * height) as usize);
+        for gy in 0..height {
+            let y = gy * stride;
+            let row = depth_m.row(y).unwrap_or(&[]);
+            let ry = ray_y[y as usize];
+            raw.extend((0..width).map(|gx| {
+                let x = (gx * stride) as usize;
+                let d = *row.get(x)?;
+                (is_valid_depth(d) && d <= max_depth_m)
+                    .then(|| Point3::new(ray_x[x] * d, ry * d, d))
+            }));
+        }
+        let at = |gx: u32, gy: u32| raw[(gy * width + gx) as usize];
+        let mut points = vec![None; raw.len()];
+        // Normals from neighbours REACH cells away: a longer baseline than adjacent cells
+        // averages depth noise out of the normal.
+        const REACH: u32 = 2;
+        for gy in REACH..height.saturating_sub(REACH) {
+            for gx in REACH..width.saturating_sub(REACH) {
+                let Some(p) = at(gx, gy) else { continue };
+                let (Some(l), Some(r), Some(u), Some(d)) = (
+                    at(gx - REACH, gy),
+                    at(gx + REACH, gy),
+                    at(gx, gy - REACH),
+                    at(gx, gy + REACH),
+                ) else {
+                    continue;
+                };
+                // A neighbour much nearer or farther than the centre marks a discontinuity.
+                let limit = 0.05 * p.z * (stride * REACH) as f32;
+                if [l, r, u, d].iter().any(|q| (q.z - p.z).abs() > limit) {
+                    continue;
+                }
+                let n = (r - l).cross(&(d - u));
+                let norm = n.norm();
+                if !(norm > 0.0 && norm.is_finite()) {
+                    continue;
+                }
+                let mut n = n / norm;
+                if n.dot(&p.coords) > 0.0 {
+                    n = -n;
+                }
+                points[(gy * width + gx) as usize] = Some((p, n));
+            }
+        }
+        Self {
+            stride,
+            width,
+            height,
+            points,
+        }
+    }
+
+    /// The point and normal nearest to pixel `(u, v)`, if that cell has one.
+    fn lookup(&self, u: f32, v: f32) -> Option<(Point3<f32>, Vector3<f32>)> {
+        let s = 1.0 / self.stride as f32;
+        let (gx, gy) = ((u * s + 0.5).floor(), (v * s + 0.5).floor());
+        if !(gx >= 0.0 && gy >= 0.0 && gx < self.width as f32 && gy < self.height as f32) {
+            return None;
+        }
+        self.points[gy as usize * self.width as usize + gx as usize]
+    }
+
+    /// Cells that hold a point.
+    pub fn valid(&self) -> usize {
+        self.points.iter().filter(|p| p.is_some()).count()
+    }
+
+    /// The points (without normals) of every `step`-th cell in each direction: a keyframe's
+    /// ICP sources.
+    pub fn sample(&self, step: u32) -> DenseCloud {
+        let step = step.max(1);
+        let points = (0..self.height)
+            .step_by(step as usize)
+            .flat_map(|gy| {
+                (0..self.width)
+                    .step_by(step as usize)
+                    .map(move |gx| (gx, gy))
+            })
+            .filter_map(|(gx, gy)| self.points[(gy * self.width + gx) as usize].map(|(p, _)| p))
+            .collect();
+        DenseCloud { points }
+    }
+}
+
+/// The points a keyframe keeps for dense registration, in its camera frame.
+#[derive(Debug, Clone, Default)]
+pub struct DenseCloud {
+    /// Points, metres.
+    pub points: Vec<Point3<f32>>,
+}
+
+/// The result of [`align_point_to_plane`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct DenseAlignment {
+    /// The refined `b_from_a`.
+    pub b_from_a: Se3,
+    /// Source points paired at the last iteration.
+    pub inliers: usize,
+    /// `inliers` over the source points.
+    pub inlier_fraction: f64,
+    /// Root mean square of the point-to-plane distances of the inliers, metres.
+    pub rms_m: f64,
+    /// Smallest over largest eigenvalue of the normal equations (rotation scaled by 1 m).
+    pub conditioning: f64,
+    /// Iterations run.
+    pub iterations: usize,
+}
+
+/// Refines `b_from_a` so that `source` (points in A) lies on the surfaces of `target` (B's
+/// depth grid), starting from `initial_b_from_a`. `None` when fewer than 6 points pair.
+pub fn align_point_to_plane(
+    source: &DenseCloud,
+    target: &DepthGrid,
+    camera: &PinholeCamera,
+    initial_b_from_a: &Se3,
+    config: &DenseConfig,
+) -> Option<DenseAlignment> {
+    let mut b_from_a = *initial_b_from_a;
+    let iterations = config.max_iterations.max(1);
+    // Coarse iterations on every 4th point while the pose still moves, then three on all.
+    let fine = 3.min(iterations);
+    let mut coarse_left = iterations - fine;
+    let mut last = None;
+    let mut it = 0;
+    while it < iterations {
+        let coarse = coarse_left > 0;
+        let point_step = if coarse { 4 } else { 1 };
+        let shrink = if coarse {
+            1.0 - 0.5 * it as f64 / (iterations - fine).max(1) as f64
+        } else {
+            0.4
+        };
+        let gate = config.max_pair_distance_m * shrink;
+        let gate2 = (gate * gate) as f32;
+        // Upper triangle of H (21, row-major) and the gradient (6), accumulated per point.
+        let mut upper = [0.0f64; 21];
+        let mut g = [0.0f64; 6];
+        let (mut inliers, mut sum_r2) = (0usize, 0.0f64);
+        let rotation = b_from_a
+            .rotation
+            .to_rotation_matrix()
+            .matrix()
+            .cast::<f32>();
+        let translation = b_from_a.translation.vector.cast::<f32>();
+        let (fx, fy, cx, cy) = (
+            camera.fx as f32,
+            camera.fy as f32,
+            camera.cx as f32,
+            camera.cy as f32,
+        );
+        let mut visited = 0usize;
+        for p in source.points.iter().step_by(point_step) {
+            visited += 1;
+            let q = rotation * p.coords + translation;
+            if q.z <= 0.0 {
+                continue;
+            }
+            let u = fx * q.x / q.z + cx;
+            let v = fy * q.y / q.z + cy;
+            let Some((t, n)) = target.lookup(u, v) else {
+                continue;
+            };
+            let diff = q - t.coords;
+            if diff.norm_squared() > gate2 {
+                continue;
+            }
+            let r = f64::from(n.dot(&diff));
+            let sigma = depth_sigma_m(f64::from(t.z));
+            let whitened = r / sigma;
+            // Huber, δ = 2σ.
+            let w = if whitened.abs() <= 2.0 {
+                1.0
+            } else {
+                2.0 / whitened.abs()
+            } / (sigma * sigma);
+            let (q, n) = (q.cast::<f64>(), n.cast::<f64>());
+            let c = q.cross(&n);
+            let j = [n.x, n.y, n.z, c.x, c.y, c.z];
+            let mut k = 0;
+            for a in 0..6 {
+                let wa = w * j[a];
+                g[a] += wa * r;
+                for &jb in &j[a..] {
+                    upper[k] += wa * jb;
+                    k += 1;
+                }
+            }
+            inliers += 1;
+            sum_r2 += r * r;
+        }
+        if inliers < 6 {
+            return last;
+        }
+        let mut h = Matrix6::<f64>::zeros();
+        let mut k = 0;
+        for a in 0..6 {
+            for b in a..6 {
+                h[(a, b)] = upper[k];
+                h[(b, a)] = upper[k];
+                k += 1;
+            }
+        }
+        let g = Vector6::from_column_slice(&g);
+        // A whisker of damping keeps degenerate (planar) problems solvable; their
+        // conditioning below says they are not to be trusted.
+        let damping = 1e-9 * h.trace().max(1e-30);
+        let delta = (h + Matrix6::identity() * damping)
+            .cholesky()
+            .map(|c| -c.solve(&g))?;
+        b_from_a = lie::exp(&delta) * b_from_a;
+        let conditioning = {
+            // Scale rotation columns by 1 m: units of both blocks become metres.
+            let eig = SymmetricEigen::new(h).eigenvalues;
+            let (lo, hi) = eig.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &e| {
+                (lo.min(e), hi.max(e))
+            });
+            if hi > 0.0 {
+                lo / hi
+            } else {
+                0.0
+            }
+        };
+        last = Some(DenseAlignment {
+            b_from_a,
+            inliers,
+            inlier_fraction: inliers as f64 / visited.max(1) as f64,
+            rms_m: (sum_r2 / inliers as f64).sqrt(),
+            conditioning,
+            iterations: it + 1,
+        });
+        let converged = delta.norm() < 1e-5;
+        if coarse {
+            coarse_left = if converged { 0 } else { coarse_left - 1 };
+        } else if converged {
+            break;
+        }
+        it += 1;
+    }
+    last
+}
+
+/// Whether a dense result may replace the feature estimate `feature_b_from_a` (see the
+/// acceptance fields of [`DenseConfig`]).
+pub fn acceptable(
+    alignment: &DenseAlignment,
+    feature_b_from_a: &Se3,
+    config: &DenseConfig,
+) -> bool {
+    let change = feature_b_from_a.inverse() * alignment.b_from_a;
+    alignment.inlier_fraction >= config.min_inlier_fraction
+        && alignment.conditioning >= config.min_conditioning
+        && change.translation.vector.norm() <= config.max_correction_m
+        && change.rotation.angle().to_degrees() <= config.max_correction_deg
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pvmap_core::rng::Rng;
+
+    /// A box-shaped room seen from inside: depth of the nearest wall along each pixel ray.
+    fn room_depth(camera: &PinholeCamera, camera_from_room: &Se3) -> DepthImage {
+        let room_from_camera = camera_from_room.inverse();
+        let origin = room_from_camera.translation.vector;
+        // Walls at x = ±1, y = ±0.7, z = −1 and z = 2.5 (room frame), all in view, plus a
+        // tilted panel across one corner.
+        DepthImage::from_fn(camera.width, camera.height, |u, v| {
+            let ray_c = Vector3::new(
+                (f64::from(u) - camera.cx) / camera.fx,
+                (f64::from(v) - camera.cy) / camera.fy,
+                1.0,
+            );
+            let dir = room_from_camera.rotation * ray_c;
+            let mut best = f64::INFINITY;
+            let planes = [
+                (Vector3::new(1.0, 0.0, 0.0), 1.0),
+                (Vector3::new(-1.0, 0.0, 0.0), 1.0),
+                (Vector3::new(0.0, 1.0, 0.0), 0.7),
+                (Vector3::new(0.0, -1.0, 0.0), 0.7),
+                (Vector3::new(0.0, 0.0, 1.0), 2.5),
+                (Vector3::new(0.0, 0.0, -1.0), 1.0),
+                (Vector3::new(0.6, 0.0, 0.8), 2.2),
+            ];
+            for (n, d) in planes {
+                let denom = n.dot(&dir);
+                if denom > 1e-9 {
+                    let s = (d - n.dot(&origin)) / denom;
+                    if s > 0.0 {
+                        best = best.min(s);
+                    }
+                }
+            }
+            // Depth is the camera-frame z of the hit: s along a ray whose z is 1.
+            best as f32
+        })
+    }
+
+    fn camera() -> PinholeCamera {
+        PinholeCamera::new(320.0, 320.0, 160.0, 120.0, 320, 240).unwrap()
+    }
+
+    #[test]
+    fn recovers_a_known_motion_from_exact_depth() {
+        // Expect: starting 2 cm / 1° off, ICP between two renderings of a box room recovers
+        // the true relative pose to 0.1 mm and 0.005°.
+        let cam = camera();
+        let a_from_room = Se3::identity();
+        let truth_b_from_a = lie::exp(&Vector6::new(0.03, -0.02, 0.04, 0.01, -0.02, 0.015));
+        let b_from_room = truth_b_from_a * a_from_room;
+        let config = DenseConfig::default();
+        let source = DepthGrid::new(&room_depth(&cam, &a_from_room), &cam, 2, 10.0).sample(2);
+        let target = DepthGrid::new(&room_depth(&cam, &b_from_room), &cam, 1, 10.0);
+        let start =
+            lie::exp(&Vector6::new(0.012, 0.01, -0.012, 0.01, 0.008, -0.01)) * truth_b_from_a;
+        let result = align_point_to_plane(&source, &target, &cam, &start, &config).unwrap();
+        let err = truth_b_from_a.inverse() * result.b_from_a;
+        assert!(
+            err.translation.vector.norm() < 1e-4,
+            "{:?}",
+            err.translation
+        );
+        assert!(
+            err.rotation.angle().to_degrees() < 5e-3,
+            "{}",
+            err.rotation.angle()
+        );
+        assert!(
+            result.inlier_fraction > 0.8 && result.conditioning > 1e-3,
+            "{result:?}"
+        );
+        assert!(acceptable(&result, &start, &config));
+    }
+
+    #[test]
+    fn noisy_depth_is_averaged_below_the_per_point_noise() {
+        // Expect: with 5 mm Gaussian depth noise on both frames the pose error stays under
+        // 1.5 mm, well below the noise of any one point.
+        let cam = camera();
+        let truth_b_from_a = lie::exp(&Vector6::new(0.02, 0.01, -0.03, 0.0, 0.02, 0.0));
+        let mut rng = Rng::new(5);
+        let mut noisy = |img: DepthImage| {
+            let data = img
+                .as_slice()
+                .iter()
+                .map(|&d| d + 0.005 * rng.normal() as f32)
+                .collect();
+            DepthImage::from_vec(img.width(), img.height(), data).unwrap()
+        };
+        let a = noisy(room_depth(&cam, &Se3::identity()));
+        let b = noisy(room_depth(&cam, &truth_b_from_a));
+        let config = DenseConfig::default();
+        let source = DepthGrid::new(&a, &cam, 2, 10.0).sample(1);
+        let target = DepthGrid::new(&b, &cam, 2, 10.0);
+        let result =
+            align_point_to_plane(&source, &target, &cam, &Se3::identity(), &config).unwrap();
+        let err = truth_b_from_a.inverse() * result.b_from_a;
+        assert!(
+            err.translation.vector.norm() < 1.5e-3,
+            "{:?}",
+            err.translation
+        );
+    }
+
+    #[test]
+    fn a_single_plane_is_reported_ill_conditioned() {
+        // Expect: a flat wall constrains only 3 of 6 degrees of freedom, so the conditioning
+        // is tiny and the result is not acceptable.
+        let cam = camera();
+        let wall = DepthImage::filled(cam.width, cam.height, 2.0);
+        let grid = DepthGrid::new(&wall, &cam, 2, 10.0);
+        let config = DenseConfig::default();
+        let result =
+            align_point_to_plane(&grid.sample(2), &grid, &cam, &Se3::identity(), &config).unwrap();
+        assert!(result.conditioning < 1e-6, "{}", result.conditioning);
+        assert!(!acceptable(&result, &Se3::identity(), &config));
+    }
+
+    #[test]
+    fn grids_skip_invalid_depth_and_discontinuities() {
+        // Expect: NaN, zero and too-deep pixels give no point; a depth step gives no normal.
+        let cam = camera();
+        let depth = DepthImage::from_fn(cam.width, cam.height, |u, _| match u {
+            0..=99 => f32::NAN,
+            100..=199 => 1.0,
+            _ => 3.0,
+        });
+        let grid = DepthGrid::new(&depth, &cam, 2, 2.5);
+        // Columns 100..199 at stride 2: 50 columns, minus two at each edge of the band.
+        let per_row = grid.valid() / (grid.height as usize - 4);
+        assert!((45..=47).contains(&per_row), "{per_row}");
+    }
+}
