@@ -9,6 +9,7 @@ use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 use pvmap::core::trajectory::StampedPose;
 use pvmap::core::{PinholeCamera, RgbdFrame, Trajectory};
+use pvmap::slam::dense::DenseMode;
 use pvmap::slam::eval::{absolute_trajectory_error, associate, relative_pose_error};
 use pvmap::slam::{Slam, SlamConfig, TrackingState};
 
@@ -26,9 +27,10 @@ pub struct TrackArgs {
     /// Synthetic rooms, comma separated.
     #[arg(long, default_value = "living-room,bedroom,office")]
     scenes: String,
-    /// Synthetic frames per sequence.
-    #[arg(long, default_value_t = 900)]
-    frames: usize,
+    /// Frames per synthetic sequence (default 900); with --sequence, the first this many
+    /// (default all).
+    #[arg(long)]
+    frames: Option<usize>,
     /// Synthetic path: loop, sweep or hard.
     #[arg(long, default_value = "loop")]
     trajectory: String,
@@ -42,6 +44,10 @@ pub struct TrackArgs {
     /// Also run with loop closure and report both.
     #[arg(long)]
     loop_closure: bool,
+    /// Dense refinement modes to run, comma separated: every-frame (the default), keyframes,
+    /// off; with more than one, each runs on the same frames (an A/B of the refinement).
+    #[arg(long, default_value = "every-frame")]
+    dense: String,
     /// Feature extractor: pvmap (pure Rust) or opencv (needs the `opencv` build feature).
     #[arg(long, default_value = "pvmap")]
     extractor: String,
@@ -132,9 +138,11 @@ fn run_slam(
     ground_truth: Option<&Trajectory>,
     frame_rate_hz: f64,
     loop_closure: bool,
+    dense: DenseMode,
 ) -> Result<RunResult> {
     let mut config = SlamConfig::default();
     config.loop_closure.enabled = loop_closure;
+    config.dense.mode = dense;
     if let Some(gt) = ground_truth {
         // Start in the ground truth's frame so the per-pair and loop checks can compare.
         if let Some(first) = frames.first().and_then(|f| gt.nearest(f.timestamp_s, 0.02)) {
@@ -268,7 +276,11 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
         }
         .open()?;
         let mut frames = Vec::with_capacity(sequence.len());
-        for (i, f) in sequence.frames().enumerate() {
+        for (i, f) in sequence
+            .frames()
+            .enumerate()
+            .take(args.frames.unwrap_or(usize::MAX))
+        {
             match f {
                 Ok(f) => frames.push(f),
                 Err(e) => eprintln!("skipping frame {i}: {e}"),
@@ -287,7 +299,8 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             generate_trajectory, render_with_sensor, ScenePreset, SynthConfig, TrajectoryKind,
         };
         use rayon::prelude::*;
-        ensure!(args.frames >= 2, "--frames must be at least 2");
+        let frame_count = args.frames.unwrap_or(900);
+        ensure!(frame_count >= 2, "--frames must be at least 2");
         let kind = TrajectoryKind::from_name(&args.trajectory).with_context(|| {
             format!(
                 "--trajectory {}: choose loop, sweep or hard",
@@ -305,7 +318,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             };
             let config = SynthConfig {
                 scene: preset,
-                frames: args.frames,
+                frames: frame_count,
                 seed: args.seed,
                 trajectory: kind,
                 ..SynthConfig::default()
@@ -315,7 +328,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
                 kind,
                 &scene.free_space(),
                 &scene.interior(),
-                args.frames,
+                frame_count,
                 config.frame_rate_hz,
                 &config.motion,
                 args.seed,
@@ -347,6 +360,16 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             ));
         }
     }
+    let modes: Vec<(&str, DenseMode)> = args
+        .dense
+        .split(',')
+        .map(|m| match m.trim() {
+            "every-frame" => Ok(("every-frame", DenseMode::EveryFrame)),
+            "keyframes" => Ok(("keyframes", DenseMode::Keyframes)),
+            "off" => Ok(("off", DenseMode::Off)),
+            other => bail!("--dense {other}: choose every-frame, keyframes or off"),
+        })
+        .collect::<Result<_>>()?;
     println!(
         "pvmap bench track: front end on one thread ({} rayon threads for the rest)",
         rayon::current_num_threads()
@@ -357,27 +380,36 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
                 *f = blank_frame(f);
             }
         }
-        let odometry = run_slam(
-            &args.extractor,
-            &format!("{label} odometry"),
-            &camera,
-            &frames,
-            gt.as_ref(),
-            rate,
-            false,
-        )?;
-        print_result(&odometry);
-        if args.loop_closure {
-            let closed = run_slam(
+        for &(mode_name, mode) in &modes {
+            let suffix = if modes.len() > 1 {
+                format!(" [dense {mode_name}]")
+            } else {
+                String::new()
+            };
+            let odometry = run_slam(
                 &args.extractor,
-                &format!("{label} loop-closure"),
+                &format!("{label} odometry{suffix}"),
                 &camera,
                 &frames,
                 gt.as_ref(),
                 rate,
-                true,
+                false,
+                mode,
             )?;
-            print_result(&closed);
+            print_result(&odometry);
+            if args.loop_closure {
+                let closed = run_slam(
+                    &args.extractor,
+                    &format!("{label} loop-closure{suffix}"),
+                    &camera,
+                    &frames,
+                    gt.as_ref(),
+                    rate,
+                    true,
+                    mode,
+                )?;
+                print_result(&closed);
+            }
         }
     }
     Ok(ExitCode::SUCCESS)

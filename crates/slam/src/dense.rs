@@ -83,12 +83,14 @@ impl Default for DenseConfig {
 /// Points and normals sampled from one depth image on a regular pixel grid, in that camera's
 /// frame. Cells without depth, at a depth discontinuity or beyond the depth limit hold no
 /// point.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct DepthGrid {
     stride: u32,
     width: u32,
     height: u32,
     points: Vec<Option<(Point3<f32>, Vector3<f32>)>>,
+    /// Scratch: the points before normals, kept to reuse its allocation.
+    raw: Vec<Option<Point3<f32>>>,
 }
 
 impl DepthGrid {
@@ -100,6 +102,20 @@ impl DepthGrid {
         stride: u32,
         max_depth_m: f32,
     ) -> Self {
+        let mut grid = Self::default();
+        grid.rebuild(depth_m, camera, stride, max_depth_m);
+        grid
+    }
+
+    /// [`DepthGrid::new`] into this grid's buffers (a tracker calls it every frame; fresh
+    /// megabyte buffers cost a page fault per 4 KiB).
+    pub fn rebuild(
+        &mut self,
+        depth_m: &DepthImage,
+        camera: &PinholeCamera,
+        stride: u32,
+        max_depth_m: f32,
+    ) {
         let stride = stride.max(1);
         // Only pixels both the image and the camera have (they agree in the tracker).
         let (width, height) = (
@@ -107,7 +123,8 @@ impl DepthGrid {
             depth_m.height().min(camera.height) / stride,
         );
         let (ray_x, ray_y) = camera.ray_tables();
-        let mut raw: Vec<Option<Point3<f32>>> = Vec::with_capacity((width * height) as usize);
+        let mut raw = std::mem::take(&mut self.raw);
+        raw.clear();
         for gy in 0..height {
             let y = gy * stride;
             let row = depth_m.row(y).unwrap_or(&[]);
@@ -120,7 +137,9 @@ impl DepthGrid {
             }));
         }
         let at = |gx: u32, gy: u32| raw[(gy * width + gx) as usize];
-        let mut points = vec![None; raw.len()];
+        let mut points = std::mem::take(&mut self.points);
+        points.clear();
+        points.resize(raw.len(), None);
         // Normals from neighbours REACH cells away: a longer baseline than adjacent cells
         // averages depth noise out of the normal.
         const REACH: u32 = 2;
@@ -152,22 +171,24 @@ impl DepthGrid {
                 points[(gy * width + gx) as usize] = Some((p, n));
             }
         }
-        Self {
+        *self = Self {
             stride,
             width,
             height,
             points,
-        }
+            raw,
+        };
     }
 
     /// The point and normal nearest to pixel `(u, v)`, if that cell has one.
     fn lookup(&self, u: f32, v: f32) -> Option<(Point3<f32>, Vector3<f32>)> {
         let s = 1.0 / self.stride as f32;
-        let (gx, gy) = ((u * s + 0.5).floor(), (v * s + 0.5).floor());
-        if !(gx >= 0.0 && gy >= 0.0 && gx < self.width as f32 && gy < self.height as f32) {
+        let (x, y) = (u * s + 0.5, v * s + 0.5);
+        // Truncation is flooring for the non-negative values that pass.
+        if !(x >= 0.0 && y >= 0.0 && x < self.width as f32 && y < self.height as f32) {
             return None;
         }
-        self.points[gy as usize * self.width as usize + gx as usize]
+        self.points[y as usize * self.width as usize + x as usize]
     }
 
     /// Cells that hold a point.

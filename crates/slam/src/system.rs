@@ -366,6 +366,8 @@ pub struct Slam {
     last: Option<(Se3, Se3)>,
     lost: bool,
     stats: SlamStats,
+    /// The dense grid of the frame being tracked, kept between frames for its buffers.
+    grid_buffer: DepthGrid,
 }
 
 impl std::fmt::Debug for Slam {
@@ -426,6 +428,7 @@ impl Slam {
             last: None,
             lost: false,
             stats: SlamStats::default(),
+            grid_buffer: DepthGrid::default(),
         })
     }
 
@@ -543,14 +546,11 @@ impl Slam {
                 ..TrackTimings::default()
             },
         };
-        let grid = (self.config.dense.mode != DenseMode::Off).then(|| {
-            DepthGrid::new(
-                &frame.depth_m,
-                &self.camera,
-                self.config.dense.target_stride,
-                self.config.dense.max_depth_m,
-            )
-        });
+        // Every frame needs the dense grid in EveryFrame mode; in Keyframes mode only new
+        // keyframes do, and it is built below when one is made.
+        let mut grid = (self.config.dense.mode == DenseMode::EveryFrame
+            || (self.config.dense.mode == DenseMode::Keyframes && self.keyframes.is_empty()))
+        .then(|| self.build_grid(frame));
         let with_depth = features.with_depth();
         if with_depth < self.config.min_features {
             let reason = if !frame.depth_m.as_slice().iter().any(|&d| is_valid_depth(d)) {
@@ -649,6 +649,7 @@ impl Slam {
         if make_keyframe {
             let reference = self.reference;
             if self.config.dense.mode == DenseMode::Keyframes {
+                grid = Some(self.build_grid(frame));
                 self.densify(reference, &mut registration, grid.as_ref());
                 ref_from_camera = registration.current_from_keyframe.inverse();
                 world_from_camera = world_from_ref * ref_from_camera;
@@ -689,7 +690,23 @@ impl Slam {
         }
         outcome.world_from_camera = self.last.map(|(p, _)| p);
         outcome.timings.mapping_ms = map_start.elapsed().as_secs_f64() * 1e3;
+        if let Some(grid) = grid {
+            self.grid_buffer = grid;
+        }
         Ok(outcome)
+    }
+
+    /// The dense grid of `frame`, in the buffers kept from the last frame (the tracked path
+    /// puts them back).
+    fn build_grid(&mut self, frame: &RgbdFrame) -> DepthGrid {
+        let mut grid = std::mem::take(&mut self.grid_buffer);
+        grid.rebuild(
+            &frame.depth_m,
+            &self.camera,
+            self.config.dense.target_stride,
+            self.config.dense.max_depth_m,
+        );
+        grid
     }
 
     /// The points a new keyframe keeps for dense refinement.
