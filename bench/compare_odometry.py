@@ -137,7 +137,7 @@ def main():
     ap.add_argument("--frames", type=int, default=300, help="frames of each sequence to use")
     ap.add_argument("sequences", nargs="+")
     args = ap.parse_args()
-    print(f"{'sequence / method':<34}{'ATE cm':>8}{'RPE cm':>8}{'ms/frame':>10}{'fail':>6}{'time vs pvmap':>15}")
+    print(f"{'sequence / method':<34}{'ATE cm':>8}{'RPE cm':>8}{'ms/frame':>10}{'fail':>6}{'time ÷ pvmap':>15}")
     for s in args.sequences:
         seq = Path(s)
         cam = camera(seq)

@@ -33,3 +33,15 @@ if [ -d "$graphs" ]; then
   "$venv/bin/python" "$here/compare_posegraph.py" --pvmap "$root/target/release/pvmap" \
     "$graphs/smallGrid3D.g2o" "$graphs/parking-garage.g2o" "$graphs/sphere2500.g2o"
 fi
+
+# RGB-D odometry against Open3D on the same synthetic frames (300 a room, Kinect noise).
+echo
+seqs=()
+for scene in living-room office; do
+  dir="$here/.cache/seq_$scene"
+  if [ ! -f "$dir/groundtruth.txt" ]; then
+    "$root/target/release/pvmap" synth --scene "$scene" --frames 300 --gt-spacing-m 0 --out "$dir" >/dev/null
+  fi
+  seqs+=("$dir")
+done
+"$venv/bin/python" "$here/compare_odometry.py" --pvmap "$root/target/release/pvmap" "${seqs[@]}"
