@@ -39,6 +39,7 @@ use std::thread::JoinHandle;
 use pvmap_core::{LabelImage, PinholeCamera, RgbdFrame, Se3, Trajectory};
 use pvmap_map::{LabelStorage, MapConfig, SemanticVoxelMap};
 use pvmap_semantics::{ConfusionMatrix, LabelSet, Segmenter};
+use pvmap_slam::dense::DenseMode;
 use pvmap_slam::{Slam, SlamConfig, SlamStats, TrackingState};
 use serde::{Deserialize, Serialize};
 
@@ -82,8 +83,23 @@ pub struct TrackingSection {
     pub loop_closure: bool,
     /// Loop candidates within this distance, metres (default 1.5).
     pub loop_search_radius_m: f64,
+    /// Dense point-to-plane refinement: `every-frame` (default), `keyframes` (pose-graph
+    /// edges only, ~2 ms a frame less) or `off`.
+    pub dense: DenseRefinement,
     /// RANSAC seed (default 0).
     pub seed: u64,
+}
+
+/// When the tracker's dense refinement runs (see `pvmap_slam::dense::DenseMode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DenseRefinement {
+    /// On every tracked frame and every graph edge.
+    EveryFrame,
+    /// On graph edges only (new keyframes, covisibility and loop edges).
+    Keyframes,
+    /// Never.
+    Off,
 }
 
 impl Default for TrackingSection {
@@ -96,6 +112,11 @@ impl Default for TrackingSection {
             max_depth_m: s.depth.max_depth_m,
             loop_closure: s.loop_closure.enabled,
             loop_search_radius_m: s.loop_closure.search_radius_m,
+            dense: match s.dense.mode {
+                DenseMode::EveryFrame => DenseRefinement::EveryFrame,
+                DenseMode::Keyframes => DenseRefinement::Keyframes,
+                DenseMode::Off => DenseRefinement::Off,
+            },
             seed: s.seed,
         }
     }
@@ -171,6 +192,11 @@ impl PipelineConfig {
         c.depth.max_depth_m = self.tracking.max_depth_m;
         c.loop_closure.enabled = self.tracking.loop_closure;
         c.loop_closure.search_radius_m = self.tracking.loop_search_radius_m;
+        c.dense.mode = match self.tracking.dense {
+            DenseRefinement::EveryFrame => DenseMode::EveryFrame,
+            DenseRefinement::Keyframes => DenseMode::Keyframes,
+            DenseRefinement::Off => DenseMode::Off,
+        };
         c.seed = self.tracking.seed;
         c
     }

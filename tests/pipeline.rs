@@ -174,6 +174,18 @@ fn map_and_eval_commands() {
     let (_, text, _) = pvmap(&["map", "--print-config"]);
     let parsed = PipelineConfig::from_toml(&text, "printed".as_ref()).unwrap();
     assert_eq!(parsed, PipelineConfig::default());
+
+    // The dense refinement is chosen by name; an unknown name is refused naming the field.
+    let config = "[tracking]\ndense = \"keyframes\"\n";
+    let keyframes = PipelineConfig::from_toml(config, "k.toml".as_ref()).unwrap();
+    assert_eq!(
+        keyframes.slam_config().dense.mode,
+        pvmap::slam::dense::DenseMode::Keyframes
+    );
+    let err = PipelineConfig::from_toml("[tracking]\ndense = \"often\"\n", "k.toml".as_ref())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("dense") && err.contains("k.toml"), "{err}");
 }
 
 /// Ctrl-C (SIGINT) during `pvmap map` stops reading frames and still writes every output,

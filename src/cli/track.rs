@@ -129,6 +129,13 @@ fn blank_frame(frame: &RgbdFrame) -> RgbdFrame {
     }
 }
 
+/// What one run switches on.
+#[derive(Debug, Clone, Copy)]
+struct RunMode {
+    loop_closure: bool,
+    dense: DenseMode,
+}
+
 /// Tracks `frames` (one thread for the front end; the measured times are per frame).
 fn run_slam(
     extractor: &str,
@@ -137,12 +144,11 @@ fn run_slam(
     frames: &[RgbdFrame],
     ground_truth: Option<&Trajectory>,
     frame_rate_hz: f64,
-    loop_closure: bool,
-    dense: DenseMode,
+    mode: RunMode,
 ) -> Result<RunResult> {
     let mut config = SlamConfig::default();
-    config.loop_closure.enabled = loop_closure;
-    config.dense.mode = dense;
+    config.loop_closure.enabled = mode.loop_closure;
+    config.dense.mode = mode.dense;
     if let Some(gt) = ground_truth {
         // Start in the ground truth's frame so the per-pair and loop checks can compare.
         if let Some(first) = frames.first().and_then(|f| gt.nearest(f.timestamp_s, 0.02)) {
@@ -393,8 +399,10 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
                 &frames,
                 gt.as_ref(),
                 rate,
-                false,
-                mode,
+                RunMode {
+                    loop_closure: false,
+                    dense: mode,
+                },
             )?;
             print_result(&odometry);
             if args.loop_closure {
@@ -405,8 +413,10 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
                     &frames,
                     gt.as_ref(),
                     rate,
-                    true,
-                    mode,
+                    RunMode {
+                        loop_closure: true,
+                        dense: mode,
+                    },
                 )?;
                 print_result(&closed);
             }
