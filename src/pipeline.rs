@@ -134,7 +134,8 @@ pub struct MappingSection {
     pub max_depth_m: f32,
     /// Integrate every n-th pixel in each direction (default 2).
     pub pixel_stride: usize,
-    /// Re-anchor the map after this many loop closures (default 10; always at the end).
+    /// Re-anchor the map after this many loop-closing optimisations (default 10; always at
+    /// the end). The closures found for one keyframe are applied together and count once.
     pub reanchor_every_loops: usize,
 }
 
@@ -523,6 +524,9 @@ impl Pipeline {
                 keyframe: closure.keyframe,
                 matched: closure.matched,
             });
+        }
+        // A keyframe's closures are applied by one optimisation: they count once.
+        if !outcome.loop_closures.is_empty() {
             self.loops_since_reanchor += 1;
         }
         if let Some(id) = outcome.keyframe {
