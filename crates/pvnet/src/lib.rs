@@ -1,5 +1,42 @@
-//! pvmap-pvnet: the Pixel-Voxel network (PixelNet, VoxelNet, softmax weighted fusion) and
-//! its `Segmenter` implementation.
+//! pvmap-pvnet: the Pixel-Voxel network of Zhao, Sun, Purkait and Stolkin in burn.
 //!
-//! Not implemented yet: this crate holds only its documentation until the Pixel-Voxel issue
-//! lands. See `ARCHITECTURE.md` at the repository root.
+//! - [`backbone`]: truncated trunks (VGG-16, ResNet-18/34/101, and a small CPU trunk).
+//! - [`pixelnet`]: PixelNet — trunk, context stack, skip architecture.
+//! - [`voxelnet`]: VoxelNet — PointNet-style per-point MLPs, global max pool, the reshape R.
+//! - [`fusion`]: softmax weighted fusion of any number of score maps, and equal weights.
+//! - [`net`]: the whole network and how its three fusion stacks are wired.
+//! - [`loss`]: the class-weighted negative log-likelihood.
+//! - [`segmenter`]: [`PvNetSegmenter`], the network behind pvmap's `Segmenter` trait.
+//!
+//! Tensors live on a burn [`burn::tensor::Device`]: `Device::flex()` (CPU, the default build),
+//! `Device::flex().autodiff()` for training, and the wgpu device behind the `wgpu` feature.
+//!
+//! ```
+//! use burn::tensor::{Device, Tensor};
+//! use pvmap_pvnet::fusion::{Fusion, FusionKind};
+//!
+//! let device = Device::flex();
+//! let fusion = Fusion::new(FusionKind::SoftmaxWeighted, 2, 4, &device);
+//! let a = Tensor::<4>::ones([1, 4, 8, 8], &device);
+//! let b = Tensor::<4>::zeros([1, 4, 8, 8], &device);
+//! assert_eq!(fusion.forward(vec![a, b]).dims(), [1, 4, 8, 8]);
+//! ```
+#![deny(missing_docs)]
+
+pub mod backbone;
+pub mod error;
+pub mod fusion;
+pub mod layers;
+pub mod loss;
+pub mod net;
+pub mod pixelnet;
+pub mod segmenter;
+pub mod voxelnet;
+
+pub use error::{PvNetError, Result};
+pub use net::{Branch, PvInput, PvNet, PvNetConfig};
+pub use segmenter::PvNetSegmenter;
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests;

@@ -1,0 +1,28 @@
+//! Errors of the Pixel-Voxel network crate.
+
+use std::path::PathBuf;
+
+/// What can go wrong building, running, training or loading the network.
+#[derive(Debug, thiserror::Error)]
+pub enum PvNetError {
+    /// A configuration value is out of range.
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    /// An input does not fit the network.
+    #[error("invalid input: {0}")]
+    Input(String),
+    /// A weight file cannot be read or does not fit the network.
+    #[error("{}: {message}", path.display())]
+    Weights {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong (a missing or wrongly shaped tensor is named).
+        message: String,
+    },
+    /// An error of the semantics crate (label sets, probability images).
+    #[error(transparent)]
+    Semantics(#[from] pvmap_semantics::SemanticsError),
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = PvNetError> = std::result::Result<T, E>;
