@@ -280,6 +280,8 @@ impl ResNet {
 }
 
 /// A truncated trunk of any kind.
+// One trunk exists per network; the size difference of the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum Backbone {
     /// VGG-16 or the small VGG-style trunk.

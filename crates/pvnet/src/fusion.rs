@@ -6,6 +6,13 @@
 //! pixel, slice the result into `n` weight maps `W¹ … Wⁿ ∈ ℝ^{c×h×w}` and return
 //! `Σ_j Fʲ ⊙ Wʲ`. As the paper states, the weights are non-negative and the `n·c` of them at a
 //! pixel sum to one.
+//!
+//! One addition: the weighted sum is multiplied by `c`. With weights summing to one over all
+//! `n·c` channels, uniform weights are `1/(n·c)` and the plain sum would shrink every score
+//! `c`-fold (38× for SUN RGB-D), starving the layers below of gradient; times `c`, uniform
+//! weights give exactly the mean of the maps — the equal-weight baseline — which is where the
+//! stack starts (its 1×1 convolution is initialised near zero). The factor is a constant
+//! temperature: it changes neither the weights nor the argmax.
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -77,7 +84,7 @@ impl Fusion {
                         None => term,
                     });
                 }
-                sum.unwrap_or(w)
+                sum.map(|s| s * c as f32).unwrap_or(w)
             }
             None => {
                 let mut it = maps.into_iter();

@@ -1,11 +1,13 @@
 //! pvmap-pvnet: the Pixel-Voxel network of Zhao, Sun, Purkait and Stolkin in burn.
 //!
+//! - [`data`]: preprocessing of frames and labels, batches, flips.
 //! - [`backbone`]: truncated trunks (VGG-16, ResNet-18/34/101, and a small CPU trunk).
 //! - [`pixelnet`]: PixelNet — trunk, context stack, skip architecture.
 //! - [`voxelnet`]: VoxelNet — PointNet-style per-point MLPs, global max pool, the reshape R.
 //! - [`fusion`]: softmax weighted fusion of any number of score maps, and equal weights.
 //! - [`net`]: the whole network and how its three fusion stacks are wired.
 //! - [`loss`]: the class-weighted negative log-likelihood.
+//! - [`train`]: the three training stages, learning-rate policies, evaluation.
 //! - [`segmenter`]: [`PvNetSegmenter`], the network behind pvmap's `Segmenter` trait.
 //!
 //! Tensors live on a burn [`burn::tensor::Device`]: `Device::flex()` (CPU, the default build),
@@ -24,6 +26,7 @@
 #![deny(missing_docs)]
 
 pub mod backbone;
+pub mod data;
 pub mod error;
 pub mod fusion;
 pub mod layers;
@@ -31,6 +34,7 @@ pub mod loss;
 pub mod net;
 pub mod pixelnet;
 pub mod segmenter;
+pub mod train;
 pub mod voxelnet;
 
 pub use error::{PvNetError, Result};

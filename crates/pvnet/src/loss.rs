@@ -1,7 +1,7 @@
 //! The class-weighted negative log-likelihood (paper, Sec. III-E).
 //!
 //! Class `j` with pixel frequency `p_j` in the training set weighs `2^⌈log10(δ / p_j)⌉` with
-//! δ = 2.5 %: a class at 2.5 % or more weighs at most 1, one at 0.25 % weighs 2, at 0.025 % 4.
+//! δ = 2.5 % ([`class_weights`], shared with the semantics crate's metrics): a class at 2.5 % or more weighs at most 1, one at 0.25 % weighs 2, at 0.025 % 4.
 //! Void pixels are ignored. The loss is the weighted sum over pixels divided by the number of
 //! non-void pixels (the paper writes the sum; the mean keeps the learning rate independent of
 //! the image size and batch).
@@ -9,52 +9,7 @@
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{Int, Tensor};
 
-/// The paper's δ.
-pub const DELTA: f64 = 0.025;
-
-/// Loss weights from class frequencies (fractions of labelled pixels; absent classes weigh 0).
-pub fn class_weights(frequencies: &[f64], delta: f64) -> Vec<f32> {
-    frequencies
-        .iter()
-        .map(|&p| {
-            if p > 0.0 && p.is_finite() {
-                2f64.powf((delta / p).log10().ceil()) as f32
-            } else {
-                0.0
-            }
-        })
-        .collect()
-}
-
-/// Pixel frequency of each class over label images (void, if given, left out; ids at or
-/// beyond `classes` are ignored).
-pub fn class_frequencies<'a>(
-    labels: impl IntoIterator<Item = &'a [u16]>,
-    classes: usize,
-    void: Option<u16>,
-) -> Vec<f64> {
-    let mut counts = vec![0u64; classes];
-    for image in labels {
-        for &l in image {
-            if Some(l) != void {
-                if let Some(c) = counts.get_mut(l as usize) {
-                    *c += 1;
-                }
-            }
-        }
-    }
-    let total: u64 = counts.iter().sum();
-    counts
-        .iter()
-        .map(|&c| {
-            if total > 0 {
-                c as f64 / total as f64
-            } else {
-                0.0
-            }
-        })
-        .collect()
-}
+pub use pvmap_semantics::metrics::{class_weights, CLASS_WEIGHT_DELTA};
 
 /// The weighted NLL of `scores` (logits) against `labels`.
 ///

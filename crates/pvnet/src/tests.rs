@@ -5,7 +5,7 @@ use burn::tensor::{Device, Distribution, Int, Tensor, TensorData};
 
 use crate::backbone::{Backbone, BackboneKind};
 use crate::fusion::{Fusion, FusionKind};
-use crate::loss::{class_frequencies, class_weights, weighted_nll, DELTA};
+use crate::loss::{class_weights, weighted_nll, CLASS_WEIGHT_DELTA};
 use crate::net::{Branch, PointGrid, PvInput, PvNetConfig, POINT_STRIDES};
 use crate::voxelnet::VoxelNetConfig;
 
@@ -151,12 +151,11 @@ fn fusion_gradients_match_finite_differences() {
 
 #[test]
 fn loss_weights_follow_the_formula() {
-    // Expect: 2^ceil(log10(0.025 / p)) by hand: p = 0.5 → 0.5, 0.025 → 1, 0.0025 → 2,
-    // 0.001 → 4, absent → 0.
-    let w = class_weights(&[0.5, 0.025, 0.0025, 0.001, 0.0], DELTA);
-    assert_eq!(w, vec![0.5, 1.0, 2.0, 4.0, 0.0]);
-    let f = class_frequencies([&[0u16, 1, 1, 2, 2, 2, 9][..]], 3, Some(0));
-    assert_eq!(f, vec![0.0, 0.4, 0.6]);
+    // Expect: 2^ceil(log10(0.025 / p)) by hand for frequencies 0.5, 0.025, 0.0025 and 0.001 of
+    // the non-void pixels (counts out of 10 000): 0.5, 1, 2, 4; void and absent classes 0.
+    let counts = [777, 5000, 250, 25, 10, 0, 4715];
+    let w = class_weights(&counts, Some(0), CLASS_WEIGHT_DELTA);
+    assert_eq!(w[..6], [0.0, 0.5, 1.0, 2.0, 4.0, 0.0]);
 }
 
 #[test]
