@@ -26,6 +26,9 @@ enum Command {
     Info(cli::info::InfoArgs),
     /// Render a synthetic RGB-D sequence with exact poses, labels and a labelled 3D reference.
     Synth(cli::synth::SynthArgs),
+    /// Train the Pixel-Voxel network on synthetic worlds (PixelNet, VoxelNet, then the fusion
+    /// stacks) and write its weights.
+    Train(cli::train::TrainArgs),
     /// Measure pvmap's own speed on a sequence.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
@@ -50,6 +53,7 @@ fn main() -> std::process::ExitCode {
         Command::Eval(a) => cli::map::run_eval(&a),
         Command::Info(a) => cli::info::run(&a),
         Command::Synth(a) => cli::synth::run(&a),
+        Command::Train(a) => cli::train::run(&a),
         Command::Bench(b) => cli::bench::run(&b),
     };
     match result {

@@ -26,6 +26,27 @@ pub enum BenchCommand {
     /// sequences: ATE, RPE over 1 s, lost/relocalised frames, keyframes, loop closures, and
     /// tracking time per frame.
     Track(super::track::TrackArgs),
+    /// The Pixel-Voxel network's forward time on the CPU: PixelNet, VoxelNet, the fused
+    /// network, and a whole `segment` call on a frame.
+    Pvnet(PvnetArgs),
+}
+
+/// Arguments of `pvmap bench pvnet`.
+#[derive(Debug, Args)]
+pub struct PvnetArgs {
+    /// Architecture: small (the CPU model) or paper-vgg16, paper-resnet18, paper-resnet34,
+    /// paper-resnet101 (random weights; speed does not depend on them).
+    #[arg(long, default_value = "small")]
+    model: String,
+    /// Network input ROWSxCOLUMNS (default: 224x288 for small, 512x512 for paper models).
+    #[arg(long)]
+    size: Option<String>,
+    /// Frame size COLUMNSxROWS for the `segment` timing.
+    #[arg(long, default_value = "320x240")]
+    frame: String,
+    /// Timed repetitions (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
 }
 
 /// Arguments of `pvmap bench posegraph`.
@@ -122,6 +143,7 @@ pub fn run(command: &BenchCommand) -> Result<ExitCode> {
         BenchCommand::Map(args) => run_map(args),
         BenchCommand::Posegraph(args) => run_posegraph(args),
         BenchCommand::Track(args) => super::track::run(args),
+        BenchCommand::Pvnet(args) => run_pvnet(args),
     }
 }
 
@@ -486,5 +508,93 @@ fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
             report.status
         );
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn parse_pair(text: &str, what: &str) -> Result<[usize; 2]> {
+    use anyhow::Context;
+    let (a, b) = text
+        .split_once('x')
+        .with_context(|| format!("{what} {text}: expected AxB, e.g. 224x288"))?;
+    Ok([a.trim().parse()?, b.trim().parse()?])
+}
+
+/// Forward times of the Pixel-Voxel network.
+fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
+    use pvmap::core::{DepthImage, PinholeCamera, RgbImage, RgbdFrame};
+    use pvmap::pvnet::backbone::BackboneKind;
+    use pvmap::pvnet::burn::tensor::Device;
+    use pvmap::pvnet::data::{batch, prepare};
+    use pvmap::pvnet::{Branch, PvNetConfig, PvNetSegmenter};
+    use pvmap::semantics::{LabelSet, Segmenter};
+    let labels = LabelSet::sun_rgbd_37();
+    let mut config = match args.model.as_str() {
+        "small" => PvNetConfig::small(labels.len()),
+        other => {
+            let Some(kind) = other.strip_prefix("paper-").and_then(BackboneKind::parse) else {
+                anyhow::bail!(
+                    "--model {other}: choose small or paper-vgg16/resnet18/resnet34/resnet101"
+                );
+            };
+            PvNetConfig::paper(kind, labels.len())
+        }
+    };
+    if let Some(size) = &args.size {
+        config.input_size = parse_pair(size, "--size")?;
+    }
+    let [fw, fh] = parse_pair(&args.frame, "--frame")?;
+    let device = Device::flex();
+    let net = config.init(&device)?;
+    // A synthetic frame: a tilted plane with a colour gradient.
+    let camera = PinholeCamera::new(
+        fw as f64 * 0.82,
+        fw as f64 * 0.82,
+        fw as f64 / 2.0,
+        fh as f64 / 2.0,
+        fw as u32,
+        fh as u32,
+    )?;
+    let rgb = RgbImage::from_fn(fw as u32, fh as u32, |x, y| {
+        [(x % 256) as u8, (y % 256) as u8, 128]
+    });
+    let depth = DepthImage::from_fn(fw as u32, fh as u32, |_, y| 1.5 + y as f32 / fh as f32);
+    let frame = RgbdFrame::new(0.0, rgb, depth)?;
+    let prepared = prepare(&frame, &camera, None, None, &config)?;
+    let time = |f: &mut dyn FnMut()| {
+        f();
+        let samples: Vec<f64> = (0..args.repeats.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect();
+        median_ms(samples)
+    };
+    let [h, w] = config.input_size;
+    println!(
+        "pvmap bench pvnet: {} at {h}x{w}, burn flex backend, {} threads, median of {}",
+        args.model,
+        rayon::current_num_threads(),
+        args.repeats.max(1)
+    );
+    for branch in [Branch::Pixel, Branch::Voxel, Branch::Fused] {
+        let ms = time(&mut || {
+            if let Ok((input, _)) = batch(&[&prepared], &device) {
+                let out = net.forward(input, branch);
+                let _ = out.into_data();
+            }
+        });
+        let note = match branch {
+            Branch::Voxel => format!(" ({} points)", (h / 4) * (w / 4)),
+            _ => String::new(),
+        };
+        println!("{branch:?}_ms {ms:.1}{note}");
+    }
+    let mut segmenter = PvNetSegmenter::new(net, config, labels, device)?;
+    let ms = time(&mut || {
+        let _ = segmenter.segment(&frame, &camera);
+    });
+    println!("segment_{fw}x{fh}_ms {ms:.1} ({:.2} Hz)", 1e3 / ms);
     Ok(ExitCode::SUCCESS)
 }

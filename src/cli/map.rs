@@ -140,13 +140,17 @@ fn make_segmenter(
             )))
         }
         "pvnet" => {
-            let w = weights
-                .as_ref()
-                .map_or("no --weights".to_string(), |p| p.display().to_string());
-            bail!(
-                "--segmenter pvnet ({w}): the Pixel-Voxel network is not implemented yet (issue #7); \
-                 use oracle or none"
-            )
+            let Some(path) = weights else {
+                bail!(
+                    "--segmenter pvnet needs --weights FILE.bpk (with its FILE.toml model card); \
+                     `pvmap train` writes them"
+                );
+            };
+            let device = pvmap::pvnet::burn::tensor::Device::flex();
+            let (net, config, _) = pvmap::pvnet::weights::load(path, &device)?;
+            Ok(Box::new(pvmap::pvnet::PvNetSegmenter::new(
+                net, config, labels, device,
+            )?))
         }
         other => bail!("--segmenter {other}: choose oracle, none or pvnet"),
     }

@@ -6,3 +6,4 @@ pub mod map;
 pub mod sequence_args;
 pub mod synth;
 pub mod track;
+pub mod train;

@@ -8,6 +8,7 @@
 //! - [`net`]: the whole network and how its three fusion stacks are wired.
 //! - [`loss`]: the class-weighted negative log-likelihood.
 //! - [`train`]: the three training stages, learning-rate policies, evaluation.
+//! - [`weights`]: weight files (burn records with a model card).
 //! - [`segmenter`]: [`PvNetSegmenter`], the network behind pvmap's `Segmenter` trait.
 //!
 //! Tensors live on a burn [`burn::tensor::Device`]: `Device::flex()` (CPU, the default build),
@@ -36,7 +37,9 @@ pub mod pixelnet;
 pub mod segmenter;
 pub mod train;
 pub mod voxelnet;
+pub mod weights;
 
+pub use burn;
 pub use error::{PvNetError, Result};
 pub use net::{Branch, PvInput, PvNet, PvNetConfig};
 pub use segmenter::PvNetSegmenter;

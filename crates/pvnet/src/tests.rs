@@ -217,3 +217,33 @@ fn empty_cells_score_zero_and_do_not_move_the_global_feature() {
         assert!((x - y).abs() < 1e-5);
     }
 }
+
+#[test]
+fn weight_files_round_trip_and_wrong_shapes_are_named() {
+    // Expect: save + load gives the same outputs; a card with another class count makes the
+    // load fail with an error naming the file and a tensor.
+    let d = device();
+    let mut config = PvNetConfig::small(4);
+    config.input_size = [64, 64];
+    let net = config.init(&d).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.bpk");
+    let card = crate::weights::ModelCard::describe(&config, "small", "nothing (a test)");
+    crate::weights::save(&net, &card, &path).unwrap();
+    let (loaded, loaded_config, loaded_card) = crate::weights::load(&path, &d).unwrap();
+    assert_eq!((loaded_config, loaded_card), (config.clone(), card.clone()));
+    let x = input(&config, 1, &d);
+    assert_eq!(
+        values(net.forward(x.clone(), Branch::Fused)),
+        values(loaded.forward(x, Branch::Fused))
+    );
+    let wrong = crate::weights::ModelCard { classes: 5, ..card };
+    std::fs::write(
+        crate::weights::card_path(&path),
+        toml::to_string(&wrong).unwrap(),
+    )
+    .unwrap();
+    let err = crate::weights::load(&path, &d).unwrap_err().to_string();
+    assert!(err.contains("model.bpk"), "{err}");
+    assert!(err.contains("weight") || err.contains("bias"), "{err}");
+}
