@@ -28,7 +28,7 @@ pub struct TrainArgs {
     /// Frames rendered per room (spread along its loop trajectory, Kinect noise).
     #[arg(long, default_value_t = 60)]
     frames_per_scene: usize,
-    /// Stage: pixel, voxel, fusion, or all (pixel, then voxel, then fusion).
+    /// Stages, comma separated, run in order: pixel, voxel, fusion; or all (the three).
     #[arg(long, default_value = "all")]
     stage: String,
     /// Epochs per stage.
@@ -44,9 +44,11 @@ pub struct TrainArgs {
     /// Network input size ROWSxCOLUMNS (multiples of 32).
     #[arg(long, default_value = "224x288")]
     size: String,
-    /// Fusion stacks: softmax (the paper's) or equal (the baseline).
-    #[arg(long, default_value = "softmax")]
-    fusion: String,
+    /// Fusion stacks: softmax (the paper's) or equal (the baseline). With --init, a different
+    /// kind than the weights' replaces their fusion stacks (new ones, to train with
+    /// `--stage fusion`).
+    #[arg(long)]
+    fusion: Option<String>,
     /// Start from these weights (a .bpk with its .toml card) instead of random ones.
     #[arg(long)]
     init: Option<PathBuf>,
@@ -127,29 +129,44 @@ fn parse_size(text: &str) -> Result<[usize; 2]> {
 pub fn run(args: &TrainArgs) -> Result<ExitCode> {
     let labels = LabelSet::sun_rgbd_37();
     let device = Device::flex();
+    // Initial weights are drawn from burn's generator: seeded for reruns that agree.
+    device.seed(args.seed);
+    let fusion = match args.fusion.as_deref() {
+        None => None,
+        Some("softmax") => Some(FusionKind::SoftmaxWeighted),
+        Some("equal") => Some(FusionKind::EqualWeight),
+        Some(other) => bail!("--fusion {other}: choose softmax or equal"),
+    };
     let (mut net, config) = match &args.init {
         Some(path) => {
-            let (net, config, _) = weights::load(path, &device)?;
+            let (mut net, mut config, _) = weights::load(path, &device)?;
+            if let Some(kind) = fusion.filter(|&k| k != config.fusion) {
+                use pvmap::pvnet::fusion::Fusion;
+                let c = config.classes();
+                config.fusion = kind;
+                net.fuse16 = Fusion::new(kind, 3, c, &device);
+                net.fuse8 = Fusion::new(kind, 3, c, &device);
+                net.fuse4 = Fusion::new(kind, 3, c, &device);
+            }
             (net, config)
         }
         None => {
             let mut config = PvNetConfig::small(labels.len());
             config.input_size = parse_size(&args.size)?;
-            config.fusion = match args.fusion.as_str() {
-                "softmax" => FusionKind::SoftmaxWeighted,
-                "equal" => FusionKind::EqualWeight,
-                other => bail!("--fusion {other}: choose softmax or equal"),
-            };
+            config.fusion = fusion.unwrap_or(FusionKind::SoftmaxWeighted);
             (config.init(&device)?, config)
         }
     };
-    let stages: Vec<Stage> = match args.stage.as_str() {
-        "all" => vec![Stage::Pixel, Stage::Voxel, Stage::Fusion],
-        "pixel" => vec![Stage::Pixel],
-        "voxel" => vec![Stage::Voxel],
-        "fusion" => vec![Stage::Fusion],
-        other => bail!("--stage {other}: choose pixel, voxel, fusion or all"),
-    };
+    let mut stages = Vec::new();
+    for name in args.stage.split(',').map(str::trim) {
+        match name {
+            "all" => stages.extend([Stage::Pixel, Stage::Voxel, Stage::Fusion]),
+            "pixel" => stages.push(Stage::Pixel),
+            "voxel" => stages.push(Stage::Voxel),
+            "fusion" => stages.push(Stage::Fusion),
+            other => bail!("--stage {other}: choose pixel, voxel, fusion or all"),
+        }
+    }
     ensure!(
         args.epochs > 0 && args.batch > 0,
         "--epochs and --batch must be at least 1"

@@ -9,8 +9,12 @@ use crate::loss::{class_weights, weighted_nll, CLASS_WEIGHT_DELTA};
 use crate::net::{Branch, PointGrid, PvInput, PvNetConfig, POINT_STRIDES};
 use crate::voxelnet::VoxelNetConfig;
 
+/// The flex device, its generator seeded (burn's generator may be global: tests running at
+/// the same time share it, so no assertion depends on the particular draws).
 fn device() -> Device {
-    Device::flex()
+    let d = Device::flex();
+    d.seed(3);
+    d
 }
 
 fn random<const D: usize>(shape: [usize; D], device: &Device) -> Tensor<D> {

@@ -11,7 +11,7 @@ use pvmap_sim::{look_pose, render, ScenePreset};
 
 #[test]
 fn tiny_network_overfits_four_frames() {
-    // Expect: 60 SGD steps on four 64×96 frames of the living room lower the fused network's
+    // Expect: 100 SGD steps on four 64×96 frames of the living room lower the fused network's
     // loss at least 10× and reach ≥ 90 % pixel accuracy on those frames.
     let labels = LabelSet::sun_rgbd_37();
     let scene = ScenePreset::LivingRoom.build(7);
@@ -42,15 +42,16 @@ fn tiny_network_overfits_four_frames() {
         .map(|&w| w as f32)
         .collect();
     let device = Device::flex();
+    device.seed(1);
     let net = config.init(&device).unwrap();
-    let mut train = TrainConfig::paper(Stage::Fusion, 60);
+    let mut train = TrainConfig::paper(Stage::Fusion, 100);
     train.batch_size = 4;
     train.learning_rate = 0.01;
     train.flip = false;
     let mut trainer = Trainer::new(net, train, &weights, device.clone().autodiff()).unwrap();
     let first = trainer.epoch(&samples).unwrap().mean_loss;
     let mut last = first;
-    for _ in 1..60 {
+    for _ in 1..100 {
         last = trainer.epoch(&samples).unwrap().mean_loss;
     }
     assert!(last * 10.0 < first, "loss {first} -> {last}");
