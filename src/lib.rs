@@ -26,6 +26,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod models;
 pub mod pictures;
 pub mod pipeline;
 

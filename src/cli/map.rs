@@ -32,10 +32,12 @@ pub struct MapArgs {
     /// OUT/sequence and mapped.
     sequence: Option<PathBuf>,
     /// Segmenter: oracle (ground-truth labels with its default error model; needs labels/),
-    /// none (geometry only), or pvnet (the Pixel-Voxel network).
+    /// none (geometry only), or pvnet (the Pixel-Voxel network; the shipped small model unless
+    /// --weights). Default: oracle where the sequence has labels/, else pvnet.
     #[arg(long)]
     segmenter: Option<String>,
-    /// Weights for --segmenter pvnet.
+    /// Weights for --segmenter pvnet (FILE.bpk with its FILE.toml model card, as `pvmap train`
+    /// writes them).
     #[arg(long)]
     weights: Option<PathBuf>,
     /// A TOML config (see --print-config for every field and its default).
@@ -141,10 +143,7 @@ fn make_segmenter(
         }
         "pvnet" => {
             let Some(path) = weights else {
-                bail!(
-                    "--segmenter pvnet needs --weights FILE.bpk (with its FILE.toml model card); \
-                     `pvmap train` writes them"
-                );
+                return Ok(Box::new(pvmap::models::shipped_pvnet()?));
             };
             let device = pvmap::pvnet::burn::tensor::Device::flex();
             let (net, config, _) = pvmap::pvnet::weights::load(path, &device)?;
@@ -185,7 +184,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         if labels_index.is_some() {
             "oracle"
         } else {
-            "none"
+            "pvnet"
         }
         .to_string()
     });

@@ -9,7 +9,6 @@ use pvmap_core::{PinholeCamera, RgbdFrame};
 use pvmap_semantics::{LabelSet, ProbabilityImage, Segmenter, SemanticsError};
 
 use crate::data::{batch, prepare};
-use crate::layers::resize;
 use crate::net::{Branch, PvInput, PvNet, PvNetConfig};
 use crate::{PvNetError, Result};
 
@@ -84,13 +83,50 @@ impl Segmenter for PvNetSegmenter {
         };
         let input = self.prepare(frame, camera).map_err(fail)?;
         let (w0, h0) = (frame.width() as usize, frame.height() as usize);
-        let scores = resize(self.net.forward(input, self.branch), [h0, w0]);
-        // [1, c, h, w] → [1, h, w, c]: probabilities contiguous over classes per pixel.
-        let p = softmax(scores, 1).permute([0, 2, 3, 1]);
-        let data = p
+        // Softmax at the network's resolution, then bilinear upsampling of the probabilities
+        // on the CPU straight into the pixel-major layout (a convex combination of
+        // distributions is a distribution).
+        let scores = self.net.forward(input, self.branch);
+        let [_, c, h, w] = scores.dims();
+        let p = softmax(scores, 1)
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|e| fail(PvNetError::Input(format!("reading scores: {e:?}"))))?;
+        let data = upsample_pixel_major(&p, c, [h, w], [h0, w0]);
         ProbabilityImage::new(frame.width(), frame.height(), self.labels.len(), data)
     }
+}
+
+/// Bilinear resize (half-pixel centres) of channel-major `c × h × w` values to pixel-major
+/// `rows × columns × c`.
+fn upsample_pixel_major(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
+    let ([h, w], [rows, columns]) = (from, to);
+    let axis = |out: usize, n: usize| -> Vec<(usize, usize, f32)> {
+        (0..out)
+            .map(|i| {
+                let f = ((i as f64 + 0.5) * n as f64 / out as f64 - 0.5).clamp(0.0, (n - 1) as f64);
+                let i0 = f.floor() as usize;
+                (i0, (i0 + 1).min(n - 1), (f - f.floor()) as f32)
+            })
+            .collect()
+    };
+    let (ys, xs) = (axis(rows, h), axis(columns, w));
+    let plane = h * w;
+    let mut out = vec![0.0f32; rows * columns * c];
+    for (y, &(y0, y1, ty)) in ys.iter().enumerate() {
+        for (x, &(x0, x1, tx)) in xs.iter().enumerate() {
+            let weights = [
+                (y0 * w + x0, (1.0 - ty) * (1.0 - tx)),
+                (y0 * w + x1, (1.0 - ty) * tx),
+                (y1 * w + x0, ty * (1.0 - tx)),
+                (y1 * w + x1, ty * tx),
+            ];
+            let pixel = &mut out[(y * columns + x) * c..(y * columns + x + 1) * c];
+            for (k, value) in pixel.iter_mut().enumerate() {
+                let base = k * plane;
+                *value = weights.iter().map(|&(i, wt)| p[base + i] * wt).sum();
+            }
+        }
+    }
+    out
 }

@@ -136,3 +136,27 @@ pub fn load(path: &Path, device: &Device) -> Result<(PvNet, PvNetConfig, ModelCa
     })?;
     Ok((net, config, card))
 }
+
+/// Loads a network from a model card's text and a record's bytes (for weights embedded in a
+/// binary); `origin` names them in errors.
+pub fn load_from_bytes(
+    card_text: &str,
+    record: &[u8],
+    origin: &Path,
+    device: &Device,
+) -> Result<(PvNet, PvNetConfig, ModelCard)> {
+    let weights_error = |message: String| PvNetError::Weights {
+        path: origin.to_path_buf(),
+        message,
+    };
+    let card: ModelCard = toml::from_str(card_text).map_err(|e| weights_error(e.to_string()))?;
+    let config = card.config().map_err(|e| weights_error(e.to_string()))?;
+    let bytes = burn::tensor::Bytes::from_bytes_vec(record.to_vec());
+    let record = burn::store::ModuleRecord::from_bytes(bytes)
+        .map_err(|e| weights_error(format!("reading the record: {e}")))?;
+    let net = config
+        .init(device)?
+        .try_load_record(record)
+        .map_err(|e| weights_error(e.to_string()))?;
+    Ok((net, config, card))
+}
