@@ -372,6 +372,9 @@ pub struct Pipeline {
     config: PipelineConfig,
     stats: PipelineStats,
     loops_since_reanchor: usize,
+    /// Keyframes already counted as delayed (a waiting keyframe meets a full queue on every
+    /// frame until it goes; it is one delayed keyframe).
+    counted_delayed: std::collections::BTreeSet<usize>,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -477,6 +480,7 @@ impl Pipeline {
             config,
             stats: PipelineStats::default(),
             loops_since_reanchor: 0,
+            counted_delayed: std::collections::BTreeSet::new(),
         })
     }
 
@@ -595,8 +599,10 @@ impl Pipeline {
             match jobs.try_send(job) {
                 Ok(()) => {}
                 Err(TrySendError::Full(job)) => {
-                    if matches!(job, Job::Keyframe { .. }) {
-                        self.stats.delayed += 1;
+                    if let Job::Keyframe { id, .. } = &job {
+                        if self.counted_delayed.insert(*id) {
+                            self.stats.delayed += 1;
+                        }
                     }
                     self.backlog.push_front(job);
                     break;

@@ -65,6 +65,41 @@ fn pipeline_maps_a_synthetic_sequence() {
     assert!(observed > 0.6, "observed 3D mIoU {observed}");
 }
 
+/// A segmenter slower than keyframes arrive, behind a queue of one: keyframes wait (each
+/// counted once, so never more than there are keyframes) and every one is segmented by the end.
+#[test]
+fn a_slow_segmenter_delays_but_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let sequence = synth(dir.path(), 60);
+    let labels = LabelSet::sun_rgbd_37();
+    let classes = labels.len();
+    let slow = pvmap::semantics::FnSegmenter::new(
+        "slow",
+        labels,
+        move |f: &pvmap::core::RgbdFrame, _: &_| {
+            std::thread::sleep(std::time::Duration::from_millis(400));
+            pvmap::semantics::ProbabilityImage::uniform(f.width(), f.height(), classes)
+        },
+    );
+    let config = PipelineConfig {
+        queue: 1,
+        ..PipelineConfig::default()
+    };
+    let mut pipeline = Pipeline::new(*sequence.camera(), config, Box::new(slow)).unwrap();
+    for frame in sequence.frames() {
+        pipeline.push(frame.unwrap()).unwrap();
+    }
+    let out = pipeline.finish().unwrap();
+    let keyframes = out.stats.slam.keyframes;
+    assert!(keyframes >= 3, "{:?}", out.stats);
+    assert_eq!(out.stats.segmented, keyframes, "{:?}", out.stats);
+    assert!(
+        out.stats.delayed >= 1 && out.stats.delayed <= keyframes,
+        "{:?}",
+        out.stats
+    );
+}
+
 /// A segmenter that fails on every second keyframe: the run finishes, the failures are counted
 /// and named, and the map holds exactly the keyframes that were segmented.
 #[test]
