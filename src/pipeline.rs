@@ -551,6 +551,15 @@ impl Pipeline {
             self.queue_reanchor();
         }
         self.feed(false)?;
+        // A keyframe still in the backlog could not be handed over in its own frame: delayed
+        // (counted once, however many frames it waits).
+        for job in &self.backlog {
+            if let Job::Keyframe { id, .. } = job {
+                if self.counted_delayed.insert(*id) {
+                    self.stats.delayed += 1;
+                }
+            }
+        }
         self.drain(&mut events);
         Ok(events)
     }
@@ -599,11 +608,6 @@ impl Pipeline {
             match jobs.try_send(job) {
                 Ok(()) => {}
                 Err(TrySendError::Full(job)) => {
-                    if let Job::Keyframe { id, .. } = &job {
-                        if self.counted_delayed.insert(*id) {
-                            self.stats.delayed += 1;
-                        }
-                    }
                     self.backlog.push_front(job);
                     break;
                 }

@@ -65,19 +65,26 @@ fn pipeline_maps_a_synthetic_sequence() {
     assert!(observed > 0.6, "observed 3D mIoU {observed}");
 }
 
-/// A segmenter slower than keyframes arrive, behind a queue of one: keyframes wait (each
-/// counted once, so never more than there are keyframes) and every one is segmented by the end.
+/// A segmenter that cannot keep up (it blocks until every frame is pushed), behind a queue of
+/// one: all keyframes but the one being segmented and the one queued wait, each counted once,
+/// and every one is segmented by the end.
 #[test]
 fn a_slow_segmenter_delays_but_loses_nothing() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
     let dir = tempfile::tempdir().unwrap();
     let sequence = synth(dir.path(), 60);
     let labels = LabelSet::sun_rgbd_37();
     let classes = labels.len();
+    let released = Arc::new(AtomicBool::new(false));
+    let gate = released.clone();
     let slow = pvmap::semantics::FnSegmenter::new(
         "slow",
         labels,
         move |f: &pvmap::core::RgbdFrame, _: &_| {
-            std::thread::sleep(std::time::Duration::from_millis(400));
+            while !gate.load(Ordering::Acquire) {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
             pvmap::semantics::ProbabilityImage::uniform(f.width(), f.height(), classes)
         },
     );
@@ -89,12 +96,13 @@ fn a_slow_segmenter_delays_but_loses_nothing() {
     for frame in sequence.frames() {
         pipeline.push(frame.unwrap()).unwrap();
     }
+    released.store(true, Ordering::Release);
     let out = pipeline.finish().unwrap();
     let keyframes = out.stats.slam.keyframes;
     assert!(keyframes >= 3, "{:?}", out.stats);
     assert_eq!(out.stats.segmented, keyframes, "{:?}", out.stats);
     assert!(
-        out.stats.delayed >= 1 && out.stats.delayed <= keyframes,
+        out.stats.delayed + 2 >= keyframes && out.stats.delayed <= keyframes,
         "{:?}",
         out.stats
     );
