@@ -39,7 +39,8 @@ fn input(config: &PvNetConfig, batch: usize, device: &Device) -> PvInput {
 }
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().try_to_vec::<f32>().unwrap_or_default()
+    // Unwrap: an empty fallback would make equality assertions pass vacuously.
+    t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 #[test]
