@@ -349,3 +349,30 @@ fn zero_and_nan_depth_are_missing() {
     let cloud = back_project(&depth, None, &camera, &BackProjectOptions::default()).unwrap();
     assert_eq!(cloud.len(), 1);
 }
+
+/// With `skip_bad_entries`, a bad line, a timestamp going back and a missing image are left
+/// out and recorded with their file and line; the good frames remain.
+#[test]
+fn lenient_open_records_what_it_leaves_out() {
+    let (_g, root) = common::scratch_copy(TUM);
+    let rgb = std::fs::read_to_string(root.join("rgb.txt")).unwrap();
+    let strict = open(&root).unwrap();
+    let good = strict.len();
+    write(
+        &root.join("rgb.txt"),
+        &format!("{rgb}\n10x0.1 rgb/x.png\n999.0 rgb/1000.000000.png\n"),
+    );
+    std::fs::remove_file(first_depth(&root)).unwrap();
+    let options = SequenceOptions {
+        skip_bad_entries: true,
+        ..Default::default()
+    };
+    let seq = Sequence::open(&root, &options).unwrap();
+    let skipped = seq.skipped_entries();
+    assert_eq!(seq.len(), good - 1, "{skipped:?}");
+    assert_eq!(skipped.len(), 3, "{skipped:?}");
+    assert!(skipped[0].reason.contains("is not a number"), "{skipped:?}");
+    assert!(skipped[1].reason.contains("999"), "{skipped:?}");
+    assert!(skipped[2].path.ends_with("depth.txt") && skipped[2].line.is_some());
+    assert!(matches!(open(&root).unwrap_err(), Error::Parse { .. }));
+}

@@ -55,6 +55,10 @@ pub struct MapArgs {
     /// Intrinsics (preset or camera.toml) for a sequence without its own.
     #[arg(long)]
     camera: Option<String>,
+    /// Fail on the first bad list line, timestamp out of order or missing image, instead of
+    /// leaving it out and reporting it.
+    #[arg(long)]
+    strict: bool,
 }
 
 /// Arguments of `pvmap eval`.
@@ -69,13 +73,14 @@ pub struct EvalArgs {
     gt: PathBuf,
 }
 
-fn open_sequence(path: &Path, camera: &Option<String>) -> Result<Sequence> {
+fn open_sequence(path: &Path, camera: &Option<String>, strict: bool) -> Result<Sequence> {
     SequenceArgs {
         sequence: path.to_path_buf(),
         camera: camera.clone(),
         depth_factor: None,
         max_time_difference_s: 0.02,
         frame_rate_hz: 30.0,
+        strict,
     }
     .open()
 }
@@ -155,6 +160,71 @@ fn make_segmenter(
     }
 }
 
+/// Runs of consecutive lost frames, each with the first frame's reason, for the report.
+#[derive(Debug, Default)]
+struct LostRuns {
+    runs: Vec<LostRun>,
+}
+
+#[derive(Debug)]
+struct LostRun {
+    first: usize,
+    last: usize,
+    first_timestamp_s: f64,
+    reason: String,
+}
+
+impl LostRuns {
+    fn push(&mut self, frame: usize, sequence: &Sequence, reason: String) {
+        if let Some(run) = self.runs.last_mut() {
+            if run.last + 1 == frame {
+                run.last = frame;
+                return;
+            }
+        }
+        let first_timestamp_s = sequence
+            .entries()
+            .get(frame)
+            .map_or(f64::NAN, |e| e.timestamp_s);
+        self.runs.push(LostRun {
+            first: frame,
+            last: frame,
+            first_timestamp_s,
+            reason,
+        });
+    }
+
+    fn to_json(&self) -> Value {
+        self.runs
+            .iter()
+            .map(|r| {
+                json!({
+                    "first_frame": r.first,
+                    "last_frame": r.last,
+                    "first_timestamp_s": r.first_timestamp_s,
+                    "reason": r.reason,
+                })
+            })
+            .collect()
+    }
+
+    fn lines(&self) -> impl Iterator<Item = String> + '_ {
+        self.runs.iter().map(|r| {
+            if r.first == r.last {
+                format!(
+                    "- frame {} (t = {:.3} s) lost: {}\n",
+                    r.first, r.first_timestamp_s, r.reason
+                )
+            } else {
+                format!(
+                    "- frames {}–{} (from t = {:.3} s) lost: {}\n",
+                    r.first, r.last, r.first_timestamp_s, r.reason
+                )
+            }
+        })
+    }
+}
+
 /// Runs `pvmap map`.
 pub fn run(args: &MapArgs) -> Result<ExitCode> {
     if args.print_config {
@@ -175,7 +245,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         Some(p) => p.clone(),
         None => synthesize_default(&args.out.join("sequence"), args.frames)?,
     };
-    let sequence = open_sequence(&sequence_path, &args.camera)?;
+    let sequence = open_sequence(&sequence_path, &args.camera, args.strict)?;
     if sequence.is_empty() {
         bail!("{}: the sequence has no frames", sequence_path.display());
     }
@@ -225,6 +295,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     );
     let start = Instant::now();
     let mut skipped: Vec<String> = Vec::new();
+    let mut lost = LostRuns::default();
     for (i, frame) in rx {
         if interrupted.load(Ordering::SeqCst) {
             notes.push(format!(
@@ -234,7 +305,13 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         }
         match frame {
             Ok(frame) => match pipeline.push(frame) {
-                Ok(_) => {}
+                Ok(events) => {
+                    for event in events {
+                        if let pvmap::pipeline::Event::Lost { reason, .. } = event {
+                            lost.push(i, &sequence, reason);
+                        }
+                    }
+                }
                 Err(pvmap::pipeline::PipelineError::Slam(e)) => {
                     skipped.push(format!("frame {i}: {e}"));
                 }
@@ -263,6 +340,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         wall_s,
         &segmenter_name,
         &skipped,
+        &lost,
         &notes,
     )?;
     println!("{}", serde_json::to_string_pretty(&report["summary"])?);
@@ -364,6 +442,7 @@ fn write_outputs(
     wall_s: f64,
     segmenter: &str,
     skipped: &[String],
+    lost: &LostRuns,
     notes: &[String],
 ) -> Result<Value> {
     output.trajectory.write_tum(out.join("trajectory.tum"))?;
@@ -450,6 +529,7 @@ fn write_outputs(
             "tracked": s.slam.tracked,
             "lost": s.slam.lost,
             "skipped_frames": skipped.len(),
+            "skipped_entries": sequence.skipped_entries().len(),
             "keyframes": s.slam.keyframes,
             "loop_closures": s.slam.loop_closures,
             "wall_s": wall_s,
@@ -478,6 +558,16 @@ fn write_outputs(
             "scores_3d": map_json,
         },
         "skipped": skipped,
+        "lost_frames": lost.to_json(),
+        "skipped_entries": sequence
+            .skipped_entries()
+            .iter()
+            .map(|e| json!({
+                "file": e.path.display().to_string(),
+                "line": e.line,
+                "reason": e.reason,
+            }))
+            .collect::<Vec<_>>(),
         "notes": notes,
     });
     pvmap::core::io::write_atomic(
@@ -526,6 +616,13 @@ fn write_outputs(
         skipped
             .iter()
             .map(|n| format!("- skipped {n}\n"))
+            .chain(
+                sequence
+                    .skipped_entries()
+                    .iter()
+                    .map(|e| format!("- left out of the sequence: {e}\n"))
+            )
+            .chain(lost.lines())
             .collect::<String>(),
     );
     pvmap::core::io::write_atomic(&out.join("report.md"), md.as_bytes())?;
@@ -548,7 +645,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<ExitCode> {
     let (gt, root) = if args.gt.is_file() {
         (Some(Trajectory::read_tum(&args.gt)?), None)
     } else if args.gt.join("rgb.txt").is_file() || args.gt.join("color").is_dir() {
-        let seq = open_sequence(&args.gt, &None)?;
+        let seq = open_sequence(&args.gt, &None, false)?;
         (seq.ground_truth().cloned(), Some(args.gt.clone()))
     } else if args.gt.join("groundtruth.txt").is_file() {
         (

@@ -25,6 +25,10 @@ pub struct SequenceArgs {
     /// Frame rate for layouts without timestamps, in Hz.
     #[arg(long, default_value_t = 30.0)]
     pub frame_rate_hz: f64,
+    /// Fail on the first bad list line, timestamp out of order or missing image, instead of
+    /// leaving it out (what is left out is printed and reported).
+    #[arg(long)]
+    pub strict: bool,
 }
 
 impl SequenceArgs {
@@ -51,8 +55,13 @@ impl SequenceArgs {
             depth_factor: self.depth_factor,
             max_time_difference_s: self.max_time_difference_s,
             frame_rate_hz: self.frame_rate_hz,
+            skip_bad_entries: !self.strict,
         };
-        Sequence::open(&self.sequence, &options)
-            .with_context(|| format!("cannot open sequence {}", self.sequence.display()))
+        let sequence = Sequence::open(&self.sequence, &options)
+            .with_context(|| format!("cannot open sequence {}", self.sequence.display()))?;
+        for entry in sequence.skipped_entries() {
+            eprintln!("left out: {entry}");
+        }
+        Ok(sequence)
     }
 }

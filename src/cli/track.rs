@@ -279,6 +279,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             depth_factor: None,
             max_time_difference_s: 0.02,
             frame_rate_hz: 30.0,
+            strict: false,
         }
         .open()?;
         let mut frames = Vec::with_capacity(sequence.len());

@@ -10,7 +10,7 @@ use std::path::Path;
 use nalgebra::Matrix4;
 
 use crate::error::{Error, Result};
-use crate::io::text::{data_lines, parse_numbers, read_text, write_atomic};
+use crate::io::text::{data_lines, parse_numbers, read_text, write_atomic, Skips};
 use crate::se3::{self, Se3};
 
 /// One pose of a trajectory.
@@ -110,26 +110,18 @@ impl Trajectory {
 
     /// Parses TUM trajectory text; `path` names the source in errors.
     pub fn parse_tum(text: &str, path: &Path) -> Result<Self> {
+        Self::parse_tum_with(text, path, &mut Skips::strict())
+    }
+
+    /// [`Trajectory::parse_tum`] that, given a sink, records bad lines there and leaves them
+    /// out.
+    pub(crate) fn parse_tum_with(text: &str, path: &Path, skips: &mut Skips<'_>) -> Result<Self> {
         let mut poses: Vec<StampedPose> = Vec::new();
         for (line_no, line) in data_lines(text) {
-            let [t, tx, ty, tz, qx, qy, qz, qw] =
-                parse_numbers::<8>(path, line_no, line, "timestamp tx ty tz qx qy qz qw")?;
-            if let Some(prev) = poses.last() {
-                if t <= prev.timestamp_s {
-                    return Err(Error::TimestampOrder {
-                        path: path.to_path_buf(),
-                        line: line_no,
-                        timestamp_s: t,
-                        previous_s: prev.timestamp_s,
-                    });
-                }
+            match parse_tum_line(path, line_no, line, poses.last()) {
+                Ok(p) => poses.push(p),
+                Err(e) => skips.skip(e)?,
             }
-            let world_from_camera = se3::pose_from_tum([tx, ty, tz, qx, qy, qz, qw])
-                .map_err(|m| Error::parse(path, line_no, m))?;
-            poses.push(StampedPose {
-                timestamp_s: t,
-                world_from_camera,
-            });
         }
         Ok(Self { poses })
     }
@@ -312,4 +304,30 @@ mod tests {
         let text = "0 0 1\n1 0 0 0\n0 1 0 0\n0 0 1 0\n";
         assert!(parse_log(text, Path::new("t.log")).is_err());
     }
+}
+
+fn parse_tum_line(
+    path: &Path,
+    line_no: usize,
+    line: &str,
+    previous: Option<&StampedPose>,
+) -> Result<StampedPose> {
+    let [t, tx, ty, tz, qx, qy, qz, qw] =
+        parse_numbers::<8>(path, line_no, line, "timestamp tx ty tz qx qy qz qw")?;
+    if let Some(prev) = previous {
+        if t <= prev.timestamp_s {
+            return Err(Error::TimestampOrder {
+                path: path.to_path_buf(),
+                line: line_no,
+                timestamp_s: t,
+                previous_s: prev.timestamp_s,
+            });
+        }
+    }
+    let world_from_camera = se3::pose_from_tum([tx, ty, tz, qx, qy, qz, qw])
+        .map_err(|m| Error::parse(path, line_no, m))?;
+    Ok(StampedPose {
+        timestamp_s: t,
+        world_from_camera,
+    })
 }

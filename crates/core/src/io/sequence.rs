@@ -10,6 +10,12 @@
 //! sequence, the layout's own file (3DMatch `camera-intrinsics.txt`), a TUM preset named by the
 //! sequence (`…freiburg1…`), and finally the PrimeSense default. A `camera.toml` may also set
 //! the depth factor.
+//!
+//! By default a bad entry is an error naming its file and line. With
+//! [`SequenceOptions::skip_bad_entries`] a list line that does not parse, a timestamp that is
+//! not after the last one kept (duplicated, or going backwards), a ground-truth line that does
+//! not parse and an image a list names but that does not exist are left out instead, each
+//! recorded in [`Sequence::skipped_entries`]; the frames that remain are read as usual.
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -21,9 +27,10 @@ use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
 use crate::io::images::{read_depth, read_rgb};
-use crate::io::text::{data_lines, parse_numbers, read_text};
+use crate::io::text::{data_lines, parse_numbers, read_text, Skips};
 use crate::io::tum::{
-    associate, parse_associations, read_image_list, DEFAULT_MAX_TIME_DIFFERENCE_S, TUM_DEPTH_FACTOR,
+    associate, parse_associations_with, parse_image_list_with, DEFAULT_MAX_TIME_DIFFERENCE_S,
+    TUM_DEPTH_FACTOR,
 };
 use crate::se3::{self, Se3};
 use crate::trajectory::{read_log, StampedPose, Trajectory};
@@ -114,6 +121,9 @@ pub struct SequenceOptions {
     pub max_time_difference_s: f64,
     /// Frame rate for layouts without timestamps (default 30 Hz).
     pub frame_rate_hz: f64,
+    /// Leave out bad list lines and missing images, recording each in
+    /// [`Sequence::skipped_entries`], instead of failing on the first (default false).
+    pub skip_bad_entries: bool,
 }
 
 impl Default for SequenceOptions {
@@ -123,7 +133,47 @@ impl Default for SequenceOptions {
             depth_factor: None,
             max_time_difference_s: DEFAULT_MAX_TIME_DIFFERENCE_S,
             frame_rate_hz: DEFAULT_FRAME_RATE_HZ,
+            skip_bad_entries: false,
         }
+    }
+}
+
+/// An entry left out under [`SequenceOptions::skip_bad_entries`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct SkippedEntry {
+    /// The file that holds the entry (a list or ground-truth file), or the missing image when
+    /// no list names it.
+    pub path: PathBuf,
+    /// Its 1-based line, where it has one.
+    pub line: Option<usize>,
+    /// What was wrong, naming the file.
+    pub reason: String,
+}
+
+impl SkippedEntry {
+    fn from_error(error: &Error) -> Self {
+        let (path, line) = match error {
+            Error::Parse { path, line, .. } | Error::TimestampOrder { path, line, .. } => {
+                (path.clone(), Some(*line))
+            }
+            Error::MissingFile {
+                referenced_by: Some((list, line)),
+                ..
+            } => (list.clone(), Some(*line)),
+            Error::MissingFile { path, .. } => (path.clone(), None),
+            _ => (PathBuf::new(), None),
+        };
+        Self {
+            path,
+            line,
+            reason: error.to_string(),
+        }
+    }
+}
+
+impl fmt::Display for SkippedEntry {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.reason)
     }
 }
 
@@ -153,6 +203,7 @@ pub struct Sequence {
     ground_truth: Option<Trajectory>,
     timestamps_synthesised: bool,
     unpaired: usize,
+    skipped: Vec<SkippedEntry>,
 }
 
 /// What a layout scanner finds before the camera is resolved.
@@ -171,7 +222,8 @@ impl Sequence {
     /// Opens the sequence at `path`, recognising its layout.
     ///
     /// Checks that every listed image exists (naming the list and line of a missing one), that
-    /// timestamps increase, and that the sequence is not empty. Images are not decoded.
+    /// timestamps increase, and that the sequence is not empty. Images are not decoded. With
+    /// [`SequenceOptions::skip_bad_entries`] bad entries are left out and recorded instead.
     pub fn open(path: impl AsRef<Path>, options: &SequenceOptions) -> Result<Self> {
         let path = path.as_ref();
         if !(options.frame_rate_hz.is_finite() && options.frame_rate_hz > 0.0) {
@@ -187,10 +239,12 @@ impl Sequence {
                 reason: "it is not a folder".into(),
             });
         }
+        let mut sink = Vec::new();
+        let mut skips = Skips(options.skip_bad_entries.then_some(&mut sink));
         let scan = if path.join("rgb.txt").is_file() || path.join("associations.txt").is_file() {
-            scan_tum(path, options)?
+            scan_tum(path, options, &mut skips)?
         } else if path.join("color").is_dir() && path.join("depth").is_dir() {
-            scan_redwood(path, options)?
+            scan_redwood(path, options, &mut skips)?
         } else if let Some(seq_dir) = find_threedmatch_sequence(path)? {
             scan_threedmatch(&seq_dir, options)?
         } else {
@@ -200,10 +254,15 @@ impl Sequence {
                     .into(),
             });
         };
-        Self::from_scan(scan, options)
+        let skipped = sink.iter().map(SkippedEntry::from_error).collect();
+        Self::from_scan(scan, options, skipped)
     }
 
-    fn from_scan(scan: Scan, options: &SequenceOptions) -> Result<Self> {
+    fn from_scan(
+        scan: Scan,
+        options: &SequenceOptions,
+        skipped: Vec<SkippedEntry>,
+    ) -> Result<Self> {
         let Some(first) = scan.entries.first() else {
             return Err(Error::EmptySequence {
                 path: scan.root,
@@ -311,7 +370,13 @@ impl Sequence {
             ground_truth: scan.ground_truth,
             timestamps_synthesised: scan.timestamps_synthesised,
             unpaired: scan.unpaired,
+            skipped,
         })
+    }
+
+    /// Entries left out under [`SequenceOptions::skip_bad_entries`], in the order met.
+    pub fn skipped_entries(&self) -> &[SkippedEntry] {
+        &self.skipped
     }
 
     /// The sequence folder.
@@ -442,29 +507,34 @@ impl Sequence {
     }
 }
 
-fn check_exists(path: &Path, list: &Path, line: usize) -> Result<()> {
+/// Whether `path` exists; a missing one is skipped (`Ok(false)`) or an error.
+fn check_exists(path: &Path, list: &Path, line: usize, skips: &mut Skips<'_>) -> Result<bool> {
     if path.is_file() {
-        Ok(())
+        Ok(true)
     } else {
-        Err(Error::MissingFile {
+        skips.skip(Error::MissingFile {
             path: path.to_path_buf(),
             referenced_by: Some((list.to_path_buf(), line)),
-        })
+        })?;
+        Ok(false)
     }
 }
 
-fn scan_tum(root: &Path, options: &SequenceOptions) -> Result<Scan> {
+fn scan_tum(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>) -> Result<Scan> {
     let assoc_path = root.join("associations.txt");
     let rgb_path = root.join("rgb.txt");
     let depth_path = root.join("depth.txt");
     let mut entries = Vec::new();
     let mut unpaired = 0;
     if assoc_path.is_file() {
-        for a in parse_associations(&read_text(&assoc_path)?, &assoc_path)? {
+        for a in parse_associations_with(&read_text(&assoc_path)?, &assoc_path, skips)? {
             let rgb = root.join(&a.rgb.relative_path);
             let depth = root.join(&a.depth.relative_path);
-            check_exists(&rgb, &assoc_path, a.rgb.line)?;
-            check_exists(&depth, &assoc_path, a.depth.line)?;
+            if !(check_exists(&rgb, &assoc_path, a.rgb.line, skips)?
+                && check_exists(&depth, &assoc_path, a.depth.line, skips)?)
+            {
+                continue;
+            }
             entries.push(FrameEntry {
                 timestamp_s: a.rgb.timestamp_s,
                 depth_timestamp_s: Some(a.depth.timestamp_s),
@@ -479,8 +549,8 @@ fn scan_tum(root: &Path, options: &SequenceOptions) -> Result<Scan> {
                 referenced_by: None,
             });
         }
-        let rgb_list = read_image_list(&rgb_path)?;
-        let depth_list = read_image_list(&depth_path)?;
+        let rgb_list = parse_image_list_with(&read_text(&rgb_path)?, &rgb_path, skips)?;
+        let depth_list = parse_image_list_with(&read_text(&depth_path)?, &depth_path, skips)?;
         for (list, entries) in [(&rgb_path, &rgb_list), (&depth_path, &depth_list)] {
             if entries.is_empty() {
                 return Err(Error::EmptySequence {
@@ -495,8 +565,11 @@ fn scan_tum(root: &Path, options: &SequenceOptions) -> Result<Scan> {
             let (r, d) = (&rgb_list[i], &depth_list[j]);
             let rgb = root.join(&r.relative_path);
             let depth = root.join(&d.relative_path);
-            check_exists(&rgb, &rgb_path, r.line)?;
-            check_exists(&depth, &depth_path, d.line)?;
+            if !(check_exists(&rgb, &rgb_path, r.line, skips)?
+                && check_exists(&depth, &depth_path, d.line, skips)?)
+            {
+                continue;
+            }
             entries.push(FrameEntry {
                 timestamp_s: r.timestamp_s,
                 depth_timestamp_s: Some(d.timestamp_s),
@@ -507,7 +580,11 @@ fn scan_tum(root: &Path, options: &SequenceOptions) -> Result<Scan> {
     }
     let gt_path = root.join("groundtruth.txt");
     let ground_truth = if gt_path.is_file() {
-        Some(Trajectory::read_tum(&gt_path)?)
+        Some(Trajectory::parse_tum_with(
+            &read_text(&gt_path)?,
+            &gt_path,
+            skips,
+        )?)
     } else {
         None
     };
@@ -558,7 +635,7 @@ fn numbered_images(dir: &Path, extensions: &[&str]) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-fn scan_redwood(root: &Path, options: &SequenceOptions) -> Result<Scan> {
+fn scan_redwood(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>) -> Result<Scan> {
     let match_path = root.join("rgbd.match");
     let pairs: Vec<(PathBuf, PathBuf)> = if match_path.is_file() {
         // Lines `depth/NNNNN.png color/NNNNN.jpg`.
@@ -567,16 +644,19 @@ fn scan_redwood(root: &Path, options: &SequenceOptions) -> Result<Scan> {
         for (line_no, line) in data_lines(&text) {
             let fields: Vec<&str> = line.split_whitespace().collect();
             let [depth, color] = fields.as_slice() else {
-                return Err(Error::parse(
+                skips.skip(Error::parse(
                     &match_path,
                     line_no,
                     "expected 2 columns (depth_path color_path)",
-                ));
+                ))?;
+                continue;
             };
             let (depth, color) = (root.join(depth), root.join(color));
-            check_exists(&depth, &match_path, line_no)?;
-            check_exists(&color, &match_path, line_no)?;
-            pairs.push((color, depth));
+            if check_exists(&depth, &match_path, line_no, skips)?
+                && check_exists(&color, &match_path, line_no, skips)?
+            {
+                pairs.push((color, depth));
+            }
         }
         pairs
     } else {

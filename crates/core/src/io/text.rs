@@ -28,6 +28,28 @@ pub(crate) fn data_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
         .filter(|(_, line)| !line.is_empty() && !line.starts_with('#'))
 }
 
+/// What a reader does with a bad line or a missing file it names: with no sink the first one
+/// is the error returned; with a sink it is recorded there and reading goes on without it.
+pub(crate) struct Skips<'a>(pub(crate) Option<&'a mut Vec<Error>>);
+
+impl Skips<'_> {
+    /// Every bad entry is an error.
+    pub(crate) fn strict() -> Self {
+        Skips(None)
+    }
+
+    /// `Ok` for a recorded (skipped) entry, `Err` when strict.
+    pub(crate) fn skip(&mut self, error: Error) -> Result<()> {
+        match &mut self.0 {
+            Some(sink) => {
+                sink.push(error);
+                Ok(())
+            }
+            None => Err(error),
+        }
+    }
+}
+
 /// Parses exactly `N` whitespace-separated numbers from a line.
 pub(crate) fn parse_numbers<const N: usize>(
     path: &Path,

@@ -14,7 +14,7 @@ use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
 use crate::io::images::{write_depth_png, write_rgb_png};
-use crate::io::text::{data_lines, parse_f64, read_text, write_atomic};
+use crate::io::text::{data_lines, parse_f64, read_text, write_atomic, Skips};
 use crate::trajectory::Trajectory;
 
 /// The benchmark's default maximum colour–depth time difference, in seconds.
@@ -35,41 +35,63 @@ pub struct ListEntry {
 
 /// Parses an image list (`timestamp filename` per line); timestamps must increase strictly.
 pub fn parse_image_list(text: &str, path: &Path) -> Result<Vec<ListEntry>> {
+    parse_image_list_with(text, path, &mut Skips::strict())
+}
+
+/// [`parse_image_list`] that, given a sink, records bad lines (unparsable, or a timestamp not
+/// after the last kept one) there and leaves them out.
+pub(crate) fn parse_image_list_with(
+    text: &str,
+    path: &Path,
+    skips: &mut Skips<'_>,
+) -> Result<Vec<ListEntry>> {
     let mut entries: Vec<ListEntry> = Vec::new();
     for (line_no, line) in data_lines(text) {
-        let mut fields = line.split_whitespace();
-        let (Some(stamp), Some(file)) = (fields.next(), fields.next()) else {
-            return Err(Error::parse(
-                path,
-                line_no,
-                "missing column 2 of 2 (timestamp filename)",
-            ));
-        };
-        if let Some(extra) = fields.next() {
-            return Err(Error::parse(
-                path,
-                line_no,
-                format!("unexpected extra column {extra:?}: expected `timestamp filename`"),
-            ));
+        match parse_list_line(path, line_no, line, entries.last()) {
+            Ok(entry) => entries.push(entry),
+            Err(e) => skips.skip(e)?,
         }
-        let timestamp_s = parse_f64(path, line_no, stamp)?;
-        if let Some(prev) = entries.last() {
-            if timestamp_s <= prev.timestamp_s {
-                return Err(Error::TimestampOrder {
-                    path: path.to_path_buf(),
-                    line: line_no,
-                    timestamp_s,
-                    previous_s: prev.timestamp_s,
-                });
-            }
-        }
-        entries.push(ListEntry {
-            timestamp_s,
-            relative_path: PathBuf::from(file),
-            line: line_no,
-        });
     }
     Ok(entries)
+}
+
+fn parse_list_line(
+    path: &Path,
+    line_no: usize,
+    line: &str,
+    previous: Option<&ListEntry>,
+) -> Result<ListEntry> {
+    let mut fields = line.split_whitespace();
+    let (Some(stamp), Some(file)) = (fields.next(), fields.next()) else {
+        return Err(Error::parse(
+            path,
+            line_no,
+            "missing column 2 of 2 (timestamp filename)",
+        ));
+    };
+    if let Some(extra) = fields.next() {
+        return Err(Error::parse(
+            path,
+            line_no,
+            format!("unexpected extra column {extra:?}: expected `timestamp filename`"),
+        ));
+    }
+    let timestamp_s = parse_f64(path, line_no, stamp)?;
+    if let Some(prev) = previous {
+        if timestamp_s <= prev.timestamp_s {
+            return Err(Error::TimestampOrder {
+                path: path.to_path_buf(),
+                line: line_no,
+                timestamp_s,
+                previous_s: prev.timestamp_s,
+            });
+        }
+    }
+    Ok(ListEntry {
+        timestamp_s,
+        relative_path: PathBuf::from(file),
+        line: line_no,
+    })
 }
 
 /// Reads an image list file.
@@ -127,45 +149,66 @@ pub struct Association {
 /// `associate.py rgb.txt depth.txt`; a file written depth-first, recognisable by its
 /// `depth/`… and `rgb/`… paths, is read too).
 pub fn parse_associations(text: &str, path: &Path) -> Result<Vec<Association>> {
+    parse_associations_with(text, path, &mut Skips::strict())
+}
+
+/// [`parse_associations`] that, given a sink, records bad lines there and leaves them out.
+pub(crate) fn parse_associations_with(
+    text: &str,
+    path: &Path,
+    skips: &mut Skips<'_>,
+) -> Result<Vec<Association>> {
     let mut out: Vec<Association> = Vec::new();
     for (line_no, line) in data_lines(text) {
-        let fields: Vec<&str> = line.split_whitespace().collect();
-        if fields.len() != 4 {
-            return Err(Error::parse(
-                path,
-                line_no,
-                format!(
-                    "expected 4 columns (t_rgb rgb_path t_depth depth_path), found {}",
-                    fields.len()
-                ),
-            ));
+        match parse_association_line(path, line_no, line, out.last()) {
+            Ok(a) => out.push(a),
+            Err(e) => skips.skip(e)?,
         }
-        let a = parse_f64(path, line_no, fields[0])?;
-        let b = parse_f64(path, line_no, fields[2])?;
-        let entry = |t: f64, p: &str| ListEntry {
-            timestamp_s: t,
-            relative_path: PathBuf::from(p),
-            line: line_no,
-        };
-        let depth_first = fields[1].starts_with("depth") && fields[3].starts_with("rgb");
-        let (rgb, depth) = if depth_first {
-            (entry(b, fields[3]), entry(a, fields[1]))
-        } else {
-            (entry(a, fields[1]), entry(b, fields[3]))
-        };
-        if let Some(prev) = out.last() {
-            if rgb.timestamp_s <= prev.rgb.timestamp_s {
-                return Err(Error::TimestampOrder {
-                    path: path.to_path_buf(),
-                    line: line_no,
-                    timestamp_s: rgb.timestamp_s,
-                    previous_s: prev.rgb.timestamp_s,
-                });
-            }
-        }
-        out.push(Association { rgb, depth });
     }
     Ok(out)
+}
+
+fn parse_association_line(
+    path: &Path,
+    line_no: usize,
+    line: &str,
+    previous: Option<&Association>,
+) -> Result<Association> {
+    let fields: Vec<&str> = line.split_whitespace().collect();
+    if fields.len() != 4 {
+        return Err(Error::parse(
+            path,
+            line_no,
+            format!(
+                "expected 4 columns (t_rgb rgb_path t_depth depth_path), found {}",
+                fields.len()
+            ),
+        ));
+    }
+    let a = parse_f64(path, line_no, fields[0])?;
+    let b = parse_f64(path, line_no, fields[2])?;
+    let entry = |t: f64, p: &str| ListEntry {
+        timestamp_s: t,
+        relative_path: PathBuf::from(p),
+        line: line_no,
+    };
+    let depth_first = fields[1].starts_with("depth") && fields[3].starts_with("rgb");
+    let (rgb, depth) = if depth_first {
+        (entry(b, fields[3]), entry(a, fields[1]))
+    } else {
+        (entry(a, fields[1]), entry(b, fields[3]))
+    };
+    if let Some(prev) = previous {
+        if rgb.timestamp_s <= prev.rgb.timestamp_s {
+            return Err(Error::TimestampOrder {
+                path: path.to_path_buf(),
+                line: line_no,
+                timestamp_s: rgb.timestamp_s,
+                previous_s: prev.rgb.timestamp_s,
+            });
+        }
+    }
+    Ok(Association { rgb, depth })
 }
 
 /// Writes frames as a TUM-format sequence folder: `rgb/`, `depth/`, `rgb.txt`, `depth.txt`,
