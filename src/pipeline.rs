@@ -137,6 +137,10 @@ pub struct MappingSection {
     /// Re-anchor the map after this many loop-closing optimisations (default 10; always at
     /// the end). The closures found for one keyframe are applied together and count once.
     pub reanchor_every_loops: usize,
+    /// Keyframe observations kept for re-anchoring (the bound on a long run's memory); past
+    /// it the oldest keyframe is frozen into the map and no longer moves with loop closures.
+    /// 0 keeps all (default 400).
+    pub max_kept_keyframes: usize,
 }
 
 impl Default for MappingSection {
@@ -147,6 +151,7 @@ impl Default for MappingSection {
             max_depth_m: 4.0,
             pixel_stride: 2,
             reanchor_every_loops: 10,
+            max_kept_keyframes: 400,
         }
     }
 }
@@ -176,7 +181,13 @@ impl Default for PipelineConfig {
 impl PipelineConfig {
     /// Parses a TOML config; `path` names the file in errors.
     pub fn from_toml(text: &str, path: &std::path::Path) -> Result<Self> {
-        toml::from_str(text).map_err(|e| PipelineError::Config(format!("{}: {e}", path.display())))
+        let config: Self = toml::from_str(text)
+            .map_err(|e| PipelineError::Config(format!("{}: {e}", path.display())))?;
+        config.validate().map_err(|e| match e {
+            PipelineError::Config(m) => PipelineError::Config(format!("{}: {m}", path.display())),
+            other => other,
+        })?;
+        Ok(config)
     }
 
     /// The defaults as TOML.
@@ -213,6 +224,7 @@ impl PipelineConfig {
             },
             max_depth_m: self.mapping.max_depth_m,
             pixel_stride: self.mapping.pixel_stride.max(1),
+            max_kept_keyframes: self.mapping.max_kept_keyframes,
             ..MapConfig::default()
         }
     }

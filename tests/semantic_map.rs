@@ -131,6 +131,70 @@ fn reanchor_equals_integration_from_scratch() {
     );
 }
 
+/// The voxels of a map in a canonical order (by position bits), for comparing maps built
+/// along different histories.
+fn sorted_voxels(map: &SemanticVoxelMap) -> Vec<pvmap::map::VoxelInfo> {
+    let mut v = map.voxels();
+    v.sort_by_key(|x| {
+        (
+            x.position.x.to_bits(),
+            x.position.y.to_bits(),
+            x.position.z.to_bits(),
+        )
+    });
+    v
+}
+
+/// A keyframe budget of 3 over 6 keyframes freezes the 3 oldest: the map equals the unbounded
+/// one; after a re-anchor of all 6 it equals the unbounded map with only the kept 3 moved; it
+/// keeps half the observations, and it saves and loads exactly.
+#[test]
+fn keyframe_budget_freezes_the_oldest() {
+    let (config, data) = frames(6);
+    let camera = &config.camera;
+    let poses: Vec<Se3> = data.iter().map(|d| d.0).collect();
+    let make = |max_kept: usize| {
+        let mut map = SemanticVoxelMap::new(
+            MapConfig {
+                max_kept_keyframes: max_kept,
+                ..MapConfig::default()
+            },
+            CLASSES,
+        )
+        .unwrap();
+        for (i, (_, _, frame, probs)) in data.iter().enumerate() {
+            map.integrate(i as u64, &poses[i], frame, camera, probs)
+                .unwrap();
+        }
+        map
+    };
+    let mut unbounded = make(0);
+    let mut bounded = make(3);
+    assert_eq!(sorted_voxels(&bounded), sorted_voxels(&unbounded));
+    assert_eq!(
+        bounded
+            .frozen_keyframes()
+            .iter()
+            .copied()
+            .collect::<Vec<_>>(),
+        vec![0, 1, 2]
+    );
+    assert_eq!(bounded.keyframe_poses().len(), 3);
+    assert!(bounded.observation_bytes() * 3 < unbounded.observation_bytes() * 2);
+    let shift = Se3::new(
+        nalgebra::Vector3::new(0.02, 0.0, 0.01),
+        nalgebra::Vector3::new(0.0, 0.01, 0.0),
+    );
+    let all: BTreeMap<u64, Se3> = (0..6).map(|i| (i, shift * poses[i as usize])).collect();
+    bounded.reanchor(&all).unwrap();
+    let kept: BTreeMap<u64, Se3> = (3..6).map(|i| (i, shift * poses[i as usize])).collect();
+    unbounded.reanchor(&kept).unwrap();
+    assert_eq!(sorted_voxels(&bounded), sorted_voxels(&unbounded));
+    let bytes = bounded.to_bytes();
+    let loaded = SemanticVoxelMap::from_bytes(&bytes, std::path::Path::new("b.pvmap")).unwrap();
+    assert_eq!(loaded, bounded);
+}
+
 /// Save → load is exact; truncation, bit flips and absurd sizes are clear errors.
 #[test]
 fn native_file_round_trip_and_corruption() {
@@ -151,7 +215,7 @@ fn native_file_round_trip_and_corruption() {
         flipped[bytes.len() / 3] ^= 0x10;
         assert!(SemanticVoxelMap::from_bytes(&flipped, &path).is_err());
         assert!(
-            SemanticVoxelMap::from_bytes(b"PVMAPVOX\x02\0\0\0....", &path)
+            SemanticVoxelMap::from_bytes(b"PVMAPVOX\x09\0\0\0....", &path)
                 .unwrap_err()
                 .to_string()
                 .contains("version")

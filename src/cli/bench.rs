@@ -26,6 +26,9 @@ pub enum BenchCommand {
     /// sequences: ATE, RPE over 1 s, lost/relocalised frames, keyframes, loop closures, and
     /// tracking time per frame.
     Track(super::track::TrackArgs),
+    /// Memory over a long run: a synthetic loop replayed through the whole pipeline, resident
+    /// and peak memory against frames.
+    Memory(super::memory::MemoryArgs),
     /// The Pixel-Voxel network's forward time on the CPU: PixelNet, VoxelNet, the fused
     /// network, and a whole `segment` call on a frame.
     Pvnet(PvnetArgs),
@@ -144,6 +147,7 @@ pub fn run(command: &BenchCommand) -> Result<ExitCode> {
         BenchCommand::Posegraph(args) => run_posegraph(args),
         BenchCommand::Track(args) => super::track::run(args),
         BenchCommand::Pvnet(args) => run_pvnet(args),
+        BenchCommand::Memory(args) => super::memory::run(args),
     }
 }
 

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod info;
 pub mod map;
+pub mod memory;
 pub mod sequence_args;
 pub mod synth;
 pub mod track;

@@ -1,6 +1,7 @@
 //! Export to PLY and the native map file.
 //!
-//! Native file, version 1, little-endian:
+//! Native file, version 2, little-endian (version 1, without the frozen section, is read
+//! too):
 //!
 //! ```text
 //! "PVMAPVOX" u32 version
@@ -12,6 +13,8 @@
 //! u64 keyframes, then per keyframe: u64 id, 7 × f64 pose (tx ty tz qx qy qz qw), u64 cells,
 //!   cells × 3 f32 point, cells × 3 u8 colour, cells × u32 pixels, cells × C u8 probabilities
 //!   (quantised to 1/255)
+//! u32 max_kept_keyframes, u64 frozen keyframes, then their u64 ids, then the frozen base:
+//!   u64 blocks in the block encoding above
 //! u32 CRC-32 of everything before it
 //! ```
 //!
@@ -32,7 +35,7 @@ use crate::observation::Observation;
 
 const MAGIC: &[u8; 8] = b"PVMAPVOX";
 /// The native format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// How exported points are coloured.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -188,35 +191,7 @@ impl SemanticVoxelMap {
         };
         w.push(kind);
         w.extend_from_slice(&k.to_le_bytes());
-        let mut keys: Vec<&[i32; 3]> = self.blocks.keys().collect();
-        keys.sort();
-        w.extend_from_slice(&(keys.len() as u64).to_le_bytes());
-        for key in keys {
-            let b = &self.blocks[key];
-            for v in key {
-                w.extend_from_slice(&v.to_le_bytes());
-            }
-            for m in &b.mask {
-                w.extend_from_slice(&m.to_le_bytes());
-            }
-            for g in &b.geometry {
-                for o in g.offset {
-                    w.extend_from_slice(&o.to_le_bytes());
-                }
-                w.extend_from_slice(&g.color);
-                w.extend_from_slice(&g.count.to_le_bytes());
-            }
-            for f in &b.full {
-                w.extend_from_slice(&f.to_le_bytes());
-            }
-            for e in &b.topk {
-                w.extend_from_slice(&e.label.to_le_bytes());
-                w.extend_from_slice(&e.log_prob.to_le_bytes());
-            }
-            for r in &b.residual {
-                w.extend_from_slice(&r.to_le_bytes());
-            }
-        }
+        write_blocks(&mut w, &self.blocks);
         w.extend_from_slice(&(self.keyframes.len() as u64).to_le_bytes());
         for (id, (pose, obs)) in &self.keyframes {
             w.extend_from_slice(&id.to_le_bytes());
@@ -236,6 +211,16 @@ impl SemanticVoxelMap {
                 w.extend_from_slice(&p.to_le_bytes());
             }
             w.extend_from_slice(&obs.probabilities);
+        }
+        w.extend_from_slice(&(c.max_kept_keyframes as u32).to_le_bytes());
+        w.extend_from_slice(&(self.frozen_ids.len() as u64).to_le_bytes());
+        for id in &self.frozen_ids {
+            w.extend_from_slice(&id.to_le_bytes());
+        }
+        if self.frozen_ids.is_empty() {
+            w.extend_from_slice(&0u64.to_le_bytes());
+        } else {
+            write_blocks(&mut w, &self.frozen);
         }
         let crc = crc32fast::hash(&w);
         w.extend_from_slice(&crc.to_le_bytes());
@@ -267,9 +252,9 @@ impl SemanticVoxelMap {
         let (body, tail) = bytes.split_at(bytes.len() - 4);
         let stored = u32::from_le_bytes([tail[0], tail[1], tail[2], tail[3]]);
         let version = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-        if version != FORMAT_VERSION {
+        if !(1..=FORMAT_VERSION).contains(&version) {
             return Err(err(format!(
-                "format version {version}; this pvmap reads version {FORMAT_VERSION}"
+                "format version {version}; this pvmap reads versions 1 to {FORMAT_VERSION}"
             )));
         }
         if crc32fast::hash(body) != stored {
@@ -300,56 +285,11 @@ impl SemanticVoxelMap {
             max_depth_m,
             likelihood_floor,
             pixel_stride,
+            ..MapConfig::default()
         };
         let mut map = SemanticVoxelMap::new(config, classes).map_err(|e| err(e.to_string()))?;
-        let label_bytes = match storage {
-            LabelStorage::Full => 4 * classes,
-            LabelStorage::TopK(k) => 4 * k + 2,
-        };
-        let blocks = r.count(12 + 64)?;
-        for _ in 0..blocks {
-            let key = [r.i32()?, r.i32()?, r.i32()?];
-            let mut mask = [0u64; 8];
-            for m in &mut mask {
-                *m = r.u64()?;
-            }
-            let n = mask.iter().map(|m| m.count_ones() as usize).sum::<usize>();
-            r.need(n * (10 + label_bytes))?;
-            let mut block = Block {
-                mask,
-                ..Block::default()
-            };
-            for _ in 0..n {
-                let offset = [r.u16()?, r.u16()?, r.u16()?];
-                let color = [r.u8()?, r.u8()?, r.u8()?];
-                block.geometry.push(VoxelGeometry {
-                    offset,
-                    color,
-                    count: r.u16()?,
-                });
-            }
-            match storage {
-                LabelStorage::Full => {
-                    for _ in 0..n * classes {
-                        block.full.push(r.f32()?);
-                    }
-                }
-                LabelStorage::TopK(k) => {
-                    for _ in 0..n * k {
-                        block.topk.push(TopKEntry {
-                            label: r.u16()?,
-                            log_prob: r.i16()?,
-                        });
-                    }
-                    for _ in 0..n {
-                        block.residual.push(r.i16()?);
-                    }
-                }
-            }
-            if map.blocks.insert(key, block).is_some() {
-                return Err(err(format!("block {key:?} appears twice")));
-            }
-        }
+        let storage = map.config.storage;
+        map.blocks = read_blocks(&mut r, storage, classes)?;
         let keyframes = r.count(8 + 56 + 8)?;
         for _ in 0..keyframes {
             let id = r.u64()?;
@@ -375,7 +315,20 @@ impl SemanticVoxelMap {
             for _ in 0..cells * classes {
                 obs.probabilities.push(r.u8()?);
             }
-            map.keyframes.insert(id, (pose, obs));
+            if map.keyframes.insert(id, (pose, obs)).is_some() {
+                return Err(err(format!("keyframe {id} appears twice")));
+            }
+        }
+        if version >= 2 {
+            map.config.max_kept_keyframes = r.u32()? as usize;
+            let frozen = r.count(8)?;
+            for _ in 0..frozen {
+                let id = r.u64()?;
+                if map.keyframes.contains_key(&id) || !map.frozen_ids.insert(id) {
+                    return Err(err(format!("frozen keyframe {id} appears twice")));
+                }
+            }
+            map.frozen = read_blocks(&mut r, storage, classes)?;
         }
         if r.pos != body.len() {
             return Err(err(format!(
@@ -385,6 +338,100 @@ impl SemanticVoxelMap {
         }
         Ok(map)
     }
+}
+
+/// Blocks in the native encoding, sorted by key (deterministic files).
+fn write_blocks(w: &mut Vec<u8>, blocks: &rustc_hash::FxHashMap<[i32; 3], Block>) {
+    let mut keys: Vec<&[i32; 3]> = blocks.keys().collect();
+    keys.sort();
+    w.extend_from_slice(&(keys.len() as u64).to_le_bytes());
+    for key in keys {
+        let b = &blocks[key];
+        for v in key {
+            w.extend_from_slice(&v.to_le_bytes());
+        }
+        for m in &b.mask {
+            w.extend_from_slice(&m.to_le_bytes());
+        }
+        for g in &b.geometry {
+            for o in g.offset {
+                w.extend_from_slice(&o.to_le_bytes());
+            }
+            w.extend_from_slice(&g.color);
+            w.extend_from_slice(&g.count.to_le_bytes());
+        }
+        for f in &b.full {
+            w.extend_from_slice(&f.to_le_bytes());
+        }
+        for e in &b.topk {
+            w.extend_from_slice(&e.label.to_le_bytes());
+            w.extend_from_slice(&e.log_prob.to_le_bytes());
+        }
+        for r in &b.residual {
+            w.extend_from_slice(&r.to_le_bytes());
+        }
+    }
+}
+
+/// Reads blocks written by [`write_blocks`].
+fn read_blocks(
+    r: &mut Reader<'_>,
+    storage: LabelStorage,
+    classes: usize,
+) -> Result<rustc_hash::FxHashMap<[i32; 3], Block>> {
+    let label_bytes = match storage {
+        LabelStorage::Full => 4 * classes,
+        LabelStorage::TopK(k) => 4 * k + 2,
+    };
+    let mut blocks = rustc_hash::FxHashMap::default();
+    let count = r.count(12 + 64)?;
+    for _ in 0..count {
+        let key = [r.i32()?, r.i32()?, r.i32()?];
+        let mut mask = [0u64; 8];
+        for m in &mut mask {
+            *m = r.u64()?;
+        }
+        let n = mask.iter().map(|m| m.count_ones() as usize).sum::<usize>();
+        r.need(n * (10 + label_bytes))?;
+        let mut block = Block {
+            mask,
+            ..Block::default()
+        };
+        for _ in 0..n {
+            let offset = [r.u16()?, r.u16()?, r.u16()?];
+            let color = [r.u8()?, r.u8()?, r.u8()?];
+            block.geometry.push(VoxelGeometry {
+                offset,
+                color,
+                count: r.u16()?,
+            });
+        }
+        match storage {
+            LabelStorage::Full => {
+                for _ in 0..n * classes {
+                    block.full.push(r.f32()?);
+                }
+            }
+            LabelStorage::TopK(k) => {
+                for _ in 0..n * k {
+                    block.topk.push(TopKEntry {
+                        label: r.u16()?,
+                        log_prob: r.i16()?,
+                    });
+                }
+                for _ in 0..n {
+                    block.residual.push(r.i16()?);
+                }
+            }
+        }
+        if blocks.insert(key, block).is_some() {
+            return Err(MapError::File {
+                path: r.path.to_path_buf(),
+                message: format!("block {key:?} appears twice"),
+            });
+        }
+    }
+    Ok(blocks)
 }
 
 struct Reader<'a> {

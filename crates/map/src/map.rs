@@ -12,6 +12,14 @@
 //! f32 log-probabilities; `TopK(k)`, k × (u16 class, i16 log-probability) and an i16 residual.
 //! `TopK(4)`: 12 + 16 + 2 = 30 bytes a voxel, plus the block's mask and table entry.
 //!
+//! Keyframe observations are kept so that the map can be rebuilt at corrected poses
+//! ([`SemanticVoxelMap::reanchor`]). They are most of a long run's memory (about 1 MB a
+//! keyframe at 640×480), so [`MapConfig::max_kept_keyframes`] bounds them: past the budget the
+//! oldest keyframe is *frozen* — its contribution stays in the map, folded into a frozen base
+//! that rebuilds start from, and its observation is dropped, so it no longer moves when poses
+//! are corrected. Rebuilding fuses the base, then the kept keyframes in id order: the same
+//! order as integration, so a map that never froze a keyframe is unchanged by the budget.
+//!
 //! Frames are integrated in parallel without locks: the observation's cells are grouped by the
 //! world block they land in, each group updates only its block, and groups run on the rayon pool.
 //! Within a block cells are fused in observation order, so results do not depend on threads.
@@ -58,6 +66,9 @@ pub struct MapConfig {
     pub likelihood_floor: f32,
     /// Integrate every `pixel_stride`-th pixel in each direction (default 1: all).
     pub pixel_stride: usize,
+    /// Keyframe observations kept for re-anchoring; past it the oldest keyframe is frozen
+    /// (see the module documentation). 0 keeps all (default 400: about 400 MB at 640×480).
+    pub max_kept_keyframes: usize,
 }
 
 impl Default for MapConfig {
@@ -69,6 +80,7 @@ impl Default for MapConfig {
             max_depth_m: 4.0,
             likelihood_floor: 1e-3,
             pixel_stride: 1,
+            max_kept_keyframes: 400,
         }
     }
 }
@@ -197,10 +209,31 @@ pub struct SemanticVoxelMap {
     pub(crate) classes: usize,
     pub(crate) blocks: HashMap<[i32; 3], Block>,
     pub(crate) keyframes: BTreeMap<KeyframeId, (Se3, Observation)>,
+    /// The fused state of the frozen keyframes: where rebuilds start.
+    pub(crate) frozen: HashMap<[i32; 3], Block>,
+    /// Keyframes frozen (their observations dropped).
+    pub(crate) frozen_ids: std::collections::BTreeSet<KeyframeId>,
 }
 
 /// A cell placed in the world: (block, voxel within the block, offset within the voxel, cell).
 type PlacedCell = ([i32; 3], usize, [u16; 3], usize);
+
+/// Heap bytes of a block table: entries at its capacity plus each block's payload.
+fn blocks_memory_bytes(blocks: &HashMap<[i32; 3], Block>) -> usize {
+    // A hashbrown entry: key (12) + value + ~1 control byte, at the table's capacity.
+    let entry = 12 + std::mem::size_of::<Block>() + 1;
+    let table = blocks.capacity() * entry;
+    let payload: usize = blocks
+        .values()
+        .map(|b| {
+            b.geometry.capacity() * std::mem::size_of::<VoxelGeometry>()
+                + b.full.capacity() * 4
+                + b.topk.capacity() * std::mem::size_of::<TopKEntry>()
+                + b.residual.capacity() * 2
+        })
+        .sum();
+    table + payload
+}
 
 fn split_key(voxel: [i64; 3]) -> ([i32; 3], usize) {
     let e = i64::from(BLOCK_EDGE);
@@ -257,11 +290,16 @@ impl SemanticVoxelMap {
                 "depth range must satisfy 0 ≤ min < max".into(),
             ));
         }
+        if config.pixel_stride == 0 {
+            return Err(MapError::Config("pixel stride must be at least 1".into()));
+        }
         Ok(Self {
             config,
             classes,
             blocks: HashMap::default(),
             keyframes: BTreeMap::new(),
+            frozen: HashMap::default(),
+            frozen_ids: std::collections::BTreeSet::new(),
         })
     }
 
@@ -285,7 +323,12 @@ impl SemanticVoxelMap {
         self.blocks.len()
     }
 
-    /// The keyframes integrated, with their current poses.
+    /// Keyframes frozen under [`MapConfig::max_kept_keyframes`]: fused, observations dropped.
+    pub fn frozen_keyframes(&self) -> &std::collections::BTreeSet<KeyframeId> {
+        &self.frozen_ids
+    }
+
+    /// The keyframes integrated and kept (not frozen), with their current poses.
     pub fn keyframe_poses(&self) -> BTreeMap<KeyframeId, Se3> {
         self.keyframes
             .iter()
@@ -304,20 +347,16 @@ impl SemanticVoxelMap {
     /// Heap bytes held by voxels, blocks and the block table (not the stored keyframe
     /// observations; see [`SemanticVoxelMap::observation_bytes`]).
     pub fn voxel_memory_bytes(&self) -> usize {
-        // A hashbrown entry: key (12) + value + ~1 control byte, at the table's capacity.
-        let entry = 12 + std::mem::size_of::<Block>() + 1;
-        let table = self.blocks.capacity() * entry;
-        let payload: usize = self
-            .blocks
-            .values()
-            .map(|b| {
-                b.geometry.capacity() * std::mem::size_of::<VoxelGeometry>()
-                    + b.full.capacity() * 4
-                    + b.topk.capacity() * std::mem::size_of::<TopKEntry>()
-                    + b.residual.capacity() * 2
-            })
-            .sum();
-        table + payload
+        blocks_memory_bytes(&self.blocks)
+    }
+
+    /// Heap bytes held by the frozen base (zero until a keyframe is frozen).
+    pub fn frozen_memory_bytes(&self) -> usize {
+        if self.frozen_ids.is_empty() {
+            0
+        } else {
+            blocks_memory_bytes(&self.frozen)
+        }
     }
 
     /// Bytes held by the keyframe observations kept for re-anchoring.
@@ -365,7 +404,23 @@ impl SemanticVoxelMap {
         }
         let stats = self.fuse(&obs, world_from_camera);
         self.keyframes.insert(keyframe, (*world_from_camera, obs));
+        self.enforce_budget();
         Ok(stats)
+    }
+
+    /// Freezes the oldest kept keyframes while more than the budget are kept.
+    fn enforce_budget(&mut self) {
+        let max = self.config.max_kept_keyframes;
+        if max == 0 {
+            return;
+        }
+        while self.keyframes.len() > max {
+            let Some((id, (pose, obs))) = self.keyframes.pop_first() else {
+                break;
+            };
+            fuse_into(&mut self.frozen, &self.config, self.classes, &obs, &pose);
+            self.frozen_ids.insert(id);
+        }
     }
 
     /// Moves keyframes to new poses (e.g. after pose-graph optimisation) and rebuilds the map
@@ -373,7 +428,11 @@ impl SemanticVoxelMap {
     /// frames from scratch at the new poses. Keyframes not in `poses` keep theirs. Returns how
     /// many keyframes moved.
     pub fn reanchor(&mut self, poses: &BTreeMap<KeyframeId, Se3>) -> Result<usize> {
-        if let Some(bad) = poses.keys().find(|id| !self.keyframes.contains_key(id)) {
+        // Frozen keyframes stay where they were fused.
+        if let Some(bad) = poses
+            .keys()
+            .find(|id| !self.keyframes.contains_key(id) && !self.frozen_ids.contains(id))
+        {
             return Err(MapError::UnknownKeyframe(*bad));
         }
         let mut moved = 0;
@@ -401,7 +460,7 @@ impl SemanticVoxelMap {
     }
 
     fn rebuild(&mut self) {
-        self.blocks.clear();
+        self.blocks = self.frozen.clone();
         let keyframes = std::mem::take(&mut self.keyframes);
         for (pose, obs) in keyframes.values() {
             self.fuse(obs, pose);
@@ -411,116 +470,13 @@ impl SemanticVoxelMap {
 
     /// Fuses an observation at a pose.
     fn fuse(&mut self, obs: &Observation, world_from_camera: &Se3) -> IntegrationStats {
-        let classes = self.classes;
-        let storage = self.config.storage;
-        let floor = self.config.likelihood_floor;
-        let inv_voxel = 1.0 / self.config.voxel_size_m;
-        let pose = world_from_camera.cast::<f32>();
-        // (block, local voxel, offset within voxel, cell) for every cell, grouped by block.
-        let mut placed: Vec<PlacedCell> = obs
-            .points_in_camera
-            .par_iter()
-            .enumerate()
-            .map(|(i, p)| {
-                let w = pose * Point3::new(p[0], p[1], p[2]);
-                let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
-                let voxel = [
-                    scaled[0].floor() as i64,
-                    scaled[1].floor() as i64,
-                    scaled[2].floor() as i64,
-                ];
-                let offset = std::array::from_fn(|k| {
-                    ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
-                });
-                let (block, local) = split_key(voxel);
-                (block, local, offset, i)
-            })
-            .collect();
-        // Cell indices are unique, so an unstable sort is deterministic.
-        placed.par_sort_unstable_by_key(|e| (e.0, e.3));
-        let mut groups: Vec<([i32; 3], std::ops::Range<usize>)> = Vec::new();
-        let mut start = 0;
-        for i in 1..=placed.len() {
-            if i == placed.len() || placed[i].0 != placed[start].0 {
-                groups.push((placed[start].0, start..i));
-                start = i;
-            }
-        }
-        let mut work: Vec<(Block, &[PlacedCell], [i32; 3])> = groups
-            .iter()
-            .map(|(key, range)| {
-                (
-                    self.blocks.remove(key).unwrap_or_default(),
-                    &placed[range.clone()],
-                    *key,
-                )
-            })
-            .collect();
-        let new_voxels: usize = work
-            .par_iter_mut()
-            .map(|(block, cells, _)| {
-                let mut log_q = vec![0.0f32; classes];
-                let mut p_cell = vec![0.0f32; classes];
-                let mut scratch = vec![0.0f32; classes];
-                let mut created = 0;
-                // Reserve exactly for the voxels this frame adds, so vectors carry no growth
-                // slack (the memory per voxel stays at its payload).
-                let mut seen = [0u64; 8];
-                let mut adding = 0;
-                for &(_, local, _, _) in cells.iter() {
-                    let (word, bit) = (local / 64, 1u64 << (local % 64));
-                    if block.mask[word] & bit == 0 && seen[word] & bit == 0 {
-                        seen[word] |= bit;
-                        adding += 1;
-                    }
-                }
-                block.reserve_exact(adding, classes, storage);
-                for &(_, local, offset, cell) in cells.iter() {
-                    let before = block.voxels();
-                    let slot = block.slot_or_insert(local, classes, storage);
-                    created += block.voxels() - before;
-                    let g = &mut block.geometry[slot];
-                    let (n, wgt) = (f32::from(g.count), 1.0f32);
-                    let blend = wgt / (n + wgt);
-                    #[allow(clippy::needless_range_loop)] // three arrays indexed together
-                    for k in 0..3 {
-                        let o = f32::from(g.offset[k]);
-                        g.offset[k] = (o + (f32::from(offset[k]) - o) * blend + 0.5) as u16;
-                        let c = f32::from(g.color[k]);
-                        g.color[k] = (c + (f32::from(obs.colors[cell][k]) - c) * blend + 0.5)
-                            .clamp(0.0, 255.0) as u8;
-                    }
-                    g.count = g.count.saturating_add(1);
-                    obs.distribution(cell, &mut p_cell);
-                    let p = &p_cell[..];
-                    match storage {
-                        LabelStorage::Full => {
-                            fusion::log_likelihood(p, floor, &mut log_q);
-                            fusion::update_full(
-                                &mut block.full[slot * classes..(slot + 1) * classes],
-                                &log_q,
-                            );
-                        }
-                        LabelStorage::TopK(k) => fusion::update_topk(
-                            &mut block.topk[slot * k..(slot + 1) * k],
-                            &mut block.residual[slot],
-                            p,
-                            floor,
-                            &mut scratch,
-                        ),
-                    }
-                }
-                created
-            })
-            .sum();
-        for (block, _, key) in work {
-            self.blocks.insert(key, block);
-        }
-        IntegrationStats {
-            cells: obs.len(),
-            pixels: obs.pixels.iter().map(|&p| p as usize).sum(),
-            new_voxels,
-        }
+        fuse_into(
+            &mut self.blocks,
+            &self.config,
+            self.classes,
+            obs,
+            world_from_camera,
+        )
     }
 
     /// The distribution of the voxel holding `point_in_world`, if observed.
@@ -613,5 +569,124 @@ impl SemanticVoxelMap {
                 })
             })
             .collect()
+    }
+}
+
+/// Fuses an observation at a pose into a block table.
+fn fuse_into(
+    blocks: &mut HashMap<[i32; 3], Block>,
+    config: &MapConfig,
+    classes: usize,
+    obs: &Observation,
+    world_from_camera: &Se3,
+) -> IntegrationStats {
+    let storage = config.storage;
+    let floor = config.likelihood_floor;
+    let inv_voxel = 1.0 / config.voxel_size_m;
+    let pose = world_from_camera.cast::<f32>();
+    // (block, local voxel, offset within voxel, cell) for every cell, grouped by block.
+    let mut placed: Vec<PlacedCell> = obs
+        .points_in_camera
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let w = pose * Point3::new(p[0], p[1], p[2]);
+            let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
+            let voxel = [
+                scaled[0].floor() as i64,
+                scaled[1].floor() as i64,
+                scaled[2].floor() as i64,
+            ];
+            let offset = std::array::from_fn(|k| {
+                ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
+            });
+            let (block, local) = split_key(voxel);
+            (block, local, offset, i)
+        })
+        .collect();
+    // Cell indices are unique, so an unstable sort is deterministic.
+    placed.par_sort_unstable_by_key(|e| (e.0, e.3));
+    let mut groups: Vec<([i32; 3], std::ops::Range<usize>)> = Vec::new();
+    let mut start = 0;
+    for i in 1..=placed.len() {
+        if i == placed.len() || placed[i].0 != placed[start].0 {
+            groups.push((placed[start].0, start..i));
+            start = i;
+        }
+    }
+    let mut work: Vec<(Block, &[PlacedCell], [i32; 3])> = groups
+        .iter()
+        .map(|(key, range)| {
+            (
+                blocks.remove(key).unwrap_or_default(),
+                &placed[range.clone()],
+                *key,
+            )
+        })
+        .collect();
+    let new_voxels: usize = work
+        .par_iter_mut()
+        .map(|(block, cells, _)| {
+            let mut log_q = vec![0.0f32; classes];
+            let mut p_cell = vec![0.0f32; classes];
+            let mut scratch = vec![0.0f32; classes];
+            let mut created = 0;
+            // Reserve exactly for the voxels this frame adds, so vectors carry no growth
+            // slack (the memory per voxel stays at its payload).
+            let mut seen = [0u64; 8];
+            let mut adding = 0;
+            for &(_, local, _, _) in cells.iter() {
+                let (word, bit) = (local / 64, 1u64 << (local % 64));
+                if block.mask[word] & bit == 0 && seen[word] & bit == 0 {
+                    seen[word] |= bit;
+                    adding += 1;
+                }
+            }
+            block.reserve_exact(adding, classes, storage);
+            for &(_, local, offset, cell) in cells.iter() {
+                let before = block.voxels();
+                let slot = block.slot_or_insert(local, classes, storage);
+                created += block.voxels() - before;
+                let g = &mut block.geometry[slot];
+                let (n, wgt) = (f32::from(g.count), 1.0f32);
+                let blend = wgt / (n + wgt);
+                #[allow(clippy::needless_range_loop)] // three arrays indexed together
+                for k in 0..3 {
+                    let o = f32::from(g.offset[k]);
+                    g.offset[k] = (o + (f32::from(offset[k]) - o) * blend + 0.5) as u16;
+                    let c = f32::from(g.color[k]);
+                    g.color[k] = (c + (f32::from(obs.colors[cell][k]) - c) * blend + 0.5)
+                        .clamp(0.0, 255.0) as u8;
+                }
+                g.count = g.count.saturating_add(1);
+                obs.distribution(cell, &mut p_cell);
+                let p = &p_cell[..];
+                match storage {
+                    LabelStorage::Full => {
+                        fusion::log_likelihood(p, floor, &mut log_q);
+                        fusion::update_full(
+                            &mut block.full[slot * classes..(slot + 1) * classes],
+                            &log_q,
+                        );
+                    }
+                    LabelStorage::TopK(k) => fusion::update_topk(
+                        &mut block.topk[slot * k..(slot + 1) * k],
+                        &mut block.residual[slot],
+                        p,
+                        floor,
+                        &mut scratch,
+                    ),
+                }
+            }
+            created
+        })
+        .sum();
+    for (block, _, key) in work {
+        blocks.insert(key, block);
+    }
+    IntegrationStats {
+        cells: obs.len(),
+        pixels: obs.pixels.iter().map(|&p| p as usize).sum(),
+        new_voxels,
     }
 }

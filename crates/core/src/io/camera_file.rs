@@ -51,14 +51,20 @@ impl CameraFile {
     /// Reads and validates a camera file.
     pub fn read(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let text = read_text(path)?;
-        let file: CameraFile = toml::from_str(&text).map_err(|e| {
+        Self::parse(&read_text(path)?, path)
+    }
+
+    /// Parses and validates camera-file text; `path` names the source in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        let file: CameraFile = toml::from_str(text).map_err(|e| {
             let line = e
                 .span()
                 .map(|s| text[..s.start.min(text.len())].lines().count().max(1))
                 .unwrap_or(0);
             Error::parse(path, line, e.message().to_string())
         })?;
+        // A camera with a NaN or infinite field is not a camera (validated below); neither is
+        // a non-positive depth factor.
         file.camera()
             .map_err(|e| Error::format(path, e.to_string()))?;
         if let Some(f) = file.depth_factor {
