@@ -97,7 +97,10 @@ pub(crate) fn parse_f64(path: &Path, line_no: usize, field: &str) -> Result<f64>
 }
 
 /// Writes `bytes` to `path` atomically: a temporary file in the same folder, flushed to disk,
-/// then renamed over the target, so a crash never leaves a half-written file behind.
+/// then renamed over the target (and, on Unix, the folder flushed so the rename itself is
+/// durable), so a crash or a kill never leaves a half-written file behind: the target holds
+/// either its previous contents or the new ones. A process killed mid-write leaves its
+/// temporary `.NAME.tmpPID` beside the target; the target is untouched.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
@@ -115,7 +118,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         let mut file = std::fs::File::create(&tmp)?;
         file.write_all(bytes)?;
         file.sync_all()?;
-        std::fs::rename(&tmp, path)
+        std::fs::rename(&tmp, path)?;
+        #[cfg(unix)]
+        std::fs::File::open(dir)?.sync_all()?;
+        Ok(())
     })();
     if let Err(e) = result {
         // Best effort: the temporary file is ours and useless now.
