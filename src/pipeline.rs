@@ -9,6 +9,15 @@
 //! [`MappingSection::reanchor_every_loops`] closures and always at the end, so the final map
 //! equals integrating every keyframe at its final pose.
 //!
+//! Checkpoints: [`Pipeline::checkpoint`] writes the map (re-anchored first), the trajectory and
+//! keyframes so far and a `checkpoint.json` naming them into a folder; [`Pipeline::resume`]
+//! continues from it. Each file is written atomically and the checkpoint names
+//! frame-numbered files that are deleted only after a newer `checkpoint.json` is in place,
+//! so a process killed at any moment leaves a complete checkpoint behind. What a resume does
+//! not restore is the tracker's memory: it starts a fresh SLAM at the checkpoint's last pose
+//! (tracking that frame again), so loop closures to keyframes before the checkpoint are not
+//! found and those keyframes stay where the checkpoint left them in the map.
+//!
 //! ```no_run
 //! use pvmap::core::{Sequence, SequenceOptions};
 //! use pvmap::pipeline::{Pipeline, PipelineConfig};
@@ -62,6 +71,14 @@ pub enum PipelineError {
     /// The worker thread stopped unexpectedly.
     #[error("the segmentation worker stopped: {0}")]
     Worker(String),
+    /// A checkpoint could not be written or read.
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint {
+        /// The checkpoint folder or file.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        message: String,
+    },
 }
 
 /// Result alias of the pipeline.
@@ -358,6 +375,104 @@ enum Job {
         frame: Box<RgbdFrame>,
     },
     Reanchor(BTreeMap<u64, Se3>),
+    /// Save the map to this path and report.
+    Save(
+        std::path::PathBuf,
+        mpsc::Sender<std::result::Result<(), String>>,
+    ),
+}
+
+/// `checkpoint.json`: what a checkpoint folder holds (see the module documentation).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// Format version (1).
+    pub version: u32,
+    /// Frames pushed when it was written, over every resumed run; the last was tracked.
+    pub frames_pushed: usize,
+    /// The map file, in the checkpoint folder.
+    pub map_file: String,
+    /// The trajectory so far (TUM), in the checkpoint folder.
+    pub trajectory_file: String,
+    /// The keyframe poses so far (TUM, one line a keyframe, in id order), in the folder.
+    pub keyframes_file: String,
+    /// Map id of the next keyframe.
+    pub next_keyframe_id: u64,
+    /// Counters so far.
+    pub stats: CheckpointStats,
+    /// Whatever the caller stored with it (e.g. `pvmap map` keeps the sequence index and what
+    /// it skipped).
+    #[serde(default)]
+    pub extra: serde_json::Value,
+}
+
+/// [`PipelineStats`] as stored in a checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[allow(missing_docs)] // the fields of PipelineStats and SlamStats, flattened
+pub struct CheckpointStats {
+    pub frames: usize,
+    pub tracked: usize,
+    pub lost: usize,
+    pub relocalisations: usize,
+    pub keyframes: usize,
+    pub loop_closures: usize,
+    pub dense_refined: usize,
+    pub segmented: usize,
+    pub segmentation_failures: usize,
+    pub delayed: usize,
+    pub reanchors: usize,
+}
+
+impl From<PipelineStats> for CheckpointStats {
+    fn from(s: PipelineStats) -> Self {
+        Self {
+            frames: s.slam.frames,
+            tracked: s.slam.tracked,
+            lost: s.slam.lost,
+            relocalisations: s.slam.relocalisations,
+            keyframes: s.slam.keyframes,
+            loop_closures: s.slam.loop_closures,
+            dense_refined: s.slam.dense_refined,
+            segmented: s.segmented,
+            segmentation_failures: s.segmentation_failures,
+            delayed: s.delayed,
+            reanchors: s.reanchors,
+        }
+    }
+}
+
+impl From<CheckpointStats> for PipelineStats {
+    fn from(s: CheckpointStats) -> Self {
+        Self {
+            slam: SlamStats {
+                frames: s.frames,
+                tracked: s.tracked,
+                lost: s.lost,
+                relocalisations: s.relocalisations,
+                keyframes: s.keyframes,
+                loop_closures: s.loop_closures,
+                dense_refined: s.dense_refined,
+            },
+            segmented: s.segmented,
+            segmentation_failures: s.segmentation_failures,
+            delayed: s.delayed,
+            reanchors: s.reanchors,
+        }
+    }
+}
+
+/// The name of a checkpoint's index file.
+pub const CHECKPOINT_FILE: &str = "checkpoint.json";
+
+/// What a resumed pipeline carries from before its checkpoint.
+#[derive(Debug, Default)]
+struct Prefix {
+    trajectory: Vec<pvmap_core::StampedPose>,
+    keyframes: Vec<KeyframeRecord>,
+    stats: PipelineStats,
+    /// Map id of this run's keyframe 0.
+    keyframe_offset: u64,
+    /// Sequence index of this run's frame 0.
+    frame_offset: usize,
 }
 
 struct WorkerResult {
@@ -387,6 +502,10 @@ pub struct Pipeline {
     /// Keyframes already counted as delayed (a waiting keyframe meets a full queue on every
     /// frame until it goes; it is one delayed keyframe).
     counted_delayed: std::collections::BTreeSet<usize>,
+    /// What a resumed run carries over (empty for a fresh one).
+    prefix: Prefix,
+    /// Whether the last frame pushed was tracked (checkpoints are taken only then).
+    last_tracked: bool,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -411,13 +530,87 @@ impl Pipeline {
     pub fn with_truth(
         camera: PinholeCamera,
         config: PipelineConfig,
+        segmenter: Box<dyn Segmenter>,
+        truth: Option<LabelTruth>,
+    ) -> Result<Self> {
+        Self::build(camera, config, segmenter, truth, None)
+    }
+
+    /// Continues the run whose checkpoint is in `dir` (written by [`Pipeline::checkpoint`]).
+    /// Returns the pipeline and the checkpoint. Push next the checkpoint's last frame (the
+    /// last one pushed before it was written): the fresh tracker takes it again at its known
+    /// pose, and it counts once.
+    pub fn resume(
+        camera: PinholeCamera,
+        config: PipelineConfig,
+        segmenter: Box<dyn Segmenter>,
+        truth: Option<LabelTruth>,
+        dir: &std::path::Path,
+    ) -> Result<(Self, Checkpoint)> {
+        let index = dir.join(CHECKPOINT_FILE);
+        let bad = |message: String| PipelineError::Checkpoint {
+            path: index.clone(),
+            message,
+        };
+        let text = std::fs::read_to_string(&index).map_err(|e| bad(e.to_string()))?;
+        let checkpoint: Checkpoint = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        if checkpoint.version != 1 || checkpoint.frames_pushed == 0 {
+            return Err(bad(format!(
+                "version {} with {} frames: not a checkpoint this pvmap can resume",
+                checkpoint.version, checkpoint.frames_pushed
+            )));
+        }
+        let map = SemanticVoxelMap::load(dir.join(&checkpoint.map_file))?;
+        let trajectory = Trajectory::read_tum(dir.join(&checkpoint.trajectory_file))
+            .map_err(|e| bad(e.to_string()))?;
+        let keyframes = Trajectory::read_tum(dir.join(&checkpoint.keyframes_file))
+            .map_err(|e| bad(e.to_string()))?;
+        let Some(last) = trajectory.poses().last().copied() else {
+            return Err(bad("the trajectory is empty".into()));
+        };
+        let mut pipeline = Self::build(camera, config, segmenter, truth, Some(map))?;
+        pipeline.prefix = Prefix {
+            // The last pose is tracked again as this run's first frame.
+            trajectory: trajectory.poses()[..trajectory.len() - 1].to_vec(),
+            keyframes: keyframes
+                .poses()
+                .iter()
+                .enumerate()
+                .map(|(id, p)| KeyframeRecord {
+                    id,
+                    timestamp_s: p.timestamp_s,
+                    world_from_camera: p.world_from_camera,
+                })
+                .collect(),
+            stats: checkpoint.stats.into(),
+            keyframe_offset: checkpoint.next_keyframe_id,
+            frame_offset: checkpoint.frames_pushed - 1,
+        };
+        pipeline.set_initial_pose(last.world_from_camera);
+        Ok((pipeline, checkpoint))
+    }
+
+    fn build(
+        camera: PinholeCamera,
+        config: PipelineConfig,
         mut segmenter: Box<dyn Segmenter>,
         mut truth: Option<LabelTruth>,
+        initial_map: Option<SemanticVoxelMap>,
     ) -> Result<Self> {
         config.validate()?;
         let slam = Slam::new(camera, config.slam_config())?;
         let labels = segmenter.label_set().clone();
-        let mut map = SemanticVoxelMap::new(config.map_config(), labels.len())?;
+        let mut map = match initial_map {
+            Some(map) if map.classes() != labels.len() => {
+                return Err(PipelineError::Config(format!(
+                    "the checkpoint's map has {} classes but the segmenter {}",
+                    map.classes(),
+                    labels.len()
+                )))
+            }
+            Some(map) => map,
+            None => SemanticVoxelMap::new(config.map_config(), labels.len())?,
+        };
         let (jobs, job_rx) = mpsc::sync_channel::<Job>(config.queue);
         let (result_tx, results) = mpsc::channel();
         let void = labels.void();
@@ -476,6 +669,9 @@ impl Pipeline {
                             // Every id is known, so this cannot fail.
                             let _ = map.reanchor(&poses);
                         }
+                        Job::Save(path, reply) => {
+                            let _ = reply.send(map.save(&path).map_err(|e| e.to_string()));
+                        }
                     }
                 }
                 WorkerOutput { map, confusion }
@@ -493,6 +689,8 @@ impl Pipeline {
             stats: PipelineStats::default(),
             loops_since_reanchor: 0,
             counted_delayed: std::collections::BTreeSet::new(),
+            prefix: Prefix::default(),
+            last_tracked: false,
         })
     }
 
@@ -508,10 +706,135 @@ impl Pipeline {
 
     /// Counters so far.
     pub fn stats(&self) -> PipelineStats {
+        let (now, before) = (self.slam.stats(), &self.prefix.stats);
+        // A resumed run tracks the checkpoint's last frame again: it counts once.
+        let overlap = usize::from(before.slam.frames > 0 && now.frames > 0);
         PipelineStats {
-            slam: self.slam.stats(),
-            ..self.stats
+            slam: SlamStats {
+                frames: before.slam.frames + now.frames - overlap,
+                tracked: before.slam.tracked + now.tracked - overlap.min(now.tracked),
+                lost: before.slam.lost + now.lost,
+                relocalisations: before.slam.relocalisations + now.relocalisations,
+                keyframes: before.slam.keyframes + now.keyframes,
+                loop_closures: before.slam.loop_closures + now.loop_closures,
+                dense_refined: before.slam.dense_refined + now.dense_refined,
+            },
+            segmented: before.segmented + self.stats.segmented,
+            segmentation_failures: before.segmentation_failures + self.stats.segmentation_failures,
+            delayed: before.delayed + self.stats.delayed,
+            reanchors: before.reanchors + self.stats.reanchors,
         }
+    }
+
+    /// The trajectory so far, over every resumed run.
+    fn trajectory_so_far(&self) -> Trajectory {
+        let now = self.slam.trajectory();
+        let first = now.poses().first().map_or(f64::INFINITY, |p| p.timestamp_s);
+        let mut poses: Vec<_> = self
+            .prefix
+            .trajectory
+            .iter()
+            .filter(|p| p.timestamp_s < first)
+            .copied()
+            .collect();
+        poses.extend_from_slice(now.poses());
+        // Timestamps increase within each part and across the join: this cannot fail.
+        Trajectory::new(poses).unwrap_or_else(|_| now.clone())
+    }
+
+    /// The keyframes so far with their current poses, over every resumed run (ids are map ids).
+    fn keyframes_so_far(&self) -> Vec<KeyframeRecord> {
+        let offset = self.prefix.keyframe_offset as usize;
+        let mut out = self.prefix.keyframes.clone();
+        out.extend(self.slam.keyframes().iter().map(|k| KeyframeRecord {
+            id: offset + k.id,
+            timestamp_s: k.timestamp_s,
+            world_from_camera: self.slam.keyframe_pose(k.id).unwrap_or_else(Se3::identity),
+        }));
+        out
+    }
+
+    /// Writes a checkpoint into `dir` (created if needed): re-anchors the map to the current
+    /// poses, waits for the worker to integrate every keyframe so far, saves the map, the
+    /// trajectory and the keyframes, then `checkpoint.json`, then deletes the files of older
+    /// checkpoints. Only after a tracked frame. Tracking waits for this (a full map save).
+    pub fn checkpoint(
+        &mut self,
+        dir: &std::path::Path,
+        extra: serde_json::Value,
+    ) -> Result<Checkpoint> {
+        let bad = |message: String| PipelineError::Checkpoint {
+            path: dir.to_path_buf(),
+            message,
+        };
+        if !self.last_tracked {
+            return Err(bad(
+                "the last frame was not tracked; checkpoint after one that is".into(),
+            ));
+        }
+        std::fs::create_dir_all(dir).map_err(|e| bad(e.to_string()))?;
+        let frames_pushed = self.prefix.frame_offset + self.slam.stats().frames;
+        let checkpoint = Checkpoint {
+            version: 1,
+            frames_pushed,
+            map_file: format!("map-{frames_pushed}.pvmap"),
+            trajectory_file: format!("trajectory-{frames_pushed}.tum"),
+            keyframes_file: format!("keyframes-{frames_pushed}.tum"),
+            next_keyframe_id: self.prefix.keyframe_offset + self.slam.keyframes().len() as u64,
+            stats: self.stats().into(),
+            extra,
+        };
+        self.queue_reanchor();
+        self.feed(true)?;
+        let (reply, answer) = mpsc::channel();
+        let jobs = self
+            .jobs
+            .clone()
+            .ok_or_else(|| PipelineError::Worker("it stopped".into()))?;
+        jobs.send(Job::Save(dir.join(&checkpoint.map_file), reply))
+            .map_err(|_| self.worker_failure())?;
+        match answer.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(message)) => return Err(bad(message)),
+            Err(_) => return Err(self.worker_failure()),
+        }
+        self.trajectory_so_far()
+            .write_tum(dir.join(&checkpoint.trajectory_file))
+            .map_err(|e| bad(e.to_string()))?;
+        let keyframes = Trajectory::new(
+            self.keyframes_so_far()
+                .iter()
+                .map(|k| pvmap_core::StampedPose {
+                    timestamp_s: k.timestamp_s,
+                    world_from_camera: k.world_from_camera,
+                })
+                .collect(),
+        )
+        .map_err(|e| bad(e.to_string()))?;
+        keyframes
+            .write_tum(dir.join(&checkpoint.keyframes_file))
+            .map_err(|e| bad(e.to_string()))?;
+        let json = serde_json::to_string_pretty(&checkpoint).map_err(|e| bad(e.to_string()))?;
+        pvmap_core::io::write_atomic(&dir.join(CHECKPOINT_FILE), json.as_bytes())
+            .map_err(|e| bad(e.to_string()))?;
+        // Older checkpoints' files are unreferenced now.
+        let current = [
+            checkpoint.map_file.as_str(),
+            checkpoint.trajectory_file.as_str(),
+            checkpoint.keyframes_file.as_str(),
+        ];
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            for entry in entries.flatten() {
+                let name = entry.file_name().to_string_lossy().into_owned();
+                let ours = ["map-", "trajectory-", "keyframes-"]
+                    .iter()
+                    .any(|p| name.starts_with(p));
+                if ours && !current.contains(&name.as_str()) {
+                    let _ = std::fs::remove_file(entry.path());
+                }
+            }
+        }
+        Ok(checkpoint)
     }
 
     /// The settings.
@@ -522,23 +845,31 @@ impl Pipeline {
     /// Tracks a frame; keyframes go to the segmentation worker. Returns what happened,
     /// including keyframes the worker finished since the last call.
     pub fn push(&mut self, frame: RgbdFrame) -> Result<Vec<Event>> {
+        self.last_tracked = false;
         let outcome = self.slam.track(&frame)?;
+        let (frame_offset, keyframe_offset) = (
+            self.prefix.frame_offset,
+            self.prefix.keyframe_offset as usize,
+        );
         let mut events = Vec::new();
         match (&outcome.state, outcome.world_from_camera) {
             (TrackingState::Lost(reason), _) => events.push(Event::Lost {
-                frame: outcome.frame_index,
+                frame: frame_offset + outcome.frame_index,
                 reason: reason.to_string(),
             }),
-            (_, Some(pose)) => events.push(Event::Tracked {
-                frame: outcome.frame_index,
-                world_from_camera: pose,
-            }),
+            (_, Some(pose)) => {
+                self.last_tracked = true;
+                events.push(Event::Tracked {
+                    frame: frame_offset + outcome.frame_index,
+                    world_from_camera: pose,
+                })
+            }
             _ => {}
         }
         for closure in &outcome.loop_closures {
             events.push(Event::LoopClosure {
-                keyframe: closure.keyframe,
-                matched: closure.matched,
+                keyframe: keyframe_offset + closure.keyframe,
+                matched: keyframe_offset + closure.matched,
             });
         }
         // A keyframe's closures are applied by one optimisation: they count once.
@@ -547,12 +878,12 @@ impl Pipeline {
         }
         if let Some(id) = outcome.keyframe {
             events.push(Event::Keyframe {
-                id,
-                frame: outcome.frame_index,
+                id: keyframe_offset + id,
+                frame: frame_offset + outcome.frame_index,
             });
             let pose = self.slam.keyframe_pose(id).unwrap_or_else(Se3::identity);
             self.backlog.push_back(Job::Keyframe {
-                id,
+                id: keyframe_offset + id,
                 world_from_camera: pose,
                 frame: Box::new(frame),
             });
@@ -584,9 +915,10 @@ impl Pipeline {
         self.backlog.retain(|j| matches!(j, Job::Keyframe { .. }));
         self.stats.reanchors -= before - self.backlog.len();
         // The backlog holds the newest keyframes, in order; the worker has all before them.
+        let offset = self.prefix.keyframe_offset;
         let sent = self.slam.keyframes().len() - self.backlog.len();
         let poses: BTreeMap<u64, Se3> = (0..sent)
-            .filter_map(|id| self.slam.keyframe_pose(id).map(|p| (id as u64, p)))
+            .filter_map(|id| self.slam.keyframe_pose(id).map(|p| (offset + id as u64, p)))
             .collect();
         for job in self.backlog.iter_mut() {
             if let Job::Keyframe {
@@ -595,7 +927,8 @@ impl Pipeline {
                 ..
             } = job
             {
-                if let Some(p) = self.slam.keyframe_pose(*id) {
+                let local = (*id as u64 - offset) as usize;
+                if let Some(p) = self.slam.keyframe_pose(local) {
                     *world_from_camera = p;
                 }
             }
@@ -657,9 +990,11 @@ impl Pipeline {
     /// and returns the result.
     pub fn finish(mut self) -> Result<PipelineOutput> {
         self.feed(true)?;
-        // Everything is queued: the final re-anchor covers every keyframe.
+        // Everything is queued: the final re-anchor covers every keyframe of this run (those
+        // before a resumed checkpoint stay where it left them).
+        let offset = self.prefix.keyframe_offset;
         let poses: BTreeMap<u64, Se3> = (0..self.slam.keyframes().len())
-            .filter_map(|id| self.slam.keyframe_pose(id).map(|p| (id as u64, p)))
+            .filter_map(|id| self.slam.keyframe_pose(id).map(|p| (offset + id as u64, p)))
             .collect();
         if let Some(jobs) = &self.jobs {
             jobs.send(Job::Reanchor(poses))
@@ -673,19 +1008,10 @@ impl Pipeline {
         };
         let mut ignored = Vec::new();
         self.drain(&mut ignored);
-        let keyframes = self
-            .slam
-            .keyframes()
-            .iter()
-            .map(|k| KeyframeRecord {
-                id: k.id,
-                timestamp_s: k.timestamp_s,
-                world_from_camera: self.slam.keyframe_pose(k.id).unwrap_or_else(Se3::identity),
-            })
-            .collect();
+        let keyframes = self.keyframes_so_far();
         let stats = self.stats();
         Ok(PipelineOutput {
-            trajectory: self.slam.trajectory(),
+            trajectory: self.trajectory_so_far(),
             keyframes,
             map: output.map,
             stats,

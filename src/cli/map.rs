@@ -59,6 +59,14 @@ pub struct MapArgs {
     /// leaving it out and reporting it.
     #[arg(long)]
     strict: bool,
+    /// Write a checkpoint (OUT/checkpoint/) every this many frames (0: never). A run killed
+    /// at any moment can go on from its last checkpoint with --resume.
+    #[arg(long, default_value_t = 1000)]
+    checkpoint_every: usize,
+    /// Go on from the checkpoint in OUT/checkpoint/ (same sequence and settings) instead of
+    /// starting over.
+    #[arg(long)]
+    resume: bool,
 }
 
 /// Arguments of `pvmap eval`.
@@ -166,7 +174,7 @@ struct LostRuns {
     runs: Vec<LostRun>,
 }
 
-#[derive(Debug)]
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
 struct LostRun {
     first: usize,
     last: usize,
@@ -266,11 +274,52 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     let truth = labels_index
         .clone()
         .map(|i| Box::new(truth_lookup(i)) as pvmap::pipeline::LabelTruth);
-    let mut pipeline = Pipeline::with_truth(*sequence.camera(), config, segmenter, truth)?;
-    // Start at the ground truth's first pose so the map lives in the ground truth's world.
-    if let Some(pose) = sequence.ground_truth_pose(0, 0.02) {
-        pipeline.set_initial_pose(pose);
-    }
+    let checkpoint_dir = args.out.join("checkpoint");
+    let mut skipped: Vec<String> = Vec::new();
+    let mut lost = LostRuns::default();
+    let (mut pipeline, first_frame) = if args.resume {
+        let (pipeline, checkpoint) = Pipeline::resume(
+            *sequence.camera(),
+            config,
+            segmenter,
+            truth,
+            &checkpoint_dir,
+        )
+        .with_context(|| format!("cannot resume from {}", checkpoint_dir.display()))?;
+        let extra = &checkpoint.extra;
+        let Some(index) = extra["sequence_index"].as_u64().map(|i| i as usize) else {
+            bail!(
+                "{}: the checkpoint does not say where in the sequence it was taken",
+                checkpoint_dir.display()
+            );
+        };
+        if index >= sequence.len() {
+            bail!(
+                "{}: taken at frame {index} but {} has {} frames: another sequence?",
+                checkpoint_dir.display(),
+                sequence_path.display(),
+                sequence.len()
+            );
+        }
+        skipped = serde_json::from_value(extra["skipped"].clone()).unwrap_or_default();
+        lost.runs = serde_json::from_value(extra["lost"].clone()).unwrap_or_default();
+        notes.push(format!(
+            "resumed from the checkpoint at frame {index} ({} frames pushed before)",
+            checkpoint.frames_pushed
+        ));
+        eprintln!(
+            "resuming at frame {index} from {}",
+            checkpoint_dir.display()
+        );
+        (pipeline, index)
+    } else {
+        let mut pipeline = Pipeline::with_truth(*sequence.camera(), config, segmenter, truth)?;
+        // Start at the ground truth's first pose so the map lives in the ground truth's world.
+        if let Some(pose) = sequence.ground_truth_pose(0, 0.02) {
+            pipeline.set_initial_pose(pose);
+        }
+        (pipeline, 0)
+    };
 
     let interrupted = Arc::new(AtomicBool::new(false));
     {
@@ -282,7 +331,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     let (tx, rx) = std::sync::mpsc::sync_channel(8);
     let loader_sequence = sequence.clone();
     let loader = std::thread::spawn(move || {
-        for i in 0..loader_sequence.len() {
+        for i in first_frame..loader_sequence.len() {
             if tx.send((i, loader_sequence.load_frame(i))).is_err() {
                 break;
             }
@@ -293,9 +342,9 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames {per_sec} {msg}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    progress.set_position(first_frame as u64);
     let start = Instant::now();
-    let mut skipped: Vec<String> = Vec::new();
-    let mut lost = LostRuns::default();
+    let mut pushed_since_checkpoint = 0usize;
     for (i, frame) in rx {
         if interrupted.load(Ordering::SeqCst) {
             notes.push(format!(
@@ -306,10 +355,31 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         match frame {
             Ok(frame) => match pipeline.push(frame) {
                 Ok(events) => {
+                    let mut tracked = false;
                     for event in events {
-                        if let pvmap::pipeline::Event::Lost { reason, .. } = event {
-                            lost.push(i, &sequence, reason);
+                        match event {
+                            pvmap::pipeline::Event::Lost { reason, .. } => {
+                                lost.push(i, &sequence, reason);
+                            }
+                            pvmap::pipeline::Event::Tracked { .. } => tracked = true,
+                            _ => {}
                         }
+                    }
+                    pushed_since_checkpoint += 1;
+                    if args.checkpoint_every > 0
+                        && pushed_since_checkpoint >= args.checkpoint_every
+                        && tracked
+                    {
+                        let extra = json!({
+                            "sequence_index": i,
+                            "sequence": sequence.root().display().to_string(),
+                            "skipped": skipped,
+                            "lost": lost.runs,
+                        });
+                        if let Err(e) = pipeline.checkpoint(&checkpoint_dir, extra) {
+                            eprintln!("no checkpoint this time: {e}");
+                        }
+                        pushed_since_checkpoint = 0;
                     }
                 }
                 Err(pvmap::pipeline::PipelineError::Slam(e)) => {

@@ -1,0 +1,120 @@
+//! Resume after a kill: `pvmap map --checkpoint-every 30` is killed (SIGKILL) once its
+//! checkpoint has passed frame 60; `--resume` finishes the run. Expected: every frame in the
+//! report and the trajectory once, the accuracy of an uninterrupted run, a valid map.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use pvmap::core::Trajectory;
+use pvmap::map::SemanticVoxelMap;
+use pvmap::sim::{synthesize, SynthConfig};
+use serde_json::Value;
+
+const FRAMES: usize = 150;
+
+fn pvmap_map(sequence: &Path, out: &Path, extra: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_pvmap"));
+    c.args([
+        "map",
+        sequence.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .args(extra)
+    .stdout(Stdio::null())
+    .stderr(Stdio::piped());
+    c
+}
+
+fn report(out: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
+}
+
+/// Killed after its second checkpoint and resumed: 150 frames tracked once each, ATE within
+/// 1 cm of the uninterrupted run's and under 2 cm, the map close in size to the reference.
+#[test]
+fn a_killed_run_resumes_from_its_last_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let sequence = dir.path().join("seq");
+    let config = SynthConfig {
+        frames: FRAMES,
+        gt_cloud_spacing_m: None,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
+
+    let reference = dir.path().join("reference");
+    let out = pvmap_map(&sequence, &reference, &["--checkpoint-every", "0"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let run = dir.path().join("run");
+    let mut child = pvmap_map(&sequence, &run, &["--checkpoint-every", "30"])
+        .spawn()
+        .unwrap();
+    let index = run.join("checkpoint/checkpoint.json");
+    let start = Instant::now();
+    let killed_at = loop {
+        assert!(start.elapsed() < Duration::from_secs(300), "no checkpoint");
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the run finished ({status}) before it could be killed");
+        }
+        if let Ok(text) = std::fs::read_to_string(&index) {
+            let c: Value = serde_json::from_str(&text).unwrap();
+            let frames = c["frames_pushed"].as_u64().unwrap();
+            if frames >= 60 {
+                child.kill().unwrap();
+                child.wait().unwrap();
+                break frames;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    assert!(
+        !run.join("report.json").exists(),
+        "killed before writing outputs"
+    );
+
+    let out = pvmap_map(&sequence, &run, &["--checkpoint-every", "30", "--resume"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("resuming at frame"), "{stderr}");
+
+    let (a, b) = (report(&reference), report(&run));
+    assert_eq!(b["summary"]["frames"].as_u64(), Some(FRAMES as u64), "{b}");
+    assert_eq!(b["summary"]["tracked"].as_u64(), Some(FRAMES as u64), "{b}");
+    let trajectory = Trajectory::read_tum(run.join("trajectory.tum")).unwrap();
+    assert_eq!(trajectory.len(), FRAMES);
+    let (ate_a, ate_b) = (
+        a["summary"]["ate_rmse_m"].as_f64().unwrap(),
+        b["summary"]["ate_rmse_m"].as_f64().unwrap(),
+    );
+    assert!(
+        ate_b < 0.02 && ate_b < ate_a + 0.01,
+        "ATE {ate_b} vs {ate_a}"
+    );
+    let (map_a, map_b) = (
+        SemanticVoxelMap::load(reference.join("map.pvmap")).unwrap(),
+        SemanticVoxelMap::load(run.join("map.pvmap")).unwrap(),
+    );
+    let ratio = map_b.voxel_count() as f64 / map_a.voxel_count() as f64;
+    assert!((0.95..1.1).contains(&ratio), "voxels {ratio}");
+    eprintln!(
+        "resume: killed after the checkpoint at {killed_at} frames; resumed run: {} frames, \
+         ATE {:.2} cm (uninterrupted {:.2} cm), voxels {} vs {}",
+        b["summary"]["frames"],
+        ate_b * 100.0,
+        ate_a * 100.0,
+        map_b.voxel_count(),
+        map_a.voxel_count()
+    );
+}
