@@ -156,7 +156,7 @@ pub struct MappingSection {
     pub reanchor_every_loops: usize,
     /// Keyframe observations kept for re-anchoring (the bound on a long run's memory); past
     /// it the oldest keyframe is frozen into the map and no longer moves with loop closures.
-    /// 0 keeps all (default 400).
+    /// 0 keeps all (default 100: about 2 MB a keyframe at 640×480 with pixel stride 2).
     pub max_kept_keyframes: usize,
 }
 
@@ -168,7 +168,7 @@ impl Default for MappingSection {
             max_depth_m: 4.0,
             pixel_stride: 2,
             reanchor_every_loops: 10,
-            max_kept_keyframes: 400,
+            max_kept_keyframes: 100,
         }
     }
 }

@@ -13,7 +13,7 @@
 //! `TopK(4)`: 12 + 16 + 2 = 30 bytes a voxel, plus the block's mask and table entry.
 //!
 //! Keyframe observations are kept so that the map can be rebuilt at corrected poses
-//! ([`SemanticVoxelMap::reanchor`]). They are most of a long run's memory (about 1 MB a
+//! ([`SemanticVoxelMap::reanchor`]). They are most of a long run's memory (about 2 MB a
 //! keyframe at 640×480), so [`MapConfig::max_kept_keyframes`] bounds them: past the budget the
 //! oldest keyframe is *frozen* — its contribution stays in the map, folded into a frozen base
 //! that rebuilds start from, and its observation is dropped, so it no longer moves when poses
@@ -67,7 +67,8 @@ pub struct MapConfig {
     /// Integrate every `pixel_stride`-th pixel in each direction (default 1: all).
     pub pixel_stride: usize,
     /// Keyframe observations kept for re-anchoring; past it the oldest keyframe is frozen
-    /// (see the module documentation). 0 keeps all (default 400: about 400 MB at 640×480).
+    /// (see the module documentation). 0 keeps all (default 100, about 200 MB: an observation
+    /// is about 2 MB at 640×480 with 38 classes).
     pub max_kept_keyframes: usize,
 }
 
@@ -80,7 +81,7 @@ impl Default for MapConfig {
             max_depth_m: 4.0,
             likelihood_floor: 1e-3,
             pixel_stride: 1,
-            max_kept_keyframes: 400,
+            max_kept_keyframes: 100,
         }
     }
 }
