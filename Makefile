@@ -11,7 +11,7 @@ export CARGO_BUILD_JOBS ?= 2
 export CARGO_TERM_COLOR ?= never
 CARGO ?= cargo
 
-.PHONY: run test fmt clippy unit doc bench compare test-opencv deps-opencv
+.PHONY: run test fmt clippy unit doc bench compare test-opencv deps-opencv fuzz deny
 
 run:
 	$(CARGO) run --release -- map
@@ -46,3 +46,14 @@ bench:
 # Side-by-side with Python peers (creates bench/.venv from PyPI; not part of CI).
 compare:
 	bench/run.sh
+
+# Coverage-guided fuzzing of every file reader (nightly + cargo-fuzz; not part of CI, whose
+# proptest properties cover the same readers briefly). SECONDS per target.
+SECONDS_PER_TARGET ?= 60
+fuzz:
+	fuzz/run.sh $(SECONDS_PER_TARGET)
+
+# Licences, bans, duplicate versions and sources (deny.toml), offline; installs cargo-deny.
+deny:
+	@command -v cargo-deny >/dev/null 2>&1 || $(CARGO) install cargo-deny --locked
+	$(CARGO) deny --offline check licenses bans sources

@@ -94,6 +94,10 @@ pub struct TrackingSection {
     pub keyframe_translation_m: f64,
     /// Keyframe when rotation from the reference keyframe exceeds this, degrees (default 12).
     pub keyframe_rotation_deg: f64,
+    /// Keyframe reuse: a due keyframe is not made when an existing one within this fraction
+    /// of the two limits above registers; tracking switches to it (default 0.5; 0: off).
+    /// Keeps keyframes, the graph and memory bounded when a path repeats.
+    pub keyframe_reuse: f64,
     /// Farthest depth used for keypoints, metres (default 6).
     pub max_depth_m: f32,
     /// Loop closure on (default true).
@@ -126,6 +130,7 @@ impl Default for TrackingSection {
             features: s.orb.features,
             keyframe_translation_m: s.keyframe.max_translation_m,
             keyframe_rotation_deg: s.keyframe.max_rotation_deg,
+            keyframe_reuse: s.keyframe.reuse_fraction,
             max_depth_m: s.depth.max_depth_m,
             loop_closure: s.loop_closure.enabled,
             loop_search_radius_m: s.loop_closure.search_radius_m,
@@ -218,6 +223,7 @@ impl PipelineConfig {
         c.orb.features = self.tracking.features.max(1);
         c.keyframe.max_translation_m = self.tracking.keyframe_translation_m;
         c.keyframe.max_rotation_deg = self.tracking.keyframe_rotation_deg;
+        c.keyframe.reuse_fraction = self.tracking.keyframe_reuse;
         c.depth.max_depth_m = self.tracking.max_depth_m;
         c.loop_closure.enabled = self.tracking.loop_closure;
         c.loop_closure.search_radius_m = self.tracking.loop_search_radius_m;
@@ -259,6 +265,12 @@ impl PipelineConfig {
         if let Some((name, value)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
             return Err(PipelineError::Config(format!(
                 "{name} = {value} must be positive"
+            )));
+        }
+        if !(t.keyframe_reuse.is_finite() && (0.0..=1.0).contains(&t.keyframe_reuse)) {
+            return Err(PipelineError::Config(format!(
+                "tracking.keyframe_reuse = {} must be in [0, 1]",
+                t.keyframe_reuse
             )));
         }
         if m.top_k > 64 {
@@ -416,6 +428,8 @@ pub struct CheckpointStats {
     pub keyframes: usize,
     pub loop_closures: usize,
     pub dense_refined: usize,
+    #[serde(default)]
+    pub keyframes_reused: usize,
     pub segmented: usize,
     pub segmentation_failures: usize,
     pub delayed: usize,
@@ -432,6 +446,7 @@ impl From<PipelineStats> for CheckpointStats {
             keyframes: s.slam.keyframes,
             loop_closures: s.slam.loop_closures,
             dense_refined: s.slam.dense_refined,
+            keyframes_reused: s.slam.keyframes_reused,
             segmented: s.segmented,
             segmentation_failures: s.segmentation_failures,
             delayed: s.delayed,
@@ -451,6 +466,7 @@ impl From<CheckpointStats> for PipelineStats {
                 keyframes: s.keyframes,
                 loop_closures: s.loop_closures,
                 dense_refined: s.dense_refined,
+                keyframes_reused: s.keyframes_reused,
             },
             segmented: s.segmented,
             segmentation_failures: s.segmentation_failures,
@@ -718,6 +734,7 @@ impl Pipeline {
                 keyframes: before.slam.keyframes + now.keyframes,
                 loop_closures: before.slam.loop_closures + now.loop_closures,
                 dense_refined: before.slam.dense_refined + now.dense_refined,
+                keyframes_reused: before.slam.keyframes_reused + now.keyframes_reused,
             },
             segmented: before.segmented + self.stats.segmented,
             segmentation_failures: before.segmentation_failures + self.stats.segmentation_failures,

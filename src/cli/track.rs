@@ -51,6 +51,9 @@ pub struct TrackArgs {
     /// Feature extractor: pvmap (pure Rust) or opencv (needs the `opencv` build feature).
     #[arg(long, default_value = "pvmap")]
     extractor: String,
+    /// Keyframe reuse fraction (0: off; default the tracker's, 0.5).
+    #[arg(long)]
+    keyframe_reuse: Option<f64>,
 }
 
 fn make_slam(extractor: &str, camera: &PinholeCamera, config: SlamConfig) -> Result<Slam> {
@@ -134,6 +137,7 @@ fn blank_frame(frame: &RgbdFrame) -> RgbdFrame {
 struct RunMode {
     loop_closure: bool,
     dense: DenseMode,
+    keyframe_reuse: Option<f64>,
 }
 
 /// Tracks `frames` (one thread for the front end; the measured times are per frame).
@@ -149,6 +153,9 @@ fn run_slam(
     let mut config = SlamConfig::default();
     config.loop_closure.enabled = mode.loop_closure;
     config.dense.mode = mode.dense;
+    if let Some(f) = mode.keyframe_reuse {
+        config.keyframe.reuse_fraction = f;
+    }
     if let Some(gt) = ground_truth {
         // Start in the ground truth's frame so the per-pair and loop checks can compare.
         if let Some(first) = frames.first().and_then(|f| gt.nearest(f.timestamp_s, 0.02)) {
@@ -403,6 +410,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
                 RunMode {
                     loop_closure: false,
                     dense: mode,
+                    keyframe_reuse: args.keyframe_reuse,
                 },
             )?;
             print_result(&odometry);
@@ -417,6 +425,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
                     RunMode {
                         loop_closure: true,
                         dense: mode,
+                        keyframe_reuse: args.keyframe_reuse,
                     },
                 )?;
                 print_result(&closed);

@@ -62,6 +62,12 @@ pub struct KeyframePolicy {
     pub min_inlier_ratio: f64,
     /// Inliers below this count (default 80).
     pub min_inliers: usize,
+    /// Keyframe reuse (default 0.5; 0 turns it off): when a keyframe is due and an existing one
+    /// lies within this fraction of `max_translation_m` and `max_rotation_deg` of the current
+    /// pose and the frame registers against it with at least `min_inliers` inliers, tracking
+    /// switches to that keyframe instead of making a new one. Revisiting a place then adds no
+    /// keyframe, so the graph, the place database and memory stay bounded on repeated paths.
+    pub reuse_fraction: f64,
 }
 
 impl Default for KeyframePolicy {
@@ -71,6 +77,7 @@ impl Default for KeyframePolicy {
             max_rotation_deg: 12.0,
             min_inlier_ratio: 0.6,
             min_inliers: 80,
+            reuse_fraction: 0.5,
         }
     }
 }
@@ -333,6 +340,9 @@ pub struct SlamStats {
     pub loop_closures: usize,
     /// Registrations (frames and graph edges) whose pose the dense refinement replaced.
     pub dense_refined: usize,
+    /// Times a due keyframe was not made because tracking switched to an existing one
+    /// ([`KeyframePolicy::reuse_fraction`]).
+    pub keyframes_reused: usize,
 }
 
 struct FrameRecord {
@@ -646,7 +656,23 @@ impl Slam {
                 || angle_deg(&ref_from_camera) > policy.max_rotation_deg
                 || registration.inliers < policy.min_inliers
                 || (registration.inliers as f64) < policy.min_inlier_ratio * first_inliers as f64);
-        if make_keyframe {
+        let reuse = if make_keyframe {
+            self.reusable_keyframe(&features, &world_from_camera, frame_index, grid.as_ref())
+        } else {
+            None
+        };
+        if let Some((k, k_from_camera)) = reuse {
+            world_from_camera = self.graph.poses[k] * k_from_camera;
+            self.last = Some((world_from_camera, velocity));
+            self.reference = k;
+            self.reference_inliers = None;
+            self.stats.keyframes_reused += 1;
+            self.frames.push(FrameRecord {
+                timestamp_s: frame.timestamp_s,
+                keyframe: k,
+                keyframe_from_camera: k_from_camera,
+            });
+        } else if make_keyframe {
             let reference = self.reference;
             if self.config.dense.mode == DenseMode::Keyframes {
                 grid = Some(self.build_grid(frame));
@@ -694,6 +720,64 @@ impl Slam {
             self.grid_buffer = grid;
         }
         Ok(outcome)
+    }
+
+    /// An existing keyframe to track against instead of making a new one, with the frame's
+    /// pose in it (see [`KeyframePolicy::reuse_fraction`]): the nearest few within the reuse
+    /// radius, other than the reference, tried nearest first.
+    fn reusable_keyframe(
+        &self,
+        features: &FrameFeatures,
+        world_from_camera: &Se3,
+        frame_index: usize,
+        grid: Option<&DepthGrid>,
+    ) -> Option<(usize, Se3)> {
+        let policy = &self.config.keyframe;
+        if policy.reuse_fraction <= 0.0 {
+            return None;
+        }
+        let (max_t, max_r) = (
+            policy.max_translation_m * policy.reuse_fraction,
+            policy.max_rotation_deg * policy.reuse_fraction,
+        );
+        let mut near: Vec<(f64, usize)> = self
+            .graph
+            .poses
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| *k != self.reference)
+            .filter_map(|(k, pose)| {
+                let rel = world_from_camera.inverse() * pose;
+                let t = rel.translation.vector.norm();
+                (t < max_t && angle_deg(&rel) < max_r).then_some((t, k))
+            })
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for &(_, k) in near.iter().take(3) {
+            let guess = world_from_camera.inverse() * self.graph.poses[k];
+            let Ok(mut reg) = self.register(k, features, Some(&guess), frame_index) else {
+                continue;
+            };
+            if reg.inliers < policy.min_inliers {
+                continue;
+            }
+            if self.config.dense.mode == DenseMode::EveryFrame {
+                if let Some(pose) = self.dense_pose(k, &reg, grid) {
+                    reg.current_from_keyframe = pose;
+                }
+            }
+            let k_from_camera = reg.current_from_keyframe.inverse();
+            // The two estimates of this frame disagree by the drift since k; more than a
+            // plausible jump means a wrong registration.
+            let step = world_from_camera.inverse() * self.graph.poses[k] * k_from_camera;
+            if step.translation.vector.norm() > self.config.max_jump_m
+                || angle_deg(&step) > self.config.max_jump_deg
+            {
+                continue;
+            }
+            return Some((k, k_from_camera));
+        }
+        None
     }
 
     /// The dense grid of `frame`, in the buffers kept from the last frame (the tracked path
