@@ -19,7 +19,7 @@ fuzz_target!(|data: &[u8]| {
             let written = g.to_g2o_string();
             parse_g2o(&written, Path::new("again.g2o"), InformationPolicy::Repair)
                 .expect("a written graph parses");
-            if g.graph.nodes.len() <= 16 {
+            if g.graph.poses.len() <= 16 {
                 let config = SolverConfig {
                     max_iterations: 3,
                     ..SolverConfig::default()
