@@ -57,9 +57,10 @@ for t in "${targets[@]}"; do
     # -fork would survive crashes; a plain run stops at the first one, which we keep.
     cargo +nightly fuzz run -O "$t" "corpus/$t" -- -max_total_time="$secs" \
         -rss_limit_mb=4096 -max_len=65536 -timeout=20 > "logs/$t.log" 2>&1 || true
-    runs=$(grep -oE '^Done [0-9]+ runs' "logs/$t.log" | awk '{print $2}' | tail -1)
+    # A run that stops on a crash prints no "Done" line: the last status line's count.
+    runs=$(grep -oE '^Done [0-9]+ runs' "logs/$t.log" | awk '{print $2}' | tail -1 || true)
     if [ -z "$runs" ]; then
-        runs=$(grep -oE '^#[0-9]+' "logs/$t.log" | tail -1 | tr -d '#')
+        runs=$(grep -oE '^#[0-9]+' "logs/$t.log" | tail -1 | tr -d '#' || true)
     fi
     crashes=$(find "artifacts/$t" -type f | wc -l)
     corpus=$(find "corpus/$t" -type f | wc -l)

@@ -305,7 +305,7 @@ pub enum Event {
     },
     /// The frame became a keyframe.
     Keyframe {
-        /// Keyframe id.
+        /// Keyframe id (the SLAM system's, counted from 0 in each resumed run).
         id: usize,
         /// Frame index.
         frame: usize,
@@ -317,14 +317,17 @@ pub enum Event {
         /// The older keyframe it matched.
         matched: usize,
     },
-    /// A keyframe was segmented and fused into the map.
+    /// A keyframe was segmented and fused into the map (also a frame where a keyframe was
+    /// due and tracking reused an existing one instead: the map takes the same frames either
+    /// way).
     Segmented {
-        /// Keyframe id.
+        /// Its id in the map ([`SemanticVoxelMap::keyframe_poses`]): map ids count every
+        /// fused frame, so they run ahead of keyframe ids once keyframes are reused.
         keyframe: usize,
     },
     /// A keyframe could not be segmented or fused; it is left out of the map.
     SegmentationFailed {
-        /// Keyframe id.
+        /// Its map id.
         keyframe: usize,
         /// What went wrong.
         message: String,
@@ -520,6 +523,11 @@ pub struct Pipeline {
     counted_delayed: std::collections::BTreeSet<usize>,
     /// What a resumed run carries over (empty for a fresh one).
     prefix: Prefix,
+    /// Where each map observation of this run hangs in the SLAM graph: observation (map id
+    /// `prefix.keyframe_offset + index`) → (SLAM keyframe, pose of the frame in it). A SLAM
+    /// keyframe is its own anchor; a frame where tracking reused an old keyframe instead of
+    /// making one is anchored to it, so it moves with that keyframe on loop closures.
+    anchors: Vec<(usize, Se3)>,
     /// Whether the last frame pushed was tracked (checkpoints are taken only then).
     last_tracked: bool,
 }
@@ -706,6 +714,7 @@ impl Pipeline {
             loops_since_reanchor: 0,
             counted_delayed: std::collections::BTreeSet::new(),
             prefix: Prefix::default(),
+            anchors: Vec::new(),
             last_tracked: false,
         })
     }
@@ -759,9 +768,10 @@ impl Pipeline {
         Trajectory::new(poses).unwrap_or_else(|_| now.clone())
     }
 
-    /// The keyframes so far with their current poses, over every resumed run (ids are map ids).
+    /// The keyframes so far with their current poses, over every resumed run (ids count from
+    /// 0 over the runs).
     fn keyframes_so_far(&self) -> Vec<KeyframeRecord> {
-        let offset = self.prefix.keyframe_offset as usize;
+        let offset = self.prefix.keyframes.len();
         let mut out = self.prefix.keyframes.clone();
         out.extend(self.slam.keyframes().iter().map(|k| KeyframeRecord {
             id: offset + k.id,
@@ -797,7 +807,7 @@ impl Pipeline {
             map_file: format!("map-{frames_pushed}.pvmap"),
             trajectory_file: format!("trajectory-{frames_pushed}.tum"),
             keyframes_file: format!("keyframes-{frames_pushed}.tum"),
-            next_keyframe_id: self.prefix.keyframe_offset + self.slam.keyframes().len() as u64,
+            next_keyframe_id: self.prefix.keyframe_offset + self.anchors.len() as u64,
             stats: self.stats().into(),
             extra,
         };
@@ -864,10 +874,7 @@ impl Pipeline {
     pub fn push(&mut self, frame: RgbdFrame) -> Result<Vec<Event>> {
         self.last_tracked = false;
         let outcome = self.slam.track(&frame)?;
-        let (frame_offset, keyframe_offset) = (
-            self.prefix.frame_offset,
-            self.prefix.keyframe_offset as usize,
-        );
+        let frame_offset = self.prefix.frame_offset;
         let mut events = Vec::new();
         match (&outcome.state, outcome.world_from_camera) {
             (TrackingState::Lost(reason), _) => events.push(Event::Lost {
@@ -885,22 +892,40 @@ impl Pipeline {
         }
         for closure in &outcome.loop_closures {
             events.push(Event::LoopClosure {
-                keyframe: keyframe_offset + closure.keyframe,
-                matched: keyframe_offset + closure.matched,
+                keyframe: closure.keyframe,
+                matched: closure.matched,
             });
         }
         // A keyframe's closures are applied by one optimisation: they count once.
         if !outcome.loop_closures.is_empty() {
             self.loops_since_reanchor += 1;
         }
-        if let Some(id) = outcome.keyframe {
-            events.push(Event::Keyframe {
-                id: keyframe_offset + id,
-                frame: frame_offset + outcome.frame_index,
-            });
-            let pose = self.slam.keyframe_pose(id).unwrap_or_else(Se3::identity);
+        // A new keyframe, or a frame where a keyframe was due and tracking reused an old one
+        // instead: both are segmented and fused (the map sees the same frames either way).
+        let anchor = match (
+            outcome.keyframe,
+            outcome.reused_keyframe,
+            outcome.world_from_camera,
+        ) {
+            (Some(id), _, _) => {
+                events.push(Event::Keyframe {
+                    id,
+                    frame: frame_offset + outcome.frame_index,
+                });
+                Some((id, Se3::identity()))
+            }
+            (None, Some(k), Some(pose)) => self
+                .slam
+                .keyframe_pose(k)
+                .map(|world_from_k| (k, world_from_k.inverse() * pose)),
+            _ => None,
+        };
+        if let Some((k, k_from_camera)) = anchor {
+            let id = self.prefix.keyframe_offset as usize + self.anchors.len();
+            self.anchors.push((k, k_from_camera));
+            let pose = self.slam.keyframe_pose(k).unwrap_or_else(Se3::identity) * k_from_camera;
             self.backlog.push_back(Job::Keyframe {
-                id: keyframe_offset + id,
+                id,
                 world_from_camera: pose,
                 frame: Box::new(frame),
             });
@@ -931,12 +956,10 @@ impl Pipeline {
         let before = self.backlog.len();
         self.backlog.retain(|j| matches!(j, Job::Keyframe { .. }));
         self.stats.reanchors -= before - self.backlog.len();
-        // The backlog holds the newest keyframes, in order; the worker has all before them.
-        let offset = self.prefix.keyframe_offset;
-        let sent = self.slam.keyframes().len() - self.backlog.len();
-        let poses: BTreeMap<u64, Se3> = (0..sent)
-            .filter_map(|id| self.slam.keyframe_pose(id).map(|p| (offset + id as u64, p)))
-            .collect();
+        // The backlog holds the newest observations, in order; the worker has all before.
+        let sent = self.anchors.len() - self.backlog.len();
+        let poses = self.anchor_poses(0..sent);
+        let offset = self.prefix.keyframe_offset as usize;
         for job in self.backlog.iter_mut() {
             if let Job::Keyframe {
                 id,
@@ -944,15 +967,28 @@ impl Pipeline {
                 ..
             } = job
             {
-                let local = (*id as u64 - offset) as usize;
-                if let Some(p) = self.slam.keyframe_pose(local) {
-                    *world_from_camera = p;
+                if let Some(&(k, k_from_camera)) = self.anchors.get(*id - offset) {
+                    if let Some(p) = self.slam.keyframe_pose(k) {
+                        *world_from_camera = p * k_from_camera;
+                    }
                 }
             }
         }
         self.backlog.push_front(Job::Reanchor(poses));
         self.loops_since_reanchor = 0;
         self.stats.reanchors += 1;
+    }
+
+    /// Current poses of this run's observations `range` (indices into the anchors), by map id.
+    fn anchor_poses(&self, range: std::ops::Range<usize>) -> BTreeMap<u64, Se3> {
+        let offset = self.prefix.keyframe_offset;
+        range
+            .filter_map(|i| {
+                let (k, k_from_camera) = self.anchors.get(i)?;
+                let pose = self.slam.keyframe_pose(*k)? * k_from_camera;
+                Some((offset + i as u64, pose))
+            })
+            .collect()
     }
 
     /// Hands backlog jobs to the worker; `block` waits for room.
@@ -1009,10 +1045,7 @@ impl Pipeline {
         self.feed(true)?;
         // Everything is queued: the final re-anchor covers every keyframe of this run (those
         // before a resumed checkpoint stay where it left them).
-        let offset = self.prefix.keyframe_offset;
-        let poses: BTreeMap<u64, Se3> = (0..self.slam.keyframes().len())
-            .filter_map(|id| self.slam.keyframe_pose(id).map(|p| (offset + id as u64, p)))
-            .collect();
+        let poses = self.anchor_poses(0..self.anchors.len());
         if let Some(jobs) = &self.jobs {
             jobs.send(Job::Reanchor(poses))
                 .map_err(|_| PipelineError::Worker("it stopped".into()))?;

@@ -168,6 +168,13 @@ fn make_segmenter(
     }
 }
 
+/// What a run skipped, lost and noted, for the report.
+struct RunLog {
+    skipped: Vec<String>,
+    lost: LostRuns,
+    notes: Vec<String>,
+}
+
 /// Runs of consecutive lost frames, each with the first frame's reason, for the report.
 #[derive(Debug, Default)]
 struct LostRuns {
@@ -409,9 +416,11 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         &output,
         wall_s,
         &segmenter_name,
-        &skipped,
-        &lost,
-        &notes,
+        &RunLog {
+            skipped,
+            lost,
+            notes,
+        },
     )?;
     println!("{}", serde_json::to_string_pretty(&report["summary"])?);
     println!("outputs in {}", args.out.display());
@@ -511,10 +520,9 @@ fn write_outputs(
     output: &PipelineOutput,
     wall_s: f64,
     segmenter: &str,
-    skipped: &[String],
-    lost: &LostRuns,
-    notes: &[String],
+    log: &RunLog,
 ) -> Result<Value> {
+    let (skipped, lost, notes) = (&log.skipped, &log.lost, &log.notes);
     output.trajectory.write_tum(out.join("trajectory.tum"))?;
     let keyframes = Trajectory::new(
         output

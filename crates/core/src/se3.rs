@@ -27,16 +27,19 @@ pub fn pose_from_tum(values: [f64; 7]) -> Result<Se3, String> {
     }
     let [tx, ty, tz, qx, qy, qz, qw] = values;
     let q = Quaternion::new(qw, qx, qy, qz);
-    let norm = q.norm();
-    if norm < 1e-6 {
+    let largest = [qw, qx, qy, qz].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if q.norm() < 1e-6 && largest < 1e-6 {
         return Err(format!(
             "quaternion ({qx}, {qy}, {qz}, {qw}) has zero norm and is not a rotation"
         ));
     }
-    let rotation = if (norm - 1.0).abs() <= 4.0 * f64::EPSILON {
+    let rotation = if (q.norm() - 1.0).abs() <= 4.0 * f64::EPSILON {
         UnitQuaternion::new_unchecked(q)
     } else {
-        UnitQuaternion::from_quaternion(q)
+        // Scaled by its largest component first: the norm of a quaternion with components
+        // near f64::MAX overflows to infinity (found by fuzzing: a 1e206 component became a
+        // zero rotation).
+        UnitQuaternion::from_quaternion(q / largest)
     };
     Ok(Isometry3::from_parts(
         Translation3::new(tx, ty, tz),
@@ -180,6 +183,18 @@ mod tests {
     fn quaternions_are_normalised() {
         let pose = pose_from_tum([1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 2.0]).unwrap();
         assert_eq!(pose.rotation.quaternion().w, 1.0);
+        // Components whose squares overflow still give the rotation they point at (fuzzing
+        // found 1e206 turning into a zero quaternion).
+        let huge = pose_from_tum([0.0, 0.0, 0.0, 0.0, 0.0, 1e300, 1e300]).unwrap();
+        let q = huge.rotation.quaternion();
+        assert!(
+            (q.k - std::f64::consts::FRAC_1_SQRT_2).abs() < 1e-12,
+            "{q:?}"
+        );
+        assert!(
+            (q.w - std::f64::consts::FRAC_1_SQRT_2).abs() < 1e-12,
+            "{q:?}"
+        );
     }
 
     /// A quarter turn about z halfway interpolates to an eighth turn.

@@ -238,6 +238,32 @@ pub fn write_log(path: impl AsRef<Path>, entries: &[LogEntry]) -> Result<()> {
     write_atomic(path.as_ref(), out.as_bytes())
 }
 
+fn parse_tum_line(
+    path: &Path,
+    line_no: usize,
+    line: &str,
+    previous: Option<&StampedPose>,
+) -> Result<StampedPose> {
+    let [t, tx, ty, tz, qx, qy, qz, qw] =
+        parse_numbers::<8>(path, line_no, line, "timestamp tx ty tz qx qy qz qw")?;
+    if let Some(prev) = previous {
+        if t <= prev.timestamp_s {
+            return Err(Error::TimestampOrder {
+                path: path.to_path_buf(),
+                line: line_no,
+                timestamp_s: t,
+                previous_s: prev.timestamp_s,
+            });
+        }
+    }
+    let world_from_camera = se3::pose_from_tum([tx, ty, tz, qx, qy, qz, qw])
+        .map_err(|m| Error::parse(path, line_no, m))?;
+    Ok(StampedPose {
+        timestamp_s: t,
+        world_from_camera,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -304,30 +330,4 @@ mod tests {
         let text = "0 0 1\n1 0 0 0\n0 1 0 0\n0 0 1 0\n";
         assert!(parse_log(text, Path::new("t.log")).is_err());
     }
-}
-
-fn parse_tum_line(
-    path: &Path,
-    line_no: usize,
-    line: &str,
-    previous: Option<&StampedPose>,
-) -> Result<StampedPose> {
-    let [t, tx, ty, tz, qx, qy, qz, qw] =
-        parse_numbers::<8>(path, line_no, line, "timestamp tx ty tz qx qy qz qw")?;
-    if let Some(prev) = previous {
-        if t <= prev.timestamp_s {
-            return Err(Error::TimestampOrder {
-                path: path.to_path_buf(),
-                line: line_no,
-                timestamp_s: t,
-                previous_s: prev.timestamp_s,
-            });
-        }
-    }
-    let world_from_camera = se3::pose_from_tum([tx, ty, tz, qx, qy, qz, qw])
-        .map_err(|m| Error::parse(path, line_no, m))?;
-    Ok(StampedPose {
-        timestamp_s: t,
-        world_from_camera,
-    })
 }

@@ -298,6 +298,9 @@ pub struct TrackOutcome {
     pub state: TrackingState,
     /// The keyframe this frame became, if any.
     pub keyframe: Option<usize>,
+    /// When a keyframe was due but tracking switched to this existing keyframe instead
+    /// ([`KeyframePolicy::reuse_fraction`]).
+    pub reused_keyframe: Option<usize>,
     /// Matches with the reference keyframe.
     pub matches: usize,
     /// Inliers after refinement.
@@ -548,6 +551,7 @@ impl Slam {
             world_from_camera: None,
             state: TrackingState::Tracking,
             keyframe: None,
+            reused_keyframe: None,
             matches: 0,
             inliers: 0,
             loop_closures: Vec::new(),
@@ -667,6 +671,7 @@ impl Slam {
             self.reference = k;
             self.reference_inliers = None;
             self.stats.keyframes_reused += 1;
+            outcome.reused_keyframe = Some(k);
             self.frames.push(FrameRecord {
                 timestamp_s: frame.timestamp_s,
                 keyframe: k,
