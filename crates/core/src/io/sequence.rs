@@ -242,11 +242,11 @@ impl Sequence {
         let mut sink = Vec::new();
         let mut skips = Skips(options.skip_bad_entries.then_some(&mut sink));
         let scan = if path.join("rgb.txt").is_file() || path.join("associations.txt").is_file() {
-            scan_tum(path, options, &mut skips)?
+            scan_tum(path, options, &mut skips)
         } else if path.join("color").is_dir() && path.join("depth").is_dir() {
-            scan_redwood(path, options, &mut skips)?
+            scan_redwood(path, options, &mut skips)
         } else if let Some(seq_dir) = find_threedmatch_sequence(path)? {
-            scan_threedmatch(&seq_dir, options)?
+            scan_threedmatch(&seq_dir, options)
         } else {
             return Err(Error::UnknownLayout {
                 path: path.to_path_buf(),
@@ -254,8 +254,20 @@ impl Sequence {
                     .into(),
             });
         };
-        let skipped = sink.iter().map(SkippedEntry::from_error).collect();
-        Self::from_scan(scan, options, skipped)
+        let skipped: Vec<SkippedEntry> = sink.iter().map(SkippedEntry::from_error).collect();
+        let first_skipped = skipped.first().cloned();
+        let count = skipped.len();
+        scan.and_then(|scan| Self::from_scan(scan, options, skipped))
+            .map_err(|e| match (e, first_skipped) {
+                // Nothing left after leaving bad entries out: say what was left out.
+                (Error::EmptySequence { path, reason }, Some(first)) => Error::EmptySequence {
+                    path,
+                    reason: format!(
+                        "{reason} ({count} entries were left out as bad; the first: {first})"
+                    ),
+                },
+                (e, _) => e,
+            })
     }
 
     fn from_scan(
