@@ -56,4 +56,5 @@ fuzz:
 # Licences, bans, duplicate versions and sources (deny.toml), offline; installs cargo-deny.
 deny:
 	@command -v cargo-deny >/dev/null 2>&1 || $(CARGO) install cargo-deny --locked
+	$(CARGO) fetch --locked
 	$(CARGO) deny --offline check licenses bans sources
