@@ -252,3 +252,42 @@ fn weight_files_round_trip_and_wrong_shapes_are_named() {
     assert!(err.contains("model.bpk"), "{err}");
     assert!(err.contains("weight") || err.contains("bias"), "{err}");
 }
+
+/// Applies a `weights` fuzz input (byte 0 even: 5-byte `[offset u32][xor]` edits, then a
+/// truncation by the last 2 bytes) to a record, as `fuzz/fuzz_targets/weights.rs` does.
+fn apply_fuzz_edits(record: &mut Vec<u8>, input: &[u8]) {
+    let rest = &input[1..];
+    let (edits, cut) = rest.split_at(rest.len() - rest.len() % 5);
+    for e in edits.chunks_exact(5) {
+        let offset = u32::from_le_bytes([e[0], e[1], e[2], e[3]]) as usize % record.len();
+        record[offset] ^= e[4];
+    }
+    if let [a, b] = cut.get(..2).unwrap_or_default() {
+        let keep = u16::from_le_bytes([*a, *b]) as usize;
+        if keep < record.len() {
+            record.truncate(keep);
+        }
+    }
+}
+
+#[test]
+fn corrupt_weight_records_are_errors_not_panics() {
+    // Expect: the record the `weights` fuzz target crashed on (a float tensor's dtype turned
+    // into I32; burn panicked "Expected float dtype") loads as a clean result, never a panic.
+    let d = device();
+    let mut config = PvNetConfig::small(4);
+    config.input_size = [32, 32];
+    let net = config.init(&d).unwrap();
+    let card = crate::weights::ModelCard::describe(&config, "small", "fuzzing");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.bpk");
+    crate::weights::save(&net, &card, &path).unwrap();
+    let mut record = std::fs::read(&path).unwrap();
+    let card_text = std::fs::read_to_string(crate::weights::card_path(&path)).unwrap();
+    let input = include_bytes!("../../../tests/data/fuzz/weights-int-dtype.bin");
+    apply_fuzz_edits(&mut record, input);
+    let result = std::panic::catch_unwind(|| {
+        crate::weights::load_from_bytes(&card_text, &record, &path, &d).map(|_| ())
+    });
+    assert!(result.is_ok(), "loading panicked");
+}

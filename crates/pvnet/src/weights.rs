@@ -129,12 +129,29 @@ pub fn load(path: &Path, device: &Device) -> Result<(PvNet, PvNetConfig, ModelCa
         path: card_file,
         message: e.to_string(),
     })?;
-    let net = config.init(device)?;
-    let net = net.try_load_file(path).map_err(|e| PvNetError::Weights {
+    let bytes = std::fs::read(path).map_err(|e| PvNetError::Weights {
         path: path.to_path_buf(),
-        message: e.to_string(),
+        message: format!("reading the record: {e}"),
     })?;
+    let net = apply_record(config.init(device)?, bytes, path)?;
     Ok((net, config, card))
+}
+
+/// Loads record bytes into `net`. Every tensor is cast to the dtype of the parameter it
+/// loads into (all f32 here): a record whose dtypes differ — a half-precision export, or a
+/// corrupt file claiming integers — loads or fails with an error, where burn would otherwise
+/// keep the record's dtype and panic on the first float operation on an integer tensor (found
+/// by the `weights` fuzz target). Shapes are checked by burn, naming the tensor.
+fn apply_record(net: PvNet, bytes: Vec<u8>, origin: &Path) -> Result<PvNet> {
+    let weights_error = |message: String| PvNetError::Weights {
+        path: origin.to_path_buf(),
+        message,
+    };
+    let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+        .map_err(|e| weights_error(format!("reading the record: {e}")))?
+        .cast_to_module_dtype();
+    net.try_load_record(record)
+        .map_err(|e| weights_error(e.to_string()))
 }
 
 /// Loads a network from a model card's text and a record's bytes (for weights embedded in a
@@ -151,12 +168,6 @@ pub fn load_from_bytes(
     };
     let card: ModelCard = toml::from_str(card_text).map_err(|e| weights_error(e.to_string()))?;
     let config = card.config().map_err(|e| weights_error(e.to_string()))?;
-    let bytes = burn::tensor::Bytes::from_bytes_vec(record.to_vec());
-    let record = burn::store::ModuleRecord::from_bytes(bytes)
-        .map_err(|e| weights_error(format!("reading the record: {e}")))?;
-    let net = config
-        .init(device)?
-        .try_load_record(record)
-        .map_err(|e| weights_error(e.to_string()))?;
+    let net = apply_record(config.init(device)?, record.to_vec(), origin)?;
     Ok((net, config, card))
 }
