@@ -13,9 +13,13 @@ fuzz_target!(|data: &[u8]| {
     };
     if let Ok(entries) = parse_image_list(text, Path::new("rgb.txt")) {
         assert!(entries.iter().all(|e| e.timestamp_s.is_finite()));
-        assert!(entries.windows(2).all(|w| w[0].timestamp_s < w[1].timestamp_s));
+        assert!(entries
+            .windows(2)
+            .all(|w| w[0].timestamp_s < w[1].timestamp_s));
     }
     if let Ok(pairs) = parse_associations(text, Path::new("associations.txt")) {
-        assert!(pairs.windows(2).all(|w| w[0].rgb.timestamp_s < w[1].rgb.timestamp_s));
+        assert!(pairs
+            .windows(2)
+            .all(|w| w[0].rgb.timestamp_s < w[1].rgb.timestamp_s));
     }
 });
