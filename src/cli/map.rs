@@ -240,20 +240,23 @@ impl LostRuns {
     }
 }
 
+/// The pipeline config in `path` (the defaults without one).
+pub fn read_config(path: Option<&Path>) -> Result<PipelineConfig> {
+    let Some(p) = path else {
+        return Ok(PipelineConfig::default());
+    };
+    let text = std::fs::read_to_string(p)
+        .with_context(|| format!("cannot read config {}", p.display()))?;
+    Ok(PipelineConfig::from_toml(&text, p)?)
+}
+
 /// Runs `pvmap map`.
 pub fn run(args: &MapArgs) -> Result<ExitCode> {
     if args.print_config {
         print!("{}", PipelineConfig::default_toml());
         return Ok(ExitCode::SUCCESS);
     }
-    let config = match &args.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read config {}", p.display()))?;
-            PipelineConfig::from_toml(&text, p)?
-        }
-        None => PipelineConfig::default(),
-    };
+    let config = read_config(args.config.as_deref())?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let sequence_path = match &args.sequence {

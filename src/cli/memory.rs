@@ -6,10 +6,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{ensure, Result};
 use clap::Args;
 use pvmap::core::{RgbdFrame, Sequence, SequenceOptions};
-use pvmap::pipeline::{Pipeline, PipelineConfig};
+use pvmap::pipeline::Pipeline;
 use pvmap::semantics::{LabelSet, OracleConfig, OracleSegmenter};
 
 /// Arguments of `pvmap bench memory`.
@@ -49,14 +49,7 @@ pub fn rss_mib() -> (f64, f64) {
 pub fn run(args: &MemoryArgs) -> Result<ExitCode> {
     ensure!(args.loop_frames >= 2, "--loop-frames must be at least 2");
     ensure!(args.every > 0, "--every must be at least 1");
-    let config = match &args.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read config {}", p.display()))?;
-            PipelineConfig::from_toml(&text, p)?
-        }
-        None => PipelineConfig::default(),
-    };
+    let config = super::map::read_config(args.config.as_deref())?;
     if !args.work.join("rgb.txt").is_file() {
         eprintln!(
             "rendering a {}-frame living-room loop into {}",
