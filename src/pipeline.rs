@@ -335,7 +335,8 @@ pub enum Event {
 }
 
 /// Counters over a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(default)]
 pub struct PipelineStats {
     /// Tracking: frames, tracked, lost, relocalisations, keyframes, loop closures.
     pub slam: SlamStats,
@@ -413,70 +414,11 @@ pub struct Checkpoint {
     /// Map id of the next keyframe.
     pub next_keyframe_id: u64,
     /// Counters so far.
-    pub stats: CheckpointStats,
+    pub stats: PipelineStats,
     /// Whatever the caller stored with it (e.g. `pvmap map` keeps the sequence index and what
     /// it skipped).
     #[serde(default)]
     pub extra: serde_json::Value,
-}
-
-/// [`PipelineStats`] as stored in a checkpoint.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[allow(missing_docs)] // the fields of PipelineStats and SlamStats, flattened
-pub struct CheckpointStats {
-    pub frames: usize,
-    pub tracked: usize,
-    pub lost: usize,
-    pub relocalisations: usize,
-    pub keyframes: usize,
-    pub loop_closures: usize,
-    pub dense_refined: usize,
-    #[serde(default)]
-    pub keyframes_reused: usize,
-    pub segmented: usize,
-    pub segmentation_failures: usize,
-    pub delayed: usize,
-    pub reanchors: usize,
-}
-
-impl From<PipelineStats> for CheckpointStats {
-    fn from(s: PipelineStats) -> Self {
-        Self {
-            frames: s.slam.frames,
-            tracked: s.slam.tracked,
-            lost: s.slam.lost,
-            relocalisations: s.slam.relocalisations,
-            keyframes: s.slam.keyframes,
-            loop_closures: s.slam.loop_closures,
-            dense_refined: s.slam.dense_refined,
-            keyframes_reused: s.slam.keyframes_reused,
-            segmented: s.segmented,
-            segmentation_failures: s.segmentation_failures,
-            delayed: s.delayed,
-            reanchors: s.reanchors,
-        }
-    }
-}
-
-impl From<CheckpointStats> for PipelineStats {
-    fn from(s: CheckpointStats) -> Self {
-        Self {
-            slam: SlamStats {
-                frames: s.frames,
-                tracked: s.tracked,
-                lost: s.lost,
-                relocalisations: s.relocalisations,
-                keyframes: s.keyframes,
-                loop_closures: s.loop_closures,
-                dense_refined: s.dense_refined,
-                keyframes_reused: s.keyframes_reused,
-            },
-            segmented: s.segmented,
-            segmentation_failures: s.segmentation_failures,
-            delayed: s.delayed,
-            reanchors: s.reanchors,
-        }
-    }
 }
 
 /// The name of a checkpoint's index file.
@@ -606,7 +548,7 @@ impl Pipeline {
                     world_from_camera: p.world_from_camera,
                 })
                 .collect(),
-            stats: checkpoint.stats.into(),
+            stats: checkpoint.stats,
             keyframe_offset: checkpoint.next_keyframe_id,
             frame_offset: checkpoint.frames_pushed - 1,
         };
@@ -808,7 +750,7 @@ impl Pipeline {
             trajectory_file: format!("trajectory-{frames_pushed}.tum"),
             keyframes_file: format!("keyframes-{frames_pushed}.tum"),
             next_keyframe_id: self.prefix.keyframe_offset + self.anchors.len() as u64,
-            stats: self.stats().into(),
+            stats: self.stats(),
             extra,
         };
         self.queue_reanchor();

@@ -127,13 +127,16 @@ pub fn run(args: &MemoryArgs) -> Result<ExitCode> {
     let output = pipeline.finish()?;
     let (rss, peak) = rss_mib();
     println!(
-        "finished {} frames in {:.0} s: {} keyframes, map {} voxels ({:.1} MiB) + kept \
-         observations {:.1} MiB of {} keyframes; RSS {rss:.0} MiB, peak {peak:.0} MiB",
+        "finished {} frames in {:.0} s: {} keyframes, map {} voxels ({:.1} MiB, frozen base \
+         {:.1} MiB of {} keyframes) + kept observations {:.1} MiB of {} keyframes; RSS \
+         {rss:.0} MiB, peak {peak:.0} MiB",
         output.stats.slam.frames,
         start.elapsed().as_secs_f64(),
         output.stats.slam.keyframes,
         output.map.voxel_count(),
         output.map.voxel_memory_bytes() as f64 / 1048576.0,
+        output.map.frozen_memory_bytes() as f64 / 1048576.0,
+        output.map.frozen_keyframes().len(),
         output.map.observation_bytes() as f64 / 1048576.0,
         output.map.keyframe_poses().len(),
     );

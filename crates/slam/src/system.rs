@@ -327,7 +327,8 @@ pub struct Keyframe {
 }
 
 /// Counters over a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct SlamStats {
     /// Frames given.
     pub frames: usize,
