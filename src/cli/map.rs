@@ -491,6 +491,21 @@ fn trajectory_scores(
     )
 }
 
+/// Per-class IoU by class name, over the classes present in the ground truth.
+fn class_ious(confusion: &ConfusionMatrix, labels: &LabelSet) -> Value {
+    let mut out = serde_json::Map::new();
+    let present = confusion.class_accuracy();
+    for (id, iou) in confusion.class_iou().into_iter().enumerate() {
+        if let (Some(iou), Some(_)) = (iou, present[id]) {
+            let name = labels
+                .class(id as u16)
+                .map_or_else(|| id.to_string(), |c| c.name.clone());
+            out.insert(name, json!(iou));
+        }
+    }
+    Value::Object(out)
+}
+
 fn map_scores(map: &SemanticVoxelMap, gt_cloud: &Path, labels: &LabelSet) -> Value {
     match pvmap::core::read_ply(gt_cloud) {
         Ok(cloud) => match evaluate(map, &cloud, labels.void()) {
@@ -500,6 +515,7 @@ fn map_scores(map: &SemanticVoxelMap, gt_cloud: &Path, labels: &LabelSet) -> Val
                 "accuracy_3d": e.confusion.pixel_accuracy(),
                 "mean_iou_3d_observed": e.observed_confusion.mean_iou_present(),
                 "accuracy_3d_observed": e.observed_confusion.pixel_accuracy(),
+                "class_iou_3d_observed": class_ious(&e.observed_confusion, labels),
                 "geometric_accuracy_m": e.accuracy_m,
                 "completeness": e.completeness,
             }),
