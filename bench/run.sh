@@ -45,3 +45,8 @@ for scene in living-room office; do
   seqs+=("$dir")
 done
 "$venv/bin/python" "$here/compare_odometry.py" --pvmap "$root/target/release/pvmap" "${seqs[@]}"
+
+# The Pixel-Voxel network against PyTorch on the CPU: PixelNet-VGG16 at 512×512, VoxelNet at
+# 16384 points, same weights (PyTorch state dicts imported by pvmap) and inputs.
+echo
+"$venv/bin/python" "$here/compare_pvnet.py" --pvmap "$root/target/release/pvmap"

@@ -29,6 +29,9 @@ enum Command {
     /// Train the Pixel-Voxel network on synthetic worlds (PixelNet, VoxelNet, then the fusion
     /// stacks) and write its weights.
     Train(cli::train::TrainArgs),
+    /// Import weights trained elsewhere (PyTorch, SafeTensors), or export pvmap's.
+    #[command(subcommand)]
+    Weights(cli::weights::WeightsCommand),
     /// Measure pvmap's own speed on a sequence.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
@@ -55,6 +58,7 @@ fn main() -> std::process::ExitCode {
         Command::Synth(a) => cli::synth::run(&a),
         Command::Train(a) => cli::train::run(&a),
         Command::Bench(b) => cli::bench::run(&b),
+        Command::Weights(w) => cli::weights::run(&w),
     };
     match result {
         Ok(code) => code,

@@ -50,6 +50,10 @@ pub struct PvnetArgs {
     /// Timed repetitions (after one warm-up).
     #[arg(long, default_value_t = 5)]
     repeats: usize,
+    /// Instead: load the PyTorch weights, inputs and outputs that `bench/compare_pvnet.py`
+    /// wrote into this folder, time pvmap on the same inputs and compare the outputs.
+    #[arg(long)]
+    torch: Option<std::path::PathBuf>,
 }
 
 /// Arguments of `pvmap bench posegraph`.
@@ -525,6 +529,9 @@ fn parse_pair(text: &str, what: &str) -> Result<[usize; 2]> {
 
 /// Forward times of the Pixel-Voxel network.
 fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
+    if let Some(dir) = &args.torch {
+        return super::torch_compare::run(dir);
+    }
     use pvmap::core::{DepthImage, PinholeCamera, RgbImage, RgbdFrame};
     use pvmap::pvnet::backbone::BackboneKind;
     use pvmap::pvnet::burn::tensor::Device;

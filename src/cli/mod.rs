@@ -6,5 +6,7 @@ pub mod map;
 pub mod memory;
 pub mod sequence_args;
 pub mod synth;
+pub mod torch_compare;
 pub mod track;
 pub mod train;
+pub mod weights;
