@@ -19,6 +19,14 @@ pub enum PvNetError {
         /// What is wrong (a missing or wrongly shaped tensor is named).
         message: String,
     },
+    /// A dataset's file or folder is missing or malformed.
+    #[error("{}: {message}", path.display())]
+    Dataset {
+        /// The file or folder.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
     /// An error of the semantics crate (label sets, probability images).
     #[error(transparent)]
     Semantics(#[from] pvmap_semantics::SemanticsError),

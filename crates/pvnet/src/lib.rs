@@ -1,5 +1,7 @@
 //! pvmap-pvnet: the Pixel-Voxel network of Zhao, Sun, Purkait and Stolkin in burn.
 //!
+//! - [`dataset`]: labelled RGB-D datasets ([`dataset::LabelledRgbdDataset`], SUN RGB-D and
+//!   NYUv2 readers, frames with mostly invalid depth left out).
 //! - [`data`]: preprocessing of frames and labels, batches, flips.
 //! - [`backbone`]: truncated trunks (VGG-16, ResNet-18/34/101, and a small CPU trunk).
 //! - [`pixelnet`]: PixelNet — trunk, context stack, skip architecture.
@@ -28,6 +30,7 @@
 
 pub mod backbone;
 pub mod data;
+pub mod dataset;
 pub mod error;
 pub mod fusion;
 pub mod layers;
