@@ -10,6 +10,7 @@ use clap::Args;
 use pvmap::core::PinholeCamera;
 use pvmap::pvnet::burn::tensor::Device;
 use pvmap::pvnet::data::{prepare, Prepared};
+use pvmap::pvnet::dataset::{load_frames, LabelledRgbdDataset, LoadOptions, NyuV2, SunRgbd};
 use pvmap::pvnet::fusion::FusionKind;
 use pvmap::pvnet::train::{evaluate, Stage, TrainConfig, Trainer};
 use pvmap::pvnet::weights::{self, ModelCard};
@@ -58,6 +59,63 @@ pub struct TrainArgs {
     /// Seed of the worlds, sample order and flips.
     #[arg(long, default_value_t = 7)]
     seed: u64,
+    /// Train on a labelled dataset instead of synthetic rooms: sunrgbd:DIR (SUN RGB-D, 37
+    /// classes), nyuv2-40:DIR or nyuv2-13:DIR (see `pvmap_pvnet::dataset` for the layouts).
+    #[arg(long)]
+    dataset: Option<String>,
+    /// Validate on a labelled dataset (same kinds) instead of --val-scenes.
+    #[arg(long)]
+    val_dataset: Option<String>,
+    /// Dataset frames with a smaller fraction of valid depth are left out (the paper excludes
+    /// frames whose depth is mostly invalid).
+    #[arg(long, default_value_t = 0.5)]
+    min_valid_depth: f32,
+}
+
+/// Opens a dataset named `KIND:DIR`.
+fn open_dataset(spec: &str) -> Result<Box<dyn LabelledRgbdDataset>> {
+    let Some((kind, dir)) = spec.split_once(':') else {
+        bail!("dataset {spec}: expected KIND:DIR with KIND sunrgbd, nyuv2-40 or nyuv2-13");
+    };
+    Ok(match kind {
+        "sunrgbd" => Box::new(SunRgbd::open(dir)?),
+        "nyuv2-40" => Box::new(NyuV2::open(dir, LabelSet::nyuv2_40())?),
+        "nyuv2-13" => Box::new(NyuV2::open(dir, LabelSet::nyuv2_13())?),
+        other => bail!("dataset kind {other}: choose sunrgbd, nyuv2-40 or nyuv2-13"),
+    })
+}
+
+/// Reads and preprocesses a dataset's frames, saying what was left out.
+fn prepare_dataset(
+    dataset: &dyn LabelledRgbdDataset,
+    min_valid_depth: f32,
+    config: &PvNetConfig,
+) -> Result<Vec<Prepared>> {
+    use rayon::prelude::*;
+    let options = LoadOptions {
+        min_valid_depth,
+        skip_unreadable: true,
+    };
+    let loaded = load_frames(dataset, &options)?;
+    if !loaded.invalid_depth.is_empty() {
+        eprintln!(
+            "{}: left out {} of {} frames whose depth is mostly invalid (< {:.0} % valid), e.g. {}",
+            dataset.name(),
+            loaded.invalid_depth.len(),
+            dataset.len(),
+            min_valid_depth * 100.0,
+            loaded.invalid_depth[0].0
+        );
+    }
+    for (index, error) in &loaded.unreadable {
+        eprintln!("{}: left out frame {index}: {error}", dataset.name());
+    }
+    let void = dataset.label_set().void();
+    loaded
+        .frames
+        .par_iter()
+        .map(|f| Ok(prepare(&f.frame, &f.camera, Some(&f.labels), void, config)?))
+        .collect()
 }
 
 /// Renders `frames` labelled frames of each named room.
@@ -127,7 +185,21 @@ fn parse_size(text: &str) -> Result<[usize; 2]> {
 
 /// Runs `pvmap train`.
 pub fn run(args: &TrainArgs) -> Result<ExitCode> {
-    let labels = LabelSet::sun_rgbd_37();
+    let train_set = args.dataset.as_deref().map(open_dataset).transpose()?;
+    let val_set = args.val_dataset.as_deref().map(open_dataset).transpose()?;
+    let labels = train_set
+        .as_ref()
+        .or(val_set.as_ref())
+        .map_or_else(LabelSet::sun_rgbd_37, |d| d.label_set().clone());
+    for d in [&train_set, &val_set].into_iter().flatten() {
+        ensure!(
+            d.label_set().len() == labels.len(),
+            "{} has {} classes but training uses {}",
+            d.name(),
+            d.label_set().len(),
+            labels.len()
+        );
+    }
     let device = Device::flex();
     // Initial weights are drawn from burn's generator: seeded for reruns that agree.
     device.seed(args.seed);
@@ -148,6 +220,13 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
                 net.fuse8 = Fusion::new(kind, 3, c, &device);
                 net.fuse4 = Fusion::new(kind, 3, c, &device);
             }
+            ensure!(
+                config.classes() == labels.len(),
+                "{} scores {} classes but the training labels have {}",
+                path.display(),
+                config.classes(),
+                labels.len()
+            );
             (net, config)
         }
         None => {
@@ -174,16 +253,22 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let start = Instant::now();
-    let train = render_rooms(&args.scenes, args.frames_per_scene, args.seed, &config)?;
-    let val = render_rooms(
-        &args.val_scenes,
-        args.frames_per_scene.div_ceil(3),
-        args.seed + 1,
-        &config,
-    )?;
-    ensure!(!train.is_empty(), "--scenes gave no training frames");
+    let train = match &train_set {
+        Some(d) => prepare_dataset(d.as_ref(), args.min_valid_depth, &config)?,
+        None => render_rooms(&args.scenes, args.frames_per_scene, args.seed, &config)?,
+    };
+    let val = match &val_set {
+        Some(d) => prepare_dataset(d.as_ref(), args.min_valid_depth, &config)?,
+        None => render_rooms(
+            &args.val_scenes,
+            args.frames_per_scene.div_ceil(3),
+            args.seed + 1,
+            &config,
+        )?,
+    };
+    ensure!(!train.is_empty(), "no training frames");
     eprintln!(
-        "rendered {} training and {} validation frames at {}x{} in {:.1} s",
+        "prepared {} training and {} validation frames at {}x{} in {:.1} s",
         train.len(),
         val.len(),
         config.input_size[0],
@@ -206,9 +291,27 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
         .iter()
         .map(|&w| w as f32)
         .collect();
+    let source = |set: &Option<Box<dyn LabelledRgbdDataset>>, scenes: &str| match set {
+        Some(d) => format!(
+            "{} ({})",
+            d.name(),
+            args.dataset.as_deref().unwrap_or_default()
+        ),
+        None => format!("pvmap synthetic rooms {scenes}"),
+    };
     let trained_on = format!(
-        "pvmap synthetic rooms {} ({} frames each, seed {}), validated on {}",
-        args.scenes, args.frames_per_scene, args.seed, args.val_scenes
+        "{} ({} frames, seed {}), validated on {}",
+        source(&train_set, &args.scenes),
+        train.len(),
+        args.seed,
+        match &val_set {
+            Some(d) => format!(
+                "{} ({})",
+                d.name(),
+                args.val_dataset.as_deref().unwrap_or_default()
+            ),
+            None => format!("pvmap synthetic rooms {}", args.val_scenes),
+        }
     );
     let card = ModelCard::describe(&config, "small", &trained_on);
     for stage in stages {
@@ -217,8 +320,23 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
         train_config.learning_rate = args.learning_rate;
         train_config.seed = args.seed;
         let mut trainer = Trainer::new(net, train_config, &class_w, device.clone().autodiff())?;
-        for _ in 0..args.epochs {
-            let report = trainer.epoch(&train)?;
+        for epoch in 0..args.epochs {
+            let bar = indicatif::ProgressBar::new(trainer.steps_per_epoch(train.len()) as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{prefix} {bar:30} {pos}/{len} steps {elapsed}<{eta} {msg}",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            bar.set_prefix(format!("{stage:?} {}/{}", epoch + 1, args.epochs));
+            let report = trainer.epoch_with(&train, &mut |step| {
+                bar.set_position(step.step as u64);
+                bar.set_message(format!(
+                    "loss {:.4} (mean {:.4}) lr {:.2e}",
+                    step.loss, step.mean_loss, step.learning_rate
+                ));
+            })?;
+            bar.finish_and_clear();
             let current = trainer
                 .net(&device)
                 .context("the trainer lost its network")?;

@@ -151,6 +151,19 @@ pub struct EpochReport {
     pub seconds: f64,
 }
 
+/// One optimiser step, as [`Trainer::epoch_with`] reports it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepReport {
+    /// Steps done in this epoch (from 1).
+    pub step: usize,
+    /// This batch's loss.
+    pub loss: f64,
+    /// Mean loss of the epoch so far.
+    pub mean_loss: f64,
+    /// Learning rate of the epoch.
+    pub learning_rate: f64,
+}
+
 /// A network in training on an autodiff device.
 pub struct Trainer {
     net: Option<PvNet>,
@@ -215,6 +228,20 @@ impl Trainer {
 
     /// Runs one epoch over `samples` (each must be labelled).
     pub fn epoch(&mut self, samples: &[Prepared]) -> Result<EpochReport> {
+        self.epoch_with(samples, &mut |_| {})
+    }
+
+    /// Steps in an epoch over `samples`.
+    pub fn steps_per_epoch(&self, samples: usize) -> usize {
+        samples.div_ceil(self.config.batch_size)
+    }
+
+    /// [`Trainer::epoch`], calling `on_step` after every optimiser step (for progress bars).
+    pub fn epoch_with(
+        &mut self,
+        samples: &[Prepared],
+        on_step: &mut dyn FnMut(&StepReport),
+    ) -> Result<EpochReport> {
         let start = Instant::now();
         if samples.is_empty() || samples.iter().any(|s| s.labels.is_none()) {
             return Err(PvNetError::Input(
@@ -251,7 +278,8 @@ impl Trainer {
             };
             let scores = net.forward(input, self.config.stage.branch());
             let loss = weighted_nll(scores, labels, mask, self.weights.clone());
-            total += f64::from(loss.clone().into_scalar::<f32>());
+            let step_loss = f64::from(loss.clone().into_scalar::<f32>());
+            total += step_loss;
             steps += 1;
             let mut grads = loss.backward();
             let net = if self.config.stage == Stage::Fusion {
@@ -273,6 +301,12 @@ impl Trainer {
                 self.optimizer.step(lr, net, grads)
             };
             self.net = Some(net);
+            on_step(&StepReport {
+                step: steps,
+                loss: step_loss,
+                mean_loss: total / steps as f64,
+                learning_rate: lr,
+            });
         }
         let report = EpochReport {
             epoch: self.epoch,
