@@ -9,7 +9,7 @@ use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 use pvmap::core::PinholeCamera;
 use pvmap::pvnet::burn::tensor::Device;
-use pvmap::pvnet::data::{prepare, Prepared};
+use pvmap::pvnet::data::{prepare, Prepared, ResizeKind};
 use pvmap::pvnet::dataset::{load_frames, LabelledRgbdDataset, LoadOptions, NyuV2, SunRgbd};
 use pvmap::pvnet::fusion::FusionKind;
 use pvmap::pvnet::train::{evaluate, Stage, TrainConfig, Trainer};
@@ -45,6 +45,10 @@ pub struct TrainArgs {
     /// Network input size ROWSxCOLUMNS (multiples of 32).
     #[arg(long, default_value = "224x288")]
     size: String,
+    /// Colour resize to the input size: bilinear or bilateral (the paper's edge-preserving
+    /// resize). Ignored with --init (the weights' card says).
+    #[arg(long, default_value = "bilinear")]
+    resize: String,
     /// Fusion stacks: softmax (the paper's) or equal (the baseline). With --init, a different
     /// kind than the weights' replaces their fusion stacks (new ones, to train with
     /// `--stage fusion`).
@@ -233,6 +237,9 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
             let mut config = PvNetConfig::small(labels.len());
             config.input_size = parse_size(&args.size)?;
             config.fusion = fusion.unwrap_or(FusionKind::SoftmaxWeighted);
+            config.resize = ResizeKind::parse(&args.resize).with_context(|| {
+                format!("--resize {}: choose bilinear or bilateral", args.resize)
+            })?;
             (config.init(&device)?, config)
         }
     };

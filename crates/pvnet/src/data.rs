@@ -1,8 +1,8 @@
 //! Network inputs on the CPU: preprocessing of frames (and their labels), batching and the
 //! horizontal flip of image and cloud together.
 //!
-//! Preprocessing: the colour image is resized bilinearly to the network's input size and
-//! normalised with ImageNet's mean and standard deviation (what pretrained trunks expect); the
+//! Preprocessing: the colour image is resized to the network's input size ([`ResizeKind`]:
+//! bilinear, or the paper's edge-preserving bilateral resize) and normalised with ImageNet's mean and standard deviation (what pretrained trunks expect); the
 //! three point grids sample the frame's depth at the grid cells' centres (nearest pixel of the
 //! full-resolution frame), back-projected with the frame's intrinsics into the camera frame,
 //! with that pixel's colour scaled to `[−0.5, 0.5]`. Label images are resized by nearest
@@ -14,6 +14,113 @@ use pvmap_core::{is_valid_depth, LabelImage, PinholeCamera, RgbdFrame};
 use crate::layers::resize;
 use crate::net::{PointGrid, PvInput, PvNetConfig, POINT_STRIDES};
 use crate::{PvNetError, Result};
+
+/// How [`prepare`] resizes colour images to the network's input size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ResizeKind {
+    /// Bilinear interpolation with half-pixel centres.
+    #[default]
+    Bilinear,
+    /// The paper's edge-preserving resize: each output pixel is a joint-bilateral mean of the
+    /// input pixels under its footprint (a Gaussian of half the scale factor, at least half a
+    /// pixel, over a window of twice that), weighted by colour similarity to the bilinear sample
+    /// the input pixel nearest its centre (σ = 0.1 of the colour range). Flat regions come out as an area average;
+    /// across an edge, pixels of the other side barely count, so edges stay sharp instead of
+    /// blending into a band of intermediate colours.
+    Bilateral,
+}
+
+impl ResizeKind {
+    /// Parses `bilinear` or `bilateral`.
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "bilinear" => Some(Self::Bilinear),
+            "bilateral" => Some(Self::Bilateral),
+            _ => None,
+        }
+    }
+
+    /// The name [`ResizeKind::parse`] reads.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Bilinear => "bilinear",
+            Self::Bilateral => "bilateral",
+        }
+    }
+}
+
+/// Colour similarity scale of the bilateral resize, in units of the 0–1 colour range.
+const BILATERAL_SIGMA_RANGE: f32 = 0.1;
+
+/// Resizes an RGB image (`w0 × h0` pixels, 0–255) to `w × h`, channel-major in 0–1.
+pub fn resize_rgb(
+    rgb: &[[u8; 3]],
+    (w0, h0): (usize, usize),
+    (w, h): (usize, usize),
+    kind: ResizeKind,
+) -> Vec<f32> {
+    let (sx, sy) = (w0 as f64 / w as f64, h0 as f64 / h as f64);
+    let px = |yy: usize, xx: usize, c: usize| f32::from(rgb[yy * w0 + xx][c]) / 255.0;
+    let mut out = vec![0.0f32; 3 * h * w];
+    let bilinear = |fx: f64, fy: f64| -> [f32; 3] {
+        let fx = fx.clamp(0.0, (w0 - 1) as f64);
+        let fy = fy.clamp(0.0, (h0 - 1) as f64);
+        let (x0, tx) = (fx.floor() as usize, (fx - fx.floor()) as f32);
+        let (y0, ty) = (fy.floor() as usize, (fy - fy.floor()) as f32);
+        let (x1, y1) = ((x0 + 1).min(w0 - 1), (y0 + 1).min(h0 - 1));
+        std::array::from_fn(|c| {
+            let top = px(y0, x0, c) * (1.0 - tx) + px(y0, x1, c) * tx;
+            let bottom = px(y1, x0, c) * (1.0 - tx) + px(y1, x1, c) * tx;
+            top * (1.0 - ty) + bottom * ty
+        })
+    };
+    let sigma_x = (sx / 2.0).max(0.5);
+    let sigma_y = (sy / 2.0).max(0.5);
+    let inv_range = 1.0 / (2.0 * BILATERAL_SIGMA_RANGE * BILATERAL_SIGMA_RANGE);
+    for y in 0..h {
+        let fy = (y as f64 + 0.5) * sy - 0.5;
+        for x in 0..w {
+            let fx = (x as f64 + 0.5) * sx - 0.5;
+            let value = match kind {
+                ResizeKind::Bilinear => bilinear(fx, fy),
+                ResizeKind::Bilateral => {
+                    let nx = (fx.round().max(0.0) as usize).min(w0 - 1);
+                    let ny = (fy.round().max(0.0) as usize).min(h0 - 1);
+                    let centre = [px(ny, nx, 0), px(ny, nx, 1), px(ny, nx, 2)];
+                    let (rx, ry) = ((2.0 * sigma_x).ceil(), (2.0 * sigma_y).ceil());
+                    let x_lo = (fx - rx).ceil().max(0.0) as usize;
+                    let x_hi = ((fx + rx).floor() as i64).clamp(0, w0 as i64 - 1) as usize;
+                    let y_lo = (fy - ry).ceil().max(0.0) as usize;
+                    let y_hi = ((fy + ry).floor() as i64).clamp(0, h0 as i64 - 1) as usize;
+                    let (mut sum, mut total) = ([0.0f32; 3], 0.0f32);
+                    for yy in y_lo..=y_hi {
+                        let dy = (yy as f64 - fy) / sigma_y;
+                        for xx in x_lo..=x_hi {
+                            let dx = (xx as f64 - fx) / sigma_x;
+                            let c = [px(yy, xx, 0), px(yy, xx, 1), px(yy, xx, 2)];
+                            let d2: f32 = (0..3).map(|k| (c[k] - centre[k]).powi(2)).sum();
+                            let wgt =
+                                (-0.5 * (dx * dx + dy * dy)).exp() as f32 * (-d2 * inv_range).exp();
+                            for k in 0..3 {
+                                sum[k] += wgt * c[k];
+                            }
+                            total += wgt;
+                        }
+                    }
+                    if total > 0.0 {
+                        sum.map(|v| v / total)
+                    } else {
+                        centre
+                    }
+                }
+            };
+            for c in 0..3 {
+                out[c * h * w + y * w + x] = value[c];
+            }
+        }
+    }
+    out
+}
 
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const STD: [f32; 3] = [0.229, 0.224, 0.225];
@@ -69,23 +176,10 @@ pub fn prepare(
     let [h, w] = config.input_size;
     let (sx, sy) = (w0 as f64 / w as f64, h0 as f64 / h as f64);
     let rgb = frame.rgb.as_slice();
-    // Bilinear resize with half-pixel centres.
-    let mut out = vec![0.0f32; 3 * h * w];
-    for y in 0..h {
-        let fy = ((y as f64 + 0.5) * sy - 0.5).clamp(0.0, (h0 - 1) as f64);
-        let (y0, ty) = (fy.floor() as usize, (fy - fy.floor()) as f32);
-        let y1 = (y0 + 1).min(h0 - 1);
-        for x in 0..w {
-            let fx = ((x as f64 + 0.5) * sx - 0.5).clamp(0.0, (w0 - 1) as f64);
-            let (x0, tx) = (fx.floor() as usize, (fx - fx.floor()) as f32);
-            let x1 = (x0 + 1).min(w0 - 1);
-            let px = |yy: usize, xx: usize, c: usize| f32::from(rgb[yy * w0 + xx][c]);
-            for c in 0..3 {
-                let top = px(y0, x0, c) * (1.0 - tx) + px(y0, x1, c) * tx;
-                let bottom = px(y1, x0, c) * (1.0 - tx) + px(y1, x1, c) * tx;
-                let v = (top * (1.0 - ty) + bottom * ty) / 255.0;
-                out[c * h * w + y * w + x] = (v - MEAN[c]) / STD[c];
-            }
+    let mut out = resize_rgb(rgb, (w0, h0), (w, h), config.resize);
+    for (c, plane) in out.chunks_mut(h * w).enumerate() {
+        for v in plane {
+            *v = (*v - MEAN[c]) / STD[c];
         }
     }
     let nearest = |x: usize, y: usize, stride: f64| {

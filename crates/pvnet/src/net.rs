@@ -66,6 +66,8 @@ pub struct PvNetConfig {
     pub fusion: FusionKind,
     /// Network input size (rows, columns), multiples of 32 (paper: 512×512).
     pub input_size: [usize; 2],
+    /// How colour images are resized to the input size (the paper: bilateral).
+    pub resize: crate::data::ResizeKind,
 }
 
 /// Strides of the three VoxelNet samplings.
@@ -79,6 +81,7 @@ impl PvNetConfig {
             voxel: VoxelNetConfig::paper(classes),
             fusion: FusionKind::SoftmaxWeighted,
             input_size: [512, 512],
+            resize: crate::data::ResizeKind::Bilateral,
         }
     }
 
@@ -90,6 +93,7 @@ impl PvNetConfig {
             voxel: VoxelNetConfig::small(classes),
             fusion: FusionKind::SoftmaxWeighted,
             input_size: [224, 288],
+            resize: crate::data::ResizeKind::Bilinear,
         }
     }
 

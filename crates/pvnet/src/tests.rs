@@ -291,3 +291,77 @@ fn corrupt_weight_records_are_errors_not_panics() {
     });
     assert!(result.is_ok(), "loading panicked");
 }
+
+/// A `w × h` image from a function of (column, row) giving a grey level 0–255.
+fn grey_image(w: usize, h: usize, f: impl Fn(usize, usize) -> u8) -> Vec<[u8; 3]> {
+    (0..h)
+        .flat_map(|y| (0..w).map(move |x| (x, y)))
+        .map(|(x, y)| {
+            let v = f(x, y);
+            [v, v, v]
+        })
+        .collect()
+}
+
+#[test]
+fn bilateral_resize_keeps_flat_regions_and_edges_sharp() {
+    // Expect: a flat image stays flat; a step edge downsampled 4× stays two-valued with the
+    // bilateral resize while bilinear makes intermediate greys; a gentle ramp agrees with
+    // bilinear to 0.01.
+    use crate::data::{resize_rgb, ResizeKind};
+    let flat = grey_image(40, 30, |_, _| 90);
+    for kind in [ResizeKind::Bilinear, ResizeKind::Bilateral] {
+        for v in resize_rgb(&flat, (40, 30), (16, 12), kind) {
+            assert!((v - 90.0 / 255.0).abs() < 1e-6, "{kind:?}: {v}");
+        }
+    }
+    // Edge at column 30 (not aligned with the 4× grid: output column 7 straddles it).
+    let step = grey_image(64, 16, |x, _| if x < 30 { 20 } else { 230 });
+    let (lo, hi) = (20.0 / 255.0, 230.0 / 255.0);
+    let near_one = |v: f32| (v - lo).abs() < 0.05 || (v - hi).abs() < 0.05;
+    let bilateral = resize_rgb(&step, (64, 16), (16, 4), ResizeKind::Bilateral);
+    assert!(bilateral.iter().all(|&v| near_one(v)), "{bilateral:?}");
+    let bilinear = resize_rgb(&step, (64, 16), (16, 4), ResizeKind::Bilinear);
+    assert!(bilinear.iter().any(|&v| !near_one(v)), "{bilinear:?}");
+    // A ramp of one grey level a pixel.
+    let ramp = grey_image(64, 48, |x, _| (60 + x) as u8);
+    let a = resize_rgb(&ramp, (64, 48), (32, 24), ResizeKind::Bilateral);
+    let b = resize_rgb(&ramp, (64, 48), (32, 24), ResizeKind::Bilinear);
+    // Away from the left and right borders, where the bilateral window is cut.
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        let column = i % 32;
+        if (2..30).contains(&column) {
+            assert!((x - y).abs() < 0.01, "column {column}: {x} vs {y}");
+        }
+    }
+}
+
+#[test]
+fn model_cards_carry_the_resize_kind() {
+    // Expect: a card without `resize` reads as bilinear; bilateral round-trips; a bad name is
+    // refused naming the choices.
+    use crate::data::ResizeKind;
+    use crate::weights::ModelCard;
+    let mut config = PvNetConfig::small(5);
+    let card = ModelCard::describe(&config, "small", "test");
+    let mut text = toml::to_string(&card).unwrap();
+    text = text
+        .lines()
+        .filter(|l| !l.starts_with("resize"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let old: ModelCard = toml::from_str(&text).unwrap();
+    assert_eq!(old.config().unwrap().resize, ResizeKind::Bilinear);
+    config.resize = ResizeKind::Bilateral;
+    let card = ModelCard::describe(&config, "small", "test");
+    assert_eq!(card.config().unwrap().resize, ResizeKind::Bilateral);
+    let bad = ModelCard {
+        resize: "nearest".into(),
+        ..card
+    };
+    assert!(bad
+        .config()
+        .unwrap_err()
+        .to_string()
+        .contains("bilinear or bilateral"));
+}

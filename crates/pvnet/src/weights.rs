@@ -45,6 +45,14 @@ pub struct ModelCard {
     pub fusion: String,
     /// What the weights were trained on, and how.
     pub trained_on: String,
+    /// How colour images are resized to the input size: `bilinear` (the default when the card
+    /// does not say) or `bilateral`.
+    #[serde(default = "default_resize")]
+    pub resize: String,
+}
+
+fn default_resize() -> String {
+    "bilinear".into()
 }
 
 impl ModelCard {
@@ -68,6 +76,7 @@ impl ModelCard {
             }
             .into(),
             trained_on: trained_on.into(),
+            resize: config.resize.name().into(),
         }
     }
 
@@ -102,6 +111,12 @@ impl ModelCard {
                 )))
             }
         };
+        config.resize = crate::data::ResizeKind::parse(&self.resize).ok_or_else(|| {
+            PvNetError::Config(format!(
+                "resize {:?}: choose bilinear or bilateral",
+                self.resize
+            ))
+        })?;
         config.validate()?;
         Ok(config)
     }
