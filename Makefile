@@ -5,13 +5,16 @@
 #                the tests, the docs (cargo alone, no system libraries)
 #   make test-opencv - the `opencv` feature (OpenCV's ORB); needs Debian libopencv-dev, clang,
 #                libclang-dev (`make deps-opencv` installs them); CI runs it after `make test`
+#   make test-wgpu - the `wgpu` feature: burn's wgpu backend gives the CPU backend's outputs;
+#                needs a Vulkan driver (`make deps-wgpu` installs Debian's mesa-vulkan-drivers,
+#                whose software driver will do); CI runs it last
 # One cargo profile (release) builds the tests and the benchmarks.
 
 export CARGO_BUILD_JOBS ?= 2
 export CARGO_TERM_COLOR ?= never
 CARGO ?= cargo
 
-.PHONY: run test fmt clippy unit doc bench compare test-opencv deps-opencv fuzz deny
+.PHONY: run test fmt clippy unit doc bench compare test-opencv deps-opencv test-wgpu deps-wgpu fuzz deny
 
 run:
 	$(CARGO) run --release -- map
@@ -37,6 +40,13 @@ deps-opencv:
 test-opencv: deps-opencv
 	$(CARGO) clippy -p pvmap-slam -p pvmap --all-targets --release --features pvmap/opencv -- -D warnings
 	$(CARGO) test -p pvmap-slam --release --features opencv
+
+deps-wgpu:
+	@ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1 || \
+		(apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q mesa-vulkan-drivers)
+
+test-wgpu: deps-wgpu
+	$(CARGO) test -p pvmap-pvnet --release --features wgpu --test wgpu -- --nocapture
 
 bench:
 	$(CARGO) bench --bench io

@@ -1,5 +1,6 @@
 //! SUN RGB-D and NYUv2 readers on real frames (`tests/data/sunrgbd_mini`, `tests/data/nyuv2_mini`;
 //! see `tests/data/SOURCES.md`), and their errors on broken copies.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
 
@@ -58,7 +59,7 @@ fn sun_rgbd_frame_reads_with_metric_depth_intrinsics_and_labels() {
     let by_hand = (((v >> 3) | (v << 13)) & 0xFFFF) as f32 / 1000.0;
     assert_eq!(f.frame.depth_m.as_slice()[i], by_hand);
     assert!((0.81..0.82).contains(&f.valid_depth_fraction()));
-    assert!(f.labels.as_slice().iter().any(|&l| l == 1));
+    assert!(f.labels.as_slice().contains(&1));
 }
 
 #[test]

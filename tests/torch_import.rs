@@ -1,5 +1,6 @@
 //! Weights made in PyTorch load into pvmap's modules through a name map (fixtures:
 //! `tests/data/torch/`, written by `bench/make_torch_fixture.py` with PyTorch 2.15).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
 

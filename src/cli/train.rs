@@ -70,6 +70,11 @@ pub struct TrainArgs {
     /// Validate on a labelled dataset (same kinds) instead of --val-scenes.
     #[arg(long)]
     val_dataset: Option<String>,
+    /// Continue the interrupted run in --out (its checkpoint.bpk, optimizer.bpk and
+    /// trainer.toml, written after every epoch) at the stage and epoch it reached, with the same
+    /// other arguments as the first run.
+    #[arg(long)]
+    resume: bool,
     /// Dataset frames with a smaller fraction of valid depth are left out (the paper excludes
     /// frames whose depth is mostly invalid).
     #[arg(long, default_value_t = 0.5)]
@@ -213,8 +218,23 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
         Some("equal") => Some(FusionKind::EqualWeight),
         Some(other) => bail!("--fusion {other}: choose softmax or equal"),
     };
-    let (mut net, config) = match &args.init {
-        Some(path) => {
+    let resume_from = if args.resume {
+        let (stage, done) = Trainer::saved_progress(&args.out)?;
+        let (net, config, _) = weights::load(&args.out.join("checkpoint.bpk"), &device)?;
+        eprintln!(
+            "resuming {} after {done} epochs of stage {}",
+            args.out.display(),
+            stage.name()
+        );
+        Some((stage, net, config))
+    } else {
+        None
+    };
+    let resume_stage = resume_from.as_ref().map(|r| r.0);
+    let init = resume_from.map(|(_, net, config)| (net, config));
+    let (mut net, config) = match (init, &args.init) {
+        (Some(resumed), _) => resumed,
+        (None, Some(path)) => {
             let (mut net, mut config, _) = weights::load(path, &device)?;
             if let Some(kind) = fusion.filter(|&k| k != config.fusion) {
                 use pvmap::pvnet::fusion::Fusion;
@@ -233,7 +253,7 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
             );
             (net, config)
         }
-        None => {
+        (None, None) => {
             let mut config = PvNetConfig::small(labels.len());
             config.input_size = parse_size(&args.size)?;
             config.fusion = fusion.unwrap_or(FusionKind::SoftmaxWeighted);
@@ -321,13 +341,33 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
         }
     );
     let card = ModelCard::describe(&config, "small", &trained_on);
+    if let Some(stage) = resume_stage {
+        let Some(at) = stages.iter().position(|&s| s == stage) else {
+            bail!(
+                "--resume: the saved run is in stage {}, which --stage {} does not include",
+                stage.name(),
+                args.stage
+            );
+        };
+        stages.drain(..at);
+    }
     for stage in stages {
         let mut train_config = TrainConfig::paper(stage, args.epochs);
         train_config.batch_size = args.batch;
         train_config.learning_rate = args.learning_rate;
         train_config.seed = args.seed;
-        let mut trainer = Trainer::new(net, train_config, &class_w, device.clone().autodiff())?;
-        for epoch in 0..args.epochs {
+        let mut trainer = if resume_stage == Some(stage) {
+            Trainer::resume(
+                net,
+                train_config,
+                &class_w,
+                device.clone().autodiff(),
+                &args.out,
+            )?
+        } else {
+            Trainer::new(net, train_config, &class_w, device.clone().autodiff())?
+        };
+        for epoch in trainer.epochs_done()..args.epochs {
             let bar = indicatif::ProgressBar::new(trainer.steps_per_epoch(train.len()) as u64);
             bar.set_style(
                 indicatif::ProgressStyle::with_template(
@@ -365,6 +405,7 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
                 confusion.pixel_accuracy().unwrap_or(0.0)
             );
             weights::save(&current, &card, &args.out.join("checkpoint.bpk"))?;
+            trainer.save_state(&args.out)?;
         }
         net = trainer
             .net(&device)

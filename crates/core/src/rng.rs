@@ -31,6 +31,16 @@ impl Rng {
         Self::new(mix(seed ^ mix(key.wrapping_add(GOLDEN_GAMMA))))
     }
 
+    /// The generator's whole state, to save and later continue with [`Rng::from_state`].
+    pub fn state(&self) -> u64 {
+        self.state
+    }
+
+    /// A generator continuing from a saved [`Rng::state`].
+    pub fn from_state(state: u64) -> Self {
+        Self { state }
+    }
+
     /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(GOLDEN_GAMMA);

@@ -14,6 +14,7 @@
 //! probability ½ (image, labels and cloud together), and reports the mean loss; [`evaluate`]
 //! gives a validation confusion matrix.
 
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::module::Module;
@@ -23,6 +24,7 @@ use burn::optim::{GradientsParams, ModuleOptimizer, SgdConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 use pvmap_core::rng::Rng;
 use pvmap_semantics::ConfusionMatrix;
+use serde::{Deserialize, Serialize};
 
 use crate::data::{batch, Prepared};
 use crate::loss::weighted_nll;
@@ -47,6 +49,25 @@ impl Stage {
             Self::Pixel => Branch::Pixel,
             Self::Voxel => Branch::Voxel,
             Self::Fusion => Branch::Fused,
+        }
+    }
+
+    /// Parses [`Stage::name`].
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "pixel" => Some(Self::Pixel),
+            "voxel" => Some(Self::Voxel),
+            "fusion" => Some(Self::Fusion),
+            _ => None,
+        }
+    }
+
+    /// `pixel`, `voxel` or `fusion` (what `pvmap train --stage` reads).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Pixel => "pixel",
+            Self::Voxel => "voxel",
+            Self::Fusion => "fusion",
         }
     }
 }
@@ -149,6 +170,21 @@ pub struct EpochReport {
     pub learning_rate: f64,
     /// Wall seconds.
     pub seconds: f64,
+}
+
+/// File of the optimiser state in a [`Trainer::save_state`] folder.
+pub const OPTIMIZER_FILE: &str = "optimizer.bpk";
+/// File of the trainer's own state in a [`Trainer::save_state`] folder.
+pub const STATE_FILE: &str = "trainer.toml";
+
+/// `trainer.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrainerState {
+    stage: String,
+    epochs_done: usize,
+    epochs: usize,
+    rng_state: u64,
 }
 
 /// One optimiser step, as [`Trainer::epoch_with`] reports it.
@@ -316,6 +352,108 @@ impl Trainer {
         };
         self.epoch += 1;
         Ok(report)
+    }
+
+    /// Saves what resuming needs besides the network (which the caller saves with
+    /// [`crate::weights::save`] from [`Trainer::net`]): the optimiser's momentum buffers
+    /// (`dir/optimizer.bpk`, keyed by parameter ids, which weight files keep) and
+    /// `dir/trainer.toml` (the stage, epochs done, the sample-order generator).
+    pub fn save_state(&self, dir: &Path) -> Result<()> {
+        let io_error = |path: PathBuf, e: String| PvNetError::Weights { path, message: e };
+        std::fs::create_dir_all(dir).map_err(|e| io_error(dir.to_path_buf(), e.to_string()))?;
+        let optimizer = dir.join(OPTIMIZER_FILE);
+        self.optimizer.save(&optimizer).map_err(|e| {
+            io_error(
+                optimizer.clone(),
+                format!("writing the optimiser state: {e}"),
+            )
+        })?;
+        let state = TrainerState {
+            stage: self.config.stage.name().into(),
+            epochs_done: self.epoch,
+            epochs: self.config.epochs,
+            rng_state: self.rng.state(),
+        };
+        let text = toml::to_string_pretty(&state)
+            .map_err(|e| io_error(dir.join(STATE_FILE), e.to_string()))?;
+        std::fs::write(dir.join(STATE_FILE), text)
+            .map_err(|e| io_error(dir.join(STATE_FILE), e.to_string()))
+    }
+
+    /// The stage and epochs done of a [`Trainer::save_state`] folder.
+    pub fn saved_progress(dir: &Path) -> Result<(Stage, usize)> {
+        let path = dir.join(STATE_FILE);
+        let state_error = |message: String| PvNetError::Weights {
+            path: path.clone(),
+            message,
+        };
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| state_error(format!("reading the trainer state: {e}")))?;
+        let state: TrainerState = toml::from_str(&text).map_err(|e| state_error(e.to_string()))?;
+        let stage = Stage::parse(&state.stage)
+            .ok_or_else(|| state_error(format!("unknown stage {:?}", state.stage)))?;
+        Ok((stage, state.epochs_done))
+    }
+
+    /// Continues training saved by [`Trainer::save_state`]: `net` is the network saved with it
+    /// (loaded with [`crate::weights::load`]), `config` the same stage's settings. The epoch
+    /// count, learning-rate schedule position, momentum and sample order carry on where they
+    /// stopped, so an interrupted run ends where an uninterrupted one would.
+    pub fn resume(
+        net: PvNet,
+        config: TrainConfig,
+        class_weights: &[f32],
+        device: Device,
+        dir: &Path,
+    ) -> Result<Self> {
+        let state_path = dir.join(STATE_FILE);
+        let state_error = |message: String| PvNetError::Weights {
+            path: state_path.clone(),
+            message,
+        };
+        let text = std::fs::read_to_string(&state_path)
+            .map_err(|e| state_error(format!("reading the trainer state: {e}")))?;
+        let state: TrainerState = toml::from_str(&text).map_err(|e| state_error(e.to_string()))?;
+        if state.stage != config.stage.name() {
+            return Err(state_error(format!(
+                "the state is of stage {}, not {}",
+                state.stage,
+                config.stage.name()
+            )));
+        }
+        if state.epochs_done > config.epochs {
+            return Err(state_error(format!(
+                "{} epochs are done but the run has {}",
+                state.epochs_done, config.epochs
+            )));
+        }
+        let mut trainer = Self::new(net, config, class_weights, device)?;
+        let optimizer_path = dir.join(OPTIMIZER_FILE);
+        let optimizer = std::mem::replace(&mut trainer.optimizer, SgdConfig::new().init());
+        // burn's loader `expect`s parameter ids on every record tensor: a corrupt or foreign
+        // file must be an error, not a crash.
+        let loaded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            optimizer.load(&optimizer_path)
+        }));
+        trainer.optimizer = match loaded {
+            Ok(Ok(o)) => o,
+            Ok(Err(e)) => {
+                return Err(PvNetError::Weights {
+                    path: optimizer_path,
+                    message: format!("reading the optimiser state: {e}"),
+                })
+            }
+            Err(_) => {
+                return Err(PvNetError::Weights {
+                    path: optimizer_path,
+                    message: "the optimiser state is corrupt (a tensor without a parameter id)"
+                        .into(),
+                })
+            }
+        };
+        trainer.epoch = state.epochs_done;
+        trainer.rng = Rng::from_state(state.rng_state);
+        Ok(trainer)
     }
 
     /// The network as trained so far, for inference on `device`.
