@@ -8,8 +8,9 @@
 //! | [`slam`] | `pvmap-slam` | graph-based RGB-D SLAM: ORB front end, relocalisation, loop closure, pose graph |
 //! | [`semantics`] | `pvmap-semantics` | label sets, probability images, the `Segmenter` trait, the oracle, metrics |
 //! | [`map`] | `pvmap-map` | the semantic voxel map with Bayesian label fusion |
-//! | [`pvnet`] | `pvmap-pvnet` | the Pixel-Voxel network (not implemented yet) |
+//! | [`pvnet`] | `pvmap-pvnet` | the Pixel-Voxel network: model, training, weights, datasets |
 //! | [`sim`] | `pvmap-sim` | synthetic indoor worlds with exact ground truth |
+//! | [`datasets`] | `pvmap` | the synthetic worlds as a labelled RGB-D dataset |
 //! | [`pipeline`] | `pvmap` | SLAM + any segmenter + the map, with a segmentation worker |
 //! | [`pictures`] | `pvmap` | PNG pictures of a run: trajectory, rendered map, confusion |
 //!
@@ -26,6 +27,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod datasets;
 pub mod models;
 pub mod pictures;
 pub mod pipeline;

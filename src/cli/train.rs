@@ -7,10 +7,10 @@ use std::time::Instant;
 
 use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
-use pvmap::core::PinholeCamera;
+use pvmap::datasets::SyntheticRooms;
 use pvmap::pvnet::burn::tensor::Device;
 use pvmap::pvnet::data::{prepare, Prepared, ResizeKind};
-use pvmap::pvnet::dataset::{load_frames, LabelledRgbdDataset, LoadOptions, NyuV2, SunRgbd};
+use pvmap::pvnet::dataset::{load_frames_with, LabelledRgbdDataset, LoadOptions, NyuV2, SunRgbd};
 use pvmap::pvnet::fusion::FusionKind;
 use pvmap::pvnet::train::{evaluate, Stage, TrainConfig, Trainer};
 use pvmap::pvnet::weights::{self, ModelCard};
@@ -100,12 +100,14 @@ fn prepare_dataset(
     min_valid_depth: f32,
     config: &PvNetConfig,
 ) -> Result<Vec<Prepared>> {
-    use rayon::prelude::*;
     let options = LoadOptions {
         min_valid_depth,
         skip_unreadable: true,
     };
-    let loaded = load_frames(dataset, &options)?;
+    let void = dataset.label_set().void();
+    let loaded = load_frames_with(dataset, &options, |f| {
+        prepare(&f.frame, &f.camera, Some(&f.labels), void, config)
+    })?;
     if !loaded.invalid_depth.is_empty() {
         eprintln!(
             "{}: left out {} of {} frames whose depth is mostly invalid (< {:.0} % valid), e.g. {}",
@@ -119,70 +121,7 @@ fn prepare_dataset(
     for (index, error) in &loaded.unreadable {
         eprintln!("{}: left out frame {index}: {error}", dataset.name());
     }
-    let void = dataset.label_set().void();
-    loaded
-        .frames
-        .par_iter()
-        .map(|f| Ok(prepare(&f.frame, &f.camera, Some(&f.labels), void, config)?))
-        .collect()
-}
-
-/// Renders `frames` labelled frames of each named room.
-fn render_rooms(
-    names: &str,
-    frames: usize,
-    seed: u64,
-    config: &PvNetConfig,
-) -> Result<Vec<Prepared>> {
-    use pvmap::sim::{
-        generate_trajectory, render_with_sensor, ScenePreset, SynthConfig, TrajectoryKind,
-    };
-    use rayon::prelude::*;
-    let labels = LabelSet::sun_rgbd_37();
-    let mut out = Vec::new();
-    for name in names.split(',').map(str::trim).filter(|s| !s.is_empty()) {
-        let Some(preset) = ScenePreset::from_name(name) else {
-            bail!("room {name}: choose living-room, bedroom, office or random");
-        };
-        let synth = SynthConfig {
-            scene: preset,
-            seed,
-            ..SynthConfig::default()
-        };
-        let scene = preset.build(seed);
-        // Frames spread over a 900-frame loop (30 s of handheld motion).
-        let poses = generate_trajectory(
-            TrajectoryKind::Loop,
-            &scene.free_space(),
-            &scene.interior(),
-            900,
-            synth.frame_rate_hz,
-            &synth.motion,
-            seed,
-            &pvmap::sim::interior_raycast(scene.interior()),
-        );
-        let step = (poses.len() / frames.max(1)).max(1);
-        let picked: Vec<usize> = (0..poses.len()).step_by(step).take(frames).collect();
-        let camera: PinholeCamera = synth.camera;
-        let prepared: Vec<Result<Prepared>> = picked
-            .par_iter()
-            .map(|&i| {
-                let previous = poses[i.saturating_sub(1)];
-                let (rendered, frame) = render_with_sensor(&synth, &scene, &previous, &poses[i], i);
-                Ok(prepare(
-                    &frame,
-                    &camera,
-                    Some(&rendered.labels),
-                    labels.void(),
-                    config,
-                )?)
-            })
-            .collect();
-        for p in prepared {
-            out.push(p?);
-        }
-    }
-    Ok(out)
+    Ok(loaded.frames)
 }
 
 fn parse_size(text: &str) -> Result<[usize; 2]> {
@@ -282,14 +221,21 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
     let start = Instant::now();
     let train = match &train_set {
         Some(d) => prepare_dataset(d.as_ref(), args.min_valid_depth, &config)?,
-        None => render_rooms(&args.scenes, args.frames_per_scene, args.seed, &config)?,
+        None => prepare_dataset(
+            &SyntheticRooms::from_names(&args.scenes, args.frames_per_scene, args.seed)?,
+            0.0,
+            &config,
+        )?,
     };
     let val = match &val_set {
         Some(d) => prepare_dataset(d.as_ref(), args.min_valid_depth, &config)?,
-        None => render_rooms(
-            &args.val_scenes,
-            args.frames_per_scene.div_ceil(3),
-            args.seed + 1,
+        None => prepare_dataset(
+            &SyntheticRooms::from_names(
+                &args.val_scenes,
+                args.frames_per_scene.div_ceil(3),
+                args.seed + 1,
+            )?,
+            0.0,
             &config,
         )?,
     };

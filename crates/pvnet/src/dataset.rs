@@ -22,7 +22,8 @@
 //!   says)                  semantic_40/<name>.png or semantic_13/<name>.png or labels/<name>.png
 //!   camera.toml            optional intrinsics (default: NYUv2's Kinect calibration)
 //!   ```
-//! - The synthetic worlds, through the umbrella crate's `pvmap::datasets`.
+//! - The synthetic worlds: `pvmap::datasets::SyntheticRooms` in the umbrella crate (which
+//!   knows the renderer).
 //!
 //! [`load_frames`] reads a dataset and leaves out, with a count and the reason, frames whose
 //! depth is mostly invalid (the paper excludes 514 training and 558 test images of SUN RGB-D for
@@ -61,8 +62,9 @@ impl LabelledFrame {
     }
 }
 
-/// A list of labelled RGB-D frames.
-pub trait LabelledRgbdDataset {
+/// A list of labelled RGB-D frames. Frames load independently (in parallel in
+/// [`load_frames_with`]), so readers are `Send + Sync`.
+pub trait LabelledRgbdDataset: Send + Sync {
     /// The dataset's name, for messages and model cards.
     fn name(&self) -> &str;
     /// The classes of its label images.
@@ -96,11 +98,11 @@ impl Default for LoadOptions {
     }
 }
 
-/// Frames read, and those left out with why.
-#[derive(Debug, Clone, Default)]
-pub struct LoadedFrames {
-    /// The frames kept, in dataset order.
-    pub frames: Vec<LabelledFrame>,
+/// Frames read (or what was made of each), and those left out with why.
+#[derive(Debug, Clone)]
+pub struct LoadedFrames<T = LabelledFrame> {
+    /// What was kept, in dataset order.
+    pub frames: Vec<T>,
     /// Frames left out for mostly invalid depth: (name, valid fraction).
     pub invalid_depth: Vec<(String, f32)>,
     /// Frames left out because they could not be read: (index, error).
@@ -112,21 +114,51 @@ pub fn load_frames(
     dataset: &dyn LabelledRgbdDataset,
     options: &LoadOptions,
 ) -> Result<LoadedFrames> {
-    let mut out = LoadedFrames::default();
-    for index in 0..dataset.len() {
-        let frame = match dataset.load(index) {
-            Ok(f) => f,
-            Err(e) if options.skip_unreadable => {
-                out.unreadable.push((index, e.to_string()));
-                continue;
+    load_frames_with(dataset, options, Ok)
+}
+
+/// [`load_frames`], keeping `make(frame)` instead of each frame (frames load and `make` runs
+/// in parallel; only the results are held, so a large dataset need not fit in memory at full
+/// resolution). An error of `make` is returned as is.
+pub fn load_frames_with<T: Send>(
+    dataset: &dyn LabelledRgbdDataset,
+    options: &LoadOptions,
+    make: impl Fn(LabelledFrame) -> Result<T> + Sync,
+) -> Result<LoadedFrames<T>> {
+    use rayon::prelude::*;
+    enum Outcome<T> {
+        Kept(T),
+        InvalidDepth(String, f32),
+        Unreadable(usize, String),
+    }
+    let outcomes: Vec<Outcome<T>> = (0..dataset.len())
+        .into_par_iter()
+        .map(|index| {
+            let frame = match dataset.load(index) {
+                Ok(f) => f,
+                Err(e) if options.skip_unreadable => {
+                    return Ok(Outcome::Unreadable(index, e.to_string()))
+                }
+                Err(e) => return Err(e),
+            };
+            let valid = frame.valid_depth_fraction();
+            if valid < options.min_valid_depth {
+                Ok(Outcome::InvalidDepth(frame.name, valid))
+            } else {
+                Ok(Outcome::Kept(make(frame)?))
             }
-            Err(e) => return Err(e),
-        };
-        let valid = frame.valid_depth_fraction();
-        if valid < options.min_valid_depth {
-            out.invalid_depth.push((frame.name, valid));
-        } else {
-            out.frames.push(frame);
+        })
+        .collect::<Result<_>>()?;
+    let mut out = LoadedFrames {
+        frames: Vec::new(),
+        invalid_depth: Vec::new(),
+        unreadable: Vec::new(),
+    };
+    for o in outcomes {
+        match o {
+            Outcome::Kept(t) => out.frames.push(t),
+            Outcome::InvalidDepth(name, valid) => out.invalid_depth.push((name, valid)),
+            Outcome::Unreadable(index, e) => out.unreadable.push((index, e)),
         }
     }
     Ok(out)
