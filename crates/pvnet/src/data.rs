@@ -52,13 +52,20 @@ impl ResizeKind {
 /// Colour similarity scale of the bilateral resize, in units of the 0–1 colour range.
 const BILATERAL_SIGMA_RANGE: f32 = 0.1;
 
-/// Resizes an RGB image (`w0 × h0` pixels, 0–255) to `w × h`, channel-major in 0–1.
+/// Resizes an RGB image (`w0 × h0` pixels, 0–255) to `w × h`, channel-major in 0–1. Sizes
+/// must be positive and `rgb` must hold `w0 · h0` pixels.
 pub fn resize_rgb(
     rgb: &[[u8; 3]],
     (w0, h0): (usize, usize),
     (w, h): (usize, usize),
     kind: ResizeKind,
-) -> Vec<f32> {
+) -> Result<Vec<f32>> {
+    if w0 == 0 || h0 == 0 || w == 0 || h == 0 || rgb.len() != w0 * h0 {
+        return Err(PvNetError::Input(format!(
+            "cannot resize {} pixels as {w0}x{h0} to {w}x{h}",
+            rgb.len()
+        )));
+    }
     let (sx, sy) = (w0 as f64 / w as f64, h0 as f64 / h as f64);
     let px = |yy: usize, xx: usize, c: usize| f32::from(rgb[yy * w0 + xx][c]) / 255.0;
     let mut out = vec![0.0f32; 3 * h * w];
@@ -119,7 +126,7 @@ pub fn resize_rgb(
             }
         }
     }
-    out
+    Ok(out)
 }
 
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -176,7 +183,7 @@ pub fn prepare(
     let [h, w] = config.input_size;
     let (sx, sy) = (w0 as f64 / w as f64, h0 as f64 / h as f64);
     let rgb = frame.rgb.as_slice();
-    let mut out = resize_rgb(rgb, (w0, h0), (w, h), config.resize);
+    let mut out = resize_rgb(rgb, (w0, h0), (w, h), config.resize)?;
     for (c, plane) in out.chunks_mut(h * w).enumerate() {
         for v in plane {
             *v = (*v - MEAN[c]) / STD[c];

@@ -311,7 +311,7 @@ fn bilateral_resize_keeps_flat_regions_and_edges_sharp() {
     use crate::data::{resize_rgb, ResizeKind};
     let flat = grey_image(40, 30, |_, _| 90);
     for kind in [ResizeKind::Bilinear, ResizeKind::Bilateral] {
-        for v in resize_rgb(&flat, (40, 30), (16, 12), kind) {
+        for v in resize_rgb(&flat, (40, 30), (16, 12), kind).unwrap() {
             assert!((v - 90.0 / 255.0).abs() < 1e-6, "{kind:?}: {v}");
         }
     }
@@ -319,14 +319,18 @@ fn bilateral_resize_keeps_flat_regions_and_edges_sharp() {
     let step = grey_image(64, 16, |x, _| if x < 30 { 20 } else { 230 });
     let (lo, hi) = (20.0 / 255.0, 230.0 / 255.0);
     let near_one = |v: f32| (v - lo).abs() < 0.05 || (v - hi).abs() < 0.05;
-    let bilateral = resize_rgb(&step, (64, 16), (16, 4), ResizeKind::Bilateral);
+    let bilateral = resize_rgb(&step, (64, 16), (16, 4), ResizeKind::Bilateral).unwrap();
     assert!(bilateral.iter().all(|&v| near_one(v)), "{bilateral:?}");
-    let bilinear = resize_rgb(&step, (64, 16), (16, 4), ResizeKind::Bilinear);
+    let bilinear = resize_rgb(&step, (64, 16), (16, 4), ResizeKind::Bilinear).unwrap();
     assert!(bilinear.iter().any(|&v| !near_one(v)), "{bilinear:?}");
+    // Empty or inconsistent sizes are errors.
+    assert!(resize_rgb(&flat, (0, 30), (16, 12), ResizeKind::Bilateral).is_err());
+    assert!(resize_rgb(&flat, (41, 30), (16, 12), ResizeKind::Bilinear).is_err());
+    assert!(resize_rgb(&flat, (40, 30), (0, 12), ResizeKind::Bilinear).is_err());
     // A ramp of one grey level a pixel.
     let ramp = grey_image(64, 48, |x, _| (60 + x) as u8);
-    let a = resize_rgb(&ramp, (64, 48), (32, 24), ResizeKind::Bilateral);
-    let b = resize_rgb(&ramp, (64, 48), (32, 24), ResizeKind::Bilinear);
+    let a = resize_rgb(&ramp, (64, 48), (32, 24), ResizeKind::Bilateral).unwrap();
+    let b = resize_rgb(&ramp, (64, 48), (32, 24), ResizeKind::Bilinear).unwrap();
     // Away from the left and right borders, where the bilateral window is cut.
     for (i, (x, y)) in a.iter().zip(&b).enumerate() {
         let column = i % 32;
