@@ -73,7 +73,7 @@ pub struct TrainArgs {
     /// Continue the interrupted run in --out (its checkpoint.bpk, optimizer.bpk and
     /// trainer.toml, written after every epoch) at the stage and epoch it reached, with the same
     /// other arguments as the first run.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "init")]
     resume: bool,
     /// Dataset frames with a smaller fraction of valid depth are left out (the paper excludes
     /// frames whose depth is mostly invalid).
@@ -264,27 +264,19 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
         .iter()
         .map(|&w| w as f32)
         .collect();
-    let source = |set: &Option<Box<dyn LabelledRgbdDataset>>, scenes: &str| match set {
-        Some(d) => format!(
-            "{} ({})",
-            d.name(),
-            args.dataset.as_deref().unwrap_or_default()
-        ),
+    // What a source was: the dataset and its KIND:DIR, or the synthetic rooms.
+    let source = |set: &Option<Box<dyn LabelledRgbdDataset>>,
+                  spec: &Option<String>,
+                  scenes: &str| match set {
+        Some(d) => format!("{} ({})", d.name(), spec.as_deref().unwrap_or_default()),
         None => format!("pvmap synthetic rooms {scenes}"),
     };
     let trained_on = format!(
         "{} ({} frames, seed {}), validated on {}",
-        source(&train_set, &args.scenes),
+        source(&train_set, &args.dataset, &args.scenes),
         train.len(),
         args.seed,
-        match &val_set {
-            Some(d) => format!(
-                "{} ({})",
-                d.name(),
-                args.val_dataset.as_deref().unwrap_or_default()
-            ),
-            None => format!("pvmap synthetic rooms {}", args.val_scenes),
-        }
+        source(&val_set, &args.val_dataset, &args.val_scenes),
     );
     let card = ModelCard::describe(&config, "small", &trained_on);
     if let Some(stage) = resume_stage {

@@ -81,8 +81,30 @@ pub fn resize_rgb(
             top * (1.0 - ty) + bottom * ty
         })
     };
-    let sigma_x = (sx / 2.0).max(0.5);
-    let sigma_y = (sy / 2.0).max(0.5);
+    // The spatial Gaussian is separable: its taps along each axis depend only on the output
+    // column (row), so they are computed once per column (row), not once per pixel.
+    let taps = |outputs: usize, scale: f64, inputs: usize| -> Vec<(usize, Vec<f32>)> {
+        let sigma = (scale / 2.0).max(0.5);
+        let radius = (2.0 * sigma).ceil();
+        (0..outputs)
+            .map(|o| {
+                let f = (o as f64 + 0.5) * scale - 0.5;
+                let lo = (f - radius).ceil().max(0.0) as usize;
+                let hi = ((f + radius).floor() as i64).clamp(0, inputs as i64 - 1) as usize;
+                let weights = (lo..=hi)
+                    .map(|i| {
+                        let d = (i as f64 - f) / sigma;
+                        (-0.5 * d * d).exp() as f32
+                    })
+                    .collect();
+                (lo, weights)
+            })
+            .collect()
+    };
+    let (x_taps, y_taps) = match kind {
+        ResizeKind::Bilinear => (Vec::new(), Vec::new()),
+        ResizeKind::Bilateral => (taps(w, sx, w0), taps(h, sy, h0)),
+    };
     let inv_range = 1.0 / (2.0 * BILATERAL_SIGMA_RANGE * BILATERAL_SIGMA_RANGE);
     for y in 0..h {
         let fy = (y as f64 + 0.5) * sy - 0.5;
@@ -94,20 +116,13 @@ pub fn resize_rgb(
                     let nx = (fx.round().max(0.0) as usize).min(w0 - 1);
                     let ny = (fy.round().max(0.0) as usize).min(h0 - 1);
                     let centre = [px(ny, nx, 0), px(ny, nx, 1), px(ny, nx, 2)];
-                    let (rx, ry) = ((2.0 * sigma_x).ceil(), (2.0 * sigma_y).ceil());
-                    let x_lo = (fx - rx).ceil().max(0.0) as usize;
-                    let x_hi = ((fx + rx).floor() as i64).clamp(0, w0 as i64 - 1) as usize;
-                    let y_lo = (fy - ry).ceil().max(0.0) as usize;
-                    let y_hi = ((fy + ry).floor() as i64).clamp(0, h0 as i64 - 1) as usize;
+                    let ((x_lo, gx), (y_lo, gy)) = (&x_taps[x], &y_taps[y]);
                     let (mut sum, mut total) = ([0.0f32; 3], 0.0f32);
-                    for yy in y_lo..=y_hi {
-                        let dy = (yy as f64 - fy) / sigma_y;
-                        for xx in x_lo..=x_hi {
-                            let dx = (xx as f64 - fx) / sigma_x;
+                    for (yy, wy) in (*y_lo..).zip(gy) {
+                        for (xx, wx) in (*x_lo..).zip(gx) {
                             let c = [px(yy, xx, 0), px(yy, xx, 1), px(yy, xx, 2)];
                             let d2: f32 = (0..3).map(|k| (c[k] - centre[k]).powi(2)).sum();
-                            let wgt =
-                                (-0.5 * (dx * dx + dy * dy)).exp() as f32 * (-d2 * inv_range).exp();
+                            let wgt = wy * wx * (-d2 * inv_range).exp();
                             for k in 0..3 {
                                 sum[k] += wgt * c[k];
                             }

@@ -33,7 +33,7 @@ use std::path::{Path, PathBuf};
 
 use pvmap_core::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
 use pvmap_core::io::images::{read_depth_raw, read_labels, read_rgb};
-use pvmap_core::{is_valid_depth, DepthImage, LabelImage, PinholeCamera, RgbdFrame};
+use pvmap_core::{DepthImage, LabelImage, PinholeCamera, RgbdFrame};
 use pvmap_semantics::LabelSet;
 
 use crate::{PvNetError, Result};
@@ -54,11 +54,7 @@ pub struct LabelledFrame {
 impl LabelledFrame {
     /// The fraction of pixels with a valid depth.
     pub fn valid_depth_fraction(&self) -> f32 {
-        let depth = self.frame.depth_m.as_slice();
-        if depth.is_empty() {
-            return 0.0;
-        }
-        depth.iter().filter(|&&d| is_valid_depth(d)).count() as f32 / depth.len() as f32
+        self.frame.depth_m.valid_fraction() as f32
     }
 }
 
@@ -418,7 +414,11 @@ pub struct NyuV2 {
     /// (colour, depth, labels) per frame.
     frames: Vec<(PathBuf, PathBuf, PathBuf)>,
     labels: LabelSet,
-    camera: CameraFile,
+    camera: PinholeCamera,
+    /// Raw depth units per metre.
+    depth_factor: f32,
+    /// Where the intrinsics came from, for messages.
+    camera_source: &'static str,
     /// Frames of `rgb/` without depth or labels.
     incomplete: Vec<String>,
 }
@@ -448,19 +448,16 @@ impl NyuV2 {
             )
         })?;
         let camera_path = root.join(CAMERA_FILE_NAME);
-        let camera = if camera_path.is_file() {
-            CameraFile::read(&camera_path).map_err(core_error)?
+        let (camera, depth_factor, camera_source) = if camera_path.is_file() {
+            let file = CameraFile::read(&camera_path).map_err(core_error)?;
+            let camera = file.camera().map_err(core_error)?;
+            (camera, file.depth_factor, "camera.toml")
         } else {
-            let c = nyuv2_camera();
-            CameraFile {
-                fx: c.fx,
-                fy: c.fy,
-                cx: c.cx,
-                cy: c.cy,
-                width: c.width,
-                height: c.height,
-                depth_factor: None,
-            }
+            (
+                nyuv2_camera(),
+                None,
+                "NYUv2's calibration; add a camera.toml",
+            )
         };
         let mut frames = Vec::new();
         let mut incomplete = Vec::new();
@@ -487,6 +484,8 @@ impl NyuV2 {
             frames,
             labels,
             camera,
+            depth_factor: depth_factor.unwrap_or(1000.0),
+            camera_source,
             incomplete,
         })
     }
@@ -515,7 +514,7 @@ impl LabelledRgbdDataset for NyuV2 {
             .frames
             .get(index)
             .ok_or_else(|| dataset_error(&self.root, format!("no frame {index}")))?;
-        let scale = 1.0 / self.camera.depth_factor.unwrap_or(1000.0);
+        let scale = 1.0 / self.depth_factor;
         let frame = make_frame(rgb_path, depth_path, |raw| {
             raw.iter().map(|&v| f32::from(v) * scale).collect()
         })?;
@@ -528,15 +527,10 @@ impl LabelledRgbdDataset for NyuV2 {
                     frame.height(),
                     self.camera.width,
                     self.camera.height,
-                    if self.root.join(CAMERA_FILE_NAME).is_file() {
-                        "camera.toml"
-                    } else {
-                        "NYUv2's calibration; add a camera.toml"
-                    }
+                    self.camera_source
                 ),
             ));
         }
-        let camera = self.camera.camera().map_err(core_error)?;
         let labels = read_labels(label_path).map_err(core_error)?;
         check_labels(&labels, &frame, &self.labels, label_path)?;
         Ok(LabelledFrame {
@@ -546,7 +540,7 @@ impl LabelledRgbdDataset for NyuV2 {
                 .unwrap_or_default()
                 .to_string(),
             frame,
-            camera,
+            camera: self.camera,
             labels,
         })
     }

@@ -183,8 +183,22 @@ pub const STATE_FILE: &str = "trainer.toml";
 struct TrainerState {
     stage: String,
     epochs_done: usize,
-    epochs: usize,
     rng_state: u64,
+}
+
+/// Reads `dir/trainer.toml` and its stage.
+fn read_state(dir: &Path) -> Result<(Stage, TrainerState)> {
+    let path = dir.join(STATE_FILE);
+    let state_error = |message: String| PvNetError::Weights {
+        path: path.clone(),
+        message,
+    };
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| state_error(format!("reading the trainer state: {e}")))?;
+    let state: TrainerState = toml::from_str(&text).map_err(|e| state_error(e.to_string()))?;
+    let stage = Stage::parse(&state.stage)
+        .ok_or_else(|| state_error(format!("unknown stage {:?}", state.stage)))?;
+    Ok((stage, state))
 }
 
 /// One optimiser step, as [`Trainer::epoch_with`] reports it.
@@ -371,7 +385,6 @@ impl Trainer {
         let state = TrainerState {
             stage: self.config.stage.name().into(),
             epochs_done: self.epoch,
-            epochs: self.config.epochs,
             rng_state: self.rng.state(),
         };
         let text = toml::to_string_pretty(&state)
@@ -382,16 +395,7 @@ impl Trainer {
 
     /// The stage and epochs done of a [`Trainer::save_state`] folder.
     pub fn saved_progress(dir: &Path) -> Result<(Stage, usize)> {
-        let path = dir.join(STATE_FILE);
-        let state_error = |message: String| PvNetError::Weights {
-            path: path.clone(),
-            message,
-        };
-        let text = std::fs::read_to_string(&path)
-            .map_err(|e| state_error(format!("reading the trainer state: {e}")))?;
-        let state: TrainerState = toml::from_str(&text).map_err(|e| state_error(e.to_string()))?;
-        let stage = Stage::parse(&state.stage)
-            .ok_or_else(|| state_error(format!("unknown stage {:?}", state.stage)))?;
+        let (stage, state) = read_state(dir)?;
         Ok((stage, state.epochs_done))
     }
 
@@ -406,18 +410,15 @@ impl Trainer {
         device: Device,
         dir: &Path,
     ) -> Result<Self> {
-        let state_path = dir.join(STATE_FILE);
+        let (stage, state) = read_state(dir)?;
         let state_error = |message: String| PvNetError::Weights {
-            path: state_path.clone(),
+            path: dir.join(STATE_FILE),
             message,
         };
-        let text = std::fs::read_to_string(&state_path)
-            .map_err(|e| state_error(format!("reading the trainer state: {e}")))?;
-        let state: TrainerState = toml::from_str(&text).map_err(|e| state_error(e.to_string()))?;
-        if state.stage != config.stage.name() {
+        if stage != config.stage {
             return Err(state_error(format!(
                 "the state is of stage {}, not {}",
-                state.stage,
+                stage.name(),
                 config.stage.name()
             )));
         }
