@@ -83,15 +83,16 @@ def main():
         ours = json.load(f)
     print()
     print(f"| network ({args.threads} threads, median of {args.repeats}) | PyTorch {torch.__version__} ms "
-          f"| pvmap ms | pvmap ÷ PyTorch | max abs diff | max abs output |")
-    print("|---|---:|---:|---:|---:|---:|")
-    print(f"| PixelNet-{args.trunk} {args.size}×{args.size} | {pixel_s * 1e3:.1f} | {ours['pixel_ms']:.1f} "
-          f"| {ours['pixel_ms'] / (pixel_s * 1e3):.2f} | {ours['pixel_max_abs_diff']:.2e} "
-          f"| {ours['pixel_max_abs_output']:.2f} |")
-    print(f"| VoxelNet {n} points | {voxel_s * 1e3:.1f} | {ours['voxel_ms']:.1f} "
-          f"| {ours['voxel_ms'] / (voxel_s * 1e3):.2f} | {ours['voxel_max_abs_diff']:.2e} "
-          f"| {ours['voxel_max_abs_output']:.2f} |")
-
+          f"| pvmap engine ms | engine ÷ PyTorch | burn flex ms | burn ÷ PyTorch "
+          f"| max abs diff (engine / burn) | max abs output |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for name, key, ref in [(f"PixelNet-{args.trunk} {args.size}×{args.size}", "pixel", pixel_s),
+                           (f"VoxelNet {n} points", "voxel", voxel_s)]:
+        ms = ref * 1e3
+        print(f"| {name} | {ms:.1f} | {ours[key + '_ms']:.1f} | {ours[key + '_ms'] / ms:.2f} "
+              f"| {ours[key + '_burn_ms']:.1f} | {ours[key + '_burn_ms'] / ms:.2f} "
+              f"| {ours[key + '_max_abs_diff']:.2e} / {ours[key + '_burn_max_abs_diff']:.2e} "
+              f"| {ours[key + '_max_abs_output']:.2f} |")
 
 if __name__ == "__main__":
     main()

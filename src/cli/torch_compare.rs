@@ -1,5 +1,6 @@
 //! `pvmap bench pvnet --torch DIR`: PixelNet and VoxelNet with weights made in PyTorch, timed
-//! and compared with PyTorch's outputs (the folder is written by `bench/compare_pvnet.py`).
+//! and compared with PyTorch's outputs (the folder is written by `bench/compare_pvnet.py`), on
+//! pvmap's CPU inference engine (`pvmap_pvnet::infer`) and on burn's own forward.
 //!
 //! The folder holds `meta.json` (the architectures and input sizes), `pixelnet.pt` and
 //! `voxelnet.pt` (PyTorch state dicts under pvmap's module paths), the inputs and PyTorch's
@@ -14,6 +15,7 @@ use std::time::Instant;
 use anyhow::{bail, ensure, Context, Result};
 use pvmap::pvnet::backbone::BackboneKind;
 use pvmap::pvnet::burn::tensor::{Device, Tensor, TensorData};
+use pvmap::pvnet::infer::{CpuPixelNet, CpuVoxelNet};
 use pvmap::pvnet::pixelnet::PixelNetConfig;
 use pvmap::pvnet::voxelnet::VoxelNetConfig;
 use pvmap::pvnet::weights::{import_into, NameMap};
@@ -124,7 +126,7 @@ pub fn run(dir: &Path) -> Result<ExitCode> {
     let [h, w] = p.size;
     let input = read_f32(&dir.join("pixel_input.f32"), 3 * h * w)?;
     let expected = read_f32(&dir.join("pixel_output.f32"), p.classes * h * w)?;
-    let (pixel_s, out) = time(meta.repeats, || {
+    let (pixel_burn_s, out) = time(meta.repeats, || {
         let x = Tensor::<4>::from_data(TensorData::new(input.clone(), [1, 3, h, w]), &device);
         pixel
             .forward(x)
@@ -132,6 +134,9 @@ pub fn run(dir: &Path) -> Result<ExitCode> {
             .try_to_vec::<f32>()
             .map_err(|e| anyhow::anyhow!("reading PixelNet's output: {e:?}"))
     })?;
+    let (pixel_burn_diff, _) = max_abs_diff(&out, &expected);
+    let engine = CpuPixelNet::compile(&pixel)?;
+    let (pixel_s, out) = time(meta.repeats, || Ok(engine.forward(&input, [h, w])?))?;
     let (pixel_diff, pixel_scale) = max_abs_diff(&out, &expected);
 
     // VoxelNet.
@@ -153,7 +158,7 @@ pub fn run(dir: &Path) -> Result<ExitCode> {
     let points = read_f32(&dir.join("voxel_points.f32"), 6 * n)?;
     let valid = read_f32(&dir.join("voxel_valid.f32"), n)?;
     let expected = read_f32(&dir.join("voxel_output.f32"), v.classes * n)?;
-    let (voxel_s, out) = time(meta.repeats, || {
+    let (voxel_burn_s, out) = time(meta.repeats, || {
         let x = Tensor::<3>::from_data(TensorData::new(points.clone(), [1, 6, n]), &device);
         let m = Tensor::<3>::from_data(TensorData::new(valid.clone(), [1, 1, n]), &device);
         voxel
@@ -162,26 +167,36 @@ pub fn run(dir: &Path) -> Result<ExitCode> {
             .try_to_vec::<f32>()
             .map_err(|e| anyhow::anyhow!("reading VoxelNet's output: {e:?}"))
     })?;
+    let (voxel_burn_diff, _) = max_abs_diff(&out, &expected);
+    let engine = CpuVoxelNet::compile(&voxel)?;
+    let (voxel_s, out) = time(meta.repeats, || Ok(engine.point_scores(&points, &valid)?))?;
     let (voxel_diff, voxel_scale) = max_abs_diff(&out, &expected);
 
     let threads = rayon::current_num_threads();
+    let median = meta.repeats.max(1);
     println!(
-        "pvmap (burn flex, {threads} threads, median of {}): PixelNet-{} at {h}x{w} {:.1} ms, \
-         max |diff| {pixel_diff:.2e} (outputs up to {pixel_scale:.2}); VoxelNet at {n} points \
-         {:.1} ms, max |diff| {voxel_diff:.2e} (outputs up to {voxel_scale:.2})",
-        meta.repeats.max(1),
+        "pvmap ({threads} threads, median of {median}), CPU engine / burn flex: PixelNet-{} at \
+         {h}x{w} {:.1} / {:.1} ms, max |diff| {pixel_diff:.2e} / {pixel_burn_diff:.2e} (outputs \
+         up to {pixel_scale:.2}); VoxelNet at {n} points {:.1} / {:.1} ms, max |diff| \
+         {voxel_diff:.2e} / {voxel_burn_diff:.2e} (outputs up to {voxel_scale:.2})",
         p.trunk,
         pixel_s * 1e3,
-        voxel_s * 1e3
+        pixel_burn_s * 1e3,
+        voxel_s * 1e3,
+        voxel_burn_s * 1e3
     );
     let report = json!({
         "threads": threads,
         "pixel_ms": pixel_s * 1e3,
         "pixel_max_abs_diff": pixel_diff,
         "pixel_max_abs_output": pixel_scale,
+        "pixel_burn_ms": pixel_burn_s * 1e3,
+        "pixel_burn_max_abs_diff": pixel_burn_diff,
         "voxel_ms": voxel_s * 1e3,
         "voxel_max_abs_diff": voxel_diff,
         "voxel_max_abs_output": voxel_scale,
+        "voxel_burn_ms": voxel_burn_s * 1e3,
+        "voxel_burn_max_abs_diff": voxel_burn_diff,
     });
     let out_path = dir.join("pvmap.json");
     std::fs::write(&out_path, serde_json::to_string_pretty(&report)?)

@@ -68,9 +68,9 @@ pub struct Pyramid {
 
 /// A 3×3 convolution with optional batch norm, then ReLU.
 #[derive(Module, Debug)]
-struct Conv3 {
-    conv: Conv2d,
-    norm: Option<BatchNorm>,
+pub(crate) struct Conv3 {
+    pub(crate) conv: Conv2d,
+    pub(crate) norm: Option<BatchNorm>,
 }
 
 impl Conv3 {
@@ -95,7 +95,7 @@ impl Conv3 {
 /// A VGG-style trunk: five stages of 3×3 convolutions, each followed by a 2×2 max pool.
 #[derive(Module, Debug)]
 pub struct Vgg {
-    stages: Vec<Vec<Conv3>>,
+    pub(crate) stages: Vec<Vec<Conv3>>,
     pool: MaxPool2d,
 }
 

@@ -32,7 +32,7 @@ pub enum FusionKind {
 #[derive(Module, Debug)]
 pub struct Fusion {
     /// The 1×1 convolution over the concatenated maps (`None` for equal weights).
-    conv: Option<Conv2d>,
+    pub(crate) conv: Option<Conv2d>,
     inputs: usize,
 }
 

@@ -9,8 +9,8 @@ use burn::tensor::{Device, Tensor};
 /// A `k×k` convolution (stride 1, "same" padding), batch norm and ReLU.
 #[derive(Module, Debug)]
 pub struct ConvBnRelu {
-    conv: Conv2d,
-    norm: BatchNorm,
+    pub(crate) conv: Conv2d,
+    pub(crate) norm: BatchNorm,
 }
 
 impl ConvBnRelu {
@@ -34,7 +34,7 @@ impl ConvBnRelu {
 /// A 1×1 convolution producing class scores (no normalisation, no activation).
 #[derive(Module, Debug)]
 pub struct Score {
-    conv: Conv2d,
+    pub(crate) conv: Conv2d,
 }
 
 impl Score {
@@ -55,8 +55,8 @@ impl Score {
 /// A shared per-point MLP layer: a 1×1 convolution over points, batch norm and ReLU.
 #[derive(Module, Debug)]
 pub struct PointMlp {
-    conv: Conv1d,
-    norm: BatchNorm,
+    pub(crate) conv: Conv1d,
+    pub(crate) norm: BatchNorm,
 }
 
 impl PointMlp {

@@ -33,6 +33,7 @@ pub mod data;
 pub mod dataset;
 pub mod error;
 pub mod fusion;
+pub mod infer;
 pub mod layers;
 pub mod loss;
 pub mod net;

@@ -90,8 +90,8 @@ impl PixelNetConfig {
 /// Conv+BN+ReLU then a score layer on one pooled feature map.
 #[derive(Module, Debug)]
 pub struct SkipStack {
-    conv: ConvBnRelu,
-    score: Score,
+    pub(crate) conv: ConvBnRelu,
+    pub(crate) score: Score,
 }
 
 impl SkipStack {
@@ -118,12 +118,12 @@ pub struct PixelScores {
 /// The PixelNet module.
 #[derive(Module, Debug)]
 pub struct PixelNet {
-    backbone: Backbone,
-    context: Vec<ConvBnRelu>,
-    context_scores: Vec<Score>,
-    skip2: SkipStack,
-    skip3: SkipStack,
-    skip4: SkipStack,
+    pub(crate) backbone: Backbone,
+    pub(crate) context: Vec<ConvBnRelu>,
+    pub(crate) context_scores: Vec<Score>,
+    pub(crate) skip2: SkipStack,
+    pub(crate) skip3: SkipStack,
+    pub(crate) skip4: SkipStack,
 }
 
 impl PixelNet {

@@ -88,10 +88,10 @@ impl VoxelNetConfig {
 /// The VoxelNet module.
 #[derive(Module, Debug)]
 pub struct VoxelNet {
-    local: Vec<PointMlp>,
-    global: Vec<PointMlp>,
-    head: Vec<PointMlp>,
-    score: burn::nn::conv::Conv1d,
+    pub(crate) local: Vec<PointMlp>,
+    pub(crate) global: Vec<PointMlp>,
+    pub(crate) head: Vec<PointMlp>,
+    pub(crate) score: burn::nn::conv::Conv1d,
 }
 
 impl VoxelNet {

@@ -1,0 +1,926 @@
+//! A CPU inference engine for trained networks: [`CpuPixelNet`], [`CpuVoxelNet`] and
+//! [`CpuPvNet`], compiled once from the burn modules and run on plain `f32` buffers.
+//!
+//! burn's CPU backend runs each layer as its own tensor operation (im2col, GEMM, batch norm,
+//! ReLU, each through fresh buffers). For inference the layers can be compiled into something
+//! leaner, with the same arithmetic up to floating-point rounding:
+//!
+//! - **Batch norm folded** into the convolution before it (eval-mode statistics):
+//!   `w' = w·γ/√(σ²+ε)`, `b' = (b − μ)·γ/√(σ²+ε) + β`, computed in `f64`.
+//! - **Images channel-last and padded** (`(h + 2p + 1) × (w + 2p) × c`, zero borders, one spare
+//!   row). A `k×k` convolution is then `k` GEMMs on [faer]'s kernels, one per kernel row `dy`:
+//!   the `k` taps of a kernel row read `k` consecutive pixels, which in this layout are one
+//!   contiguous run of `k·c` values, so the GEMM's left side is the padded image itself viewed
+//!   with a row stride of `c` and `k·c` columns — no im2col copy. The output is computed over
+//!   the padded width and lands, shifted by `p` rows and `p` columns, exactly in the next
+//!   layer's padded layout; the `2p` wrapped columns fall on the border and are zeroed.
+//! - **Cache blocking**: the output is cut into blocks of rows, each accumulated over its `k`
+//!   GEMMs, given its bias and ReLU while in cache, one block per thread (rayon).
+//! - **VoxelNet's global feature factored out**: the first head layer sees `[local; global]`
+//!   with `global` the same for every point, so `W·[l; g] + b = W_l·l + (W_g·g + b)`; the
+//!   second term is computed once per cloud, which removes about 60 % of VoxelNet's
+//!   multiply-adds at the paper's widths.
+//!
+//! Scores come out channel-major (`classes × h × w`), as burn's `[1, classes, h, w]`. The
+//! engine covers the VGG-style trunks (VGG-16 and the small trunk); for ResNet trunks
+//! [`CpuPixelNet::compile`] returns an error and callers keep burn's forward. The tests compare
+//! every network with burn's forward on the same weights.
+
+use burn::module::Param;
+use burn::nn::conv::{Conv1d, Conv2d};
+use burn::nn::{BatchNorm, PaddingConfig1d, PaddingConfig2d};
+use burn::tensor::Tensor;
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+use crate::backbone::Backbone;
+use crate::fusion::Fusion;
+use crate::net::{PvNet, POINT_STRIDES};
+use crate::pixelnet::{PixelNet, SkipStack};
+use crate::voxelnet::VoxelNet;
+use crate::{PvNetError, Result};
+
+fn values<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
+    t.into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| PvNetError::Config(format!("reading {what}: {e:?}")))
+}
+
+fn param<const D: usize>(p: &Param<Tensor<D>>, what: &str) -> Result<Vec<f32>> {
+    values(p.val(), what)
+}
+
+/// Batch norm as a per-channel scale and shift (eval mode).
+fn norm_affine(norm: &BatchNorm, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+    let gamma = param(&norm.gamma, "batch norm gamma")?;
+    let beta = param(&norm.beta, "batch norm beta")?;
+    let mean = values(norm.running_mean.value(), "batch norm mean")?;
+    let var = values(norm.running_var.value(), "batch norm variance")?;
+    if [gamma.len(), beta.len(), mean.len(), var.len()] != [channels; 4] {
+        return Err(PvNetError::Config(format!(
+            "batch norm of {} channels after a layer of {channels}",
+            gamma.len()
+        )));
+    }
+    let scale: Vec<f64> = gamma
+        .iter()
+        .zip(&var)
+        .map(|(&g, &v)| f64::from(g) / (f64::from(v) + norm.epsilon).sqrt())
+        .collect();
+    let shift = (0..channels)
+        .map(|c| f64::from(beta[c]) - f64::from(mean[c]) * scale[c])
+        .collect();
+    Ok((scale, shift))
+}
+
+/// A `k×k` convolution (stride 1, "same" padding) with folded batch norm and optional ReLU.
+#[derive(Debug, Clone)]
+struct Conv {
+    kernel: usize,
+    cin: usize,
+    cout: usize,
+    /// Per kernel row `dy`: `(k·cin) × cout` row-major, rows ordered `(dx, ci)`.
+    rows: Vec<Vec<f32>>,
+    bias: Vec<f32>,
+    relu: bool,
+}
+
+impl Conv {
+    fn from_burn(conv: &Conv2d, norm: Option<&BatchNorm>, relu: bool) -> Result<Self> {
+        let weight = conv.weight.val();
+        let [cout, cin, kh, kw] = weight.dims();
+        let k = kh;
+        let padding_ok = match conv.padding {
+            PaddingConfig2d::Same => true,
+            PaddingConfig2d::Valid => k == 1,
+            PaddingConfig2d::Explicit(t, l, b, r) => [t, l, b, r] == [k / 2; 4],
+        };
+        if kh != kw
+            || k % 2 == 0
+            || conv.stride != [1, 1]
+            || conv.dilation != [1, 1]
+            || conv.groups != 1
+            || !padding_ok
+        {
+            return Err(PvNetError::Config(format!(
+                "the CPU engine runs square odd kernels with stride 1 and same padding; got \
+                 {kh}x{kw}, stride {:?}, dilation {:?}, groups {}",
+                conv.stride, conv.dilation, conv.groups
+            )));
+        }
+        let w = values(weight, "convolution weight")?;
+        let bias = match &conv.bias {
+            Some(b) => param(b, "convolution bias")?,
+            None => vec![0.0; cout],
+        };
+        let (scale, shift) = match norm {
+            Some(n) => norm_affine(n, cout)?,
+            None => (vec![1.0; cout], vec![0.0; cout]),
+        };
+        let rows = (0..k)
+            .map(|dy| {
+                let mut m = vec![0.0f32; k * cin * cout];
+                for dx in 0..k {
+                    for ci in 0..cin {
+                        for co in 0..cout {
+                            let v = w[((co * cin + ci) * k + dy) * k + dx];
+                            m[(dx * cin + ci) * cout + co] = (f64::from(v) * scale[co]) as f32;
+                        }
+                    }
+                }
+                m
+            })
+            .collect();
+        let bias = (0..cout)
+            .map(|co| (f64::from(bias[co]) * scale[co] + shift[co]) as f32)
+            .collect();
+        Ok(Self {
+            kernel: k,
+            cin,
+            cout,
+            rows,
+            bias,
+            relu,
+        })
+    }
+
+    /// Runs on a padded image (its padding at least `k/2`); the output has the same padding.
+    fn forward(&self, x: &Image) -> Result<Image> {
+        let half = self.kernel / 2;
+        if x.c != self.cin || x.pad < half {
+            return Err(PvNetError::Input(format!(
+                "a {k}x{k} convolution of {} channels got {} channels padded by {}",
+                self.cin,
+                x.c,
+                x.pad,
+                k = self.kernel
+            )));
+        }
+        let mut out = Image::zeros(x.h, x.w, self.cout, x.pad);
+        let wp = x.padded_width();
+        let (cin, cout) = (self.cin, self.cout);
+        // Output row r = y·wp + x (over the padded width) reads input row
+        // r + (dy + off)·wp + (dx + off) and is stored at r + pad·wp + pad.
+        let off = x.pad - half;
+        let total = x.h * wp;
+        let base = x.pad * wp + x.pad;
+        let block = (131_072 / cout).clamp(64, 4096);
+        let threads = rayon::current_num_threads().max(1);
+        let region = &mut out.data[base * cout..(base + total) * cout];
+        let run = |r0: usize, chunk: &mut [f32], par: Par| {
+            let rows = chunk.len() / cout;
+            for c in chunk.chunks_exact_mut(cout) {
+                c.copy_from_slice(&self.bias);
+            }
+            for (dy, weights) in self.rows.iter().enumerate() {
+                let start = (r0 + (dy + off) * wp + off) * cin;
+                let len = (rows - 1) * cin + self.kernel * cin;
+                let lhs = MatRef::from_row_major_slice_with_stride(
+                    &x.data[start..start + len],
+                    rows,
+                    self.kernel * cin,
+                    cin,
+                );
+                let rhs = MatRef::from_row_major_slice(weights, self.kernel * cin, cout);
+                let dst = MatMut::from_row_major_slice_mut(chunk, rows, cout);
+                matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
+            }
+            for (i, c) in chunk.chunks_exact_mut(cout).enumerate() {
+                if (r0 + i) % wp >= x.w {
+                    c.fill(0.0);
+                } else if self.relu {
+                    for v in c {
+                        *v = v.max(0.0);
+                    }
+                }
+            }
+        };
+        if total / block >= 2 * threads {
+            region
+                .par_chunks_mut(block * cout)
+                .enumerate()
+                .for_each(|(i, chunk)| run(i * block, chunk, Par::Seq));
+        } else {
+            run(0, region, Par::rayon(threads));
+        }
+        Ok(out)
+    }
+}
+
+/// A channel-last image with zero borders: `(h + 2·pad + 1) × (w + 2·pad) × c`.
+#[derive(Debug, Clone)]
+struct Image {
+    h: usize,
+    w: usize,
+    c: usize,
+    pad: usize,
+    data: Vec<f32>,
+}
+
+impl Image {
+    fn zeros(h: usize, w: usize, c: usize, pad: usize) -> Self {
+        Self {
+            h,
+            w,
+            c,
+            pad,
+            data: vec![0.0; (h + 2 * pad + 1) * (w + 2 * pad) * c],
+        }
+    }
+
+    fn padded_width(&self) -> usize {
+        self.w + 2 * self.pad
+    }
+
+    /// Pixel `(y, x)` of the unpadded image.
+    fn at(&self, y: usize, x: usize) -> usize {
+        ((y + self.pad) * self.padded_width() + x + self.pad) * self.c
+    }
+
+    /// From channel-major `c × h × w` values.
+    fn from_planes(planes: &[f32], c: usize, h: usize, w: usize, pad: usize) -> Self {
+        let mut img = Self::zeros(h, w, c, pad);
+        for y in 0..h {
+            for x in 0..w {
+                let i = img.at(y, x);
+                for (k, v) in img.data[i..i + c].iter_mut().enumerate() {
+                    *v = planes[(k * h + y) * w + x];
+                }
+            }
+        }
+        img
+    }
+
+    /// Channel-major `c × h × w` values.
+    fn to_planes(&self) -> Vec<f32> {
+        let (h, w, c) = (self.h, self.w, self.c);
+        let mut out = vec![0.0; c * h * w];
+        for y in 0..h {
+            for x in 0..w {
+                let i = self.at(y, x);
+                for (k, v) in self.data[i..i + c].iter().enumerate() {
+                    out[(k * h + y) * w + x] = *v;
+                }
+            }
+        }
+        out
+    }
+
+    /// A 2×2 max pool with stride 2 (`h`, `w` even), padded by `pad`.
+    fn max_pool(&self, pad: usize) -> Self {
+        let (h, w, c) = (self.h / 2, self.w / 2, self.c);
+        let mut out = Self::zeros(h, w, c, pad);
+        let wp = out.padded_width();
+        let rows = out.data[pad * wp * c..(pad + h) * wp * c].par_chunks_mut(wp * c);
+        rows.enumerate().for_each(|(y, row)| {
+            for x in 0..w {
+                let o = &mut row[(x + pad) * c..(x + pad + 1) * c];
+                let taps = [
+                    self.at(2 * y, 2 * x),
+                    self.at(2 * y, 2 * x + 1),
+                    self.at(2 * y + 1, 2 * x),
+                    self.at(2 * y + 1, 2 * x + 1),
+                ];
+                o.copy_from_slice(&self.data[taps[0]..taps[0] + c]);
+                for &t in &taps[1..] {
+                    for (a, &b) in o.iter_mut().zip(&self.data[t..t + c]) {
+                        *a = a.max(b);
+                    }
+                }
+            }
+        });
+        out
+    }
+
+    /// The same image with another padding.
+    fn repad(&self, pad: usize) -> Self {
+        if pad == self.pad {
+            return self.clone();
+        }
+        let mut out = Self::zeros(self.h, self.w, self.c, pad);
+        let n = self.w * self.c;
+        for y in 0..self.h {
+            let (i, o) = (self.at(y, 0), out.at(y, 0));
+            out.data[o..o + n].copy_from_slice(&self.data[i..i + n]);
+        }
+        out
+    }
+}
+
+/// Bilinear resize of channel-major `c × h × w` maps, half-pixel centres (PyTorch's and
+/// burn's `align_corners = false`).
+fn resize_planes(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
+    if from == to {
+        return p.to_vec();
+    }
+    let ([h, w], [rows, columns]) = (from, to);
+    let axis = |out: usize, n: usize| -> Vec<(usize, usize, f32)> {
+        (0..out)
+            .map(|i| {
+                let f = ((i as f64 + 0.5) * n as f64 / out as f64 - 0.5).max(0.0);
+                let i0 = (f.floor() as usize).min(n - 1);
+                let t = (f - i0 as f64).clamp(0.0, 1.0) as f32;
+                (i0, (i0 + 1).min(n - 1), t)
+            })
+            .collect()
+    };
+    let (ys, xs) = (axis(rows, h), axis(columns, w));
+    let mut out = vec![0.0f32; c * rows * columns];
+    out.par_chunks_mut(rows * columns)
+        .zip(p.par_chunks(h * w))
+        .for_each(|(o, src)| {
+            for (y, &(y0, y1, ty)) in ys.iter().enumerate() {
+                let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
+                for (x, &(x0, x1, tx)) in xs.iter().enumerate() {
+                    let top = r0[x0] + (r0[x1] - r0[x0]) * tx;
+                    let bottom = r1[x0] + (r1[x1] - r1[x0]) * tx;
+                    o[y * columns + x] = top + (bottom - top) * ty;
+                }
+            }
+        });
+    out
+}
+
+fn add_into(a: &mut [f32], b: &[f32]) {
+    for (x, y) in a.iter_mut().zip(b) {
+        *x += y;
+    }
+}
+
+/// A skip stack: Conv+BN+ReLU and a 1×1 score layer.
+#[derive(Debug, Clone)]
+struct Skip {
+    conv: Conv,
+    score: Conv,
+}
+
+impl Skip {
+    fn from_burn(s: &SkipStack) -> Result<Self> {
+        Ok(Self {
+            conv: Conv::from_burn(&s.conv.conv, Some(&s.conv.norm), true)?,
+            score: Conv::from_burn(&s.score.conv, None, false)?,
+        })
+    }
+
+    fn forward(&self, x: &Image) -> Result<Vec<f32>> {
+        Ok(self.score.forward(&self.conv.forward(x)?)?.to_planes())
+    }
+}
+
+/// PixelNet's four score maps, channel-major, at strides 32, 16, 8 and 4.
+#[derive(Debug, Clone)]
+pub struct CpuPixelScores {
+    /// Classes.
+    pub classes: usize,
+    /// The fused context score (stride 32), and its rows and columns.
+    pub context: (Vec<f32>, [usize; 2]),
+    /// The pool4 skip score (stride 16).
+    pub pool4: (Vec<f32>, [usize; 2]),
+    /// The pool3 skip score (stride 8).
+    pub pool3: (Vec<f32>, [usize; 2]),
+    /// The pool2 skip score (stride 4).
+    pub pool2: (Vec<f32>, [usize; 2]),
+}
+
+/// PixelNet compiled for the CPU engine (VGG-style trunks).
+#[derive(Debug, Clone)]
+pub struct CpuPixelNet {
+    stages: Vec<Vec<Conv>>,
+    context: Vec<Conv>,
+    context_scores: Vec<Conv>,
+    skip2: Skip,
+    skip3: Skip,
+    skip4: Skip,
+    classes: usize,
+}
+
+impl CpuPixelNet {
+    /// Compiles a PixelNet; an error for ResNet trunks (the engine runs VGG-style ones).
+    pub fn compile(net: &PixelNet) -> Result<Self> {
+        let Backbone::Vgg(vgg) = &net.backbone else {
+            return Err(PvNetError::Config(
+                "the CPU engine runs VGG-style trunks (vgg16, small), not ResNets".into(),
+            ));
+        };
+        if vgg.stages.len() != 5 {
+            return Err(PvNetError::Config(format!(
+                "a VGG trunk of {} stages (5 expected)",
+                vgg.stages.len()
+            )));
+        }
+        let stages = vgg
+            .stages
+            .iter()
+            .map(|s| {
+                s.iter()
+                    .map(|c| Conv::from_burn(&c.conv, c.norm.as_ref(), true))
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let context = net
+            .context
+            .iter()
+            .map(|l| Conv::from_burn(&l.conv, Some(&l.norm), true))
+            .collect::<Result<Vec<_>>>()?;
+        let context_scores = net
+            .context_scores
+            .iter()
+            .map(|s| Conv::from_burn(&s.conv, None, false))
+            .collect::<Result<Vec<_>>>()?;
+        let classes = context_scores.first().map(|s| s.cout).unwrap_or(0);
+        Ok(Self {
+            stages,
+            context,
+            context_scores,
+            skip2: Skip::from_burn(&net.skip2)?,
+            skip3: Skip::from_burn(&net.skip3)?,
+            skip4: Skip::from_burn(&net.skip4)?,
+            classes,
+        })
+    }
+
+    /// Classes scored.
+    pub fn classes(&self) -> usize {
+        self.classes
+    }
+
+    /// The four score maps ([`PixelNet::scores`]).
+    ///
+    /// # Shapes
+    /// - `rgb`: `3 × h × w` channel-major, `h` and `w` multiples of 32
+    pub fn scores(&self, rgb: &[f32], size: [usize; 2]) -> Result<CpuPixelScores> {
+        let [h, w] = size;
+        if h == 0 || w == 0 || h % 32 != 0 || w % 32 != 0 || rgb.len() != 3 * h * w {
+            return Err(PvNetError::Input(format!(
+                "PixelNet takes 3 x h x w colour with h, w positive multiples of 32; got {} \
+                 values for {h}x{w}",
+                rgb.len()
+            )));
+        }
+        let mut x = Image::from_planes(rgb, 3, h, w, 1);
+        let mut pools = Vec::with_capacity(5);
+        for (i, stage) in self.stages.iter().enumerate() {
+            for conv in stage {
+                x = conv.forward(&x)?;
+            }
+            let pad = if i == 4 {
+                self.context.first().map_or(1, |c| c.kernel / 2).max(1)
+            } else {
+                1
+            };
+            x = x.max_pool(pad);
+            pools.push(x.clone());
+        }
+        let size_of = |i: &Image| [i.h, i.w];
+        let (pool2, pool3, pool4, pool5) = (&pools[1], &pools[2], &pools[3], &pools[4]);
+        let mut y = pool5.clone();
+        let mut context: Option<Vec<f32>> = None;
+        for (layer, score) in self.context.iter().zip(&self.context_scores) {
+            y = layer.forward(&y.repad(layer.kernel / 2))?;
+            let s = score.forward(&y)?.to_planes();
+            match context.as_mut() {
+                Some(c) => add_into(c, &s),
+                None => context = Some(s),
+            }
+        }
+        let layers = self.context.len().max(1) as f32;
+        let mut context = context.unwrap_or_else(|| y.to_planes());
+        for v in &mut context {
+            *v /= layers;
+        }
+        Ok(CpuPixelScores {
+            classes: self.classes,
+            context: (context, size_of(&y)),
+            pool4: (self.skip4.forward(pool4)?, size_of(pool4)),
+            pool3: (self.skip3.forward(pool3)?, size_of(pool3)),
+            pool2: (self.skip2.forward(pool2)?, size_of(pool2)),
+        })
+    }
+
+    /// PixelNet alone ([`PixelNet::forward`]): `classes × h × w` scores.
+    pub fn forward(&self, rgb: &[f32], size: [usize; 2]) -> Result<Vec<f32>> {
+        let s = self.scores(rgb, size)?;
+        let c = s.classes;
+        let mut x = resize_planes(&s.context.0, c, s.context.1, s.pool4.1);
+        add_into(&mut x, &s.pool4.0);
+        let mut x = resize_planes(&x, c, s.pool4.1, s.pool3.1);
+        add_into(&mut x, &s.pool3.0);
+        let mut x = resize_planes(&x, c, s.pool3.1, s.pool2.1);
+        add_into(&mut x, &s.pool2.0);
+        Ok(resize_planes(&x, c, s.pool2.1, size))
+    }
+}
+
+/// A per-point layer: `cin × cout` row-major weights with folded batch norm.
+#[derive(Debug, Clone)]
+struct Dense {
+    cin: usize,
+    cout: usize,
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    relu: bool,
+}
+
+impl Dense {
+    fn from_burn(conv: &Conv1d, norm: Option<&BatchNorm>, relu: bool) -> Result<Self> {
+        let weight = conv.weight.val();
+        let [cout, cin, k] = weight.dims();
+        let padding_ok = matches!(
+            conv.padding,
+            PaddingConfig1d::Valid | PaddingConfig1d::Same | PaddingConfig1d::Explicit(0, 0)
+        );
+        if k != 1 || conv.stride != 1 || conv.groups != 1 || !padding_ok {
+            return Err(PvNetError::Config(format!(
+                "the CPU engine runs per-point (kernel 1) layers; got kernel {k}, stride {}",
+                conv.stride
+            )));
+        }
+        let w = values(weight, "per-point weight")?;
+        let bias = match &conv.bias {
+            Some(b) => param(b, "per-point bias")?,
+            None => vec![0.0; cout],
+        };
+        let (scale, shift) = match norm {
+            Some(n) => norm_affine(n, cout)?,
+            None => (vec![1.0; cout], vec![0.0; cout]),
+        };
+        let mut weight = vec![0.0f32; cin * cout];
+        for co in 0..cout {
+            for ci in 0..cin {
+                weight[ci * cout + co] = (f64::from(w[co * cin + ci]) * scale[co]) as f32;
+            }
+        }
+        let bias = (0..cout)
+            .map(|co| (f64::from(bias[co]) * scale[co] + shift[co]) as f32)
+            .collect();
+        Ok(Self {
+            cin,
+            cout,
+            weight,
+            bias,
+            relu,
+        })
+    }
+
+    /// `rows × cin` → `rows × cout`, single-threaded (callers parallelise over blocks).
+    fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let rows = x.len() / self.cin;
+        let mut out = Vec::with_capacity(rows * self.cout);
+        for _ in 0..rows {
+            out.extend_from_slice(&self.bias);
+        }
+        self.accumulate(&mut out, x, 0, self.cin);
+        if self.relu {
+            for v in &mut out {
+                *v = v.max(0.0);
+            }
+        }
+        out
+    }
+
+    /// `out += x · weight[first..first + cols]` for `x` of `cols` columns.
+    fn accumulate(&self, out: &mut [f32], x: &[f32], first: usize, cols: usize) {
+        let rows = x.len() / cols;
+        let lhs = MatRef::from_row_major_slice(x, rows, cols);
+        let w = &self.weight[first * self.cout..(first + cols) * self.cout];
+        let rhs = MatRef::from_row_major_slice(w, cols, self.cout);
+        let dst = MatMut::from_row_major_slice_mut(out, rows, self.cout);
+        matmul(dst, Accum::Add, lhs, rhs, 1.0f32, Par::Seq);
+    }
+}
+
+/// VoxelNet compiled for the CPU engine.
+#[derive(Debug, Clone)]
+pub struct CpuVoxelNet {
+    local: Vec<Dense>,
+    global: Vec<Dense>,
+    head: Vec<Dense>,
+    score: Dense,
+}
+
+/// Points per block: a block runs through every layer while it is in cache.
+const POINT_BLOCK: usize = 512;
+
+impl CpuVoxelNet {
+    /// Compiles a VoxelNet.
+    pub fn compile(net: &VoxelNet) -> Result<Self> {
+        let chain = |layers: &[crate::layers::PointMlp]| {
+            layers
+                .iter()
+                .map(|l| Dense::from_burn(&l.conv, Some(&l.norm), true))
+                .collect::<Result<Vec<_>>>()
+        };
+        let (local, global, head) = (chain(&net.local)?, chain(&net.global)?, chain(&net.head)?);
+        let c_local = local.last().map_or(6, |l| l.cout);
+        let c_global = global.last().map_or(c_local, |l| l.cout);
+        match head.first() {
+            Some(h) if h.cin == c_local + c_global => {}
+            _ => {
+                return Err(PvNetError::Config(format!(
+                    "VoxelNet's head must start from {c_local} local + {c_global} global channels"
+                )))
+            }
+        }
+        Ok(Self {
+            local,
+            global,
+            head,
+            score: Dense::from_burn(&net.score, None, false)?,
+        })
+    }
+
+    /// Classes scored.
+    pub fn classes(&self) -> usize {
+        self.score.cout
+    }
+
+    /// Per-point scores ([`VoxelNet::point_scores`]): `classes × n`, channel-major.
+    ///
+    /// # Shapes
+    /// - `points`: `6 × n` channel-major (x, y, z, R, G, B); `valid`: `n` (1 or 0)
+    pub fn point_scores(&self, points: &[f32], valid: &[f32]) -> Result<Vec<f32>> {
+        let n = valid.len();
+        if n == 0 || points.len() != 6 * n {
+            return Err(PvNetError::Input(format!(
+                "VoxelNet takes 6 x n points and n validity flags; got {} values and {n} flags",
+                points.len()
+            )));
+        }
+        let first_cin = self.local.first().map_or(6, |l| l.cin);
+        if first_cin != 6 {
+            return Err(PvNetError::Config(format!(
+                "VoxelNet's first layer takes {first_cin} channels, not 6"
+            )));
+        }
+        let blocks: Vec<(usize, usize)> = (0..n)
+            .step_by(POINT_BLOCK)
+            .map(|s| (s, (s + POINT_BLOCK).min(n)))
+            .collect();
+        let chain = |layers: &[Dense], mut x: Vec<f32>| {
+            for l in layers {
+                x = l.forward(&x);
+            }
+            x
+        };
+        // Pass 1: local features and each block's max of the global features (empty cells
+        // sink 1e4 below, as in burn's forward).
+        let c_local = self.local.last().map_or(6, |l| l.cout);
+        let c_global = self.global.last().map_or(c_local, |l| l.cout);
+        let pass1: Vec<(Vec<f32>, Vec<f32>)> = blocks
+            .par_iter()
+            .map(|&(s, e)| {
+                let mut x = Vec::with_capacity((e - s) * 6);
+                for i in s..e {
+                    x.extend((0..6).map(|k| points[k * n + i]));
+                }
+                let local = chain(&self.local, x);
+                let g = chain(&self.global, local.clone());
+                let mut max = vec![f32::NEG_INFINITY; c_global];
+                for (i, row) in g.chunks_exact(c_global).enumerate() {
+                    let sink = (valid[s + i] - 1.0) * 1.0e4;
+                    for (m, &v) in max.iter_mut().zip(row) {
+                        *m = m.max(v + sink);
+                    }
+                }
+                (local, max)
+            })
+            .collect();
+        let mut global = vec![f32::NEG_INFINITY; c_global];
+        for (_, m) in &pass1 {
+            for (a, &b) in global.iter_mut().zip(m) {
+                *a = a.max(b);
+            }
+        }
+        // The global feature's share of the first head layer, once per cloud.
+        let Some((first, rest)) = self.head.split_first() else {
+            return Err(PvNetError::Config("VoxelNet without head layers".into()));
+        };
+        let mut bias = first.bias.clone();
+        first.accumulate(&mut bias, &global, c_local, c_global);
+        // Pass 2: the head and the scores, per block.
+        let scores: Vec<Vec<f32>> = pass1
+            .par_iter()
+            .zip(&blocks)
+            .map(|((local, _), &(s, _))| {
+                let rows = local.len() / c_local;
+                let mut y = Vec::with_capacity(rows * first.cout);
+                for _ in 0..rows {
+                    y.extend_from_slice(&bias);
+                }
+                first.accumulate(&mut y, local, 0, c_local);
+                for v in &mut y {
+                    *v = v.max(0.0);
+                }
+                let y = chain(rest, y);
+                let mut out = self.score.forward(&y);
+                for (i, row) in out.chunks_exact_mut(self.score.cout).enumerate() {
+                    let m = valid[s + i];
+                    for v in row {
+                        *v *= m;
+                    }
+                }
+                out
+            })
+            .collect();
+        let c = self.score.cout;
+        let mut out = vec![0.0f32; c * n];
+        for (block, &(s, _)) in scores.iter().zip(&blocks) {
+            for (i, row) in block.chunks_exact(c).enumerate() {
+                for (k, &v) in row.iter().enumerate() {
+                    out[k * n + s + i] = v;
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// A fusion stack compiled for the CPU engine.
+#[derive(Debug, Clone)]
+struct CpuFusion {
+    /// `(n·c) × (n·c)` row-major (output channel, input channel) and bias; `None`: equal
+    /// weights.
+    conv: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl CpuFusion {
+    fn compile(f: &Fusion) -> Result<Self> {
+        let conv = match &f.conv {
+            Some(conv) => {
+                let [o, i, _, _] = conv.weight.dims();
+                if o != i {
+                    return Err(PvNetError::Config(format!(
+                        "a fusion convolution of {i} to {o} channels"
+                    )));
+                }
+                let w = param(&conv.weight, "fusion weight")?;
+                let b = match &conv.bias {
+                    Some(b) => param(b, "fusion bias")?,
+                    None => vec![0.0; o],
+                };
+                Some((w, b))
+            }
+            None => None,
+        };
+        Ok(Self { conv })
+    }
+
+    /// [`Fusion::forward`] on channel-major maps of `c` channels and `pixels` pixels each.
+    fn forward(&self, maps: &[&[f32]], c: usize, pixels: usize) -> Result<Vec<f32>> {
+        let n = maps.len();
+        let nc = n * c;
+        let mut out = vec![0.0f32; c * pixels];
+        match &self.conv {
+            None => {
+                for m in maps {
+                    add_into(&mut out, m);
+                }
+                for v in &mut out {
+                    *v /= n as f32;
+                }
+            }
+            Some((w, b)) => {
+                if w.len() != nc * nc {
+                    return Err(PvNetError::Input(format!(
+                        "a fusion stack of {} channels got {n} maps of {c}",
+                        b.len()
+                    )));
+                }
+                let mut stacked = Vec::with_capacity(nc * pixels);
+                for m in maps {
+                    stacked.extend_from_slice(m);
+                }
+                // logits (nc × pixels) = W (nc × nc) · stacked (nc × pixels) + b
+                let mut logits = vec![0.0f32; nc * pixels];
+                for (row, &bias) in logits.chunks_exact_mut(pixels).zip(b) {
+                    row.fill(bias);
+                }
+                matmul(
+                    MatMut::from_row_major_slice_mut(&mut logits, nc, pixels),
+                    Accum::Add,
+                    MatRef::from_row_major_slice(w, nc, nc),
+                    MatRef::from_row_major_slice(&stacked, nc, pixels),
+                    1.0f32,
+                    Par::rayon(rayon::current_num_threads().max(1)),
+                );
+                for p in 0..pixels {
+                    let max = (0..nc)
+                        .map(|k| logits[k * pixels + p])
+                        .fold(f32::MIN, f32::max);
+                    let mut sum = 0.0f32;
+                    for k in 0..nc {
+                        let e = (logits[k * pixels + p] - max).exp();
+                        logits[k * pixels + p] = e;
+                        sum += e;
+                    }
+                    let scale = c as f32 / sum;
+                    for k in 0..c {
+                        out[k * pixels + p] = (0..n)
+                            .map(|j| {
+                                stacked[(j * c + k) * pixels + p] * logits[(j * c + k) * pixels + p]
+                            })
+                            .sum::<f32>()
+                            * scale;
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// The whole Pixel-Voxel network compiled for the CPU engine.
+#[derive(Debug, Clone)]
+pub struct CpuPvNet {
+    /// PixelNet.
+    pub pixel: CpuPixelNet,
+    /// VoxelNet.
+    pub voxel: CpuVoxelNet,
+    fuse16: CpuFusion,
+    fuse8: CpuFusion,
+    fuse4: CpuFusion,
+}
+
+/// One point sampling for [`CpuPvNet::forward`]: `6 × n` points, `n` flags, the grid.
+#[derive(Debug, Clone, Copy)]
+pub struct CpuCloud<'a> {
+    /// `6 × n` channel-major (x, y, z, R, G, B).
+    pub points: &'a [f32],
+    /// `n`: 1 where the grid cell has a point.
+    pub valid: &'a [f32],
+    /// Rows and columns of the grid (`n` = rows · columns).
+    pub grid: [usize; 2],
+}
+
+impl CpuPvNet {
+    /// Compiles a Pixel-Voxel network (an error for ResNet trunks).
+    pub fn compile(net: &PvNet) -> Result<Self> {
+        let pixel = CpuPixelNet::compile(&net.pixel)?;
+        let voxel = CpuVoxelNet::compile(&net.voxel)?;
+        if pixel.classes() != voxel.classes() {
+            return Err(PvNetError::Config(format!(
+                "PixelNet scores {} classes and VoxelNet {}",
+                pixel.classes(),
+                voxel.classes()
+            )));
+        }
+        Ok(Self {
+            pixel,
+            voxel,
+            fuse16: CpuFusion::compile(&net.fuse16)?,
+            fuse8: CpuFusion::compile(&net.fuse8)?,
+            fuse4: CpuFusion::compile(&net.fuse4)?,
+        })
+    }
+
+    /// [`PvNet::forward`] for one frame: `classes × h × w` scores.
+    ///
+    /// # Shapes
+    /// - `rgb`: `3 × h × w`; `clouds`: the samplings at strides 4, 8 and 16
+    pub fn forward(
+        &self,
+        rgb: &[f32],
+        size: [usize; 2],
+        clouds: [CpuCloud<'_>; 3],
+        branch: crate::Branch,
+    ) -> Result<Vec<f32>> {
+        let c = self.pixel.classes();
+        let [h, w] = size;
+        for (cloud, stride) in clouds.iter().zip(POINT_STRIDES) {
+            let [gh, gw] = cloud.grid;
+            if gh * gw != cloud.valid.len() || gh == 0 || gw == 0 {
+                return Err(PvNetError::Input(format!(
+                    "a {gh}x{gw} point grid (stride {stride}) with {} flags",
+                    cloud.valid.len()
+                )));
+            }
+        }
+        let voxel = |cloud: &CpuCloud<'_>| self.voxel.point_scores(cloud.points, cloud.valid);
+        match branch {
+            crate::Branch::Pixel => self.pixel.forward(rgb, size),
+            crate::Branch::Voxel => {
+                let v = voxel(&clouds[0])?;
+                Ok(resize_planes(&v, c, clouds[0].grid, size))
+            }
+            crate::Branch::Fused => {
+                let s = self.pixel.scores(rgb, size)?;
+                let [c4, c8, c16] = &clouds;
+                let fuse = |f: &CpuFusion,
+                            coarse: (&[f32], [usize; 2]),
+                            skip: &(Vec<f32>, [usize; 2]),
+                            cloud: &CpuCloud<'_>|
+                 -> Result<Vec<f32>> {
+                    let at = skip.1;
+                    let up = resize_planes(coarse.0, c, coarse.1, at);
+                    let v = resize_planes(&voxel(cloud)?, c, cloud.grid, at);
+                    f.forward(&[&up, &skip.0, &v], c, at[0] * at[1])
+                };
+                let f16 = fuse(&self.fuse16, (&s.context.0, s.context.1), &s.pool4, c16)?;
+                let f8 = fuse(&self.fuse8, (&f16, s.pool4.1), &s.pool3, c8)?;
+                let f4 = fuse(&self.fuse4, (&f8, s.pool3.1), &s.pool2, c4)?;
+                Ok(resize_planes(&f4, c, s.pool2.1, [h, w]))
+            }
+        }
+    }
+}

@@ -1,0 +1,174 @@
+//! The CPU inference engine (`pvmap_pvnet::infer`) against burn's forward on the same weights.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use burn::module::{Module, ModuleMapper, Param};
+use burn::tensor::{Device, Distribution, Tensor};
+use pvmap_core::{PinholeCamera, RgbdFrame};
+use pvmap_pvnet::backbone::BackboneKind;
+use pvmap_pvnet::data::{batch, prepare, Prepared};
+use pvmap_pvnet::infer::{CpuCloud, CpuPixelNet, CpuPvNet, CpuVoxelNet};
+use pvmap_pvnet::pixelnet::PixelNetConfig;
+use pvmap_pvnet::voxelnet::VoxelNetConfig;
+use pvmap_pvnet::{Branch, PvNetConfig};
+use pvmap_semantics::LabelSet;
+use pvmap_sim::{look_pose, render, ScenePreset};
+
+/// Gives every rank-1 parameter (biases, batch-norm γ, β, running mean and variance) values
+/// in [0.5, 1.5], so the folded batch norm is far from the identity.
+struct Perturb {
+    device: Device,
+}
+
+impl ModuleMapper for Perturb {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        if D != 1 {
+            return param;
+        }
+        let device = self.device.clone();
+        param.map(|t| {
+            let dims = t.dims();
+            Tensor::random(dims, Distribution::Uniform(0.5, 1.5), &device)
+        })
+    }
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> (f32, f32) {
+    assert_eq!(a.len(), b.len());
+    let diff = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
+    let scale = b.iter().map(|y| y.abs()).fold(0.0, f32::max);
+    (diff, scale)
+}
+
+fn vec4(t: Tensor<4>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn frame(config: &PvNetConfig) -> Prepared {
+    let labels = LabelSet::sun_rgbd_37();
+    let scene = ScenePreset::LivingRoom.build(5);
+    let camera = PinholeCamera::new(80.0, 80.0, 47.5, 31.5, 96, 64).unwrap();
+    let centre = scene.free_space().centre().cast::<f64>();
+    let pose = look_pose(centre, 0.7, -0.2);
+    let r = render(&scene, &camera, &pose);
+    let frame = RgbdFrame::new(0.0, r.rgb(), r.depth_m.clone()).unwrap();
+    prepare(&frame, &camera, None, labels.void(), config).unwrap()
+}
+
+#[test]
+fn small_network_matches_burn_on_every_branch() {
+    // Expect: Pixel, Voxel and Fused scores of the compiled small model equal burn's to 1e-4
+    // of their size, with batch norm far from the identity.
+    let device = Device::flex();
+    device.seed(11);
+    let mut config = PvNetConfig::small(38);
+    config.input_size = [64, 96];
+    let net = config.init(&device).unwrap();
+    let net = net.map(&mut Perturb {
+        device: device.clone(),
+    });
+    let engine = CpuPvNet::compile(&net).unwrap();
+    let prepared = frame(&config);
+    let clouds = prepared.clouds.each_ref().map(|c| CpuCloud {
+        points: &c.points,
+        valid: &c.valid,
+        grid: c.grid,
+    });
+    for branch in [Branch::Pixel, Branch::Voxel, Branch::Fused] {
+        let (input, _) = batch(&[&prepared], &device).unwrap();
+        let expected = vec4(net.forward(input, branch));
+        let got = engine
+            .forward(&prepared.rgb, prepared.size, clouds, branch)
+            .unwrap();
+        let (diff, scale) = max_abs_diff(&got, &expected);
+        assert!(scale > 0.1, "{branch:?}: degenerate scores (max {scale})");
+        assert!(
+            diff <= 1e-4 * scale.max(1.0),
+            "{branch:?}: max |engine - burn| {diff} (scores up to {scale})"
+        );
+    }
+}
+
+#[test]
+fn vgg16_pixelnet_with_a_5x5_context_matches_burn() {
+    // Expect: the VGG-16 trunk (no batch norm) with a 5x5 context stack on a 2x2 pool5 equals
+    // burn's PixelNet forward to 1e-4 of the scores' size.
+    let device = Device::flex();
+    device.seed(12);
+    let config = PixelNetConfig {
+        backbone: BackboneKind::Vgg16,
+        classes: 5,
+        context_channels: 24,
+        context_kernel: 5,
+        context_layers: 2,
+        skip_channels: 8,
+    };
+    let net = config.init(&device).map(&mut Perturb {
+        device: device.clone(),
+    });
+    let engine = CpuPixelNet::compile(&net).unwrap();
+    let [h, w] = [64, 96];
+    let rgb = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+    let input = rgb.clone().into_data().try_to_vec::<f32>().unwrap();
+    let expected = vec4(net.forward(rgb));
+    let got = engine.forward(&input, [h, w]).unwrap();
+    let (diff, scale) = max_abs_diff(&got, &expected);
+    assert!(scale > 0.1, "degenerate scores (max {scale})");
+    assert!(
+        diff <= 1e-4 * scale.max(1.0),
+        "max diff {diff}, scale {scale}"
+    );
+}
+
+#[test]
+fn voxelnet_matches_burn_with_empty_cells_and_an_empty_cloud() {
+    // Expect: per-point scores equal burn's (1e-4 relative) for a cloud with 30 % empty cells
+    // and for one with no point at all (burn's max pool then sees only sunk features).
+    let device = Device::flex();
+    device.seed(13);
+    let net = VoxelNetConfig::small(7).init(&device).map(&mut Perturb {
+        device: device.clone(),
+    });
+    let engine = CpuVoxelNet::compile(&net).unwrap();
+    let n = 1500;
+    let points = Tensor::<3>::random([1, 6, n], Distribution::Normal(0.0, 1.0), &device);
+    let keep = Tensor::<3>::random([1, 1, n], Distribution::Uniform(0.0, 1.0), &device)
+        .greater_elem(0.3)
+        .float();
+    for valid in [keep, Tensor::<3>::zeros([1, 1, n], &device)] {
+        let p = points.clone().into_data().try_to_vec::<f32>().unwrap();
+        let v = valid.clone().into_data().try_to_vec::<f32>().unwrap();
+        let expected = net
+            .point_scores(points.clone(), valid)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let got = engine.point_scores(&p, &v).unwrap();
+        let (diff, scale) = max_abs_diff(&got, &expected);
+        assert!(
+            diff <= 1e-4 * scale.max(1.0),
+            "max diff {diff}, scale {scale}"
+        );
+    }
+}
+
+#[test]
+fn resnet_trunks_and_bad_inputs_are_errors() {
+    // Expect: a ResNet PixelNet does not compile (the engine runs VGG-style trunks); inputs of
+    // the wrong size are errors naming the sizes, not panics.
+    let device = Device::flex();
+    let resnet = PixelNetConfig::paper(BackboneKind::ResNet18, 4).init(&device);
+    let err = CpuPixelNet::compile(&resnet).unwrap_err().to_string();
+    assert!(err.contains("ResNet"), "{err}");
+    let small = CpuPixelNet::compile(&PixelNetConfig::small(4).init(&device)).unwrap();
+    let err = small.forward(&[0.0; 3 * 64 * 60], [64, 60]).unwrap_err();
+    assert!(err.to_string().contains("64x60"), "{err}");
+    let err = small.forward(&[0.0; 10], [64, 64]).unwrap_err();
+    assert!(err.to_string().contains("10 values"), "{err}");
+    let voxel = CpuVoxelNet::compile(&VoxelNetConfig::small(4).init(&device)).unwrap();
+    assert!(voxel.point_scores(&[0.0; 11], &[1.0; 2]).is_err());
+    assert!(voxel.point_scores(&[], &[]).is_err());
+}
