@@ -84,6 +84,8 @@ struct Conv {
     rows: Vec<Vec<f32>>,
     bias: Vec<f32>,
     relu: bool,
+    /// The same convolution by Winograd's algorithm, where it applies.
+    winograd: Option<Winograd>,
 }
 
 impl Conv {
@@ -118,14 +120,20 @@ impl Conv {
             Some(n) => norm_affine(n, cout)?,
             None => (vec![1.0; cout], vec![0.0; cout]),
         };
+        // Folded weights, w'[co][ci][dy][dx].
+        let folded: Vec<f64> = w
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| f64::from(v) * scale[i / (cin * k * k)])
+            .collect();
         let rows = (0..k)
             .map(|dy| {
                 let mut m = vec![0.0f32; k * cin * cout];
                 for dx in 0..k {
                     for ci in 0..cin {
                         for co in 0..cout {
-                            let v = w[((co * cin + ci) * k + dy) * k + dx];
-                            m[(dx * cin + ci) * cout + co] = (f64::from(v) * scale[co]) as f32;
+                            m[(dx * cin + ci) * cout + co] =
+                                folded[((co * cin + ci) * k + dy) * k + dx] as f32;
                         }
                     }
                 }
@@ -135,6 +143,8 @@ impl Conv {
         let bias = (0..cout)
             .map(|co| (f64::from(bias[co]) * scale[co] + shift[co]) as f32)
             .collect();
+        let winograd = (k > 1 && cin % LANES == 0 && cout % LANES == 0)
+            .then(|| Winograd::new(WINOGRAD_TILE, k, cin, cout, &folded));
         Ok(Self {
             kernel: k,
             cin,
@@ -142,6 +152,7 @@ impl Conv {
             rows,
             bias,
             relu,
+            winograd,
         })
     }
 
@@ -156,6 +167,11 @@ impl Conv {
                 x.pad,
                 k = self.kernel
             )));
+        }
+        if let Some(wg) = &self.winograd {
+            if x.h % wg.m == 0 && x.w % wg.m == 0 {
+                return Ok(self.forward_winograd(wg, x));
+            }
         }
         let mut out = Image::zeros(x.h, x.w, self.cout, x.pad);
         let wp = x.padded_width();
@@ -922,5 +938,299 @@ impl CpuPvNet {
                 Ok(resize_planes(&f4, c, s.pool2.1, [h, w]))
             }
         }
+    }
+}
+
+/// Output tile of the Winograd convolutions (`F(2×2, r×r)`).
+const WINOGRAD_TILE: usize = 2;
+
+/// Lanes of the Winograd transforms (channels per vector).
+const LANES: usize = 8;
+
+/// A Winograd `F(m×m, r×r)` convolution (Lavin and Gray): the output in `m×m` tiles, each
+/// from an `n×n` input tile (`n = m + r − 1`) as `Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A`, the products
+/// over input channels done as `n²` GEMMs. The matrices come from the Toom-Cook construction
+/// on the points `0, 1, −1, 2, −2, …` and infinity.
+#[derive(Debug, Clone)]
+struct Winograd {
+    m: usize,
+    n: usize,
+    /// `Bᵀ` (n × n) as the non-zero `(column, value)` entries of each row.
+    bt: Vec<Vec<(usize, f32)>>,
+    /// `Aᵀ` (m × n), the same way.
+    at: Vec<Vec<(usize, f32)>>,
+    /// `U = G g Gᵀ` for each of the `n²` positions: `cin × cout` row-major.
+    u: Vec<f32>,
+}
+
+/// The Toom-Cook matrices `Aᵀ` (m × n), `G` (n × r) and `Bᵀ` (n × n) of `F(m, r)`, so that the
+/// correlation `y_i = Σ_k d_{i+k} g_k` is `Aᵀ [(G g) ⊙ (Bᵀ d)]`.
+fn toom_cook(m: usize, r: usize) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Vec<f64>>) {
+    let n = m + r - 1;
+    let points: Vec<f64> = (0..n - 1)
+        .map(|j| match j {
+            0 => 0.0,
+            j if j % 2 == 1 => j.div_ceil(2) as f64,
+            j => -((j / 2) as f64),
+        })
+        .collect();
+    // Polynomial coefficients (ascending) of Π_{l ≠ skip} (x − p_l).
+    let product = |skip: Option<usize>| {
+        let mut c = vec![1.0f64];
+        for (l, &p) in points.iter().enumerate() {
+            if Some(l) == skip {
+                continue;
+            }
+            let mut next = vec![0.0; c.len() + 1];
+            for (i, &v) in c.iter().enumerate() {
+                next[i + 1] += v;
+                next[i] -= p * v;
+            }
+            c = next;
+        }
+        c.resize(n, 0.0);
+        c
+    };
+    let mut at = vec![vec![0.0; n]; m];
+    for (i, row) in at.iter_mut().enumerate() {
+        for (j, &p) in points.iter().enumerate() {
+            row[j] = p.powi(i as i32);
+        }
+        row[n - 1] = if i == m - 1 { 1.0 } else { 0.0 };
+    }
+    let mut g = vec![vec![0.0; r]; n];
+    for (j, &p) in points.iter().enumerate() {
+        let f: f64 = points
+            .iter()
+            .enumerate()
+            .filter(|&(l, _)| l != j)
+            .map(|(_, &q)| p - q)
+            .product();
+        for (k, v) in g[j].iter_mut().enumerate() {
+            *v = p.powi(k as i32) / f;
+        }
+    }
+    g[n - 1][r - 1] = 1.0;
+    let mut bt: Vec<Vec<f64>> = (0..n - 1).map(|j| product(Some(j))).collect();
+    bt.push(product(None));
+    (at, g, bt)
+}
+
+fn sparse(rows: &[Vec<f64>]) -> Vec<Vec<(usize, f32)>> {
+    rows.iter()
+        .map(|row| {
+            row.iter()
+                .enumerate()
+                .filter(|(_, v)| **v != 0.0)
+                .map(|(j, &v)| (j, v as f32))
+                .collect()
+        })
+        .collect()
+}
+
+impl Winograd {
+    /// From folded weights `w[co][ci][dy][dx]` (f64) of an `r×r` kernel.
+    fn new(m: usize, r: usize, cin: usize, cout: usize, w: &[f64]) -> Self {
+        let n = m + r - 1;
+        let (at, g, bt) = toom_cook(m, r);
+        let mut u = vec![0.0f32; n * n * cin * cout];
+        let mut tmp = vec![0.0f64; n * r];
+        for co in 0..cout {
+            for ci in 0..cin {
+                let k = &w[(co * cin + ci) * r * r..(co * cin + ci + 1) * r * r];
+                // tmp = G k (n × r), then U = tmp Gᵀ (n × n).
+                for a in 0..n {
+                    for b in 0..r {
+                        tmp[a * r + b] = (0..r).map(|c| g[a][c] * k[c * r + b]).sum();
+                    }
+                }
+                for a in 0..n {
+                    for b in 0..n {
+                        let v: f64 = (0..r).map(|c| tmp[a * r + c] * g[b][c]).sum();
+                        u[((a * n + b) * cin + ci) * cout + co] = v as f32;
+                    }
+                }
+            }
+        }
+        Self {
+            m,
+            n,
+            bt: sparse(&bt),
+            at: sparse(&at),
+            u,
+        }
+    }
+
+    /// `n×n` lanes `out = Bᵀ d B` from `d` (row-major tiles of lanes).
+    fn input_tile(&self, d: &[[f32; LANES]], out: &mut [[f32; LANES]]) {
+        let n = self.n;
+        let mut t = [[0.0f32; LANES]; 64];
+        for (i, row) in self.bt.iter().enumerate() {
+            for col in 0..n {
+                let mut acc = [0.0f32; LANES];
+                for &(a, c) in row {
+                    for (x, &y) in acc.iter_mut().zip(&d[a * n + col]) {
+                        *x += c * y;
+                    }
+                }
+                t[i * n + col] = acc;
+            }
+        }
+        for i in 0..n {
+            for (j, row) in self.bt.iter().enumerate() {
+                let mut acc = [0.0f32; LANES];
+                for &(b, c) in row {
+                    for (x, &y) in acc.iter_mut().zip(&t[i * n + b]) {
+                        *x += c * y;
+                    }
+                }
+                out[i * n + j] = acc;
+            }
+        }
+    }
+
+    /// `m×m` lanes `out = Aᵀ M A` from the `n×n` lanes `mm`.
+    fn output_tile(&self, mm: &[[f32; LANES]], out: &mut [[f32; LANES]]) {
+        let (n, m) = (self.n, self.m);
+        let mut t = [[0.0f32; LANES]; 64];
+        for (i, row) in self.at.iter().enumerate() {
+            for col in 0..n {
+                let mut acc = [0.0f32; LANES];
+                for &(a, c) in row {
+                    for (x, &y) in acc.iter_mut().zip(&mm[a * n + col]) {
+                        *x += c * y;
+                    }
+                }
+                t[i * n + col] = acc;
+            }
+        }
+        for i in 0..m {
+            for (j, row) in self.at.iter().enumerate() {
+                let mut acc = [0.0f32; LANES];
+                for &(b, c) in row {
+                    for (x, &y) in acc.iter_mut().zip(&t[i * n + b]) {
+                        *x += c * y;
+                    }
+                }
+                out[i * m + j] = acc;
+            }
+        }
+    }
+}
+
+impl Conv {
+    /// The convolution by Winograd's algorithm (`h`, `w` multiples of `m`, channels of
+    /// [`LANES`]); the same layout and result as the direct forward.
+    fn forward_winograd(&self, wg: &Winograd, x: &Image) -> Image {
+        let (m, n, nn) = (wg.m, wg.n, wg.n * wg.n);
+        let (cin, cout, pad) = (self.cin, self.cout, x.pad);
+        let off = pad - self.kernel / 2;
+        let wp = x.padded_width();
+        let (tiles_y, tiles_x) = (x.h / m, x.w / m);
+        let mut out = Image::zeros(x.h, x.w, cout, pad);
+        // Tiles `first..first + count` (raster order) into `v`: `nn × count × cin`.
+        let transform_in = |first: usize, count: usize, v: &mut [f32]| {
+            let mut d = [[0.0f32; LANES]; 64];
+            let mut o = [[0.0f32; LANES]; 64];
+            for tl in 0..count {
+                let (ty, tx) = ((first + tl) / tiles_x, (first + tl) % tiles_x);
+                for c0 in (0..cin).step_by(LANES) {
+                    for a in 0..n {
+                        for b in 0..n {
+                            let i = ((ty * m + off + a) * wp + tx * m + off + b) * cin + c0;
+                            d[a * n + b].copy_from_slice(&x.data[i..i + LANES]);
+                        }
+                    }
+                    wg.input_tile(&d[..nn], &mut o[..nn]);
+                    for (xi, lanes) in o[..nn].iter().enumerate() {
+                        let j = (xi * count + tl) * cin + c0;
+                        v[j..j + LANES].copy_from_slice(lanes);
+                    }
+                }
+            }
+        };
+        let gemm = |xi: usize, count: usize, v: &[f32], mm: &mut [f32], par: Par| {
+            matmul(
+                MatMut::from_row_major_slice_mut(mm, count, cout),
+                Accum::Replace,
+                MatRef::from_row_major_slice(
+                    &v[xi * count * cin..(xi + 1) * count * cin],
+                    count,
+                    cin,
+                ),
+                MatRef::from_row_major_slice(
+                    &wg.u[xi * cin * cout..(xi + 1) * cin * cout],
+                    cin,
+                    cout,
+                ),
+                1.0f32,
+                par,
+            );
+        };
+        // Tiles `first..first + count` from `mm` (`nn × count × cout`) into `band`, the output
+        // rows from image row `row0` on (padded rows `row0 + pad`…, all columns).
+        let transform_out =
+            |first: usize, count: usize, mm: &[f32], band: &mut [f32], row0: usize| {
+                let mut g = [[0.0f32; LANES]; 64];
+                let mut o = [[0.0f32; LANES]; 64];
+                for tl in 0..count {
+                    let (ty, tx) = ((first + tl) / tiles_x, (first + tl) % tiles_x);
+                    for c0 in (0..cout).step_by(LANES) {
+                        for (xi, lanes) in g[..nn].iter_mut().enumerate() {
+                            let j = (xi * count + tl) * cout + c0;
+                            lanes.copy_from_slice(&mm[j..j + LANES]);
+                        }
+                        wg.output_tile(&g[..nn], &mut o[..m * m]);
+                        let bias = &self.bias[c0..c0 + LANES];
+                        for a in 0..m {
+                            for b in 0..m {
+                                let i = ((ty * m + a - row0) * wp + tx * m + b + pad) * cout + c0;
+                                let dst =
+                                    band[i..i + LANES].iter_mut().zip(&o[a * m + b]).zip(bias);
+                                for ((dst, &v), &bias) in dst {
+                                    let y = v + bias;
+                                    *dst = if self.relu { y.max(0.0) } else { y };
+                                }
+                            }
+                        }
+                    }
+                }
+            };
+        let threads = rayon::current_num_threads().max(1);
+        let region = &mut out.data[pad * wp * cout..(pad + x.h) * wp * cout];
+        let tiles = tiles_y * tiles_x;
+        if tiles <= 1024 || tiles_y < 4 * threads {
+            // Few tiles: transforms in one pass, the nn GEMMs in parallel.
+            let mut v = vec![0.0f32; nn * tiles * cin];
+            let mut mm = vec![0.0f32; nn * tiles * cout];
+            transform_in(0, tiles, &mut v);
+            mm.par_chunks_mut(tiles * cout)
+                .enumerate()
+                .for_each(|(xi, chunk)| gemm(xi, tiles, &v, chunk, Par::Seq));
+            transform_out(0, tiles, &mm, region, 0);
+        } else {
+            // Bands of tile rows in parallel, each in blocks of tiles that stay in cache.
+            let rows_per_band = (tiles_y / (4 * threads)).max(1);
+            let block = (524_288 / (nn * (cin + cout))).clamp(16, 512);
+            region
+                .par_chunks_mut(rows_per_band * m * wp * cout)
+                .enumerate()
+                .for_each(|(b, band)| {
+                    let ty0 = b * rows_per_band;
+                    let ty1 = (ty0 + rows_per_band).min(tiles_y);
+                    let (start, end) = (ty0 * tiles_x, ty1 * tiles_x);
+                    let mut v = vec![0.0f32; nn * block * cin];
+                    let mut mm = vec![0.0f32; nn * block * cout];
+                    for first in (start..end).step_by(block) {
+                        let count = block.min(end - first);
+                        transform_in(first, count, &mut v);
+                        for (xi, chunk) in mm.chunks_exact_mut(count * cout).take(nn).enumerate() {
+                            gemm(xi, count, &v, chunk, Par::Seq);
+                        }
+                        transform_out(first, count, &mm, band, ty0 * m);
+                    }
+                });
+        }
+        out
     }
 }
