@@ -16,6 +16,15 @@
 //!   layer's padded layout; the `2p` wrapped columns fall on the border and are zeroed.
 //! - **Cache blocking**: the output is cut into blocks of rows, each accumulated over its `k`
 //!   GEMMs, given its bias and ReLU while in cache, one block per thread (rayon).
+//! - **Winograd convolutions** where the channels come in multiples of 8: `F(4×4, 3×3)` when 4
+//!   divides the image's rows and columns, else `F(2×2, k×k)` when 2 does (the 5×5 context
+//!   stack), else the direct path above. `F(4×4, 3×3)` needs 36 multiplies per 16 outputs and
+//!   input channel against the direct 144 (4× fewer); `F(2×2, 5×5)` 36 per 4 against 100. The
+//!   tiles' products over input channels are `n²` GEMMs (`n = m + k − 1`); the transforms run
+//!   on 8 channels at a time, in bands of tile rows (one per task) cut into blocks of tiles that
+//!   stay in cache. The transformed weights of a variant are made on its first use. Winograd
+//!   trades exactness for speed only in rounding: on PixelNet-VGG16 at 512×512 the engine and
+//!   PyTorch differ by at most 6e-5 on scores up to 20 (burn's forward: 4e-5).
 //! - **VoxelNet's global feature factored out**: the first head layer sees `[local; global]`
 //!   with `global` the same for every point, so `W·[l; g] + b = W_l·l + (W_g·g + b)`; the
 //!   second term is computed once per cloud, which removes about 60 % of VoxelNet's
@@ -33,6 +42,7 @@ use burn::tensor::Tensor;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
+use std::sync::OnceLock;
 
 use crate::backbone::Backbone;
 use crate::fusion::Fusion;
@@ -84,8 +94,11 @@ struct Conv {
     rows: Vec<Vec<f32>>,
     bias: Vec<f32>,
     relu: bool,
-    /// The same convolution by Winograd's algorithm, where it applies.
-    winograd: Option<Winograd>,
+    /// Folded weights `w'[co][ci][dy][dx]`, from which the Winograd weights are made.
+    folded: Vec<f32>,
+    /// The same convolution by Winograd's `F(4×4, 3×3)` and `F(2×2, k×k)`, made on first use
+    /// (only the variants an input size needs take memory).
+    winograd: [OnceLock<Winograd>; 2],
 }
 
 impl Conv {
@@ -143,8 +156,6 @@ impl Conv {
         let bias = (0..cout)
             .map(|co| (f64::from(bias[co]) * scale[co] + shift[co]) as f32)
             .collect();
-        let winograd = (k > 1 && cin % LANES == 0 && cout % LANES == 0)
-            .then(|| Winograd::new(WINOGRAD_TILE, k, cin, cout, &folded));
         Ok(Self {
             kernel: k,
             cin,
@@ -152,8 +163,29 @@ impl Conv {
             rows,
             bias,
             relu,
-            winograd,
+            folded: folded.iter().map(|&v| v as f32).collect(),
+            winograd: Default::default(),
         })
+    }
+
+    /// The Winograd variant for an `h × w` image: `F(4×4, 3×3)` where 4 divides both,
+    /// else `F(2×2, k×k)` where 2 does; none for 1×1 kernels or channels not in lanes.
+    fn winograd_for(&self, h: usize, w: usize) -> Option<&Winograd> {
+        let k = self.kernel;
+        if k == 1 || self.cin % LANES != 0 || self.cout % LANES != 0 {
+            return None;
+        }
+        let slot = if k == 3 && h % 4 == 0 && w % 4 == 0 {
+            (0, 4)
+        } else if h % 2 == 0 && w % 2 == 0 {
+            (1, 2)
+        } else {
+            return None;
+        };
+        let (i, m) = slot;
+        Some(
+            self.winograd[i].get_or_init(|| Winograd::new(m, k, self.cin, self.cout, &self.folded)),
+        )
     }
 
     /// Runs on a padded image (its padding at least `k/2`); the output has the same padding.
@@ -168,11 +200,15 @@ impl Conv {
                 k = self.kernel
             )));
         }
-        if let Some(wg) = &self.winograd {
-            if x.h % wg.m == 0 && x.w % wg.m == 0 {
-                return Ok(self.forward_winograd(wg, x));
-            }
-        }
+        Ok(match self.winograd_for(x.h, x.w) {
+            Some(wg) => self.forward_winograd(wg, x),
+            None => self.forward_direct(x),
+        })
+    }
+
+    /// The direct convolution: `k` GEMMs over the padded image.
+    fn forward_direct(&self, x: &Image) -> Image {
+        let half = self.kernel / 2;
         let mut out = Image::zeros(x.h, x.w, self.cout, x.pad);
         let wp = x.padded_width();
         let (cin, cout) = (self.cin, self.cout);
@@ -220,7 +256,7 @@ impl Conv {
         } else {
             run(0, region, Par::rayon(threads));
         }
-        Ok(out)
+        out
     }
 }
 
@@ -941,9 +977,6 @@ impl CpuPvNet {
     }
 }
 
-/// Output tile of the Winograd convolutions (`F(2×2, r×r)`).
-const WINOGRAD_TILE: usize = 2;
-
 /// Lanes of the Winograd transforms (channels per vector).
 const LANES: usize = 8;
 
@@ -963,9 +996,12 @@ struct Winograd {
     u: Vec<f32>,
 }
 
+/// A small dense matrix, row by row.
+type Matrix = Vec<Vec<f64>>;
+
 /// The Toom-Cook matrices `Aᵀ` (m × n), `G` (n × r) and `Bᵀ` (n × n) of `F(m, r)`, so that the
 /// correlation `y_i = Σ_k d_{i+k} g_k` is `Aᵀ [(G g) ⊙ (Bᵀ d)]`.
-fn toom_cook(m: usize, r: usize) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Vec<f64>>) {
+fn toom_cook(m: usize, r: usize) -> [Matrix; 3] {
     let n = m + r - 1;
     let points: Vec<f64> = (0..n - 1)
         .map(|j| match j {
@@ -1013,7 +1049,7 @@ fn toom_cook(m: usize, r: usize) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Vec<f64>>
     g[n - 1][r - 1] = 1.0;
     let mut bt: Vec<Vec<f64>> = (0..n - 1).map(|j| product(Some(j))).collect();
     bt.push(product(None));
-    (at, g, bt)
+    [at, g, bt]
 }
 
 fn sparse(rows: &[Vec<f64>]) -> Vec<Vec<(usize, f32)>> {
@@ -1029,10 +1065,10 @@ fn sparse(rows: &[Vec<f64>]) -> Vec<Vec<(usize, f32)>> {
 }
 
 impl Winograd {
-    /// From folded weights `w[co][ci][dy][dx]` (f64) of an `r×r` kernel.
-    fn new(m: usize, r: usize, cin: usize, cout: usize, w: &[f64]) -> Self {
+    /// From folded weights `w[co][ci][dy][dx]` of an `r×r` kernel.
+    fn new(m: usize, r: usize, cin: usize, cout: usize, w: &[f32]) -> Self {
         let n = m + r - 1;
-        let (at, g, bt) = toom_cook(m, r);
+        let [at, g, bt] = toom_cook(m, r);
         let mut u = vec![0.0f32; n * n * cin * cout];
         let mut tmp = vec![0.0f64; n * r];
         for co in 0..cout {
@@ -1041,7 +1077,7 @@ impl Winograd {
                 // tmp = G k (n × r), then U = tmp Gᵀ (n × n).
                 for a in 0..n {
                     for b in 0..r {
-                        tmp[a * r + b] = (0..r).map(|c| g[a][c] * k[c * r + b]).sum();
+                        tmp[a * r + b] = (0..r).map(|c| g[a][c] * f64::from(k[c * r + b])).sum();
                     }
                 }
                 for a in 0..n {
@@ -1232,5 +1268,168 @@ impl Conv {
                 });
         }
         out
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    /// A deterministic pseudo-random value in [-1, 1).
+    fn noise(i: usize, seed: usize) -> f32 {
+        let x = (i as u64 ^ (seed as u64) << 32).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        ((x >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+    }
+
+    fn conv(k: usize, cin: usize, cout: usize, relu: bool, seed: usize) -> Conv {
+        let folded: Vec<f32> = (0..cout * cin * k * k)
+            .map(|i| 0.3 * noise(i, seed))
+            .collect();
+        let rows = (0..k)
+            .map(|dy| {
+                let mut m = vec![0.0f32; k * cin * cout];
+                for dx in 0..k {
+                    for ci in 0..cin {
+                        for co in 0..cout {
+                            m[(dx * cin + ci) * cout + co] =
+                                folded[((co * cin + ci) * k + dy) * k + dx];
+                        }
+                    }
+                }
+                m
+            })
+            .collect();
+        Conv {
+            kernel: k,
+            cin,
+            cout,
+            rows,
+            bias: (0..cout).map(|i| noise(i, seed + 1)).collect(),
+            relu,
+            folded,
+            winograd: Default::default(),
+        }
+    }
+
+    /// The convolution by its definition, on the unpadded image.
+    fn reference(c: &Conv, x: &Image) -> Vec<f32> {
+        let (h, w, k, half) = (
+            x.h as isize,
+            x.w as isize,
+            c.kernel,
+            (c.kernel / 2) as isize,
+        );
+        let mut out = vec![0.0f32; c.cout * x.h * x.w];
+        for co in 0..c.cout {
+            for y in 0..h {
+                for xx in 0..w {
+                    let mut acc = f64::from(c.bias[co]);
+                    for ci in 0..c.cin {
+                        for dy in 0..k {
+                            for dx in 0..k {
+                                let (sy, sx) = (y + dy as isize - half, xx + dx as isize - half);
+                                if sy < 0 || sx < 0 || sy >= h || sx >= w {
+                                    continue;
+                                }
+                                let v = x.data[x.at(sy as usize, sx as usize) + ci];
+                                let wt = c.folded[((co * c.cin + ci) * k + dy) * k + dx];
+                                acc += f64::from(v) * f64::from(wt);
+                            }
+                        }
+                    }
+                    let v = acc as f32;
+                    out[(co * x.h + y as usize) * x.w + xx as usize] =
+                        if c.relu { v.max(0.0) } else { v };
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn toom_cook_matrices_compute_the_correlation() {
+        // Expect: Aᵀ[(G g) ⊙ (Bᵀ d)] equals y_i = Σ_k d_(i+k) g_k for F(2,3), F(4,3), F(2,5).
+        for (m, r) in [(2, 3), (4, 3), (2, 5)] {
+            let n = m + r - 1;
+            let [at, g, bt] = toom_cook(m, r);
+            let d: Vec<f64> = (0..n).map(|i| f64::from(noise(i, 5))).collect();
+            let k: Vec<f64> = (0..r).map(|i| f64::from(noise(i, 6))).collect();
+            let gk: Vec<f64> = g
+                .iter()
+                .map(|row| row.iter().zip(&k).map(|(a, b)| a * b).sum())
+                .collect();
+            let bd: Vec<f64> = bt
+                .iter()
+                .map(|row| row.iter().zip(&d).map(|(a, b)| a * b).sum())
+                .collect();
+            for (i, row) in at.iter().enumerate() {
+                let y: f64 = row.iter().enumerate().map(|(j, a)| a * gk[j] * bd[j]).sum();
+                let expected: f64 = (0..r).map(|t| d[i + t] * k[t]).sum();
+                assert!(
+                    (y - expected).abs() < 1e-12,
+                    "F({m},{r}) output {i}: {y} vs {expected}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn every_convolution_path_equals_the_definition() {
+        // Expect: direct, F(4x4,3x3), F(2x2,3x3) and F(2x2,5x5) convolutions, on images padded
+        // more than they need and in both execution modes, equal the textbook sum to 1e-4;
+        // borders stay zero.
+        let cases = [
+            // (k, cin, cout, h, w, pad): 12x20 takes F(4,3), 6x10 F(2,3), 5x7 the direct path.
+            (3, 8, 16, 12, 20, 1),
+            (3, 16, 8, 6, 10, 2),
+            (3, 8, 8, 5, 7, 1),
+            (5, 8, 16, 6, 8, 2),
+            (5, 8, 8, 5, 5, 3),
+            (1, 8, 5, 6, 10, 1),
+            (3, 3, 8, 8, 8, 1),
+            // Many tile rows: the band mode of the Winograd path and the blocked direct path.
+            (3, 8, 8, 200, 96, 1),
+        ];
+        for (i, &(k, cin, cout, h, w, pad)) in cases.iter().enumerate() {
+            let c = conv(k, cin, cout, i % 2 == 0, i);
+            let planes: Vec<f32> = (0..cin * h * w).map(|j| noise(j, 100 + i)).collect();
+            let x = Image::from_planes(&planes, cin, h, w, pad);
+            let y = c.forward(&x).unwrap();
+            let expected = reference(&c, &x);
+            let got = y.to_planes();
+            let diff = got
+                .iter()
+                .zip(&expected)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(diff < 1e-4, "case {i}: max diff {diff}");
+            let wp = y.padded_width();
+            let border = y.data.chunks_exact(cout).enumerate().any(|(p, v)| {
+                let (row, col) = (p / wp, p % wp);
+                let inside = (pad..pad + h).contains(&row) && (pad..pad + w).contains(&col);
+                !inside && v.iter().any(|&v| v != 0.0)
+            });
+            assert!(!border, "case {i}: a non-zero border");
+            let direct = c.forward_direct(&x).to_planes();
+            let diff = direct
+                .iter()
+                .zip(&expected)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(diff < 1e-4, "case {i} (direct): max diff {diff}");
+        }
+    }
+
+    #[test]
+    fn resize_matches_half_pixel_bilinear_by_hand() {
+        // Expect: 2 -> 4 columns gives PyTorch's align_corners=false values [a, .75a+.25b,
+        // .25a+.75b, b]; the same size is a copy.
+        let out = resize_planes(&[1.0, 5.0], 1, [1, 2], [1, 4]);
+        assert_eq!(out, vec![1.0, 2.0, 4.0, 5.0]);
+        assert_eq!(
+            resize_planes(&[1.0, 5.0], 1, [1, 2], [1, 2]),
+            vec![1.0, 5.0]
+        );
     }
 }
