@@ -536,6 +536,7 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
     use pvmap::pvnet::backbone::BackboneKind;
     use pvmap::pvnet::burn::tensor::Device;
     use pvmap::pvnet::data::{batch, prepare};
+    use pvmap::pvnet::infer::{CpuCloud, CpuPvNet};
     use pvmap::pvnet::{Branch, PvNetConfig, PvNetSegmenter};
     use pvmap::semantics::{LabelSet, Segmenter};
     let labels = LabelSet::sun_rgbd_37();
@@ -584,28 +585,53 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
     };
     let [h, w] = config.input_size;
     println!(
-        "pvmap bench pvnet: {} at {h}x{w}, burn flex backend, {} threads, median of {}",
+        "pvmap bench pvnet: {} at {h}x{w}, {} threads, median of {}; CPU engine and burn flex",
         args.model,
         rayon::current_num_threads(),
         args.repeats.max(1)
     );
+    let engine = CpuPvNet::compile(&net).ok();
+    let clouds = prepared.clouds.each_ref().map(|g| CpuCloud {
+        points: &g.points,
+        valid: &g.valid,
+        grid: g.grid,
+    });
     for branch in [Branch::Pixel, Branch::Voxel, Branch::Fused] {
-        let ms = time(&mut || {
+        let burn_ms = time(&mut || {
             if let Ok((input, _)) = batch(&[&prepared], &device) {
                 let out = net.forward(input, branch);
                 let _ = out.into_data();
             }
         });
+        let engine_ms = engine.as_ref().map(|e| {
+            time(&mut || {
+                let _ = e.forward(&prepared.rgb, prepared.size, clouds, branch);
+            })
+        });
         let note = match branch {
             Branch::Voxel => format!(" ({} points)", (h / 4) * (w / 4)),
             _ => String::new(),
         };
-        println!("{branch:?}_ms {ms:.1}{note}");
+        match engine_ms {
+            Some(ms) => println!(
+                "{branch:?}_ms {ms:.1} (engine), {burn_ms:.1} (burn), {:.2}x{note}",
+                burn_ms / ms
+            ),
+            None => println!("{branch:?}_ms {burn_ms:.1} (burn; the engine runs VGG trunks){note}"),
+        }
     }
     let mut segmenter = PvNetSegmenter::new(net, config, labels, device)?;
     let ms = time(&mut || {
         let _ = segmenter.segment(&frame, &camera);
     });
-    println!("segment_{fw}x{fh}_ms {ms:.1} ({:.2} Hz)", 1e3 / ms);
+    println!(
+        "segment_{fw}x{fh}_ms {ms:.1} ({:.2} Hz, {})",
+        1e3 / ms,
+        if segmenter.uses_engine() {
+            "engine"
+        } else {
+            "burn"
+        }
+    );
     Ok(ExitCode::SUCCESS)
 }

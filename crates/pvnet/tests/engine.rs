@@ -172,3 +172,36 @@ fn resnet_trunks_and_bad_inputs_are_errors() {
     assert!(voxel.point_scores(&[0.0; 11], &[1.0; 2]).is_err());
     assert!(voxel.point_scores(&[], &[]).is_err());
 }
+
+#[test]
+fn segmenter_on_the_engine_gives_burns_probabilities() {
+    // Expect: on the CPU device the segmenter uses the engine by default, and its
+    // probabilities equal those of burn's forward (with_engine(false)) to 1e-5.
+    use pvmap_pvnet::PvNetSegmenter;
+    use pvmap_semantics::Segmenter;
+    let device = Device::flex();
+    device.seed(14);
+    let labels = LabelSet::sun_rgbd_37();
+    let mut config = PvNetConfig::small(labels.len());
+    config.input_size = [64, 96];
+    let net = config.init(&device).unwrap().map(&mut Perturb {
+        device: device.clone(),
+    });
+    let scene = ScenePreset::Office.build(2);
+    let camera = PinholeCamera::new(80.0, 80.0, 47.5, 31.5, 96, 64).unwrap();
+    let pose = look_pose(scene.free_space().centre().cast::<f64>(), 2.0, -0.1);
+    let r = render(&scene, &camera, &pose);
+    let frame = RgbdFrame::new(0.0, r.rgb(), r.depth_m.clone()).unwrap();
+    let mut fast =
+        PvNetSegmenter::new(net.clone(), config.clone(), labels.clone(), device.clone()).unwrap();
+    assert!(fast.uses_engine());
+    let mut slow = PvNetSegmenter::new(net, config, labels, device)
+        .unwrap()
+        .with_engine(false)
+        .unwrap();
+    assert!(!slow.uses_engine());
+    let a = fast.segment(&frame, &camera).unwrap();
+    let b = slow.segment(&frame, &camera).unwrap();
+    let (diff, _) = max_abs_diff(a.as_slice(), b.as_slice());
+    assert!(diff <= 1e-5, "max probability difference {diff}");
+}
