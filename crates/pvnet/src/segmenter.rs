@@ -8,10 +8,10 @@
 //! forward); on other devices, for ResNet trunks, or after [`PvNetSegmenter::with_engine`]
 //! with `false`, it runs burn's forward.
 
-use burn::tensor::activation::softmax;
 use burn::tensor::Device;
 use pvmap_core::{PinholeCamera, RgbdFrame};
 use pvmap_semantics::{LabelSet, ProbabilityImage, Segmenter, SemanticsError};
+use rayon::prelude::*;
 
 use crate::data::{batch, prepare};
 use crate::infer::{CpuCloud, CpuPvNet};
@@ -122,49 +122,56 @@ impl Segmenter for PvNetSegmenter {
                     valid: &g.valid,
                     grid: g.grid,
                 });
-                let mut scores = engine
+                let scores = engine
                     .forward(&prepared.rgb, prepared.size, clouds, self.branch)
                     .map_err(fail)?;
                 let c = engine.pixel.classes();
-                softmax_channels(&mut scores, c);
                 (scores, c, prepared.size)
             }
             None => {
                 let input = self.prepare(frame, camera).map_err(fail)?;
                 let scores = self.net.forward(input, self.branch);
                 let [_, c, h, w] = scores.dims();
-                let p = softmax(scores, 1)
+                let p = scores
                     .into_data()
                     .try_to_vec::<f32>()
                     .map_err(|e| fail(PvNetError::Input(format!("reading scores: {e:?}"))))?;
                 (p, c, [h, w])
             }
         };
-        let data = upsample_pixel_major(&p, c, [h, w], [h0, w0]);
+        let data = upsample_pixel_major(&softmax_pixel_major(&p, c), c, [h, w], [h0, w0]);
         ProbabilityImage::new(frame.width(), frame.height(), self.labels.len(), data)
     }
 }
 
-/// Softmax over the `c` channels of channel-major `c × pixels` scores, in place.
-fn softmax_channels(scores: &mut [f32], c: usize) {
+/// Channel-major `c × pixels` scores to pixel-major probabilities (`pixels × c`, a softmax
+/// over the classes of each pixel).
+fn softmax_pixel_major(scores: &[f32], c: usize) -> Vec<f32> {
     let pixels = scores.len() / c.max(1);
-    for p in 0..pixels {
-        let max = (0..c)
-            .map(|k| scores[k * pixels + p])
-            .fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0f32;
-        for k in 0..c {
-            let e = (scores[k * pixels + p] - max).exp();
-            scores[k * pixels + p] = e;
-            sum += e;
-        }
-        for k in 0..c {
-            scores[k * pixels + p] /= sum;
-        }
-    }
+    let mut out = vec![0.0f32; pixels * c];
+    out.par_chunks_mut(c.max(1) * 256)
+        .enumerate()
+        .for_each(|(block, chunk)| {
+            for (i, pixel) in chunk.chunks_exact_mut(c).enumerate() {
+                let p = block * 256 + i;
+                for (k, v) in pixel.iter_mut().enumerate() {
+                    *v = scores[k * pixels + p];
+                }
+                let max = pixel.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mut sum = 0.0f32;
+                for v in pixel.iter_mut() {
+                    *v = (*v - max).exp();
+                    sum += *v;
+                }
+                for v in pixel.iter_mut() {
+                    *v /= sum;
+                }
+            }
+        });
+    out
 }
 
-/// Bilinear resize (half-pixel centres) of channel-major `c × h × w` values to pixel-major
+/// Bilinear resize (half-pixel centres) of pixel-major `h × w × c` values to pixel-major
 /// `rows × columns × c`.
 fn upsample_pixel_major(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
     let ([h, w], [rows, columns]) = (from, to);
@@ -178,22 +185,45 @@ fn upsample_pixel_major(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -
             .collect()
     };
     let (ys, xs) = (axis(rows, h), axis(columns, w));
-    let plane = h * w;
     let mut out = vec![0.0f32; rows * columns * c];
-    for (y, &(y0, y1, ty)) in ys.iter().enumerate() {
-        for (x, &(x0, x1, tx)) in xs.iter().enumerate() {
-            let weights = [
-                (y0 * w + x0, (1.0 - ty) * (1.0 - tx)),
-                (y0 * w + x1, (1.0 - ty) * tx),
-                (y1 * w + x0, ty * (1.0 - tx)),
-                (y1 * w + x1, ty * tx),
-            ];
-            let pixel = &mut out[(y * columns + x) * c..(y * columns + x + 1) * c];
-            for (k, value) in pixel.iter_mut().enumerate() {
-                let base = k * plane;
-                *value = weights.iter().map(|&(i, wt)| p[base + i] * wt).sum();
+    out.par_chunks_mut(columns * c)
+        .zip(&ys)
+        .for_each(|(row, &(y0, y1, ty))| {
+            for (pixel, &(x0, x1, tx)) in row.chunks_exact_mut(c).zip(&xs) {
+                let at = |y: usize, x: usize| &p[(y * w + x) * c..(y * w + x + 1) * c];
+                let taps = [
+                    (at(y0, x0), (1.0 - ty) * (1.0 - tx)),
+                    (at(y0, x1), (1.0 - ty) * tx),
+                    (at(y1, x0), ty * (1.0 - tx)),
+                    (at(y1, x1), ty * tx),
+                ];
+                for (k, value) in pixel.iter_mut().enumerate() {
+                    *value = taps.iter().map(|&(src, wt)| src[k] * wt).sum();
+                }
             }
-        }
-    }
+        });
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn probabilities_are_a_softmax_then_a_half_pixel_bilinear_resize() {
+        // Expect: scores (0, ln 3) give (1/4, 3/4), (0, 0) gives (1/2, 1/2); a 1x2 -> 1x4 resize of two
+        // pixel-major distributions blends them by 1, 3/4, 1/4, 0 as PyTorch's bilinear does.
+        let p = softmax_pixel_major(&[0.0, 0.0, 3f32.ln(), 0.0], 2);
+        let expected = [0.25, 0.75, 0.5, 0.5];
+        assert!(
+            p.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-6),
+            "{p:?}"
+        );
+        let up = upsample_pixel_major(&[1.0, 0.0, 0.0, 1.0], 2, [1, 2], [1, 4]);
+        let expected = [1.0, 0.0, 0.75, 0.25, 0.25, 0.75, 0.0, 1.0];
+        assert!(
+            up.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-6),
+            "{up:?}"
+        );
+    }
 }
