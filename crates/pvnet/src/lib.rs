@@ -7,6 +7,8 @@
 //! - [`pixelnet`]: PixelNet — trunk, context stack, skip architecture.
 //! - [`voxelnet`]: VoxelNet — PointNet-style per-point MLPs, global max pool, the reshape R.
 //! - [`fusion`]: softmax weighted fusion of any number of score maps, and equal weights.
+//! - [`infer`]: the CPU inference engine, compiled from a trained network (the same scores as
+//!   burn's forward, faster: folded batch norm, GEMMs in place, Winograd convolutions).
 //! - [`net`]: the whole network and how its three fusion stacks are wired.
 //! - [`loss`]: the class-weighted negative log-likelihood.
 //! - [`train`]: the three training stages, learning-rate policies, evaluation.
