@@ -146,9 +146,9 @@ impl Vgg {
 
 /// A convolution with batch norm (no activation), for ResNet blocks.
 #[derive(Module, Debug)]
-struct ConvBn {
-    conv: Conv2d,
-    norm: BatchNorm,
+pub(crate) struct ConvBn {
+    pub(crate) conv: Conv2d,
+    pub(crate) norm: BatchNorm,
 }
 
 impl ConvBn {
@@ -171,9 +171,9 @@ impl ConvBn {
 
 /// A residual block: basic (two 3×3) or bottleneck (1×1, 3×3, 1×1 with 4× expansion).
 #[derive(Module, Debug)]
-struct Block {
-    convs: Vec<ConvBn>,
-    downsample: Option<ConvBn>,
+pub(crate) struct Block {
+    pub(crate) convs: Vec<ConvBn>,
+    pub(crate) downsample: Option<ConvBn>,
 }
 
 impl Block {
@@ -222,9 +222,9 @@ impl Block {
 /// A ResNet trunk without its classifier.
 #[derive(Module, Debug)]
 pub struct ResNet {
-    stem: ConvBn,
+    pub(crate) stem: ConvBn,
     pool: MaxPool2d,
-    layers: Vec<Vec<Block>>,
+    pub(crate) layers: Vec<Vec<Block>>,
 }
 
 impl ResNet {

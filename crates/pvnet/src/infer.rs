@@ -30,9 +30,10 @@
 //!   second term is computed once per cloud, which removes about 60 % of VoxelNet's
 //!   multiply-adds at the paper's widths.
 //!
-//! Scores come out channel-major (`classes × h × w`), as burn's `[1, classes, h, w]`. The
-//! engine covers the VGG-style trunks (VGG-16 and the small trunk); for ResNet trunks
-//! [`CpuPixelNet::compile`] returns an error and callers keep burn's forward. The tests compare
+//! Scores come out channel-major (`classes × h × w`), as burn's `[1, classes, h, w]`. Every
+//! trunk compiles: VGG-16 and the small trunk, and the ResNets (their stride-2 convolutions as
+//! one GEMM per output row and kernel row over the input viewed with a row stride of `2·c`,
+//! the residual sum and ReLU in one pass). The tests compare
 //! every network with burn's forward on the same weights.
 
 use burn::module::Param;
@@ -94,6 +95,8 @@ struct Conv {
     rows: Vec<Vec<f32>>,
     bias: Vec<f32>,
     relu: bool,
+    /// 1 or 2 (ResNets' down-sampling convolutions).
+    stride: usize,
     /// Folded weights `w'[co][ci][dy][dx]`, from which the Winograd weights are made.
     folded: Vec<f32>,
     /// The same convolution by Winograd's `F(4×4, 3×3)` and `F(2×2, k×k)`, made on first use
@@ -113,14 +116,14 @@ impl Conv {
         };
         if kh != kw
             || k % 2 == 0
-            || conv.stride != [1, 1]
+            || !(conv.stride == [1, 1] || conv.stride == [2, 2])
             || conv.dilation != [1, 1]
             || conv.groups != 1
             || !padding_ok
         {
             return Err(PvNetError::Config(format!(
-                "the CPU engine runs square odd kernels with stride 1 and same padding; got \
-                 {kh}x{kw}, stride {:?}, dilation {:?}, groups {}",
+                "the CPU engine runs square odd kernels with stride 1 or 2 and same padding; \
+                 got {kh}x{kw}, stride {:?}, dilation {:?}, groups {}",
                 conv.stride, conv.dilation, conv.groups
             )));
         }
@@ -163,6 +166,7 @@ impl Conv {
             rows,
             bias,
             relu,
+            stride: conv.stride[0],
             folded: folded.iter().map(|&v| v as f32).collect(),
             winograd: Default::default(),
         })
@@ -172,7 +176,7 @@ impl Conv {
     /// else `F(2×2, k×k)` where 2 does; none for 1×1 kernels or channels not in lanes.
     fn winograd_for(&self, h: usize, w: usize) -> Option<&Winograd> {
         let k = self.kernel;
-        if k == 1 || self.cin % LANES != 0 || self.cout % LANES != 0 {
+        if k == 1 || self.stride != 1 || self.cin % LANES != 0 || self.cout % LANES != 0 {
             return None;
         }
         let slot = if k == 3 && h % 4 == 0 && w % 4 == 0 {
@@ -200,10 +204,60 @@ impl Conv {
                 k = self.kernel
             )));
         }
+        if self.stride == 2 {
+            return self.forward_strided(x);
+        }
         Ok(match self.winograd_for(x.h, x.w) {
             Some(wg) => self.forward_winograd(wg, x),
             None => self.forward_direct(x),
         })
+    }
+
+    /// A stride-2 convolution ("same" padding, `h` and `w` even) into an image padded by 1:
+    /// per output row and kernel row one GEMM, whose left side is the padded input viewed with
+    /// a row stride of `2·cin` (the `k` taps of a kernel row are again `k·cin` contiguous
+    /// values).
+    fn forward_strided(&self, x: &Image) -> Result<Image> {
+        if x.h % 2 != 0 || x.w % 2 != 0 {
+            return Err(PvNetError::Input(format!(
+                "a stride-2 convolution takes even sizes, not {}x{}",
+                x.h, x.w
+            )));
+        }
+        let (k, cin, cout) = (self.kernel, self.cin, self.cout);
+        let off = x.pad - k / 2;
+        let wp = x.padded_width();
+        let (h, w) = (x.h / 2, x.w / 2);
+        let mut out = Image::zeros(h, w, cout, 1);
+        let owp = out.padded_width();
+        let rows = &mut out.data[owp * cout..(h + 1) * owp * cout];
+        rows.par_chunks_mut(owp * cout)
+            .enumerate()
+            .for_each(|(y, row)| {
+                let dst = &mut row[cout..(w + 1) * cout];
+                for c in dst.chunks_exact_mut(cout) {
+                    c.copy_from_slice(&self.bias);
+                }
+                for (dy, weights) in self.rows.iter().enumerate() {
+                    let start = ((2 * y + dy + off) * wp + off) * cin;
+                    let len = (w - 1) * 2 * cin + k * cin;
+                    let lhs = MatRef::from_row_major_slice_with_stride(
+                        &x.data[start..start + len],
+                        w,
+                        k * cin,
+                        2 * cin,
+                    );
+                    let rhs = MatRef::from_row_major_slice(weights, k * cin, cout);
+                    let out = MatMut::from_row_major_slice_mut(dst, w, cout);
+                    matmul(out, Accum::Add, lhs, rhs, 1.0f32, Par::Seq);
+                }
+                if self.relu {
+                    for v in dst {
+                        *v = v.max(0.0);
+                    }
+                }
+            });
+        Ok(out)
     }
 
     /// The direct convolution: `k` GEMMs over the padded image.
@@ -345,6 +399,47 @@ impl Image {
         out
     }
 
+    /// A 3×3 max pool with stride 2 and padding 1 (`h`, `w` even; values ≥ 0, as after a
+    /// ReLU, so the zero border never wins over a real pixel), padded by 1.
+    fn max_pool3(&self) -> Self {
+        let (h, w, c) = (self.h / 2, self.w / 2, self.c);
+        let mut out = Self::zeros(h, w, c, 1);
+        let wp = out.padded_width();
+        let rows = out.data[wp * c..(h + 1) * wp * c].par_chunks_mut(wp * c);
+        rows.enumerate().for_each(|(y, row)| {
+            for x in 0..w {
+                let o = &mut row[(x + 1) * c..(x + 2) * c];
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        let (sy, sx) = (2 * y + dy, 2 * x + dx);
+                        if sy == 0 || sx == 0 || sy > self.h || sx > self.w {
+                            continue;
+                        }
+                        let t = self.at(sy - 1, sx - 1);
+                        for (a, &b) in o.iter_mut().zip(&self.data[t..t + c]) {
+                            *a = a.max(b);
+                        }
+                    }
+                }
+            }
+        });
+        out
+    }
+
+    /// `relu(self + other)` for images of the same shape and padding (borders stay zero).
+    fn add_relu(mut self, other: &Image) -> Result<Self> {
+        if (self.h, self.w, self.c, self.pad) != (other.h, other.w, other.c, other.pad) {
+            return Err(PvNetError::Input(format!(
+                "a residual sum of a {}x{}x{} and a {}x{}x{} image",
+                self.h, self.w, self.c, other.h, other.w, other.c
+            )));
+        }
+        for (a, &b) in self.data.iter_mut().zip(&other.data) {
+            *a = (*a + b).max(0.0);
+        }
+        Ok(self)
+    }
+
     /// The same image with another padding.
     fn repad(&self, pad: usize) -> Self {
         if pad == self.pad {
@@ -435,10 +530,43 @@ pub struct CpuPixelScores {
     pub pool2: (Vec<f32>, [usize; 2]),
 }
 
-/// PixelNet compiled for the CPU engine (VGG-style trunks).
+/// A residual block: its convolutions (ReLU after all but the last) and the shortcut.
+#[derive(Debug, Clone)]
+struct CpuBlock {
+    convs: Vec<Conv>,
+    downsample: Option<Conv>,
+}
+
+impl CpuBlock {
+    fn forward(&self, x: &Image) -> Result<Image> {
+        let mut y: Option<Image> = None;
+        for c in &self.convs {
+            y = Some(c.forward(y.as_ref().unwrap_or(x))?);
+        }
+        let y = y.ok_or_else(|| PvNetError::Config("a residual block without layers".into()))?;
+        match &self.downsample {
+            Some(d) => y.add_relu(&d.forward(x)?),
+            None => y.add_relu(x),
+        }
+    }
+}
+
+/// A compiled trunk.
+#[derive(Debug, Clone)]
+enum Trunk {
+    /// Five stages of 3×3 convolutions, each ending in a 2×2 max pool.
+    Vgg(Vec<Vec<Conv>>),
+    /// The 7×7 stride-2 stem, a 3×3 stride-2 max pool, four layers of residual blocks.
+    ResNet {
+        stem: Box<Conv>,
+        layers: Vec<Vec<CpuBlock>>,
+    },
+}
+
+/// PixelNet compiled for the CPU engine.
 #[derive(Debug, Clone)]
 pub struct CpuPixelNet {
-    stages: Vec<Vec<Conv>>,
+    trunk: Trunk,
     context: Vec<Conv>,
     context_scores: Vec<Conv>,
     skip2: Skip,
@@ -448,28 +576,60 @@ pub struct CpuPixelNet {
 }
 
 impl CpuPixelNet {
-    /// Compiles a PixelNet; an error for ResNet trunks (the engine runs VGG-style ones).
+    /// Compiles a PixelNet (any trunk).
     pub fn compile(net: &PixelNet) -> Result<Self> {
-        let Backbone::Vgg(vgg) = &net.backbone else {
-            return Err(PvNetError::Config(
-                "the CPU engine runs VGG-style trunks (vgg16, small), not ResNets".into(),
-            ));
+        let trunk = match &net.backbone {
+            Backbone::Vgg(vgg) => {
+                if vgg.stages.len() != 5 {
+                    return Err(PvNetError::Config(format!(
+                        "a VGG trunk of {} stages (5 expected)",
+                        vgg.stages.len()
+                    )));
+                }
+                Trunk::Vgg(
+                    vgg.stages
+                        .iter()
+                        .map(|s| {
+                            s.iter()
+                                .map(|c| Conv::from_burn(&c.conv, c.norm.as_ref(), true))
+                                .collect::<Result<Vec<_>>>()
+                        })
+                        .collect::<Result<Vec<_>>>()?,
+                )
+            }
+            Backbone::ResNet(r) => {
+                if r.layers.len() != 4 {
+                    return Err(PvNetError::Config(format!(
+                        "a ResNet trunk of {} layers (4 expected)",
+                        r.layers.len()
+                    )));
+                }
+                let block = |b: &crate::backbone::Block| -> Result<CpuBlock> {
+                    let last = b.convs.len().saturating_sub(1);
+                    Ok(CpuBlock {
+                        convs: b
+                            .convs
+                            .iter()
+                            .enumerate()
+                            .map(|(i, c)| Conv::from_burn(&c.conv, Some(&c.norm), i < last))
+                            .collect::<Result<Vec<_>>>()?,
+                        downsample: b
+                            .downsample
+                            .as_ref()
+                            .map(|d| Conv::from_burn(&d.conv, Some(&d.norm), false))
+                            .transpose()?,
+                    })
+                };
+                Trunk::ResNet {
+                    stem: Box::new(Conv::from_burn(&r.stem.conv, Some(&r.stem.norm), true)?),
+                    layers: r
+                        .layers
+                        .iter()
+                        .map(|l| l.iter().map(block).collect::<Result<Vec<_>>>())
+                        .collect::<Result<Vec<_>>>()?,
+                }
+            }
         };
-        if vgg.stages.len() != 5 {
-            return Err(PvNetError::Config(format!(
-                "a VGG trunk of {} stages (5 expected)",
-                vgg.stages.len()
-            )));
-        }
-        let stages = vgg
-            .stages
-            .iter()
-            .map(|s| {
-                s.iter()
-                    .map(|c| Conv::from_burn(&c.conv, c.norm.as_ref(), true))
-                    .collect::<Result<Vec<_>>>()
-            })
-            .collect::<Result<Vec<_>>>()?;
         let context = net
             .context
             .iter()
@@ -482,7 +642,7 @@ impl CpuPixelNet {
             .collect::<Result<Vec<_>>>()?;
         let classes = context_scores.first().map(|s| s.cout).unwrap_or(0);
         Ok(Self {
-            stages,
+            trunk,
             context,
             context_scores,
             skip2: Skip::from_burn(&net.skip2)?,
@@ -510,23 +670,12 @@ impl CpuPixelNet {
                 rgb.len()
             )));
         }
-        let mut x = Image::from_planes(rgb, 3, h, w, 1);
-        let mut pools = Vec::with_capacity(5);
-        for (i, stage) in self.stages.iter().enumerate() {
-            for conv in stage {
-                x = conv.forward(&x)?;
-            }
-            let pad = if i == 4 {
-                self.context.first().map_or(1, |c| c.kernel / 2).max(1)
-            } else {
-                1
-            };
-            x = x.max_pool(pad);
-            pools.push(x.clone());
-        }
+        let context_pad = self.context.first().map_or(1, |c| c.kernel / 2).max(1);
+        let pools = self.pyramid(rgb, size)?;
+        let [pool2, pool3, pool4, pool5] = &pools;
+        let pool5 = pool5.repad(context_pad);
         let size_of = |i: &Image| [i.h, i.w];
-        let (pool2, pool3, pool4, pool5) = (&pools[1], &pools[2], &pools[3], &pools[4]);
-        let mut y = pool5.clone();
+        let mut y = pool5;
         let mut context: Option<Vec<f32>> = None;
         for (layer, score) in self.context.iter().zip(&self.context_scores) {
             y = layer.forward(&y.repad(layer.kernel / 2))?;
@@ -547,6 +696,41 @@ impl CpuPixelNet {
             pool4: (self.skip4.forward(pool4)?, size_of(pool4)),
             pool3: (self.skip3.forward(pool3)?, size_of(pool3)),
             pool2: (self.skip2.forward(pool2)?, size_of(pool2)),
+        })
+    }
+
+    /// The trunk's features after pool2 … pool5, padded by 1.
+    fn pyramid(&self, rgb: &[f32], [h, w]: [usize; 2]) -> Result<[Image; 4]> {
+        let mut pools = Vec::with_capacity(4);
+        match &self.trunk {
+            Trunk::Vgg(stages) => {
+                let mut x = Image::from_planes(rgb, 3, h, w, 1);
+                for (i, stage) in stages.iter().enumerate() {
+                    for conv in stage {
+                        x = conv.forward(&x)?;
+                    }
+                    x = x.max_pool(1);
+                    if i > 0 {
+                        pools.push(x.clone());
+                    }
+                }
+            }
+            Trunk::ResNet { stem, layers } => {
+                let x = Image::from_planes(rgb, 3, h, w, stem.kernel / 2);
+                let mut x = stem.forward(&x)?.max_pool3();
+                for layer in layers {
+                    for block in layer {
+                        x = block.forward(&x)?;
+                    }
+                    pools.push(x.clone());
+                }
+            }
+        }
+        pools.try_into().map_err(|p: Vec<Image>| {
+            PvNetError::Config(format!(
+                "a trunk of {} feature levels (4 expected)",
+                p.len()
+            ))
         })
     }
 
@@ -906,7 +1090,7 @@ pub struct CpuCloud<'a> {
 }
 
 impl CpuPvNet {
-    /// Compiles a Pixel-Voxel network (an error for ResNet trunks).
+    /// Compiles a Pixel-Voxel network.
     pub fn compile(net: &PvNet) -> Result<Self> {
         let pixel = CpuPixelNet::compile(&net.pixel)?;
         let voxel = CpuVoxelNet::compile(&net.voxel)?;
@@ -1282,7 +1466,7 @@ mod tests {
         ((x >> 40) as f32 / (1u64 << 23) as f32) - 1.0
     }
 
-    fn conv(k: usize, cin: usize, cout: usize, relu: bool, seed: usize) -> Conv {
+    fn conv(k: usize, cin: usize, cout: usize, relu: bool, seed: usize, stride: usize) -> Conv {
         let folded: Vec<f32> = (0..cout * cin * k * k)
             .map(|i| 0.3 * noise(i, seed))
             .collect();
@@ -1307,6 +1491,7 @@ mod tests {
             rows,
             bias: (0..cout).map(|i| noise(i, seed + 1)).collect(),
             relu,
+            stride,
             folded,
             winograd: Default::default(),
         }
@@ -1320,15 +1505,18 @@ mod tests {
             c.kernel,
             (c.kernel / 2) as isize,
         );
-        let mut out = vec![0.0f32; c.cout * x.h * x.w];
+        let s = c.stride as isize;
+        let (oh, ow) = (x.h / c.stride, x.w / c.stride);
+        let mut out = vec![0.0f32; c.cout * oh * ow];
         for co in 0..c.cout {
-            for y in 0..h {
-                for xx in 0..w {
+            for y in 0..oh as isize {
+                for xx in 0..ow as isize {
                     let mut acc = f64::from(c.bias[co]);
                     for ci in 0..c.cin {
                         for dy in 0..k {
                             for dx in 0..k {
-                                let (sy, sx) = (y + dy as isize - half, xx + dx as isize - half);
+                                let sy = s * y + dy as isize - half;
+                                let sx = s * xx + dx as isize - half;
                                 if sy < 0 || sx < 0 || sy >= h || sx >= w {
                                     continue;
                                 }
@@ -1339,12 +1527,21 @@ mod tests {
                         }
                     }
                     let v = acc as f32;
-                    out[(co * x.h + y as usize) * x.w + xx as usize] =
+                    out[(co * oh + y as usize) * ow + xx as usize] =
                         if c.relu { v.max(0.0) } else { v };
                 }
             }
         }
         out
+    }
+
+    fn has_non_zero_border(y: &Image) -> bool {
+        let wp = y.padded_width();
+        y.data.chunks_exact(y.c).enumerate().any(|(p, v)| {
+            let (row, col) = (p / wp, p % wp);
+            let inside = (y.pad..y.pad + y.h).contains(&row) && (y.pad..y.pad + y.w).contains(&col);
+            !inside && v.iter().any(|&v| v != 0.0)
+        })
     }
 
     #[test]
@@ -1376,26 +1573,32 @@ mod tests {
 
     #[test]
     fn every_convolution_path_equals_the_definition() {
-        // Expect: direct, F(4x4,3x3), F(2x2,3x3) and F(2x2,5x5) convolutions, on images padded
+        // Expect: direct, F(4x4,3x3), F(2x2,3x3), F(2x2,5x5) and stride-2 convolutions, on images padded
         // more than they need and in both execution modes, equal the textbook sum to 1e-4;
         // borders stay zero.
         let cases = [
-            // (k, cin, cout, h, w, pad): 12x20 takes F(4,3), 6x10 F(2,3), 5x7 the direct path.
-            (3, 8, 16, 12, 20, 1),
-            (3, 16, 8, 6, 10, 2),
-            (3, 8, 8, 5, 7, 1),
-            (5, 8, 16, 6, 8, 2),
-            (5, 8, 8, 5, 5, 3),
-            (1, 8, 5, 6, 10, 1),
-            (3, 3, 8, 8, 8, 1),
+            // (k, cin, cout, h, w, pad, stride): 12x20 takes F(4,3), 6x10 F(2,3), 5x7 the
+            // direct path.
+            (3, 8, 16, 12, 20, 1, 1),
+            (3, 16, 8, 6, 10, 2, 1),
+            (3, 8, 8, 5, 7, 1, 1),
+            (5, 8, 16, 6, 8, 2, 1),
+            (5, 8, 8, 5, 5, 3, 1),
+            (1, 8, 5, 6, 10, 1, 1),
+            (3, 3, 8, 8, 8, 1, 1),
             // Many tile rows: the band mode of the Winograd path and the blocked direct path.
-            (3, 8, 8, 200, 96, 1),
+            (3, 8, 8, 200, 96, 1, 1),
+            // Stride 2: a ResNet stem, a down-sampling 3x3 and a 1x1 shortcut.
+            (7, 3, 8, 16, 12, 3, 2),
+            (3, 8, 16, 12, 20, 1, 2),
+            (1, 8, 16, 10, 6, 1, 2),
         ];
-        for (i, &(k, cin, cout, h, w, pad)) in cases.iter().enumerate() {
-            let c = conv(k, cin, cout, i % 2 == 0, i);
+        for (i, &(k, cin, cout, h, w, pad, stride)) in cases.iter().enumerate() {
+            let c = conv(k, cin, cout, i % 2 == 0, i, stride);
             let planes: Vec<f32> = (0..cin * h * w).map(|j| noise(j, 100 + i)).collect();
             let x = Image::from_planes(&planes, cin, h, w, pad);
             let y = c.forward(&x).unwrap();
+            assert_eq!([y.h, y.w], [h / stride, w / stride], "case {i}");
             let expected = reference(&c, &x);
             let got = y.to_planes();
             let diff = got
@@ -1404,21 +1607,41 @@ mod tests {
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0, f32::max);
             assert!(diff < 1e-4, "case {i}: max diff {diff}");
-            let wp = y.padded_width();
-            let border = y.data.chunks_exact(cout).enumerate().any(|(p, v)| {
-                let (row, col) = (p / wp, p % wp);
-                let inside = (pad..pad + h).contains(&row) && (pad..pad + w).contains(&col);
-                !inside && v.iter().any(|&v| v != 0.0)
-            });
-            assert!(!border, "case {i}: a non-zero border");
-            let direct = c.forward_direct(&x).to_planes();
-            let diff = direct
-                .iter()
-                .zip(&expected)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max);
-            assert!(diff < 1e-4, "case {i} (direct): max diff {diff}");
+            assert!(!has_non_zero_border(&y), "case {i}: a non-zero border");
+            if stride == 1 {
+                let direct = c.forward_direct(&x).to_planes();
+                let diff = direct
+                    .iter()
+                    .zip(&expected)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f32::max);
+                assert!(diff < 1e-4, "case {i} (direct): max diff {diff}");
+            }
         }
+    }
+
+    #[test]
+    fn strided_max_pool_and_residual_sum_by_hand() {
+        // Expect: the 3x3 stride-2 pool (padding 1) of a 4x4 ramp takes each window's largest
+        // value; relu(a + b) of two images keeps zero borders.
+        let planes: Vec<f32> = (0..16).map(|v| v as f32).collect();
+        let x = Image::from_planes(&planes, 1, 4, 4, 1);
+        let pooled = x.max_pool3();
+        // Windows centred on (0,0), (0,2), (2,0), (2,2): rows/cols -1..1 and 1..3.
+        assert_eq!(pooled.to_planes(), vec![5.0, 7.0, 13.0, 15.0]);
+        assert!(!has_non_zero_border(&pooled));
+        let neg = Image::from_planes(
+            &planes.iter().map(|v| -2.0 * v).collect::<Vec<_>>(),
+            1,
+            4,
+            4,
+            1,
+        );
+        let sum = x.clone().add_relu(&neg).unwrap();
+        assert!(sum.to_planes().iter().all(|&v| v == 0.0));
+        let sum = x.clone().add_relu(&x).unwrap().to_planes();
+        assert_eq!(sum, planes.iter().map(|v| 2.0 * v).collect::<Vec<_>>());
+        assert!(x.add_relu(&pooled).is_err());
     }
 
     #[test]

@@ -5,8 +5,8 @@
 //!
 //! On the CPU device (`Device::flex()`) the segmenter runs the network on the CPU inference
 //! engine ([`crate::infer::CpuPvNet`]: the same scores, 2 to 5 times faster than burn's
-//! forward); on other devices, for ResNet trunks, or after [`PvNetSegmenter::with_engine`]
-//! with `false`, it runs burn's forward.
+//! forward); on other devices, or after [`PvNetSegmenter::with_engine`] with `false`, it runs
+//! burn's forward.
 
 use burn::tensor::Device;
 use pvmap_core::{PinholeCamera, RgbdFrame};
@@ -42,7 +42,7 @@ impl PvNetSegmenter {
                 labels.len()
             )));
         }
-        // The CPU engine covers VGG-style trunks; others keep burn's forward.
+        // A network the engine cannot compile keeps burn's forward.
         let engine = (device == Device::flex())
             .then(|| CpuPvNet::compile(&net).ok())
             .flatten();

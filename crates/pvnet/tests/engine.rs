@@ -156,13 +156,43 @@ fn voxelnet_matches_burn_with_empty_cells_and_an_empty_cloud() {
 }
 
 #[test]
-fn resnet_trunks_and_bad_inputs_are_errors() {
-    // Expect: a ResNet PixelNet does not compile (the engine runs VGG-style trunks); inputs of
-    // the wrong size are errors naming the sizes, not panics.
+fn resnet_pixelnets_match_burn() {
+    // Expect: ResNet-18 (basic blocks) and ResNet-101 (bottlenecks) trunks, with their 7x7
+    // stride-2 stem, 3x3 stride-2 pool, stride-2 blocks and shortcuts, give burn's PixelNet
+    // scores to 1e-4 of their size.
     let device = Device::flex();
-    let resnet = PixelNetConfig::paper(BackboneKind::ResNet18, 4).init(&device);
-    let err = CpuPixelNet::compile(&resnet).unwrap_err().to_string();
-    assert!(err.contains("ResNet"), "{err}");
+    for (seed, backbone) in [(15, BackboneKind::ResNet18), (16, BackboneKind::ResNet101)] {
+        device.seed(seed);
+        let config = PixelNetConfig {
+            backbone,
+            classes: 6,
+            context_channels: 16,
+            context_kernel: 3,
+            context_layers: 2,
+            skip_channels: 8,
+        };
+        let net = config.init(&device).map(&mut Perturb {
+            device: device.clone(),
+        });
+        let engine = CpuPixelNet::compile(&net).unwrap();
+        let [h, w] = [64, 96];
+        let rgb = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let input = rgb.clone().into_data().try_to_vec::<f32>().unwrap();
+        let expected = vec4(net.forward(rgb));
+        let got = engine.forward(&input, [h, w]).unwrap();
+        let (diff, scale) = max_abs_diff(&got, &expected);
+        assert!(scale > 0.1, "{backbone:?}: degenerate scores (max {scale})");
+        assert!(
+            diff <= 1e-4 * scale.max(1.0),
+            "{backbone:?}: max diff {diff}, scale {scale}"
+        );
+    }
+}
+
+#[test]
+fn bad_inputs_are_errors() {
+    // Expect: inputs of the wrong size are errors naming the sizes, not panics.
+    let device = Device::flex();
     let small = CpuPixelNet::compile(&PixelNetConfig::small(4).init(&device)).unwrap();
     let err = small.forward(&[0.0; 3 * 64 * 60], [64, 60]).unwrap_err();
     assert!(err.to_string().contains("64x60"), "{err}");
