@@ -97,8 +97,6 @@ struct Conv {
     relu: bool,
     /// 1 or 2 (ResNets' down-sampling convolutions).
     stride: usize,
-    /// Folded weights `w'[co][ci][dy][dx]`, from which the Winograd weights are made.
-    folded: Vec<f32>,
     /// The same convolution by Winograd's `F(4×4, 3×3)` and `F(2×2, k×k)`, made on first use
     /// (only the variants an input size needs take memory).
     winograd: [OnceLock<Winograd>; 2],
@@ -167,7 +165,6 @@ impl Conv {
             bias,
             relu,
             stride: conv.stride[0],
-            folded: folded.iter().map(|&v| v as f32).collect(),
             winograd: Default::default(),
         })
     }
@@ -187,9 +184,7 @@ impl Conv {
             return None;
         };
         let (i, m) = slot;
-        Some(
-            self.winograd[i].get_or_init(|| Winograd::new(m, k, self.cin, self.cout, &self.folded)),
-        )
+        Some(self.winograd[i].get_or_init(|| Winograd::new(m, k, self.cin, self.cout, &self.rows)))
     }
 
     /// Runs on a padded image (its padding at least `k/2`); the output has the same padding.
@@ -1249,19 +1244,20 @@ fn sparse(rows: &[Vec<f64>]) -> Vec<Vec<(usize, f32)>> {
 }
 
 impl Winograd {
-    /// From folded weights `w[co][ci][dy][dx]` of an `r×r` kernel.
-    fn new(m: usize, r: usize, cin: usize, cout: usize, w: &[f32]) -> Self {
+    /// From the direct path's weights of an `r×r` kernel (per kernel row `dy`,
+    /// `(dx, ci) × co`).
+    fn new(m: usize, r: usize, cin: usize, cout: usize, rows: &[Vec<f32>]) -> Self {
         let n = m + r - 1;
         let [at, g, bt] = toom_cook(m, r);
         let mut u = vec![0.0f32; n * n * cin * cout];
         let mut tmp = vec![0.0f64; n * r];
         for co in 0..cout {
             for ci in 0..cin {
-                let k = &w[(co * cin + ci) * r * r..(co * cin + ci + 1) * r * r];
+                let k = |dy: usize, dx: usize| f64::from(rows[dy][(dx * cin + ci) * cout + co]);
                 // tmp = G k (n × r), then U = tmp Gᵀ (n × n).
                 for a in 0..n {
                     for b in 0..r {
-                        tmp[a * r + b] = (0..r).map(|c| g[a][c] * f64::from(k[c * r + b])).sum();
+                        tmp[a * r + b] = (0..r).map(|c| g[a][c] * k(c, b)).sum();
                     }
                 }
                 for a in 0..n {
@@ -1492,7 +1488,6 @@ mod tests {
             bias: (0..cout).map(|i| noise(i, seed + 1)).collect(),
             relu,
             stride,
-            folded,
             winograd: Default::default(),
         }
     }
@@ -1521,7 +1516,7 @@ mod tests {
                                     continue;
                                 }
                                 let v = x.data[x.at(sy as usize, sx as usize) + ci];
-                                let wt = c.folded[((co * c.cin + ci) * k + dy) * k + dx];
+                                let wt = c.rows[dy][(dx * c.cin + ci) * c.cout + co];
                                 acc += f64::from(v) * f64::from(wt);
                             }
                         }
