@@ -3,7 +3,8 @@ checks against the Rust implementation. Same layers, same order, same parameter 
 pvmap's module paths (batch norm in PyTorch's weight/bias naming), so a state dict saved from
 these loads into pvmap with `pvmap_pvnet::weights::import_into` and an empty name map.
 
-Only the VGG-16 trunk (the paper's) and the small CPU trunk are mirrored; ResNets are not.
+The VGG-16 trunk (the paper's), the small CPU trunk and the ResNets (18, 34, 101) are
+mirrored.
 """
 
 import torch
@@ -76,10 +77,77 @@ class Vgg(nn.Module):
         return pool2, pool3, pool4, pool5
 
 
+class ConvBn(nn.Module):
+    """pvmap `backbone::ConvBn`: a convolution without bias ("same" padding), batch norm."""
+
+    def __init__(self, cin, cout, kernel, stride):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False)
+        self.norm = nn.BatchNorm2d(cout)
+
+    def forward(self, x):
+        return self.norm(self.conv(x))
+
+
+class Block(nn.Module):
+    """pvmap `backbone::Block`: basic (two 3×3) or bottleneck (1×1, 3×3, 1×1) residual block."""
+
+    def __init__(self, cin, width, stride, bottleneck):
+        super().__init__()
+        if bottleneck:
+            cout = width * 4
+            convs = [ConvBn(cin, width, 1, 1), ConvBn(width, width, 3, stride),
+                     ConvBn(width, cout, 1, 1)]
+        else:
+            cout = width
+            convs = [ConvBn(cin, width, 3, stride), ConvBn(width, width, 3, 1)]
+        self.convs = nn.ModuleList(convs)
+        self.downsample = ConvBn(cin, cout, 1, stride) if stride != 1 or cin != cout else None
+        self.cout = cout
+
+    def forward(self, x):
+        identity = x if self.downsample is None else self.downsample(x)
+        y = x
+        for i, conv in enumerate(self.convs):
+            y = conv(y)
+            if i < len(self.convs) - 1:
+                y = F.relu(y)
+        return F.relu(y + identity)
+
+
+class ResNet(nn.Module):
+    """pvmap `backbone::ResNet`: the 7×7 stride-2 stem, a 3×3 stride-2 max pool, four layers."""
+
+    def __init__(self, blocks, bottleneck):
+        super().__init__()
+        self.stem = ConvBn(3, 64, 7, 2)
+        layers, cin = [], 64
+        for i, (width, n) in enumerate(zip([64, 128, 256, 512], blocks)):
+            layer = []
+            for b in range(n):
+                block = Block(cin, width, 2 if i > 0 and b == 0 else 1, bottleneck)
+                cin = block.cout
+                layer.append(block)
+            layers.append(nn.ModuleList(layer))
+        self.layers = nn.ModuleList(layers)
+
+    def forward(self, x):
+        x = F.max_pool2d(F.relu(self.stem(x)), 3, stride=2, padding=1)
+        out = []
+        for layer in self.layers:
+            for block in layer:
+                x = block(x)
+            out.append(x)
+        return tuple(out)
+
+
 TRUNKS = {
-    # name: (widths, convs per stage, batch norm, pool2..pool5 channels)
-    "vgg16": ([64, 128, 256, 512, 512], [2, 2, 3, 3, 3], False, [128, 256, 512, 512]),
-    "small": ([16, 32, 64, 96, 128], [1, 1, 2, 2, 2], True, [32, 64, 96, 128]),
+    # name: (constructor, pool2..pool5 channels)
+    "vgg16": (lambda: Vgg([64, 128, 256, 512, 512], [2, 2, 3, 3, 3], False), [128, 256, 512, 512]),
+    "small": (lambda: Vgg([16, 32, 64, 96, 128], [1, 1, 2, 2, 2], True), [32, 64, 96, 128]),
+    "resnet18": (lambda: ResNet([2, 2, 2, 2], False), [64, 128, 256, 512]),
+    "resnet34": (lambda: ResNet([3, 4, 6, 3], False), [64, 128, 256, 512]),
+    "resnet101": (lambda: ResNet([3, 4, 23, 3], True), [256, 512, 1024, 2048]),
 }
 
 
@@ -105,8 +173,8 @@ class PixelNet(nn.Module):
     def __init__(self, trunk="vgg16", classes=38, context_channels=512, context_kernel=5,
                  context_layers=6, skip_channels=256):
         super().__init__()
-        widths, convs, bn, (c2, c3, c4, c5) = TRUNKS[trunk]
-        self.backbone = Vgg(widths, convs, bn)
+        make, (c2, c3, c4, c5) = TRUNKS[trunk]
+        self.backbone = make()
         context, cin = [], c5
         for _ in range(context_layers):
             context.append(ConvBnRelu(cin, context_channels, context_kernel))
@@ -201,4 +269,9 @@ def randomise(module, seed):
                 m.bias.copy_(0.1 * torch.randn(c, generator=g))
                 m.running_mean.copy_(0.1 * torch.randn(c, generator=g))
                 m.running_var.copy_(0.5 + torch.rand(c, generator=g))
+        # Residual branches start small (as torchvision's zero_init_residual, not quite zero),
+        # so a deep ResNet's activations stay of order one instead of growing block by block.
+        for m in module.modules():
+            if isinstance(m, Block):
+                m.convs[-1].norm.weight.mul_(0.1)
     return module.eval()
