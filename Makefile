@@ -51,6 +51,7 @@ test-wgpu: deps-wgpu
 bench:
 	$(CARGO) bench --bench io
 	$(CARGO) bench --bench track
+	$(CARGO) bench --bench pvnet
 	$(CARGO) bench -p pvmap-sim --bench render
 
 # Side-by-side with Python peers (creates bench/.venv from PyPI; not part of CI).
