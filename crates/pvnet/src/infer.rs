@@ -450,6 +450,18 @@ impl Image {
     }
 }
 
+/// For each of `out` output positions over `n` inputs, half-pixel centres (PyTorch's and
+/// burn's `align_corners = false`): the two inputs and the weight of the second.
+pub(crate) fn bilinear_axis(out: usize, n: usize) -> Vec<(usize, usize, f32)> {
+    (0..out)
+        .map(|i| {
+            let f = ((i as f64 + 0.5) * n as f64 / out as f64 - 0.5).clamp(0.0, (n - 1) as f64);
+            let i0 = f.floor() as usize;
+            (i0, (i0 + 1).min(n - 1), (f - f.floor()) as f32)
+        })
+        .collect()
+}
+
 /// Bilinear resize of channel-major `c × h × w` maps, half-pixel centres (PyTorch's and
 /// burn's `align_corners = false`).
 fn resize_planes(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
@@ -457,17 +469,7 @@ fn resize_planes(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f
         return p.to_vec();
     }
     let ([h, w], [rows, columns]) = (from, to);
-    let axis = |out: usize, n: usize| -> Vec<(usize, usize, f32)> {
-        (0..out)
-            .map(|i| {
-                let f = ((i as f64 + 0.5) * n as f64 / out as f64 - 0.5).max(0.0);
-                let i0 = (f.floor() as usize).min(n - 1);
-                let t = (f - i0 as f64).clamp(0.0, 1.0) as f32;
-                (i0, (i0 + 1).min(n - 1), t)
-            })
-            .collect()
-    };
-    let (ys, xs) = (axis(rows, h), axis(columns, w));
+    let (ys, xs) = (bilinear_axis(rows, h), bilinear_axis(columns, w));
     let mut out = vec![0.0f32; c * rows * columns];
     out.par_chunks_mut(rows * columns)
         .zip(p.par_chunks(h * w))
@@ -665,7 +667,14 @@ impl CpuPixelNet {
                 rgb.len()
             )));
         }
-        let context_pad = self.context.first().map_or(1, |c| c.kernel / 2).max(1);
+        // Padded once for the widest context kernel; the convolutions keep the padding.
+        let context_pad = self
+            .context
+            .iter()
+            .map(|c| c.kernel / 2)
+            .max()
+            .unwrap_or(0)
+            .max(1);
         let pools = self.pyramid(rgb, size)?;
         let [pool2, pool3, pool4, pool5] = &pools;
         let pool5 = pool5.repad(context_pad);
@@ -673,7 +682,7 @@ impl CpuPixelNet {
         let mut y = pool5;
         let mut context: Option<Vec<f32>> = None;
         for (layer, score) in self.context.iter().zip(&self.context_scores) {
-            y = layer.forward(&y.repad(layer.kernel / 2))?;
+            y = layer.forward(&y)?;
             let s = score.forward(&y)?.to_planes();
             match context.as_mut() {
                 Some(c) => add_into(c, &s),
@@ -1231,6 +1240,35 @@ fn toom_cook(m: usize, r: usize) -> [Matrix; 3] {
     [at, g, bt]
 }
 
+/// `out = M d Mᵀ` (`k × k` lanes) for `M` of `k` sparse rows over `n` columns and `d` of
+/// `n × n` lanes, both row-major.
+fn sandwich(m: &[Vec<(usize, f32)>], n: usize, d: &[[f32; LANES]], out: &mut [[f32; LANES]]) {
+    let k = m.len();
+    let mut t = [[0.0f32; LANES]; 64];
+    for (i, row) in m.iter().enumerate() {
+        for col in 0..n {
+            let mut acc = [0.0f32; LANES];
+            for &(a, c) in row {
+                for (x, &y) in acc.iter_mut().zip(&d[a * n + col]) {
+                    *x += c * y;
+                }
+            }
+            t[i * n + col] = acc;
+        }
+    }
+    for i in 0..k {
+        for (j, row) in m.iter().enumerate() {
+            let mut acc = [0.0f32; LANES];
+            for &(b, c) in row {
+                for (x, &y) in acc.iter_mut().zip(&t[i * n + b]) {
+                    *x += c * y;
+                }
+            }
+            out[i * k + j] = acc;
+        }
+    }
+}
+
 fn sparse(rows: &[Vec<f64>]) -> Vec<Vec<(usize, f32)>> {
     rows.iter()
         .map(|row| {
@@ -1279,58 +1317,12 @@ impl Winograd {
 
     /// `n×n` lanes `out = Bᵀ d B` from `d` (row-major tiles of lanes).
     fn input_tile(&self, d: &[[f32; LANES]], out: &mut [[f32; LANES]]) {
-        let n = self.n;
-        let mut t = [[0.0f32; LANES]; 64];
-        for (i, row) in self.bt.iter().enumerate() {
-            for col in 0..n {
-                let mut acc = [0.0f32; LANES];
-                for &(a, c) in row {
-                    for (x, &y) in acc.iter_mut().zip(&d[a * n + col]) {
-                        *x += c * y;
-                    }
-                }
-                t[i * n + col] = acc;
-            }
-        }
-        for i in 0..n {
-            for (j, row) in self.bt.iter().enumerate() {
-                let mut acc = [0.0f32; LANES];
-                for &(b, c) in row {
-                    for (x, &y) in acc.iter_mut().zip(&t[i * n + b]) {
-                        *x += c * y;
-                    }
-                }
-                out[i * n + j] = acc;
-            }
-        }
+        sandwich(&self.bt, self.n, d, out);
     }
 
     /// `m×m` lanes `out = Aᵀ M A` from the `n×n` lanes `mm`.
     fn output_tile(&self, mm: &[[f32; LANES]], out: &mut [[f32; LANES]]) {
-        let (n, m) = (self.n, self.m);
-        let mut t = [[0.0f32; LANES]; 64];
-        for (i, row) in self.at.iter().enumerate() {
-            for col in 0..n {
-                let mut acc = [0.0f32; LANES];
-                for &(a, c) in row {
-                    for (x, &y) in acc.iter_mut().zip(&mm[a * n + col]) {
-                        *x += c * y;
-                    }
-                }
-                t[i * n + col] = acc;
-            }
-        }
-        for i in 0..m {
-            for (j, row) in self.at.iter().enumerate() {
-                let mut acc = [0.0f32; LANES];
-                for &(b, c) in row {
-                    for (x, &y) in acc.iter_mut().zip(&t[i * n + b]) {
-                        *x += c * y;
-                    }
-                }
-                out[i * m + j] = acc;
-            }
-        }
+        sandwich(&self.at, self.n, mm, out);
     }
 }
 

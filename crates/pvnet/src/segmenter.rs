@@ -175,16 +175,10 @@ fn softmax_pixel_major(scores: &[f32], c: usize) -> Vec<f32> {
 /// `rows × columns × c`.
 fn upsample_pixel_major(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
     let ([h, w], [rows, columns]) = (from, to);
-    let axis = |out: usize, n: usize| -> Vec<(usize, usize, f32)> {
-        (0..out)
-            .map(|i| {
-                let f = ((i as f64 + 0.5) * n as f64 / out as f64 - 0.5).clamp(0.0, (n - 1) as f64);
-                let i0 = f.floor() as usize;
-                (i0, (i0 + 1).min(n - 1), (f - f.floor()) as f32)
-            })
-            .collect()
-    };
-    let (ys, xs) = (axis(rows, h), axis(columns, w));
+    let (ys, xs) = (
+        crate::infer::bilinear_axis(rows, h),
+        crate::infer::bilinear_axis(columns, w),
+    );
     let mut out = vec![0.0f32; rows * columns * c];
     out.par_chunks_mut(columns * c)
         .zip(&ys)

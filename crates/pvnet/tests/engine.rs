@@ -47,6 +47,27 @@ fn vec4(t: Tensor<4>) -> Vec<f32> {
     t.into_data().try_to_vec::<f32>().unwrap()
 }
 
+/// Asserts that the compiled PixelNet of `config` (batch norm perturbed) gives burn's scores on
+/// a 64x96 random image to 1e-4 of their size, and that the scores are not degenerate.
+fn assert_pixelnet_matches_burn(config: &PixelNetConfig, device: &Device) {
+    let net = config.init(device).map(&mut Perturb {
+        device: device.clone(),
+    });
+    let engine = CpuPixelNet::compile(&net).unwrap();
+    let [h, w] = [64, 96];
+    let rgb = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), device);
+    let input = rgb.clone().into_data().try_to_vec::<f32>().unwrap();
+    let expected = vec4(net.forward(rgb));
+    let got = engine.forward(&input, [h, w]).unwrap();
+    let (diff, scale) = max_abs_diff(&got, &expected);
+    let trunk = config.backbone;
+    assert!(scale > 0.1, "{trunk:?}: degenerate scores (max {scale})");
+    assert!(
+        diff <= 1e-4 * scale.max(1.0),
+        "{trunk:?}: max diff {diff}, scale {scale}"
+    );
+}
+
 fn frame(config: &PvNetConfig) -> Prepared {
     let labels = LabelSet::sun_rgbd_37();
     let scene = ScenePreset::LivingRoom.build(5);
@@ -106,21 +127,7 @@ fn vgg16_pixelnet_with_a_5x5_context_matches_burn() {
         context_layers: 2,
         skip_channels: 8,
     };
-    let net = config.init(&device).map(&mut Perturb {
-        device: device.clone(),
-    });
-    let engine = CpuPixelNet::compile(&net).unwrap();
-    let [h, w] = [64, 96];
-    let rgb = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
-    let input = rgb.clone().into_data().try_to_vec::<f32>().unwrap();
-    let expected = vec4(net.forward(rgb));
-    let got = engine.forward(&input, [h, w]).unwrap();
-    let (diff, scale) = max_abs_diff(&got, &expected);
-    assert!(scale > 0.1, "degenerate scores (max {scale})");
-    assert!(
-        diff <= 1e-4 * scale.max(1.0),
-        "max diff {diff}, scale {scale}"
-    );
+    assert_pixelnet_matches_burn(&config, &device);
 }
 
 #[test]
@@ -171,21 +178,7 @@ fn resnet_pixelnets_match_burn() {
             context_layers: 2,
             skip_channels: 8,
         };
-        let net = config.init(&device).map(&mut Perturb {
-            device: device.clone(),
-        });
-        let engine = CpuPixelNet::compile(&net).unwrap();
-        let [h, w] = [64, 96];
-        let rgb = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
-        let input = rgb.clone().into_data().try_to_vec::<f32>().unwrap();
-        let expected = vec4(net.forward(rgb));
-        let got = engine.forward(&input, [h, w]).unwrap();
-        let (diff, scale) = max_abs_diff(&got, &expected);
-        assert!(scale > 0.1, "{backbone:?}: degenerate scores (max {scale})");
-        assert!(
-            diff <= 1e-4 * scale.max(1.0),
-            "{backbone:?}: max diff {diff}, scale {scale}"
-        );
+        assert_pixelnet_matches_burn(&config, &device);
     }
 }
 
