@@ -54,6 +54,12 @@ pub struct PvnetArgs {
     /// wrote into this folder, time pvmap on the same inputs and compare the outputs.
     #[arg(long)]
     torch: Option<std::path::PathBuf>,
+    /// Time the CPU engine only, not burn's forward (several times slower).
+    #[arg(long)]
+    no_burn: bool,
+    /// The engine's kernels: portable, avx2-fma or avx512 (default: the best this CPU has).
+    #[arg(long)]
+    kernels: Option<String>,
 }
 
 /// Arguments of `pvmap bench posegraph`.
@@ -527,10 +533,37 @@ fn parse_pair(text: &str, what: &str) -> Result<[usize; 2]> {
     Ok([a.trim().parse()?, b.trim().parse()?])
 }
 
+/// `--kernels NAME`: the named kernels, or the best this CPU has.
+fn kernels_arg(name: Option<&str>) -> Result<pvmap::pvnet::infer::Kernels> {
+    use pvmap::pvnet::infer::Kernels;
+    match name {
+        None => Ok(Kernels::detect()),
+        Some(n) => {
+            let k = Kernels::parse(n).ok_or_else(|| {
+                anyhow::anyhow!("--kernels {n}: choose portable, avx2-fma or avx512")
+            })?;
+            ensure!(
+                k.is_supported(),
+                "--kernels {n}: this CPU lacks its features (it runs: {})",
+                Kernels::supported()
+                    .iter()
+                    .map(|k| k.name())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            Ok(k)
+        }
+    }
+}
+
 /// Forward times of the Pixel-Voxel network.
 fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
     if let Some(dir) = &args.torch {
-        return super::torch_compare::run(dir);
+        return super::torch_compare::run(
+            dir,
+            !args.no_burn,
+            kernels_arg(args.kernels.as_deref())?,
+        );
     }
     use pvmap::core::{DepthImage, PinholeCamera, RgbImage, RgbdFrame};
     use pvmap::pvnet::backbone::BackboneKind;

@@ -13,9 +13,10 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, ensure, Context, Result};
+use pvmap::core::cpu::CpuInfo;
 use pvmap::pvnet::backbone::BackboneKind;
 use pvmap::pvnet::burn::tensor::{Device, Tensor, TensorData};
-use pvmap::pvnet::infer::{CpuPixelNet, CpuVoxelNet};
+use pvmap::pvnet::infer::{CpuPixelNet, CpuVoxelNet, Kernels};
 use pvmap::pvnet::pixelnet::PixelNetConfig;
 use pvmap::pvnet::voxelnet::VoxelNetConfig;
 use pvmap::pvnet::weights::{import_into, NameMap};
@@ -88,8 +89,8 @@ fn time<T>(repeats: usize, mut f: impl FnMut() -> Result<T>) -> Result<(f64, T)>
     Ok((samples[samples.len() / 2], out))
 }
 
-/// Runs the comparison in `dir`.
-pub fn run(dir: &Path) -> Result<ExitCode> {
+/// Runs the comparison in `dir` on `kernels`, timing burn's forward too where `with_burn`.
+pub fn run(dir: &Path, with_burn: bool, kernels: Kernels) -> Result<ExitCode> {
     let meta_path = dir.join("meta.json");
     let meta: Meta = serde_json::from_str(
         &std::fs::read_to_string(&meta_path)
@@ -126,18 +127,24 @@ pub fn run(dir: &Path) -> Result<ExitCode> {
     let [h, w] = p.size;
     let input = read_f32(&dir.join("pixel_input.f32"), 3 * h * w)?;
     let expected = read_f32(&dir.join("pixel_output.f32"), p.classes * h * w)?;
-    let (pixel_burn_s, out) = time(meta.repeats, || {
-        let x = Tensor::<4>::from_data(TensorData::new(input.clone(), [1, 3, h, w]), &device);
-        pixel
-            .forward(x)
-            .into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| anyhow::anyhow!("reading PixelNet's output: {e:?}"))
-    })?;
-    let (pixel_burn_diff, _) = max_abs_diff(&out, &expected);
-    let engine = CpuPixelNet::compile(&pixel)?;
+    let pixel_burn = with_burn
+        .then(|| {
+            let (s, out) = time(meta.repeats, || {
+                let x =
+                    Tensor::<4>::from_data(TensorData::new(input.clone(), [1, 3, h, w]), &device);
+                pixel
+                    .forward(x)
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .map_err(|e| anyhow::anyhow!("reading PixelNet's output: {e:?}"))
+            })?;
+            anyhow::Ok((s, max_abs_diff(&out, &expected).0))
+        })
+        .transpose()?;
+    let engine = CpuPixelNet::compile(&pixel)?.with_kernels(kernels)?;
     let (pixel_s, out) = time(meta.repeats, || Ok(engine.forward(&input, [h, w])?))?;
     let (pixel_diff, pixel_scale) = max_abs_diff(&out, &expected);
+    let pixel_held_mb = engine.held_bytes() as f64 / (1 << 20) as f64;
 
     // VoxelNet.
     let v = &meta.voxel;
@@ -158,45 +165,60 @@ pub fn run(dir: &Path) -> Result<ExitCode> {
     let points = read_f32(&dir.join("voxel_points.f32"), 6 * n)?;
     let valid = read_f32(&dir.join("voxel_valid.f32"), n)?;
     let expected = read_f32(&dir.join("voxel_output.f32"), v.classes * n)?;
-    let (voxel_burn_s, out) = time(meta.repeats, || {
-        let x = Tensor::<3>::from_data(TensorData::new(points.clone(), [1, 6, n]), &device);
-        let m = Tensor::<3>::from_data(TensorData::new(valid.clone(), [1, 1, n]), &device);
-        voxel
-            .point_scores(x, m)
-            .into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| anyhow::anyhow!("reading VoxelNet's output: {e:?}"))
-    })?;
-    let (voxel_burn_diff, _) = max_abs_diff(&out, &expected);
+    let voxel_burn = with_burn
+        .then(|| {
+            let (s, out) = time(meta.repeats, || {
+                let x = Tensor::<3>::from_data(TensorData::new(points.clone(), [1, 6, n]), &device);
+                let m = Tensor::<3>::from_data(TensorData::new(valid.clone(), [1, 1, n]), &device);
+                voxel
+                    .point_scores(x, m)
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .map_err(|e| anyhow::anyhow!("reading VoxelNet's output: {e:?}"))
+            })?;
+            anyhow::Ok((s, max_abs_diff(&out, &expected).0))
+        })
+        .transpose()?;
     let engine = CpuVoxelNet::compile(&voxel)?;
     let (voxel_s, out) = time(meta.repeats, || Ok(engine.point_scores(&points, &valid)?))?;
     let (voxel_diff, voxel_scale) = max_abs_diff(&out, &expected);
 
     let threads = rayon::current_num_threads();
     let median = meta.repeats.max(1);
+    let cpu = CpuInfo::detect();
+    let burn_text = |b: Option<(f64, f64)>| match b {
+        Some((s, d)) => format!("; burn flex {:.1} ms, max |diff| {d:.2e}", s * 1e3),
+        None => "; burn not timed".to_owned(),
+    };
+    println!("{}", cpu.line());
     println!(
-        "pvmap ({threads} threads, median of {median}), CPU engine / burn flex: PixelNet-{} at \
-         {h}x{w} {:.1} / {:.1} ms, max |diff| {pixel_diff:.2e} / {pixel_burn_diff:.2e} (outputs \
-         up to {pixel_scale:.2}); VoxelNet at {n} points {:.1} / {:.1} ms, max |diff| \
-         {voxel_diff:.2e} / {voxel_burn_diff:.2e} (outputs up to {voxel_scale:.2})",
+        "pvmap ({threads} threads, median of {median}), CPU engine on {kernels} kernels \
+         (faer GEMM {}): PixelNet-{} at {h}x{w} {:.1} ms, max |diff| {pixel_diff:.2e} (outputs \
+         up to {pixel_scale:.2}, {pixel_held_mb:.0} MiB of buffers kept for reuse){}; VoxelNet at {n} points {:.1} ms, max |diff| \
+         {voxel_diff:.2e} (outputs up to {voxel_scale:.2}){}",
+        Kernels::faer_gemm(),
         p.trunk,
         pixel_s * 1e3,
-        pixel_burn_s * 1e3,
+        burn_text(pixel_burn),
         voxel_s * 1e3,
-        voxel_burn_s * 1e3
+        burn_text(voxel_burn),
     );
     let report = json!({
+        "cpu": cpu,
+        "kernels": kernels.name(),
+        "faer_gemm": Kernels::faer_gemm(),
         "threads": threads,
         "pixel_ms": pixel_s * 1e3,
         "pixel_max_abs_diff": pixel_diff,
         "pixel_max_abs_output": pixel_scale,
-        "pixel_burn_ms": pixel_burn_s * 1e3,
-        "pixel_burn_max_abs_diff": pixel_burn_diff,
+        "pixel_buffers_held_mib": pixel_held_mb,
+        "pixel_burn_ms": pixel_burn.map(|b| b.0 * 1e3),
+        "pixel_burn_max_abs_diff": pixel_burn.map(|b| b.1),
         "voxel_ms": voxel_s * 1e3,
         "voxel_max_abs_diff": voxel_diff,
         "voxel_max_abs_output": voxel_scale,
-        "voxel_burn_ms": voxel_burn_s * 1e3,
-        "voxel_burn_max_abs_diff": voxel_burn_diff,
+        "voxel_burn_ms": voxel_burn.map(|b| b.0 * 1e3),
+        "voxel_burn_max_abs_diff": voxel_burn.map(|b| b.1),
     });
     let out_path = dir.join("pvmap.json");
     std::fs::write(&out_path, serde_json::to_string_pretty(&report)?)

@@ -2,6 +2,7 @@
 //!
 //! - [`image`]: colour, depth (metres) and label images;
 //! - [`camera`]: the pinhole model and sensor presets;
+//! - [`cpu`]: the CPU model and vector extensions that benchmark figures are printed beside;
 //! - [`frame`]: registered RGB-D frames;
 //! - [`se3`]: SE(3) conventions and helpers on nalgebra (pose naming, quaternion order);
 //! - [`trajectory`]: timestamped poses, TUM and Redwood `.log` files;
@@ -24,6 +25,7 @@
 
 pub mod camera;
 pub mod cloud;
+pub mod cpu;
 pub mod error;
 pub mod frame;
 pub mod image;

@@ -43,7 +43,7 @@ use burn::tensor::Tensor;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 use crate::backbone::Backbone;
 use crate::fusion::Fusion;
@@ -51,6 +51,14 @@ use crate::net::{PvNet, POINT_STRIDES};
 use crate::pixelnet::{PixelNet, SkipStack};
 use crate::voxelnet::VoxelNet;
 use crate::{PvNetError, Result};
+
+mod kernels;
+mod winograd;
+mod workspace;
+
+pub use kernels::Kernels;
+use winograd::{Winograd, LANES};
+use workspace::Workspace;
 
 fn values<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
     t.into_data()
@@ -223,7 +231,7 @@ impl Conv {
         let off = x.pad - k / 2;
         let wp = x.padded_width();
         let (h, w) = (x.h / 2, x.w / 2);
-        let mut out = Image::zeros(h, w, cout, 1);
+        let mut out = x.bordered(h, w, cout, 1);
         let owp = out.padded_width();
         let rows = &mut out.data[owp * cout..(h + 1) * owp * cout];
         rows.par_chunks_mut(owp * cout)
@@ -258,7 +266,7 @@ impl Conv {
     /// The direct convolution: `k` GEMMs over the padded image.
     fn forward_direct(&self, x: &Image) -> Image {
         let half = self.kernel / 2;
-        let mut out = Image::zeros(x.h, x.w, self.cout, x.pad);
+        let mut out = x.bordered(x.h, x.w, self.cout, x.pad);
         let wp = x.padded_width();
         let (cin, cout) = (self.cin, self.cout);
         // Output row r = y·wp + x (over the padded width) reads input row
@@ -309,25 +317,102 @@ impl Conv {
     }
 }
 
-/// A channel-last image with zero borders: `(h + 2·pad + 1) × (w + 2·pad) × c`.
-#[derive(Debug, Clone)]
+/// A channel-last image with zero borders: `(h + 2·pad + 1) × (w + 2·pad) × c`, its buffer
+/// from (and, when dropped, back to) its network's [`Workspace`].
+#[derive(Debug)]
 struct Image {
     h: usize,
     w: usize,
     c: usize,
     pad: usize,
     data: Vec<f32>,
+    ws: Arc<Workspace>,
+}
+
+impl Drop for Image {
+    fn drop(&mut self) {
+        self.ws.pool.give(std::mem::take(&mut self.data));
+    }
+}
+
+impl Clone for Image {
+    fn clone(&self) -> Self {
+        let mut data = self.take(self.data.len());
+        data.copy_from_slice(&self.data);
+        Self {
+            data,
+            ws: Arc::clone(&self.ws),
+            ..*self
+        }
+    }
 }
 
 impl Image {
+    /// A zero image with a workspace of its own (the best kernels this CPU has).
+    #[cfg(test)]
     fn zeros(h: usize, w: usize, c: usize, pad: usize) -> Self {
+        Self::zeros_in(&Workspace::new(Kernels::detect()), h, w, c, pad)
+    }
+
+    /// A zero image in `ws`.
+    fn zeros_in(ws: &Arc<Workspace>, h: usize, w: usize, c: usize, pad: usize) -> Self {
         Self {
             h,
             w,
             c,
             pad,
-            data: vec![0.0; (h + 2 * pad + 1) * (w + 2 * pad) * c],
+            data: ws.pool.take_zeroed((h + 2 * pad + 1) * (w + 2 * pad) * c),
+            ws: Arc::clone(ws),
         }
+    }
+
+    /// A zero image in this image's workspace.
+    fn blank(&self, h: usize, w: usize, c: usize, pad: usize) -> Self {
+        Self::zeros_in(&self.ws, h, w, c, pad)
+    }
+
+    /// An image in `ws` whose border is zero and whose interior is unspecified (stale
+    /// values of a reused buffer): for producers that write every interior value, which
+    /// saves clearing tens of megabytes a layer.
+    fn bordered_in(ws: &Arc<Workspace>, h: usize, w: usize, c: usize, pad: usize) -> Self {
+        let wp = w + 2 * pad;
+        let mut data = ws.pool.take((h + 2 * pad + 1) * wp * c);
+        let (top, rest) = data.split_at_mut(pad * wp * c);
+        top.fill(0.0);
+        let (interior, bottom) = rest.split_at_mut(h * wp * c);
+        bottom.fill(0.0);
+        for row in interior.chunks_exact_mut(wp * c) {
+            row[..pad * c].fill(0.0);
+            row[(pad + w) * c..].fill(0.0);
+        }
+        Self {
+            h,
+            w,
+            c,
+            pad,
+            data,
+            ws: Arc::clone(ws),
+        }
+    }
+
+    /// [`Image::bordered_in`] this image's workspace.
+    fn bordered(&self, h: usize, w: usize, c: usize, pad: usize) -> Self {
+        Self::bordered_in(&self.ws, h, w, c, pad)
+    }
+
+    /// A scratch buffer of `len` values from the workspace (contents unspecified).
+    fn take(&self, len: usize) -> Vec<f32> {
+        self.ws.pool.take(len)
+    }
+
+    /// Gives a scratch buffer back to the workspace.
+    fn give(&self, buf: Vec<f32>) {
+        self.ws.pool.give(buf);
+    }
+
+    /// The kernels this image's layers run on.
+    fn kernels(&self) -> Kernels {
+        self.ws.kernels
     }
 
     fn padded_width(&self) -> usize {
@@ -340,8 +425,15 @@ impl Image {
     }
 
     /// From channel-major `c × h × w` values.
-    fn from_planes(planes: &[f32], c: usize, h: usize, w: usize, pad: usize) -> Self {
-        let mut img = Self::zeros(h, w, c, pad);
+    fn from_planes(
+        ws: &Arc<Workspace>,
+        planes: &[f32],
+        c: usize,
+        h: usize,
+        w: usize,
+        pad: usize,
+    ) -> Self {
+        let mut img = Self::bordered_in(ws, h, w, c, pad);
         for y in 0..h {
             for x in 0..w {
                 let i = img.at(y, x);
@@ -371,7 +463,7 @@ impl Image {
     /// A 2×2 max pool with stride 2 (`h`, `w` even), padded by `pad`.
     fn max_pool(&self, pad: usize) -> Self {
         let (h, w, c) = (self.h / 2, self.w / 2, self.c);
-        let mut out = Self::zeros(h, w, c, pad);
+        let mut out = self.bordered(h, w, c, pad);
         let wp = out.padded_width();
         let rows = out.data[pad * wp * c..(pad + h) * wp * c].par_chunks_mut(wp * c);
         rows.enumerate().for_each(|(y, row)| {
@@ -398,7 +490,7 @@ impl Image {
     /// ReLU, so the zero border never wins over a real pixel), padded by 1.
     fn max_pool3(&self) -> Self {
         let (h, w, c) = (self.h / 2, self.w / 2, self.c);
-        let mut out = Self::zeros(h, w, c, 1);
+        let mut out = self.blank(h, w, c, 1);
         let wp = out.padded_width();
         let rows = out.data[wp * c..(h + 1) * wp * c].par_chunks_mut(wp * c);
         rows.enumerate().for_each(|(y, row)| {
@@ -440,7 +532,7 @@ impl Image {
         if pad == self.pad {
             return self.clone();
         }
-        let mut out = Self::zeros(self.h, self.w, self.c, pad);
+        let mut out = self.bordered(self.h, self.w, self.c, pad);
         let n = self.w * self.c;
         for y in 0..self.h {
             let (i, o) = (self.at(y, 0), out.at(y, 0));
@@ -570,6 +662,7 @@ pub struct CpuPixelNet {
     skip3: Skip,
     skip4: Skip,
     classes: usize,
+    ws: Arc<Workspace>,
 }
 
 impl CpuPixelNet {
@@ -646,12 +739,48 @@ impl CpuPixelNet {
             skip3: Skip::from_burn(&net.skip3)?,
             skip4: Skip::from_burn(&net.skip4)?,
             classes,
+            ws: Workspace::new(Kernels::detect()),
         })
     }
 
     /// Classes scored.
     pub fn classes(&self) -> usize {
         self.classes
+    }
+
+    /// The kernels the engine's own loops run on ([`Kernels::detect`] unless chosen with
+    /// [`CpuPixelNet::with_kernels`]).
+    pub fn kernels(&self) -> Kernels {
+        self.ws.kernels
+    }
+
+    /// The same network on other kernels (to compare them, or to pin a choice); an error
+    /// where this CPU lacks them.
+    pub fn with_kernels(mut self, kernels: Kernels) -> Result<Self> {
+        if !kernels.is_supported() {
+            return Err(PvNetError::Config(format!(
+                "the CPU engine's {kernels} kernels need CPU features this machine lacks \
+                 (supported here: {})",
+                Kernels::supported()
+                    .iter()
+                    .map(|k| k.name())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )));
+        }
+        self.ws = Workspace::new(kernels);
+        Ok(self)
+    }
+
+    /// Bytes of buffers the engine keeps between forwards for reuse (at most
+    /// eight, the largest of its last forward: about that forward's own peak).
+    pub fn held_bytes(&self) -> usize {
+        self.ws.pool.held_bytes()
+    }
+
+    /// Frees the buffers kept for reuse (the next forward allocates afresh).
+    pub fn release_buffers(&self) {
+        self.ws.pool.clear();
     }
 
     /// The four score maps ([`PixelNet::scores`]).
@@ -708,7 +837,7 @@ impl CpuPixelNet {
         let mut pools = Vec::with_capacity(4);
         match &self.trunk {
             Trunk::Vgg(stages) => {
-                let mut x = Image::from_planes(rgb, 3, h, w, 1);
+                let mut x = Image::from_planes(&self.ws, rgb, 3, h, w, 1);
                 for (i, stage) in stages.iter().enumerate() {
                     for conv in stage {
                         x = conv.forward(&x)?;
@@ -720,7 +849,7 @@ impl CpuPixelNet {
                 }
             }
             Trunk::ResNet { stem, layers } => {
-                let x = Image::from_planes(rgb, 3, h, w, stem.kernel / 2);
+                let x = Image::from_planes(&self.ws, rgb, 3, h, w, stem.kernel / 2);
                 let mut x = stem.forward(&x)?.max_pool3();
                 for layer in layers {
                     for block in layer {
@@ -1165,284 +1294,6 @@ impl CpuPvNet {
     }
 }
 
-/// Lanes of the Winograd transforms (channels per vector).
-const LANES: usize = 8;
-
-/// A Winograd `F(m×m, r×r)` convolution (Lavin and Gray): the output in `m×m` tiles, each
-/// from an `n×n` input tile (`n = m + r − 1`) as `Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A`, the products
-/// over input channels done as `n²` GEMMs. The matrices come from the Toom-Cook construction
-/// on the points `0, 1, −1, 2, −2, …` and infinity.
-#[derive(Debug, Clone)]
-struct Winograd {
-    m: usize,
-    n: usize,
-    /// `Bᵀ` (n × n) as the non-zero `(column, value)` entries of each row.
-    bt: Vec<Vec<(usize, f32)>>,
-    /// `Aᵀ` (m × n), the same way.
-    at: Vec<Vec<(usize, f32)>>,
-    /// `U = G g Gᵀ` for each of the `n²` positions: `cin × cout` row-major.
-    u: Vec<f32>,
-}
-
-/// A small dense matrix, row by row.
-type Matrix = Vec<Vec<f64>>;
-
-/// The Toom-Cook matrices `Aᵀ` (m × n), `G` (n × r) and `Bᵀ` (n × n) of `F(m, r)`, so that the
-/// correlation `y_i = Σ_k d_{i+k} g_k` is `Aᵀ [(G g) ⊙ (Bᵀ d)]`.
-fn toom_cook(m: usize, r: usize) -> [Matrix; 3] {
-    let n = m + r - 1;
-    let points: Vec<f64> = (0..n - 1)
-        .map(|j| match j {
-            0 => 0.0,
-            j if j % 2 == 1 => j.div_ceil(2) as f64,
-            j => -((j / 2) as f64),
-        })
-        .collect();
-    // Polynomial coefficients (ascending) of Π_{l ≠ skip} (x − p_l).
-    let product = |skip: Option<usize>| {
-        let mut c = vec![1.0f64];
-        for (l, &p) in points.iter().enumerate() {
-            if Some(l) == skip {
-                continue;
-            }
-            let mut next = vec![0.0; c.len() + 1];
-            for (i, &v) in c.iter().enumerate() {
-                next[i + 1] += v;
-                next[i] -= p * v;
-            }
-            c = next;
-        }
-        c.resize(n, 0.0);
-        c
-    };
-    let mut at = vec![vec![0.0; n]; m];
-    for (i, row) in at.iter_mut().enumerate() {
-        for (j, &p) in points.iter().enumerate() {
-            row[j] = p.powi(i as i32);
-        }
-        row[n - 1] = if i == m - 1 { 1.0 } else { 0.0 };
-    }
-    let mut g = vec![vec![0.0; r]; n];
-    for (j, &p) in points.iter().enumerate() {
-        let f: f64 = points
-            .iter()
-            .enumerate()
-            .filter(|&(l, _)| l != j)
-            .map(|(_, &q)| p - q)
-            .product();
-        for (k, v) in g[j].iter_mut().enumerate() {
-            *v = p.powi(k as i32) / f;
-        }
-    }
-    g[n - 1][r - 1] = 1.0;
-    let mut bt: Vec<Vec<f64>> = (0..n - 1).map(|j| product(Some(j))).collect();
-    bt.push(product(None));
-    [at, g, bt]
-}
-
-/// `out = M d Mᵀ` (`k × k` lanes) for `M` of `k` sparse rows over `n` columns and `d` of
-/// `n × n` lanes, both row-major.
-fn sandwich(m: &[Vec<(usize, f32)>], n: usize, d: &[[f32; LANES]], out: &mut [[f32; LANES]]) {
-    let k = m.len();
-    let mut t = [[0.0f32; LANES]; 64];
-    for (i, row) in m.iter().enumerate() {
-        for col in 0..n {
-            let mut acc = [0.0f32; LANES];
-            for &(a, c) in row {
-                for (x, &y) in acc.iter_mut().zip(&d[a * n + col]) {
-                    *x += c * y;
-                }
-            }
-            t[i * n + col] = acc;
-        }
-    }
-    for i in 0..k {
-        for (j, row) in m.iter().enumerate() {
-            let mut acc = [0.0f32; LANES];
-            for &(b, c) in row {
-                for (x, &y) in acc.iter_mut().zip(&t[i * n + b]) {
-                    *x += c * y;
-                }
-            }
-            out[i * k + j] = acc;
-        }
-    }
-}
-
-fn sparse(rows: &[Vec<f64>]) -> Vec<Vec<(usize, f32)>> {
-    rows.iter()
-        .map(|row| {
-            row.iter()
-                .enumerate()
-                .filter(|(_, v)| **v != 0.0)
-                .map(|(j, &v)| (j, v as f32))
-                .collect()
-        })
-        .collect()
-}
-
-impl Winograd {
-    /// From the direct path's weights of an `r×r` kernel (per kernel row `dy`,
-    /// `(dx, ci) × co`).
-    fn new(m: usize, r: usize, cin: usize, cout: usize, rows: &[Vec<f32>]) -> Self {
-        let n = m + r - 1;
-        let [at, g, bt] = toom_cook(m, r);
-        let mut u = vec![0.0f32; n * n * cin * cout];
-        let mut tmp = vec![0.0f64; n * r];
-        for co in 0..cout {
-            for ci in 0..cin {
-                let k = |dy: usize, dx: usize| f64::from(rows[dy][(dx * cin + ci) * cout + co]);
-                // tmp = G k (n × r), then U = tmp Gᵀ (n × n).
-                for a in 0..n {
-                    for b in 0..r {
-                        tmp[a * r + b] = (0..r).map(|c| g[a][c] * k(c, b)).sum();
-                    }
-                }
-                for a in 0..n {
-                    for b in 0..n {
-                        let v: f64 = (0..r).map(|c| tmp[a * r + c] * g[b][c]).sum();
-                        u[((a * n + b) * cin + ci) * cout + co] = v as f32;
-                    }
-                }
-            }
-        }
-        Self {
-            m,
-            n,
-            bt: sparse(&bt),
-            at: sparse(&at),
-            u,
-        }
-    }
-
-    /// `n×n` lanes `out = Bᵀ d B` from `d` (row-major tiles of lanes).
-    fn input_tile(&self, d: &[[f32; LANES]], out: &mut [[f32; LANES]]) {
-        sandwich(&self.bt, self.n, d, out);
-    }
-
-    /// `m×m` lanes `out = Aᵀ M A` from the `n×n` lanes `mm`.
-    fn output_tile(&self, mm: &[[f32; LANES]], out: &mut [[f32; LANES]]) {
-        sandwich(&self.at, self.n, mm, out);
-    }
-}
-
-impl Conv {
-    /// The convolution by Winograd's algorithm (`h`, `w` multiples of `m`, channels of
-    /// [`LANES`]); the same layout and result as the direct forward.
-    fn forward_winograd(&self, wg: &Winograd, x: &Image) -> Image {
-        let (m, n, nn) = (wg.m, wg.n, wg.n * wg.n);
-        let (cin, cout, pad) = (self.cin, self.cout, x.pad);
-        let off = pad - self.kernel / 2;
-        let wp = x.padded_width();
-        let (tiles_y, tiles_x) = (x.h / m, x.w / m);
-        let mut out = Image::zeros(x.h, x.w, cout, pad);
-        // Tiles `first..first + count` (raster order) into `v`: `nn × count × cin`.
-        let transform_in = |first: usize, count: usize, v: &mut [f32]| {
-            let mut d = [[0.0f32; LANES]; 64];
-            let mut o = [[0.0f32; LANES]; 64];
-            for tl in 0..count {
-                let (ty, tx) = ((first + tl) / tiles_x, (first + tl) % tiles_x);
-                for c0 in (0..cin).step_by(LANES) {
-                    for a in 0..n {
-                        for b in 0..n {
-                            let i = ((ty * m + off + a) * wp + tx * m + off + b) * cin + c0;
-                            d[a * n + b].copy_from_slice(&x.data[i..i + LANES]);
-                        }
-                    }
-                    wg.input_tile(&d[..nn], &mut o[..nn]);
-                    for (xi, lanes) in o[..nn].iter().enumerate() {
-                        let j = (xi * count + tl) * cin + c0;
-                        v[j..j + LANES].copy_from_slice(lanes);
-                    }
-                }
-            }
-        };
-        let gemm = |xi: usize, count: usize, v: &[f32], mm: &mut [f32], par: Par| {
-            matmul(
-                MatMut::from_row_major_slice_mut(mm, count, cout),
-                Accum::Replace,
-                MatRef::from_row_major_slice(
-                    &v[xi * count * cin..(xi + 1) * count * cin],
-                    count,
-                    cin,
-                ),
-                MatRef::from_row_major_slice(
-                    &wg.u[xi * cin * cout..(xi + 1) * cin * cout],
-                    cin,
-                    cout,
-                ),
-                1.0f32,
-                par,
-            );
-        };
-        // Tiles `first..first + count` from `mm` (`nn × count × cout`) into `band`, the output
-        // rows from image row `row0` on (padded rows `row0 + pad`…, all columns).
-        let transform_out =
-            |first: usize, count: usize, mm: &[f32], band: &mut [f32], row0: usize| {
-                let mut g = [[0.0f32; LANES]; 64];
-                let mut o = [[0.0f32; LANES]; 64];
-                for tl in 0..count {
-                    let (ty, tx) = ((first + tl) / tiles_x, (first + tl) % tiles_x);
-                    for c0 in (0..cout).step_by(LANES) {
-                        for (xi, lanes) in g[..nn].iter_mut().enumerate() {
-                            let j = (xi * count + tl) * cout + c0;
-                            lanes.copy_from_slice(&mm[j..j + LANES]);
-                        }
-                        wg.output_tile(&g[..nn], &mut o[..m * m]);
-                        let bias = &self.bias[c0..c0 + LANES];
-                        for a in 0..m {
-                            for b in 0..m {
-                                let i = ((ty * m + a - row0) * wp + tx * m + b + pad) * cout + c0;
-                                let dst =
-                                    band[i..i + LANES].iter_mut().zip(&o[a * m + b]).zip(bias);
-                                for ((dst, &v), &bias) in dst {
-                                    let y = v + bias;
-                                    *dst = if self.relu { y.max(0.0) } else { y };
-                                }
-                            }
-                        }
-                    }
-                }
-            };
-        let threads = rayon::current_num_threads().max(1);
-        let region = &mut out.data[pad * wp * cout..(pad + x.h) * wp * cout];
-        let tiles = tiles_y * tiles_x;
-        if tiles <= 1024 || tiles_y < 4 * threads {
-            // Few tiles: transforms in one pass, the nn GEMMs in parallel.
-            let mut v = vec![0.0f32; nn * tiles * cin];
-            let mut mm = vec![0.0f32; nn * tiles * cout];
-            transform_in(0, tiles, &mut v);
-            mm.par_chunks_mut(tiles * cout)
-                .enumerate()
-                .for_each(|(xi, chunk)| gemm(xi, tiles, &v, chunk, Par::Seq));
-            transform_out(0, tiles, &mm, region, 0);
-        } else {
-            // Bands of tile rows in parallel, each in blocks of tiles that stay in cache.
-            let rows_per_band = (tiles_y / (4 * threads)).max(1);
-            let block = (524_288 / (nn * (cin + cout))).clamp(16, 512);
-            region
-                .par_chunks_mut(rows_per_band * m * wp * cout)
-                .enumerate()
-                .for_each(|(b, band)| {
-                    let ty0 = b * rows_per_band;
-                    let ty1 = (ty0 + rows_per_band).min(tiles_y);
-                    let (start, end) = (ty0 * tiles_x, ty1 * tiles_x);
-                    let mut v = vec![0.0f32; nn * block * cin];
-                    let mut mm = vec![0.0f32; nn * block * cout];
-                    for first in (start..end).step_by(block) {
-                        let count = block.min(end - first);
-                        transform_in(first, count, &mut v);
-                        for (xi, chunk) in mm.chunks_exact_mut(count * cout).take(nn).enumerate() {
-                            gemm(xi, count, &v, chunk, Par::Seq);
-                        }
-                        transform_out(first, count, &mm, band, ty0 * m);
-                    }
-                });
-        }
-        out
-    }
-}
-
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -1532,37 +1383,10 @@ mod tests {
     }
 
     #[test]
-    fn toom_cook_matrices_compute_the_correlation() {
-        // Expect: Aᵀ[(G g) ⊙ (Bᵀ d)] equals y_i = Σ_k d_(i+k) g_k for F(2,3), F(4,3), F(2,5).
-        for (m, r) in [(2, 3), (4, 3), (2, 5)] {
-            let n = m + r - 1;
-            let [at, g, bt] = toom_cook(m, r);
-            let d: Vec<f64> = (0..n).map(|i| f64::from(noise(i, 5))).collect();
-            let k: Vec<f64> = (0..r).map(|i| f64::from(noise(i, 6))).collect();
-            let gk: Vec<f64> = g
-                .iter()
-                .map(|row| row.iter().zip(&k).map(|(a, b)| a * b).sum())
-                .collect();
-            let bd: Vec<f64> = bt
-                .iter()
-                .map(|row| row.iter().zip(&d).map(|(a, b)| a * b).sum())
-                .collect();
-            for (i, row) in at.iter().enumerate() {
-                let y: f64 = row.iter().enumerate().map(|(j, a)| a * gk[j] * bd[j]).sum();
-                let expected: f64 = (0..r).map(|t| d[i + t] * k[t]).sum();
-                assert!(
-                    (y - expected).abs() < 1e-12,
-                    "F({m},{r}) output {i}: {y} vs {expected}"
-                );
-            }
-        }
-    }
-
-    #[test]
     fn every_convolution_path_equals_the_definition() {
-        // Expect: direct, F(4x4,3x3), F(2x2,3x3), F(2x2,5x5) and stride-2 convolutions, on images padded
-        // more than they need and in both execution modes, equal the textbook sum to 1e-4;
-        // borders stay zero.
+        // Expect: direct, F(4x4,3x3), F(2x2,3x3), F(2x2,5x5) and stride-2 convolutions, on
+        // images padded more than they need, in both execution modes and on every kernel
+        // choice this CPU supports, equal the textbook sum to 1e-4; borders stay zero.
         let cases = [
             // (k, cin, cout, h, w, pad, stride): 12x20 takes F(4,3), 6x10 F(2,3), 5x7 the
             // direct path.
@@ -1573,38 +1397,49 @@ mod tests {
             (5, 8, 8, 5, 5, 3, 1),
             (1, 8, 5, 6, 10, 1, 1),
             (3, 3, 8, 8, 8, 1, 1),
+            // Channels in 16s: the 16-lane AVX-512 transforms.
+            (3, 16, 32, 12, 20, 1, 1),
+            (5, 16, 16, 6, 8, 2, 1),
             // Many tile rows: the band mode of the Winograd path and the blocked direct path.
             (3, 8, 8, 200, 96, 1, 1),
+            (3, 16, 16, 200, 96, 1, 1),
             // Stride 2: a ResNet stem, a down-sampling 3x3 and a 1x1 shortcut.
             (7, 3, 8, 16, 12, 3, 2),
             (3, 8, 16, 12, 20, 1, 2),
             (1, 8, 16, 10, 6, 1, 2),
         ];
-        for (i, &(k, cin, cout, h, w, pad, stride)) in cases.iter().enumerate() {
-            let c = conv(k, cin, cout, i % 2 == 0, i, stride);
-            let planes: Vec<f32> = (0..cin * h * w).map(|j| noise(j, 100 + i)).collect();
-            let x = Image::from_planes(&planes, cin, h, w, pad);
-            let y = c.forward(&x).unwrap();
-            assert_eq!([y.h, y.w], [h / stride, w / stride], "case {i}");
-            let expected = reference(&c, &x);
-            let got = y.to_planes();
-            let diff = got
-                .iter()
-                .zip(&expected)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max);
-            assert!(diff < 1e-4, "case {i}: max diff {diff}");
-            assert!(!has_non_zero_border(&y), "case {i}: a non-zero border");
-            if stride == 1 {
-                let direct = c.forward_direct(&x).to_planes();
-                let diff = direct
-                    .iter()
-                    .zip(&expected)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0, f32::max);
-                assert!(diff < 1e-4, "case {i} (direct): max diff {diff}");
+        let supported = Kernels::supported();
+        println!("kernels tested here: {supported:?}");
+        for kernels in supported {
+            // One workspace for all cases: buffers are reused from case to case.
+            let ws = Workspace::new(kernels);
+            for (i, &(k, cin, cout, h, w, pad, stride)) in cases.iter().enumerate() {
+                let c = conv(k, cin, cout, i % 2 == 0, i, stride);
+                let planes: Vec<f32> = (0..cin * h * w).map(|j| noise(j, 100 + i)).collect();
+                let x = Image::from_planes(&ws, &planes, cin, h, w, pad);
+                let y = c.forward(&x).unwrap();
+                assert_eq!([y.h, y.w], [h / stride, w / stride], "case {i}");
+                let expected = reference(&c, &x);
+                let diff = max_diff(&y.to_planes(), &expected);
+                assert!(diff < 1e-4, "{kernels} case {i}: max diff {diff}");
+                assert!(
+                    !has_non_zero_border(&y),
+                    "{kernels} case {i}: a non-zero border"
+                );
+                if stride == 1 {
+                    let diff = max_diff(&c.forward_direct(&x).to_planes(), &expected);
+                    assert!(diff < 1e-4, "{kernels} case {i} (direct): max diff {diff}");
+                }
             }
         }
+    }
+
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max)
     }
 
     #[test]
@@ -1612,12 +1447,14 @@ mod tests {
         // Expect: the 3x3 stride-2 pool (padding 1) of a 4x4 ramp takes each window's largest
         // value; relu(a + b) of two images keeps zero borders.
         let planes: Vec<f32> = (0..16).map(|v| v as f32).collect();
-        let x = Image::from_planes(&planes, 1, 4, 4, 1);
+        let ws = Workspace::new(Kernels::detect());
+        let x = Image::from_planes(&ws, &planes, 1, 4, 4, 1);
         let pooled = x.max_pool3();
         // Windows centred on (0,0), (0,2), (2,0), (2,2): rows/cols -1..1 and 1..3.
         assert_eq!(pooled.to_planes(), vec![5.0, 7.0, 13.0, 15.0]);
         assert!(!has_non_zero_border(&pooled));
         let neg = Image::from_planes(
+            &ws,
             &planes.iter().map(|v| -2.0 * v).collect::<Vec<_>>(),
             1,
             4,

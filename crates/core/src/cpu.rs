@@ -1,0 +1,169 @@
+//! The CPU a figure was measured on: its model and the vector extensions it reports.
+//!
+//! Speed figures from different CPUs are not comparable (the same build ran twice as long on
+//! one Intel Xeon as on an AMD EPYC), so every benchmark command prints [`CpuInfo::line`]
+//! beside its figures and records [`CpuInfo`] in its machine-readable output.
+//!
+//! ```
+//! let cpu = pvmap_core::cpu::CpuInfo::detect();
+//! assert!(cpu.logical_cpus >= 1);
+//! println!("{}", cpu.line());
+//! ```
+
+use serde::Serialize;
+
+/// The extensions looked for, in the order they are listed (x86-64; other architectures
+/// list none).
+#[cfg(target_arch = "x86_64")]
+const X86_EXTENSIONS: [&str; 13] = [
+    "sse4.2",
+    "avx",
+    "avx2",
+    "fma",
+    "f16c",
+    "avx512f",
+    "avx512bw",
+    "avx512cd",
+    "avx512dq",
+    "avx512vl",
+    "avx512vnni",
+    "avx512bf16",
+    "avx512fp16",
+];
+
+/// A description of the CPU this process runs on.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct CpuInfo {
+    /// The model name the operating system reports (`/proc/cpuinfo`'s `model name` on
+    /// Linux), `"unknown"` where none is found.
+    pub model: String,
+    /// The vendor's family and model numbers (`"6/167"`), where the operating system gives
+    /// them: under a hypervisor the model name is often generic ("Intel Xeon Processor").
+    pub family_model: Option<String>,
+    /// The architecture (`x86_64`, `aarch64`, …).
+    pub arch: &'static str,
+    /// The vector extensions detected at run time, of those pvmap's kernels use or that
+    /// distinguish CPU generations.
+    pub extensions: Vec<&'static str>,
+    /// Logical CPUs available to this process.
+    pub logical_cpus: usize,
+}
+
+impl CpuInfo {
+    /// Detects the CPU (reads `/proc/cpuinfo` where it exists; never fails).
+    pub fn detect() -> Self {
+        let text = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let (model, family_model) = parse_cpuinfo(&text);
+        Self {
+            model: model.unwrap_or_else(|| "unknown".to_owned()),
+            family_model,
+            arch: std::env::consts::ARCH,
+            extensions: detected_extensions(),
+            logical_cpus: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        }
+    }
+
+    /// One line: `cpu: MODEL (family/model F/M), N logical CPUs, x86_64 with avx2 fma …`.
+    pub fn line(&self) -> String {
+        let fm = self
+            .family_model
+            .as_deref()
+            .map(|f| format!(" (family/model {f})"))
+            .unwrap_or_default();
+        let ext = if self.extensions.is_empty() {
+            "no vector extensions detected".to_owned()
+        } else {
+            self.extensions.join(" ")
+        };
+        format!(
+            "cpu: {}{fm}, {} logical CPUs, {} with {ext}",
+            self.model, self.logical_cpus, self.arch
+        )
+    }
+}
+
+/// The first `model name`, and `cpu family`/`model`, of a `/proc/cpuinfo` text.
+fn parse_cpuinfo(text: &str) -> (Option<String>, Option<String>) {
+    let field = |key: &str| {
+        text.lines().find_map(|line| {
+            let (k, v) = line.split_once(':')?;
+            (k.trim() == key).then(|| v.trim().to_owned())
+        })
+    };
+    let model = field("model name").filter(|m| !m.is_empty());
+    let family_model = match (field("cpu family"), field("model")) {
+        (Some(f), Some(m)) => Some(format!("{f}/{m}")),
+        _ => None,
+    };
+    (model, family_model)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn detected_extensions() -> Vec<&'static str> {
+    use std::arch::is_x86_feature_detected as has;
+    let flags = [
+        has!("sse4.2"),
+        has!("avx"),
+        has!("avx2"),
+        has!("fma"),
+        has!("f16c"),
+        has!("avx512f"),
+        has!("avx512bw"),
+        has!("avx512cd"),
+        has!("avx512dq"),
+        has!("avx512vl"),
+        has!("avx512vnni"),
+        has!("avx512bf16"),
+        has!("avx512fp16"),
+    ];
+    X86_EXTENSIONS
+        .iter()
+        .zip(flags)
+        .filter_map(|(&name, on)| on.then_some(name))
+        .collect()
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn detected_extensions() -> Vec<&'static str> {
+    Vec::new()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cpuinfo_fields_are_read_from_the_first_processor() {
+        // Expect: the first processor's model name and family/model; absent fields give None.
+        let text = "processor\t: 0\nvendor_id\t: GenuineIntel\ncpu family\t: 6\nmodel\t\t: 167\n\
+                    model name\t: Intel(R) Xeon(R) Processor\nflags\t\t: fpu avx2\n\n\
+                    processor\t: 1\nmodel name\t: Other\n";
+        let (model, fm) = parse_cpuinfo(text);
+        assert_eq!(model.as_deref(), Some("Intel(R) Xeon(R) Processor"));
+        assert_eq!(fm.as_deref(), Some("6/167"));
+        assert_eq!(parse_cpuinfo("flags: sse2\n"), (None, None));
+    }
+
+    #[test]
+    fn the_line_names_model_and_extensions() {
+        // Expect: the line carries the model, the CPU count and every detected extension.
+        let cpu = CpuInfo {
+            model: "Test CPU".into(),
+            family_model: Some("23/1".into()),
+            arch: "x86_64",
+            extensions: vec!["avx2", "fma"],
+            logical_cpus: 2,
+        };
+        assert_eq!(
+            cpu.line(),
+            "cpu: Test CPU (family/model 23/1), 2 logical CPUs, x86_64 with avx2 fma"
+        );
+        let here = CpuInfo::detect();
+        #[cfg(target_arch = "x86_64")]
+        assert_eq!(
+            here.extensions.contains(&"avx2"),
+            is_x86_feature_detected!("avx2")
+        );
+        assert!(here.line().contains(&here.model));
+    }
+}
