@@ -11,6 +11,7 @@ import time
 import cv2
 import numpy as np
 import open3d as o3d
+import cpuinfo  # noqa: E402  (bench/cpuinfo.py)
 
 
 def median_ms(fn, repeats):
@@ -52,6 +53,7 @@ def main():
     ap.add_argument("--sequence", required=True)
     ap.add_argument("--repeats", type=int, default=50)
     args = ap.parse_args()
+    print(cpuinfo.describe(), flush=True)
 
     figures, (fx, fy, cx, cy), factor = pvmap_figures(args.pvmap, args.sequence, args.repeats)
     rgb_path, depth_path = first_pair(args.sequence)

@@ -17,6 +17,7 @@ import time
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
+import cpuinfo  # noqa: E402  (bench/cpuinfo.py)
 
 
 def tum_lines(path):
@@ -71,6 +72,7 @@ def main():
     ap.add_argument("--pvmap", required=True)
     ap.add_argument("--keyframes", type=int, default=60)
     args = ap.parse_args()
+    print(cpuinfo.describe(), flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         seq = os.path.join(tmp, "seq")
         subprocess.run([args.pvmap, "synth", "--frames", str(10 * args.keyframes), "--gt-spacing-m", "0", "--out", seq],

@@ -28,6 +28,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import open3d as o3d  # noqa: E402
+import cpuinfo  # noqa: E402  (bench/cpuinfo.py)
 
 
 def read_list(path):
@@ -137,6 +138,7 @@ def main():
     ap.add_argument("--frames", type=int, default=300, help="frames of each sequence to use")
     ap.add_argument("sequences", nargs="+")
     args = ap.parse_args()
+    print(cpuinfo.describe(), flush=True)
     print(f"{'sequence / method':<34}{'ATE cm':>8}{'RPE cm':>8}{'ms/frame':>10}{'fail':>6}{'time ÷ pvmap':>15}")
     for s in args.sequences:
         seq = Path(s)

@@ -12,6 +12,7 @@ import time
 
 import gtsam
 import numpy as np
+import cpuinfo  # noqa: E402  (bench/cpuinfo.py)
 
 
 def gtsam_solve(path):
@@ -34,6 +35,7 @@ def main():
     ap.add_argument("--pvmap", required=True)
     ap.add_argument("files", nargs="+")
     args = ap.parse_args()
+    print(cpuinfo.describe(), flush=True)
     print(f"{'graph':<28}{'pvmap s':>9}{'it':>4}{'g2o chi2':>14}{'gtsam s':>9}{'it':>4}{'gtsam err':>12}{'pvmap/gtsam':>13}")
     for path in args.files:
         out = subprocess.run([args.pvmap, "bench", "posegraph", path], check=True, capture_output=True, text=True).stdout

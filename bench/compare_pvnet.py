@@ -23,6 +23,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import pvnet_torch as pt  # noqa: E402
+import cpuinfo  # noqa: E402  (bench/cpuinfo.py)
 
 
 def timed(repeats, f):
@@ -44,7 +45,10 @@ def main():
     ap.add_argument("--points", type=int, default=16384)
     ap.add_argument("--trunk", default="vgg16", choices=sorted(pt.TRUNKS))
     ap.add_argument("--out", help="folder to keep the exchange files in (default: a temporary one)")
+    ap.add_argument("--no-burn", action="store_true", help="time pvmap's engine only, not burn's forward")
+    ap.add_argument("--kernels", help="pvmap engine kernels: portable, avx2-fma, avx512 (default: the best)")
     args = ap.parse_args()
+    print(cpuinfo.describe(), flush=True)
     torch.set_num_threads(args.threads)
     classes = 38
     pixel_meta = dict(trunk=args.trunk, classes=classes, context_channels=512, context_kernel=5,
@@ -78,10 +82,17 @@ def main():
         json.dump(dict(pixel=pixel_meta, voxel=voxel_meta, repeats=args.repeats), f, indent=1)
 
     env = dict(os.environ, RAYON_NUM_THREADS=str(args.threads))
-    subprocess.run([args.pvmap, "bench", "pvnet", "--torch", work], check=True, env=env)
+    command = [args.pvmap, "bench", "pvnet", "--torch", work]
+    if args.no_burn:
+        command.append("--no-burn")
+    if args.kernels:
+        command += ["--kernels", args.kernels]
+    subprocess.run(command, check=True, env=env)
     with open(os.path.join(work, "pvmap.json")) as f:
         ours = json.load(f)
     print()
+    print(f"{cpuinfo.describe()}; pvmap's engine on {ours['kernels']} kernels, faer GEMM {ours['faer_gemm']}; "
+          f"PyTorch's CPU capability {torch.backends.cpu.get_cpu_capability()}")
     print(f"| network ({args.threads} threads, median of {args.repeats}) | PyTorch {torch.__version__} ms "
           f"| pvmap engine ms | engine ÷ PyTorch | burn flex ms | burn ÷ PyTorch "
           f"| max abs diff (engine / burn) | max abs output |")
@@ -89,10 +100,14 @@ def main():
     for name, key, ref in [(f"PixelNet-{args.trunk} {args.size}×{args.size}", "pixel", pixel_s),
                            (f"VoxelNet {n} points", "voxel", voxel_s)]:
         ms = ref * 1e3
+        burn = ours[key + "_burn_ms"]
+        burn_cols = (f"{burn:.1f} | {burn / ms:.2f}" if burn is not None else "— | —")
+        burn_diff = ours[key + "_burn_max_abs_diff"]
+        burn_diff = f"{burn_diff:.2e}" if burn_diff is not None else "—"
         print(f"| {name} | {ms:.1f} | {ours[key + '_ms']:.1f} | {ours[key + '_ms'] / ms:.2f} "
-              f"| {ours[key + '_burn_ms']:.1f} | {ours[key + '_burn_ms'] / ms:.2f} "
-              f"| {ours[key + '_max_abs_diff']:.2e} / {ours[key + '_burn_max_abs_diff']:.2e} "
+              f"| {burn_cols} | {ours[key + '_max_abs_diff']:.2e} / {burn_diff} "
               f"| {ours[key + '_max_abs_output']:.2f} |")
+
 
 if __name__ == "__main__":
     main()

@@ -148,8 +148,10 @@ fn p90_ms(mut samples: Vec<f64>) -> f64 {
     samples[(samples.len() * 9 / 10).min(samples.len() - 1)] * 1e3
 }
 
-/// Runs `pvmap bench ...`.
+/// Runs `pvmap bench ...`, after a line naming the CPU the figures are measured on (figures
+/// from different CPUs are not comparable).
 pub fn run(command: &BenchCommand) -> Result<ExitCode> {
+    println!("{}", pvmap::core::cpu::CpuInfo::detect().line());
     match command {
         BenchCommand::Io(args) => run_io(args),
         BenchCommand::Render(args) => run_render(args),
@@ -617,24 +619,31 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
         median_ms(samples)
     };
     let [h, w] = config.input_size;
+    let kernels = kernels_arg(args.kernels.as_deref())?;
     println!(
-        "pvmap bench pvnet: {} at {h}x{w}, {} threads, median of {}; CPU engine and burn flex",
+        "pvmap bench pvnet: {} at {h}x{w}, {} threads, median of {}; CPU engine (on {kernels} \
+         kernels, faer GEMM {}) and burn flex",
         args.model,
         rayon::current_num_threads(),
-        args.repeats.max(1)
+        args.repeats.max(1),
+        pvmap::pvnet::infer::Kernels::faer_gemm()
     );
-    let engine = CpuPvNet::compile(&net).ok();
+    let engine = CpuPvNet::compile(&net)
+        .and_then(|e| e.with_kernels(kernels))
+        .ok();
     let clouds = prepared.clouds.each_ref().map(|g| CpuCloud {
         points: &g.points,
         valid: &g.valid,
         grid: g.grid,
     });
     for branch in [Branch::Pixel, Branch::Voxel, Branch::Fused] {
-        let burn_ms = time(&mut || {
-            if let Ok((input, _)) = batch(&[&prepared], &device) {
-                let out = net.forward(input, branch);
-                let _ = out.into_data();
-            }
+        let burn_ms = (!args.no_burn).then(|| {
+            time(&mut || {
+                if let Ok((input, _)) = batch(&[&prepared], &device) {
+                    let out = net.forward(input, branch);
+                    let _ = out.into_data();
+                }
+            })
         });
         let engine_ms = engine.as_ref().map(|e| {
             time(&mut || {
@@ -645,12 +654,16 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
             Branch::Voxel => format!(" ({} points)", (h / 4) * (w / 4)),
             _ => String::new(),
         };
-        match engine_ms {
-            Some(ms) => println!(
+        match (engine_ms, burn_ms) {
+            (Some(ms), Some(burn_ms)) => println!(
                 "{branch:?}_ms {ms:.1} (engine), {burn_ms:.1} (burn), {:.2}x{note}",
                 burn_ms / ms
             ),
-            None => println!("{branch:?}_ms {burn_ms:.1} (burn; the engine runs VGG trunks){note}"),
+            (Some(ms), None) => println!("{branch:?}_ms {ms:.1} (engine){note}"),
+            (None, Some(burn_ms)) => {
+                println!("{branch:?}_ms {burn_ms:.1} (burn; the engine runs VGG trunks){note}")
+            }
+            (None, None) => println!("{branch:?}_ms: the engine does not run this network"),
         }
     }
     let mut segmenter = PvNetSegmenter::new(net, config, labels, device)?;

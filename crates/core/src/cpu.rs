@@ -4,6 +4,9 @@
 //! one Intel Xeon as on an AMD EPYC), so every benchmark command prints [`CpuInfo::line`]
 //! beside its figures and records [`CpuInfo`] in its machine-readable output.
 //!
+//! It also holds [`clear_upper_vector_state`], which code that calls hand-written AVX
+//! kernels runs afterwards (see there).
+//!
 //! ```
 //! let cpu = pvmap_core::cpu::CpuInfo::detect();
 //! assert!(cpu.logical_cpus >= 1);
@@ -80,6 +83,36 @@ impl CpuInfo {
             self.model, self.logical_cpus, self.arch
         )
     }
+}
+
+/// Marks the upper halves of this thread's vector registers clean (`vzeroupper`) where the
+/// CPU has AVX; nothing elsewhere.
+///
+/// Code that leaves them dirty (AVX or AVX-512 instructions without a `vzeroupper` before
+/// returning) slows every later legacy-SSE instruction on that thread on Intel CPUs, until
+/// something clears them: each such instruction then carries a false dependency and a
+/// merge. pvmap's release build targets baseline x86-64, so all of its plain Rust code is
+/// legacy SSE. faer's x86 GEMM micro-kernels (the `private-gemm-x86` crate, 0.1, generated
+/// assembly) return dirty: after one GEMM, the segmenter's softmax over 224×288×38 scores
+/// took 230 ms instead of 12 ms on an Intel Xeon (AMD's CPUs pay nothing). pvmap therefore
+/// calls this after faer's GEMMs and factorisations; [`clear_upper_vector_state_everywhere`]
+/// does it on every thread of rayon's pool too, for calls that ran in parallel.
+#[allow(unsafe_code)]
+pub fn clear_upper_vector_state() {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: `vzeroupper` needs AVX, which the CPU reports; it changes no value a
+        // compiled Rust function relies on (the ABI keeps no live vector values in the
+        // upper halves across this call).
+        unsafe { std::arch::x86_64::_mm256_zeroupper() };
+    }
+}
+
+/// [`clear_upper_vector_state`] on this thread and on every thread of rayon's current pool
+/// (for code that ran there, such as a parallel GEMM).
+pub fn clear_upper_vector_state_everywhere() {
+    clear_upper_vector_state();
+    rayon::broadcast(|_| clear_upper_vector_state());
 }
 
 /// The first `model name`, and `cpu family`/`model`, of a `/proc/cpuinfo` text.

@@ -122,6 +122,8 @@ pub fn chordal_initialize(graph: &mut PoseGraph) -> Result<()> {
     // Column `row` of the right-hand side holds, for each node, row `row` of its R (3 entries).
     let mut b = faer::Mat::<f64>::from_fn(3 * free, 3, |i, row| rhs[i / 3][3 * row + i % 3]);
     llt.solve_in_place(b.as_mut());
+    // See `pvmap_core::cpu::clear_upper_vector_state`: faer's kernels leave it dirty.
+    pvmap_core::cpu::clear_upper_vector_state_everywhere();
     let mut rotations: Vec<Matrix3<f64>> = (0..n).map(rotation).collect();
     for (node, &v) in var.iter().enumerate() {
         if v != usize::MAX {
@@ -195,6 +197,8 @@ fn solve_with_anchors(
     let llt = cholesky(&l)?;
     let mut b = faer::Mat::<f64>::from_fn(n, k, |i, c| rhs[i][c]);
     llt.solve_in_place(b.as_mut());
+    // See `pvmap_core::cpu::clear_upper_vector_state`: faer's kernels leave it dirty.
+    pvmap_core::cpu::clear_upper_vector_state_everywhere();
     Ok((0..n)
         .map(|i| (0..k).map(|c| b[(i, c)]).collect())
         .collect())

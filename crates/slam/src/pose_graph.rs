@@ -408,6 +408,10 @@ impl PoseGraph {
                     }
                     Err(_) => None,
                 };
+                // faer's dense kernels inside the factorisation leave the upper vector state
+                // dirty, which slows the plain-Rust (SSE) cost evaluation and linearisation
+                // below on Intel CPUs (`pvmap_core::cpu::clear_upper_vector_state`).
+                pvmap_core::cpu::clear_upper_vector_state_everywhere();
                 iterations += 1;
                 let Some(step) = step else {
                     lambda *= 10.0;

@@ -70,6 +70,19 @@ fn param<const D: usize>(p: &Param<Tensor<D>>, what: &str) -> Result<Vec<f32>> {
     values(p.val(), what)
 }
 
+/// `dst (+)= lhs · rhs` on faer's GEMM, then this thread's (or, for a parallel call, every
+/// pool thread's) upper vector state cleared: faer's x86 micro-kernels return without
+/// `vzeroupper`, which on Intel CPUs slows all later plain-Rust (SSE) code on the thread by
+/// up to 20× ([`pvmap_core::cpu::clear_upper_vector_state`]).
+fn gemm(dst: MatMut<'_, f32>, accum: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>, par: Par) {
+    matmul(dst, accum, lhs, rhs, 1.0f32, par);
+    if matches!(par, Par::Seq) {
+        pvmap_core::cpu::clear_upper_vector_state();
+    } else {
+        pvmap_core::cpu::clear_upper_vector_state_everywhere();
+    }
+}
+
 /// Batch norm as a per-channel scale and shift (eval mode).
 fn norm_affine(norm: &BatchNorm, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
     let gamma = param(&norm.gamma, "batch norm gamma")?;
@@ -252,7 +265,7 @@ impl Conv {
                     );
                     let rhs = MatRef::from_row_major_slice(weights, k * cin, cout);
                     let out = MatMut::from_row_major_slice_mut(dst, w, cout);
-                    matmul(out, Accum::Add, lhs, rhs, 1.0f32, Par::Seq);
+                    gemm(out, Accum::Add, lhs, rhs, Par::Seq);
                 }
                 if self.relu {
                     for v in dst {
@@ -293,7 +306,7 @@ impl Conv {
                 );
                 let rhs = MatRef::from_row_major_slice(weights, self.kernel * cin, cout);
                 let dst = MatMut::from_row_major_slice_mut(chunk, rows, cout);
-                matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
+                gemm(dst, Accum::Add, lhs, rhs, par);
             }
             for (i, c) in chunk.chunks_exact_mut(cout).enumerate() {
                 if (r0 + i) % wp >= x.w {
@@ -955,7 +968,7 @@ impl Dense {
         let w = &self.weight[first * self.cout..(first + cols) * self.cout];
         let rhs = MatRef::from_row_major_slice(w, cols, self.cout);
         let dst = MatMut::from_row_major_slice_mut(out, rows, self.cout);
-        matmul(dst, Accum::Add, lhs, rhs, 1.0f32, Par::Seq);
+        gemm(dst, Accum::Add, lhs, rhs, Par::Seq);
     }
 }
 
@@ -1165,12 +1178,11 @@ impl CpuFusion {
                 for (row, &bias) in logits.chunks_exact_mut(pixels).zip(b) {
                     row.fill(bias);
                 }
-                matmul(
+                gemm(
                     MatMut::from_row_major_slice_mut(&mut logits, nc, pixels),
                     Accum::Add,
                     MatRef::from_row_major_slice(w, nc, nc),
                     MatRef::from_row_major_slice(&stacked, nc, pixels),
-                    1.0f32,
                     Par::rayon(rayon::current_num_threads().max(1)),
                 );
                 for p in 0..pixels {
@@ -1241,6 +1253,18 @@ impl CpuPvNet {
             fuse8: CpuFusion::compile(&net.fuse8)?,
             fuse4: CpuFusion::compile(&net.fuse4)?,
         })
+    }
+
+    /// The kernels PixelNet's engine runs on ([`CpuPixelNet::kernels`]).
+    pub fn kernels(&self) -> Kernels {
+        self.pixel.kernels()
+    }
+
+    /// The same network on other kernels ([`CpuPixelNet::with_kernels`]); VoxelNet and
+    /// the fusion are faer's GEMMs only, which choose their own.
+    pub fn with_kernels(mut self, kernels: Kernels) -> Result<Self> {
+        self.pixel = self.pixel.with_kernels(kernels)?;
+        Ok(self)
     }
 
     /// [`PvNet::forward`] for one frame: `classes × h × w` scores.

@@ -7,7 +7,6 @@
 //! each [`Kernels`] choice: `L = 16` with FMA on AVX-512 where the channels come in 16s,
 //! `L = 8` with FMA on AVX2 (and on AVX-512 otherwise), `L = 8` in plain Rust elsewhere.
 
-use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
@@ -397,7 +396,7 @@ impl Conv {
         };
         let path = Path::choose(x.kernels(), cin, cout);
         let gemm = |xi: usize, count: usize, v: &[f32], mm: &mut [f32], par: Par| {
-            matmul(
+            super::gemm(
                 MatMut::from_row_major_slice_mut(mm, count, cout),
                 Accum::Replace,
                 MatRef::from_row_major_slice(
@@ -410,7 +409,6 @@ impl Conv {
                     cin,
                     cout,
                 ),
-                1.0f32,
                 par,
             );
         };
@@ -431,11 +429,9 @@ impl Conv {
         } else {
             // Bands of tile rows in parallel, each in blocks of tiles that stay in cache.
             let rows_per_band = (tiles_y / (4 * threads)).max(1);
-            let budget: usize = std::env::var("PVMAP_WG_BUDGET")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(524_288);
-            let block = (budget / (nn * (cin + cout))).clamp(16, 4096);
+            // Blocks of 2 MiB of transformed tiles: the block size made no difference beyond
+            // the noise between 1 and 8 MiB on an Intel Xeon (2 MiB L2 a core).
+            let block = (524_288 / (nn * (cin + cout))).clamp(16, 512);
             region
                 .par_chunks_mut(rows_per_band * m * wp * cout)
                 .enumerate()
