@@ -576,15 +576,19 @@ fn resize_planes(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f
     let ([h, w], [rows, columns]) = (from, to);
     let (ys, xs) = (bilinear_axis(rows, h), bilinear_axis(columns, w));
     let mut out = vec![0.0f32; c * rows * columns];
+    // Separable: each output row blends its two input rows (contiguous, vectorised), then
+    // samples the blend along the row.
     out.par_chunks_mut(rows * columns)
         .zip(p.par_chunks(h * w))
         .for_each(|(o, src)| {
-            for (y, &(y0, y1, ty)) in ys.iter().enumerate() {
+            let mut blend = vec![0.0f32; w];
+            for (row, &(y0, y1, ty)) in o.chunks_exact_mut(columns).zip(&ys) {
                 let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
-                for (x, &(x0, x1, tx)) in xs.iter().enumerate() {
-                    let top = r0[x0] + (r0[x1] - r0[x0]) * tx;
-                    let bottom = r1[x0] + (r1[x1] - r1[x0]) * tx;
-                    o[y * columns + x] = top + (bottom - top) * ty;
+                for ((b, &a), &c) in blend.iter_mut().zip(r0).zip(r1) {
+                    *b = a + (c - a) * ty;
+                }
+                for (v, &(x0, x1, tx)) in row.iter_mut().zip(&xs) {
+                    *v = blend[x0] + (blend[x1] - blend[x0]) * tx;
                 }
             }
         });
@@ -1495,9 +1499,21 @@ mod tests {
     #[test]
     fn resize_matches_half_pixel_bilinear_by_hand() {
         // Expect: 2 -> 4 columns gives PyTorch's align_corners=false values [a, .75a+.25b,
-        // .25a+.75b, b]; the same size is a copy.
+        // .25a+.75b, b]; 2x2 -> 4x4 is that along both axes (the outer product of the axis
+        // weights); the same size is a copy.
         let out = resize_planes(&[1.0, 5.0], 1, [1, 2], [1, 4]);
         assert_eq!(out, vec![1.0, 2.0, 4.0, 5.0]);
+        let grid = [1.0, 5.0, 9.0, 17.0];
+        let out = resize_planes(&grid, 1, [2, 2], [4, 4]);
+        let axis = [[1.0, 0.0], [0.75, 0.25], [0.25, 0.75], [0.0, 1.0]];
+        for (y, wy) in axis.iter().enumerate() {
+            for (x, wx) in axis.iter().enumerate() {
+                let expected: f32 = (0..2)
+                    .flat_map(|i| (0..2).map(move |j| wy[i] * wx[j] * grid[i * 2 + j]))
+                    .sum();
+                assert!((out[y * 4 + x] - expected).abs() < 1e-6, "({y}, {x})");
+            }
+        }
         assert_eq!(
             resize_planes(&[1.0, 5.0], 1, [1, 2], [1, 2]),
             vec![1.0, 5.0]

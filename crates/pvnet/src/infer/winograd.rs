@@ -24,6 +24,17 @@ const WIDE_LANES: usize = 16;
 /// 7×7)` has 8).
 const MAX_TILE: usize = 64;
 
+/// Up to this many tiles a convolution runs in one pass: all input transforms, then the
+/// `n²` GEMMs in parallel, then all output transforms (fewer tiles than this leave too little
+/// work for bands of tile rows). Above it, bands of tile rows run in parallel, each
+/// transform → GEMMs → transform, so the transforms are parallel too: at 1024 tiles (128²
+/// images) the one pass left them on one thread (on an Intel Xeon, 2 threads: the three
+/// 128² layers of VGG-16 took 40–64 ms each in one pass, 32–41 ms in bands).
+const SINGLE_PASS_TILES: usize = 256;
+
+/// Fewest tiles a block of the band mode holds.
+const MIN_BLOCK_TILES: usize = 64;
+
 /// A small dense matrix, row by row.
 type Matrix = Vec<Vec<f64>>;
 
@@ -179,6 +190,15 @@ fn sandwich<const L: usize, const FMA: bool>(
     }
 }
 
+/// The GEMMs' products for the output transform: `n² × tiles × cout` values, whose tile
+/// `first` is the first tile transformed.
+#[derive(Clone, Copy)]
+struct Products<'a> {
+    values: &'a [f32],
+    tiles: usize,
+    first: usize,
+}
+
 /// One convolution's transforms over a padded input image and into a padded output band.
 struct Tiles<'a> {
     wg: &'a Winograd,
@@ -224,15 +244,15 @@ impl Tiles<'_> {
         }
     }
 
-    /// Tiles `first..first + count` from `mm` (`n² × count × cout`) into `band`, the output
-    /// rows from image row `row0` on (padded rows `row0 + pad`…, all columns), with the bias
-    /// and the ReLU.
+    /// Tiles `first..first + count` from `mm` (`n² × mm.tiles × cout`, tile `first` at
+    /// `mm.first`) into `band`, the output rows from image row `row0` on (padded rows
+    /// `row0 + pad`…, all columns), with the bias and the ReLU.
     #[inline(always)]
     fn output<const L: usize, const FMA: bool>(
         &self,
         first: usize,
         count: usize,
-        mm: &[f32],
+        mm: Products<'_>,
         band: &mut [f32],
         row0: usize,
     ) {
@@ -245,8 +265,8 @@ impl Tiles<'_> {
             let (ty, tx) = ((first + tl) / self.tiles_x, (first + tl) % self.tiles_x);
             for c0 in (0..cout).step_by(L) {
                 for (xi, lanes) in g[..nn].iter_mut().enumerate() {
-                    let j = (xi * count + tl) * cout + c0;
-                    lanes.copy_from_slice(&mm[j..j + L]);
+                    let j = (xi * mm.tiles + mm.first + tl) * cout + c0;
+                    lanes.copy_from_slice(&mm.values[j..j + L]);
                 }
                 sandwich::<L, FMA>(&self.wg.at, n, &g[..nn], &mut o[..m * m]);
                 let mut bias = [0.0f32; L];
@@ -270,7 +290,7 @@ impl Tiles<'_> {
 /// only where the CPU has its features, which [`Kernels::is_supported`] checks at run time.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Tiles, LANES, WIDE_LANES};
+    use super::{Products, Tiles, LANES, WIDE_LANES};
 
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn input_avx2(t: &Tiles<'_>, first: usize, count: usize, v: &mut [f32]) {
@@ -282,7 +302,7 @@ mod x86 {
         t: &Tiles<'_>,
         first: usize,
         count: usize,
-        mm: &[f32],
+        mm: Products<'_>,
         band: &mut [f32],
         row0: usize,
     ) {
@@ -299,7 +319,7 @@ mod x86 {
         t: &Tiles<'_>,
         first: usize,
         count: usize,
-        mm: &[f32],
+        mm: Products<'_>,
         band: &mut [f32],
         row0: usize,
     ) {
@@ -358,7 +378,7 @@ impl Tiles<'_> {
         path: Path,
         first: usize,
         count: usize,
-        mm: &[f32],
+        mm: Products<'_>,
         band: &mut [f32],
         row0: usize,
     ) {
@@ -395,43 +415,65 @@ impl Conv {
             relu: self.relu,
         };
         let path = Path::choose(x.kernels(), cin, cout);
-        let gemm = |xi: usize, count: usize, v: &[f32], mm: &mut [f32], par: Par| {
-            super::gemm(
-                MatMut::from_row_major_slice_mut(mm, count, cout),
-                Accum::Replace,
-                MatRef::from_row_major_slice(
-                    &v[xi * count * cin..(xi + 1) * count * cin],
-                    count,
-                    cin,
-                ),
-                MatRef::from_row_major_slice(
-                    &wg.u[xi * cin * cout..(xi + 1) * cin * cout],
-                    cin,
-                    cout,
-                ),
-                par,
-            );
-        };
+        // Position xi's GEMM over `count` tiles whose transformed inputs are rows of `v` from
+        // `start` on, `stride` values apart: `mm (count × cout) = V_xi (count × cin) · U_xi`.
+        let gemm =
+            |xi: usize, count: usize, v: &[f32], start: usize, stride: usize, mm: &mut [f32]| {
+                let len = (count - 1) * stride + cin;
+                super::gemm(
+                    MatMut::from_row_major_slice_mut(mm, count, cout),
+                    Accum::Replace,
+                    MatRef::from_row_major_slice_with_stride(
+                        &v[start..start + len],
+                        count,
+                        cin,
+                        stride,
+                    ),
+                    MatRef::from_row_major_slice(
+                        &wg.u[xi * cin * cout..(xi + 1) * cin * cout],
+                        cin,
+                        cout,
+                    ),
+                    Par::Seq,
+                );
+            };
         let threads = rayon::current_num_threads().max(1);
         let region = &mut out.data[pad * wp * cout..(pad + x.h) * wp * cout];
         let tiles = tiles_y * tiles_x;
-        if tiles <= 1024 || tiles_y < 4 * threads {
-            // Few tiles: transforms in one pass, the nn GEMMs in parallel.
-            let mut v = x.take(nn * tiles * cin);
+        if tiles <= SINGLE_PASS_TILES || tiles_y < 2 * threads {
+            // Few tiles: the input transforms in parallel over tiles (each tile's n² × cin
+            // values together), the n² GEMMs in parallel over positions (reading every
+            // tile's row of a position, nn·cin values apart), the output transforms in
+            // parallel over tile rows.
+            let mut v = x.take(tiles * nn * cin);
             let mut mm = x.take(nn * tiles * cout);
-            job.input_on(path, 0, tiles, &mut v);
+            v.par_chunks_mut(nn * cin)
+                .enumerate()
+                .for_each(|(t, chunk)| job.input_on(path, t, 1, chunk));
             mm.par_chunks_mut(tiles * cout)
                 .enumerate()
-                .for_each(|(xi, chunk)| gemm(xi, tiles, &v, chunk, Par::Seq));
-            job.output_on(path, 0, tiles, &mm, region, 0);
+                .for_each(|(xi, chunk)| gemm(xi, tiles, &v, xi * cin, nn * cin, chunk));
+            region
+                .par_chunks_mut(m * wp * cout)
+                .enumerate()
+                .for_each(|(ty, band)| {
+                    let products = Products {
+                        values: &mm,
+                        tiles,
+                        first: ty * tiles_x,
+                    };
+                    job.output_on(path, ty * tiles_x, tiles_x, products, band, ty * m);
+                });
             x.give(v);
             x.give(mm);
         } else {
             // Bands of tile rows in parallel, each in blocks of tiles that stay in cache.
             let rows_per_band = (tiles_y / (4 * threads)).max(1);
-            // Blocks of 2 MiB of transformed tiles: the block size made no difference beyond
-            // the noise between 1 and 8 MiB on an Intel Xeon (2 MiB L2 a core).
-            let block = (524_288 / (nn * (cin + cout))).clamp(16, 512);
+            // Blocks of about 2 MiB of transformed tiles, but at least MIN_BLOCK_TILES tiles:
+            // each block's n² GEMMs read all of U (n²·cin·cout values, 9 MiB at 256
+            // channels), so a block of 16 tiles (the 2 MiB rule at 512 channels) re-read it
+            // for every 16 tiles.
+            let block = (524_288 / (nn * (cin + cout))).clamp(MIN_BLOCK_TILES, 512);
             region
                 .par_chunks_mut(rows_per_band * m * wp * cout)
                 .enumerate()
@@ -445,9 +487,14 @@ impl Conv {
                         let count = block.min(end - first);
                         job.input_on(path, first, count, &mut v);
                         for (xi, chunk) in mm.chunks_exact_mut(count * cout).take(nn).enumerate() {
-                            gemm(xi, count, &v, chunk, Par::Seq);
+                            gemm(xi, count, &v, xi * count * cin, cin, chunk);
                         }
-                        job.output_on(path, first, count, &mm, band, ty0 * m);
+                        let products = Products {
+                            values: &mm,
+                            tiles: count,
+                            first: 0,
+                        };
+                        job.output_on(path, first, count, products, band, ty0 * m);
                     }
                     x.give(v);
                     x.give(mm);

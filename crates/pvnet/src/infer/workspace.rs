@@ -21,7 +21,7 @@ pub(super) struct BufferPool {
 }
 
 impl BufferPool {
-    /// Buffers kept at most (the smallest goes when one more comes back): PixelNet's forward
+    /// Buffers kept at most (the shortest goes when one more comes back): PixelNet's forward
     /// holds about this many images and scratch buffers at once (input and output of a
     /// layer, the four pooled levels kept for the skips, two scratch buffers a thread), so
     /// the pool keeps about the forward's own peak.
@@ -38,17 +38,19 @@ impl BufferPool {
     pub(super) fn take(&self, len: usize) -> Vec<f32> {
         let picked = {
             let mut free = self.free();
+            // By length, not capacity: a buffer at least `len` long is truncated, one shorter
+            // would have its tail cleared (a memset of up to tens of megabytes).
             let best = free
                 .iter()
                 .enumerate()
-                .filter(|(_, b)| b.capacity() >= len)
-                .min_by_key(|(_, b)| b.capacity())
+                .filter(|(_, b)| b.len() >= len)
+                .min_by_key(|(_, b)| b.len())
                 .map(|(i, _)| i);
             best.map(|i| free.swap_remove(i))
         };
         match picked {
             Some(mut buf) => {
-                buf.resize(len, 0.0);
+                buf.truncate(len);
                 buf
             }
             None => vec![0.0; len],
@@ -70,7 +72,7 @@ impl BufferPool {
         let mut free = self.free();
         free.push(buf);
         if free.len() > Self::KEEP {
-            if let Some(i) = (0..free.len()).min_by_key(|&i| free[i].capacity()) {
+            if let Some(i) = (0..free.len()).min_by_key(|&i| free[i].len()) {
                 free.swap_remove(i);
             }
         }
@@ -112,6 +114,8 @@ mod tests {
 
     #[test]
     fn pool_reuses_the_smallest_fitting_buffer_and_keeps_at_most_keep() {
+        // Expect: the shortest buffer long enough is reused, zeroed on request, and at most
+        // KEEP buffers (the longest) are held.
         let pool = BufferPool::default();
         let a = pool.take(1000);
         let b = pool.take(10);
@@ -122,12 +126,18 @@ mod tests {
         let c = pool.take(8);
         assert_eq!(c.as_ptr(), pb);
         assert_eq!(c.len(), 8);
-        // 500 values fit only the 1000-value buffer; zeroed on request.
+        // 500 values fit only the 1000-value buffer, which comes back 500 long.
         let mut d = pool.take(500);
         assert_eq!(d.as_ptr(), pa);
         d.fill(3.0);
         pool.give(d);
-        assert!(pool.take_zeroed(700).iter().all(|&v| v == 0.0));
+        // Its 500 values are too few for 700 (a new buffer) but do for 400, zeroed on
+        // request.
+        assert_ne!(pool.take(700).as_ptr(), pa);
+        let e = pool.take_zeroed(400);
+        assert_eq!(e.as_ptr(), pa);
+        assert!(e.iter().all(|&v| v == 0.0));
+        pool.clear();
         let given = BufferPool::KEEP + 2;
         for n in 1..=given {
             pool.give(vec![1.0; n * 100]);
