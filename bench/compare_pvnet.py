@@ -46,6 +46,8 @@ def main():
     ap.add_argument("--trunk", default="vgg16", choices=sorted(pt.TRUNKS))
     ap.add_argument("--out", help="folder to keep the exchange files in (default: a temporary one)")
     ap.add_argument("--no-burn", action="store_true", help="time pvmap's engine only, not burn's forward")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="rounds of PyTorch then pvmap, alternating (burn in the first only)")
     ap.add_argument("--kernels", help="pvmap engine kernels: portable, avx2-fma, avx512 (default: the best)")
     args = ap.parse_args()
     print(cpuinfo.describe(), flush=True)
@@ -66,47 +68,59 @@ def main():
     points = torch.cat([xyz, colour], 1)
     valid = (torch.rand(1, 1, n, generator=g) > 0.1).float()
     points = points * valid
-    with torch.inference_mode():
-        pixel_s, pixel_out = timed(args.repeats, lambda: pixel(rgb))
-        voxel_s, voxel_out = timed(args.repeats, lambda: voxel(points, valid))
-
     work = args.out or tempfile.mkdtemp(prefix="pvmap_torch_")
     os.makedirs(work, exist_ok=True)
-    torch.save(pixel.state_dict(), os.path.join(work, "pixelnet.pt"))
-    torch.save(voxel.state_dict(), os.path.join(work, "voxelnet.pt"))
-    for name, t in [("pixel_input", rgb), ("pixel_output", pixel_out), ("voxel_points", points),
-                    ("voxel_valid", valid), ("voxel_output", voxel_out)]:
-        t.contiguous().numpy().astype("<f4").tofile(os.path.join(work, name + ".f32"))
-    voxel_meta["global"] = voxel_meta.pop("global_")
-    with open(os.path.join(work, "meta.json"), "w") as f:
-        json.dump(dict(pixel=pixel_meta, voxel=voxel_meta, repeats=args.repeats), f, indent=1)
-
     env = dict(os.environ, RAYON_NUM_THREADS=str(args.threads))
-    command = [args.pvmap, "bench", "pvnet", "--torch", work]
-    if args.no_burn:
-        command.append("--no-burn")
-    if args.kernels:
-        command += ["--kernels", args.kernels]
-    subprocess.run(command, check=True, env=env)
-    with open(os.path.join(work, "pvmap.json")) as f:
-        ours = json.load(f)
+    # Rounds alternate PyTorch and pvmap, so that both see the same spells of a shared
+    # machine's noise; each side's figure is the median over rounds of its per-round median.
+    rounds = []
+    for r in range(max(1, args.rounds)):
+        with torch.inference_mode():
+            pixel_s, pixel_out = timed(args.repeats, lambda: pixel(rgb))
+            voxel_s, voxel_out = timed(args.repeats, lambda: voxel(points, valid))
+        if r == 0:
+            torch.save(pixel.state_dict(), os.path.join(work, "pixelnet.pt"))
+            torch.save(voxel.state_dict(), os.path.join(work, "voxelnet.pt"))
+            for name, t in [("pixel_input", rgb), ("pixel_output", pixel_out), ("voxel_points", points),
+                            ("voxel_valid", valid), ("voxel_output", voxel_out)]:
+                t.contiguous().numpy().astype("<f4").tofile(os.path.join(work, name + ".f32"))
+            voxel_meta["global"] = voxel_meta.pop("global_")
+            with open(os.path.join(work, "meta.json"), "w") as f:
+                json.dump(dict(pixel=pixel_meta, voxel=voxel_meta, repeats=args.repeats), f, indent=1)
+        command = [args.pvmap, "bench", "pvnet", "--torch", work]
+        # burn's forward (several times slower) is timed in the first round only.
+        if args.no_burn or r > 0:
+            command.append("--no-burn")
+        if args.kernels:
+            command += ["--kernels", args.kernels]
+        subprocess.run(command, check=True, env=env)
+        with open(os.path.join(work, "pvmap.json")) as f:
+            ours = json.load(f)
+        rounds.append((pixel_s * 1e3, voxel_s * 1e3, ours))
+        print(f"round {r + 1}: PixelNet PyTorch {pixel_s * 1e3:.1f} ms, pvmap {ours['pixel_ms']:.1f} ms "
+              f"({ours['pixel_ms'] / (pixel_s * 1e3):.2f}x); VoxelNet PyTorch {voxel_s * 1e3:.1f} ms, "
+              f"pvmap {ours['voxel_ms']:.1f} ms ({ours['voxel_ms'] / (voxel_s * 1e3):.2f}x)", flush=True)
+    first = rounds[0][2]
     print()
-    print(f"{cpuinfo.describe()}; pvmap's engine on {ours['kernels']} kernels, faer GEMM {ours['faer_gemm']}; "
+    print(f"{cpuinfo.describe()}; pvmap's engine on {first['kernels']} kernels, faer GEMM {first['faer_gemm']}; "
           f"PyTorch's CPU capability {torch.backends.cpu.get_cpu_capability()}")
-    print(f"| network ({args.threads} threads, median of {args.repeats}) | PyTorch {torch.__version__} ms "
-          f"| pvmap engine ms | engine ÷ PyTorch | burn flex ms | burn ÷ PyTorch "
-          f"| max abs diff (engine / burn) | max abs output |")
+    print(f"| network ({args.threads} threads, median of {args.repeats}, median of {len(rounds)} rounds) "
+          f"| PyTorch {torch.__version__} ms | pvmap engine ms | engine ÷ PyTorch (rounds) | burn flex ms "
+          f"| burn ÷ PyTorch | max abs diff (engine / burn) | max abs output |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for name, key, ref in [(f"PixelNet-{args.trunk} {args.size}×{args.size}", "pixel", pixel_s),
-                           (f"VoxelNet {n} points", "voxel", voxel_s)]:
-        ms = ref * 1e3
-        burn = ours[key + "_burn_ms"]
-        burn_cols = (f"{burn:.1f} | {burn / ms:.2f}" if burn is not None else "— | —")
-        burn_diff = ours[key + "_burn_max_abs_diff"]
+    for index, (name, key) in enumerate([(f"PixelNet-{args.trunk} {args.size}×{args.size}", "pixel"),
+                                         (f"VoxelNet {n} points", "voxel")]):
+        ms = statistics.median(r[index] for r in rounds)
+        ours_ms = statistics.median(r[2][key + "_ms"] for r in rounds)
+        ratios = [r[2][key + "_ms"] / r[index] for r in rounds]
+        spread = f"{min(ratios):.2f}–{max(ratios):.2f}" if len(ratios) > 1 else ""
+        burn = first[key + "_burn_ms"]
+        burn_cols = (f"{burn:.1f} | {burn / rounds[0][index]:.2f}" if burn is not None else "— | —")
+        burn_diff = first[key + "_burn_max_abs_diff"]
         burn_diff = f"{burn_diff:.2e}" if burn_diff is not None else "—"
-        print(f"| {name} | {ms:.1f} | {ours[key + '_ms']:.1f} | {ours[key + '_ms'] / ms:.2f} "
-              f"| {burn_cols} | {ours[key + '_max_abs_diff']:.2e} / {burn_diff} "
-              f"| {ours[key + '_max_abs_output']:.2f} |")
+        diff = max(r[2][key + "_max_abs_diff"] for r in rounds)
+        print(f"| {name} | {ms:.1f} | {ours_ms:.1f} | {ours_ms / ms:.2f} ({spread}) "
+              f"| {burn_cols} | {diff:.2e} / {burn_diff} | {first[key + '_max_abs_output']:.2f} |")
 
 
 if __name__ == "__main__":
