@@ -7,7 +7,11 @@ PyTorch builds the mirrors in `bench/pvnet_torch.py` with seeded random weights 
 non-trivial batch-norm statistics, saves them as PyTorch state dicts (`torch.save`), times its
 own forward (inference mode, median of --repeats after a warm-up) and writes inputs and outputs;
 `pvmap bench pvnet --torch DIR` imports the state dicts through pvmap's PyTorch reader, times
-the same forwards and compares. Both run on --threads threads.
+the same forwards and compares. Both run on --threads threads, in --rounds rounds that
+alternate PyTorch and pvmap (a shared machine's noise comes in spells; each side's figure is
+the median over rounds, and the table gives the range of per-round ratios). The CPU model and
+its vector extensions are printed first and beside the table (bench/cpuinfo.py), with the
+kernels pvmap's engine and PyTorch chose.
 """
 
 import argparse

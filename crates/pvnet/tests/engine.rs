@@ -6,7 +6,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use pvmap_core::{PinholeCamera, RgbdFrame};
 use pvmap_pvnet::backbone::BackboneKind;
 use pvmap_pvnet::data::{batch, prepare, Prepared};
-use pvmap_pvnet::infer::{CpuCloud, CpuPixelNet, CpuPvNet, CpuVoxelNet};
+use pvmap_pvnet::infer::{CpuCloud, CpuPixelNet, CpuPvNet, CpuVoxelNet, Kernels};
 use pvmap_pvnet::pixelnet::PixelNetConfig;
 use pvmap_pvnet::voxelnet::VoxelNetConfig;
 use pvmap_pvnet::{Branch, PvNetConfig};
@@ -47,25 +47,47 @@ fn vec4(t: Tensor<4>) -> Vec<f32> {
     t.into_data().try_to_vec::<f32>().unwrap()
 }
 
-/// Asserts that the compiled PixelNet of `config` (batch norm perturbed) gives burn's scores on
-/// a 64x96 random image to 1e-4 of their size, and that the scores are not degenerate.
+/// Asserts that the compiled PixelNet of `config` (batch norm perturbed), on every kernel
+/// choice this CPU supports, gives burn's scores on a 64x96 random image to 1e-4 of their
+/// size, twice in a row (the second forward on reused buffers), and that the scores are not
+/// degenerate.
 fn assert_pixelnet_matches_burn(config: &PixelNetConfig, device: &Device) {
     let net = config.init(device).map(&mut Perturb {
         device: device.clone(),
     });
-    let engine = CpuPixelNet::compile(&net).unwrap();
+    let compiled = CpuPixelNet::compile(&net).unwrap();
+    assert_eq!(compiled.kernels(), Kernels::detect());
     let [h, w] = [64, 96];
     let rgb = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), device);
     let input = rgb.clone().into_data().try_to_vec::<f32>().unwrap();
     let expected = vec4(net.forward(rgb));
-    let got = engine.forward(&input, [h, w]).unwrap();
-    let (diff, scale) = max_abs_diff(&got, &expected);
     let trunk = config.backbone;
-    assert!(scale > 0.1, "{trunk:?}: degenerate scores (max {scale})");
-    assert!(
-        diff <= 1e-4 * scale.max(1.0),
-        "{trunk:?}: max diff {diff}, scale {scale}"
-    );
+    for kernels in Kernels::supported() {
+        let engine = compiled.clone().with_kernels(kernels).unwrap();
+        for pass in 0..2 {
+            let got = engine.forward(&input, [h, w]).unwrap();
+            let (diff, scale) = max_abs_diff(&got, &expected);
+            assert!(scale > 0.1, "{trunk:?}: degenerate scores (max {scale})");
+            assert!(
+                diff <= 1e-4 * scale.max(1.0),
+                "{trunk:?} on {kernels} (pass {pass}): max diff {diff}, scale {scale}"
+            );
+        }
+    }
+}
+
+#[test]
+fn kernels_the_cpu_lacks_are_refused() {
+    // Expect: with_kernels accepts exactly the choices this CPU supports.
+    let device = Device::flex();
+    let engine = CpuPixelNet::compile(&PixelNetConfig::small(4).init(&device)).unwrap();
+    for kernels in Kernels::ALL {
+        let result = engine.clone().with_kernels(kernels);
+        assert_eq!(result.is_ok(), kernels.is_supported(), "{kernels}");
+        if let Ok(e) = result {
+            assert_eq!(e.kernels(), kernels);
+        }
+    }
 }
 
 fn frame(config: &PvNetConfig) -> Prepared {

@@ -21,14 +21,26 @@
 //!   stack), else the direct path above. `F(4×4, 3×3)` needs 36 multiplies per 16 outputs and
 //!   input channel against the direct 144 (4× fewer); `F(2×2, 5×5)` 36 per 4 against 100. The
 //!   tiles' products over input channels are `n²` GEMMs (`n = m + k − 1`); the transforms run
-//!   on 8 channels at a time, in bands of tile rows (one per task) cut into blocks of tiles that
-//!   stay in cache. The transformed weights of a variant are made on its first use. Winograd
+//!   on one vector of channels at a time (module `winograd`), in bands of tile rows (one per
+//!   task) cut into blocks of tiles, or for few tiles in one pass with every step parallel.
+//!   The transformed weights of a variant are made on its first use. Winograd
 //!   trades exactness for speed only in rounding: on PixelNet-VGG16 at 512×512 the engine and
 //!   PyTorch differ by at most 6e-5 on scores up to 20 (burn's forward: 4e-5).
 //! - **VoxelNet's global feature factored out**: the first head layer sees `[local; global]`
 //!   with `global` the same for every point, so `W·[l; g] + b = W_l·l + (W_g·g + b)`; the
 //!   second term is computed once per cloud, which removes about 60 % of VoxelNet's
 //!   multiply-adds at the paper's widths.
+//!
+//! - **Kernels chosen at run time** ([`Kernels`]): the transforms are compiled for AVX-512,
+//!   AVX2 + FMA and baseline x86-64, and the best the CPU reports runs (the release build
+//!   targets baseline x86-64, whose SSE would otherwise be all they get); faer's GEMMs make
+//!   the same choice themselves. After each GEMM the upper vector state is cleared
+//!   ([`pvmap_core::cpu::clear_upper_vector_state`]): faer's x86 kernels return without
+//!   `vzeroupper`, and on Intel CPUs all later SSE code on that thread then runs many times
+//!   slower.
+//! - **Buffers reused** (module `workspace`): every image of a forward comes from its
+//!   network's pool and goes back to it when dropped, with only its border cleared (the
+//!   producers write every interior value), so no layer faults in and zeroes fresh pages.
 //!
 //! Scores come out channel-major (`classes × h × w`), as burn's `[1, classes, h, w]`. Every
 //! trunk compiles: VGG-16 and the small trunk, and the ResNets (their stride-2 convolutions as
@@ -361,12 +373,6 @@ impl Clone for Image {
 }
 
 impl Image {
-    /// A zero image with a workspace of its own (the best kernels this CPU has).
-    #[cfg(test)]
-    fn zeros(h: usize, w: usize, c: usize, pad: usize) -> Self {
-        Self::zeros_in(&Workspace::new(Kernels::detect()), h, w, c, pad)
-    }
-
     /// A zero image in `ws`.
     fn zeros_in(ws: &Arc<Workspace>, h: usize, w: usize, c: usize, pad: usize) -> Self {
         Self {

@@ -133,7 +133,8 @@ mod tests {
         pool.give(d);
         // Its 500 values are too few for 700 (a new buffer) but do for 400, zeroed on
         // request.
-        assert_ne!(pool.take(700).as_ptr(), pa);
+        let fresh = pool.take(700);
+        assert_ne!(fresh.as_ptr(), pa);
         let e = pool.take_zeroed(400);
         assert_eq!(e.as_ptr(), pa);
         assert!(e.iter().all(|&v| v == 0.0));
