@@ -190,7 +190,6 @@ pub fn run(dir: &Path, with_burn: bool, kernels: Kernels) -> Result<ExitCode> {
         Some((s, d)) => format!("; burn flex {:.1} ms, max |diff| {d:.2e}", s * 1e3),
         None => "; burn not timed".to_owned(),
     };
-    println!("{}", cpu.line());
     println!(
         "pvmap ({threads} threads, median of {median}), CPU engine on {kernels} kernels \
          (faer GEMM {}): PixelNet-{} at {h}x{w} {:.1} ms, max |diff| {pixel_diff:.2e} (outputs \
