@@ -535,26 +535,14 @@ fn parse_pair(text: &str, what: &str) -> Result<[usize; 2]> {
     Ok([a.trim().parse()?, b.trim().parse()?])
 }
 
-/// `--kernels NAME`: the named kernels, or the best this CPU has.
+/// `--kernels NAME`: the named kernels, or the best this CPU has (`with_kernels` refuses
+/// ones the CPU lacks).
 fn kernels_arg(name: Option<&str>) -> Result<pvmap::pvnet::infer::Kernels> {
     use pvmap::pvnet::infer::Kernels;
     match name {
         None => Ok(Kernels::detect()),
-        Some(n) => {
-            let k = Kernels::parse(n).ok_or_else(|| {
-                anyhow::anyhow!("--kernels {n}: choose portable, avx2-fma or avx512")
-            })?;
-            ensure!(
-                k.is_supported(),
-                "--kernels {n}: this CPU lacks its features (it runs: {})",
-                Kernels::supported()
-                    .iter()
-                    .map(|k| k.name())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            );
-            Ok(k)
-        }
+        Some(n) => Kernels::parse(n)
+            .ok_or_else(|| anyhow::anyhow!("--kernels {n}: choose portable, avx2-fma or avx512")),
     }
 }
 
@@ -628,9 +616,11 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
         args.repeats.max(1),
         pvmap::pvnet::infer::Kernels::faer_gemm()
     );
-    let engine = CpuPvNet::compile(&net)
-        .and_then(|e| e.with_kernels(kernels))
-        .ok();
+    // A network the engine cannot compile is timed on burn alone.
+    let engine = match CpuPvNet::compile(&net) {
+        Ok(e) => Some(e.with_kernels(kernels)?),
+        Err(_) => None,
+    };
     let clouds = prepared.clouds.each_ref().map(|g| CpuCloud {
         points: &g.points,
         valid: &g.valid,
@@ -661,7 +651,7 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
             ),
             (Some(ms), None) => println!("{branch:?}_ms {ms:.1} (engine){note}"),
             (None, Some(burn_ms)) => {
-                println!("{branch:?}_ms {burn_ms:.1} (burn; the engine runs VGG trunks){note}")
+                println!("{branch:?}_ms {burn_ms:.1} (burn; the engine cannot compile this network){note}")
             }
             (None, None) => println!("{branch:?}_ms: the engine does not run this network"),
         }

@@ -144,9 +144,6 @@ impl Segmenter for PvNetSegmenter {
     }
 }
 
-/// `e^x` is a normal f32 (≥ 1.18e-38) for `x` above this.
-const SUBNORMAL_EXP: f32 = -87.0;
-
 /// Channel-major `c × pixels` scores to pixel-major probabilities (`pixels × c`, a softmax
 /// over the classes of each pixel).
 fn softmax_pixel_major(scores: &[f32], c: usize) -> Vec<f32> {
@@ -163,12 +160,7 @@ fn softmax_pixel_major(scores: &[f32], c: usize) -> Vec<f32> {
                 let max = pixel.iter().copied().fold(f32::NEG_INFINITY, f32::max);
                 let mut sum = 0.0f32;
                 for v in pixel.iter_mut() {
-                    // Below e^-87 of the largest, exp gives a subnormal f32, which costs a
-                    // microcode assist in every later multiply on Intel CPUs (this loop and
-                    // the upsampling ran 10x slower there on a random network): flushed to
-                    // zero, a change below 2e-38 in any probability.
-                    let d = *v - max;
-                    *v = if d > SUBNORMAL_EXP { d.exp() } else { 0.0 };
+                    *v = (*v - max).exp();
                     sum += *v;
                 }
                 for v in pixel.iter_mut() {
