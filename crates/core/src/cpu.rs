@@ -93,8 +93,9 @@ impl CpuInfo {
 /// something clears them: each such instruction then carries a false dependency and a
 /// merge. pvmap's release build targets baseline x86-64, so all of its plain Rust code is
 /// legacy SSE. faer's x86 GEMM micro-kernels (the `private-gemm-x86` crate, 0.1, generated
-/// assembly) return dirty: after one GEMM, the segmenter's softmax over 224×288×38 scores
-/// took 230 ms instead of 12 ms on an Intel Xeon (AMD's CPUs pay nothing). pvmap therefore
+/// assembly) return dirty: after the engine's GEMMs, the segmenter's softmax over
+/// 224×288×38 scores took 230–265 ms on an Intel Xeon, and a `segment` call 295 ms; with the
+/// state cleared the call takes 56–65 ms (AMD's CPUs pay nothing). pvmap therefore
 /// calls this after faer's GEMMs and factorisations; [`clear_upper_vector_state_everywhere`]
 /// does it on every thread of rayon's pool too, for calls that ran in parallel.
 #[allow(unsafe_code)]

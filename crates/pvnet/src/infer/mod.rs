@@ -85,7 +85,7 @@ fn param<const D: usize>(p: &Param<Tensor<D>>, what: &str) -> Result<Vec<f32>> {
 /// `dst (+)= lhs · rhs` on faer's GEMM, then this thread's (or, for a parallel call, every
 /// pool thread's) upper vector state cleared: faer's x86 micro-kernels return without
 /// `vzeroupper`, which on Intel CPUs slows all later plain-Rust (SSE) code on the thread by
-/// up to 20× ([`pvmap_core::cpu::clear_upper_vector_state`]).
+/// several times ([`pvmap_core::cpu::clear_upper_vector_state`]).
 fn gemm(dst: MatMut<'_, f32>, accum: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>, par: Par) {
     matmul(dst, accum, lhs, rhs, 1.0f32, par);
     if matches!(par, Par::Seq) {
