@@ -110,6 +110,16 @@ pub fn run(args: &InfoArgs) -> Result<ExitCode> {
         camera.fx, camera.fy, camera.cx, camera.cy
     );
     println!("  from        {}", sequence.camera_source());
+    if let Some(d) = sequence.distortion() {
+        println!(
+            "distortion    k1 {} k2 {} p1 {} p2 {} k3 {} (frames are undistorted when loaded)",
+            d.k1, d.k2, d.p1, d.p2, d.k3
+        );
+    }
+    if let Some(resample) = sequence.color_to_depth() {
+        let (w, h) = resample.color_size();
+        println!("colour        {w}x{h}, resampled into the depth camera when loaded");
+    }
     println!("depth factor  {} units per metre", sequence.depth_factor());
 
     let stats = depth_stats(&sequence, args.sample_frames);
@@ -134,6 +144,19 @@ pub fn run(args: &InfoArgs) -> Result<ExitCode> {
                 gt.duration_s(),
                 sequence.len()
             );
+            if let Some(deviation) = sequence.ground_truth_rotation_deviation() {
+                println!(
+                    "  rotations   largest deviation from a rotation {deviation:.2e} \
+                     (each replaced by its nearest rotation)"
+                );
+            }
+            let dropped = gt.repeated_timestamps_dropped();
+            if dropped > 0 {
+                println!(
+                    "  repeats     {dropped} poses dropped: their timestamp repeated the pose \
+                     before (the first is kept)"
+                );
+            }
         }
         None => println!("ground truth  none"),
     }

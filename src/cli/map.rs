@@ -741,23 +741,43 @@ pub fn run_eval(args: &EvalArgs) -> Result<ExitCode> {
     let estimate = Trajectory::read_tum(args.run.join("trajectory.tum"))?;
     let (gt, root) = if args.gt.is_file() {
         (Some(Trajectory::read_tum(&args.gt)?), None)
-    } else if args.gt.join("rgb.txt").is_file() || args.gt.join("color").is_dir() {
-        let seq = open_sequence(&args.gt, &None, false)?;
-        (seq.ground_truth().cloned(), Some(args.gt.clone()))
-    } else if args.gt.join("groundtruth.txt").is_file() {
-        (
-            Some(Trajectory::read_tum(args.gt.join("groundtruth.txt"))?),
-            None,
-        )
+    } else if args.gt.is_dir() {
+        // Any layout pvmap reads; a bare folder with only groundtruth.txt is a trajectory.
+        match open_sequence(&args.gt, &None, false) {
+            Ok(seq) => (seq.ground_truth().cloned(), Some(args.gt.clone())),
+            Err(_) if args.gt.join("groundtruth.txt").is_file() => (
+                Some(Trajectory::read_tum(args.gt.join("groundtruth.txt"))?),
+                None,
+            ),
+            Err(e) => {
+                return Err(e.context(format!(
+                    "--gt {}: neither a sequence with ground truth nor a folder with \
+                     groundtruth.txt",
+                    args.gt.display()
+                )))
+            }
+        }
     } else {
         bail!(
             "--gt {}: neither a trajectory file nor a folder with groundtruth.txt",
             args.gt.display()
         );
     };
+    let dropped = gt
+        .as_ref()
+        .map_or(0, Trajectory::repeated_timestamps_dropped);
+    if dropped > 0 {
+        eprintln!(
+            "ground truth: {dropped} poses dropped because their timestamp repeated the pose \
+             before (the first is kept, as evo does)"
+        );
+    }
     let mut result = json!({});
     match &gt {
-        Some(gt) => result["trajectory"] = trajectory_scores(&estimate, gt, 30.0).0,
+        Some(gt) => {
+            result["trajectory"] = trajectory_scores(&estimate, gt, 30.0).0;
+            result["trajectory"]["ground_truth_repeated_timestamps_dropped"] = json!(dropped);
+        }
         None => result["trajectory"] = json!({"note": "no ground truth trajectory"}),
     }
     if let Some(root) = root {

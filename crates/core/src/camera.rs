@@ -16,6 +16,7 @@
 use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};
 
+use crate::distortion::BrownConrady;
 use crate::error::{Error, Result};
 
 /// A pinhole camera without distortion: focal lengths and principal point in pixels, and the
@@ -93,6 +94,24 @@ impl CameraPreset {
         .into_iter()
         .find(|(key, _)| lower.contains(key))
         .map(|(_, preset)| preset)
+    }
+
+    /// The lens distortion the TUM benchmark publishes for the preset's colour camera
+    /// (freiburg1 and freiburg2; freiburg3's images are already undistorted, and the
+    /// PrimeSense default has none).
+    pub fn distortion(self) -> Option<BrownConrady> {
+        let coefficients = match self {
+            CameraPreset::Freiburg1 => [0.2624, -0.9531, -0.0054, 0.0026, 1.1633],
+            CameraPreset::Freiburg2 => [0.2312, -0.7849, -0.0033, -0.0001, 0.9172],
+            CameraPreset::Freiburg3 | CameraPreset::PrimeSense => return None,
+        };
+        Some(BrownConrady {
+            k1: coefficients[0],
+            k2: coefficients[1],
+            p1: coefficients[2],
+            p2: coefficients[3],
+            k3: coefficients[4],
+        })
     }
 
     /// The preset's 640×480 intrinsics.

@@ -2,6 +2,7 @@
 //!
 //! - [`image`]: colour, depth (metres) and label images;
 //! - [`camera`]: the pinhole model and sensor presets;
+//! - [`distortion`]: Brown–Conrady lens distortion and the undistortion of frames;
 //! - [`cpu`]: the CPU model and vector extensions that benchmark figures are printed beside;
 //! - [`frame`]: registered RGB-D frames;
 //! - [`se3`]: SE(3) conventions and helpers on nalgebra (pose naming, quaternion order);
@@ -9,8 +10,8 @@
 //! - [`cloud`]: point clouds and parallel depth back-projection;
 //! - [`ply`]: PLY read/write;
 //! - [`rng`]: the frozen, seedable random number generator every pvmap component uses;
-//! - [`io`]: image files, `camera.toml`, and RGB-D sequences in the TUM, Redwood/ICL-NUIM and
-//!   3DMatch/7-Scenes layouts.
+//! - [`io`]: image files, `camera.toml`, and RGB-D sequences in the TUM, Redwood/ICL-NUIM,
+//!   3DMatch/7-Scenes and ScanNet layouts.
 //!
 //! ```
 //! use pvmap_core::{back_project, BackProjectOptions, CameraPreset, DepthImage};
@@ -26,6 +27,7 @@
 pub mod camera;
 pub mod cloud;
 pub mod cpu;
+pub mod distortion;
 pub mod error;
 pub mod frame;
 pub mod image;
@@ -37,6 +39,7 @@ pub mod trajectory;
 
 pub use camera::{CameraPreset, PinholeCamera};
 pub use cloud::{back_project, BackProjectOptions, PointCloud, PointProperty, ScalarKind};
+pub use distortion::{BrownConrady, UndistortionMap};
 pub use error::{Error, Result};
 pub use frame::RgbdFrame;
 pub use image::{is_valid_depth, DepthImage, Image, LabelImage, RgbImage};

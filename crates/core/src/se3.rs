@@ -12,9 +12,11 @@ use nalgebra::{Isometry3, Matrix3, Matrix4, Quaternion, Rotation3, Translation3,
 /// An element of SE(3): a rigid transform, `a_from_b`.
 pub type Se3 = Isometry3<f64>;
 
-/// Largest deviation of `RᵀR` from the identity, and of `det R` from 1, accepted when reading a
-/// rotation matrix from a file; the matrix is then projected onto SO(3).
-pub const ROTATION_MATRIX_TOLERANCE: f64 = 1e-4;
+/// Largest deviation of a rotation matrix read from a file from a true rotation, accepted: the
+/// largest entry of `|RᵀR − I|` and `|det R − 1|`. Real ground truth (7-Scenes' KinectFusion
+/// poses, written to 7 digits) is off by about 1e-4; such a matrix is replaced by the nearest
+/// rotation (SVD). Anything worse is refused: it is not a rotation that lost digits.
+pub const ROTATION_MATRIX_TOLERANCE: f64 = 1e-2;
 
 /// Builds a pose from TUM's `tx ty tz qx qy qz qw`.
 ///
@@ -61,9 +63,18 @@ pub fn matrix_from_pose(pose: &Se3) -> Matrix4<f64> {
 
 /// Builds a pose from a homogeneous 4×4 matrix.
 ///
-/// The bottom row must be `0 0 0 1` and the rotation block orthonormal with determinant +1 to
-/// within [`ROTATION_MATRIX_TOLERANCE`]; it is then projected onto the nearest rotation.
+/// The bottom row must be `0 0 0 1` and the rotation block a rotation to within
+/// [`ROTATION_MATRIX_TOLERANCE`]; it is then replaced by the nearest rotation.
 pub fn pose_from_matrix(m: &Matrix4<f64>) -> Result<Se3, String> {
+    pose_from_matrix_with_deviation(m).map(|(pose, _)| pose)
+}
+
+/// [`pose_from_matrix`] that also returns how far the rotation block was from a rotation (the
+/// larger of the largest entry of `|RᵀR − I|` and `|det R − 1|`), for readers to report.
+///
+/// The rotation kept is the nearest rotation in the Frobenius norm, `U diag(1, 1, det UVᵀ) Vᵀ`
+/// from the SVD `R = U Σ Vᵀ` (the orthogonal Procrustes solution).
+pub fn pose_from_matrix_with_deviation(m: &Matrix4<f64>) -> Result<(Se3, f64), String> {
     if let Some(bad) = m.iter().find(|v| !v.is_finite()) {
         return Err(format!("matrix entry {bad} is not finite"));
     }
@@ -78,16 +89,37 @@ pub fn pose_from_matrix(m: &Matrix4<f64>) -> Result<Se3, String> {
     let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
     let orthogonality = (r.transpose() * r - Matrix3::identity()).abs().max();
     let det = r.determinant();
+    let deviation = orthogonality.max((det - 1.0).abs());
     if orthogonality > ROTATION_MATRIX_TOLERANCE || (det - 1.0).abs() > ROTATION_MATRIX_TOLERANCE {
         return Err(format!(
-            "rotation block is not a rotation (|RᵀR − I| = {orthogonality:.2e}, det = {det:.6})"
+            "rotation block is not a rotation (|RᵀR − I| = {orthogonality:.2e}, det = {det:.6}; \
+             at most {ROTATION_MATRIX_TOLERANCE:.0e} is accepted and projected onto the nearest \
+             rotation)"
         ));
     }
-    let rotation = Rotation3::from_matrix_eps(&r, 1e-15, 100, Rotation3::identity());
-    Ok(Isometry3::from_parts(
-        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
-        UnitQuaternion::from_rotation_matrix(&rotation),
+    let rotation = nearest_rotation(&r);
+    Ok((
+        Isometry3::from_parts(
+            Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+            UnitQuaternion::from_rotation_matrix(&rotation),
+        ),
+        deviation,
     ))
+}
+
+/// The rotation nearest to `r` in the Frobenius norm (orthogonal Procrustes, by SVD). `r` must
+/// be close to a rotation (determinant near +1) for the answer to mean anything.
+pub fn nearest_rotation(r: &Matrix3<f64>) -> Rotation3<f64> {
+    let svd = r.svd(true, true);
+    match (svd.u, svd.v_t) {
+        (Some(u), Some(v_t)) => {
+            let sign = (u * v_t).determinant().signum();
+            let d = Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, 1.0, sign));
+            Rotation3::from_matrix_unchecked(u * d * v_t)
+        }
+        // nalgebra computes U and Vᵀ whenever asked; fall back to the iterative projection.
+        _ => Rotation3::from_matrix_eps(r, 1e-15, 100, Rotation3::identity()),
+    }
 }
 
 /// Interpolates between two poses: `alpha = 0` gives `a`, `alpha = 1` gives `b`.
@@ -195,6 +227,29 @@ mod tests {
             (q.w - std::f64::consts::FRAC_1_SQRT_2).abs() < 1e-12,
             "{q:?}"
         );
+    }
+
+    /// A rotation written to a few digits (as 7-Scenes' ground truth is) is accepted, its
+    /// deviation reported, and replaced by the rotation it rounds: the SVD projection of a
+    /// rounded rotation is within the rounding of the original.
+    #[test]
+    fn rounded_rotations_are_projected_and_gross_ones_refused() {
+        let truth = Isometry3::new(Vector3::new(0.3, -0.2, 1.5), Vector3::new(0.4, -1.1, 0.7));
+        let rounded = truth.to_homogeneous().map(|v: f64| (v * 1e4).round() / 1e4);
+        let (pose, deviation) = pose_from_matrix_with_deviation(&rounded).unwrap();
+        assert!(deviation > 1e-6 && deviation < 1e-3, "{deviation}");
+        assert!(pose.rotation.angle_to(&truth.rotation) < 1e-4);
+        let r = pose.rotation.to_rotation_matrix().into_inner();
+        assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-12);
+        // The 7-Scenes matrix of the issue: |RᵀR − I| = 1.12e-4 reads.
+        let mut scaled = truth.to_homogeneous();
+        scaled.fixed_view_mut::<3, 3>(0, 0).scale_mut(1.0 + 5.6e-5);
+        assert!(pose_from_matrix(&scaled).is_ok());
+        // 2 % off is not a rounded rotation.
+        let mut gross = truth.to_homogeneous();
+        gross[(0, 0)] += 0.02;
+        let message = pose_from_matrix(&gross).unwrap_err();
+        assert!(message.contains("not a rotation"), "{message}");
     }
 
     /// A quarter turn about z halfway interpolates to an eighth turn.

@@ -23,9 +23,14 @@ pub struct StampedPose {
 }
 
 /// A trajectory: poses with strictly increasing, finite timestamps.
+///
+/// A file that repeats a timestamp (the official TUM fr2/desk ground truth has two poses at
+/// 1311868229.576) keeps the first pose of each timestamp, as `evo` does, and counts the others
+/// in [`Trajectory::repeated_timestamps_dropped`]. A timestamp that goes backwards is an error.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Trajectory {
     poses: Vec<StampedPose>,
+    repeated_dropped: usize,
 }
 
 impl Trajectory {
@@ -47,7 +52,16 @@ impl Trajectory {
                 )));
             }
         }
-        Ok(Self { poses })
+        Ok(Self {
+            poses,
+            repeated_dropped: 0,
+        })
+    }
+
+    /// Poses left out when the trajectory was read because their timestamp repeated the one
+    /// before (the first pose of a timestamp is kept).
+    pub fn repeated_timestamps_dropped(&self) -> usize {
+        self.repeated_dropped
     }
 
     /// The poses, in time order.
@@ -117,13 +131,20 @@ impl Trajectory {
     /// out.
     pub(crate) fn parse_tum_with(text: &str, path: &Path, skips: &mut Skips<'_>) -> Result<Self> {
         let mut poses: Vec<StampedPose> = Vec::new();
+        let mut repeated_dropped = 0;
         for (line_no, line) in data_lines(text) {
             match parse_tum_line(path, line_no, line, poses.last()) {
+                Ok(p) if poses.last().is_some_and(|q| q.timestamp_s == p.timestamp_s) => {
+                    repeated_dropped += 1;
+                }
                 Ok(p) => poses.push(p),
                 Err(e) => skips.skip(e)?,
             }
         }
-        Ok(Self { poses })
+        Ok(Self {
+            poses,
+            repeated_dropped,
+        })
     }
 
     /// Reads a TUM trajectory file.
@@ -247,7 +268,8 @@ fn parse_tum_line(
     let [t, tx, ty, tz, qx, qy, qz, qw] =
         parse_numbers::<8>(path, line_no, line, "timestamp tx ty tz qx qy qz qw")?;
     if let Some(prev) = previous {
-        if t <= prev.timestamp_s {
+        // An equal timestamp is a repeat the caller drops; only going backwards is an error.
+        if t < prev.timestamp_s {
             return Err(Error::TimestampOrder {
                 path: path.to_path_buf(),
                 line: line_no,
@@ -322,6 +344,19 @@ mod tests {
         let text = "# c\n1 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n";
         let e = Trajectory::parse_tum(text, Path::new("gt.txt")).unwrap_err();
         assert!(matches!(e, Error::TimestampOrder { line: 3, .. }), "{e}");
+    }
+
+    /// A repeated timestamp (as in TUM fr2/desk's ground truth) keeps the first pose and is
+    /// counted; the poses after it still read.
+    #[test]
+    fn repeated_timestamps_keep_the_first_pose() {
+        let text =
+            "1 0 0 0 0 0 0 1\n2 1 0 0 0 0 0 1\n2 5 0 0 0 0 0 1\n2 6 0 0 0 0 0 1\n3 2 0 0 0 0 0 1\n";
+        let t = Trajectory::parse_tum(text, Path::new("gt.txt")).unwrap();
+        assert_eq!(t.len(), 3);
+        assert_eq!(t.repeated_timestamps_dropped(), 2);
+        assert_eq!(t.poses()[1].world_from_camera.translation.vector.x, 1.0);
+        assert_eq!(t.poses()[2].timestamp_s, 3.0);
     }
 
     /// A truncated .log file is refused.

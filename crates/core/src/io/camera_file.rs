@@ -8,13 +8,22 @@
 //! width = 640
 //! height = 480
 //! depth_factor = 5000.0   # optional: raw depth units per metre
+//! # optional: Brown–Conrady lens distortion, OpenCV's order and meaning (pvmap_core::distortion)
+//! k1 = 0.2624
+//! k2 = -0.9531
+//! p1 = -0.0054
+//! p2 = 0.0026
+//! k3 = 1.1633
 //! ```
+//!
+//! Coefficients left out are zero; a file with none describes an undistorted camera.
 
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
 use crate::camera::PinholeCamera;
+use crate::distortion::BrownConrady;
 use crate::error::{Error, Result};
 use crate::io::text::{read_text, write_atomic};
 
@@ -40,12 +49,44 @@ pub struct CameraFile {
     /// Raw depth units per metre, if the file says.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth_factor: Option<f32>,
+    /// Radial distortion coefficient of r² (0 if absent).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub k1: f64,
+    /// Radial distortion coefficient of r⁴ (0 if absent).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub k2: f64,
+    /// First tangential distortion coefficient (0 if absent).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub p1: f64,
+    /// Second tangential distortion coefficient (0 if absent).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub p2: f64,
+    /// Radial distortion coefficient of r⁶ (0 if absent).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub k3: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl CameraFile {
     /// The camera, validated.
     pub fn camera(&self) -> Result<PinholeCamera> {
         PinholeCamera::new(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+    }
+
+    /// The lens distortion the file states, if any coefficient is non-zero.
+    pub fn distortion(&self) -> Result<Option<BrownConrady>> {
+        let d = BrownConrady::new([self.k1, self.k2, self.p1, self.p2, self.k3])?;
+        Ok((!d.is_zero()).then_some(d))
+    }
+
+    /// The same file with `distortion`'s coefficients (none: all zero).
+    pub fn with_distortion(mut self, distortion: Option<&BrownConrady>) -> Self {
+        let [k1, k2, p1, p2, k3] = distortion.map(|d| d.coefficients()).unwrap_or_default();
+        (self.k1, self.k2, self.p1, self.p2, self.k3) = (k1, k2, p1, p2, k3);
+        self
     }
 
     /// Reads and validates a camera file.
@@ -66,6 +107,8 @@ impl CameraFile {
         // A camera with a NaN or infinite field is not a camera (validated below); neither is
         // a non-positive depth factor.
         file.camera()
+            .map_err(|e| Error::format(path, e.to_string()))?;
+        file.distortion()
             .map_err(|e| Error::format(path, e.to_string()))?;
         if let Some(f) = file.depth_factor {
             if !(f.is_finite() && f > 0.0) {
@@ -97,6 +140,11 @@ impl From<&PinholeCamera> for CameraFile {
             width: c.width,
             height: c.height,
             depth_factor: None,
+            k1: 0.0,
+            k2: 0.0,
+            p1: 0.0,
+            p2: 0.0,
+            k3: 0.0,
         }
     }
 }

@@ -2,6 +2,7 @@
 
 pub mod camera_file;
 pub mod images;
+pub mod scannet;
 pub mod sequence;
 pub(crate) mod text;
 pub mod tum;

@@ -4,7 +4,22 @@
 //! |---|---|---|---|---|
 //! | TUM RGB-D | `rgb.txt` + `depth.txt` | from the lists | 5000 | `groundtruth.txt` |
 //! | Redwood / ICL-NUIM | `color/` + `depth/` | synthesised at the frame rate | 1000 | `trajectory.log`, or `pose.txt` (`tx ty tz qx qy qz qw` a line) |
-//! | 3DMatch / 7-Scenes | `frame-NNNNNN.color.png` in `seq-NN/` | synthesised | 1000 | `frame-NNNNNN.pose.txt` |
+//! | 3DMatch / 7-Scenes | `frame-NNNNNN.color.{png,jpg}`, flat or in `seq-NN/` | synthesised | 1000 | `frame-NNNNNN.pose.txt` |
+//! | ScanNet (exported) | `color/` + `depth/` + `intrinsic/` (or `pose/`) | synthesised | 1000 | `pose/N.txt` (`-inf`: none for that frame) |
+//!
+//! Colour may be PNG or JPEG in every layout. ScanNet's colour (1296×968) and depth (640×480)
+//! cameras differ: colour is resampled into the depth camera when a frame is loaded
+//! ([`crate::io::scannet`]), and the sequence's camera is the depth camera.
+//!
+//! Ground-truth rotation matrices (3DMatch / 7-Scenes, ScanNet, Redwood `.log`) off a rotation
+//! by less than [`crate::se3::ROTATION_MATRIX_TOLERANCE`] are replaced by the nearest rotation;
+//! [`Sequence::ground_truth_rotation_deviation`] reports the largest deviation seen. A TUM
+//! ground truth that repeats a timestamp keeps the first pose
+//! ([`Trajectory::repeated_timestamps_dropped`]).
+//!
+//! A camera with lens distortion (coefficients in `camera.toml`, or the TUM freiburg1 and
+//! freiburg2 presets) has its frames undistorted when they are loaded
+//! ([`crate::distortion::UndistortionMap`]); [`Sequence::camera`] is then the ideal camera.
 //!
 //! Intrinsics come from, in order: the caller's explicit choice, a `camera.toml` beside the
 //! sequence, the layout's own file (3DMatch `camera-intrinsics.txt`), a TUM preset named by the
@@ -19,14 +34,17 @@
 
 use std::fmt;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use nalgebra::Matrix4;
 
 use crate::camera::{CameraPreset, PinholeCamera};
+use crate::distortion::{BrownConrady, UndistortionMap};
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
 use crate::io::images::{read_depth, read_rgb};
+use crate::io::scannet::{self, ColorToDepth};
 use crate::io::text::{data_lines, parse_numbers, read_text, Skips};
 use crate::io::tum::{
     associate, parse_associations_with, parse_image_list_with, DEFAULT_MAX_TIME_DIFFERENCE_S,
@@ -49,6 +67,8 @@ pub enum SequenceLayout {
     Redwood,
     /// 3DMatch / 7-Scenes.
     ThreeDMatch,
+    /// ScanNet's exported frames (`color/`, `depth/`, `pose/`, `intrinsic/`).
+    ScanNet,
 }
 
 impl fmt::Display for SequenceLayout {
@@ -57,6 +77,7 @@ impl fmt::Display for SequenceLayout {
             SequenceLayout::Tum => "TUM RGB-D",
             SequenceLayout::Redwood => "Redwood / ICL-NUIM",
             SequenceLayout::ThreeDMatch => "3DMatch / 7-Scenes",
+            SequenceLayout::ScanNet => "ScanNet",
         })
     }
 }
@@ -84,7 +105,8 @@ pub enum CameraSource {
     ChosenPreset(CameraPreset),
     /// A camera file (`camera.toml` beside the sequence, or one the caller named).
     CameraFile(PathBuf),
-    /// The layout's own intrinsics file (3DMatch `camera-intrinsics.txt`).
+    /// The layout's own intrinsics file (3DMatch `camera-intrinsics.txt`, ScanNet
+    /// `intrinsic/intrinsic_depth.txt`).
     LayoutFile(PathBuf),
     /// A TUM preset implied by the sequence's name.
     PresetFromName(CameraPreset),
@@ -204,18 +226,27 @@ pub struct Sequence {
     timestamps_synthesised: bool,
     unpaired: usize,
     skipped: Vec<SkippedEntry>,
+    rotation_deviation: Option<f64>,
+    color_to_depth: Option<ColorToDepth>,
+    distortion: Option<BrownConrady>,
+    undistortion: Option<Arc<UndistortionMap>>,
 }
 
 /// What a layout scanner finds before the camera is resolved.
-struct Scan {
-    root: PathBuf,
-    layout: SequenceLayout,
-    entries: Vec<FrameEntry>,
-    ground_truth: Option<Trajectory>,
-    layout_camera: Option<(PathBuf, nalgebra::Matrix3<f64>)>,
-    default_depth_factor: f32,
-    timestamps_synthesised: bool,
-    unpaired: usize,
+pub(super) struct Scan {
+    pub(super) root: PathBuf,
+    pub(super) layout: SequenceLayout,
+    pub(super) entries: Vec<FrameEntry>,
+    pub(super) ground_truth: Option<Trajectory>,
+    pub(super) layout_camera: Option<(PathBuf, nalgebra::Matrix3<f64>)>,
+    pub(super) default_depth_factor: f32,
+    pub(super) timestamps_synthesised: bool,
+    pub(super) unpaired: usize,
+    /// Largest deviation of a ground-truth rotation matrix from a rotation.
+    pub(super) rotation_deviation: Option<f64>,
+    /// Colour is resampled into the depth camera (the camera is then the depth camera, at the
+    /// depth images' size).
+    pub(super) color_to_depth: Option<ColorToDepth>,
 }
 
 impl Sequence {
@@ -243,6 +274,8 @@ impl Sequence {
         let mut skips = Skips(options.skip_bad_entries.then_some(&mut sink));
         let scan = if path.join("rgb.txt").is_file() || path.join("associations.txt").is_file() {
             scan_tum(path, options, &mut skips)
+        } else if scannet::is_scannet(path) {
+            scannet::scan(path, options)
         } else if path.join("color").is_dir() && path.join("depth").is_dir() {
             scan_redwood(path, options, &mut skips)
         } else if let Some(seq_dir) = find_threedmatch_sequence(path)? {
@@ -250,7 +283,8 @@ impl Sequence {
         } else {
             return Err(Error::UnknownLayout {
                 path: path.to_path_buf(),
-                reason: "found no rgb.txt, no color/ and depth/ folders, no frame-*.color.png"
+                reason: "found no rgb.txt, no color/ and depth/ folders, no \
+                         frame-*.color.png or frame-*.color.jpg"
                     .into(),
             });
         };
@@ -288,11 +322,16 @@ impl Sequence {
                 },
             });
         };
-        let (width, height) =
-            image::image_dimensions(&first.rgb_path).map_err(|e| Error::Decode {
-                path: first.rgb_path.clone(),
-                message: e.to_string(),
-            })?;
+        // The frames' size: the colour images', or the depth camera's where colour is resampled.
+        let sized_by = if scan.color_to_depth.is_some() {
+            &first.depth_path
+        } else {
+            &first.rgb_path
+        };
+        let (width, height) = image::image_dimensions(sized_by).map_err(|e| Error::Decode {
+            path: sized_by.clone(),
+            message: e.to_string(),
+        })?;
 
         let camera_file_path = scan.root.join(CAMERA_FILE_NAME);
         let beside = if camera_file_path.is_file() {
@@ -307,12 +346,17 @@ impl Sequence {
             .unwrap_or_default();
 
         let mut file_depth_factor = beside.and_then(|f| f.depth_factor);
+        let mut distortion = None;
         let (camera, camera_source, scalable) = match &options.camera {
             CameraChoice::Camera(c) => (*c, CameraSource::Explicit, false),
-            CameraChoice::Preset(p) => (p.camera(), CameraSource::ChosenPreset(*p), true),
+            CameraChoice::Preset(p) => {
+                distortion = p.distortion();
+                (p.camera(), CameraSource::ChosenPreset(*p), true)
+            }
             CameraChoice::File(path) => {
                 let file = CameraFile::read(path)?;
                 file_depth_factor = file.depth_factor.or(file_depth_factor);
+                distortion = file.distortion()?;
                 (
                     file.camera()?,
                     CameraSource::CameraFile(path.clone()),
@@ -321,6 +365,7 @@ impl Sequence {
             }
             CameraChoice::Auto => {
                 if let Some(file) = beside {
+                    distortion = file.distortion()?;
                     (
                         file.camera()?,
                         CameraSource::CameraFile(camera_file_path),
@@ -338,6 +383,7 @@ impl Sequence {
                     .map_err(|e| Error::format(path, e.to_string()))?;
                     (camera, CameraSource::LayoutFile(path.clone()), false)
                 } else if let Some(p) = CameraPreset::from_sequence_name(&name) {
+                    distortion = p.distortion();
                     (p.camera(), CameraSource::PresetFromName(p), true)
                 } else {
                     (
@@ -356,13 +402,16 @@ impl Sequence {
             camera.scaled_to(width, height)?
         } else {
             return Err(Error::CameraSizeMismatch {
-                path: first.rgb_path.clone(),
+                path: sized_by.clone(),
                 width,
                 height,
                 camera_width: camera.width,
                 camera_height: camera.height,
             });
         };
+        let undistortion = distortion
+            .as_ref()
+            .map(|d| Arc::new(UndistortionMap::new(&camera, d)));
         let depth_factor = options
             .depth_factor
             .or(file_depth_factor)
@@ -383,7 +432,28 @@ impl Sequence {
             timestamps_synthesised: scan.timestamps_synthesised,
             unpaired: scan.unpaired,
             skipped,
+            rotation_deviation: scan.rotation_deviation,
+            color_to_depth: scan.color_to_depth,
+            distortion,
+            undistortion,
         })
+    }
+
+    /// The largest deviation from a rotation of a ground-truth rotation matrix read (the
+    /// larger of the largest entry of `|RᵀR − I|` and `|det R − 1|`), for layouts that store
+    /// matrices; each was replaced by its nearest rotation.
+    pub fn ground_truth_rotation_deviation(&self) -> Option<f64> {
+        self.rotation_deviation
+    }
+
+    /// The lens distortion frames are undistorted by when loaded, if the camera has any.
+    pub fn distortion(&self) -> Option<&BrownConrady> {
+        self.distortion.as_ref()
+    }
+
+    /// Where colour is resampled into the depth camera when a frame is loaded (ScanNet).
+    pub fn color_to_depth(&self) -> Option<&ColorToDepth> {
+        self.color_to_depth.as_ref()
     }
 
     /// Entries left out under [`SequenceOptions::skip_bad_entries`], in the order met.
@@ -470,8 +540,9 @@ impl Sequence {
         (median > 0.0).then(|| 1.0 / median)
     }
 
-    /// Loads and decodes frame `index`. Colour and depth must have the same size, and the size
-    /// of the camera.
+    /// Loads and decodes frame `index`. Colour and depth must have the same size (after colour
+    /// is resampled into the depth camera, where the layout needs it), and the size of the
+    /// camera; a distorted frame is undistorted.
     pub fn load_frame(&self, index: usize) -> Result<RgbdFrame> {
         let entry = self.entries.get(index).ok_or_else(|| {
             Error::InvalidArgument(format!(
@@ -484,6 +555,10 @@ impl Sequence {
             || read_depth(&entry.depth_path, self.depth_factor),
         );
         let (rgb, depth_m) = (rgb?, depth_m?);
+        let rgb = match &self.color_to_depth {
+            Some(resample) => resample.resample(&rgb, &entry.rgb_path)?,
+            None => rgb,
+        };
         if rgb.dimensions() != depth_m.dimensions() {
             return Err(Error::SizeMismatch {
                 rgb_path: entry.rgb_path.clone(),
@@ -503,7 +578,14 @@ impl Sequence {
                 camera_height: self.camera.height,
             });
         }
-        RgbdFrame::new(entry.timestamp_s, rgb, depth_m)
+        match &self.undistortion {
+            Some(map) => {
+                let (rgb, depth_m) =
+                    rayon::join(|| map.undistort_rgb(&rgb), || map.undistort_depth(&depth_m));
+                RgbdFrame::new(entry.timestamp_s, rgb?, depth_m?)
+            }
+            None => RgbdFrame::new(entry.timestamp_s, rgb, depth_m),
+        }
     }
 
     /// The frames in order, each loaded when the iterator reaches it.
@@ -609,11 +691,13 @@ fn scan_tum(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>) -> Re
         default_depth_factor: TUM_DEPTH_FACTOR,
         timestamps_synthesised: false,
         unpaired,
+        rotation_deviation: None,
+        color_to_depth: None,
     })
 }
 
 /// The number in a file name (`00012.png` → 12, `frame-000003.color.png` → 3), for ordering.
-fn frame_number(name: &str) -> Option<u64> {
+pub(super) fn frame_number(name: &str) -> Option<u64> {
     let digits: String = name
         .chars()
         .skip_while(|c| !c.is_ascii_digit())
@@ -624,7 +708,7 @@ fn frame_number(name: &str) -> Option<u64> {
 
 /// Image files in `dir` with one of `extensions`, ordered by the number in their name, then
 /// by name.
-fn numbered_images(dir: &Path, extensions: &[&str]) -> Result<Vec<PathBuf>> {
+pub(super) fn numbered_images(dir: &Path, extensions: &[&str]) -> Result<Vec<PathBuf>> {
     let mut files = Vec::new();
     for item in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
         let item = item.map_err(|e| Error::io(dir, e))?;
@@ -736,11 +820,13 @@ fn scan_redwood(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>) -
         default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
         timestamps_synthesised: true,
         unpaired: 0,
+        rotation_deviation: None,
+        color_to_depth: None,
     })
 }
 
 /// A trajectory from per-frame poses, stamped at the synthesised frame times.
-fn per_frame_trajectory(
+pub(super) fn per_frame_trajectory(
     poses: &[(usize, Se3)],
     frame_rate_hz: f64,
     root: &Path,
@@ -764,13 +850,24 @@ fn per_frame_trajectory(
     )
 }
 
+/// The colour-image suffixes of the 3DMatch / 7-Scenes layout (7-Scenes ships PNG, copies
+/// passed around are often JPEG).
+const THREEDMATCH_COLOR_SUFFIXES: [&str; 3] = [".color.png", ".color.jpg", ".color.jpeg"];
+
+/// `frame-000003` for `frame-000003.color.jpg`; `None` for other names.
+fn threedmatch_stem(name: &str) -> Option<&str> {
+    THREEDMATCH_COLOR_SUFFIXES
+        .iter()
+        .find_map(|suffix| name.strip_suffix(suffix))
+}
+
 /// The `seq-NN` folder to read: `path` itself if it holds frames, else its only `seq-*` child.
 fn find_threedmatch_sequence(path: &Path) -> Result<Option<PathBuf>> {
     let has_frames = |dir: &Path| -> Result<bool> {
         Ok(std::fs::read_dir(dir)
             .map_err(|e| Error::io(dir, e))?
             .filter_map(|e| e.ok())
-            .any(|e| e.file_name().to_string_lossy().ends_with(".color.png")))
+            .any(|e| threedmatch_stem(&e.file_name().to_string_lossy()).is_some()))
     };
     if has_frames(path)? {
         return Ok(Some(path.to_path_buf()));
@@ -804,7 +901,7 @@ fn find_threedmatch_sequence(path: &Path) -> Result<Option<PathBuf>> {
 }
 
 /// Reads a whitespace-separated matrix of `R × C` numbers.
-fn read_matrix<const R: usize, const C: usize>(path: &Path) -> Result<[[f64; C]; R]> {
+pub(super) fn read_matrix<const R: usize, const C: usize>(path: &Path) -> Result<[[f64; C]; R]> {
     let text = read_text(path)?;
     let rows: Vec<(usize, &str)> = data_lines(&text).collect();
     if rows.len() != R {
@@ -821,22 +918,32 @@ fn read_matrix<const R: usize, const C: usize>(path: &Path) -> Result<[[f64; C];
 }
 
 fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
-    let colors: Vec<PathBuf> = numbered_images(seq_dir, &["png"])?
+    let colors: Vec<PathBuf> = numbered_images(seq_dir, &["png", "jpg", "jpeg"])?
         .into_iter()
         .filter(|p| {
             p.file_name()
-                .is_some_and(|n| n.to_string_lossy().ends_with(".color.png"))
+                .is_some_and(|n| threedmatch_stem(&n.to_string_lossy()).is_some())
         })
         .collect();
     let mut entries = Vec::with_capacity(colors.len());
     let mut poses = Vec::new();
     let mut any_pose_file = false;
+    let mut rotation_deviation: Option<f64> = None;
     for (i, rgb_path) in colors.into_iter().enumerate() {
         let name = rgb_path
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let stem = name.trim_end_matches(".color.png");
+        let stem = threedmatch_stem(&name).unwrap_or(&name);
+        if entries
+            .last()
+            .is_some_and(|e: &FrameEntry| e.depth_path == seq_dir.join(format!("{stem}.depth.png")))
+        {
+            return Err(Error::format(
+                seq_dir,
+                format!("frame {stem} has colour images of two types; keep one"),
+            ));
+        }
         let depth_path = seq_dir.join(format!("{stem}.depth.png"));
         if !depth_path.is_file() {
             return Err(Error::MissingFile {
@@ -851,8 +958,9 @@ fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
             let m = Matrix4::from_fn(|r, c| rows[r][c]);
             // 3DMatch marks frames without a pose by non-finite matrices: skip those.
             if m.iter().all(|v| v.is_finite()) {
-                let pose =
-                    se3::pose_from_matrix(&m).map_err(|msg| Error::format(&pose_path, msg))?;
+                let (pose, deviation) = se3::pose_from_matrix_with_deviation(&m)
+                    .map_err(|msg| Error::format(&pose_path, msg))?;
+                rotation_deviation = Some(rotation_deviation.unwrap_or(0.0).max(deviation));
                 poses.push((i, pose));
             }
         }
@@ -892,6 +1000,8 @@ fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
         default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
         timestamps_synthesised: true,
         unpaired: 0,
+        rotation_deviation,
+        color_to_depth: None,
     })
 }
 

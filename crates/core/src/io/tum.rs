@@ -10,6 +10,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use crate::camera::PinholeCamera;
+use crate::distortion::BrownConrady;
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
@@ -226,9 +227,17 @@ pub struct TumWriter {
     association_lines: String,
     last_timestamp_s: Option<f64>,
     frames: usize,
+    distortion: Option<BrownConrady>,
 }
 
 impl TumWriter {
+    /// Records that the images are distorted by `distortion` (written to `camera.toml`, so that
+    /// a reader undistorts them).
+    pub fn with_distortion(mut self, distortion: Option<BrownConrady>) -> Self {
+        self.distortion = distortion.filter(|d| !d.is_zero());
+        self
+    }
+
     /// Creates the folder (and `rgb/`, `depth/`) and prepares to write frames.
     pub fn create(
         root: impl AsRef<Path>,
@@ -256,6 +265,7 @@ impl TumWriter {
             association_lines: String::new(),
             last_timestamp_s: None,
             frames: 0,
+            distortion: None,
         })
     }
 
@@ -341,7 +351,8 @@ impl TumWriter {
             &self.root.join("associations.txt"),
             self.association_lines.as_bytes(),
         )?;
-        let mut camera_file = CameraFile::from(&self.camera);
+        let mut camera_file =
+            CameraFile::from(&self.camera).with_distortion(self.distortion.as_ref());
         camera_file.depth_factor = Some(self.depth_factor);
         camera_file.write(self.root.join(CAMERA_FILE_NAME))?;
         if let Some(gt) = ground_truth {
