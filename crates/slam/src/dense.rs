@@ -18,7 +18,7 @@
 //! feature estimate when the dense one is ill-conditioned or moves too far from it.
 
 use nalgebra::{Matrix6, Point3, SymmetricEigen, Vector3, Vector6};
-use pvmap_core::{is_valid_depth, DepthImage, PinholeCamera};
+use pvmap_core::{is_valid_depth, DepthImage, PinholeCamera, RgbImage};
 
 use crate::lie::{self, Se3};
 use crate::refine::depth_sigma_m;
@@ -61,6 +61,13 @@ pub struct DenseConfig {
     /// ... and the smallest eigenvalue of its normal equations is at least this fraction of
     /// the largest, after scaling rotation by 1 m (default 1e-3).
     pub min_conditioning: f64,
+    /// The photometric term: the noise of a colour frame's intensity (0–1), which weighs the
+    /// intensity residual against the point-to-plane one (default 0.1; `None`: geometry
+    /// only). It needs registered colour, which pvmap's readers provide. On the synthetic rooms
+    /// 0.04 halves the drift, but real Kinect colour (rolling shutter, auto-exposure, a
+    /// calibration that is only the sensor model's) is less consistent: 0.1 lowers the drift
+    /// on 7-Scenes by a fifth where 0.04 raises it (ARCHITECTURE.md, issue #17).
+    pub photometric_sigma: Option<f64>,
 }
 
 impl Default for DenseConfig {
@@ -76,6 +83,7 @@ impl Default for DenseConfig {
             max_correction_deg: 1.5,
             min_inlier_fraction: 0.3,
             min_conditioning: 1e-3,
+            photometric_sigma: Some(0.1),
         }
     }
 }
@@ -91,6 +99,9 @@ pub struct DepthGrid {
     points: Vec<Option<(Point3<f32>, Vector3<f32>)>>,
     /// Scratch: the points before normals, kept to reuse its allocation.
     raw: Vec<Option<Point3<f32>>>,
+    /// Intensity (0–1) of each cell, the mean of its `stride × stride` pixels; empty without
+    /// a colour image.
+    intensity: Vec<f32>,
 }
 
 impl DepthGrid {
@@ -103,7 +114,21 @@ impl DepthGrid {
         max_depth_m: f32,
     ) -> Self {
         let mut grid = Self::default();
-        grid.rebuild(depth_m, camera, stride, max_depth_m);
+        grid.rebuild(depth_m, None, camera, stride, max_depth_m);
+        grid
+    }
+
+    /// [`DepthGrid::new`] that also keeps each cell's intensity from `rgb` (registered to
+    /// `depth_m`), for the photometric term.
+    pub fn with_color(
+        depth_m: &DepthImage,
+        rgb: &RgbImage,
+        camera: &PinholeCamera,
+        stride: u32,
+        max_depth_m: f32,
+    ) -> Self {
+        let mut grid = Self::default();
+        grid.rebuild(depth_m, Some(rgb), camera, stride, max_depth_m);
         grid
     }
 
@@ -112,6 +137,7 @@ impl DepthGrid {
     pub fn rebuild(
         &mut self,
         depth_m: &DepthImage,
+        rgb: Option<&RgbImage>,
         camera: &PinholeCamera,
         stride: u32,
         max_depth_m: f32,
@@ -171,13 +197,65 @@ impl DepthGrid {
                 points[(gy * width + gx) as usize] = Some((p, n));
             }
         }
+        let mut intensity = std::mem::take(&mut self.intensity);
+        intensity.clear();
+        if let Some(rgb) = rgb.filter(|c| c.dimensions() == depth_m.dimensions()) {
+            let scale = 1.0 / (255.0 * 3.0 * (stride * stride) as f32);
+            for gy in 0..height {
+                for gx in 0..width {
+                    let mut sum = 0u32;
+                    for y in gy * stride..(gy + 1) * stride {
+                        let row = rgb.row(y).unwrap_or(&[]);
+                        for px in row
+                            .iter()
+                            .skip((gx * stride) as usize)
+                            .take(stride as usize)
+                        {
+                            sum += u32::from(px[0]) + u32::from(px[1]) + u32::from(px[2]);
+                        }
+                    }
+                    intensity.push(sum as f32 * scale);
+                }
+            }
+        }
         *self = Self {
             stride,
             width,
             height,
             points,
             raw,
+            intensity,
         };
+    }
+
+    /// Bilinear intensity and its gradient (per pixel, not per cell) at pixel `(u, v)`, if a
+    /// colour image was given and the 2×2 cells around it are inside.
+    fn intensity_at(&self, u: f32, v: f32) -> Option<(f32, f32, f32)> {
+        if self.intensity.is_empty() {
+            return None;
+        }
+        let s = 1.0 / self.stride as f32;
+        // Cell g's mean is the intensity of the point sampled at pixel g·stride (its source
+        // intensity, see `sample`): the same operator on both sides, so no offset.
+        let (x, y) = (u * s, v * s);
+        let (w, h) = (self.width as f32, self.height as f32);
+        if !(x >= 1.0 && y >= 1.0 && x < w - 2.0 && y < h - 2.0) {
+            return None;
+        }
+        let (x0, y0) = (x as usize, y as usize);
+        let (ax, ay) = (x - x0 as f32, y - y0 as f32);
+        let stride = self.width as usize;
+        let at = |xx: usize, yy: usize| self.intensity[yy * stride + xx];
+        let sample = |xx: usize, yy: usize, ax: f32, ay: f32| {
+            let top = at(xx, yy) * (1.0 - ax) + at(xx + 1, yy) * ax;
+            let bottom = at(xx, yy + 1) * (1.0 - ax) + at(xx + 1, yy + 1) * ax;
+            top * (1.0 - ay) + bottom * ay
+        };
+        let value = sample(x0, y0, ax, ay);
+        // Central differences of the bilinear surface, one cell either side.
+        let gx = (sample(x0 + 1, y0, ax, ay) - sample(x0 - 1, y0, ax, ay)) * 0.5 * s;
+        let gy = (sample(x0, y0 + 1, ax, ay) - sample(x0, y0 - 1, ax, ay)) * 0.5 * s;
+        Some((value, gx, gy))
     }
 
     /// The point and normal nearest to pixel `(u, v)`, if that cell has one.
@@ -200,16 +278,29 @@ impl DepthGrid {
     /// ICP sources.
     pub fn sample(&self, step: u32) -> DenseCloud {
         let step = step.max(1);
-        let points = (0..self.height)
+        let cells: Vec<usize> = (0..self.height)
             .step_by(step as usize)
             .flat_map(|gy| {
                 (0..self.width)
                     .step_by(step as usize)
                     .map(move |gx| (gx, gy))
             })
-            .filter_map(|(gx, gy)| self.points[(gy * self.width + gx) as usize].map(|(p, _)| p))
+            .map(|(gx, gy)| (gy * self.width + gx) as usize)
+            .filter(|&i| self.points[i].is_some())
             .collect();
-        DenseCloud { points }
+        let points = cells
+            .iter()
+            .filter_map(|&i| self.points[i].map(|(p, _)| p))
+            .collect();
+        let intensities = if self.intensity.is_empty() {
+            Vec::new()
+        } else {
+            cells.iter().map(|&i| self.intensity[i]).collect()
+        };
+        DenseCloud {
+            points,
+            intensities,
+        }
     }
 }
 
@@ -218,6 +309,8 @@ impl DepthGrid {
 pub struct DenseCloud {
     /// Points, metres.
     pub points: Vec<Point3<f32>>,
+    /// Each point's intensity (0–1), or empty where the keyframe had no colour.
+    pub intensities: Vec<f32>,
 }
 
 /// The result of [`align_point_to_plane`].
@@ -235,6 +328,9 @@ pub struct DenseAlignment {
     pub conditioning: f64,
     /// Iterations run.
     pub iterations: usize,
+    /// The normal equations' matrix `JᵀWJ` at the last iteration (residuals whitened by the
+    /// depth noise), in the update's tangent `[ρ; ω]`.
+    pub hessian: Matrix6<f64>,
 }
 
 /// Refines `b_from_a` so that `source` (points in A) lies on the surfaces of `target` (B's
@@ -253,7 +349,11 @@ pub fn align_point_to_plane(
     let mut coarse_left = iterations - fine;
     let mut last = None;
     let mut it = 0;
+    // The brightness offset between the frames (auto-exposure), re-estimated every iteration
+    // as the mean intensity residual of the last.
+    let mut brightness_offset = 0.0f64;
     while it < iterations {
+        let (mut offset_sum, mut offset_count) = (0.0f64, 0usize);
         let coarse = coarse_left > 0;
         let point_step = if coarse { 4 } else { 1 };
         let shrink = if coarse {
@@ -279,8 +379,12 @@ pub fn align_point_to_plane(
             camera.cx as f32,
             camera.cy as f32,
         );
+        let photometric = config
+            .photometric_sigma
+            .filter(|_| source.intensities.len() == source.points.len())
+            .filter(|_| !target.intensity.is_empty());
         let mut visited = 0usize;
-        for p in source.points.iter().step_by(point_step) {
+        for (index, p) in source.points.iter().enumerate().step_by(point_step) {
             visited += 1;
             let q = rotation * p.coords + translation;
             if q.z <= 0.0 {
@@ -307,20 +411,44 @@ pub fn align_point_to_plane(
             let (q, n) = (q.cast::<f64>(), n.cast::<f64>());
             let c = q.cross(&n);
             let j = [n.x, n.y, n.z, c.x, c.y, c.z];
-            let mut k = 0;
-            for a in 0..6 {
-                let wa = w * j[a];
-                g[a] += wa * r;
-                for &jb in &j[a..] {
-                    upper[k] += wa * jb;
-                    k += 1;
-                }
-            }
+            accumulate(&mut upper, &mut g, &j, w, r);
             inliers += 1;
             sum_r2 += r * r;
+            // The intensity the keyframe saw at p, where the moved point lands in B.
+            if let (Some(sigma_i), Some((value, gu, gv))) = (photometric, target.intensity_at(u, v))
+            {
+                let raw = f64::from(value - source.intensities[index]);
+                offset_sum += raw;
+                offset_count += 1;
+                let r_i = raw - brightness_offset;
+                let whitened = r_i / sigma_i;
+                let w_i = if whitened.abs() <= 2.0 {
+                    1.0
+                } else {
+                    2.0 / whitened.abs()
+                } / (sigma_i * sigma_i);
+                // ∂I/∂q = ∇I · ∂π/∂q; the update moves q by ρ + ω × q.
+                let (iz, (gu, gv)) = (1.0 / q.z, (f64::from(gu), f64::from(gv)));
+                let a = nalgebra::Vector3::new(
+                    gu * f64::from(fx) * iz,
+                    gv * f64::from(fy) * iz,
+                    -(gu * f64::from(fx) * q.x + gv * f64::from(fy) * q.y) * iz * iz,
+                );
+                let c = q.cross(&a);
+                accumulate(
+                    &mut upper,
+                    &mut g,
+                    &[a.x, a.y, a.z, c.x, c.y, c.z],
+                    w_i,
+                    r_i,
+                );
+            }
         }
         if inliers < 6 {
             return last;
+        }
+        if offset_count > 0 {
+            brightness_offset = offset_sum / offset_count as f64;
         }
         let mut h = Matrix6::<f64>::zeros();
         let mut k = 0;
@@ -358,6 +486,7 @@ pub fn align_point_to_plane(
             rms_m: (sum_r2 / inliers as f64).sqrt(),
             conditioning,
             iterations: it + 1,
+            hessian: h,
         });
         let converged = delta.norm() < 1e-5;
         if coarse {
@@ -368,6 +497,20 @@ pub fn align_point_to_plane(
         it += 1;
     }
     last
+}
+
+/// Adds one weighted residual `r` with Jacobian row `j` to the upper triangle of `JᵀWJ`
+/// (21 entries, row-major) and to `JᵀWr`.
+fn accumulate(upper: &mut [f64; 21], g: &mut [f64; 6], j: &[f64; 6], w: f64, r: f64) {
+    let mut k = 0;
+    for a in 0..6 {
+        let wa = w * j[a];
+        g[a] += wa * r;
+        for &jb in &j[a..] {
+            upper[k] += wa * jb;
+            k += 1;
+        }
+    }
 }
 
 /// Whether a dense result may replace the feature estimate `feature_b_from_a` (see the
@@ -490,6 +633,63 @@ mod tests {
             "{:?}",
             err.translation
         );
+    }
+
+    fn textured_wall(camera: &PinholeCamera, camera_from_wall: &Se3) -> (DepthImage, RgbImage) {
+        // The plane z = 2 of the wall frame, painted with a smooth pattern of (x, y).
+        let wall_from_camera = camera_from_wall.inverse();
+        let hit = |u: u32, v: u32| {
+            let ray = Vector3::new(
+                (f64::from(u) - camera.cx) / camera.fx,
+                (f64::from(v) - camera.cy) / camera.fy,
+                1.0,
+            );
+            let dir = wall_from_camera.rotation * ray;
+            let o = wall_from_camera.translation.vector;
+            let s = (2.0 - o.z) / dir.z;
+            (o + dir * s, s)
+        };
+        let depth = DepthImage::from_fn(camera.width, camera.height, |u, v| hit(u, v).1 as f32);
+        let rgb = RgbImage::from_fn(camera.width, camera.height, |u, v| {
+            let (p, _) = hit(u, v);
+            let g = 128.0 + 90.0 * (p.x * 9.0).sin() * (p.y * 7.0).cos();
+            [g as u8; 3]
+        });
+        (depth, rgb)
+    }
+
+    /// Expect: a flat textured wall moved within its plane is invisible to the point-to-plane
+    /// term but not to the photometric one, which recovers the motion (to within the 8-bit
+    /// rounding and the 2-pixel cells); without colour the motion stays unrecovered.
+    #[test]
+    fn the_photometric_term_recovers_motion_along_a_plane() {
+        let cam = camera();
+        let a_from_wall = Se3::identity();
+        let b_from_a = Se3::new(
+            Vector3::new(0.012, -0.008, 0.0),
+            Vector3::new(0.0, 0.0, 0.004),
+        );
+        let (depth_a, rgb_a) = textured_wall(&cam, &a_from_wall);
+        let (depth_b, rgb_b) = textured_wall(&cam, &(b_from_a * a_from_wall));
+        let source = DepthGrid::with_color(&depth_a, &rgb_a, &cam, 2, 10.0).sample(1);
+        let target = DepthGrid::with_color(&depth_b, &rgb_b, &cam, 2, 10.0);
+        let config = DenseConfig {
+            max_iterations: 20,
+            ..DenseConfig::default()
+        };
+        let result =
+            align_point_to_plane(&source, &target, &cam, &Se3::identity(), &config).unwrap();
+        let error = b_from_a.inverse() * result.b_from_a;
+        assert!(error.translation.vector.norm() < 1.5e-3, "{error}");
+        assert!(error.rotation.angle() < 1e-3, "{error}");
+        let geometry_only = DenseConfig {
+            photometric_sigma: None,
+            ..config
+        };
+        let blind =
+            align_point_to_plane(&source, &target, &cam, &Se3::identity(), &geometry_only).unwrap();
+        let error = b_from_a.inverse() * blind.b_from_a;
+        assert!(error.translation.vector.norm() > 1e-2, "{error}");
     }
 
     #[test]

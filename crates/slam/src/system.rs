@@ -28,6 +28,8 @@
 //! corrections. Runs are deterministic: RANSAC draws from a generator seeded with the config's
 //! seed and the frame index.
 
+use std::collections::HashMap;
+use std::num::NonZeroUsize;
 use std::time::Instant;
 
 use kiddo::{KdTree, SquaredEuclidean};
@@ -155,6 +157,14 @@ pub struct SlamConfig {
     /// Each new keyframe is also registered against this many keyframes before its reference,
     /// adding an edge for each that registers (default 3).
     pub covisibility_edges: usize,
+    /// After each new keyframe and its covisibility edges, optimise the newest this many
+    /// keyframes over the edges that touch them, the keyframes just outside held fixed: a
+    /// sliding-window pose-graph optimisation, so that the covisibility edges count while
+    /// tracking and not only after a loop closure. Default `None` (off): on the synthetic
+    /// rooms a window of 10 halves the drift, but on real Kinect frames (7-Scenes) it doubles
+    /// it, the covisibility registrations over longer baselines being the less accurate ones
+    /// there (ARCHITECTURE.md, issue #17).
+    pub local_window: Option<NonZeroUsize>,
     /// Dense point-to-plane refinement (default: on every frame).
     pub dense: DenseConfig,
     /// The first keyframe's `world_from_camera` (default identity).
@@ -184,6 +194,7 @@ impl Default for SlamConfig {
             keyframe: KeyframePolicy::default(),
             loop_closure: LoopConfig::default(),
             covisibility_edges: 3,
+            local_window: None,
             dense: DenseConfig::default(),
             initial_world_from_camera: Se3::identity(),
             seed: 0,
@@ -703,6 +714,9 @@ impl Slam {
                 keyframe_from_camera: Se3::identity(),
             });
             self.add_covisibility_edges(id, reference, frame_index, grid.as_ref());
+            if self.optimize_window(id) {
+                self.last = Some((self.graph.poses[id], velocity));
+            }
             if self.config.loop_closure.enabled {
                 outcome.loop_closures = self.close_loops(id, frame_index, grid.as_ref());
                 if !outcome.loop_closures.is_empty() {
@@ -790,8 +804,10 @@ impl Slam {
     /// puts them back).
     fn build_grid(&mut self, frame: &RgbdFrame) -> DepthGrid {
         let mut grid = std::mem::take(&mut self.grid_buffer);
+        let rgb = self.config.dense.photometric_sigma.map(|_| &frame.rgb);
         grid.rebuild(
             &frame.depth_m,
+            rgb,
             &self.camera,
             self.config.dense.target_stride,
             self.config.dense.max_depth_m,
@@ -1064,6 +1080,57 @@ impl Slam {
         }
     }
 
+    /// The sliding-window optimisation of [`SlamConfig::local_window`] ending at keyframe
+    /// `newest`; true if it moved the poses. Keyframe 0 never moves (it fixes the gauge); a
+    /// window whose solve fails leaves the poses as they were.
+    fn optimize_window(&mut self, newest: usize) -> bool {
+        let Some(window) = self.config.local_window else {
+            return false;
+        };
+        let first_free = (newest + 1).saturating_sub(window.get()).max(1);
+        if first_free > newest {
+            return false;
+        }
+        let free = |k: usize| k >= first_free && k <= newest;
+        let mut local = PoseGraph::default();
+        let mut index: HashMap<usize, usize> = HashMap::new();
+        let mut node = |local: &mut PoseGraph, k: usize, poses: &[Se3]| -> usize {
+            *index
+                .entry(k)
+                .or_insert_with(|| local.add_node(poses[k], !free(k)))
+        };
+        for k in first_free..=newest {
+            node(&mut local, k, &self.graph.poses);
+        }
+        for e in &self.graph.edges {
+            if !(free(e.from) || free(e.to)) {
+                continue;
+            }
+            let (from, to) = (
+                node(&mut local, e.from, &self.graph.poses),
+                node(&mut local, e.to, &self.graph.poses),
+            );
+            // Copied from a valid graph: indices distinct, information positive definite.
+            let _ = local.add_edge(Edge { from, to, ..*e });
+        }
+        if !local.fixed.iter().any(|&f| f) {
+            return false;
+        }
+        let config = SolverConfig {
+            max_iterations: LOCAL_WINDOW_ITERATIONS,
+            ..SolverConfig::default()
+        };
+        if local.optimize(&config).is_err() {
+            return false;
+        }
+        for k in first_free..=newest {
+            if let Some(&i) = index.get(&k) {
+                self.graph.poses[k] = local.poses[i];
+            }
+        }
+        true
+    }
+
     /// Looks for, verifies and applies loop closures for the new keyframe `id`.
     /// A closure whose optimisation fails is taken back (edge and poses), so tracking goes on.
     fn close_loops(
@@ -1172,6 +1239,10 @@ impl Slam {
 /// the chain) then looks like an outlier to the robust kernel. Every edge therefore gets the
 /// same information, σ = 1 cm per axis in translation and 0.5° in rotation, which is about the
 /// RPE of one keyframe step.
+/// Levenberg–Marquardt iterations of the sliding-window optimisation at most (it starts at
+/// the tracked poses, a few centimetres from its optimum).
+const LOCAL_WINDOW_ITERATIONS: usize = 10;
+
 fn edge_information() -> Matrix6<f64> {
     let t = 1.0 / (0.01f64 * 0.01);
     let r = 1.0 / 0.5f64.to_radians().powi(2);

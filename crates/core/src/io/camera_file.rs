@@ -17,6 +17,24 @@
 //! ```
 //!
 //! Coefficients left out are zero; a file with none describes an undistorted camera.
+//!
+//! A sensor whose colour camera is not registered to its depth camera (a raw Kinect, as in
+//! 7-Scenes) gives the colour camera in a `[color]` table; the top-level intrinsics are then
+//! the depth camera's, and colour is resampled into it when frames are loaded
+//! ([`crate::io::color_to_depth::ColorToDepth`]):
+//!
+//! ```toml
+//! [color]
+//! fx = 525.0
+//! fy = 525.0
+//! cx = 320.0
+//! cy = 240.0
+//! width = 640
+//! height = 480
+//! # optional: a point in depth-camera coordinates, in colour-camera coordinates (4×4,
+//! # row-major); absent: the two share their centre and orientation
+//! color_from_depth = [[1, 0, 0, -0.025], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+//! ```
 
 use std::path::Path;
 
@@ -25,6 +43,7 @@ use serde::{Deserialize, Serialize};
 use crate::camera::PinholeCamera;
 use crate::distortion::BrownConrady;
 use crate::error::{Error, Result};
+use crate::io::color_to_depth::ColorToDepth;
 use crate::io::text::{read_text, write_atomic};
 
 /// The file name pvmap looks for beside a sequence.
@@ -64,6 +83,54 @@ pub struct CameraFile {
     /// Radial distortion coefficient of r⁶ (0 if absent).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub k3: f64,
+    /// The colour camera, where it is not the depth camera.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub color: Option<ColorCamera>,
+}
+
+/// The `[color]` table: a colour camera distinct from the depth camera.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ColorCamera {
+    /// Focal length along u, in pixels.
+    pub fx: f64,
+    /// Focal length along v, in pixels.
+    pub fy: f64,
+    /// Principal point u, in pixels.
+    pub cx: f64,
+    /// Principal point v, in pixels.
+    pub cy: f64,
+    /// Colour image width in pixels.
+    pub width: u32,
+    /// Colour image height in pixels.
+    pub height: u32,
+    /// `color_from_depth` as a 4×4 row-major matrix; absent: the identity.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub color_from_depth: Option<[[f64; 4]; 4]>,
+}
+
+impl ColorCamera {
+    /// The resampling of this colour camera into the depth camera `depth` (named `path` in
+    /// errors).
+    pub fn resampling(&self, depth: &PinholeCamera, path: &Path) -> Result<ColorToDepth> {
+        let color = PinholeCamera::new(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+            .map_err(|e| Error::format(path, format!("[color]: {e}")))?;
+        let k = |c: &PinholeCamera| {
+            nalgebra::Matrix3::new(c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0)
+        };
+        let sizes = ((color.width, color.height), (depth.width, depth.height));
+        match self.color_from_depth {
+            None => ColorToDepth::new(&k(&color), sizes.0, &k(depth), sizes.1),
+            Some(rows) => {
+                let m = nalgebra::Matrix4::from_fn(|r, c| rows[r][c]);
+                let extrinsic = crate::se3::pose_from_matrix(&m).map_err(|msg| {
+                    Error::format(path, format!("[color] color_from_depth: {msg}"))
+                })?;
+                ColorToDepth::with_extrinsic(&k(&color), sizes.0, &k(depth), sizes.1, extrinsic)
+            }
+        }
+        .map_err(|e| Error::format(path, e.to_string()))
+    }
 }
 
 fn is_zero(v: &f64) -> bool {
@@ -110,6 +177,14 @@ impl CameraFile {
             .map_err(|e| Error::format(path, e.to_string()))?;
         file.distortion()
             .map_err(|e| Error::format(path, e.to_string()))?;
+        if let Some(color) = &file.color {
+            color.resampling(
+                &file
+                    .camera()
+                    .map_err(|e| Error::format(path, e.to_string()))?,
+                path,
+            )?;
+        }
         if let Some(f) = file.depth_factor {
             if !(f.is_finite() && f > 0.0) {
                 return Err(Error::format(
@@ -145,6 +220,7 @@ impl From<&PinholeCamera> for CameraFile {
             p1: 0.0,
             p2: 0.0,
             k3: 0.0,
+            color: None,
         }
     }
 }

@@ -1,6 +1,7 @@
 //! Readers and writers for the files users hand to pvmap.
 
 pub mod camera_file;
+pub mod color_to_depth;
 pub mod images;
 pub mod scannet;
 pub mod sequence;

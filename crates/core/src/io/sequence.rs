@@ -9,7 +9,7 @@
 //!
 //! Colour may be PNG or JPEG in every layout. ScanNet's colour (1296×968) and depth (640×480)
 //! cameras differ: colour is resampled into the depth camera when a frame is loaded
-//! ([`crate::io::scannet`]), and the sequence's camera is the depth camera.
+//! ([`crate::io::color_to_depth`]), and the sequence's camera is the depth camera.
 //!
 //! Ground-truth rotation matrices (3DMatch / 7-Scenes, ScanNet, Redwood `.log`) off a rotation
 //! by less than [`crate::se3::ROTATION_MATRIX_TOLERANCE`] are replaced by the nearest rotation;
@@ -43,8 +43,9 @@ use crate::distortion::{BrownConrady, UndistortionMap};
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
+use crate::io::color_to_depth::{self, ColorToDepth};
 use crate::io::images::{read_depth, read_rgb};
-use crate::io::scannet::{self, ColorToDepth};
+use crate::io::scannet;
 use crate::io::text::{data_lines, parse_numbers, read_text, Skips};
 use crate::io::tum::{
     associate, parse_associations_with, parse_image_list_with, DEFAULT_MAX_TIME_DIFFERENCE_S,
@@ -322,8 +323,23 @@ impl Sequence {
                 },
             });
         };
+        let camera_file_path = scan.root.join(CAMERA_FILE_NAME);
+        let beside = if camera_file_path.is_file() {
+            Some(CameraFile::read(&camera_file_path)?)
+        } else {
+            None
+        };
+        // The camera file that is used, for its `[color]` table.
+        let used_file = match &options.camera {
+            CameraChoice::File(path) => Some((CameraFile::read(path)?, path.clone())),
+            CameraChoice::Auto => beside.map(|f| (f, camera_file_path.clone())),
+            _ => None,
+        };
+        let file_color = used_file
+            .as_ref()
+            .and_then(|(f, path)| f.color.map(|c| (c, path.clone())));
         // The frames' size: the colour images', or the depth camera's where colour is resampled.
-        let sized_by = if scan.color_to_depth.is_some() {
+        let sized_by = if scan.color_to_depth.is_some() || file_color.is_some() {
             &first.depth_path
         } else {
             &first.rgb_path
@@ -333,12 +349,6 @@ impl Sequence {
             message: e.to_string(),
         })?;
 
-        let camera_file_path = scan.root.join(CAMERA_FILE_NAME);
-        let beside = if camera_file_path.is_file() {
-            Some(CameraFile::read(&camera_file_path)?)
-        } else {
-            None
-        };
         let name = scan
             .root
             .file_name()
@@ -412,6 +422,11 @@ impl Sequence {
         let undistortion = distortion
             .as_ref()
             .map(|d| Arc::new(UndistortionMap::new(&camera, d)));
+        // A camera file's `[color]` table replaces what the layout says about colour.
+        let color_to_depth = match &file_color {
+            Some((color, path)) => Some(color.resampling(&camera, path)?),
+            None => scan.color_to_depth,
+        };
         let depth_factor = options
             .depth_factor
             .or(file_depth_factor)
@@ -433,7 +448,7 @@ impl Sequence {
             unpaired: scan.unpaired,
             skipped,
             rotation_deviation: scan.rotation_deviation,
-            color_to_depth: scan.color_to_depth,
+            color_to_depth,
             distortion,
             undistortion,
         })
@@ -556,7 +571,7 @@ impl Sequence {
         );
         let (rgb, depth_m) = (rgb?, depth_m?);
         let rgb = match &self.color_to_depth {
-            Some(resample) => resample.resample(&rgb, &entry.rgb_path)?,
+            Some(resample) => resample.resample(&rgb, &depth_m, &entry.rgb_path)?,
             None => rgb,
         };
         if rgb.dimensions() != depth_m.dimensions() {
@@ -900,6 +915,18 @@ fn find_threedmatch_sequence(path: &Path) -> Result<Option<PathBuf>> {
     }
 }
 
+/// The size of the first frame's depth image, if there is a frame.
+fn first_depth_size(entries: &[FrameEntry]) -> Result<Option<(u32, u32)>> {
+    let Some(first) = entries.first() else {
+        return Ok(None);
+    };
+    let size = image::image_dimensions(&first.depth_path).map_err(|e| Error::Decode {
+        path: first.depth_path.clone(),
+        message: e.to_string(),
+    })?;
+    Ok(Some(size))
+}
+
 /// Reads a whitespace-separated matrix of `R × C` numbers.
 pub(super) fn read_matrix<const R: usize, const C: usize>(path: &Path) -> Result<[[f64; C]; R]> {
     let text = read_text(path)?;
@@ -982,6 +1009,12 @@ fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
         }
         None => None,
     };
+    // 7-Scenes' colour is not registered to its depth: resample it with the Kinect calibration
+    // (a camera.toml with a `[color]` table overrides this).
+    let color_to_depth = match (&layout_camera, first_depth_size(&entries)?) {
+        (Some((_, k)), Some(size)) => color_to_depth::seven_scenes(k, size),
+        _ => None,
+    };
     let ground_truth = if any_pose_file {
         Some(per_frame_trajectory(
             &poses,
@@ -996,12 +1029,12 @@ fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
         layout: SequenceLayout::ThreeDMatch,
         entries,
         ground_truth,
+        color_to_depth,
         layout_camera,
         default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
         timestamps_synthesised: true,
         unpaired: 0,
         rotation_deviation,
-        color_to_depth: None,
     })
 }
 
