@@ -7,7 +7,9 @@ use std::time::Instant;
 use anyhow::{anyhow, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use pvmap::sim::{synthesize, ScenePreset, SensorModel, SynthConfig, TrajectoryKind};
+use pvmap::sim::{
+    synthesize, CaptureEffects, ScenePreset, SensorModel, SynthConfig, TrajectoryKind,
+};
 
 /// Arguments of `pvmap synth`.
 #[derive(Debug, Args)]
@@ -27,12 +29,18 @@ pub struct SynthArgs {
     /// Sensor model: kinect or none (exact depth and colour).
     #[arg(long, default_value = "kinect")]
     noise: String,
-    /// Camera path: loop, sweep, or hard (fast spin, blank view, too close to a wall).
+    /// Camera path: loop, sweep, hard (fast spin, blank view, too close to a wall) or
+    /// fast-rotation (60–100 °/s, as TUM fr1/rpy).
     #[arg(long, default_value = "loop")]
     trajectory: String,
     /// Motion blur: colour averaged over this many sub-frames of the motion (1: none).
     #[arg(long, default_value_t = 1)]
     motion_blur: u32,
+    /// Real sensor effects, comma separated: rolling-shutter, exposure, vignetting,
+    /// time-offset, misregistration, distortion, or all (each at a hand-held Kinect v1's
+    /// size; see pvmap_sim::CaptureEffects::kinect).
+    #[arg(long, default_value = "")]
+    effects: String,
     /// Ground-truth cloud spacing in metres (0: no cloud).
     #[arg(long, default_value_t = 0.01)]
     gt_spacing_m: f32,
@@ -57,7 +65,7 @@ pub fn config(args: &SynthArgs) -> Result<SynthConfig> {
     sensor.motion_blur_samples = args.motion_blur;
     let trajectory = TrajectoryKind::from_name(&args.trajectory).ok_or_else(|| {
         anyhow!(
-            "--trajectory {}: choose loop, sweep or hard",
+            "--trajectory {}: choose loop, sweep, hard or fast-rotation",
             args.trajectory
         )
     })?;
@@ -67,9 +75,36 @@ pub fn config(args: &SynthArgs) -> Result<SynthConfig> {
         seed: args.seed,
         sensor,
         trajectory,
+        capture: parse_effects(&args.effects)?,
         gt_cloud_spacing_m: (args.gt_spacing_m > 0.0).then_some(args.gt_spacing_m),
         ..SynthConfig::default()
     })
+}
+
+/// The capture effects a comma-separated `--effects` list names (empty: none).
+pub fn parse_effects(list: &str) -> Result<CaptureEffects> {
+    let kinect = CaptureEffects::kinect();
+    let mut effects = CaptureEffects::default();
+    for name in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        match name {
+            "all" => effects = kinect,
+            "rolling-shutter" => {
+                effects.rolling_shutter_readout_s = kinect.rolling_shutter_readout_s
+            }
+            "exposure" => effects.exposure_gain_amplitude = kinect.exposure_gain_amplitude,
+            "vignetting" => effects.vignetting = kinect.vignetting,
+            "time-offset" => effects.color_time_offset_s = kinect.color_time_offset_s,
+            "misregistration" => effects.depth_from_color = kinect.depth_from_color,
+            "distortion" => effects.distortion = kinect.distortion,
+            other => {
+                return Err(anyhow!(
+                    "--effects {other}: choose rolling-shutter, exposure, vignetting, \
+                     time-offset, misregistration, distortion or all"
+                ))
+            }
+        }
+    }
+    Ok(effects)
 }
 
 /// Runs `pvmap synth`.

@@ -31,9 +31,17 @@ pub struct TrackArgs {
     /// (default all).
     #[arg(long)]
     frames: Option<usize>,
-    /// Synthetic path: loop, sweep or hard.
+    /// Synthetic path: loop, sweep, hard or fast-rotation.
     #[arg(long, default_value = "loop")]
     trajectory: String,
+    /// Real sensor effects on the synthetic frames, as `pvmap synth --effects` (rolling-shutter,
+    /// exposure, vignetting, time-offset, misregistration, distortion, all); distorted frames
+    /// are undistorted before tracking, as a sequence reader does.
+    #[arg(long, default_value = "")]
+    effects: String,
+    /// Motion blur of the synthetic frames: sub-frames averaged (1: none).
+    #[arg(long, default_value_t = 1)]
+    motion_blur: u32,
     /// Seed of the synthetic worlds.
     #[arg(long, default_value_t = 7)]
     seed: u64,
@@ -310,17 +318,19 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
         ));
     } else {
         use pvmap::sim::{
-            generate_trajectory, render_with_sensor, ScenePreset, SynthConfig, TrajectoryKind,
+            generate_trajectory, render_on_path, ScenePreset, SynthConfig, TrajectoryKind,
         };
         use rayon::prelude::*;
         let frame_count = args.frames.unwrap_or(900);
         ensure!(frame_count >= 2, "--frames must be at least 2");
+        ensure!(args.motion_blur >= 1, "--motion-blur must be at least 1");
         let kind = TrajectoryKind::from_name(&args.trajectory).with_context(|| {
             format!(
-                "--trajectory {}: choose loop, sweep or hard",
+                "--trajectory {}: choose loop, sweep, hard or fast-rotation",
                 args.trajectory
             )
         })?;
+        let capture = crate::cli::synth::parse_effects(&args.effects)?;
         for name in args
             .scenes
             .split(',')
@@ -330,13 +340,18 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             let Some(preset) = ScenePreset::from_name(name) else {
                 bail!("--scenes {name}: choose living-room, bedroom, office or random");
             };
-            let config = SynthConfig {
+            let mut config = SynthConfig {
                 scene: preset,
                 frames: frame_count,
                 seed: args.seed,
                 trajectory: kind,
+                capture,
                 ..SynthConfig::default()
             };
+            config.sensor.motion_blur_samples = args.motion_blur;
+            let undistortion = capture
+                .distortion
+                .map(|d| pvmap::core::UndistortionMap::new(&config.camera, &d));
             let scene = preset.build(args.seed);
             let poses = generate_trajectory(
                 kind,
@@ -351,10 +366,17 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             let frames: Vec<RgbdFrame> = (0..poses.len())
                 .into_par_iter()
                 .map(|i| {
-                    let previous = poses[i.saturating_sub(1)];
-                    render_with_sensor(&config, &scene, &previous, &poses[i], i).1
+                    let frame = render_on_path(&config, &scene, &poses, i).1;
+                    match &undistortion {
+                        Some(map) => RgbdFrame::new(
+                            frame.timestamp_s,
+                            map.undistort_rgb(&frame.rgb)?,
+                            map.undistort_depth(&frame.depth_m)?,
+                        ),
+                        None => Ok(frame),
+                    }
                 })
-                .collect();
+                .collect::<std::result::Result<_, _>>()?;
             let gt = Trajectory::new(
                 frames
                     .iter()

@@ -45,7 +45,9 @@ pub use noise::{kinect_depth_sigma_m, SensorModel};
 pub use presets::ScenePreset;
 pub use render::{render, RenderedFrame};
 pub use scene::{Scene, SceneBuilder, SceneObject};
-pub use synth::{render_with_sensor, synthesize, SynthConfig, SynthSummary};
+pub use synth::{
+    render_on_path, render_with_sensor, synthesize, CaptureEffects, SynthConfig, SynthSummary,
+};
 pub use trajectory::{
     generate as generate_trajectory, interior_raycast, look_pose, MotionConfig, TrajectoryKind,
 };

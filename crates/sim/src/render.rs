@@ -61,6 +61,17 @@ pub fn render(
     camera: &PinholeCamera,
     world_from_camera: &Isometry3<f64>,
 ) -> RenderedFrame {
+    render_rows(scene, camera, world_from_camera, 0..camera.height as usize)
+}
+
+/// Renders only image rows `rows` (the others are left empty: no depth, void, black), as a
+/// rolling shutter needs: each band of rows from its own pose.
+pub fn render_rows(
+    scene: &Scene,
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+    rows: std::ops::Range<usize>,
+) -> RenderedFrame {
     let (w, h) = (camera.width, camera.height);
     let rotation = world_from_camera
         .rotation
@@ -92,7 +103,14 @@ pub fn render(
         .enumerate()
         .for_each(|(b, ((((depth, cos), labels), instances), linear))| {
             let v_start = b * TILE;
-            let rows = depth.len() / wu;
+            let band_rows = depth.len() / wu;
+            // Only the wanted rows of this band.
+            let first = rows.start.max(v_start) - v_start;
+            let last = rows.end.min(v_start + band_rows).max(v_start) - v_start;
+            if first >= last {
+                return;
+            }
+            let rows = band_rows;
             let (bv0, bv1) = (v_start as f32, (v_start + rows) as f32 - 1.0);
             let band_boxes: Vec<&ScreenBox> = boxes
                 .iter()
@@ -106,7 +124,7 @@ pub fn render(
                     .copied()
                     .filter(|x| tu1 >= x.u0 && tu0 <= x.u1)
                     .collect();
-                for r in 0..rows {
+                for r in first..last {
                     let vf = (v_start + r) as f32;
                     let dy = (vf - cy) * inv_fy;
                     for u in u_start..u_end {

@@ -22,15 +22,24 @@ pub enum TrajectoryKind {
     /// The loop with hard stretches: a fast spin, a blank stretch of ceiling, and a stretch too
     /// close to a wall for the sensor's minimum range.
     Hard,
+    /// Fast rotation, as in TUM fr1/rpy and fr1/360: the loop at half speed with yaw, pitch
+    /// and roll swinging so that the camera turns at 60–100 °/s most of the time
+    /// ([`FAST_ROTATION_SWINGS`]).
+    FastRotation,
 }
 
+/// The swings of [`TrajectoryKind::FastRotation`]: (amplitude in degrees, frequency in Hz) of
+/// yaw, pitch and roll. Their peak rates, 2π·A·f, are 88, 52 and 44 °/s.
+pub const FAST_ROTATION_SWINGS: [(f64, f64); 3] = [(35.0, 0.4), (15.0, 0.55), (10.0, 0.7)];
+
 impl TrajectoryKind {
-    /// Parses `loop`, `sweep`, `hard`.
+    /// Parses `loop`, `sweep`, `hard`, `fast-rotation`.
     pub fn from_name(name: &str) -> Option<Self> {
         match name {
             "loop" => Some(Self::Loop),
             "sweep" => Some(Self::Sweep),
             "hard" => Some(Self::Hard),
+            "fast-rotation" => Some(Self::FastRotation),
             _ => None,
         }
     }
@@ -271,7 +280,9 @@ pub fn generate(
 ) -> Vec<Isometry3<f64>> {
     let mut rng = Rng::stream(seed, 0x7EA7);
     let (waypoints, closed) = match kind {
-        TrajectoryKind::Loop | TrajectoryKind::Hard => (loop_waypoints(free, &mut rng), true),
+        TrajectoryKind::Loop | TrajectoryKind::Hard | TrajectoryKind::FastRotation => {
+            (loop_waypoints(free, &mut rng), true)
+        }
         TrajectoryKind::Sweep => {
             let mut w = sweep_waypoints(free, &mut rng);
             let back: Vec<_> = w.iter().rev().skip(1).take(w.len() - 2).copied().collect();
@@ -335,6 +346,15 @@ pub fn generate(
                 yaw += w * wrap_angle(wall_yaw - yaw);
             }
         }
+        let mut roll = 0.0;
+        if kind == TrajectoryKind::FastRotation {
+            let swing = |(amplitude, frequency): (f64, f64), phase: f64| {
+                amplitude.to_radians() * (std::f64::consts::TAU * frequency * t + phase).sin()
+            };
+            yaw += swing(FAST_ROTATION_SWINGS[0], 0.0);
+            frame_pitch += swing(FAST_ROTATION_SWINGS[1], 1.0);
+            roll = swing(FAST_ROTATION_SWINGS[2], 2.0);
+        }
         let jittered = Vector3::new(
             position.x + eval(&position_jitter, 0, t),
             position.y + eval(&position_jitter, 1, t),
@@ -345,14 +365,19 @@ pub fn generate(
             eval(&rotation_jitter, 0, t),
             eval(&rotation_jitter, 1, t),
             eval(&rotation_jitter, 2, t),
-        );
+        ) * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
         poses.push(Isometry3::from_parts(
             base.translation,
             base.rotation * shake,
         ));
 
         // Advance along the path: full speed unless the heading would turn too fast.
-        let mut step = motion.speed_mps * dt;
+        let speed = if kind == TrajectoryKind::FastRotation {
+            0.5 * motion.speed_mps
+        } else {
+            motion.speed_mps
+        };
+        let mut step = speed * dt;
         for _ in 0..20 {
             let next_yaw = path.at((s + step) % length).1;
             if wrap_angle(next_yaw - prev_yaw).abs() <= max_turn {
@@ -482,6 +507,44 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Fast rotation turns the camera at TUM fr1/rpy rates: a median angular rate of 50–100 °/s,
+    /// never above the swings' and the path's peaks summed, and it stays in free space.
+    #[test]
+    fn fast_rotation_turns_fast() {
+        let motion = MotionConfig::default();
+        let poses = generate(
+            TrajectoryKind::FastRotation,
+            &free(),
+            &interior(),
+            900,
+            30.0,
+            &motion,
+            7,
+            &interior_raycast(interior()),
+        );
+        let mut rates: Vec<f64> = poses
+            .windows(2)
+            .map(|w| w[0].rotation.angle_to(&w[1].rotation).to_degrees() * 30.0)
+            .collect();
+        rates.sort_by(f64::total_cmp);
+        let median = rates[rates.len() / 2];
+        let peak_bound: f64 = FAST_ROTATION_SWINGS
+            .iter()
+            .map(|(a, f)| std::f64::consts::TAU * a * f)
+            .sum::<f64>()
+            + motion.max_angular_rate_dps
+            + motion.jitter_angular_bound_dps();
+        assert!((50.0..=100.0).contains(&median), "median {median}°/s");
+        assert!(
+            rates[rates.len() - 1] <= peak_bound,
+            "{} > {peak_bound}",
+            rates[rates.len() - 1]
+        );
+        assert!(poses
+            .iter()
+            .all(|p| free().contains(&p.translation.vector.cast::<f32>())));
     }
 
     /// The loop returns near its start: a 900-frame loop revisits places.
