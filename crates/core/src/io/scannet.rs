@@ -26,6 +26,7 @@ use crate::io::sequence::{
     frame_number, numbered_images, per_frame_trajectory, read_matrix, FrameEntry, Scan,
     SequenceLayout, SequenceOptions, MILLIMETRE_DEPTH_FACTOR,
 };
+use crate::io::text::{data_lines, read_text};
 use crate::se3;
 
 /// Whether `root` looks like a ScanNet export: `color/`, `depth/`, and `intrinsic/` or `pose/`.
@@ -33,6 +34,50 @@ pub(super) fn is_scannet(root: &Path) -> bool {
     root.join("color").is_dir()
         && root.join("depth").is_dir()
         && (root.join("intrinsic").is_dir() || root.join("pose").is_dir())
+}
+
+/// A ScanNet pose file: the 4×4 matrix, or `None` where ScanNet marks the frame as having no
+/// pose (any entry `-inf`). NaN and `+inf` are errors naming the file and line.
+fn read_pose(path: &Path) -> Result<Option<Matrix4<f64>>> {
+    let text = read_text(path)?;
+    let rows: Vec<(usize, &str)> = data_lines(&text).collect();
+    if rows.len() != 4 {
+        return Err(Error::format(
+            path,
+            format!("expected a 4x4 matrix, found {} rows", rows.len()),
+        ));
+    }
+    let mut m = Matrix4::zeros();
+    let mut no_pose = false;
+    for (r, (line_no, line)) in rows.into_iter().enumerate() {
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        if fields.len() != 4 {
+            return Err(Error::parse(
+                path,
+                line_no,
+                format!("expected 4 columns, found {}", fields.len()),
+            ));
+        }
+        for (c, field) in fields.into_iter().enumerate() {
+            let v: f64 = field
+                .parse()
+                .map_err(|_| Error::parse(path, line_no, format!("{field:?} is not a number")))?;
+            if v == f64::NEG_INFINITY {
+                no_pose = true;
+            } else if !v.is_finite() {
+                return Err(Error::parse(
+                    path,
+                    line_no,
+                    format!(
+                        "pose entry {v} is NaN or +inf (ScanNet marks a frame without a pose \
+                         by -inf)"
+                    ),
+                ));
+            }
+            m[(r, c)] = v;
+        }
+    }
+    Ok((!no_pose).then_some(m))
 }
 
 /// The 3×3 K of a ScanNet 4×4 intrinsic file.
@@ -90,19 +135,12 @@ pub(super) fn scan(root: &Path, options: &SequenceOptions) -> Result<Scan> {
                     referenced_by: None,
                 });
             }
-            let rows = read_matrix::<4, 4>(&pose_path)?;
-            let m = Matrix4::from_fn(|r, c| rows[r][c]);
             // ScanNet writes -inf where its reconstruction has no pose for the frame.
-            if m.iter().all(|v| v.is_finite()) {
+            if let Some(m) = read_pose(&pose_path)? {
                 let (pose, deviation) = se3::pose_from_matrix_with_deviation(&m)
                     .map_err(|msg| Error::format(&pose_path, msg))?;
                 rotation_deviation = Some(rotation_deviation.unwrap_or(0.0).max(deviation));
                 poses.push((index, pose));
-            } else if m.iter().any(|v| v.is_nan() || *v == f64::INFINITY) {
-                return Err(Error::format(
-                    &pose_path,
-                    "pose has NaN or +inf entries (ScanNet marks a frame without a pose by -inf)",
-                ));
             }
         }
         entries.push(FrameEntry {
