@@ -1,7 +1,10 @@
 """RGB-D odometry: pvmap's front end against Open3D's on the same frames.
 
-For each sequence (a TUM-format folder with groundtruth.txt and camera.toml, e.g. one written by
-`pvmap synth`), three runs, all frame-to-frame odometry without loop closure:
+For each sequence (any folder pvmap reads: TUM, Redwood, 3DMatch / 7-Scenes, ScanNet), three runs,
+all frame-to-frame odometry without loop closure. A folder that is not a TUM folder with
+camera.toml is first written as one by `pvmap export` (the frames as pvmap loads them: colour
+registered into the depth camera, distortion removed), which Open3D then reads, so both see the
+same frames:
 
 - pvmap: `pvmap bench track --sequence DIR` (features + RANSAC + refinement + dense ICP, one
   thread), its own ATE/RPE and median tracking time per frame;
@@ -140,21 +143,27 @@ def main():
     args = ap.parse_args()
     print(cpuinfo.describe(), flush=True)
     print(f"{'sequence / method':<34}{'ATE cm':>8}{'RPE cm':>8}{'ms/frame':>10}{'fail':>6}{'time ÷ pvmap':>15}")
+    scratch = tempfile.TemporaryDirectory()
     for s in args.sequences:
-        seq = Path(s)
+        original = Path(s)
+        seq = original
+        if not ((seq / "rgb.txt").is_file() and (seq / "camera.toml").is_file()):
+            seq = Path(scratch.name) / original.name
+            subprocess.run([args.pvmap, "export", str(original), "--out", str(seq), "--frames",
+                            str(args.frames)], check=True, capture_output=True, text=True)
         cam = camera(seq)
         depth_scale = float(cam.get("depth_factor", cam.get("depth_scale", 5000.0)))
         frames = associate(read_list(seq / "rgb.txt"), read_list(seq / "depth.txt"))[: args.frames]
         stamps = [t for t, _, _ in frames]
         gt = seq / "groundtruth.txt"
         # pvmap on exactly these frames.
-        out = subprocess.run([args.pvmap, "bench", "track", "--sequence", str(seq), "--frames",
+        out = subprocess.run([args.pvmap, "bench", "track", "--sequence", str(original), "--frames",
                               str(len(frames))], check=True, capture_output=True, text=True).stdout
         line = [l for l in out.splitlines() if " odometry:" in l][-1]
         ate = float(re.search(r"ATE_m ([0-9.]+)", line).group(1))
         rpe = re.search(r"RPE1s_median_m ([0-9.]+|n/a)", line).group(1)
         pv_ms = float(re.search(r"track_ms median ([0-9.]+)", line).group(1))
-        name = seq.name
+        name = original.name
         rpe_cm = f"{float(rpe) * 100:.2f}" if rpe != "n/a" else "n/a"
         print(f"{name + ' / pvmap':<34}{ate * 100:>8.2f}{rpe_cm:>8}{pv_ms:>10.2f}{0:>6}{1.0:>15.2f}")
         for variant in ("legacy", "tensor"):

@@ -26,6 +26,8 @@ enum Command {
     Info(cli::info::InfoArgs),
     /// Render a synthetic RGB-D sequence with exact poses, labels and a labelled 3D reference.
     Synth(cli::synth::SynthArgs),
+    /// Write a sequence as pvmap loads it (registered, undistorted) as a TUM-format folder.
+    Export(cli::export::ExportArgs),
     /// Train the Pixel-Voxel network on synthetic worlds (PixelNet, VoxelNet, then the fusion
     /// stacks) and write its weights.
     Train(cli::train::TrainArgs),
@@ -56,6 +58,7 @@ fn main() -> std::process::ExitCode {
         Command::Eval(a) => cli::map::run_eval(&a),
         Command::Info(a) => cli::info::run(&a),
         Command::Synth(a) => cli::synth::run(&a),
+        Command::Export(a) => cli::export::run(&a),
         Command::Train(a) => cli::train::run(&a),
         Command::Bench(b) => cli::bench::run(&b),
         Command::Weights(w) => cli::weights::run(&w),

@@ -288,3 +288,138 @@ fn motion_blur_smooths_colour() {
         gradient(&sharp)
     );
 }
+
+/// Each capture effect does what it says, on its own, against renders made here: the rolling
+/// shutter shows the top rows earlier than the bottom ones, auto-exposure changes brightness
+/// over time, vignetting darkens the corners by its factor, the time offset and the
+/// misregistration move the colour camera (never the depth), and with no effect the frame is
+/// the plain render.
+#[test]
+fn capture_effects_each_do_what_they_say() {
+    use nalgebra::{Isometry3, Vector3};
+    use pvmap::sim::{look_pose, render, render_on_path, CaptureEffects};
+    let base = small_config(ScenePreset::Office, SensorModel::none());
+    let scene = base.scene.build(base.seed);
+    let turning: Vec<Isometry3<f64>> = (0..3)
+        .map(|i| look_pose(Vector3::new(3.0, 2.2, 1.4), 1.0 + 0.1 * f64::from(i), -0.2))
+        .collect();
+    let with = |capture: CaptureEffects| SynthConfig {
+        capture,
+        ..base.clone()
+    };
+    let plain_rgb = |pose: &Isometry3<f64>| render(&scene, &base.camera, pose).rgb();
+    let mean_diff = |a: &[[u8; 3]], b: &[[u8; 3]]| -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| f64::from(x[1].abs_diff(y[1])))
+            .sum::<f64>()
+            / a.len() as f64
+    };
+    // No effect: the plain render.
+    let (_, plain) = render_on_path(&base, &scene, &turning, 1);
+    assert_eq!(plain.rgb, plain_rgb(&turning[1]));
+
+    // Rolling shutter over a whole frame time: the top band looks like the pose half a frame
+    // earlier, the bottom band like the pose half a frame later.
+    let rs = with(CaptureEffects {
+        rolling_shutter_readout_s: Some(1.0 / 30.0),
+        ..CaptureEffects::default()
+    });
+    let (rendered, frame) = render_on_path(&rs, &scene, &turning, 1);
+    assert_eq!(
+        rendered.depth_m,
+        render(&scene, &base.camera, &turning[1]).depth_m
+    );
+    let early = plain_rgb(&pvmap::core::se3::interpolate(
+        &turning[0],
+        &turning[1],
+        0.5,
+    ));
+    let late = plain_rgb(&pvmap::core::se3::interpolate(
+        &turning[1],
+        &turning[2],
+        0.5,
+    ));
+    let w = base.camera.width as usize;
+    // The first and last 8 rows (each inside one band of the shutter).
+    let top = 0..8 * w;
+    let bottom = (base.camera.height as usize - 8) * w..base.camera.height as usize * w;
+    let px = frame.rgb.as_slice();
+    assert!(
+        mean_diff(&px[top.clone()], &early.as_slice()[top.clone()])
+            < 0.5 * mean_diff(&px[top.clone()], &late.as_slice()[top])
+    );
+    let (to_late, to_early) = (
+        mean_diff(&px[bottom.clone()], &late.as_slice()[bottom.clone()]),
+        mean_diff(&px[bottom.clone()], &early.as_slice()[bottom]),
+    );
+    assert!(
+        to_late < 0.5 * to_early,
+        "bottom: {to_late} to late, {to_early} to early"
+    );
+
+    // Auto-exposure on a still camera: brightness changes over seconds, within ±25 % gain.
+    let still = vec![turning[0]; 120];
+    let exposure = with(CaptureEffects {
+        exposure_gain_amplitude: Some(0.25),
+        ..CaptureEffects::default()
+    });
+    let brightness = |f: &pvmap::core::RgbdFrame| -> f64 {
+        f.rgb
+            .as_slice()
+            .iter()
+            .map(|p| f64::from(p[1]))
+            .sum::<f64>()
+            / f.rgb.as_slice().len() as f64
+    };
+    let reference = brightness(&render_on_path(&base, &scene, &still, 0).1);
+    let levels: Vec<f64> = [0, 40, 80, 119]
+        .iter()
+        .map(|&i| brightness(&render_on_path(&exposure, &scene, &still, i).1) / reference)
+        .collect();
+    let (lo, hi) = levels.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &l| {
+        (lo.min(l), hi.max(l))
+    });
+    // Display gamma 2: a linear gain g shows as about √g, clipping aside.
+    assert!(hi - lo > 0.02, "{levels:?}");
+    assert!(lo > 0.85 && hi < 1.15, "{levels:?}");
+
+    // Vignetting 0.3: the corner pixel's linear light falls to 0.7 (display √0.7 ≈ 0.84).
+    let vignette = with(CaptureEffects {
+        vignetting: Some(0.3),
+        ..CaptureEffects::default()
+    });
+    let (dim, _) = render_on_path(&vignette, &scene, &still, 0);
+    let (bright, _) = render_on_path(&base, &scene, &still, 0);
+    let corner = dim.linear_rgb.get(0, 0).unwrap()[1] / bright.linear_rgb.get(0, 0).unwrap()[1];
+    let centre = dim.linear_rgb.get(80, 60).unwrap()[1] / bright.linear_rgb.get(80, 60).unwrap()[1];
+    assert!((corner - 0.7).abs() < 0.01, "{corner}");
+    assert!((centre - 1.0).abs() < 0.01, "{centre}");
+
+    // Time offset: colour from a quarter frame later, depth unchanged.
+    let offset = with(CaptureEffects {
+        color_time_offset_s: 0.25 / 30.0,
+        ..CaptureEffects::default()
+    });
+    let (rendered, frame) = render_on_path(&offset, &scene, &turning, 1);
+    let later = pvmap::core::se3::interpolate(&turning[1], &turning[2], 0.25);
+    assert_eq!(frame.rgb, plain_rgb(&later));
+    assert_eq!(
+        rendered.depth_m,
+        render(&scene, &base.camera, &turning[1]).depth_m
+    );
+
+    // Misregistration: the colour camera sits 1 cm to the right of the depth camera.
+    let depth_from_color = Isometry3::translation(0.01, 0.0, 0.0);
+    let misregistered = with(CaptureEffects {
+        depth_from_color,
+        ..CaptureEffects::default()
+    });
+    let (rendered, frame) = render_on_path(&misregistered, &scene, &turning, 1);
+    assert_eq!(frame.rgb, plain_rgb(&(turning[1] * depth_from_color)));
+    assert_eq!(
+        rendered.depth_m,
+        render(&scene, &base.camera, &turning[1]).depth_m
+    );
+    assert_ne!(frame.rgb, plain_rgb(&turning[1]));
+}

@@ -1,6 +1,7 @@
 //! Subcommands of the `pvmap` tool.
 
 pub mod bench;
+pub mod export;
 pub mod info;
 pub mod map;
 pub mod memory;
