@@ -42,6 +42,10 @@ pub struct TrackArgs {
     /// Motion blur of the synthetic frames: sub-frames averaged (1: none).
     #[arg(long, default_value_t = 1)]
     motion_blur: u32,
+    /// The colour camera's rolling-shutter readout the tracker compensates, seconds (default:
+    /// the simulated one with `--effects rolling-shutter`, else none; 0: none).
+    #[arg(long)]
+    rolling_shutter_s: Option<f64>,
     /// Seed of the synthetic worlds.
     #[arg(long, default_value_t = 7)]
     seed: u64,
@@ -146,6 +150,7 @@ struct RunMode {
     loop_closure: bool,
     dense: DenseMode,
     keyframe_reuse: Option<f64>,
+    rolling_shutter_readout_s: Option<f64>,
 }
 
 /// Tracks `frames` (one thread for the front end; the measured times are per frame).
@@ -164,6 +169,7 @@ fn run_slam(
     if let Some(f) = mode.keyframe_reuse {
         config.keyframe.reuse_fraction = f;
     }
+    config.rolling_shutter_readout_s = mode.rolling_shutter_readout_s;
     if let Some(gt) = ground_truth {
         // Start in the ground truth's frame so the per-pair and loop checks can compare.
         if let Some(first) = frames.first().and_then(|f| gt.nearest(f.timestamp_s, 0.02)) {
@@ -396,6 +402,14 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             ));
         }
     }
+    let simulated_readout_s =
+        crate::cli::synth::parse_effects(&args.effects)?.rolling_shutter_readout_s;
+    let readout_s = match args.rolling_shutter_s {
+        Some(s) if s > 0.0 => Some(s),
+        Some(_) => None,
+        None if args.sequence.is_none() => simulated_readout_s,
+        None => None,
+    };
     let modes: Vec<(&str, DenseMode)> = args
         .dense
         .split(',')
@@ -433,6 +447,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
                     loop_closure: false,
                     dense: mode,
                     keyframe_reuse: args.keyframe_reuse,
+                    rolling_shutter_readout_s: readout_s,
                 },
             )?;
             print_result(&odometry);
@@ -448,6 +463,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
                         loop_closure: true,
                         dense: mode,
                         keyframe_reuse: args.keyframe_reuse,
+                        rolling_shutter_readout_s: readout_s,
                     },
                 )?;
                 print_result(&closed);

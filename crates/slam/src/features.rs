@@ -660,6 +660,43 @@ pub struct FrameFeatures {
     pub grid: FeatureGrid,
 }
 
+/// A rolling-shutter colour camera in motion: row `v` of an image of height `h` is read at
+/// `readout_s · (v / h − ½)` after the frame's timestamp, while the camera turns at
+/// `angular_velocity_rad_s` (in its own frame, `camera_t_from_camera_{t+δ} = Exp(ω δ)`).
+///
+/// Only rotation is compensated: at hand-held speeds it moves pixels by an order of magnitude
+/// more than translation does during a readout (80 °/s over 15 ms: 11 px at 525 px focal
+/// length; 0.4 m/s at 2 m: 1.6 px).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RollingShutter {
+    /// Time from the first row to the last, seconds.
+    pub readout_s: f64,
+    /// Angular velocity in the camera frame, radians per second.
+    pub angular_velocity_rad_s: nalgebra::Vector3<f64>,
+}
+
+impl RollingShutter {
+    /// Where a pixel observed at `(x, y)` by the moving shutter would be seen at the frame's
+    /// timestamp.
+    pub fn to_frame_time(&self, camera: &PinholeCamera, x: f32, y: f32) -> (f32, f32) {
+        let delta_s = self.readout_s * (f64::from(y) / f64::from(camera.height.max(1)) - 0.5);
+        let rotation = nalgebra::Rotation3::new(self.angular_velocity_rad_s * delta_s);
+        let ray = nalgebra::Vector3::new(
+            (f64::from(x) - camera.cx) / camera.fx,
+            (f64::from(y) - camera.cy) / camera.fy,
+            1.0,
+        );
+        let r = rotation * ray;
+        if r.z <= 1e-9 {
+            return (x, y);
+        }
+        (
+            (camera.fx * r.x / r.z + camera.cx) as f32,
+            (camera.fy * r.y / r.z + camera.cy) as f32,
+        )
+    }
+}
+
 /// Depth settings for lifting keypoints to 3D.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DepthRange {
@@ -691,8 +728,27 @@ impl FrameFeatures {
         camera: &PinholeCamera,
         range: &DepthRange,
     ) -> Self {
+        Self::from_frame_with_shutter(extractor, rgb, depth_m, camera, range, None)
+    }
+
+    /// [`FrameFeatures::from_frame`] for a colour camera with a rolling shutter: each keypoint
+    /// is moved to where the camera at the frame's timestamp (the depth image's) would have
+    /// seen it, before it is lifted to 3D and used.
+    pub fn from_frame_with_shutter(
+        extractor: &mut dyn FeatureExtractor,
+        rgb: &RgbImage,
+        depth_m: &DepthImage,
+        camera: &PinholeCamera,
+        range: &DepthRange,
+        shutter: Option<&RollingShutter>,
+    ) -> Self {
         let grey = GreyImage::from_rgb(rgb);
-        let (keypoints, descriptors) = extractor.extract(&grey);
+        let (mut keypoints, descriptors) = extractor.extract(&grey);
+        if let Some(shutter) = shutter {
+            for k in &mut keypoints {
+                (k.x, k.y) = shutter.to_frame_time(camera, k.x, k.y);
+            }
+        }
         let points_in_camera = keypoints
             .iter()
             .map(|k| lift(k, depth_m, camera, range))

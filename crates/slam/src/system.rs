@@ -42,7 +42,9 @@ use crate::dense::{
     acceptable, align_point_to_plane, DenseCloud, DenseConfig, DenseMode, DepthGrid,
 };
 use crate::error::{Result, SlamError};
-use crate::features::{DepthRange, FeatureExtractor, FrameFeatures, OrbConfig, OrbExtractor};
+use crate::features::{
+    DepthRange, FeatureExtractor, FrameFeatures, OrbConfig, OrbExtractor, RollingShutter,
+};
 use crate::lie::Se3;
 use crate::matching::{match_brute_force, match_guided, Match, MatchConfig};
 use crate::place::PlaceIndex;
@@ -165,6 +167,13 @@ pub struct SlamConfig {
     /// it, the covisibility registrations over longer baselines being the less accurate ones
     /// there (ARCHITECTURE.md, issue #17).
     pub local_window: Option<NonZeroUsize>,
+    /// The colour camera's rolling-shutter readout, first row to last, seconds (`None`: a
+    /// global shutter). With it, keypoints are moved to the frame's timestamp by the motion
+    /// model's angular velocity before use ([`crate::features::RollingShutter`]), and the dense
+    /// refinement leaves its photometric term out (colour rows are shifted against depth).
+    /// Fast-rotation synthetic room with a 30 ms readout: ATE 5.2 → 3.4 cm by the keypoint
+    /// correction, → 2.0 cm without the photometric term (0.67 cm with a global shutter).
+    pub rolling_shutter_readout_s: Option<f64>,
     /// Dense point-to-plane refinement (default: on every frame).
     pub dense: DenseConfig,
     /// The first keyframe's `world_from_camera` (default identity).
@@ -195,6 +204,7 @@ impl Default for SlamConfig {
             loop_closure: LoopConfig::default(),
             covisibility_edges: 3,
             local_window: None,
+            rolling_shutter_readout_s: None,
             dense: DenseConfig::default(),
             initial_world_from_camera: Se3::identity(),
             seed: 0,
@@ -549,12 +559,14 @@ impl Slam {
         let frame_index = self.stats.frames;
         self.stats.frames += 1;
         let start = Instant::now();
-        let features = FrameFeatures::from_frame(
+        let shutter = self.rolling_shutter(frame.timestamp_s);
+        let features = FrameFeatures::from_frame_with_shutter(
             self.extractor.as_mut(),
             &frame.rgb,
             &frame.depth_m,
             &self.camera,
             &self.config.depth,
+            shutter.as_ref(),
         );
         let features_ms = start.elapsed().as_secs_f64() * 1e3;
         let mut outcome = TrackOutcome {
@@ -804,7 +816,14 @@ impl Slam {
     /// puts them back).
     fn build_grid(&mut self, frame: &RgbdFrame) -> DepthGrid {
         let mut grid = std::mem::take(&mut self.grid_buffer);
-        let rgb = self.config.dense.photometric_sigma.map(|_| &frame.rgb);
+        // The photometric term compares colour at depth pixels: a rolling shutter shifts rows
+        // of colour against depth by the motion during the readout, so it is left out then.
+        let rgb = self
+            .config
+            .dense
+            .photometric_sigma
+            .filter(|_| self.config.rolling_shutter_readout_s.is_none())
+            .map(|_| &frame.rgb);
         grid.rebuild(
             &frame.depth_m,
             rgb,
@@ -1078,6 +1097,23 @@ impl Slam {
                 kernel: RobustKernel::Huber(3.0),
             });
         }
+    }
+
+    /// The rolling shutter of this frame at `timestamp_s`: the configured readout and the motion
+    /// model's angular velocity (none while lost or before two frames are tracked).
+    fn rolling_shutter(&self, timestamp_s: f64) -> Option<RollingShutter> {
+        let readout_s = self.config.rolling_shutter_readout_s?;
+        let (_, velocity) = self.last.as_ref().filter(|_| !self.lost)?;
+        let previous_s = self.frames.last()?.timestamp_s;
+        let dt = timestamp_s - previous_s;
+        if !(dt > 0.0 && dt.is_finite()) {
+            return None;
+        }
+        // velocity = camera_{t−1}_from_camera_t; constant velocity carries it to t + δ.
+        Some(RollingShutter {
+            readout_s,
+            angular_velocity_rad_s: velocity.rotation.scaled_axis() / dt,
+        })
     }
 
     /// The sliding-window optimisation of [`SlamConfig::local_window`] ending at keyframe
