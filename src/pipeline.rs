@@ -107,6 +107,12 @@ pub struct TrackingSection {
     /// Dense point-to-plane refinement: `every-frame` (default), `keyframes` (pose-graph
     /// edges only, ~2 ms a frame less) or `off`.
     pub dense: DenseRefinement,
+    /// The colour camera's rolling-shutter readout, first row to last, seconds (default none:
+    /// a global shutter; a Kinect v1 colour camera is about 0.03). Keypoints are then moved to
+    /// the frame's time by the motion model, and the dense refinement drops its photometric
+    /// term.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rolling_shutter_readout_s: Option<f64>,
     /// RANSAC seed (default 0).
     pub seed: u64,
 }
@@ -139,6 +145,7 @@ impl Default for TrackingSection {
                 DenseMode::Keyframes => DenseRefinement::Keyframes,
                 DenseMode::Off => DenseRefinement::Off,
             },
+            rolling_shutter_readout_s: s.rolling_shutter_readout_s,
             seed: s.seed,
         }
     }
@@ -232,6 +239,7 @@ impl PipelineConfig {
             DenseRefinement::Keyframes => DenseMode::Keyframes,
             DenseRefinement::Off => DenseMode::Off,
         };
+        c.rolling_shutter_readout_s = self.tracking.rolling_shutter_readout_s;
         c.seed = self.tracking.seed;
         c
     }
@@ -266,6 +274,13 @@ impl PipelineConfig {
             return Err(PipelineError::Config(format!(
                 "{name} = {value} must be positive"
             )));
+        }
+        if let Some(r) = t.rolling_shutter_readout_s {
+            if !(r.is_finite() && (0.0..1.0).contains(&r)) {
+                return Err(PipelineError::Config(format!(
+                    "tracking.rolling_shutter_readout_s = {r} must be in [0, 1) seconds"
+                )));
+            }
         }
         if !(t.keyframe_reuse.is_finite() && (0.0..=1.0).contains(&t.keyframe_reuse)) {
             return Err(PipelineError::Config(format!(
