@@ -893,6 +893,32 @@ impl FeatureGrid {
 
 #[cfg(test)]
 mod tests {
+
+    /// A camera yawing at 1 rad/s with a 30 ms readout: the middle row is read at the frame
+    /// time and does not move; the top row was read 15 ms early, so a pixel on the optical
+    /// axis's column moves by fx·tan(−0.015) exactly (a rotation about y keeps x/z = tan θ).
+    #[test]
+    fn rolling_shutter_moves_rows_by_the_rotation_during_readout() {
+        let camera = PinholeCamera::new(500.0, 500.0, 320.0, 240.0, 640, 480).unwrap();
+        let shutter = RollingShutter {
+            readout_s: 0.03,
+            angular_velocity_rad_s: nalgebra::Vector3::new(0.0, 1.0, 0.0),
+        };
+        let (u, v) = shutter.to_frame_time(&camera, 100.0, 240.0);
+        assert!(
+            (u - 100.0).abs() < 1e-4 && (v - 240.0).abs() < 1e-4,
+            "{u} {v}"
+        );
+        let (u, _) = shutter.to_frame_time(&camera, 320.0, 0.0);
+        let expected = 320.0 + 500.0 * (-0.015f64).tan();
+        assert!((f64::from(u) - expected).abs() < 1e-3, "{u} vs {expected}");
+        let still = RollingShutter {
+            angular_velocity_rad_s: nalgebra::Vector3::zeros(),
+            ..shutter
+        };
+        assert_eq!(still.to_frame_time(&camera, 17.0, 3.0), (17.0, 3.0));
+    }
+
     use super::*;
 
     /// A deterministic textured test image: smoothed random blocks.
