@@ -229,12 +229,12 @@ fn render_frame(
     let capture = &config.capture;
     let pose = pose_at(path, rate, t_s);
     let mut rendered = render(scene, &config.camera, &pose);
-    // Colour of its own where its timing or camera differs from depth's.
-    let mut color = if capture.separate_color() {
-        let color_t = t_s + capture.color_time_offset_s;
+    // Colour at time `t` of the path: under the rolling shutter band by band, from the colour
+    // camera.
+    let color_at = |color_t: f64| -> Image<[f32; 3]> {
         match capture.rolling_shutter_readout_s {
             Some(readout) => {
-                let h = config.camera.height as usize;
+                let (w, h) = (config.camera.width as usize, config.camera.height as usize);
                 let mut out = render_rows(scene, &config.camera, &pose, 0..0).linear_rgb;
                 let band = ROLLING_SHUTTER_BAND_ROWS;
                 for start in (0..h).step_by(band) {
@@ -243,7 +243,6 @@ fn render_frame(
                     let row_pose =
                         pose_at(path, rate, color_t + readout * mid) * capture.depth_from_color;
                     let part = render_rows(scene, &config.camera, &row_pose, start..end);
-                    let w = config.camera.width as usize;
                     out.as_mut_slice()[start * w..end * w]
                         .copy_from_slice(&part.linear_rgb.as_slice()[start * w..end * w]);
                 }
@@ -254,22 +253,23 @@ fn render_frame(
                 render(scene, &config.camera, &color_pose).linear_rgb
             }
         }
+    };
+    let color_t = t_s + capture.color_time_offset_s;
+    // Colour of its own where its timing or camera differs from depth's.
+    let mut color = if capture.separate_color() {
+        color_at(color_t)
     } else {
         rendered.linear_rgb.clone()
     };
     let blur = config.sensor.motion_blur_samples.max(1);
     if blur > 1 {
-        // Average colour over sub-poses during the exposure, up to half a frame back.
+        // Average colour over sub-exposures up to half a frame back, each read out as the
+        // frame is (rolling shutter included).
         let mut sum: Vec<[f32; 3]> = color.as_slice().to_vec();
         for k in 1..blur {
             let alpha = f64::from(k) / f64::from(blur);
-            let sub = pose_at(
-                path,
-                rate,
-                t_s + capture.color_time_offset_s - alpha * 0.5 / rate,
-            ) * capture.depth_from_color;
-            let extra = render(scene, &config.camera, &sub);
-            for (s, e) in sum.iter_mut().zip(extra.linear_rgb.as_slice()) {
+            let extra = color_at(color_t - alpha * 0.5 / rate);
+            for (s, e) in sum.iter_mut().zip(extra.as_slice()) {
                 for c in 0..3 {
                     s[c] += e[c];
                 }
