@@ -264,38 +264,13 @@ impl ColorToDepth {
         self.check_color(rgb, path)?;
         let (w, h) = (self.color_size.0 as usize, self.color_size.1 as usize);
         let pixels = rgb.as_slice();
-        // Per column: the left neighbour and its weight (None: outside the colour image).
-        let column = |s: f32, n: usize| -> Option<(usize, usize, f32)> {
-            if !(s > -0.5 && s < n as f32 - 0.5) {
-                return None;
-            }
-            let s = s.clamp(0.0, (n - 1) as f32);
-            let i = (s.floor() as usize).min(n.saturating_sub(2));
-            Some((i, (i + 1).min(n - 1), s - i as f32))
-        };
-        let columns: Vec<_> = self.source_u.iter().map(|&s| column(s, w)).collect();
-        let mut out = Vec::with_capacity(self.depth_size.0 as usize * self.depth_size.1 as usize);
-        for &sv in &self.source_v {
-            let Some((r0, r1, av)) = column(sv, h) else {
-                out.extend(std::iter::repeat_n([0u8; 3], columns.len()));
-                continue;
-            };
-            for c in &columns {
-                let Some((c0, c1, au)) = *c else {
-                    out.push([0; 3]);
-                    continue;
-                };
-                let (p00, p01) = (pixels[r0 * w + c0], pixels[r0 * w + c1]);
-                let (p10, p11) = (pixels[r1 * w + c0], pixels[r1 * w + c1]);
-                let mut px = [0u8; 3];
-                for k in 0..3 {
-                    let top = f32::from(p00[k]) * (1.0 - au) + f32::from(p01[k]) * au;
-                    let bottom = f32::from(p10[k]) * (1.0 - au) + f32::from(p11[k]) * au;
-                    px[k] = (top * (1.0 - av) + bottom * av).round().clamp(0.0, 255.0) as u8;
-                }
-                out.push(px);
-            }
-        }
+        // The homography is axis-aligned: each pixel reads (its column's u, its row's v).
+        let out = self
+            .source_v
+            .iter()
+            .flat_map(|&sv| self.source_u.iter().map(move |&su| (su, sv)))
+            .map(|(su, sv)| bilinear(pixels, w, h, su, sv))
+            .collect();
         RgbImage::from_vec(self.depth_size.0, self.depth_size.1, out)
     }
 }
