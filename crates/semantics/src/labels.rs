@@ -30,6 +30,10 @@ pub struct LabelSet {
 const SUNRGBD_37_TSV: &str = include_str!("../data/sunrgbd_37_classes.tsv");
 const NYUV2_40_TSV: &str = include_str!("../data/nyuv2_40_classes.tsv");
 const NYUV2_13_TSV: &str = include_str!("../data/nyuv2_13_classes.tsv");
+const ADE20K_150_TSV: &str = include_str!("../data/ade20k_150_classes.tsv");
+
+/// The built-in label sets' names, as [`LabelSet::builtin_named`] takes them.
+pub const BUILTIN_LABEL_SETS: [&str; 4] = ["sunrgbd37", "nyuv2_40", "nyuv2_13", "ade20k_150"];
 
 /// Names that mark the void class when they are at id 0.
 const VOID_NAMES: [&str; 3] = ["void", "unlabeled", "unlabelled"];
@@ -152,6 +156,24 @@ impl LabelSet {
         Self::builtin("nyuv2_13", NYUV2_13_TSV)
     }
 
+    /// ADE20K's 150 scene-parsing classes plus void (ADE20K's "other") at 0, in
+    /// `objectInfo150` order: the output channels of ADE20K-trained models.
+    pub fn ade20k_150() -> Self {
+        Self::builtin("ade20k_150", ADE20K_150_TSV)
+    }
+
+    /// A built-in set by name ([`BUILTIN_LABEL_SETS`]; `-` and `_` are the same, case is
+    /// ignored, so `ade20k-150` and `nyuv2-40` work too).
+    pub fn builtin_named(name: &str) -> Option<Self> {
+        match name.to_ascii_lowercase().replace('-', "_").as_str() {
+            "sunrgbd37" | "sunrgbd_37" | "sun_rgbd_37" => Some(Self::sun_rgbd_37()),
+            "nyuv2_40" | "nyu40" | "nyu_40" => Some(Self::nyuv2_40()),
+            "nyuv2_13" | "nyu13" | "nyu_13" => Some(Self::nyuv2_13()),
+            "ade20k_150" | "ade20k" => Some(Self::ade20k_150()),
+            _ => None,
+        }
+    }
+
     /// The set's name.
     pub fn name(&self) -> &str {
         &self.name
@@ -218,6 +240,41 @@ mod tests {
         let nyu13 = LabelSet::nyuv2_13();
         assert_eq!(nyu13.len(), 14);
         assert_eq!(nyu13.class(13).unwrap().name, "window");
+        let ade = LabelSet::ade20k_150();
+        assert_eq!(ade.len(), 151);
+        assert_eq!(ade.void(), Some(0));
+        assert_eq!(ade.id_of("floor"), Some(4));
+        assert_eq!(ade.id_of("flag"), Some(150));
+    }
+
+    /// ADE20K's names agree with the dataset's own objectInfo150.txt (first name of each row).
+    #[test]
+    fn ade20k_names_match_object_info() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data/labels/ade20k_val_3/objectInfo150.txt");
+        let Ok(text) = std::fs::read_to_string(path) else {
+            eprintln!("skipped: {path} is not here");
+            return;
+        };
+        let ade = LabelSet::ade20k_150();
+        let mut rows = 0;
+        for line in text.lines().skip(1) {
+            let cols: Vec<&str> = line.split('\t').collect();
+            let id: u16 = cols[0].trim().parse().unwrap();
+            let first = cols[4].split(',').next().unwrap().trim();
+            assert_eq!(ade.class(id).unwrap().name, first, "class {id}");
+            rows += 1;
+        }
+        assert_eq!(rows, 150);
+    }
+
+    /// Built-in sets are found by any spelling of their names.
+    #[test]
+    fn builtin_by_name() {
+        for name in BUILTIN_LABEL_SETS {
+            assert_eq!(LabelSet::builtin_named(name).unwrap().name(), name);
+        }
+        assert_eq!(LabelSet::builtin_named("ADE20K-150").unwrap().len(), 151);
+        assert!(LabelSet::builtin_named("coco").is_none());
     }
 
     /// TSV write → parse is the identity.

@@ -29,7 +29,7 @@ pub mod remap;
 pub mod segmenter;
 
 pub use error::{Result, SemanticsError};
-pub use labels::{LabelClass, LabelSet};
+pub use labels::{LabelClass, LabelSet, BUILTIN_LABEL_SETS};
 pub use metrics::{class_weights, ConfusionMatrix, CLASS_WEIGHT_DELTA};
 pub use oracle::{OracleConfig, OracleSegmenter, TruthProvider};
 pub use probability::ProbabilityImage;

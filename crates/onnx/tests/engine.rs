@@ -1,0 +1,191 @@
+//! pvmap's ONNX engine against onnxruntime on files PyTorch and the project's converter wrote
+//! (fixtures by `bench/make_onnx_fixture.py`, see `tests/data/SOURCES.md`).
+
+use std::path::{Path, PathBuf};
+
+use pvmap_onnx::{ModelCard, OnnxError, OnnxModel, OnnxSegmenter};
+use pvmap_semantics::Segmenter;
+
+fn data(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/data/onnx")
+        .join(name)
+}
+
+fn shipped_model() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/ade20k/deeplabv3_mnv2_ade20k.onnx")
+}
+
+fn read_f32(path: &Path) -> Vec<f32> {
+    std::fs::read(path)
+        .unwrap()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
+/// NCHW → channel-last.
+fn to_hwc(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
+    let mut out = vec![0.0; x.len()];
+    for k in 0..c {
+        for p in 0..h * w {
+            out[p * c + k] = x[k * h * w + p];
+        }
+    }
+    out
+}
+
+/// A PyTorch export using every image operator of mobile segmentation networks (strided and
+/// dilated depthwise convolutions, batch norm, HardSwish, squeeze-excite, pools, resizes to a
+/// value's size, concat) gives onnxruntime's output within 1e-4.
+#[test]
+fn a_pytorch_export_matches_onnxruntime() {
+    let model = OnnxModel::read(data("tiny_seg.onnx")).unwrap();
+    let (h, w) = (37, 45);
+    let input = to_hwc(&read_f32(&data("tiny_seg_input.bin")), 3, h, w);
+    let expected = to_hwc(&read_f32(&data("tiny_seg_output.bin")), 7, h, w);
+    let got = model.run(&input, [h, w]).unwrap();
+    assert_eq!((got.height, got.width, got.channels), (h, w, 7));
+    let worst = got
+        .data
+        .iter()
+        .zip(&expected)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "largest difference from onnxruntime {worst}");
+}
+
+/// The shipped ADE20K model at 129 × 129 on a real image: the same labels as onnxruntime on
+/// all but a sliver of pixels (ties in rounding), and its logits within 1e-3.
+#[test]
+fn the_shipped_model_matches_onnxruntime() {
+    let model = OnnxModel::read(shipped_model()).unwrap();
+    let rgb = pvmap_core::io::images::read_rgb(data("ade20k_129_input.png")).unwrap();
+    let input: Vec<f32> = rgb
+        .as_slice()
+        .iter()
+        .flat_map(|p| p.iter().map(|&v| f32::from(v) / 127.5 - 1.0))
+        .collect();
+    let got = model.run(&input, [129, 129]).unwrap();
+    assert_eq!(got.channels, 151);
+    let text = std::fs::read_to_string(data("ade20k_129_logits.txt")).unwrap();
+    let mut worst = 0.0f32;
+    for line in text.lines().filter(|l| !l.starts_with('#')) {
+        let (i, v) = line.split_once('\t').unwrap();
+        let (i, v): (usize, f32) = (i.parse().unwrap(), v.parse().unwrap());
+        worst = worst.max((got.data[i] - v).abs());
+    }
+    assert!(
+        worst < 1e-3,
+        "largest logit difference from onnxruntime {worst}"
+    );
+    let labels = std::fs::read(data("ade20k_129_labels.bin")).unwrap();
+    let same = got
+        .data
+        .chunks_exact(151)
+        .zip(&labels)
+        .filter(|(px, &l)| {
+            let best = px
+                .iter()
+                .enumerate()
+                .fold(0, |b, (i, &v)| if v > px[b] { i } else { b });
+            best == usize::from(l)
+        })
+        .count();
+    assert!(
+        same as f64 >= 0.999 * labels.len() as f64,
+        "{same} of {} labels agree",
+        labels.len()
+    );
+}
+
+/// A card that disagrees with its model is refused naming both sides.
+#[test]
+fn a_card_that_disagrees_with_its_model_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(data("tiny_seg.onnx"), dir.path().join("m.onnx")).unwrap();
+    let card = dir.path().join("card.toml");
+    std::fs::write(
+        &card,
+        "[model]\nfile = \"m.onnx\"\n[input]\nsize = [37, 45]\n[output]\nlabels = \"nyuv2_13\"\n",
+    )
+    .unwrap();
+    let err = OnnxSegmenter::from_card(&card).unwrap_err().to_string();
+    assert!(
+        err.contains("7 channels") && err.contains("14 classes") && err.contains("card.toml"),
+        "{err}"
+    );
+    std::fs::write(&card, "[model]\nfile = \"m.onnx\"\n[input]\nsize = [37, 45]\nsizes = 3\n[output]\nlabels = \"nyuv2_13\"\n").unwrap();
+    let err = ModelCard::read(&card).unwrap_err().to_string();
+    assert!(err.contains("sizes"), "{err}");
+}
+
+/// A card with a label set of the right size makes a segmenter whose probabilities are at the
+/// frame's size and sum to one.
+#[test]
+fn a_card_makes_a_segmenter() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(data("tiny_seg.onnx"), dir.path().join("m.onnx")).unwrap();
+    let tsv: String = (0..7)
+        .map(|i| format!("{i}\tclass{i}\t{i}\t0\t0\n"))
+        .collect();
+    std::fs::write(dir.path().join("seven.tsv"), tsv).unwrap();
+    let card = dir.path().join("card.toml");
+    std::fs::write(&card, "[model]\nname = \"tiny\"\nfile = \"m.onnx\"\n[input]\nsize = [37, 45]\nmean = [0.5, 0.5, 0.5]\nstd = 0.25\n[output]\nlabels = \"seven.tsv\"\n").unwrap();
+    let mut seg = OnnxSegmenter::from_card(&card).unwrap();
+    assert_eq!(seg.name(), "tiny");
+    let frame = pvmap_core::RgbdFrame::new(
+        0.0,
+        pvmap_core::RgbImage::from_fn(64, 48, |x, y| [(x * 4) as u8, (y * 5) as u8, 99]),
+        pvmap_core::DepthImage::filled(64, 48, 1.0),
+    )
+    .unwrap();
+    let camera = pvmap_core::CameraPreset::PrimeSense
+        .camera()
+        .scaled_to(64, 48)
+        .unwrap();
+    let p = seg.segment(&frame, &camera).unwrap();
+    assert_eq!((p.width(), p.height(), p.classes()), (64, 48, 7));
+    let labels = seg.labels(&frame.rgb).unwrap();
+    assert_eq!(labels.dimensions(), (64, 48));
+    let seg = seg.with_input_size([21, 33]).unwrap();
+    assert_eq!(seg.input_size(), [21, 33]);
+}
+
+/// Truncated files and unsupported operators are refused naming the file (and node).
+#[test]
+fn bad_files_are_refused_by_name() {
+    let bytes = std::fs::read(data("tiny_seg.onnx")).unwrap();
+    let err = OnnxModel::from_bytes(&bytes[..bytes.len() / 2], Path::new("cut.onnx")).unwrap_err();
+    assert!(
+        matches!(err, OnnxError::Decode { .. }) && err.to_string().contains("cut.onnx"),
+        "{err}"
+    );
+    let err = OnnxModel::from_bytes(b"not a model at all", Path::new("junk.onnx")).unwrap_err();
+    assert!(err.to_string().contains("junk.onnx"), "{err}");
+    // The shipped model renamed to an operator the engine lacks.
+    let mut model =
+        <pvmap_onnx::proto::ModelProto as prost::Message>::decode(bytes.as_slice()).unwrap();
+    let graph = model.graph.as_mut().unwrap();
+    let conv = graph.node.iter_mut().find(|n| n.op_type == "Conv").unwrap();
+    conv.op_type = "ConvTranspose".into();
+    let name = if conv.name.is_empty() {
+        conv.output[0].clone()
+    } else {
+        conv.name.clone()
+    };
+    let edited = prost::Message::encode_to_vec(&model);
+    let m = OnnxModel::from_bytes(&edited, Path::new("edited.onnx")).unwrap();
+    let err = m
+        .run(&vec![0.0; 37 * 45 * 3], [37, 45])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("edited.onnx") && err.contains("ConvTranspose") && err.contains(&name),
+        "{err}"
+    );
+    // Input of the wrong size.
+    let m = OnnxModel::from_bytes(&bytes, Path::new("ok.onnx")).unwrap();
+    let err = m.run(&[0.0; 10], [37, 45]).unwrap_err().to_string();
+    assert!(err.contains("needs"), "{err}");
+}
