@@ -9,6 +9,7 @@
 //! | [`semantics`] | `pvmap-semantics` | label sets, probability images, the `Segmenter` trait, the oracle, metrics |
 //! | [`map`] | `pvmap-map` | the semantic voxel map with Bayesian label fusion |
 //! | [`pvnet`] | `pvmap-pvnet` | the Pixel-Voxel network: model, training, weights, datasets |
+//! | [`onnx`] | `pvmap-onnx` | ONNX segmentation models (any exporter) as segmenters, on pvmap's CPU engine |
 //! | [`sim`] | `pvmap-sim` | synthetic indoor worlds with exact ground truth |
 //! | [`datasets`] | `pvmap` | the synthetic worlds as a labelled RGB-D dataset |
 //! | [`pipeline`] | `pvmap` | SLAM + any segmenter + the map, with a segmentation worker |
@@ -34,6 +35,7 @@ pub mod pipeline;
 
 pub use pvmap_core as core;
 pub use pvmap_map as map;
+pub use pvmap_onnx as onnx;
 pub use pvmap_pvnet as pvnet;
 pub use pvmap_semantics as semantics;
 pub use pvmap_sim as sim;

@@ -20,6 +20,9 @@ enum Command {
     /// Map a sequence (default: the built-in synthetic living room): trajectory, semantic map,
     /// pictures and a report.
     Map(cli::map::MapArgs),
+    /// Segment images or a sequence's frames with a segmenter (default: the shipped ADE20K
+    /// model): label images, colour pictures, overlays, and scores against ground truth.
+    Segment(cli::segment::SegmentArgs),
     /// Score a finished run against ground truth.
     Eval(cli::map::EvalArgs),
     /// Describe an RGB-D sequence: frames, timing, resolution, intrinsics, depth, ground truth.
@@ -56,6 +59,7 @@ fn main() -> std::process::ExitCode {
     let result = match args.command {
         Command::Map(a) => cli::map::run(&a),
         Command::Eval(a) => cli::map::run_eval(&a),
+        Command::Segment(a) => cli::segment::run(&a),
         Command::Info(a) => cli::info::run(&a),
         Command::Synth(a) => cli::synth::run(&a),
         Command::Export(a) => cli::export::run(&a),

@@ -27,3 +27,27 @@ pub fn shipped_pvnet() -> Result<PvNetSegmenter> {
     )?;
     PvNetSegmenter::new(net, config, LabelSet::sun_rgbd_37(), device)
 }
+
+/// The ADE20K model's card (TOML).
+pub const ADE20K_CARD: &str = include_str!("../models/ade20k/card.toml");
+/// The ADE20K model (ONNX, int8 weights behind `DequantizeLinear`).
+pub const ADE20K_MODEL: &[u8] = include_bytes!("../models/ade20k/deeplabv3_mnv2_ade20k.onnx");
+
+/// The shipped real indoor model: DeepLabv3-MobileNetV2 trained on ADE20K (150 classes + void),
+/// run by pvmap's ONNX engine at 513×513 (see `models/README.md`).
+///
+/// ```
+/// use pvmap::semantics::Segmenter;
+/// let segmenter = pvmap::models::shipped_ade20k()?;
+/// assert_eq!(segmenter.label_set().len(), 151);
+/// assert_eq!(segmenter.input_size(), [513, 513]);
+/// # Ok::<(), pvmap::onnx::OnnxError>(())
+/// ```
+pub fn shipped_ade20k() -> pvmap_onnx::Result<pvmap_onnx::OnnxSegmenter> {
+    let card = pvmap_onnx::ModelCard::parse(ADE20K_CARD, "models/ade20k/card.toml".as_ref())?;
+    let model = pvmap_onnx::OnnxModel::from_bytes(
+        ADE20K_MODEL,
+        "models/ade20k/deeplabv3_mnv2_ade20k.onnx".as_ref(),
+    )?;
+    pvmap_onnx::OnnxSegmenter::new(card, model)
+}

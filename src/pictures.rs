@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use nalgebra::{Point3, Vector3};
-use pvmap_core::Trajectory;
+use pvmap_core::{LabelImage, RgbImage, Trajectory};
 use pvmap_map::SemanticVoxelMap;
 use pvmap_semantics::{ConfusionMatrix, LabelSet};
 
@@ -235,4 +235,45 @@ pub fn confusion_picture(
     }
     save(&img, path)?;
     Ok(present)
+}
+
+/// Each pixel in its class's colour (unknown ids black).
+pub fn label_colors(labels: &LabelImage, set: &LabelSet) -> RgbImage {
+    let (w, h) = labels.dimensions();
+    let colors: Vec<[u8; 3]> = set.classes().iter().map(|c| c.color).collect();
+    let data = labels
+        .as_slice()
+        .iter()
+        .map(|&l| colors.get(usize::from(l)).copied().unwrap_or([0; 3]))
+        .collect();
+    RgbImage::from_vec(w, h, data).unwrap_or_else(|_| RgbImage::filled(w, h, [0; 3]))
+}
+
+/// `image · (1 − alpha) + colors · alpha`, the two of the same size.
+pub fn overlay(
+    image: &RgbImage,
+    colors: &RgbImage,
+    alpha: f32,
+) -> pvmap_core::Result<RgbImage> {
+    let (w, h) = image.dimensions();
+    if colors.dimensions() != (w, h) {
+        return Err(pvmap_core::Error::InvalidArgument(format!(
+            "overlay of a {}x{} picture on a {w}x{h} image",
+            colors.width(),
+            colors.height()
+        )));
+    }
+    let data = image
+        .as_slice()
+        .iter()
+        .zip(colors.as_slice())
+        .map(|(a, b)| {
+            let mut o = [0u8; 3];
+            for c in 0..3 {
+                o[c] = (f32::from(a[c]) * (1.0 - alpha) + f32::from(b[c]) * alpha).round() as u8;
+            }
+            o
+        })
+        .collect();
+    RgbImage::from_vec(w, h, data)
 }

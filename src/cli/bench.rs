@@ -32,6 +32,29 @@ pub enum BenchCommand {
     /// The Pixel-Voxel network's forward time on the CPU: PixelNet, VoxelNet, the fused
     /// network, and a whole `segment` call on a frame.
     Pvnet(PvnetArgs),
+    /// An ONNX segmentation model's forward time in pvmap's engine (default: the shipped
+    /// ADE20K model at 513×513), on an image stretched to the input size.
+    Onnx(OnnxArgs),
+}
+
+/// Arguments of `pvmap bench onnx`.
+#[derive(Debug, Args)]
+pub struct OnnxArgs {
+    /// A model card (default: the shipped ade20k).
+    #[arg(long)]
+    model: Option<std::path::PathBuf>,
+    /// Input size ROWSxCOLUMNS or N (default: the card's).
+    #[arg(long)]
+    input_size: Option<String>,
+    /// The image (default: a synthetic 640×480 pattern).
+    #[arg(long)]
+    image: Option<std::path::PathBuf>,
+    /// Timed repetitions (after one warm-up).
+    #[arg(long, default_value_t = 7)]
+    repeats: usize,
+    /// Threads (default: rayon's, all cores).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 /// Arguments of `pvmap bench pvnet`.
@@ -159,6 +182,7 @@ pub fn run(command: &BenchCommand) -> Result<ExitCode> {
         BenchCommand::Posegraph(args) => run_posegraph(args),
         BenchCommand::Track(args) => super::track::run(args),
         BenchCommand::Pvnet(args) => run_pvnet(args),
+        BenchCommand::Onnx(args) => run_onnx(args),
         BenchCommand::Memory(args) => super::memory::run(args),
     }
 }
@@ -669,5 +693,53 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
             "burn"
         }
     );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_onnx(args: &OnnxArgs) -> Result<ExitCode> {
+    ensure!(args.repeats > 0, "--repeats must be at least 1");
+    if let Some(t) = args.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(t).build_global()?;
+    }
+    let segmenter =
+        super::map::onnx_segmenter(args.model.as_deref(), args.input_size.as_deref())?;
+    let rgb = match &args.image {
+        Some(p) => pvmap::core::io::images::read_rgb(p)?,
+        None => pvmap::core::RgbImage::from_fn(640, 480, |x, y| {
+            [(x % 256) as u8, (y % 256) as u8, ((x + y) % 256) as u8]
+        }),
+    };
+    let [h, w] = segmenter.input_size();
+    let input = segmenter.input_for(&rgb)?;
+    let time = |f: &mut dyn FnMut() -> Result<()>| -> Result<Vec<f64>> {
+        f()?;
+        let mut t = Vec::with_capacity(args.repeats);
+        for _ in 0..args.repeats {
+            let s = Instant::now();
+            f()?;
+            t.push(s.elapsed().as_secs_f64() * 1e3);
+        }
+        t.sort_by(f64::total_cmp);
+        Ok(t)
+    };
+    let forward = time(&mut || {
+        segmenter.model().run(&input, [h, w])?;
+        Ok(())
+    })?;
+    let segment = time(&mut || {
+        segmenter.probabilities(&rgb)?;
+        Ok(())
+    })?;
+    let out = serde_json::json!({
+        "model": pvmap::semantics::Segmenter::name(&segmenter),
+        "input_size": [h, w],
+        "threads": rayon::current_num_threads(),
+        "forward_ms_median": forward[forward.len() / 2],
+        "forward_ms_min": forward[0],
+        "segment_ms_median": segment[segment.len() / 2],
+        "frame": [rgb.width(), rgb.height()],
+        "repeats": args.repeats,
+    });
+    println!("{out}");
     Ok(ExitCode::SUCCESS)
 }

@@ -32,10 +32,20 @@ pub struct MapArgs {
     /// OUT/sequence and mapped.
     sequence: Option<PathBuf>,
     /// Segmenter: oracle (ground-truth labels with its default error model; needs labels/),
-    /// none (geometry only), or pvnet (the Pixel-Voxel network; the shipped small model unless
-    /// --weights). Default: oracle where the sequence has labels/, else pvnet.
+    /// none (geometry only), pvnet (the Pixel-Voxel network; the shipped small model, trained on
+    /// synthetic rooms, unless --weights) or ade20k (the shipped DeepLabv3-MobileNetV2 trained
+    /// on real ADE20K images, 150 classes). Default: oracle where the sequence has labels/,
+    /// else ade20k. --model CARD uses an ONNX model of one's own instead.
     #[arg(long)]
     segmenter: Option<String>,
+    /// An ONNX segmentation model's card (TOML naming the .onnx file, its input and its label
+    /// set; see README "Bring your own model").
+    #[arg(long, conflicts_with = "segmenter")]
+    model: Option<PathBuf>,
+    /// Input size ROWSxCOLUMNS (or N for NxN) for an ONNX segmenter, instead of its card's
+    /// (ade20k: any 8k+1, e.g. 257 or 321, faster and coarser than its 513).
+    #[arg(long)]
+    input_size: Option<String>,
     /// Weights for --segmenter pvnet (FILE.bpk with its FILE.toml model card, as `pvmap train`
     /// writes them).
     #[arg(long)]
@@ -127,13 +137,51 @@ fn truth_lookup(
     }
 }
 
+/// Parses `ROWSxCOLUMNS` or `N`.
+pub(crate) fn parse_input_size(text: &str) -> Result<[usize; 2]> {
+    let parse = |v: &str| -> Result<usize> {
+        v.trim()
+            .parse()
+            .with_context(|| format!("input size {text:?}: {v:?} is not a number"))
+    };
+    Ok(match text.split_once(['x', 'X']) {
+        Some((h, w)) => [parse(h)?, parse(w)?],
+        None => [parse(text)?; 2],
+    })
+}
+
+/// An ONNX segmenter: the shipped ADE20K model (`card = None`) or a user's card, at the card's
+/// input size unless `input_size` says otherwise.
+pub(crate) fn onnx_segmenter(
+    card: Option<&Path>,
+    input_size: Option<&str>,
+) -> Result<pvmap::onnx::OnnxSegmenter> {
+    let segmenter = match card {
+        None => pvmap::models::shipped_ade20k()?,
+        Some(path) => pvmap::onnx::OnnxSegmenter::from_card(path)?,
+    };
+    Ok(match input_size {
+        Some(size) => segmenter.with_input_size(parse_input_size(size)?)?,
+        None => segmenter,
+    })
+}
+
 fn make_segmenter(
     name: &str,
-    weights: &Option<PathBuf>,
+    args: &MapArgs,
     labels_index: &Option<HashMap<u64, PathBuf>>,
 ) -> Result<Box<dyn Segmenter>> {
+    let weights = &args.weights;
     let labels = LabelSet::sun_rgbd_37();
+    if args.input_size.is_some() && !matches!(name, "ade20k" | "onnx") {
+        bail!("--input-size is for ONNX segmenters (ade20k or --model), not {name}");
+    }
     match name {
+        "ade20k" => Ok(Box::new(onnx_segmenter(None, args.input_size.as_deref())?)),
+        "onnx" => Ok(Box::new(onnx_segmenter(
+            args.model.as_deref(),
+            args.input_size.as_deref(),
+        )?)),
         "oracle" => {
             let Some(index) = labels_index.clone() else {
                 bail!("--segmenter oracle needs the sequence's labels/ folder, which is missing");
@@ -164,7 +212,7 @@ fn make_segmenter(
                 net, config, labels, device,
             )?))
         }
-        other => bail!("--segmenter {other}: choose oracle, none or pvnet"),
+        other => bail!("--segmenter {other}: choose oracle, none, pvnet or ade20k (or --model CARD)"),
     }
 }
 
@@ -268,19 +316,30 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         bail!("{}: the sequence has no frames", sequence_path.display());
     }
     let labels_index = label_index(&sequence);
-    let segmenter_name = args.segmenter.clone().unwrap_or_else(|| {
-        if labels_index.is_some() {
-            "oracle"
-        } else {
-            "pvnet"
-        }
-        .to_string()
-    });
+    let segmenter_name = match (&args.segmenter, &args.model) {
+        (Some(s), _) => s.clone(),
+        (None, Some(_)) => "onnx".into(),
+        (None, None) if labels_index.is_some() => "oracle".into(),
+        (None, None) => "ade20k".into(),
+    };
     let mut notes: Vec<String> = Vec::new();
     if labels_index.is_none() {
         notes.push("no labels/ folder: 2D segmentation scores are off".into());
     }
-    let segmenter = make_segmenter(&segmenter_name, &args.weights, &labels_index)?;
+    let segmenter = make_segmenter(&segmenter_name, args, &labels_index)?;
+    // The labels/ of pvmap's sequences are SUN RGB-D 37 ids: they score a segmenter of that
+    // set only.
+    let segmenter_labels = segmenter.label_set().name().to_string();
+    let labels_index = match labels_index {
+        Some(_) if segmenter_labels != LabelSet::sun_rgbd_37().name() => {
+            notes.push(format!(
+                "the segmenter predicts {segmenter_labels}, labels/ holds {}: 2D segmentation scores are off",
+                LabelSet::sun_rgbd_37().name()
+            ));
+            None
+        }
+        other => other,
+    };
     let truth = labels_index
         .clone()
         .map(|i| Box::new(truth_lookup(i)) as pvmap::pipeline::LabelTruth);
@@ -506,6 +565,29 @@ fn class_ious(confusion: &ConfusionMatrix, labels: &LabelSet) -> Value {
     Value::Object(out)
 }
 
+/// The fraction of the map's voxels whose most probable class is each class, largest first
+/// (classes of no voxel left out).
+fn class_fractions(map: &SemanticVoxelMap, labels: &LabelSet) -> Value {
+    let voxels = map.voxels();
+    let mut counts = vec![0usize; labels.len().max(1)];
+    for v in &voxels {
+        if let Some(c) = counts.get_mut(usize::from(v.label)) {
+            *c += 1;
+        }
+    }
+    let total = voxels.len().max(1) as f64;
+    let mut order: Vec<usize> = (0..counts.len()).filter(|&i| counts[i] > 0).collect();
+    order.sort_by(|&a, &b| counts[b].cmp(&counts[a]));
+    let mut out = serde_json::Map::new();
+    for i in order {
+        let name = labels
+            .class(i as u16)
+            .map_or_else(|| i.to_string(), |c| c.name.clone());
+        out.insert(name, json!(counts[i] as f64 / total));
+    }
+    Value::Object(out)
+}
+
 fn map_scores(map: &SemanticVoxelMap, gt_cloud: &Path, labels: &LabelSet) -> Value {
     match pvmap::core::read_ply(gt_cloud) {
         Ok(cloud) => match evaluate(map, &cloud, labels.void()) {
@@ -569,7 +651,14 @@ fn write_outputs(
         ),
     };
     let gt_cloud = sequence.root().join("gt_cloud.ply");
-    let map_json = if gt_cloud.is_file() {
+    let sun = LabelSet::sun_rgbd_37();
+    let map_json = if gt_cloud.is_file() && output.labels.name() != sun.name() {
+        json!({"note": format!(
+            "the map's labels are {}, gt_cloud.ply's {}: 3D metrics are off",
+            output.labels.name(),
+            sun.name()
+        )})
+    } else if gt_cloud.is_file() {
         map_scores(&output.map, &gt_cloud, &output.labels)
     } else {
         json!({"note": "no gt_cloud.ply: 3D metrics are off"})
@@ -652,6 +741,9 @@ fn write_outputs(
         "map": {
             "voxels": output.map.voxel_count(),
             "voxel_size_m": output.map.config().voxel_size_m,
+            "label_set": output.labels.name(),
+            "label_names": output.labels.classes().iter().map(|c| c.name.as_str()).collect::<Vec<_>>(),
+            "class_fractions": class_fractions(&output.map, &output.labels),
             "scores_3d": map_json,
         },
         "skipped": skipped,

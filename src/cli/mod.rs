@@ -4,6 +4,7 @@ pub mod bench;
 pub mod export;
 pub mod info;
 pub mod map;
+pub mod segment;
 pub mod memory;
 pub mod sequence_args;
 pub mod synth;

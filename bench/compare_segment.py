@@ -1,0 +1,131 @@
+#!/usr/bin/env python3
+"""The shipped ADE20K segmenter in pvmap against the TFLite runtime and onnxruntime.
+
+    bench/.venv/bin/python bench/compare_segment.py --pvmap target/release/pvmap
+
+1. Labels: `pvmap segment IMAGES --gt ANNOTATIONS` against the TFLite runtime (ai-edge-litert)
+   on the published .tflite file, preprocessed as `../shared/models/README.md` says (PIL
+   bilinear stretch to 513x513, x / 127.5 - 1; argmax labels back to the image by PIL nearest):
+   the share of each image's pixels where pvmap's label equals TFLite's, and both pixel
+   accuracies.
+2. Speed: the forward at 513x513 on 2 threads, in alternating rounds (this machine's noise comes
+   in spells): `pvmap bench onnx`, onnxruntime on the same ONNX file, the TFLite runtime
+   (XNNPACK) on the original. Medians over all rounds.
+"""
+
+import argparse
+import glob
+import json
+import os
+import subprocess
+import tempfile
+import time
+
+import numpy as np
+from PIL import Image
+
+SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared")
+TFLITE = f"{SHARED}/models/deeplabv3_mnv2_ade20k/deeplabv3_mnv2_ade20k_151.tflite"
+ONNX = os.path.join(os.path.dirname(__file__), "..", "models", "ade20k", "deeplabv3_mnv2_ade20k.onnx")
+ADE = f"{SHARED}/data/labels/ade20k_val_3"
+
+
+def preprocess(path, size=513):
+    img = Image.open(path).convert("RGB")
+    x = np.asarray(img.resize((size, size), Image.BILINEAR)).astype(np.float32) / 127.5 - 1.0
+    return img.size, x
+
+
+def tflite_labels(interp, path):
+    (w, h), x = preprocess(path)
+    interp.set_tensor(interp.get_input_details()[0]["index"], x[None])
+    interp.invoke()
+    lab = interp.get_tensor(interp.get_output_details()[0]["index"])[0].argmax(-1).astype(np.uint8)
+    return np.asarray(Image.fromarray(lab).resize((w, h), Image.NEAREST))
+
+
+def pixel_accuracy(pred, gt):
+    m = gt > 0
+    return float((pred[m] == gt[m]).mean())
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--pvmap", default="target/release/pvmap")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--images", nargs="*", default=sorted(glob.glob(f"{ADE}/images/*.jpg")))
+    ap.add_argument("--gt", default=f"{ADE}/annotations")
+    args = ap.parse_args()
+    from ai_edge_litert.interpreter import Interpreter
+    import onnxruntime as ort
+
+    interp = Interpreter(model_path=TFLITE, num_threads=2)
+    interp.allocate_tensors()
+    out = tempfile.mkdtemp(prefix="pvmap_segment_")
+    cmd = [args.pvmap, "segment", *args.images, "--out", out]
+    if args.gt and os.path.isdir(args.gt):
+        cmd += ["--gt", args.gt]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    labels = {}
+    for path in args.images:
+        stem = os.path.splitext(os.path.basename(path))[0]
+        ours = np.asarray(Image.open(f"{out}/{stem}.labels.png")).astype(np.int64)
+        ref = tflite_labels(interp, path).astype(np.int64)
+        row = {"agree_with_tflite": float((ours == ref).mean())}
+        gt_path = f"{args.gt}/{stem}.png"
+        if os.path.isfile(gt_path):
+            gt = np.asarray(Image.open(gt_path)).astype(np.int64)
+            row["pixel_accuracy_pvmap"] = pixel_accuracy(ours, gt)
+            row["pixel_accuracy_tflite"] = pixel_accuracy(ref, gt)
+        labels[stem] = row
+        print(stem, json.dumps(row))
+
+    # Speed, alternating rounds.
+    image = args.images[0]
+    _, x = preprocess(image)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(ONNX, so, providers=["CPUExecutionProvider"])
+    feed = {"image": x.transpose(2, 0, 1)[None].copy()}
+    tin = interp.get_input_details()[0]["index"]
+    times = {"pvmap": [], "onnxruntime": [], "tflite": []}
+
+    def timed(f, n):
+        f()
+        t = []
+        for _ in range(n):
+            s = time.perf_counter()
+            f()
+            t.append((time.perf_counter() - s) * 1e3)
+        return t
+
+    for r in range(args.rounds):
+        res = subprocess.run(
+            [args.pvmap, "bench", "onnx", "--image", image, "--threads", "2", "--repeats", str(args.repeats)],
+            check=True, capture_output=True, text=True,
+        )
+        line = [l for l in res.stdout.splitlines() if l.startswith("{")][-1]
+        times["pvmap"].append(json.loads(line)["forward_ms_median"])
+        times["onnxruntime"] += timed(lambda: sess.run(None, feed), args.repeats)
+
+        def tfl():
+            interp.set_tensor(tin, x[None])
+            interp.invoke()
+
+        times["tflite"] += timed(tfl, args.repeats)
+        print(f"round {r + 1}: " + ", ".join(f"{k} {np.median(v):.0f} ms" for k, v in times.items()))
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    summary = {
+        "labels": labels,
+        "forward_ms_median_513": med,
+        "pvmap_over_onnxruntime": med["pvmap"] / med["onnxruntime"],
+        "pvmap_over_tflite": med["pvmap"] / med["tflite"],
+        "threads": 2,
+    }
+    print(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+    main()

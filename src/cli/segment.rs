@@ -1,0 +1,286 @@
+//! `pvmap segment`: a segmenter on images or a sequence's frames, its labels as pictures, and
+//! its scores against ground-truth label images — the first check that a model works, before
+//! mapping with it.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use pvmap::core::{CameraPreset, DepthImage, LabelImage, RgbImage, RgbdFrame};
+use pvmap::semantics::{ConfusionMatrix, LabelSet, ProbabilityImage, Segmenter};
+use serde_json::json;
+
+/// Arguments of `pvmap segment`.
+#[derive(Debug, Args)]
+pub struct SegmentArgs {
+    /// Images (PNG or JPEG), or one sequence folder (its colour frames are segmented).
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// ade20k (the shipped DeepLabv3-MobileNetV2, ADE20K's 150 classes) or pvnet (the shipped
+    /// small Pixel-Voxel network, SUN RGB-D's 37; on images without depth it sees no geometry).
+    #[arg(long, default_value = "ade20k", conflicts_with = "model")]
+    segmenter: String,
+    /// An ONNX model's card instead (see README "Bring your own model").
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Input size ROWSxCOLUMNS (or N) for an ONNX segmenter, instead of its card's.
+    #[arg(long)]
+    input_size: Option<String>,
+    /// Output folder: STEM.labels.png (16-bit class ids of the segmenter's label set, at the
+    /// image's size), STEM.color.png (label colours), STEM.overlay.png, segment.json.
+    #[arg(long, default_value = "pvmap_segment")]
+    out: PathBuf,
+    /// Ground-truth label images (STEM.png, ids of the segmenter's label set, 0 = void): pixel
+    /// accuracy, mean accuracy and mIoU per image and over all.
+    #[arg(long)]
+    gt: Option<PathBuf>,
+    /// Also write STEM.probabilities.npy (float32, rows × columns × classes).
+    #[arg(long)]
+    save_probabilities: bool,
+    /// At most this many frames of a sequence.
+    #[arg(long)]
+    frames: Option<usize>,
+}
+
+enum Model {
+    Onnx(Box<pvmap::onnx::OnnxSegmenter>),
+    Other(Box<dyn Segmenter>),
+}
+
+impl Model {
+    fn labels(&self) -> &LabelSet {
+        match self {
+            Self::Onnx(s) => s.label_set(),
+            Self::Other(s) => s.label_set(),
+        }
+    }
+
+    fn name(&self) -> String {
+        match self {
+            Self::Onnx(s) => s.name().to_string(),
+            Self::Other(s) => s.name().to_string(),
+        }
+    }
+
+    /// Labels and, where asked (or where the segmenter only gives them), probabilities.
+    fn run(
+        &mut self,
+        rgb: &RgbImage,
+        depth: Option<DepthImage>,
+        want_probabilities: bool,
+    ) -> Result<(LabelImage, Option<ProbabilityImage>)> {
+        if let (Self::Onnx(s), false) = (&*self, want_probabilities) {
+            return Ok((s.labels(rgb)?, None));
+        }
+        let (w, h) = rgb.dimensions();
+        let depth = depth.unwrap_or_else(|| DepthImage::filled(w, h, 0.0));
+        let frame = RgbdFrame::new(0.0, rgb.clone(), depth)?;
+        let camera = CameraPreset::PrimeSense.camera().scaled_to(w, h)?;
+        let p = match self {
+            Self::Onnx(s) => s.probabilities(rgb)?,
+            Self::Other(s) => s.segment(&frame, &camera)?,
+        };
+        Ok((p.argmax(), Some(p)))
+    }
+}
+
+struct Item {
+    stem: String,
+    rgb: RgbImage,
+    depth: Option<DepthImage>,
+}
+
+fn items(args: &SegmentArgs) -> Result<Vec<Box<dyn FnOnce() -> Result<Item>>>> {
+    if let [dir] = args.inputs.as_slice() {
+        if dir.is_dir() {
+            let sequence = super::sequence_args::SequenceArgs {
+                sequence: dir.clone(),
+                camera: None,
+                depth_factor: None,
+                max_time_difference_s: 0.02,
+                frame_rate_hz: 30.0,
+                strict: false,
+            }
+            .open()?;
+            let n = args.frames.unwrap_or(usize::MAX).min(sequence.len());
+            if n == 0 {
+                bail!("{}: the sequence has no frames", dir.display());
+            }
+            let sequence = std::sync::Arc::new(sequence);
+            return Ok((0..n)
+                .map(|i| {
+                    let sequence = std::sync::Arc::clone(&sequence);
+                    Box::new(move || {
+                        let frame = sequence.load_frame(i)?;
+                        let stem = sequence.entries()[i]
+                            .rgb_path
+                            .file_stem()
+                            .map_or_else(|| format!("{i:06}"), |s| s.to_string_lossy().into_owned());
+                        Ok(Item {
+                            stem,
+                            rgb: frame.rgb,
+                            depth: Some(frame.depth_m),
+                        })
+                    }) as Box<dyn FnOnce() -> Result<Item>>
+                })
+                .collect());
+        }
+    }
+    Ok(args
+        .inputs
+        .iter()
+        .map(|path| {
+            let path = path.clone();
+            Box::new(move || {
+                let rgb = pvmap::core::io::images::read_rgb(&path)?;
+                let stem = path
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| "image".into());
+                Ok(Item {
+                    stem,
+                    rgb,
+                    depth: None,
+                })
+            }) as Box<dyn FnOnce() -> Result<Item>>
+        })
+        .collect())
+}
+
+/// `NAME.npy`: NumPy's format (version 1.0), float32 little-endian, C order.
+fn write_npy(path: &Path, shape: [usize; 3], data: &[f32]) -> Result<()> {
+    let mut header = format!(
+        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, {}, {}), }}",
+        shape[0], shape[1], shape[2]
+    );
+    let unpadded = 10 + header.len() + 1;
+    header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
+    header.push('\n');
+    let mut bytes = Vec::with_capacity(10 + header.len() + data.len() * 4);
+    bytes.extend_from_slice(b"\x93NUMPY\x01\x00");
+    let len = u16::try_from(header.len()).context("npy header too long")?;
+    bytes.extend_from_slice(&len.to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    for v in data {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    pvmap::core::io::write_atomic(path, &bytes)?;
+    Ok(())
+}
+
+fn scores(c: &ConfusionMatrix) -> serde_json::Value {
+    json!({
+        "pixel_accuracy": c.pixel_accuracy(),
+        "mean_accuracy": c.mean_accuracy(),
+        "mean_iou_present": c.mean_iou_present(),
+    })
+}
+
+/// Runs `pvmap segment`.
+pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
+    let mut model = match (&args.model, args.segmenter.as_str()) {
+        (Some(card), _) => Model::Onnx(Box::new(super::map::onnx_segmenter(
+            Some(card),
+            args.input_size.as_deref(),
+        )?)),
+        (None, "ade20k") => Model::Onnx(Box::new(super::map::onnx_segmenter(
+            None,
+            args.input_size.as_deref(),
+        )?)),
+        (None, "pvnet") => {
+            if args.input_size.is_some() {
+                bail!("--input-size is for ONNX segmenters");
+            }
+            Model::Other(Box::new(pvmap::models::shipped_pvnet()?))
+        }
+        (None, other) => bail!("--segmenter {other}: choose ade20k or pvnet (or --model CARD)"),
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let labels = model.labels().clone();
+    let mut total = ConfusionMatrix::new(labels.len(), labels.void());
+    let mut results = Vec::new();
+    let mut times_ms = Vec::new();
+    for load in items(args)? {
+        let item = load()?;
+        let started = Instant::now();
+        let (predicted, probabilities) =
+            model.run(&item.rgb, item.depth, args.save_probabilities)?;
+        let ms = started.elapsed().as_secs_f64() * 1e3;
+        times_ms.push(ms);
+        let base = args.out.join(&item.stem);
+        pvmap::core::io::images::write_labels_png(base.with_extension("labels.png"), &predicted)?;
+        let color = pvmap::pictures::label_colors(&predicted, &labels);
+        pvmap::core::io::images::write_rgb_png(base.with_extension("color.png"), &color)?;
+        let overlay = pvmap::pictures::overlay(&item.rgb, &color, 0.5)?;
+        pvmap::core::io::images::write_rgb_png(base.with_extension("overlay.png"), &overlay)?;
+        if let Some(p) = &probabilities {
+            if args.save_probabilities {
+                write_npy(
+                    &base.with_extension("probabilities.npy"),
+                    [p.height() as usize, p.width() as usize, p.classes()],
+                    p.as_slice(),
+                )?;
+            }
+        }
+        let mut entry = json!({"image": item.stem, "segment_ms": ms});
+        if let Some(dir) = &args.gt {
+            let path = dir.join(format!("{}.png", item.stem));
+            let truth = pvmap::core::io::images::read_labels(&path)
+                .with_context(|| format!("ground truth for {}", item.stem))?;
+            if truth.dimensions() != predicted.dimensions() {
+                bail!(
+                    "{}: {}x{} labels for a {}x{} image",
+                    path.display(),
+                    truth.width(),
+                    truth.height(),
+                    predicted.width(),
+                    predicted.height()
+                );
+            }
+            if let Some(bad) = truth.as_slice().iter().find(|&&l| usize::from(l) >= labels.len()) {
+                bail!(
+                    "{}: class id {bad} is outside the segmenter's label set {} ({} classes)",
+                    path.display(),
+                    labels.name(),
+                    labels.len()
+                );
+            }
+            let mut c = ConfusionMatrix::new(labels.len(), labels.void());
+            c.add_images(&truth, &predicted)?;
+            total.merge(&c)?;
+            entry["scores"] = scores(&c);
+            eprintln!(
+                "{}: pixel accuracy {:.3}, mean accuracy {:.3}, mIoU (classes present) {:.3}, {ms:.0} ms",
+                item.stem,
+                c.pixel_accuracy().unwrap_or(f64::NAN),
+                c.mean_accuracy().unwrap_or(f64::NAN),
+                c.mean_iou_present().unwrap_or(f64::NAN),
+            );
+        } else {
+            eprintln!("{}: {ms:.0} ms", item.stem);
+        }
+        results.push(entry);
+    }
+    let mut sorted = times_ms.clone();
+    sorted.sort_by(f64::total_cmp);
+    let summary = json!({
+        "segmenter": model.name(),
+        "label_set": labels.name(),
+        "label_names": labels.classes().iter().map(|c| c.name.as_str()).collect::<Vec<_>>(),
+        "images": results.len(),
+        "median_segment_ms": sorted.get(sorted.len() / 2),
+        "threads": rayon::current_num_threads(),
+        "overall": args.gt.as_ref().map(|_| scores(&total)),
+        "per_image": results,
+    });
+    let text = serde_json::to_string_pretty(&summary)?;
+    pvmap::core::io::write_atomic(&args.out.join("segment.json"), text.as_bytes())?;
+    if args.gt.is_some() {
+        println!("{}", serde_json::to_string_pretty(&summary["overall"])?);
+    }
+    println!("outputs in {}", args.out.display());
+    Ok(ExitCode::SUCCESS)
+}
