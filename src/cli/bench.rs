@@ -55,6 +55,9 @@ pub struct OnnxArgs {
     /// Threads (default: rayon's, all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Also print the time of each operator kind (one profiled forward after the timing).
+    #[arg(long)]
+    profile: bool,
 }
 
 /// Arguments of `pvmap bench pvnet`.
@@ -722,14 +725,33 @@ fn run_onnx(args: &OnnxArgs) -> Result<ExitCode> {
         t.sort_by(f64::total_cmp);
         Ok(t)
     };
+    // The output buffer goes back to the engine's pool, as `OnnxSegmenter` does.
     let forward = time(&mut || {
-        segmenter.model().run(&input, [h, w])?;
+        let scores = segmenter.model().run(&input, [h, w])?;
+        segmenter.model().recycle(scores.data);
         Ok(())
     })?;
     let segment = time(&mut || {
         segmenter.probabilities(&rgb)?;
         Ok(())
     })?;
+    if args.profile {
+        let (_, steps) = segmenter.model().run_profiled(&input, [h, w])?;
+        let mut by_kind: std::collections::BTreeMap<&str, (usize, f64)> = Default::default();
+        for (_, kind, _, ms) in &steps {
+            let e = by_kind.entry(kind).or_default();
+            e.0 += 1;
+            e.1 += ms;
+        }
+        for (kind, (n, ms)) in &by_kind {
+            eprintln!("{kind:>12}: {n:3} steps {ms:8.1} ms");
+        }
+        let mut slow = steps.clone();
+        slow.sort_by(|a, b| b.3.total_cmp(&a.3));
+        for (node, kind, shape, ms) in slow.iter().take(12) {
+            eprintln!("  {ms:7.1} ms {kind:>12} -> {shape:?} {node}");
+        }
+    }
     let out = serde_json::json!({
         "model": pvmap::semantics::Segmenter::name(&segmenter),
         "input_size": [h, w],

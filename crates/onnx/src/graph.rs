@@ -82,6 +82,22 @@ enum Op {
     Concat,
 }
 
+impl Op {
+    fn kind(&self) -> &'static str {
+        match self {
+            Self::Dense { window, .. } if window.kernel == [1, 1] => "conv 1x1",
+            Self::Dense { .. } => "conv",
+            Self::Depthwise { .. } => "depthwise",
+            Self::BinaryConstant { .. } | Self::BinaryImages { .. } => "elementwise",
+            Self::Activation => "activation",
+            Self::GlobalAverage => "global pool",
+            Self::Pool { .. } => "pool",
+            Self::Resize { .. } => "resize",
+            Self::Concat => "concat",
+        }
+    }
+}
+
 #[derive(Debug)]
 struct Step {
     op: Op,
@@ -139,7 +155,12 @@ pub struct OnnxModel {
     output: String,
     producer: String,
     plans: Mutex<HashMap<[usize; 2], Arc<Plan>>>,
+    /// Image buffers kept between forwards (see [`OnnxModel::recycle`]).
+    pool: Mutex<Vec<Vec<f32>>>,
 }
+
+/// Buffers the pool keeps between forwards.
+pub const POOL_BUFFERS: usize = 12;
 
 fn attr<'a>(node: &'a NodeProto, name: &str) -> Option<&'a AttributeProto> {
     node.attribute.iter().find(|a| a.name == name)
@@ -256,6 +277,7 @@ impl OnnxModel {
                 format!("{} {}", model.producer_name, model.producer_version)
             },
             plans: Mutex::new(HashMap::new()),
+            pool: Mutex::new(Vec::new()),
         })
     }
 
@@ -297,6 +319,27 @@ impl OnnxModel {
 
     /// Runs the model on an `h × w × c` channel-last image (`size = [h, w]`).
     pub fn run(&self, image: &[f32], size: [usize; 2]) -> Result<Scores> {
+        self.run_timed(image, size, None)
+    }
+
+    /// [`OnnxModel::run`], with the time of each step: `(node, operator kind, output shape
+    /// [h, w, c], milliseconds)` in order.
+    pub fn run_profiled(
+        &self,
+        image: &[f32],
+        size: [usize; 2],
+    ) -> Result<(Scores, Vec<(String, &'static str, [usize; 3], f64)>)> {
+        let mut times = Vec::new();
+        let scores = self.run_timed(image, size, Some(&mut times))?;
+        Ok((scores, times))
+    }
+
+    fn run_timed(
+        &self,
+        image: &[f32],
+        size: [usize; 2],
+        mut times: Option<&mut Vec<(String, &'static str, [usize; 3], f64)>>,
+    ) -> Result<Scores> {
         let plan = self.plan(size)?;
         let channels = self.input_channels.unwrap_or(3);
         if image.len() != size[0] * size[1] * channels {
@@ -310,12 +353,25 @@ impl OnnxModel {
             )));
         }
         let mut slots: Vec<Option<Vec<f32>>> = vec![None; plan.slots];
-        slots[0] = Some(image.to_vec());
+        let mut first = kernels::fit(self.take_buffer(image.len()), image.len());
+        first.copy_from_slice(image);
+        slots[0] = Some(first);
         for (i, step) in plan.steps.iter().enumerate() {
-            let out = self.execute(step, &mut slots)?;
+            let started = std::time::Instant::now();
+            let out = self.execute(step, &mut slots, &plan.frees[i])?;
+            if let Some(t) = times.as_deref_mut() {
+                t.push((
+                    step.node.clone(),
+                    step.op.kind(),
+                    step.output_shape,
+                    started.elapsed().as_secs_f64() * 1e3,
+                ));
+            }
             slots[step.output] = Some(out);
             for &s in &plan.frees[i] {
-                slots[s] = None;
+                if let Some(b) = slots[s].take() {
+                    self.recycle(b);
+                }
             }
         }
         let data = slots[plan.output_slot]
@@ -334,58 +390,90 @@ impl OnnxModel {
         })
     }
 
-    fn execute(&self, step: &Step, slots: &mut [Option<Vec<f32>>]) -> Result<Vec<f32>> {
+    /// A buffer for `len` values: the pool's smallest that holds them, else a new one (the
+    /// kernels size it).
+    fn take_buffer(&self, len: usize) -> Vec<f32> {
+        if let Ok(mut pool) = self.pool.lock() {
+            let best = pool
+                .iter()
+                .enumerate()
+                .filter(|(_, b)| b.capacity() >= len)
+                .min_by_key(|(_, b)| b.capacity())
+                .map(|(i, _)| i);
+            if let Some(i) = best {
+                return pool.swap_remove(i);
+            }
+        }
+        Vec::with_capacity(len)
+    }
+
+    /// Gives a buffer back to the pool for later forwards (at most [`POOL_BUFFERS`], the
+    /// largest kept).
+    pub fn recycle(&self, buffer: Vec<f32>) {
+        if let Ok(mut pool) = self.pool.lock() {
+            pool.push(buffer);
+            if pool.len() > POOL_BUFFERS {
+                pool.sort_by_key(|b| std::cmp::Reverse(b.capacity()));
+                pool.truncate(POOL_BUFFERS);
+            }
+        }
+    }
+
+    /// Bytes held by the buffer pool between forwards.
+    pub fn held_bytes(&self) -> usize {
+        self.pool.lock().map_or(0, |p| {
+            p.iter().map(|b| b.capacity() * std::mem::size_of::<f32>()).sum()
+        })
+    }
+
+    fn execute(
+        &self,
+        step: &Step,
+        slots: &mut [Option<Vec<f32>>],
+        frees: &[usize],
+    ) -> Result<Vec<f32>> {
         let missing = || OnnxError::Graph {
             path: self.path.clone(),
             node: step.node.clone(),
             message: "an input was freed before it was read (engine defect)".into(),
         };
-        let input = |slots: &[Option<Vec<f32>>], i: usize| -> Result<Vec<f32>> {
-            slots[step.inputs[i]].clone().ok_or_else(missing)
+        // The first input, owned: moved out of its slot where this step is its last reader
+        // (and reads it once), else copied into a pooled buffer.
+        let owned = |slots: &mut [Option<Vec<f32>>]| -> Result<Vec<f32>> {
+            let s = step.inputs[0];
+            if frees.contains(&s) && step.inputs.iter().filter(|&&i| i == s).count() == 1 {
+                return slots[s].take().ok_or_else(missing);
+            }
+            let src = slots[s].as_deref().ok_or_else(missing)?;
+            let mut v = kernels::fit(self.take_buffer(src.len()), src.len());
+            v.copy_from_slice(src);
+            Ok(v)
         };
+        let [oh, ow, oc] = step.output_shape;
+        let out = self.take_buffer(oh * ow * oc);
         let borrow = |i: usize| slots[step.inputs[i]].as_deref().ok_or_else(missing);
         Ok(match &step.op {
             Op::Dense { window, weights } => {
-                kernels::conv_dense(borrow(0)?, window, weights, step.activation)
+                kernels::conv_dense(borrow(0)?, window, weights, step.activation, out)
             }
             Op::Depthwise { window, weights } => {
-                kernels::conv_depthwise(borrow(0)?, window, weights, step.activation)
-            }
-            Op::BinaryConstant {
-                op,
-                constant,
-                b_first,
-            } => {
-                let mut a = input(slots, 0)?;
-                kernels::binary(&mut a, constant, *op, *b_first, step.activation);
-                a
-            }
-            Op::BinaryImages { op, b_first } => {
-                let mut a = input(slots, 0)?;
-                let b = borrow(1)?;
-                kernels::binary(&mut a, b, *op, *b_first, step.activation);
-                a
-            }
-            Op::Activation => {
-                let mut a = input(slots, 0)?;
-                let act = step.activation;
-                use rayon::prelude::*;
-                a.par_chunks_mut(4096).for_each(|c| act.apply_slice(c));
-                a
+                kernels::conv_depthwise(borrow(0)?, window, weights, step.activation, out)
             }
             Op::GlobalAverage => {
                 let mut v = kernels::global_average(borrow(0)?, step.input_shapes[0][2]);
                 step.activation.apply_slice(&mut v);
+                self.recycle(out);
                 v
             }
             Op::Pool { window, kind } => {
-                let mut v = kernels::pool(borrow(0)?, step.input_shapes[0][2], window, *kind);
+                let c = step.input_shapes[0][2];
+                let mut v = kernels::pool(borrow(0)?, c, window, *kind, out);
                 step.activation.apply_slice(&mut v);
                 v
             }
             Op::Resize { ys, xs } => {
                 let [h, w, c] = step.input_shapes[0];
-                let mut v = kernels::resize(borrow(0)?, c, [h, w], ys, xs);
+                let mut v = kernels::resize(borrow(0)?, c, [h, w], ys, xs, out);
                 step.activation.apply_slice(&mut v);
                 v
             }
@@ -395,9 +483,34 @@ impl OnnxModel {
                     parts.push((borrow(i)?, shape[2]));
                 }
                 let [h, w, _] = step.output_shape;
-                let mut v = kernels::concat_channels(&parts, h * w);
+                let mut v = kernels::concat_channels(&parts, h * w, out);
                 step.activation.apply_slice(&mut v);
                 v
+            }
+            Op::BinaryConstant {
+                op,
+                constant,
+                b_first,
+            } => {
+                self.recycle(out);
+                let mut a = owned(slots)?;
+                kernels::binary(&mut a, constant, *op, *b_first, step.activation);
+                a
+            }
+            Op::BinaryImages { op, b_first } => {
+                self.recycle(out);
+                let mut a = owned(slots)?;
+                let b = slots[step.inputs[1]].as_deref().ok_or_else(missing)?;
+                kernels::binary(&mut a, b, *op, *b_first, step.activation);
+                a
+            }
+            Op::Activation => {
+                self.recycle(out);
+                let mut a = owned(slots)?;
+                let act = step.activation;
+                use rayon::prelude::*;
+                a.par_chunks_mut(4096).for_each(|c| act.apply_slice(c));
+                a
             }
         })
     }

@@ -10,8 +10,71 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-/// Output pixels per convolution block (rows of its GEMM).
-const BLOCK_PIXELS: usize = 256;
+/// Output pixels per convolution block (rows of its GEMM): measured on the ADE20K model at
+/// 513×513 (`pvmap bench onnx`), 1024 beat 128–512 and 2048 by 4–10 %.
+const BLOCK_PIXELS: usize = 1024;
+
+/// The instruction sets the engine's own loops are compiled for (the release build targets
+/// baseline x86-64, whose SSE2 the compiler would otherwise be limited to).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Isa {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2Fma,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+/// The best [`Isa`] this CPU reports, detected once.
+pub(crate) fn isa() -> Isa {
+    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *ISA.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let avx2 = std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma");
+            if avx2
+                && std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+            {
+                return Isa::Avx512;
+            }
+            if avx2 {
+                return Isa::Avx2Fma;
+            }
+        }
+        Isa::Portable
+    })
+}
+
+/// Compiles a loop body three times (AVX-512, AVX2 + FMA, portable) and runs the copy the CPU
+/// supports ([`isa`]). The body is plain Rust the compiler vectorises; only the instruction set
+/// differs, so every copy computes the same values up to FMA rounding.
+macro_rules! multiversion {
+    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$meta])*
+        #[allow(unsafe_code)]
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn portable($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+            fn avx512($($arg: $ty),*) { portable($($arg),*) }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            fn avx2($($arg: $ty),*) { portable($($arg),*) }
+            match isa() {
+                // SAFETY: `isa()` returns these only where `is_x86_feature_detected!` reported
+                // every feature the copy is compiled with.
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx512 => unsafe { avx512($($arg),*) },
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx2Fma => unsafe { avx2($($arg),*) },
+                Isa::Portable => portable($($arg),*),
+            }
+        }
+    };
+}
 
 /// An activation applied in place after an operator.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -62,6 +125,18 @@ impl Activation {
     }
 }
 
+/// `buffer` resized to `len` without clearing what it holds: every kernel writes each value
+/// of its output, so stale values are never read (a reused buffer's pages are already mapped,
+/// which is the point: fresh ones fault in one page at a time).
+pub(crate) fn fit(mut buffer: Vec<f32>, len: usize) -> Vec<f32> {
+    if buffer.len() >= len {
+        buffer.truncate(len);
+    } else {
+        buffer.resize(len, 0.0);
+    }
+    buffer
+}
+
 /// `dst = lhs · rhs` on faer's GEMM, one thread, then the upper vector state cleared (faer's
 /// x86 kernels return without `vzeroupper`; see `pvmap_core::cpu`).
 fn gemm(dst: MatMut<'_, f32>, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
@@ -108,6 +183,7 @@ pub(crate) fn conv_dense(
     window: &Window,
     weights: &DenseWeights,
     activation: Activation,
+    out: Vec<f32>,
 ) -> Vec<f32> {
     let [oh, ow] = window.output;
     let (cin, cout) = (weights.cin, weights.cout);
@@ -118,7 +194,7 @@ pub(crate) fn conv_dense(
         && window.pad_begin == [0, 0]
         && window.input == window.output;
     let pixels = oh * ow;
-    let mut out = vec![0.0f32; pixels * cout];
+    let mut out = fit(out, pixels * cout);
     let rhs = MatRef::from_row_major_slice(&weights.matrix, depth, cout);
     out.par_chunks_mut(BLOCK_PIXELS * cout)
         .enumerate()
@@ -155,13 +231,33 @@ pub(crate) fn conv_dense(
                 let lhs = MatRef::from_row_major_slice(cols, rows, depth);
                 gemm(dst, lhs, rhs);
             }
-            for px in block.chunks_exact_mut(cout) {
-                for (v, &bias) in px.iter_mut().zip(&weights.bias) {
-                    *v = activation.apply(*v + bias);
-                }
-            }
+            epilogue(block, &weights.bias, activation);
         });
     out
+}
+
+multiversion! {
+    /// Bias and activation on a block of pixels.
+    fn epilogue(block: &mut [f32], bias: &[f32], activation: Activation) {
+        let c = bias.len();
+        for px in block.chunks_exact_mut(c) {
+            for (v, &b) in px.iter_mut().zip(bias) {
+                *v += b;
+            }
+            activate(px, activation);
+        }
+    }
+}
+
+/// An activation on a slice, the common ones as plain loops the compiler vectorises.
+#[inline(always)]
+fn activate(px: &mut [f32], activation: Activation) {
+    match activation {
+        Activation::Identity => {}
+        Activation::Relu => px.iter_mut().for_each(|x| *x = x.max(0.0)),
+        Activation::Clip(lo, hi) => px.iter_mut().for_each(|x| *x = x.max(lo).min(hi)),
+        other => px.iter_mut().for_each(|x| *x = other.apply(*x)),
+    }
 }
 
 /// A depthwise convolution's weights (`group = cin = cout`): `kh · kw` taps of `c` values.
@@ -178,37 +274,54 @@ pub(crate) fn conv_depthwise(
     window: &Window,
     weights: &DepthwiseWeights,
     activation: Activation,
+    out: Vec<f32>,
 ) -> Vec<f32> {
     let [oh, ow] = window.output;
     let c = weights.channels;
-    let mut out = vec![0.0f32; oh * ow * c];
+    let mut out = fit(out, oh * ow * c);
     out.par_chunks_mut(ow * c)
         .enumerate()
-        .for_each(|(oy, row)| {
-            for px in row.chunks_exact_mut(c) {
-                px.copy_from_slice(&weights.bias);
-            }
-            for dy in 0..window.kernel[0] {
-                let Some(iy) = window.source(0, oy, dy) else {
+        .for_each(|(oy, row)| depthwise_row(input, window, weights, activation, oy, row));
+    out
+}
+
+multiversion! {
+    /// One output row of a depthwise convolution: per output pixel, its taps accumulated while
+    /// the pixel's channels stay in L1.
+    fn depthwise_row(
+        input: &[f32],
+        window: &Window,
+        weights: &DepthwiseWeights,
+        activation: Activation,
+        oy: usize,
+        row: &mut [f32],
+    ) {
+        let c = weights.channels;
+        let mut rows = [None; 16];
+        let kh = window.kernel[0].min(16);
+        for (dy, r) in rows.iter_mut().enumerate().take(kh) {
+            *r = window.source(0, oy, dy);
+        }
+        for (ox, px) in row.chunks_exact_mut(c).enumerate() {
+            px.copy_from_slice(&weights.bias);
+            for (dy, iy) in rows.iter().enumerate().take(kh) {
+                let Some(iy) = *iy else {
                     continue;
                 };
-                let line = &input[iy * window.input[1] * c..(iy + 1) * window.input[1] * c];
                 for dx in 0..window.kernel[1] {
+                    let Some(ix) = window.source(1, ox, dx) else {
+                        continue;
+                    };
                     let tap = &weights.taps[(dy * window.kernel[1] + dx) * c..][..c];
-                    for (ox, px) in row.chunks_exact_mut(c).enumerate() {
-                        let Some(ix) = window.source(1, ox, dx) else {
-                            continue;
-                        };
-                        let src = &line[ix * c..(ix + 1) * c];
-                        for ((o, &s), &w) in px.iter_mut().zip(src).zip(tap) {
-                            *o += s * w;
-                        }
+                    let src = &input[(iy * window.input[1] + ix) * c..][..c];
+                    for ((o, &s), &w) in px.iter_mut().zip(src).zip(tap) {
+                        *o += s * w;
                     }
                 }
             }
-            activation.apply_slice(row);
-        });
-    out
+            activate(px, activation);
+        }
+    }
 }
 
 /// Max or average pooling.
@@ -220,9 +333,15 @@ pub(crate) enum PoolKind {
 }
 
 /// A `k × k` pool of an `h × w × c` image.
-pub(crate) fn pool(input: &[f32], c: usize, window: &Window, kind: PoolKind) -> Vec<f32> {
+pub(crate) fn pool(
+    input: &[f32],
+    c: usize,
+    window: &Window,
+    kind: PoolKind,
+    out: Vec<f32>,
+) -> Vec<f32> {
     let [oh, ow] = window.output;
-    let mut out = vec![0.0f32; oh * ow * c];
+    let mut out = fit(out, oh * ow * c);
     out.par_chunks_mut(ow * c)
         .enumerate()
         .for_each(|(oy, row)| {
@@ -386,34 +505,51 @@ pub(crate) fn resize(
     from: [usize; 2],
     ys: &[(usize, usize, f32)],
     xs: &[(usize, usize, f32)],
+    out: Vec<f32>,
 ) -> Vec<f32> {
     let ow = xs.len();
-    let mut out = vec![0.0f32; ys.len() * ow * c];
+    let mut out = fit(out, ys.len() * ow * c);
     out.par_chunks_mut(ow * c)
         .enumerate()
-        .for_each(|(oy, row)| {
-            let (y0, y1, fy) = ys[oy];
-            let line0 = &input[y0 * from[1] * c..(y0 + 1) * from[1] * c];
-            let line1 = &input[y1 * from[1] * c..(y1 + 1) * from[1] * c];
-            for (px, &(x0, x1, fx)) in row.chunks_exact_mut(c).zip(xs) {
-                let (a, b) = (&line0[x0 * c..][..c], &line0[x1 * c..][..c]);
-                let (d, e) = (&line1[x0 * c..][..c], &line1[x1 * c..][..c]);
-                let w00 = (1.0 - fy) * (1.0 - fx);
-                let w01 = (1.0 - fy) * fx;
-                let w10 = fy * (1.0 - fx);
-                let w11 = fy * fx;
-                for i in 0..c {
-                    px[i] = w00 * a[i] + w01 * b[i] + w10 * d[i] + w11 * e[i];
-                }
-            }
-        });
+        .for_each(|(oy, row)| resize_row(input, c, from[1], ys[oy], xs, row));
     out
 }
 
+multiversion! {
+    /// One output row of a bilinear resize.
+    fn resize_row(
+        input: &[f32],
+        c: usize,
+        width: usize,
+        y: (usize, usize, f32),
+        xs: &[(usize, usize, f32)],
+        row: &mut [f32],
+    ) {
+        let (y0, y1, fy) = y;
+        let line0 = &input[y0 * width * c..(y0 + 1) * width * c];
+        let line1 = &input[y1 * width * c..(y1 + 1) * width * c];
+        for (px, &(x0, x1, fx)) in row.chunks_exact_mut(c).zip(xs) {
+            let (a, b) = (&line0[x0 * c..][..c], &line0[x1 * c..][..c]);
+            let (d, e) = (&line1[x0 * c..][..c], &line1[x1 * c..][..c]);
+            let w00 = (1.0 - fy) * (1.0 - fx);
+            let w01 = (1.0 - fy) * fx;
+            let w10 = fy * (1.0 - fx);
+            let w11 = fy * fx;
+            for ((((o, &a), &b), &d), &e) in px.iter_mut().zip(a).zip(b).zip(d).zip(e) {
+                *o = w00 * a + w01 * b + w10 * d + w11 * e;
+            }
+        }
+    }
+}
+
 /// Concatenates images of the same `h × w` along channels.
-pub(crate) fn concat_channels(parts: &[(&[f32], usize)], pixels: usize) -> Vec<f32> {
+pub(crate) fn concat_channels(
+    parts: &[(&[f32], usize)],
+    pixels: usize,
+    out: Vec<f32>,
+) -> Vec<f32> {
     let total: usize = parts.iter().map(|p| p.1).sum();
-    let mut out = vec![0.0f32; pixels * total];
+    let mut out = fit(out, pixels * total);
     out.par_chunks_mut(total * 256)
         .enumerate()
         .for_each(|(b, block)| {
@@ -473,18 +609,77 @@ pub(crate) fn binary(a: &mut [f32], b: &[f32], op: Binary, b_first: bool, activa
     });
 }
 
-/// Per-pixel softmax over `c` channels, in place.
-pub(crate) fn softmax_pixels(data: &mut [f32], c: usize) {
-    data.par_chunks_mut(c * 256).for_each(|block| {
+/// `e^x` for `x ≤ 0` (softmax inputs after subtracting the maximum), branch-free so loops of
+/// it vectorise: `x = k ln 2 + r`, `|r| ≤ ln 2 / 2`, `e^r` by its degree-6 Taylor polynomial
+/// (relative error below 3e-7 there), times `2^k` built from the exponent bits. Below −87 it
+/// returns 0 (`e^-87 ≈ 1.6e-38`, where `f32` turns subnormal).
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    let x = x.max(-87.0);
+    let k = (x * std::f32::consts::LOG2_E).round();
+    let r = x - k * std::f32::consts::LN_2;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let scale = f32::from_bits(((k as i32 + 127).max(0) as u32) << 23);
+    p * scale
+}
+
+multiversion! {
+    /// Softmax of each `c`-value pixel of a block.
+    fn softmax_block(block: &mut [f32], c: usize) {
         for px in block.chunks_exact_mut(c) {
             let max = px.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let mut sum = 0.0f32;
             for v in px.iter_mut() {
-                *v = (*v - max).exp();
+                *v = exp_nonpositive(*v - max);
                 sum += *v;
             }
             let inv = 1.0 / sum;
             px.iter_mut().for_each(|v| *v *= inv);
         }
-    });
+    }
+}
+
+/// Per-pixel softmax over `c` channels, in place.
+pub(crate) fn softmax_pixels(data: &mut [f32], c: usize) {
+    data.par_chunks_mut(c * 256)
+        .for_each(|block| softmax_block(block, c));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The branch-free exponential is within 1e-6 (relative) of `f32::exp` over softmax's range.
+    #[test]
+    fn fast_exp_matches_std() {
+        let mut worst = 0.0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 * i as f32 / 200_000.0;
+            let (a, b) = (f64::from(exp_nonpositive(x)), f64::from(x.exp()));
+            worst = worst.max((a - b).abs() / b.max(f64::MIN_POSITIVE));
+        }
+        assert!(worst < 1e-6, "relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert_eq!(exp_nonpositive(-200.0), 0.0);
+    }
+
+    /// Softmax rows sum to one and keep the order of their inputs.
+    #[test]
+    fn softmax_sums_to_one() {
+        let mut v: Vec<f32> = (0..151 * 3).map(|i| ((i * 37) % 101) as f32 * 0.3 - 12.0).collect();
+        let before = v.clone();
+        softmax_pixels(&mut v, 151);
+        for (px, raw) in v.chunks_exact(151).zip(before.chunks_exact(151)) {
+            let sum: f32 = px.iter().sum();
+            assert!((sum - 1.0).abs() < 1e-5);
+            let (am, bm) = (
+                px.iter().enumerate().fold(0, |b, (i, &x)| if x > px[b] { i } else { b }),
+                raw.iter().enumerate().fold(0, |b, (i, &x)| if x > raw[b] { i } else { b }),
+            );
+            assert_eq!(am, bm);
+        }
+    }
 }

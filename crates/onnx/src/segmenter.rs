@@ -178,16 +178,35 @@ impl OnnxSegmenter {
         let data: Vec<u16> = (0..h * w)
             .map(|i| arg[ys[i / w] * s.width + xs[i % w]])
             .collect();
+        self.model.recycle(s.data);
         LabelImage::from_vec(w as u32, h as u32, data).map_err(OnnxError::Core)
     }
 
     /// Class probabilities for every pixel of `rgb`.
     pub fn probabilities(&self, rgb: &RgbImage) -> Result<ProbabilityImage> {
-        let s = self.scores(rgb)?;
+        let mut s = self.scores(rgb)?;
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
         let c = s.channels;
-        let mut data = match self.card.card.output.resize {
+        let normalise = |data: &mut [f32]| match self.card.card.output.kind {
+            OutputKind::Logits => kernels::softmax_pixels(data, c),
+            OutputKind::Probabilities => {
+                // Renormalise what the model rounded; negative values are the model's defect,
+                // reported by `ProbabilityImage::new`.
+                data.par_chunks_mut(c * 256).for_each(|b| {
+                    for px in b.chunks_exact_mut(c) {
+                        let sum: f32 = px.iter().sum();
+                        if sum > 0.0 {
+                            px.iter_mut().for_each(|v| *v /= sum);
+                        }
+                    }
+                });
+            }
+        };
+        let data = match self.card.card.output.resize {
             OutputResize::Nearest => {
+                // Picking pixels commutes with the per-pixel softmax: normalise the (fewer)
+                // model pixels, then copy.
+                normalise(&mut s.data);
                 let ys = nearest_taps(s.height, h);
                 let xs = nearest_taps(s.width, w);
                 let mut out = vec![0.0f32; w * h * c];
@@ -209,30 +228,19 @@ impl OnnxSegmenter {
                         Interpolation::Linear,
                     )
                 };
-                kernels::resize(
+                let mut out = kernels::resize(
                     &s.data,
                     c,
                     [s.height, s.width],
                     &tap(s.height, h),
                     &tap(s.width, w),
-                )
+                    Vec::new(),
+                );
+                normalise(&mut out);
+                out
             }
         };
-        match self.card.card.output.kind {
-            OutputKind::Logits => kernels::softmax_pixels(&mut data, c),
-            OutputKind::Probabilities => {
-                // Renormalise what the model rounded; negative values are the model's defect,
-                // reported by the check below.
-                data.par_chunks_mut(c * 256).for_each(|b| {
-                    for px in b.chunks_exact_mut(c) {
-                        let sum: f32 = px.iter().sum();
-                        if sum > 0.0 {
-                            px.iter_mut().for_each(|v| *v /= sum);
-                        }
-                    }
-                });
-            }
-        }
+        self.model.recycle(s.data);
         Ok(ProbabilityImage::new(w as u32, h as u32, c, data)?)
     }
 }

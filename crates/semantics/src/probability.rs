@@ -56,21 +56,29 @@ impl ProbabilityImage {
     /// Checks that every value is finite and non-negative and every pixel sums to 1 within
     /// [`SUM_TOLERANCE`]; the error names the first bad pixel.
     pub fn validate(&self) -> Result<()> {
-        for (i, pixel) in self.data.chunks_exact(self.classes).enumerate() {
-            let (x, y) = (i % self.width as usize, i / self.width as usize);
-            if let Some(bad) = pixel.iter().find(|p| !(p.is_finite() && **p >= 0.0)) {
-                return Err(SemanticsError::InvalidProbabilities(format!(
-                    "pixel ({x}, {y}) has probability {bad}"
-                )));
-            }
-            let sum: f32 = pixel.iter().sum();
-            if (sum - 1.0).abs() > SUM_TOLERANCE {
-                return Err(SemanticsError::InvalidProbabilities(format!(
-                    "pixel ({x}, {y}) sums to {sum}, not 1"
-                )));
-            }
+        use rayon::prelude::*;
+        let ok = |pixel: &[f32]| {
+            pixel.iter().all(|p| p.is_finite() && *p >= 0.0)
+                && (pixel.iter().sum::<f32>() - 1.0).abs() <= SUM_TOLERANCE
+        };
+        let Some(i) = self
+            .data
+            .par_chunks_exact(self.classes)
+            .position_first(|pixel| !ok(pixel))
+        else {
+            return Ok(());
+        };
+        let pixel = &self.data[i * self.classes..(i + 1) * self.classes];
+        let (x, y) = (i % self.width as usize, i / self.width as usize);
+        if let Some(bad) = pixel.iter().find(|p| !(p.is_finite() && **p >= 0.0)) {
+            return Err(SemanticsError::InvalidProbabilities(format!(
+                "pixel ({x}, {y}) has probability {bad}"
+            )));
         }
-        Ok(())
+        let sum: f32 = pixel.iter().sum();
+        Err(SemanticsError::InvalidProbabilities(format!(
+            "pixel ({x}, {y}) sums to {sum}, not 1"
+        )))
     }
 
     /// Width in pixels.
