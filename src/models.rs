@@ -28,6 +28,13 @@ pub fn shipped_pvnet() -> Result<PvNetSegmenter> {
     PvNetSegmenter::new(net, config, LabelSet::sun_rgbd_37(), device)
 }
 
+/// The ADE20K model's input size in `pvmap map` unless `--input-size` says otherwise: the
+/// card's 513×513 (the released size, what `pvmap segment` uses) costs the pipeline on the
+/// real 7-Scenes kitchen 14.9 frames/s against 22.9 at 321 (Intel Xeon 6/167, 2 cores), and on
+/// the three ADE20K images 321 scores about the same (pixel accuracy 0.84 / 0.81 / 0.60 against
+/// 0.72 / 0.84 / 0.61 at 513).
+pub const ADE20K_MAPPING_INPUT_SIZE: usize = 321;
+
 /// The ADE20K model's card (TOML).
 pub const ADE20K_CARD: &str = include_str!("../models/ade20k/card.toml");
 /// The ADE20K model (ONNX, int8 weights behind `DequantizeLinear`).

@@ -250,11 +250,7 @@ pub fn label_colors(labels: &LabelImage, set: &LabelSet) -> RgbImage {
 }
 
 /// `image · (1 − alpha) + colors · alpha`, the two of the same size.
-pub fn overlay(
-    image: &RgbImage,
-    colors: &RgbImage,
-    alpha: f32,
-) -> pvmap_core::Result<RgbImage> {
+pub fn overlay(image: &RgbImage, colors: &RgbImage, alpha: f32) -> pvmap_core::Result<RgbImage> {
     let (w, h) = image.dimensions();
     if colors.dimensions() != (w, h) {
         return Err(pvmap_core::Error::InvalidArgument(format!(

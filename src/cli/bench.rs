@@ -702,10 +702,12 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
 fn run_onnx(args: &OnnxArgs) -> Result<ExitCode> {
     ensure!(args.repeats > 0, "--repeats must be at least 1");
     if let Some(t) = args.threads {
-        rayon::ThreadPoolBuilder::new().num_threads(t).build_global()?;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build_global()?;
     }
     let segmenter =
-        super::map::onnx_segmenter(args.model.as_deref(), args.input_size.as_deref())?;
+        super::map::onnx_segmenter(args.model.as_deref(), args.input_size.as_deref(), None)?;
     let rgb = match &args.image {
         Some(p) => pvmap::core::io::images::read_rgb(p)?,
         None => pvmap::core::RgbImage::from_fn(640, 480, |x, y| {

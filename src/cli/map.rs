@@ -43,9 +43,14 @@ pub struct MapArgs {
     #[arg(long, conflicts_with = "segmenter")]
     model: Option<PathBuf>,
     /// Input size ROWSxCOLUMNS (or N for NxN) for an ONNX segmenter, instead of its card's
-    /// (ade20k: any 8k+1, e.g. 257 or 321, faster and coarser than its 513).
+    /// (ade20k: any 8k+1; 321 by default in `pvmap map`, 513 as released is slower).
     #[arg(long)]
     input_size: Option<String>,
+    /// Map in another label set's classes (nyuv2_13, nyuv2_40, sunrgbd37): an ONNX
+    /// segmenter's probabilities summed by class name (ADE20K through a documented table).
+    /// With sunrgbd37 a synthetic sequence's labels/ score the run.
+    #[arg(long)]
+    remap: Option<String>,
     /// Weights for --segmenter pvnet (FILE.bpk with its FILE.toml model card, as `pvmap train`
     /// writes them).
     #[arg(long)]
@@ -155,15 +160,25 @@ pub(crate) fn parse_input_size(text: &str) -> Result<[usize; 2]> {
 pub(crate) fn onnx_segmenter(
     card: Option<&Path>,
     input_size: Option<&str>,
+    remap: Option<&str>,
 ) -> Result<pvmap::onnx::OnnxSegmenter> {
-    let segmenter = match card {
+    let mut segmenter = match card {
         None => pvmap::models::shipped_ade20k()?,
         Some(path) => pvmap::onnx::OnnxSegmenter::from_card(path)?,
     };
-    Ok(match input_size {
-        Some(size) => segmenter.with_input_size(parse_input_size(size)?)?,
-        None => segmenter,
-    })
+    if let Some(size) = input_size {
+        segmenter = segmenter.with_input_size(parse_input_size(size)?)?;
+    }
+    if let Some(name) = remap {
+        let Some(target) = LabelSet::builtin_named(name) else {
+            bail!(
+                "--remap {name}: not a built-in label set ({})",
+                pvmap::semantics::BUILTIN_LABEL_SETS.join(", ")
+            );
+        };
+        segmenter = segmenter.with_remap(target)?;
+    }
+    Ok(segmenter)
 }
 
 fn make_segmenter(
@@ -173,14 +188,23 @@ fn make_segmenter(
 ) -> Result<Box<dyn Segmenter>> {
     let weights = &args.weights;
     let labels = LabelSet::sun_rgbd_37();
-    if args.input_size.is_some() && !matches!(name, "ade20k" | "onnx") {
-        bail!("--input-size is for ONNX segmenters (ade20k or --model), not {name}");
+    if (args.input_size.is_some() || args.remap.is_some()) && !matches!(name, "ade20k" | "onnx") {
+        bail!("--input-size and --remap are for ONNX segmenters (ade20k or --model), not {name}");
     }
     match name {
-        "ade20k" => Ok(Box::new(onnx_segmenter(None, args.input_size.as_deref())?)),
+        "ade20k" => {
+            let default = pvmap::models::ADE20K_MAPPING_INPUT_SIZE.to_string();
+            let size = args.input_size.as_deref().unwrap_or(&default);
+            Ok(Box::new(onnx_segmenter(
+                None,
+                Some(size),
+                args.remap.as_deref(),
+            )?))
+        }
         "onnx" => Ok(Box::new(onnx_segmenter(
             args.model.as_deref(),
             args.input_size.as_deref(),
+            args.remap.as_deref(),
         )?)),
         "oracle" => {
             let Some(index) = labels_index.clone() else {
@@ -212,7 +236,9 @@ fn make_segmenter(
                 net, config, labels, device,
             )?))
         }
-        other => bail!("--segmenter {other}: choose oracle, none, pvnet or ade20k (or --model CARD)"),
+        other => {
+            bail!("--segmenter {other}: choose oracle, none, pvnet or ade20k (or --model CARD)")
+        }
     }
 }
 

@@ -28,6 +28,10 @@ pub struct SegmentArgs {
     /// Input size ROWSxCOLUMNS (or N) for an ONNX segmenter, instead of its card's.
     #[arg(long)]
     input_size: Option<String>,
+    /// Label in another built-in set's classes (nyuv2_13, nyuv2_40, sunrgbd37), an ONNX
+    /// segmenter's probabilities summed by class name.
+    #[arg(long)]
+    remap: Option<String>,
     /// Output folder: STEM.labels.png (16-bit class ids of the segmenter's label set, at the
     /// image's size), STEM.color.png (label colours), STEM.overlay.png, segment.json.
     #[arg(long, default_value = "pvmap_segment")]
@@ -114,10 +118,10 @@ fn items(args: &SegmentArgs) -> Result<Vec<Box<dyn FnOnce() -> Result<Item>>>> {
                     let sequence = std::sync::Arc::clone(&sequence);
                     Box::new(move || {
                         let frame = sequence.load_frame(i)?;
-                        let stem = sequence.entries()[i]
-                            .rgb_path
-                            .file_stem()
-                            .map_or_else(|| format!("{i:06}"), |s| s.to_string_lossy().into_owned());
+                        let stem = sequence.entries()[i].rgb_path.file_stem().map_or_else(
+                            || format!("{i:06}"),
+                            |s| s.to_string_lossy().into_owned(),
+                        );
                         Ok(Item {
                             stem,
                             rgb: frame.rgb,
@@ -184,14 +188,16 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
         (Some(card), _) => Model::Onnx(Box::new(super::map::onnx_segmenter(
             Some(card),
             args.input_size.as_deref(),
+            args.remap.as_deref(),
         )?)),
         (None, "ade20k") => Model::Onnx(Box::new(super::map::onnx_segmenter(
             None,
             args.input_size.as_deref(),
+            args.remap.as_deref(),
         )?)),
         (None, "pvnet") => {
-            if args.input_size.is_some() {
-                bail!("--input-size is for ONNX segmenters");
+            if args.input_size.is_some() || args.remap.is_some() {
+                bail!("--input-size and --remap are for ONNX segmenters");
             }
             Model::Other(Box::new(pvmap::models::shipped_pvnet()?))
         }
@@ -210,16 +216,17 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
             model.run(&item.rgb, item.depth, args.save_probabilities)?;
         let ms = started.elapsed().as_secs_f64() * 1e3;
         times_ms.push(ms);
-        let base = args.out.join(&item.stem);
-        pvmap::core::io::images::write_labels_png(base.with_extension("labels.png"), &predicted)?;
+        // Not `with_extension`: TUM stems are timestamps with a dot in them.
+        let file = |suffix: &str| args.out.join(format!("{}.{suffix}", item.stem));
+        pvmap::core::io::images::write_labels_png(file("labels.png"), &predicted)?;
         let color = pvmap::pictures::label_colors(&predicted, &labels);
-        pvmap::core::io::images::write_rgb_png(base.with_extension("color.png"), &color)?;
+        pvmap::core::io::images::write_rgb_png(file("color.png"), &color)?;
         let overlay = pvmap::pictures::overlay(&item.rgb, &color, 0.5)?;
-        pvmap::core::io::images::write_rgb_png(base.with_extension("overlay.png"), &overlay)?;
+        pvmap::core::io::images::write_rgb_png(file("overlay.png"), &overlay)?;
         if let Some(p) = &probabilities {
             if args.save_probabilities {
                 write_npy(
-                    &base.with_extension("probabilities.npy"),
+                    &file("probabilities.npy"),
                     [p.height() as usize, p.width() as usize, p.classes()],
                     p.as_slice(),
                 )?;
@@ -240,7 +247,11 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
                     predicted.height()
                 );
             }
-            if let Some(bad) = truth.as_slice().iter().find(|&&l| usize::from(l) >= labels.len()) {
+            if let Some(bad) = truth
+                .as_slice()
+                .iter()
+                .find(|&&l| usize::from(l) >= labels.len())
+            {
                 bail!(
                     "{}: class id {bad} is outside the segmenter's label set {} ({} classes)",
                     path.display(),

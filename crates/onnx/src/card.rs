@@ -22,6 +22,7 @@
 //! kind = "logits"          # or "probabilities"
 //! resize = "nearest"       # how scores reach the frame's size: nearest or bilinear
 //! labels = "ade20k_150"    # a built-in set, or a palette TSV relative to the card
+//! remap = "nyuv2_13"       # optional: report these classes instead (summed by name)
 //! ```
 //!
 //! The engine reads the model's layout from the file (`[1, C, H, W]`); a card that names another
@@ -204,6 +205,10 @@ pub struct OutputSection {
     pub resize: OutputResize,
     /// A built-in label set's name or a palette TSV relative to the card.
     pub labels: String,
+    /// Optionally, a built-in label set the probabilities are summed into by class name
+    /// (ADE20K-150 through the documented ADE20K → NYU-40 table; others by equal names).
+    #[serde(default)]
+    pub remap: Option<String>,
 }
 
 /// A card with its paths resolved and its normalisation as per-channel `scale` and `offset`.

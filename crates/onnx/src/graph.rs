@@ -422,7 +422,9 @@ impl OnnxModel {
     /// Bytes held by the buffer pool between forwards.
     pub fn held_bytes(&self) -> usize {
         self.pool.lock().map_or(0, |p| {
-            p.iter().map(|b| b.capacity() * std::mem::size_of::<f32>()).sum()
+            p.iter()
+                .map(|b| b.capacity() * std::mem::size_of::<f32>())
+                .sum()
         })
     }
 

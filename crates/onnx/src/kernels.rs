@@ -52,17 +52,20 @@ pub(crate) fn isa() -> Isa {
 /// differs, so every copy computes the same values up to FMA rounding.
 macro_rules! multiversion {
     ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        multiversion! { $(#[$meta])* fn $name($($arg: $ty),*) -> () $body }
+    };
+    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
         $(#[$meta])*
         #[allow(unsafe_code)]
-        fn $name($($arg: $ty),*) {
+        fn $name($($arg: $ty),*) -> $ret {
             #[inline(always)]
-            fn portable($($arg: $ty),*) $body
+            fn portable($($arg: $ty),*) -> $ret $body
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-            fn avx512($($arg: $ty),*) { portable($($arg),*) }
+            fn avx512($($arg: $ty),*) -> $ret { portable($($arg),*) }
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx2,fma")]
-            fn avx2($($arg: $ty),*) { portable($($arg),*) }
+            fn avx2($($arg: $ty),*) -> $ret { portable($($arg),*) }
             match isa() {
                 // SAFETY: `isa()` returns these only where `is_x86_feature_detected!` reported
                 // every feature the copy is compiled with.
@@ -543,11 +546,7 @@ multiversion! {
 }
 
 /// Concatenates images of the same `h × w` along channels.
-pub(crate) fn concat_channels(
-    parts: &[(&[f32], usize)],
-    pixels: usize,
-    out: Vec<f32>,
-) -> Vec<f32> {
+pub(crate) fn concat_channels(parts: &[(&[f32], usize)], pixels: usize, out: Vec<f32>) -> Vec<f32> {
     let total: usize = parts.iter().map(|p| p.1).sum();
     let mut out = fit(out, pixels * total);
     out.par_chunks_mut(total * 256)
@@ -627,8 +626,10 @@ fn exp_nonpositive(x: f32) -> f32 {
 }
 
 multiversion! {
-    /// Softmax of each `c`-value pixel of a block.
-    fn softmax_block(block: &mut [f32], c: usize) {
+    /// Softmax of each `c`-value pixel of a block; `false` where some pixel's scores were not
+    /// all finite (its values are then NaN or infinite).
+    fn softmax_block(block: &mut [f32], c: usize) -> bool {
+        let mut finite = true;
         for px in block.chunks_exact_mut(c) {
             let max = px.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let mut sum = 0.0f32;
@@ -636,16 +637,20 @@ multiversion! {
                 *v = exp_nonpositive(*v - max);
                 sum += *v;
             }
+            finite &= max.is_finite() && sum.is_finite();
             let inv = 1.0 / sum;
             px.iter_mut().for_each(|v| *v *= inv);
         }
+        finite
     }
 }
 
-/// Per-pixel softmax over `c` channels, in place.
-pub(crate) fn softmax_pixels(data: &mut [f32], c: usize) {
+/// Per-pixel softmax over `c` channels, in place; `false` where some pixel's scores were not
+/// all finite.
+pub(crate) fn softmax_pixels(data: &mut [f32], c: usize) -> bool {
     data.par_chunks_mut(c * 256)
-        .for_each(|block| softmax_block(block, c));
+        .map(|block| softmax_block(block, c))
+        .reduce(|| true, |a, b| a && b)
 }
 
 #[cfg(test)]
@@ -664,20 +669,28 @@ mod tests {
         assert!(worst < 1e-6, "relative error {worst}");
         assert_eq!(exp_nonpositive(0.0), 1.0);
         assert_eq!(exp_nonpositive(-200.0), 0.0);
+        let mut v = vec![0.0, f32::NAN, 1.0];
+        assert!(!softmax_pixels(&mut v, 3));
     }
 
     /// Softmax rows sum to one and keep the order of their inputs.
     #[test]
     fn softmax_sums_to_one() {
-        let mut v: Vec<f32> = (0..151 * 3).map(|i| ((i * 37) % 101) as f32 * 0.3 - 12.0).collect();
+        let mut v: Vec<f32> = (0..151 * 3)
+            .map(|i| ((i * 37) % 101) as f32 * 0.3 - 12.0)
+            .collect();
         let before = v.clone();
-        softmax_pixels(&mut v, 151);
+        assert!(softmax_pixels(&mut v, 151));
         for (px, raw) in v.chunks_exact(151).zip(before.chunks_exact(151)) {
             let sum: f32 = px.iter().sum();
             assert!((sum - 1.0).abs() < 1e-5);
             let (am, bm) = (
-                px.iter().enumerate().fold(0, |b, (i, &x)| if x > px[b] { i } else { b }),
-                raw.iter().enumerate().fold(0, |b, (i, &x)| if x > raw[b] { i } else { b }),
+                px.iter()
+                    .enumerate()
+                    .fold(0, |b, (i, &x)| if x > px[b] { i } else { b }),
+                raw.iter()
+                    .enumerate()
+                    .fold(0, |b, (i, &x)| if x > raw[b] { i } else { b }),
             );
             assert_eq!(am, bm);
         }

@@ -4,7 +4,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use pvmap_core::{LabelImage, PinholeCamera, RgbImage, RgbdFrame};
-use pvmap_semantics::{LabelSet, ProbabilityImage, Segmenter, SemanticsError};
+use pvmap_semantics::{LabelMap, LabelSet, ProbabilityImage, Segmenter, SemanticsError};
 use rayon::prelude::*;
 
 use crate::card::{ColorOrder, ModelCard, OutputKind, OutputResize, ResolvedCard};
@@ -29,6 +29,8 @@ pub struct OnnxSegmenter {
     card: ResolvedCard,
     model: Arc<OnnxModel>,
     input_size: [usize; 2],
+    /// Where the model's classes are summed into another set's.
+    remap: Option<(LabelMap, LabelSet)>,
 }
 
 impl OnnxSegmenter {
@@ -77,11 +79,36 @@ impl OnnxSegmenter {
                 card.labels.len()
             )));
         }
-        Ok(Self {
+        let mut segmenter = Self {
             card,
             model: Arc::new(model),
             input_size,
-        })
+            remap: None,
+        };
+        if let Some(name) = segmenter.card.card.output.remap.clone() {
+            let target = LabelSet::builtin_named(&name).ok_or_else(|| OnnxError::Card {
+                path: segmenter.card.path.clone(),
+                message: format!(
+                    "output.remap = {name:?} is not a built-in label set ({})",
+                    pvmap_semantics::BUILTIN_LABEL_SETS.join(", ")
+                ),
+            })?;
+            segmenter = segmenter.with_remap(target)?;
+        }
+        Ok(segmenter)
+    }
+
+    /// Reports `target`'s classes instead of the model's: each probability summed into its
+    /// class's counterpart by name (from ADE20K-150 by [`LabelMap::ade20k_to`]'s table, from
+    /// other sets by equal names; classes without one go to void).
+    pub fn with_remap(mut self, target: LabelSet) -> Result<Self> {
+        let map = if self.card.labels.name() == LabelSet::ade20k_150().name() {
+            LabelMap::ade20k_to(&target)?
+        } else {
+            LabelMap::by_name(&self.card.labels, &target)
+        };
+        self.remap = Some((map, target));
+        Ok(self)
     }
 
     /// The same model run at another input size (`[height, width]`), where the model and
@@ -156,8 +183,13 @@ impl OnnxSegmenter {
     }
 
     /// The most likely class of every pixel of `rgb` (argmax of the scores, brought to the
-    /// image's size by nearest neighbour).
+    /// image's size by nearest neighbour), in the remap's classes where there is one.
     pub fn labels(&self, rgb: &RgbImage) -> Result<LabelImage> {
+        if self.remap.is_some() {
+            // The argmax of summed probabilities is not the map of the argmax: sum, then pick.
+            let p = self.probabilities(rgb)?;
+            return Ok(self.remap_probabilities(&p)?.argmax());
+        }
         let s = self.scores(rgb)?;
         let arg: Vec<u16> = s
             .data
@@ -182,13 +214,24 @@ impl OnnxSegmenter {
         LabelImage::from_vec(w as u32, h as u32, data).map_err(OnnxError::Core)
     }
 
-    /// Class probabilities for every pixel of `rgb`.
+    /// `p` over the model's classes summed into the remap's (unchanged without one).
+    pub fn remap_probabilities(&self, p: &ProbabilityImage) -> Result<ProbabilityImage> {
+        Ok(match &self.remap {
+            Some((map, _)) => map.map_probabilities(p)?,
+            None => p.clone(),
+        })
+    }
+
+    /// Class probabilities for every pixel of `rgb`, over the model's own classes (before any
+    /// remap: see [`OnnxSegmenter::remap_probabilities`]).
     pub fn probabilities(&self, rgb: &RgbImage) -> Result<ProbabilityImage> {
         let mut s = self.scores(rgb)?;
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
         let c = s.channels;
+        // `Some(true)`: a softmax made every pixel sum to one from finite scores, so the
+        // values need no second check.
         let normalise = |data: &mut [f32]| match self.card.card.output.kind {
-            OutputKind::Logits => kernels::softmax_pixels(data, c),
+            OutputKind::Logits => Some(kernels::softmax_pixels(data, c)),
             OutputKind::Probabilities => {
                 // Renormalise what the model rounded; negative values are the model's defect,
                 // reported by `ProbabilityImage::new`.
@@ -200,13 +243,14 @@ impl OnnxSegmenter {
                         }
                     }
                 });
+                None
             }
         };
         let data = match self.card.card.output.resize {
             OutputResize::Nearest => {
                 // Picking pixels commutes with the per-pixel softmax: normalise the (fewer)
                 // model pixels, then copy.
-                normalise(&mut s.data);
+                let normalised = normalise(&mut s.data);
                 let ys = nearest_taps(s.height, h);
                 let xs = nearest_taps(s.width, w);
                 let mut out = vec![0.0f32; w * h * c];
@@ -216,7 +260,7 @@ impl OnnxSegmenter {
                         px.copy_from_slice(&line[x * c..(x + 1) * c]);
                     }
                 });
-                out
+                (out, normalised)
             }
             OutputResize::Bilinear => {
                 let tap = |from: usize, to: usize| {
@@ -236,12 +280,22 @@ impl OnnxSegmenter {
                     &tap(s.width, w),
                     Vec::new(),
                 );
-                normalise(&mut out);
-                out
+                let normalised = normalise(&mut out);
+                (out, normalised)
             }
         };
+        let (data, normalised) = data;
         self.model.recycle(s.data);
-        Ok(ProbabilityImage::new(w as u32, h as u32, c, data)?)
+        match normalised {
+            Some(true) => Ok(ProbabilityImage::from_normalised(
+                w as u32, h as u32, c, data,
+            )?),
+            Some(false) => Err(OnnxError::Input(format!(
+                "{}: the model gave non-finite scores (NaN or infinite) for this image",
+                self.model.path().display()
+            ))),
+            None => Ok(ProbabilityImage::new(w as u32, h as u32, c, data)?),
+        }
     }
 }
 
@@ -315,7 +369,9 @@ impl Segmenter for OnnxSegmenter {
     }
 
     fn label_set(&self) -> &LabelSet {
-        &self.card.labels
+        self.remap
+            .as_ref()
+            .map_or(&self.card.labels, |(_, target)| target)
     }
 
     fn segment(
@@ -323,13 +379,18 @@ impl Segmenter for OnnxSegmenter {
         frame: &RgbdFrame,
         _camera: &PinholeCamera,
     ) -> pvmap_semantics::Result<ProbabilityImage> {
-        self.probabilities(&frame.rgb).map_err(|e| match e {
-            OnnxError::Semantics(s) => s,
-            other => SemanticsError::Segmenter {
-                name: self.card.name.clone(),
-                message: other.to_string(),
-            },
-        })
+        let p = self.probabilities(&frame.rgb);
+        let p = match (&self.remap, p) {
+            (Some((map, _)), Ok(p)) => map.map_probabilities(&p),
+            (_, p) => p.map_err(|e| match e {
+                OnnxError::Semantics(s) => s,
+                other => SemanticsError::Segmenter {
+                    name: self.card.name.clone(),
+                    message: other.to_string(),
+                },
+            }),
+        };
+        p
     }
 }
 

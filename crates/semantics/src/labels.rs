@@ -250,7 +250,10 @@ mod tests {
     /// ADE20K's names agree with the dataset's own objectInfo150.txt (first name of each row).
     #[test]
     fn ade20k_names_match_object_info() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data/labels/ade20k_val_3/objectInfo150.txt");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../../shared/data/labels/ade20k_val_3/objectInfo150.txt"
+        );
         let Ok(text) = std::fs::read_to_string(path) else {
             eprintln!("skipped: {path} is not here");
             return;

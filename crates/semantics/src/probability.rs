@@ -37,6 +37,31 @@ impl ProbabilityImage {
         Ok(image)
     }
 
+    /// Wraps probabilities the caller has made itself so they hold the contract (e.g. by a
+    /// softmax of finite scores): checks the length, not each pixel's sum, which for a
+    /// 640×480 image of 151 classes saves a pass over 46 M values. Values from anywhere else
+    /// go through [`ProbabilityImage::new`].
+    pub fn from_normalised(
+        width: u32,
+        height: u32,
+        classes: usize,
+        data: Vec<f32>,
+    ) -> Result<Self> {
+        let expected = width as usize * height as usize * classes;
+        if classes == 0 || data.len() != expected {
+            return Err(SemanticsError::Shape(format!(
+                "{width}x{height} pixels of {classes} classes need {expected} values, got {}",
+                data.len()
+            )));
+        }
+        Ok(Self {
+            width,
+            height,
+            classes,
+            data,
+        })
+    }
+
     /// Every pixel uniform over `classes`.
     pub fn uniform(width: u32, height: u32, classes: usize) -> Result<Self> {
         if classes == 0 {

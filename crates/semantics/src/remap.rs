@@ -6,6 +6,9 @@ use crate::error::{Result, SemanticsError};
 use crate::labels::LabelSet;
 use crate::probability::ProbabilityImage;
 
+/// ADE20K-150 → NYUv2-40 by name (see [`LabelMap::ade20k_to`]).
+const ADE20K_TO_NYU40_TSV: &str = include_str!("../data/ade20k_150_to_nyuv2_40.tsv");
+
 /// A table from the ids of one label set to the ids of another.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LabelMap {
@@ -63,6 +66,55 @@ impl LabelMap {
                 .collect(),
             target_classes: target.len(),
         }
+    }
+
+    /// ADE20K-150 → `target` (NYUv2 40, NYUv2 13 or SUN RGB-D 37, or any set with NYU-40's
+    /// names) by the documented name table `data/ade20k_150_to_nyuv2_40.tsv`: indoor classes to
+    /// their NYU-40 counterpart (`windowpane` → `window`, `countertop` and `kitchen island` →
+    /// `counter`, `rug` → `floor mat`, …), then on to 13 classes by NYU's own grouping; ADE20K
+    /// classes with no counterpart (sky, road, car, …) go to void.
+    pub fn ade20k_to(target: &LabelSet) -> Result<Self> {
+        let ade = LabelSet::ade20k_150();
+        let nyu40 = LabelSet::nyuv2_40();
+        let mut to_nyu40 = vec![0u16; ade.len()];
+        let path = std::path::Path::new("data/ade20k_150_to_nyuv2_40.tsv");
+        for (i, line) in ADE20K_TO_NYU40_TSV.lines().enumerate() {
+            if line.trim().is_empty() || line.starts_with('#') {
+                continue;
+            }
+            let err = |message: String| SemanticsError::Parse {
+                path: path.to_path_buf(),
+                line: i + 1,
+                message,
+            };
+            let (from, to) = line
+                .split_once('\t')
+                .ok_or_else(|| err("expected two tab-separated names".into()))?;
+            let a = ade
+                .id_of(from)
+                .ok_or_else(|| err(format!("{from:?} is not an ADE20K class")))?;
+            let n = nyu40
+                .id_of(to)
+                .ok_or_else(|| err(format!("{to:?} is not a NYUv2-40 class")))?;
+            to_nyu40[usize::from(a)] = n;
+        }
+        let fallback = target.void().unwrap_or(0);
+        let table = if target.name() == LabelSet::nyuv2_13().name() {
+            let m = Self::nyu40_to_nyu13();
+            to_nyu40.iter().map(|&n| m.map(n)).collect()
+        } else {
+            to_nyu40
+                .iter()
+                .map(|&n| {
+                    nyu40
+                        .class(n)
+                        .and_then(|c| target.id_of(&c.name))
+                        .filter(|_| n != 0)
+                        .unwrap_or(fallback)
+                })
+                .collect()
+        };
+        Self::new(table, target.len())
     }
 
     /// The target id of a source id (void for ids outside the table).
@@ -143,5 +195,48 @@ mod tests {
         let q = m.map_probabilities(&p).unwrap();
         assert_eq!(q.as_slice(), &[0.2, 0.8]);
         assert!(LabelMap::new(vec![3], 2).is_err());
+    }
+
+    /// ADE20K's kitchen classes land where a NYU or SUN RGB-D user looks for them; outdoor
+    /// classes go to void; every row of the table names real classes.
+    #[test]
+    fn ade20k_remaps_by_name() {
+        let ade = LabelSet::ade20k_150();
+        for target in [
+            LabelSet::nyuv2_40(),
+            LabelSet::nyuv2_13(),
+            LabelSet::sun_rgbd_37(),
+        ] {
+            let m = LabelMap::ade20k_to(&target).unwrap();
+            let to = |name: &str| {
+                target
+                    .class(m.map(ade.id_of(name).unwrap()))
+                    .unwrap()
+                    .name
+                    .clone()
+            };
+            assert_eq!(to("wall"), "wall");
+            assert_eq!(to("sky"), "void");
+            assert_eq!(m.map(0), 0);
+            if target.name() == "nyuv2_13" {
+                assert_eq!(to("countertop"), "furniture");
+                assert_eq!(to("windowpane"), "window");
+                assert_eq!(to("coffee table"), "table");
+                assert_eq!(to("monitor"), "tv");
+            } else {
+                assert_eq!(to("countertop"), "counter");
+                assert_eq!(to("kitchen island"), "counter");
+                assert_eq!(to("windowpane"), "window");
+                assert_eq!(to("rug"), "floor mat");
+                assert_eq!(to("swivel chair"), "chair");
+            }
+        }
+        let sun = LabelSet::sun_rgbd_37();
+        let m = LabelMap::ade20k_to(&sun).unwrap();
+        assert_eq!(
+            m.map(ade.id_of("plant").unwrap()),
+            0,
+            "otherprop is not a SUN RGB-D class"
+        );
     }
 }
