@@ -1,6 +1,11 @@
-//! A user's own segmentation model in the map: implement `Segmenter` and hand it to the
-//! pipeline. Here a toy model labels near pixels "table" and far ones "wall", on a short
-//! synthetic sequence: `cargo run --release --example custom_segmenter`.
+//! A user's own segmentation model in the map, two ways, on a short synthetic sequence:
+//!
+//! 1. implement `Segmenter` (here a toy model: near pixels "table", far ones "wall");
+//! 2. an ONNX model exported from PyTorch or TensorFlow, described by a model card
+//!    (`pvmap::onnx::OnnxSegmenter::from_card`; README "Bring your own model"). Without an
+//!    argument the shipped ADE20K model stands in, its 150 classes summed into SUN RGB-D's 37.
+//!
+//! `cargo run --release --example custom_segmenter [-- path/to/card.toml]`
 
 use anyhow::Result;
 use pvmap::core::{PinholeCamera, RgbdFrame, Sequence, SequenceOptions};
@@ -45,26 +50,46 @@ fn main() -> Result<()> {
     };
     pvmap::sim::synthesize(&config, &dir, &mut |_, _| {})?;
     let sequence = Sequence::open(&dir, &SequenceOptions::default())?;
-    let segmenter = NearFar {
+    let near_far = NearFar {
         labels: LabelSet::sun_rgbd_37(),
     };
-    let mut pipeline = Pipeline::new(
-        *sequence.camera(),
-        PipelineConfig::default(),
-        Box::new(segmenter),
-    )?;
+    map_with(&sequence, Box::new(near_far))?;
+
+    // An ONNX model: a card names the file, its input size and normalisation, and its labels.
+    let onnx = match std::env::args().nth(1) {
+        Some(card) => pvmap::onnx::OnnxSegmenter::from_card(card)?,
+        None => pvmap::models::shipped_ade20k()?
+            .with_input_size([257, 257])?
+            .with_remap(LabelSet::sun_rgbd_37())?,
+    };
+    map_with(&sequence, Box::new(onnx))
+}
+
+fn map_with(sequence: &Sequence, segmenter: Box<dyn Segmenter>) -> Result<()> {
+    let name = segmenter.name().to_string();
+    let mut pipeline = Pipeline::new(*sequence.camera(), PipelineConfig::default(), segmenter)?;
     for frame in sequence.frames() {
         pipeline.push(frame?)?;
     }
     let out = pipeline.finish()?;
     let voxels = out.map.voxels();
-    let tables = voxels
+    let mut counts = vec![0usize; out.labels.len()];
+    for v in &voxels {
+        counts[usize::from(v.label)] += 1;
+    }
+    let (top, n) = counts
         .iter()
-        .filter(|v| Some(v.label) == out.labels.id_of("table"))
-        .count();
+        .enumerate()
+        .max_by_key(|(_, &n)| n)
+        .unwrap_or((0, &0));
+    let top = out
+        .labels
+        .class(top as u16)
+        .map_or("?", |c| c.name.as_str());
     println!(
-        "{} voxels, {tables} labelled table by the custom model",
-        voxels.len()
+        "{name}: {} voxels over {} classes, most of them {top} ({n})",
+        voxels.len(),
+        out.labels.len()
     );
     Ok(())
 }

@@ -1,0 +1,107 @@
+//! The shipped ADE20K model through the `Segmenter` trait: its accuracy on real ADE20K images
+//! against the reference figures of the TFLite runtime, and a map over its 151 classes.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use pvmap::core::io::images::{read_labels, read_rgb};
+use pvmap::map::{MapConfig, SemanticVoxelMap};
+use pvmap::semantics::{ConfusionMatrix, LabelSet, Segmenter};
+
+/// On the three real ADE20K validation images the shipped model's pixel accuracy is the TFLite
+/// runtime's on the original model (0.72 / 0.84 / 0.60, `shared/models/README.md`) within 0.01.
+#[test]
+fn the_ade20k_model_scores_as_the_tflite_runtime_on_real_images() {
+    let Some(dir) = common::shared_data("labels/ade20k_val_3") else {
+        return;
+    };
+    let segmenter = pvmap::models::shipped_ade20k().unwrap();
+    let labels = segmenter.label_set().clone();
+    for (stem, reference) in [
+        ("ADE_val_00000001", 0.72),
+        ("ADE_val_00000002", 0.84),
+        ("ADE_val_00000003", 0.60),
+    ] {
+        let rgb = read_rgb(dir.join(format!("images/{stem}.jpg"))).unwrap();
+        let truth = read_labels(dir.join(format!("annotations/{stem}.png"))).unwrap();
+        let predicted = segmenter.labels(&rgb).unwrap();
+        let mut c = ConfusionMatrix::new(labels.len(), labels.void());
+        c.add_images(&truth, &predicted).unwrap();
+        let accuracy = c.pixel_accuracy().unwrap();
+        assert!(
+            (accuracy - reference).abs() <= 0.01 + 0.005,
+            "{stem}: pixel accuracy {accuracy:.3}, reference {reference}"
+        );
+    }
+}
+
+/// A real 7-Scenes keyframe segmented by the real model and fused at 151 classes: each voxel
+/// carries the label of the pixel it projects to (> 80 %), and TopK(4) holds as many bytes a
+/// voxel as at 38 classes.
+#[test]
+fn a_real_frame_maps_over_ade20k_classes() {
+    let Some(dir) = common::shared_data("rgbd/7scenes_redkitchen_300") else {
+        return;
+    };
+    let sequence =
+        pvmap::core::Sequence::open(&dir, &pvmap::core::SequenceOptions::default()).unwrap();
+    let frame = sequence.load_frame(0).unwrap();
+    let mut segmenter = pvmap::models::shipped_ade20k()
+        .unwrap()
+        .with_input_size([257, 257])
+        .unwrap();
+    let p = segmenter.segment(&frame, sequence.camera()).unwrap();
+    assert_eq!(p.classes(), 151);
+    let mut map = SemanticVoxelMap::new(MapConfig::default(), 151).unwrap();
+    let small = SemanticVoxelMap::new(MapConfig::default(), 38).unwrap();
+    assert_eq!(map.label_bytes_per_voxel(), small.label_bytes_per_voxel());
+    map.integrate(
+        0,
+        &pvmap::core::Se3::identity(),
+        &frame,
+        sequence.camera(),
+        &p,
+    )
+    .unwrap();
+    // Each voxel, projected back into the frame, carries the label the image has there
+    // (all but boundary voxels, whose pixels disagree among themselves).
+    let argmax = p.argmax();
+    let voxels = map.voxels();
+    assert!(voxels.len() > 1000, "{} voxels", voxels.len());
+    let (mut agree, mut seen) = (0usize, 0usize);
+    for v in &voxels {
+        let q = nalgebra::Point3::new(
+            f64::from(v.position.x),
+            f64::from(v.position.y),
+            f64::from(v.position.z),
+        );
+        let Some(px) = sequence.camera().project(&q) else {
+            continue;
+        };
+        let Some(&l) = argmax.get(px.x.round() as u32, px.y.round() as u32) else {
+            continue;
+        };
+        seen += 1;
+        agree += usize::from(l == v.label);
+    }
+    let share = agree as f64 / seen as f64;
+    assert!(
+        seen > voxels.len() / 2,
+        "{seen} of {} voxels project into the frame",
+        voxels.len()
+    );
+    assert!(
+        share > 0.8,
+        "{:.1} % of voxels carry their pixel's label",
+        100.0 * share
+    );
+    let classes: std::collections::BTreeSet<u16> = voxels.iter().map(|v| v.label).collect();
+    assert!(
+        classes.len() >= 3,
+        "a kitchen view of {} classes",
+        classes.len()
+    );
+    assert!(classes
+        .iter()
+        .all(|&c| usize::from(c) < LabelSet::ade20k_150().len()));
+}
