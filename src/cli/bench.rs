@@ -740,18 +740,21 @@ fn run_onnx(args: &OnnxArgs) -> Result<ExitCode> {
     if args.profile {
         let (_, steps) = segmenter.model().run_profiled(&input, [h, w])?;
         let mut by_kind: std::collections::BTreeMap<&str, (usize, f64)> = Default::default();
-        for (_, kind, _, ms) in &steps {
-            let e = by_kind.entry(kind).or_default();
+        for t in &steps {
+            let e = by_kind.entry(t.kind).or_default();
             e.0 += 1;
-            e.1 += ms;
+            e.1 += t.ms;
         }
         for (kind, (n, ms)) in &by_kind {
             eprintln!("{kind:>12}: {n:3} steps {ms:8.1} ms");
         }
         let mut slow = steps.clone();
-        slow.sort_by(|a, b| b.3.total_cmp(&a.3));
-        for (node, kind, shape, ms) in slow.iter().take(12) {
-            eprintln!("  {ms:7.1} ms {kind:>12} -> {shape:?} {node}");
+        slow.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+        for t in slow.iter().take(12) {
+            eprintln!(
+                "  {:7.1} ms {:>12} -> {:?} {}",
+                t.ms, t.kind, t.output_shape, t.node
+            );
         }
     }
     let out = serde_json::json!({

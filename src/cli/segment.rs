@@ -96,7 +96,10 @@ struct Item {
     depth: Option<DepthImage>,
 }
 
-fn items(args: &SegmentArgs) -> Result<Vec<Box<dyn FnOnce() -> Result<Item>>>> {
+/// Reads one input when called (images are read one at a time, not all up front).
+type Loader = Box<dyn FnOnce() -> Result<Item>>;
+
+fn items(args: &SegmentArgs) -> Result<Vec<Loader>> {
     if let [dir] = args.inputs.as_slice() {
         if dir.is_dir() {
             let sequence = super::sequence_args::SequenceArgs {
@@ -127,7 +130,7 @@ fn items(args: &SegmentArgs) -> Result<Vec<Box<dyn FnOnce() -> Result<Item>>>> {
                             rgb: frame.rgb,
                             depth: Some(frame.depth_m),
                         })
-                    }) as Box<dyn FnOnce() -> Result<Item>>
+                    }) as Loader
                 })
                 .collect());
         }
@@ -148,7 +151,7 @@ fn items(args: &SegmentArgs) -> Result<Vec<Box<dyn FnOnce() -> Result<Item>>>> {
                     rgb,
                     depth: None,
                 })
-            }) as Box<dyn FnOnce() -> Result<Item>>
+            }) as Loader
         })
         .collect())
 }

@@ -122,6 +122,19 @@ struct Plan {
     output_shape: [usize; 3],
 }
 
+/// One step of a profiled forward ([`OnnxModel::run_profiled`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepTime {
+    /// The node (or the first of the nodes folded into the step).
+    pub node: String,
+    /// The operator kind (`conv 1x1`, `depthwise`, `resize`, …).
+    pub kind: &'static str,
+    /// The output's `[h, w, c]`.
+    pub output_shape: [usize; 3],
+    /// Milliseconds.
+    pub ms: f64,
+}
+
 /// A model's output for one image: `h × w × c`, channel-last.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scores {
@@ -322,13 +335,8 @@ impl OnnxModel {
         self.run_timed(image, size, None)
     }
 
-    /// [`OnnxModel::run`], with the time of each step: `(node, operator kind, output shape
-    /// [h, w, c], milliseconds)` in order.
-    pub fn run_profiled(
-        &self,
-        image: &[f32],
-        size: [usize; 2],
-    ) -> Result<(Scores, Vec<(String, &'static str, [usize; 3], f64)>)> {
+    /// [`OnnxModel::run`], with the time of each step in order.
+    pub fn run_profiled(&self, image: &[f32], size: [usize; 2]) -> Result<(Scores, Vec<StepTime>)> {
         let mut times = Vec::new();
         let scores = self.run_timed(image, size, Some(&mut times))?;
         Ok((scores, times))
@@ -338,7 +346,7 @@ impl OnnxModel {
         &self,
         image: &[f32],
         size: [usize; 2],
-        mut times: Option<&mut Vec<(String, &'static str, [usize; 3], f64)>>,
+        mut times: Option<&mut Vec<StepTime>>,
     ) -> Result<Scores> {
         let plan = self.plan(size)?;
         let channels = self.input_channels.unwrap_or(3);
@@ -360,12 +368,12 @@ impl OnnxModel {
             let started = std::time::Instant::now();
             let out = self.execute(step, &mut slots, &plan.frees[i])?;
             if let Some(t) = times.as_deref_mut() {
-                t.push((
-                    step.node.clone(),
-                    step.op.kind(),
-                    step.output_shape,
-                    started.elapsed().as_secs_f64() * 1e3,
-                ));
+                t.push(StepTime {
+                    node: step.node.clone(),
+                    kind: step.op.kind(),
+                    output_shape: step.output_shape,
+                    ms: started.elapsed().as_secs_f64() * 1e3,
+                });
             }
             slots[step.output] = Some(out);
             for &s in &plan.frees[i] {
@@ -1195,14 +1203,7 @@ impl<'a> Planner<'a> {
             (Planned::Image { slot: sa, shape: a }, Planned::Image { slot: sb, shape: b }) => {
                 let per_channel =
                     |s: [usize; 3], other: [usize; 3]| s[0] == 1 && s[1] == 1 && s[2] == other[2];
-                if a == b {
-                    self.push(
-                        node,
-                        Op::BinaryImages { op, b_first: false },
-                        vec![(sa, a), (sb, b)],
-                        a,
-                    )
-                } else if per_channel(b, a) {
+                if a == b || per_channel(b, a) {
                     self.push(
                         node,
                         Op::BinaryImages { op, b_first: false },

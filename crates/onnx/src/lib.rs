@@ -32,5 +32,5 @@ mod tensor;
 
 pub use card::{ModelCard, ResolvedCard};
 pub use error::{OnnxError, Result};
-pub use graph::{OnnxModel, Scores, SUPPORTED_OPERATORS};
+pub use graph::{OnnxModel, Scores, StepTime, SUPPORTED_OPERATORS};
 pub use segmenter::OnnxSegmenter;

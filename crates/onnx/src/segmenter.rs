@@ -380,7 +380,7 @@ impl Segmenter for OnnxSegmenter {
         _camera: &PinholeCamera,
     ) -> pvmap_semantics::Result<ProbabilityImage> {
         let p = self.probabilities(&frame.rgb);
-        let p = match (&self.remap, p) {
+        match (&self.remap, p) {
             (Some((map, _)), Ok(p)) => map.map_probabilities(&p),
             (_, p) => p.map_err(|e| match e {
                 OnnxError::Semantics(s) => s,
@@ -389,8 +389,7 @@ impl Segmenter for OnnxSegmenter {
                     message: other.to_string(),
                 },
             }),
-        };
-        p
+        }
     }
 }
 

@@ -1,5 +1,6 @@
 //! pvmap's ONNX engine against onnxruntime on files PyTorch and the project's converter wrote
 //! (fixtures by `bench/make_onnx_fixture.py`, see `tests/data/SOURCES.md`).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
 
