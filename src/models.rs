@@ -28,12 +28,12 @@ pub fn shipped_pvnet() -> Result<PvNetSegmenter> {
     PvNetSegmenter::new(net, config, LabelSet::sun_rgbd_37(), device)
 }
 
-/// The ADE20K model's input size in `pvmap map` unless `--input-size` says otherwise: the
-/// card's 513×513 (the released size, what `pvmap segment` uses) costs the pipeline on the
-/// real 7-Scenes kitchen 14.9 frames/s against 22.9 at 321 (Intel Xeon 6/167, 2 cores), and on
-/// the three ADE20K images 321 scores about the same (pixel accuracy 0.84 / 0.81 / 0.60 against
-/// 0.72 / 0.84 / 0.61 at 513).
-pub const ADE20K_MAPPING_INPUT_SIZE: usize = 321;
+/// The ADE20K model's input size in `pvmap map` unless `--input-size` says otherwise. On the
+/// real 7-Scenes kitchen (300 frames, Intel Xeon 6/167, 2 cores) the pipeline runs at 18.3
+/// frames/s with the card's 513×513 (the released size, what `pvmap segment` uses), 23.9 at
+/// 385 and 26.0 at 321; on the three ADE20K images 385 scores as well as 513 (pixel accuracy
+/// 0.88 / 0.81 / 0.65 against 0.72 / 0.84 / 0.61).
+pub const ADE20K_MAPPING_INPUT_SIZE: usize = 385;
 
 /// The ADE20K model's card (TOML).
 pub const ADE20K_CARD: &str = include_str!("../models/ade20k/card.toml");

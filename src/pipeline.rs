@@ -364,6 +364,10 @@ pub struct PipelineStats {
     pub delayed: usize,
     /// Map re-anchorings.
     pub reanchors: usize,
+    /// Microseconds the worker spent in the segmenter (keyframes segmented so far).
+    pub segment_us: u64,
+    /// Microseconds the worker spent fusing keyframes into the map.
+    pub fuse_us: u64,
 }
 
 /// A keyframe of the result.
@@ -455,6 +459,9 @@ struct WorkerResult {
     keyframe: usize,
     /// What went wrong segmenting or fusing it, if anything.
     result: std::result::Result<(), String>,
+    /// Time in the segmenter and in fusion, microseconds.
+    segment_us: u64,
+    fuse_us: u64,
 }
 
 /// The worker's state returned when it finishes.
@@ -609,7 +616,9 @@ impl Pipeline {
                         } => {
                             // A keyframe the segmenter or the map cannot take is reported and
                             // skipped; the run and the map built so far go on.
+                            let (mut segment_us, mut fuse_us) = (0u64, 0u64);
                             let mut segment_and_fuse = || -> std::result::Result<(), String> {
+                                let started = std::time::Instant::now();
                                 let probabilities = segmenter
                                     .segment(&frame, &camera)
                                     .and_then(|p| {
@@ -621,26 +630,34 @@ impl Pipeline {
                                         Ok(p)
                                     })
                                     .map_err(|e| e.to_string())?;
+                                segment_us = started.elapsed().as_micros() as u64;
                                 if let Some(gt) = truth.as_mut().and_then(|t| t(&frame)) {
                                     confusion
                                         .get_or_insert_with(|| ConfusionMatrix::new(classes, void))
                                         .add_images(&gt, &probabilities.argmax())
                                         .map_err(|e| format!("ground-truth labels: {e}"))?;
                                 }
-                                map.integrate(
-                                    id as u64,
-                                    &world_from_camera,
-                                    &frame,
-                                    &camera,
-                                    &probabilities,
-                                )
-                                .map(|_| ())
-                                .map_err(|e| e.to_string())
+                                let started = std::time::Instant::now();
+                                let fused = map
+                                    .integrate(
+                                        id as u64,
+                                        &world_from_camera,
+                                        &frame,
+                                        &camera,
+                                        &probabilities,
+                                    )
+                                    .map(|_| ())
+                                    .map_err(|e| e.to_string());
+                                fuse_us = started.elapsed().as_micros() as u64;
+                                segmenter.recycle(probabilities);
+                                fused
                             };
                             let result = segment_and_fuse();
                             let _ = result_tx.send(WorkerResult {
                                 keyframe: id,
                                 result,
+                                segment_us,
+                                fuse_us,
                             });
                         }
                         Job::Reanchor(mut poses) => {
@@ -704,6 +721,8 @@ impl Pipeline {
             },
             segmented: before.segmented + self.stats.segmented,
             segmentation_failures: before.segmentation_failures + self.stats.segmentation_failures,
+            segment_us: before.segment_us + self.stats.segment_us,
+            fuse_us: before.fuse_us + self.stats.fuse_us,
             delayed: before.delayed + self.stats.delayed,
             reanchors: before.reanchors + self.stats.reanchors,
         }
@@ -980,7 +999,15 @@ impl Pipeline {
     }
 
     fn drain(&mut self, events: &mut Vec<Event>) {
-        while let Ok(WorkerResult { keyframe, result }) = self.results.try_recv() {
+        while let Ok(WorkerResult {
+            keyframe,
+            result,
+            segment_us,
+            fuse_us,
+        }) = self.results.try_recv()
+        {
+            self.stats.segment_us += segment_us;
+            self.stats.fuse_us += fuse_us;
             match result {
                 Ok(()) => {
                     self.stats.segmented += 1;

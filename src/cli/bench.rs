@@ -733,8 +733,11 @@ fn run_onnx(args: &OnnxArgs) -> Result<ExitCode> {
         segmenter.model().recycle(scores.data);
         Ok(())
     })?;
+    // As the pipeline does: each output handed back for the next frame.
+    let mut segmenter = segmenter;
     let segment = time(&mut || {
-        segmenter.probabilities(&rgb)?;
+        let p = segmenter.probabilities(&rgb)?;
+        pvmap::semantics::Segmenter::recycle(&mut segmenter, p);
         Ok(())
     })?;
     if args.profile {

@@ -43,7 +43,7 @@ pub struct MapArgs {
     #[arg(long, conflicts_with = "segmenter")]
     model: Option<PathBuf>,
     /// Input size ROWSxCOLUMNS (or N for NxN) for an ONNX segmenter, instead of its card's
-    /// (ade20k: any 8k+1; 321 by default in `pvmap map`, 513 as released is slower).
+    /// (ade20k: any 8k+1; 385 by default in `pvmap map`, 513 as released is slower).
     #[arg(long)]
     input_size: Option<String>,
     /// Map in another label set's classes (nyuv2_13, nyuv2_40, sunrgbd37): an ONNX
@@ -761,6 +761,8 @@ fn write_outputs(
             "failed_keyframes": output.segmentation_failures,
             "delayed_keyframes": s.delayed,
             "map_reanchors": s.reanchors,
+            "segment_ms_per_keyframe": s.segment_us as f64 / 1e3 / s.segmented.max(1) as f64,
+            "fuse_ms_per_keyframe": s.fuse_us as f64 / 1e3 / s.segmented.max(1) as f64,
             "scores_2d": seg_json,
             "confusion_png_classes": confusion_classes,
         },

@@ -615,7 +615,10 @@ pub(crate) fn binary(a: &mut [f32], b: &[f32], op: Binary, b_first: bool, activa
 #[inline(always)]
 fn exp_nonpositive(x: f32) -> f32 {
     let x = x.max(-87.0);
-    let k = (x * std::f32::consts::LOG2_E).round();
+    // Round to nearest by adding and subtracting 1.5 · 2^23 (plain float arithmetic, so it
+    // vectorises where `f32::round` would be a call).
+    const ROUND: f32 = 12_582_912.0;
+    let k = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
     let r = x - k * std::f32::consts::LN_2;
     let p = 1.0
         + r * (1.0
@@ -629,14 +632,29 @@ multiversion! {
     /// Softmax of each `c`-value pixel of a block; `false` where some pixel's scores were not
     /// all finite (its values are then NaN or infinite).
     fn softmax_block(block: &mut [f32], c: usize) -> bool {
+        // Max and sum over 16 lanes of partial results, so the compiler can vectorise the
+        // reductions (a single running `f32` would fix the order of additions).
+        const L: usize = 16;
         let mut finite = true;
         for px in block.chunks_exact_mut(c) {
-            let max = px.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0.0f32;
-            for v in px.iter_mut() {
-                *v = exp_nonpositive(*v - max);
-                sum += *v;
+            let mut lanes = [f32::NEG_INFINITY; L];
+            let mut chunks = px.chunks_exact(L);
+            for ch in &mut chunks {
+                for (m, &v) in lanes.iter_mut().zip(ch) {
+                    *m = m.max(v);
+                }
             }
+            let mut max = chunks.remainder().iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            max = lanes.iter().copied().fold(max, f32::max);
+            px.iter_mut().for_each(|v| *v = exp_nonpositive(*v - max));
+            let mut sums = [0.0f32; L];
+            let mut chunks = px.chunks_exact(L);
+            for ch in &mut chunks {
+                for (s, &v) in sums.iter_mut().zip(ch) {
+                    *s += v;
+                }
+            }
+            let sum = sums.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
             finite &= max.is_finite() && sum.is_finite();
             let inv = 1.0 / sum;
             px.iter_mut().for_each(|v| *v *= inv);

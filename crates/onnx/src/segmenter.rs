@@ -31,6 +31,8 @@ pub struct OnnxSegmenter {
     input_size: [usize; 2],
     /// Where the model's classes are summed into another set's.
     remap: Option<(LabelMap, LabelSet)>,
+    /// A frame-size output buffer handed back by [`Segmenter::recycle`].
+    spare: Arc<std::sync::Mutex<Option<Vec<f32>>>>,
 }
 
 impl OnnxSegmenter {
@@ -84,6 +86,7 @@ impl OnnxSegmenter {
             model: Arc::new(model),
             input_size,
             remap: None,
+            spare: Arc::default(),
         };
         if let Some(name) = segmenter.card.card.output.remap.clone() {
             let target = LabelSet::builtin_named(&name).ok_or_else(|| OnnxError::Card {
@@ -253,7 +256,9 @@ impl OnnxSegmenter {
                 let normalised = normalise(&mut s.data);
                 let ys = nearest_taps(s.height, h);
                 let xs = nearest_taps(s.width, w);
-                let mut out = vec![0.0f32; w * h * c];
+                // Every value is written below: a recycled buffer needs no clearing.
+                let spare = self.spare.lock().ok().and_then(|mut s| s.take());
+                let mut out = kernels::fit(spare.unwrap_or_default(), w * h * c);
                 out.par_chunks_mut(w * c).enumerate().for_each(|(y, row)| {
                     let line = &s.data[ys[y] * s.width * c..(ys[y] + 1) * s.width * c];
                     for (px, &x) in row.chunks_exact_mut(c).zip(&xs) {
@@ -372,6 +377,12 @@ impl Segmenter for OnnxSegmenter {
         self.remap
             .as_ref()
             .map_or(&self.card.labels, |(_, target)| target)
+    }
+
+    fn recycle(&mut self, probabilities: ProbabilityImage) {
+        if let Ok(mut spare) = self.spare.lock() {
+            *spare = Some(probabilities.into_vec());
+        }
     }
 
     fn segment(

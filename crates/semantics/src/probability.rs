@@ -106,6 +106,11 @@ impl ProbabilityImage {
         )))
     }
 
+    /// The values, to reuse their buffer (`H × W × C`, see the type's layout).
+    pub fn into_vec(self) -> Vec<f32> {
+        self.data
+    }
+
     /// Width in pixels.
     pub fn width(&self) -> u32 {
         self.width

@@ -21,6 +21,14 @@ pub trait Segmenter: Send {
 
     /// Class probabilities for every pixel of `frame`.
     fn segment(&mut self, frame: &RgbdFrame, camera: &PinholeCamera) -> Result<ProbabilityImage>;
+
+    /// Hands back an output of [`Segmenter::segment`] once the caller is done with it, so a
+    /// segmenter can reuse its buffer for the next frame (a 640×480 image of 151 classes is
+    /// 185 MB, whose fresh pages cost more to fault in than to fill). The pipeline calls it
+    /// after fusing each keyframe; the default drops the image.
+    fn recycle(&mut self, probabilities: ProbabilityImage) {
+        drop(probabilities);
+    }
 }
 
 /// Checks a segmenter's output against its contract, naming the segmenter on failure.
