@@ -610,22 +610,31 @@ pub(crate) fn binary(a: &mut [f32], b: &[f32], op: Binary, b_first: bool, activa
 
 /// `e^x` for `x ≤ 0` (softmax inputs after subtracting the maximum), branch-free so loops of
 /// it vectorise: `x = k ln 2 + r`, `|r| ≤ ln 2 / 2`, `e^r` by its degree-6 Taylor polynomial
-/// (relative error below 3e-7 there), times `2^k` built from the exponent bits. Below −87 it
+/// (truncation below 2e-7 there), times `2^k` built from the exponent bits. Below −87 it
 /// returns 0 (`e^-87 ≈ 1.6e-38`, where `f32` turns subnormal).
 #[inline(always)]
-fn exp_nonpositive(x: f32) -> f32 {
-    let x = x.max(-87.0);
+fn exp_nonpositive(x_in: f32) -> f32 {
+    let x = x_in.max(-87.0);
     // Round to nearest by adding and subtracting 1.5 · 2^23 (plain float arithmetic, so it
     // vectorises where `f32::round` would be a call).
     const ROUND: f32 = 12_582_912.0;
     let k = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
-    let r = x - k * std::f32::consts::LN_2;
+    // Cody–Waite: ln 2 in two parts, the first exact in few bits, so `k · LN2_HI` is exact
+    // and the reduction loses nothing for large `k`.
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
     let scale = f32::from_bits(((k as i32 + 127).max(0) as u32) << 23);
-    p * scale
+    // A select, not a branch: it compiles to a blend.
+    if x_in < -87.0 {
+        0.0
+    } else {
+        p * scale
+    }
 }
 
 multiversion! {
@@ -646,6 +655,10 @@ multiversion! {
             }
             let mut max = chunks.remainder().iter().copied().fold(f32::NEG_INFINITY, f32::max);
             max = lanes.iter().copied().fold(max, f32::max);
+            let mut bad = false;
+            for &v in px.iter() {
+                bad |= !v.is_finite();
+            }
             px.iter_mut().for_each(|v| *v = exp_nonpositive(*v - max));
             let mut sums = [0.0f32; L];
             let mut chunks = px.chunks_exact(L);
@@ -655,7 +668,9 @@ multiversion! {
                 }
             }
             let sum = sums.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
-            finite &= max.is_finite() && sum.is_finite();
+            // `f32::max` skips NaN and the exponential clamps it, so the scores were checked
+            // for NaN and infinities directly, above.
+            finite &= !bad && max.is_finite() && sum.is_finite();
             let inv = 1.0 / sum;
             px.iter_mut().for_each(|v| *v *= inv);
         }
