@@ -591,8 +591,8 @@ fn class_ious(confusion: &ConfusionMatrix, labels: &LabelSet) -> Value {
     Value::Object(out)
 }
 
-/// The fraction of the map's voxels whose most probable class is each class, largest first
-/// (classes of no voxel left out).
+/// The fraction of the map's voxels whose most probable class is each class, largest first,
+/// as `[{"class": name, "id": id, "fraction": f}, …]` (classes of no voxel left out).
 fn class_fractions(map: &SemanticVoxelMap, labels: &LabelSet) -> Value {
     let voxels = map.voxels();
     let mut counts = vec![0usize; labels.len().max(1)];
@@ -603,15 +603,18 @@ fn class_fractions(map: &SemanticVoxelMap, labels: &LabelSet) -> Value {
     }
     let total = voxels.len().max(1) as f64;
     let mut order: Vec<usize> = (0..counts.len()).filter(|&i| counts[i] > 0).collect();
-    order.sort_by(|&a, &b| counts[b].cmp(&counts[a]));
-    let mut out = serde_json::Map::new();
-    for i in order {
-        let name = labels
-            .class(i as u16)
-            .map_or_else(|| i.to_string(), |c| c.name.clone());
-        out.insert(name, json!(counts[i] as f64 / total));
-    }
-    Value::Object(out)
+    order.sort_by(|&a, &b| counts[b].cmp(&counts[a]).then(a.cmp(&b)));
+    Value::Array(
+        order
+            .into_iter()
+            .map(|i| {
+                let name = labels
+                    .class(i as u16)
+                    .map_or_else(|| i.to_string(), |c| c.name.clone());
+                json!({"class": name, "id": i, "fraction": counts[i] as f64 / total})
+            })
+            .collect(),
+    )
 }
 
 fn map_scores(map: &SemanticVoxelMap, gt_cloud: &Path, labels: &LabelSet) -> Value {
