@@ -105,3 +105,49 @@ fn a_real_frame_maps_over_ade20k_classes() {
         .iter()
         .all(|&c| usize::from(c) < LabelSet::ade20k_150().len()));
 }
+
+/// `pvmap segment` on a real ADE20K image with its annotation writes 16-bit labels of the
+/// image's size, pictures and scores (the pixel accuracy of the library test), and a missing
+/// image is an error naming it.
+#[test]
+fn pvmap_segment_writes_labels_pictures_and_scores() {
+    let Some(dir) = common::shared_data("labels/ade20k_val_3") else {
+        return;
+    };
+    let out = tempfile::tempdir().unwrap();
+    let image = dir.join("images/ADE_val_00000002.jpg");
+    let (ok, stdout, stderr) = common::pvmap(&[
+        "segment",
+        image.to_str().unwrap(),
+        "--gt",
+        dir.join("annotations").to_str().unwrap(),
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    assert!(ok, "{stdout}\n{stderr}");
+    let labels = read_labels(out.path().join("ADE_val_00000002.labels.png")).unwrap();
+    let rgb = read_rgb(&image).unwrap();
+    assert_eq!(labels.dimensions(), rgb.dimensions());
+    for picture in ["color", "overlay"] {
+        let p = read_rgb(out.path().join(format!("ADE_val_00000002.{picture}.png"))).unwrap();
+        assert_eq!(p.dimensions(), rgb.dimensions());
+    }
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("segment.json")).unwrap()).unwrap();
+    assert_eq!(json["label_set"], "ade20k_150");
+    assert_eq!(json["label_names"][4], "floor");
+    let accuracy = json["overall"]["pixel_accuracy"].as_f64().unwrap();
+    assert!(
+        (accuracy - 0.84).abs() <= 0.015,
+        "pixel accuracy {accuracy}"
+    );
+
+    let missing = out.path().join("nope.png");
+    let (ok, _, stderr) = common::pvmap(&[
+        "segment",
+        missing.to_str().unwrap(),
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    assert!(!ok && stderr.contains("nope.png"), "{stderr}");
+}
