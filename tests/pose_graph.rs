@@ -119,3 +119,37 @@ fn file_variants_and_errors() {
     .to_string();
     assert!(e.contains("neither declared nor reachable"), "{e}");
 }
+
+/// A synthetic graph written as g2o (information converted back to g2o's coordinates) reads
+/// back as the same graph: same poses, edges and cost, to rounding of the text.
+#[test]
+fn synthetic_graphs_write_as_g2o() {
+    use pvmap::slam::g2o::G2oGraph;
+    use pvmap::slam::synthetic::{sphere_graph, SphereGraphConfig};
+    let g = sphere_graph(&SphereGraphConfig {
+        nodes: 300,
+        nodes_per_ring: 30,
+        rotation_sigma_rad: 0.2,
+        ..SphereGraphConfig::default()
+    })
+    .graph;
+    let cost = g.cost();
+    let (poses, edges) = (g.poses.len(), g.edges.len());
+    let text = G2oGraph::from_pose_graph(g).to_g2o_string();
+    let back = parse_g2o(
+        &text,
+        std::path::Path::new("synthetic.g2o"),
+        InformationPolicy::Reject,
+    )
+    .unwrap();
+    assert_eq!(
+        (back.graph.poses.len(), back.graph.edges.len()),
+        (poses, edges)
+    );
+    let relative = (back.graph.cost() - cost).abs() / cost;
+    assert!(
+        relative < 1e-6,
+        "cost {cost} read back as {}",
+        back.graph.cost()
+    );
+}

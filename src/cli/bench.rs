@@ -111,6 +111,20 @@ pub struct PosegraphArgs {
     /// Start from the chordal initialisation instead of the file's poses.
     #[arg(long)]
     chordal: bool,
+    /// With --synthetic N (one size): write that sphere graph (its initial estimate the
+    /// chained noisy odometry) as a g2o file here instead of timing, e.g. to compare
+    /// initialisations on graphs with large rotation noise (`bench/compare_posegraph.py --init`).
+    #[arg(long, requires = "synthetic")]
+    write_synthetic: Option<std::path::PathBuf>,
+    /// Rotation noise of each synthetic measurement, radians (per component).
+    #[arg(long, default_value_t = 0.01)]
+    rotation_noise_rad: f64,
+    /// Translation noise of each synthetic measurement, metres (per component).
+    #[arg(long, default_value_t = 0.05)]
+    translation_noise_m: f64,
+    /// Seed of the synthetic noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
 }
 
 /// Arguments of `pvmap bench map`.
@@ -459,6 +473,28 @@ fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
     use pvmap::slam::g2o::{read_g2o, InformationPolicy};
     use pvmap::slam::SolverConfig;
     let Some(file) = &args.file else {
+        if let Some(out) = &args.write_synthetic {
+            use pvmap::slam::synthetic::{sphere_graph, SphereGraphConfig};
+            let [nodes] = args.synthetic.as_slice() else {
+                anyhow::bail!("--write-synthetic takes one --synthetic size");
+            };
+            let g = sphere_graph(&SphereGraphConfig {
+                nodes: *nodes,
+                translation_sigma_m: args.translation_noise_m,
+                rotation_sigma_rad: args.rotation_noise_rad,
+                seed: args.seed,
+                ..SphereGraphConfig::default()
+            });
+            pvmap::slam::g2o::G2oGraph::from_pose_graph(g.graph).write(out)?;
+            println!(
+                "wrote {} ({nodes} nodes, noise {} m / {} rad, seed {})",
+                out.display(),
+                args.translation_noise_m,
+                args.rotation_noise_rad,
+                args.seed
+            );
+            return Ok(ExitCode::SUCCESS);
+        }
         return run_posegraph_scaling(args);
     };
     let policy = if args.repair {
@@ -528,6 +564,9 @@ fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
         );
         let mut g = sphere_graph(&SphereGraphConfig {
             nodes,
+            translation_sigma_m: args.translation_noise_m,
+            rotation_sigma_rad: args.rotation_noise_rad,
+            seed: args.seed,
             ..SphereGraphConfig::default()
         })
         .graph;

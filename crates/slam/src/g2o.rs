@@ -222,6 +222,24 @@ fn tum(pose: &Se3) -> [f64; 7] {
 }
 
 impl G2oGraph {
+    /// A pose graph as a g2o file would hold it: vertex ids `0..n`, each edge's information
+    /// converted back to g2o's `[Δt; q_vec]` coordinates (`S⁻¹ Ω S⁻¹`, the inverse of what
+    /// reading does), so a synthetic graph can be written and read by other tools.
+    pub fn from_pose_graph(graph: PoseGraph) -> Self {
+        let s_inv = Matrix6::from_diagonal(&Vector6::new(1.0, 1.0, 1.0, 2.0, 2.0, 2.0));
+        let g2o_information = graph
+            .edges
+            .iter()
+            .map(|e| s_inv * e.information * s_inv)
+            .collect();
+        Self {
+            ids: (0..graph.poses.len() as i64).collect(),
+            graph,
+            g2o_information,
+            repaired: 0,
+        }
+    }
+
     /// The graph as g2o text (current poses, original measurements and information).
     pub fn to_g2o_string(&self) -> String {
         let mut out = String::new();
