@@ -12,6 +12,8 @@
    Exported by `torch.onnx.export` (TorchScript exporter), its input `tiny_seg_input.bin`
    (little-endian f32, 1 x 3 x 37 x 45) and onnxruntime's output `tiny_seg_output.bin`
    (1 x 7 x 37 x 45).
+   `tiny_seg_nhwc.onnx`: the same graph as TensorFlow exporters write it, NHWC input
+   [1, 37, 45, 3] opened by a Transpose to NCHW and closed by one back to NHWC output.
 2. `tests/data/onnx/ade20k_129_*`: the shipped ADE20K model run by onnxruntime at 129 x 129
    on `ade20k_129_input.png` (ADE_val_00000001 stretched to 129 x 129 by PIL's bilinear
    filter): the argmax labels (u8) and 997 sampled logits (index, value).
@@ -97,6 +99,31 @@ def main():
         ref = net(x).numpy()
     print("torch vs onnxruntime:", float(np.abs(ref - y).max()))
     write_f32(f"{OUT}/tiny_seg_input.bin", x.numpy())
+    # The NHWC variant: rename the graph's input and output, Transpose at both ends.
+    import onnx
+    from onnx import helper
+
+    m = onnx.load(path)
+    g = m.graph
+    for node in g.node:
+        node.input[:] = ["input_nchw" if i == "input" else i for i in node.input]
+        node.output[:] = ["scores_nchw" if o == "scores" else o for o in node.output]
+    g.node.insert(0, helper.make_node("Transpose", ["input"], ["input_nchw"], perm=[0, 3, 1, 2]))
+    g.node.append(helper.make_node("Transpose", ["scores_nchw"], ["scores"], perm=[0, 2, 3, 1]))
+    for v, shape in ((g.input[0], [1, "h", "w", 3]), (g.output[0], [1, "h", "w", 7])):
+        dims = v.type.tensor_type.shape.dim
+        for d, value in zip(dims, shape):
+            if isinstance(value, int):
+                d.ClearField("dim_param")
+                d.dim_value = value
+            else:
+                d.ClearField("dim_value")
+                d.dim_param = value
+    onnx.checker.check_model(m)
+    onnx.save(m, f"{OUT}/tiny_seg_nhwc.onnx")
+    s2 = ort.InferenceSession(f"{OUT}/tiny_seg_nhwc.onnx", providers=["CPUExecutionProvider"])
+    y2 = s2.run(None, {"input": x.numpy().transpose(0, 2, 3, 1).copy()})[0]
+    print("NHWC variant vs NCHW:", float(np.abs(y2.transpose(0, 3, 1, 2) - y).max()))
     write_f32(f"{OUT}/tiny_seg_output.bin", y)
     print(f"wrote {path} ({os.path.getsize(path)} bytes), output {y.shape}")
 

@@ -25,8 +25,9 @@
 //! remap = "nyuv2_13"       # optional: report these classes instead (summed by name)
 //! ```
 //!
-//! The engine reads the model's layout from the file (`[1, C, H, W]`); a card that names another
-//! layout, a size, channel count or class count the file contradicts is an error naming both.
+//! The engine reads the model's layout from the file (`[1, C, H, W]`, or `[1, H, W, C]` opened
+//! by a `Transpose`); a card that names another layout, a size, channel count or class count
+//! the file contradicts is an error naming both.
 
 use std::path::{Path, PathBuf};
 
@@ -69,8 +70,9 @@ pub enum Layout {
     /// `[1, C, H, W]` (PyTorch's, and what the engine runs).
     #[default]
     Nchw,
-    /// `[1, H, W, C]` (TensorFlow's): such files start with a `Transpose`, which the engine
-    /// does not run; export with NCHW input (`tf2onnx --inputs-as-nchw`).
+    /// `[1, H, W, C]` (TensorFlow's): the file opens with a `Transpose` to NCHW (as
+    /// `tf2onnx` writes), which the engine's channel-last images make a no-op; an NHWC output
+    /// likewise ends with a `Transpose` from NCHW.
     Nhwc,
 }
 
@@ -290,9 +292,6 @@ impl ModelCard {
         };
         if i.multiple_of == 0 {
             return Err(err("input.multiple_of must be at least 1".into()));
-        }
-        if card.input.layout == Layout::Nhwc || card.output.layout == Layout::Nhwc {
-            return Err(err("layout \"nhwc\": the engine runs NCHW models ([1, C, H, W]); export with NCHW input and output (PyTorch does; tf2onnx --inputs-as-nchw)".into()));
         }
         let name = card.model.name.clone().unwrap_or_else(|| {
             card.model

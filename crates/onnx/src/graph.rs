@@ -32,7 +32,7 @@ pub const SUPPORTED_OPERATORS: &str =
     "Conv (dense or depthwise, any stride, dilation and padding), \
 BatchNormalization, Relu, Clip, LeakyRelu, Sigmoid, HardSigmoid, HardSwish, Add, Sub, Mul, Div, \
 GlobalAveragePool, AveragePool, MaxPool, Resize and Upsample (linear, nearest), Concat, Identity, \
-Dropout; on constants also Shape, Slice, Gather, Unsqueeze, Squeeze, Cast, Constant, \
+Dropout, Transpose of an NHWC input or to an NHWC output; on constants also Shape, Slice, Gather, Unsqueeze, Squeeze, Cast, Constant, \
 DequantizeLinear, Floor, Ceil";
 
 /// A value during planning: a constant, or an image of known size.
@@ -167,6 +167,8 @@ pub struct OnnxModel {
     input_size: [Option<usize>; 2],
     output: String,
     producer: String,
+    /// Whether the input is NHWC (the graph opens with a Transpose to NCHW).
+    nhwc: bool,
     plans: Mutex<HashMap<[usize; 2], Arc<Plan>>>,
     /// Image buffers kept between forwards (see [`OnnxModel::recycle`]).
     pool: Mutex<Vec<Vec<f32>>>,
@@ -276,13 +278,22 @@ impl OnnxModel {
             )));
         }
         let dim = |i: usize| dims.get(i).copied().flatten();
+        // TensorFlow exports (tf2onnx) take NHWC and open with a Transpose to NCHW: the
+        // engine's images are channel-last already, so that Transpose is a no-op.
+        let nhwc = graph.node.iter().any(|n| {
+            n.op_type == "Transpose"
+                && n.input.first() == Some(&input.name)
+                && attr_ints(n, "perm").as_deref() == Some(&[0, 3, 1, 2][..])
+        });
+        let (c_axis, h_axis) = if nhwc { (3, 1) } else { (1, 2) };
         Ok(Self {
             path: path.to_path_buf(),
             nodes: graph.node,
             initializers,
             input: input.name.clone(),
-            input_channels: dim(1),
-            input_size: [dim(2), dim(3)],
+            input_channels: dim(c_axis),
+            input_size: [dim(h_axis), dim(h_axis + 1)],
+            nhwc,
             output: output.name.clone(),
             producer: if model.producer_version.is_empty() {
                 model.producer_name
@@ -317,6 +328,12 @@ impl OnnxModel {
     /// The input's `[height, width]`, each where the file fixes it.
     pub fn input_size(&self) -> [Option<usize>; 2] {
         self.input_size
+    }
+
+    /// Whether the model takes NHWC input (TensorFlow's layout, opened by a Transpose to
+    /// NCHW); else NCHW.
+    pub fn input_is_nhwc(&self) -> bool {
+        self.nhwc
     }
 
     /// The tool that wrote the file.
@@ -814,6 +831,31 @@ impl<'a> Planner<'a> {
             };
         }
         match op {
+            "Transpose" => {
+                let perm = attr_ints(node, "perm").unwrap_or_default();
+                let v = self.get(node, 0)?.clone();
+                let is_input = node.input.first() == Some(&self.model.input);
+                let is_output = node.output.first() == Some(&self.model.output);
+                match (&v, perm.as_slice()) {
+                    // NHWC input to NCHW, and NCHW to NHWC as the graph's output: the engine's
+                    // channel-last images are both.
+                    (Planned::Image { .. }, [0, 3, 1, 2]) if is_input => {}
+                    (Planned::Image { .. }, [0, 2, 3, 1]) if is_output => {}
+                    (Planned::Image { .. }, _) => {
+                        return Err(self.unsupported(
+                            node,
+                            format!("Transpose {perm:?} of an image (only NHWC input to NCHW, and NCHW to an NHWC graph output)"),
+                        ))
+                    }
+                    (Planned::Constant(c), _) if c.dims.len() <= 1 => {}
+                    (Planned::Constant(_), _) => {
+                        return Err(self.unsupported(node, "Transpose of a constant of more than one dimension"))
+                    }
+                }
+                let out = self.output(node)?;
+                self.values.insert(out, v);
+                Ok(())
+            }
             "Identity" | "Dropout" => {
                 let v = self.get(node, 0)?.clone();
                 let out = self.output(node)?;

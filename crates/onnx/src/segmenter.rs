@@ -49,6 +49,16 @@ impl OnnxSegmenter {
             path: card.path.clone(),
             message: format!("{message} (model {})", model.path().display()),
         };
+        let card_nhwc = card.card.input.layout == crate::card::Layout::Nhwc;
+        if card_nhwc != model.input_is_nhwc() {
+            let name = |nhwc: bool| if nhwc { "nhwc" } else { "nchw" };
+            return Err(disagree(format!(
+                "the card's input.layout is {:?} but the model's input {:?} is {}",
+                name(card_nhwc),
+                model.input_name(),
+                name(model.input_is_nhwc()).to_uppercase()
+            )));
+        }
         if let Some(c) = model.input_channels() {
             if c != 3 {
                 return Err(disagree(format!(

@@ -190,3 +190,44 @@ fn bad_files_are_refused_by_name() {
     let err = m.run(&[0.0; 10], [37, 45]).unwrap_err().to_string();
     assert!(err.contains("needs"), "{err}");
 }
+
+/// The TensorFlow-style export (NHWC input opened by a Transpose, NHWC output) runs and gives
+/// the NCHW model's scores; its card must say `layout = "nhwc"`, and one that says otherwise is
+/// refused naming both.
+#[test]
+fn an_nhwc_export_runs_and_its_card_must_say_so() {
+    let (h, w) = (37, 45);
+    let input = to_hwc(&read_f32(&data("tiny_seg_input.bin")), 3, h, w);
+    let expected = to_hwc(&read_f32(&data("tiny_seg_output.bin")), 7, h, w);
+    let model = OnnxModel::read(data("tiny_seg_nhwc.onnx")).unwrap();
+    assert!(model.input_is_nhwc());
+    assert_eq!(model.input_channels(), Some(3));
+    let got = model.run(&input, [h, w]).unwrap();
+    let worst = got
+        .data
+        .iter()
+        .zip(&expected)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "largest difference {worst}");
+
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(data("tiny_seg_nhwc.onnx"), dir.path().join("m.onnx")).unwrap();
+    let tsv: String = (0..7)
+        .map(|i| format!("{i}\tclass{i}\t{i}\t0\t0\n"))
+        .collect();
+    std::fs::write(dir.path().join("seven.tsv"), tsv).unwrap();
+    let card = dir.path().join("card.toml");
+    let text = |layout: &str| {
+        format!("[model]\nfile = \"m.onnx\"\n[input]\nlayout = \"{layout}\"\nsize = [37, 45]\n[output]\nlabels = \"seven.tsv\"\n")
+    };
+    std::fs::write(&card, text("nchw")).unwrap();
+    let err = OnnxSegmenter::from_card(&card).unwrap_err().to_string();
+    assert!(
+        err.contains("nchw") && err.contains("NHWC") && err.contains("card.toml"),
+        "{err}"
+    );
+    std::fs::write(&card, text("nhwc")).unwrap();
+    let seg = OnnxSegmenter::from_card(&card).unwrap();
+    assert_eq!(seg.label_set().len(), 7);
+}
