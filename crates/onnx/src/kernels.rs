@@ -14,70 +14,7 @@ use rayon::prelude::*;
 /// 513×513 (`pvmap bench onnx`), 1024 beat 128–512 and 2048 by 4–10 %.
 const BLOCK_PIXELS: usize = 1024;
 
-/// The instruction sets the engine's own loops are compiled for (the release build targets
-/// baseline x86-64, whose SSE2 the compiler would otherwise be limited to).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Isa {
-    Portable,
-    #[cfg(target_arch = "x86_64")]
-    Avx2Fma,
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-}
-
-/// The best [`Isa`] this CPU reports, detected once.
-pub(crate) fn isa() -> Isa {
-    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
-    *ISA.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let avx2 = std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma");
-            if avx2
-                && std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512vl")
-            {
-                return Isa::Avx512;
-            }
-            if avx2 {
-                return Isa::Avx2Fma;
-            }
-        }
-        Isa::Portable
-    })
-}
-
-/// Compiles a loop body three times (AVX-512, AVX2 + FMA, portable) and runs the copy the CPU
-/// supports ([`isa`]). The body is plain Rust the compiler vectorises; only the instruction set
-/// differs, so every copy computes the same values up to FMA rounding.
-macro_rules! multiversion {
-    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        multiversion! { $(#[$meta])* fn $name($($arg: $ty),*) -> () $body }
-    };
-    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
-        $(#[$meta])*
-        #[allow(unsafe_code)]
-        fn $name($($arg: $ty),*) -> $ret {
-            #[inline(always)]
-            fn portable($($arg: $ty),*) -> $ret $body
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-            fn avx512($($arg: $ty),*) -> $ret { portable($($arg),*) }
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2,fma")]
-            fn avx2($($arg: $ty),*) -> $ret { portable($($arg),*) }
-            match isa() {
-                // SAFETY: `isa()` returns these only where `is_x86_feature_detected!` reported
-                // every feature the copy is compiled with.
-                #[cfg(target_arch = "x86_64")]
-                Isa::Avx512 => unsafe { avx512($($arg),*) },
-                #[cfg(target_arch = "x86_64")]
-                Isa::Avx2Fma => unsafe { avx2($($arg),*) },
-                Isa::Portable => portable($($arg),*),
-            }
-        }
-    };
-}
+use pvmap_core::multiversion;
 
 /// An activation applied in place after an operator.
 #[derive(Debug, Clone, Copy, PartialEq)]
