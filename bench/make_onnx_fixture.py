@@ -14,6 +14,9 @@
    (1 x 7 x 37 x 45).
    `tiny_seg_nhwc.onnx`: the same graph as TensorFlow exporters write it, NHWC input
    [1, 37, 45, 3] opened by a Transpose to NCHW and closed by one back to NHWC output.
+   `tiny_upsample.onnx` (+ `_input.bin`, `_output.bin`): an FCN/U-Net-style decoder with
+   transposed convolutions (k 4 s 2 p 1; k 3 s 2 p 1 output padding 1, dilation 1) and a
+   softmax over channels, 1 x 4 x 9 x 11 in, 1 x 5 x 36 x 44 out.
 2. `tests/data/onnx/ade20k_129_*`: the shipped ADE20K model run by onnxruntime at 129 x 129
    on `ade20k_129_input.png` (ADE_val_00000001 stretched to 129 x 129 by PIL's bilinear
    filter): the argmax labels (u8) and 997 sampled logits (index, value).
@@ -66,6 +69,18 @@ class TinySeg(nn.Module):
         y = self.head(torch.cat([d, a], 1))
         y = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=True)
         return torch.sigmoid(y) + self.skip(x)
+
+
+class TinyUpsample(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.up1 = nn.ConvTranspose2d(4, 6, 4, 2, 1)
+        self.bn = nn.BatchNorm2d(6)
+        self.up2 = nn.ConvTranspose2d(6, 5, 3, 2, 1, output_padding=1, bias=False)
+
+    def forward(self, x):
+        y = F.relu(self.bn(self.up1(x)))
+        return torch.softmax(self.up2(y), dim=1)
 
 
 def write_f32(path, a):
@@ -126,6 +141,22 @@ def main():
     print("NHWC variant vs NCHW:", float(np.abs(y2.transpose(0, 3, 1, 2) - y).max()))
     write_f32(f"{OUT}/tiny_seg_output.bin", y)
     print(f"wrote {path} ({os.path.getsize(path)} bytes), output {y.shape}")
+
+    # Transposed convolutions and a softmax.
+    torch.manual_seed(3)
+    up = TinyUpsample().eval()
+    with torch.no_grad():
+        up.bn.running_mean.uniform_(-0.3, 0.3)
+        up.bn.running_var.uniform_(0.5, 1.5)
+    xu = torch.randn(1, 4, 9, 11, generator=torch.Generator().manual_seed(4))
+    upath = f"{OUT}/tiny_upsample.onnx"
+    torch.onnx.export(up, (xu,), upath, input_names=["input"], output_names=["probabilities"],
+                      opset_version=13, dynamo=False)
+    yu = ort.InferenceSession(upath, providers=["CPUExecutionProvider"]).run(None, {"input": xu.numpy()})[0]
+    with torch.no_grad():
+        print("upsample torch vs onnxruntime:", float(np.abs(up(xu).numpy() - yu).max()), yu.shape)
+    write_f32(f"{OUT}/tiny_upsample_input.bin", xu.numpy())
+    write_f32(f"{OUT}/tiny_upsample_output.bin", yu)
 
     # The shipped model at 129 x 129 on a pattern.
     sess = ort.InferenceSession("models/ade20k/deeplabv3_mnv2_ade20k.onnx", providers=["CPUExecutionProvider"])

@@ -22,7 +22,7 @@ use prost::Message;
 use crate::error::{OnnxError, Result};
 use crate::kernels::{
     self, Activation, Binary, Coordinates, DenseWeights, DepthwiseWeights, Interpolation,
-    NearestMode, PoolKind, Window,
+    NearestMode, PoolKind, TransposedWeights, Window,
 };
 use crate::proto::{AttributeProto, ModelProto, NodeProto};
 use crate::tensor::{self, Constant, Values};
@@ -31,6 +31,7 @@ use crate::tensor::{self, Constant, Values};
 pub const SUPPORTED_OPERATORS: &str =
     "Conv (dense or depthwise, any stride, dilation and padding), \
 BatchNormalization, Relu, Clip, LeakyRelu, Sigmoid, HardSigmoid, HardSwish, Add, Sub, Mul, Div, \
+ConvTranspose (no groups, explicit pads), Softmax over channels, \
 GlobalAveragePool, AveragePool, MaxPool, Resize and Upsample (linear, nearest), Concat, Identity, \
 Dropout, Transpose of an NHWC input or to an NHWC output; on constants also Shape, Slice, Gather, Unsqueeze, Squeeze, Cast, Constant, \
 DequantizeLinear, Floor, Ceil";
@@ -57,6 +58,11 @@ enum Op {
         window: Window,
         weights: DepthwiseWeights,
     },
+    Transposed {
+        weights: TransposedWeights,
+    },
+    /// Softmax over each pixel's channels.
+    Softmax,
     /// `image ∘ constant` (`b_first`: `constant ∘ image`); the constant is as large as the
     /// image, one per channel, or one value.
     BinaryConstant {
@@ -88,6 +94,8 @@ impl Op {
             Self::Dense { window, .. } if window.kernel == [1, 1] => "conv 1x1",
             Self::Dense { .. } => "conv",
             Self::Depthwise { .. } => "depthwise",
+            Self::Transposed { .. } => "conv transpose",
+            Self::Softmax => "softmax",
             Self::BinaryConstant { .. } | Self::BinaryImages { .. } => "elementwise",
             Self::Activation => "activation",
             Self::GlobalAverage => "global pool",
@@ -169,6 +177,8 @@ pub struct OnnxModel {
     producer: String,
     /// Whether the input is NHWC (the graph opens with a Transpose to NCHW).
     nhwc: bool,
+    /// The default domain's operator-set version.
+    opset: i64,
     plans: Mutex<HashMap<[usize; 2], Arc<Plan>>>,
     /// Image buffers kept between forwards (see [`OnnxModel::recycle`]).
     pool: Mutex<Vec<Vec<f32>>>,
@@ -294,6 +304,13 @@ impl OnnxModel {
             input_channels: dim(c_axis),
             input_size: [dim(h_axis), dim(h_axis + 1)],
             nhwc,
+            opset: model
+                .opset_import
+                .iter()
+                .filter(|s| s.domain.is_empty() || s.domain == "ai.onnx")
+                .map(|s| s.version)
+                .max()
+                .unwrap_or(1),
             output: output.name.clone(),
             producer: if model.producer_version.is_empty() {
                 model.producer_name
@@ -485,6 +502,25 @@ impl OnnxModel {
             }
             Op::Depthwise { window, weights } => {
                 kernels::conv_depthwise(borrow(0)?, window, weights, step.activation, out)
+            }
+            Op::Transposed { weights } => {
+                let [h, w, _] = step.input_shapes[0];
+                let [oh, ow, _] = step.output_shape;
+                kernels::conv_transpose(borrow(0)?, [h, w], [oh, ow], weights, step.activation, out)
+            }
+            Op::Softmax => {
+                self.recycle(out);
+                let mut a = owned(slots)?;
+                let c = step.output_shape[2];
+                if !kernels::softmax_pixels(&mut a, c) {
+                    return Err(OnnxError::Graph {
+                        path: self.path.clone(),
+                        node: step.node.clone(),
+                        message: "Softmax of non-finite scores (NaN or infinite)".into(),
+                    });
+                }
+                step.activation.apply_slice(&mut a);
+                a
             }
             Op::GlobalAverage => {
                 let mut v = kernels::global_average(borrow(0)?, step.input_shapes[0][2]);
@@ -1101,6 +1137,22 @@ impl<'a> Planner<'a> {
             "Concat" => self.concat(node),
             "Add" | "Sub" | "Mul" | "Div" => self.binary(node),
             "Conv" => self.conv(node),
+            "ConvTranspose" => self.conv_transpose(node),
+            "Softmax" => {
+                let (slot, shape) = self.image(node, 0)?;
+                let opset_13 = self.model.opset >= 13;
+                let axis = attr_i(node, "axis", if opset_13 { -1 } else { 1 });
+                // On an NCHW image, axis 1 (or -3) is the channels; before opset 13 axis 1
+                // flattened C·H·W, which only equals a per-pixel softmax for 1×1 images.
+                let channels = matches!(axis, 1 | -3) && (opset_13 || shape[0] * shape[1] == 1);
+                if !channels {
+                    return Err(self.unsupported(
+                        node,
+                        format!("Softmax along axis {axis}; only over channels (axis 1)"),
+                    ));
+                }
+                self.push(node, Op::Softmax, vec![(slot, shape)], shape)
+            }
             "BatchNormalization" => self.batch_norm(node),
             "GlobalAveragePool" => {
                 let (slot, [_, _, c]) = self.image(node, 0)?;
@@ -1473,6 +1525,106 @@ impl<'a> Planner<'a> {
         self.push(node, op, vec![(slot, [h, w, cin])], [oh, ow, cout])
     }
 
+    fn conv_transpose(&mut self, node: &NodeProto) -> Result<()> {
+        let (slot, [h, w, cin]) = self.image(node, 0)?;
+        let weight = self.constant(node, 1, "weight")?;
+        let &[wcin, cout, kh, kw] = weight.dims.as_slice() else {
+            return Err(self.unsupported(
+                node,
+                format!(
+                    "weights of shape {:?}; 2-D ones ([in, out, kh, kw]) only",
+                    weight.dims
+                ),
+            ));
+        };
+        if attr_i(node, "group", 1) != 1 {
+            return Err(self.unsupported(node, "grouped transposed convolutions"));
+        }
+        if wcin != cin {
+            return Err(self.err(
+                node,
+                format!("weights for {wcin} input channels on an image of {cin}"),
+            ));
+        }
+        let bias = match self.optional(node, 2) {
+            Some(Planned::Constant(b)) => b.floats(),
+            Some(Planned::Image { .. }) => {
+                return Err(self.unsupported(node, "a bias computed from the image"))
+            }
+            None => vec![0.0; cout],
+        };
+        if bias.len() != cout {
+            return Err(self.err(
+                node,
+                format!("a bias of {} values for {cout} output channels", bias.len()),
+            ));
+        }
+        let two = |name: &str, default: usize| -> Result<[usize; 2]> {
+            match attr_ints(node, name) {
+                None => Ok([default; 2]),
+                Some(v) if v.len() == 2 && v.iter().all(|&x| x >= 0) => {
+                    Ok([v[0] as usize, v[1] as usize])
+                }
+                Some(v) => Err(self.unsupported(node, format!("{name} {v:?}"))),
+            }
+        };
+        let stride = two("strides", 1)?;
+        let dilation = two("dilations", 1)?;
+        let extra = two("output_padding", 0)?;
+        if stride.contains(&0) || dilation.contains(&0) {
+            return Err(self.unsupported(node, "zero strides or dilations"));
+        }
+        match attr_s(node, "auto_pad").as_deref() {
+            None | Some("NOTSET") | Some("VALID") => {}
+            Some(other) => {
+                return Err(self.unsupported(node, format!("auto_pad {other} (explicit pads only)")))
+            }
+        }
+        if attr(node, "output_shape").is_some() {
+            return Err(self.unsupported(node, "output_shape (give pads and output_padding)"));
+        }
+        let p = attr_ints(node, "pads").unwrap_or_else(|| vec![0; 4]);
+        if p.len() != 4 || p.iter().any(|&x| x < 0) {
+            return Err(self.unsupported(node, format!("pads {p:?}")));
+        }
+        let mut output = [0usize; 2];
+        for (a, (&n, &k)) in [h, w].iter().zip(&[kh, kw]).enumerate() {
+            let full = stride[a] * (n - 1) + extra[a] + (k - 1) * dilation[a] + 1;
+            let cut = p[a] as usize + p[a + 2] as usize;
+            if full <= cut {
+                return Err(self.err(node, format!("pads {p:?} remove the whole output")));
+            }
+            output[a] = full - cut;
+        }
+        let wv = weight.floats();
+        let taps = kh * kw;
+        // [cin, cout, kh, kw] → rows ci, columns (ky, kx, co).
+        let mut matrix = vec![0.0; cin * taps * cout];
+        for ci in 0..cin {
+            for co in 0..cout {
+                for t in 0..taps {
+                    matrix[ci * taps * cout + t * cout + co] = wv[(ci * cout + co) * taps + t];
+                }
+            }
+        }
+        let weights = TransposedWeights {
+            cin,
+            cout,
+            kernel: [kh, kw],
+            stride,
+            dilation,
+            pad_begin: [p[0] as usize, p[1] as usize],
+            matrix,
+            bias,
+        };
+        self.push(
+            node,
+            Op::Transposed { weights },
+            vec![(slot, [h, w, cin])],
+            [output[0], output[1], cout],
+        )
+    }
+
     fn batch_norm(&mut self, node: &NodeProto) -> Result<()> {
         let (slot, shape) = self.image(node, 0)?;
         let get = |i: usize, what: &str| -> Result<Vec<f32>> {
@@ -1513,6 +1665,13 @@ impl<'a> Planner<'a> {
                 }
                 Op::Depthwise { weights, .. } => {
                     for (i, v) in weights.taps.iter_mut().enumerate() {
+                        *v = (f64::from(*v) * scale[i % c]) as f32;
+                    }
+                    Some(&mut weights.bias)
+                }
+                Op::Transposed { weights } => {
+                    // Columns are (ky, kx, co): the output channel is the column mod c.
+                    for (i, v) in weights.matrix.iter_mut().enumerate() {
                         *v = (f64::from(*v) * scale[i % c]) as f32;
                     }
                     Some(&mut weights.bias)

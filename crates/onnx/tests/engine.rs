@@ -169,7 +169,7 @@ fn bad_files_are_refused_by_name() {
         <pvmap_onnx::proto::ModelProto as prost::Message>::decode(bytes.as_slice()).unwrap();
     let graph = model.graph.as_mut().unwrap();
     let conv = graph.node.iter_mut().find(|n| n.op_type == "Conv").unwrap();
-    conv.op_type = "ConvTranspose".into();
+    conv.op_type = "GridSample".into();
     let name = if conv.name.is_empty() {
         conv.output[0].clone()
     } else {
@@ -182,7 +182,7 @@ fn bad_files_are_refused_by_name() {
         .unwrap_err()
         .to_string();
     assert!(
-        err.contains("edited.onnx") && err.contains("ConvTranspose") && err.contains(&name),
+        err.contains("edited.onnx") && err.contains("GridSample") && err.contains(&name),
         "{err}"
     );
     // Input of the wrong size.
@@ -230,4 +230,22 @@ fn an_nhwc_export_runs_and_its_card_must_say_so() {
     std::fs::write(&card, text("nhwc")).unwrap();
     let seg = OnnxSegmenter::from_card(&card).unwrap();
     assert_eq!(seg.label_set().len(), 7);
+}
+
+/// An FCN/U-Net-style decoder: transposed convolutions (with a batch norm folded into one, and
+/// output padding) and a softmax over channels give onnxruntime's probabilities within 1e-5.
+#[test]
+fn transposed_convolutions_and_softmax_match_onnxruntime() {
+    let model = OnnxModel::read(data("tiny_upsample.onnx")).unwrap();
+    let input = to_hwc(&read_f32(&data("tiny_upsample_input.bin")), 4, 9, 11);
+    let expected = to_hwc(&read_f32(&data("tiny_upsample_output.bin")), 5, 36, 44);
+    assert_eq!(model.output_shape([9, 11]).unwrap(), [36, 44, 5]);
+    let got = model.run(&input, [9, 11]).unwrap();
+    let worst = got
+        .data
+        .iter()
+        .zip(&expected)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "largest difference from onnxruntime {worst}");
 }
