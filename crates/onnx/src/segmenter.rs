@@ -405,10 +405,7 @@ impl Segmenter for OnnxSegmenter {
             (Some((map, _)), Ok(p)) => map.map_probabilities(&p),
             (_, p) => p.map_err(|e| match e {
                 OnnxError::Semantics(s) => s,
-                other => SemanticsError::Segmenter {
-                    name: self.card.name.clone(),
-                    message: other.to_string(),
-                },
+                other => SemanticsError::model(self.card.name.clone(), other),
             }),
         }
     }

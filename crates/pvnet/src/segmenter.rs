@@ -106,10 +106,7 @@ impl Segmenter for PvNetSegmenter {
         frame: &RgbdFrame,
         camera: &PinholeCamera,
     ) -> pvmap_semantics::Result<ProbabilityImage> {
-        let fail = |e: PvNetError| SemanticsError::Segmenter {
-            name: "pvnet".into(),
-            message: e.to_string(),
-        };
+        let fail = |e: PvNetError| SemanticsError::model("pvnet", e);
         let (w0, h0) = (frame.width() as usize, frame.height() as usize);
         // Softmax at the network's resolution, then bilinear upsampling of the probabilities
         // on the CPU straight into the pixel-major layout (a convex combination of

@@ -36,4 +36,36 @@ pub enum SemanticsError {
         /// What went wrong.
         message: String,
     },
+    /// A segmentation model's own error, kept whole (`source()` gives it back), so a
+    /// [`Segmenter`](crate::Segmenter) wrapping a model can pass its errors on with
+    /// [`SemanticsError::model`] instead of turning them into strings.
+    #[error("segmenter {name} failed: {source}")]
+    Model {
+        /// The segmenter's name.
+        name: String,
+        /// The model's error.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync + 'static>,
+    },
+}
+
+impl SemanticsError {
+    /// A model's error under a segmenter's name.
+    ///
+    /// ```
+    /// use pvmap_semantics::SemanticsError;
+    /// let io = std::io::Error::new(std::io::ErrorKind::NotFound, "weights.bin");
+    /// let e = SemanticsError::model("mine", io);
+    /// assert!(std::error::Error::source(&e).is_some());
+    /// assert_eq!(e.to_string(), "segmenter mine failed: weights.bin");
+    /// ```
+    pub fn model(
+        name: impl Into<String>,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Self {
+        Self::Model {
+            name: name.into(),
+            source: Box::new(source),
+        }
+    }
 }
