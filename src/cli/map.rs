@@ -247,6 +247,8 @@ struct RunLog {
     skipped: Vec<String>,
     lost: LostRuns,
     notes: Vec<String>,
+    /// Time of each stage (report.json `timing`).
+    timing: Value,
 }
 
 /// Runs of consecutive lost frames, each with the first frame's reason, for the report.
@@ -425,12 +427,18 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     // Frames are decoded on a second thread, a few ahead.
     let (tx, rx) = std::sync::mpsc::sync_channel(8);
     let loader_sequence = sequence.clone();
+    // The loader returns the seconds it spent reading and decoding.
     let loader = std::thread::spawn(move || {
+        let mut load_s = 0.0;
         for i in first_frame..loader_sequence.len() {
-            if tx.send((i, loader_sequence.load_frame(i))).is_err() {
+            let started = Instant::now();
+            let frame = loader_sequence.load_frame(i);
+            load_s += started.elapsed().as_secs_f64();
+            if tx.send((i, frame)).is_err() {
                 break;
             }
         }
+        load_s
     });
     let progress = indicatif::ProgressBar::new(sequence.len() as u64);
     progress.set_style(
@@ -440,6 +448,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     progress.set_position(first_frame as u64);
     let start = Instant::now();
     let mut pushed_since_checkpoint = 0usize;
+    let mut push_s = 0.0;
     for (i, frame) in rx {
         if interrupted.load(Ordering::SeqCst) {
             notes.push(format!(
@@ -448,7 +457,12 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
             break;
         }
         match frame {
-            Ok(frame) => match pipeline.push(frame) {
+            Ok(frame) => match {
+                let started = Instant::now();
+                let pushed = pipeline.push(frame);
+                push_s += started.elapsed().as_secs_f64();
+                pushed
+            } {
                 Ok(events) => {
                     let mut tracked = false;
                     for event in events {
@@ -491,10 +505,23 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
             s.slam.keyframes, s.slam.loop_closures, s.slam.lost
         ));
     }
-    let _ = loader.join();
+    let load_s = loader.join().unwrap_or(f64::NAN);
     progress.finish_and_clear();
+    let finishing = Instant::now();
     let output = pipeline.finish()?;
+    let finish_s = finishing.elapsed().as_secs_f64();
     let wall_s = start.elapsed().as_secs_f64();
+    let s = output.stats;
+    let frames = s.slam.frames.max(1) as f64;
+    let timing = json!({
+        "wall_s": wall_s,
+        "load_ms_per_frame": load_s * 1e3 / frames,
+        "push_ms_per_frame": push_s * 1e3 / frames,
+        "finish_s": finish_s,
+        "segment_ms_per_keyframe": s.segment_us as f64 / 1e3 / s.segmented.max(1) as f64,
+        "fuse_ms_per_keyframe": s.fuse_us as f64 / 1e3 / s.segmented.max(1) as f64,
+        "note": "load runs on its own thread and the segmenter and fusion on the worker, beside push (tracking and queueing keyframes); finish drains the worker and re-anchors the map",
+    });
     for s in &skipped {
         eprintln!("skipped {s}");
     }
@@ -508,6 +535,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
             skipped,
             lost,
             notes,
+            timing,
         },
     )?;
     println!("{}", serde_json::to_string_pretty(&report["summary"])?);
@@ -777,6 +805,7 @@ fn write_outputs(
             "class_fractions": class_fractions(&output.map, &output.labels),
             "scores_3d": map_json,
         },
+        "timing": log.timing,
         "skipped": skipped,
         "lost_frames": lost.to_json(),
         "skipped_entries": sequence
@@ -803,7 +832,8 @@ fn write_outputs(
          | ATE RMSE | {} |\n| RPE over 1 s (median) | {} |\n\
          | 2D mIoU (keyframes, classes present) | {} |\n| 3D mIoU (classes present) | {} |\n\
          | 3D mIoU over observed surfaces / completeness | {} / {} |\n\
-         | voxels | {} |\n| keyframes segmented / delayed | {} / {} |\n\n\
+         | voxels | {} |\n| keyframes segmented / delayed | {} / {} |\n\
+         | per frame: load / track; per keyframe: segment / fuse | {:.1} / {:.1} ms; {:.0} / {:.0} ms |\n\n\
          Pictures: `trajectory.png` (from above: ground truth grey, estimate green → red with \
          its ATE error; the bar is 1 m), `map.png` (the map's voxels in label colours from a \
          virtual camera), `confusion.png` (rows: truth, columns: prediction, over the classes \
@@ -828,6 +858,10 @@ fn write_outputs(
         output.map.voxel_count(),
         s.segmented,
         s.delayed,
+        log.timing["load_ms_per_frame"].as_f64().unwrap_or(f64::NAN),
+        log.timing["push_ms_per_frame"].as_f64().unwrap_or(f64::NAN),
+        log.timing["segment_ms_per_keyframe"].as_f64().unwrap_or(f64::NAN),
+        log.timing["fuse_ms_per_keyframe"].as_f64().unwrap_or(f64::NAN),
         notes
             .iter()
             .chain(&output.segmentation_failures)

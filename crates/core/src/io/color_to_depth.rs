@@ -281,9 +281,11 @@ fn bilinear(pixels: &[[u8; 3]], w: usize, h: usize, su: f32, sv: f32) -> [u8; 3]
         return [0; 3];
     }
     let (su, sv) = (su.clamp(0.0, (w - 1) as f32), sv.clamp(0.0, (h - 1) as f32));
+    // Both are ≥ 0 here, so truncation is the floor (without `floorf`, a libm call in the
+    // baseline x86-64 build).
     let (c0, r0) = (
-        (su.floor() as usize).min(w.saturating_sub(2)),
-        (sv.floor() as usize).min(h.saturating_sub(2)),
+        (su as usize).min(w.saturating_sub(2)),
+        (sv as usize).min(h.saturating_sub(2)),
     );
     let (c1, r1) = ((c0 + 1).min(w - 1), (r0 + 1).min(h - 1));
     let (au, av) = (su - c0 as f32, sv - r0 as f32);
@@ -293,7 +295,9 @@ fn bilinear(pixels: &[[u8; 3]], w: usize, h: usize, su: f32, sv: f32) -> [u8; 3]
     for k in 0..3 {
         let top = f32::from(p00[k]) * (1.0 - au) + f32::from(p01[k]) * au;
         let bottom = f32::from(p10[k]) * (1.0 - au) + f32::from(p11[k]) * au;
-        px[k] = (top * (1.0 - av) + bottom * av).round().clamp(0.0, 255.0) as u8;
+        // A mean of values in 0–255, so ≥ 0: adding ½ and truncating rounds as `f32::round`
+        // does (half away from zero), and `as u8` saturates at 255.
+        px[k] = (top * (1.0 - av) + bottom * av + 0.5) as u8;
     }
     px
 }
