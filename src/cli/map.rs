@@ -142,6 +142,18 @@ fn truth_lookup(
     }
 }
 
+/// `pipeline.push(frame)`, its time added to `push_s`.
+fn timed_push(
+    pipeline: &mut Pipeline,
+    frame: RgbdFrame,
+    push_s: &mut f64,
+) -> std::result::Result<Vec<pvmap::pipeline::Event>, pvmap::pipeline::PipelineError> {
+    let started = Instant::now();
+    let pushed = pipeline.push(frame);
+    *push_s += started.elapsed().as_secs_f64();
+    pushed
+}
+
 /// Parses `ROWSxCOLUMNS` or `N`.
 pub(crate) fn parse_input_size(text: &str) -> Result<[usize; 2]> {
     let parse = |v: &str| -> Result<usize> {
@@ -457,12 +469,7 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
             break;
         }
         match frame {
-            Ok(frame) => match {
-                let started = Instant::now();
-                let pushed = pipeline.push(frame);
-                push_s += started.elapsed().as_secs_f64();
-                pushed
-            } {
+            Ok(frame) => match timed_push(&mut pipeline, frame, &mut push_s) {
                 Ok(events) => {
                     let mut tracked = false;
                     for event in events {
