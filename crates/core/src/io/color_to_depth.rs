@@ -218,8 +218,10 @@ impl ColorToDepth {
         );
         let dw = self.depth_size.0 as usize;
         let depths = depth_m.as_slice();
+        // Pixels are independent: in parallel (in order, so the image is the same).
+        use rayon::prelude::*;
         let out = depths
-            .iter()
+            .par_iter()
             .enumerate()
             .map(|(i, &z)| {
                 let (u, v) = ((i % dw) as f64, (i / dw) as f64);
@@ -265,11 +267,16 @@ impl ColorToDepth {
         let (w, h) = (self.color_size.0 as usize, self.color_size.1 as usize);
         let pixels = rgb.as_slice();
         // The homography is axis-aligned: each pixel reads (its column's u, its row's v).
+        use rayon::prelude::*;
+        // Rows in parallel; rayon's collect keeps their order.
         let out = self
             .source_v
-            .iter()
-            .flat_map(|&sv| self.source_u.iter().map(move |&su| (su, sv)))
-            .map(|(su, sv)| bilinear(pixels, w, h, su, sv))
+            .par_iter()
+            .flat_map_iter(|&sv| {
+                self.source_u
+                    .iter()
+                    .map(move |&su| bilinear(pixels, w, h, su, sv))
+            })
             .collect();
         RgbImage::from_vec(self.depth_size.0, self.depth_size.1, out)
     }
