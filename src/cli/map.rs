@@ -799,8 +799,6 @@ fn write_outputs(
             "failed_keyframes": output.segmentation_failures,
             "delayed_keyframes": s.delayed,
             "map_reanchors": s.reanchors,
-            "segment_ms_per_keyframe": s.segment_us as f64 / 1e3 / s.segmented.max(1) as f64,
-            "fuse_ms_per_keyframe": s.fuse_us as f64 / 1e3 / s.segmented.max(1) as f64,
             "scores_2d": seg_json,
             "confusion_png_classes": confusion_classes,
         },

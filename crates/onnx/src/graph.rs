@@ -1155,12 +1155,12 @@ impl<'a> Planner<'a> {
             }
             "BatchNormalization" => self.batch_norm(node),
             "GlobalAveragePool" => {
-                let (slot, [_, _, c]) = self.image(node, 0)?;
+                let (slot, shape) = self.image(node, 0)?;
                 self.push(
                     node,
                     Op::GlobalAverage,
-                    vec![(slot, self.image(node, 0)?.1)],
-                    [1, 1, c],
+                    vec![(slot, shape)],
+                    [1, 1, shape[2]],
                 )
             }
             "AveragePool" | "MaxPool" => self.pool(node),

@@ -55,6 +55,9 @@ impl Activation {
         }
     }
 
+    /// The activation on every value of `xs` (the common ones as plain loops the compiler
+    /// vectorises).
+    #[inline(always)]
     pub fn apply_slice(self, xs: &mut [f32]) {
         match self {
             Self::Identity => {}
@@ -184,19 +187,8 @@ multiversion! {
             for (v, &b) in px.iter_mut().zip(bias) {
                 *v += b;
             }
-            activate(px, activation);
+            activation.apply_slice(px);
         }
-    }
-}
-
-/// An activation on a slice, the common ones as plain loops the compiler vectorises.
-#[inline(always)]
-fn activate(px: &mut [f32], activation: Activation) {
-    match activation {
-        Activation::Identity => {}
-        Activation::Relu => px.iter_mut().for_each(|x| *x = x.max(0.0)),
-        Activation::Clip(lo, hi) => px.iter_mut().for_each(|x| *x = x.max(lo).min(hi)),
-        other => px.iter_mut().for_each(|x| *x = other.apply(*x)),
     }
 }
 
@@ -273,7 +265,7 @@ pub(crate) fn conv_transpose(
                             .for_each(|(o, &c)| *o += c);
                     }
                 }
-                activate(px, activation);
+                activation.apply_slice(px);
             }
         });
     out
@@ -316,15 +308,10 @@ multiversion! {
         row: &mut [f32],
     ) {
         let c = weights.channels;
-        let mut rows = [None; 16];
-        let kh = window.kernel[0].min(16);
-        for (dy, r) in rows.iter_mut().enumerate().take(kh) {
-            *r = window.source(0, oy, dy);
-        }
         for (ox, px) in row.chunks_exact_mut(c).enumerate() {
             px.copy_from_slice(&weights.bias);
-            for (dy, iy) in rows.iter().enumerate().take(kh) {
-                let Some(iy) = *iy else {
+            for dy in 0..window.kernel[0] {
+                let Some(iy) = window.source(0, oy, dy) else {
                     continue;
                 };
                 for dx in 0..window.kernel[1] {
@@ -338,7 +325,7 @@ multiversion! {
                     }
                 }
             }
-            activate(px, activation);
+            activation.apply_slice(px);
         }
     }
 }
@@ -605,23 +592,28 @@ impl Binary {
 /// (`period = c`) or one value (`period = 1`); `b_first` swaps the operands.
 pub(crate) fn binary(a: &mut [f32], b: &[f32], op: Binary, b_first: bool, activation: Activation) {
     let period = b.len().max(1);
-    let chunk = if period == a.len() {
-        4096
-    } else {
-        period * (4096 / period).max(1)
+    let apply = |v: &mut f32, w: f32| {
+        let r = if b_first {
+            op.apply(w, *v)
+        } else {
+            op.apply(*v, w)
+        };
+        *v = activation.apply(r);
     };
-    a.par_chunks_mut(chunk).enumerate().for_each(|(i, block)| {
-        let start = i * chunk;
-        for (j, v) in block.iter_mut().enumerate() {
-            let w = b[(start + j) % period];
-            let r = if b_first {
-                op.apply(w, *v)
-            } else {
-                op.apply(*v, w)
-            };
-            *v = activation.apply(r);
-        }
-    });
+    if period == a.len() {
+        a.par_chunks_mut(4096)
+            .zip(b.par_chunks(4096))
+            .for_each(|(x, y)| x.iter_mut().zip(y).for_each(|(v, &w)| apply(v, w)));
+    } else {
+        // `b` repeats every `period` values (one per channel, or one value): blocks of whole
+        // periods, each zipped with `b`.
+        a.par_chunks_mut(period * (4096 / period).max(1))
+            .for_each(|block| {
+                for x in block.chunks_mut(period) {
+                    x.iter_mut().zip(b).for_each(|(v, &w)| apply(v, w));
+                }
+            });
+    }
 }
 
 /// `e^x` for `x ≤ 0` (softmax inputs after subtracting the maximum), branch-free so loops of
@@ -720,6 +712,33 @@ mod tests {
         assert_eq!(exp_nonpositive(-200.0), 0.0);
         let mut v = vec![0.0, f32::NAN, 1.0];
         assert!(!softmax_pixels(&mut v, 3));
+    }
+
+    /// A depthwise convolution with a kernel taller than 16 rows sums every row: a 17×1 kernel
+    /// of ones over a column ramp gives the sum of 17 consecutive rows.
+    #[test]
+    fn tall_depthwise_kernels_use_every_row() {
+        let (h, w) = (20, 3);
+        let input: Vec<f32> = (0..h * w).map(|i| (i / w) as f32).collect();
+        let window = Window {
+            kernel: [17, 1],
+            stride: [1, 1],
+            dilation: [1, 1],
+            pad_begin: [0, 0],
+            input: [h, w],
+            output: [h - 16, w],
+        };
+        let weights = DepthwiseWeights {
+            channels: 1,
+            taps: vec![1.0; 17],
+            bias: vec![0.5],
+        };
+        let out = conv_depthwise(&input, &window, &weights, Activation::Identity, Vec::new());
+        for (i, &v) in out.iter().enumerate() {
+            let top = (i / w) as f32;
+            let expected: f32 = (0..17).map(|k| top + k as f32).sum::<f32>() + 0.5;
+            assert_eq!(v, expected, "output {i}");
+        }
     }
 
     /// Softmax rows sum to one and keep the order of their inputs.

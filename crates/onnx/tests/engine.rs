@@ -25,6 +25,15 @@ fn read_f32(path: &Path) -> Vec<f32> {
         .collect()
 }
 
+/// The largest absolute difference between two equally long outputs.
+fn largest_difference(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max)
+}
+
 /// NCHW → channel-last.
 fn to_hwc(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
     let mut out = vec![0.0; x.len()];
@@ -47,12 +56,7 @@ fn a_pytorch_export_matches_onnxruntime() {
     let expected = to_hwc(&read_f32(&data("tiny_seg_output.bin")), 7, h, w);
     let got = model.run(&input, [h, w]).unwrap();
     assert_eq!((got.height, got.width, got.channels), (h, w, 7));
-    let worst = got
-        .data
-        .iter()
-        .zip(&expected)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
+    let worst = largest_difference(&got.data, &expected);
     assert!(worst < 1e-4, "largest difference from onnxruntime {worst}");
 }
 
@@ -203,12 +207,7 @@ fn an_nhwc_export_runs_and_its_card_must_say_so() {
     assert!(model.input_is_nhwc());
     assert_eq!(model.input_channels(), Some(3));
     let got = model.run(&input, [h, w]).unwrap();
-    let worst = got
-        .data
-        .iter()
-        .zip(&expected)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
+    let worst = largest_difference(&got.data, &expected);
     assert!(worst < 1e-4, "largest difference {worst}");
 
     let dir = tempfile::tempdir().unwrap();
@@ -241,11 +240,6 @@ fn transposed_convolutions_and_softmax_match_onnxruntime() {
     let expected = to_hwc(&read_f32(&data("tiny_upsample_output.bin")), 5, 36, 44);
     assert_eq!(model.output_shape([9, 11]).unwrap(), [36, 44, 5]);
     let got = model.run(&input, [9, 11]).unwrap();
-    let worst = got
-        .data
-        .iter()
-        .zip(&expected)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
+    let worst = largest_difference(&got.data, &expected);
     assert!(worst < 1e-5, "largest difference from onnxruntime {worst}");
 }
