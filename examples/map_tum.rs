@@ -1,42 +1,33 @@
-//! Map a TUM-format RGB-D sequence with the library: `cargo run --release --example map_tum -- SEQ`.
-//! Uses the oracle when the sequence has `labels/`, else a geometry-only segmenter.
+//! What `pvmap map SEQ --out OUT` does, through the library: `cargo run --release --example
+//! map_tum -- SEQ [OUT]`. The shipped ADE20K model labels the keyframes; a checkpoint every
+//! 1000 frames; run it again after a kill or Ctrl-C and it goes on from the checkpoint.
+use std::sync::atomic::Ordering;
 
 use anyhow::{Context, Result};
 use pvmap::core::{Sequence, SequenceOptions};
-use pvmap::map::PointColors;
-use pvmap::pipeline::{Pipeline, PipelineConfig};
-use pvmap::semantics::{FnSegmenter, LabelSet, ProbabilityImage};
+use pvmap::models::{shipped_ade20k, ADE20K_MAPPING_INPUT_SIZE as SIZE};
+use pvmap::run::{CheckpointPolicy, RunOptions, Runner};
 
 fn main() -> Result<()> {
-    let path = std::env::args().nth(1).context("usage: map_tum SEQUENCE")?;
+    let mut args = std::env::args().skip(1);
+    let path = args.next().context("usage: map_tum SEQUENCE [OUT]")?;
+    let out = std::path::PathBuf::from(args.next().unwrap_or_else(|| "map_tum_out".into()));
     let sequence = Sequence::open(&path, &SequenceOptions::default())?;
-    let labels = LabelSet::sun_rgbd_37();
-    let classes = labels.len();
-    let segmenter = FnSegmenter::new(
-        "geometry-only",
-        labels,
-        move |f: &pvmap::core::RgbdFrame, _: &_| {
-            ProbabilityImage::uniform(f.width(), f.height(), classes)
-        },
-    );
-    let mut pipeline = Pipeline::new(
-        *sequence.camera(),
-        PipelineConfig::default(),
-        Box::new(segmenter),
-    )?;
-    for frame in sequence.frames() {
-        pipeline.push(frame?)?;
-    }
-    let out = pipeline.finish()?;
-    out.trajectory.write_tum("trajectory.tum")?;
-    out.map
-        .write_ply("map.ply", &out.labels, PointColors::Observed)?;
-    println!(
-        "{} frames tracked, {} keyframes, {} loop closures, {} voxels → trajectory.tum, map.ply",
-        out.stats.slam.tracked,
-        out.stats.slam.keyframes,
-        out.stats.slam.loop_closures,
-        out.map.voxel_count()
-    );
+    let segmenter = shipped_ade20k()?.with_input_size([SIZE, SIZE])?;
+    let checkpoints = out.join("checkpoint");
+    let options = RunOptions {
+        resume: checkpoints.join(pvmap::pipeline::CHECKPOINT_FILE).is_file(),
+        checkpoints: CheckpointPolicy::every(checkpoints, 1000),
+        ..RunOptions::default()
+    };
+    let runner = Runner::new(sequence, Box::new(segmenter), options)?;
+    let stop = runner.stop_flag();
+    ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst))?;
+    let outcome = runner.run(|p| {
+        if p.frame.0 % 100 == 0 {
+            eprintln!("frame {} of {}: {:?}", p.frame, p.frames, p.stats.slam);
+        }
+    })?;
+    print!("{}", outcome.write(&out)?.to_markdown());
     Ok(())
 }

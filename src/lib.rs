@@ -32,6 +32,7 @@ pub mod datasets;
 pub mod models;
 pub mod pictures;
 pub mod pipeline;
+pub mod run;
 
 pub use pvmap_core as core;
 pub use pvmap_map as map;

@@ -6,7 +6,7 @@
 //! is slower than keyframes arrive, keyframes wait in a backlog (counted as delayed) — they are
 //! never dropped, and [`Pipeline::finish`] segments every one of them. Loop closures move
 //! keyframe poses; the map is re-anchored to the corrected poses every
-//! [`MappingSection::reanchor_every_loops`] closures and always at the end, so the final map
+//! [`PipelineConfig::reanchor_every_loops`] closures and always at the end, so the final map
 //! equals integrating every keyframe at its final pose.
 //!
 //! Checkpoints: [`Pipeline::checkpoint`] writes the map (re-anchored first), the trajectory and
@@ -42,14 +42,14 @@
 //! ```
 
 use std::collections::{BTreeMap, VecDeque};
+use std::num::NonZeroUsize;
 use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
 use std::thread::JoinHandle;
 
 use pvmap_core::{LabelImage, PinholeCamera, RgbdFrame, Se3, Trajectory};
 use pvmap_map::{LabelStorage, MapConfig, SemanticVoxelMap};
 use pvmap_semantics::{ConfusionMatrix, LabelSet, Segmenter};
-use pvmap_slam::dense::DenseMode;
-use pvmap_slam::{Slam, SlamConfig, SlamStats, TrackingState};
+use pvmap_slam::{LostReason, Slam, SlamConfig, SlamStats, TrackingState};
 use serde::{Deserialize, Serialize};
 
 /// Errors of the pipeline.
@@ -84,125 +84,35 @@ pub enum PipelineError {
 /// Result alias of the pipeline.
 pub type Result<T, E = PipelineError> = std::result::Result<T, E>;
 
-/// Tracking settings (a subset of [`SlamConfig`]; the rest keep their defaults).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TrackingSection {
-    /// ORB keypoints per frame (default 1000).
-    pub features: usize,
-    /// Keyframe when translation from the reference keyframe exceeds this, metres (default 0.15).
-    pub keyframe_translation_m: f64,
-    /// Keyframe when rotation from the reference keyframe exceeds this, degrees (default 12).
-    pub keyframe_rotation_deg: f64,
-    /// Keyframe reuse: a due keyframe is not made when an existing one within this fraction
-    /// of the two limits above registers; tracking switches to it (default 0.5; 0: off).
-    /// Keeps keyframes, the graph and memory bounded when a path repeats.
-    pub keyframe_reuse: f64,
-    /// Farthest depth used for keypoints, metres (default 6).
-    pub max_depth_m: f32,
-    /// Loop closure on (default true).
-    pub loop_closure: bool,
-    /// Loop candidates within this distance, metres (default 1.5).
-    pub loop_search_radius_m: f64,
-    /// Dense point-to-plane refinement: `every-frame` (default), `keyframes` (pose-graph
-    /// edges only, ~2 ms a frame less) or `off`.
-    pub dense: DenseRefinement,
-    /// The colour camera's rolling-shutter readout, first row to last, seconds (default none:
-    /// a global shutter; a Kinect v1 colour camera is about 0.03). Keypoints are then moved to
-    /// the frame's time by the motion model, and the dense refinement drops its photometric
-    /// term.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub rolling_shutter_readout_s: Option<f64>,
-    /// RANSAC seed (default 0).
-    pub seed: u64,
-}
-
-/// When the tracker's dense refinement runs (see `pvmap_slam::dense::DenseMode`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum DenseRefinement {
-    /// On every tracked frame and every graph edge.
-    EveryFrame,
-    /// On graph edges only (new keyframes, covisibility and loop edges).
-    Keyframes,
-    /// Never.
-    Off,
-}
-
-impl Default for TrackingSection {
-    fn default() -> Self {
-        let s = SlamConfig::default();
-        Self {
-            features: s.orb.features,
-            keyframe_translation_m: s.keyframe.max_translation_m,
-            keyframe_rotation_deg: s.keyframe.max_rotation_deg,
-            keyframe_reuse: s.keyframe.reuse_fraction,
-            max_depth_m: s.depth.max_depth_m,
-            loop_closure: s.loop_closure.enabled,
-            loop_search_radius_m: s.loop_closure.search_radius_m,
-            dense: match s.dense.mode {
-                DenseMode::EveryFrame => DenseRefinement::EveryFrame,
-                DenseMode::Keyframes => DenseRefinement::Keyframes,
-                DenseMode::Off => DenseRefinement::Off,
-            },
-            rolling_shutter_readout_s: s.rolling_shutter_readout_s,
-            seed: s.seed,
-        }
-    }
-}
-
-/// Map settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct MappingSection {
-    /// Voxel edge, metres (default 0.02).
-    pub voxel_size_m: f32,
-    /// Label storage: 0 keeps the full distribution, k > 0 the top k classes (default 4).
-    pub top_k: usize,
-    /// Farthest depth integrated, metres (default 4).
-    pub max_depth_m: f32,
-    /// Integrate every n-th pixel in each direction (default 2).
-    pub pixel_stride: usize,
-    /// Re-anchor the map after this many loop-closing optimisations (default 10; always at
-    /// the end). The closures found for one keyframe are applied together and count once.
-    pub reanchor_every_loops: usize,
-    /// Keyframe observations kept for re-anchoring (the bound on a long run's memory); past
-    /// it the oldest keyframe is frozen into the map and no longer moves with loop closures.
-    /// 0 keeps all (default 100: about 2 MB a keyframe at 640×480 with pixel stride 2).
-    pub max_kept_keyframes: usize,
-}
-
-impl Default for MappingSection {
-    fn default() -> Self {
-        Self {
-            voxel_size_m: 0.02,
-            top_k: 4,
-            max_depth_m: 4.0,
-            pixel_stride: 2,
-            reanchor_every_loops: 10,
-            max_kept_keyframes: 100,
-        }
-    }
-}
-
-/// Every setting of the pipeline (TOML; unknown fields are errors that name the field).
+/// Every setting of the pipeline: the SLAM system's [`SlamConfig`] as `[tracking]` (with its
+/// sub-tables `[tracking.orb]`, `[tracking.keyframe]`, `[tracking.dense]`, …), the map's
+/// [`MapConfig`] as `[mapping]`, and the pipeline's own knobs at the top. TOML; every struct
+/// takes its defaults for what a file leaves out, and unknown fields are errors that name the
+/// field. `pvmap map --print-config` prints every knob; a printed config read back is the
+/// same config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PipelineConfig {
-    /// SLAM.
-    pub tracking: TrackingSection,
-    /// The semantic map.
-    pub mapping: MappingSection,
     /// Keyframes that may wait in the worker's queue before the backlog holds them (default 4).
     pub queue: usize,
+    /// Re-anchor the map after this many loop-closing optimisations (default 10; `"off"`: only
+    /// at the end, where it always happens). The closures found for one keyframe are applied
+    /// together and count once.
+    #[serde(with = "pvmap_core::config::off")]
+    pub reanchor_every_loops: Option<NonZeroUsize>,
+    /// SLAM.
+    pub tracking: SlamConfig,
+    /// The semantic map.
+    pub mapping: MapConfig,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
         Self {
-            tracking: TrackingSection::default(),
-            mapping: MappingSection::default(),
             queue: 4,
+            reanchor_every_loops: NonZeroUsize::new(10),
+            tracking: SlamConfig::default(),
+            mapping: MapConfig::default(),
         }
     }
 }
@@ -219,45 +129,14 @@ impl PipelineConfig {
         Ok(config)
     }
 
+    /// The config as TOML (every knob; [`PipelineConfig::from_toml`] reads it back).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
     /// The defaults as TOML.
     pub fn default_toml() -> String {
-        toml::to_string_pretty(&Self::default()).unwrap_or_default()
-    }
-
-    /// The SLAM config these settings describe.
-    pub fn slam_config(&self) -> SlamConfig {
-        let mut c = SlamConfig::default();
-        c.orb.features = self.tracking.features.max(1);
-        c.keyframe.max_translation_m = self.tracking.keyframe_translation_m;
-        c.keyframe.max_rotation_deg = self.tracking.keyframe_rotation_deg;
-        c.keyframe.reuse_fraction = self.tracking.keyframe_reuse;
-        c.depth.max_depth_m = self.tracking.max_depth_m;
-        c.loop_closure.enabled = self.tracking.loop_closure;
-        c.loop_closure.search_radius_m = self.tracking.loop_search_radius_m;
-        c.dense.mode = match self.tracking.dense {
-            DenseRefinement::EveryFrame => DenseMode::EveryFrame,
-            DenseRefinement::Keyframes => DenseMode::Keyframes,
-            DenseRefinement::Off => DenseMode::Off,
-        };
-        c.rolling_shutter_readout_s = self.tracking.rolling_shutter_readout_s;
-        c.seed = self.tracking.seed;
-        c
-    }
-
-    /// The map config these settings describe.
-    pub fn map_config(&self) -> MapConfig {
-        MapConfig {
-            voxel_size_m: self.mapping.voxel_size_m,
-            storage: if self.mapping.top_k == 0 {
-                LabelStorage::Full
-            } else {
-                LabelStorage::TopK(self.mapping.top_k)
-            },
-            max_depth_m: self.mapping.max_depth_m,
-            pixel_stride: self.mapping.pixel_stride.max(1),
-            max_kept_keyframes: self.mapping.max_kept_keyframes,
-            ..MapConfig::default()
-        }
+        Self::default().to_toml()
     }
 
     fn validate(&self) -> Result<()> {
@@ -265,10 +144,19 @@ impl PipelineConfig {
         let positive = [
             ("mapping.voxel_size_m", f64::from(m.voxel_size_m)),
             ("mapping.max_depth_m", f64::from(m.max_depth_m)),
-            ("tracking.max_depth_m", f64::from(t.max_depth_m)),
-            ("tracking.keyframe_translation_m", t.keyframe_translation_m),
-            ("tracking.keyframe_rotation_deg", t.keyframe_rotation_deg),
-            ("tracking.loop_search_radius_m", t.loop_search_radius_m),
+            ("tracking.depth.max_depth_m", f64::from(t.depth.max_depth_m)),
+            (
+                "tracking.keyframe.max_translation_m",
+                t.keyframe.max_translation_m,
+            ),
+            (
+                "tracking.keyframe.max_rotation_deg",
+                t.keyframe.max_rotation_deg,
+            ),
+            (
+                "tracking.loop_closure.search_radius_m",
+                t.loop_closure.search_radius_m,
+            ),
         ];
         if let Some((name, value)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
             return Err(PipelineError::Config(format!(
@@ -282,17 +170,28 @@ impl PipelineConfig {
                 )));
             }
         }
-        if !(t.keyframe_reuse.is_finite() && (0.0..=1.0).contains(&t.keyframe_reuse)) {
+        let reuse = t.keyframe.reuse_fraction;
+        if !(reuse.is_finite() && (0.0..=1.0).contains(&reuse)) {
             return Err(PipelineError::Config(format!(
-                "tracking.keyframe_reuse = {} must be in [0, 1]",
-                t.keyframe_reuse
+                "tracking.keyframe.reuse_fraction = {reuse} must be in [0, 1]"
             )));
         }
-        if m.top_k > 64 {
-            return Err(PipelineError::Config(format!(
-                "mapping.top_k = {} must be at most 64",
-                m.top_k
-            )));
+        if t.orb.features == 0 {
+            return Err(PipelineError::Config(
+                "tracking.orb.features must be at least 1".into(),
+            ));
+        }
+        if let LabelStorage::TopK(k) = m.storage {
+            if !(1..=64).contains(&k) {
+                return Err(PipelineError::Config(format!(
+                    "mapping.storage = {{ top_k = {k} }}: k must be 1 to 64 (storage = \"full\" keeps every class)"
+                )));
+            }
+        }
+        if m.pixel_stride == 0 {
+            return Err(PipelineError::Config(
+                "mapping.pixel_stride must be at least 1".into(),
+            ));
         }
         if self.queue == 0 {
             return Err(PipelineError::Config("queue must be at least 1".into()));
@@ -311,12 +210,12 @@ pub enum Event {
         /// Its pose.
         world_from_camera: Se3,
     },
-    /// The frame was not tracked (the reason is in words).
+    /// The frame was not tracked.
     Lost {
         /// Frame index.
         frame: usize,
-        /// Why.
-        reason: String,
+        /// Why (its `Display` says it in words).
+        reason: LostReason,
     },
     /// The frame became a keyframe.
     Keyframe {
@@ -434,10 +333,11 @@ pub struct Checkpoint {
     pub next_keyframe_id: u64,
     /// Counters so far.
     pub stats: PipelineStats,
-    /// Whatever the caller stored with it (e.g. `pvmap map` keeps the sequence index and what
-    /// it skipped).
-    #[serde(default)]
-    pub extra: serde_json::Value,
+    /// Where the [`crate::run::Runner`] that took it was in its sequence, and what it skipped
+    /// and lost before (`None` for a checkpoint taken through [`Pipeline::checkpoint`] alone).
+    /// Checkpoints of pvmap 0.1 called it `extra`.
+    #[serde(default, alias = "extra")]
+    pub run: Option<crate::run::ResumeState>,
 }
 
 /// The name of a checkpoint's index file.
@@ -586,7 +486,7 @@ impl Pipeline {
         initial_map: Option<SemanticVoxelMap>,
     ) -> Result<Self> {
         config.validate()?;
-        let slam = Slam::new(camera, config.slam_config())?;
+        let slam = Slam::new(camera, config.tracking.clone())?;
         let labels = segmenter.label_set().clone();
         let mut map = match initial_map {
             Some(map) if map.classes() != labels.len() => {
@@ -597,7 +497,7 @@ impl Pipeline {
                 )))
             }
             Some(map) => map,
-            None => SemanticVoxelMap::new(config.map_config(), labels.len())?,
+            None => SemanticVoxelMap::new(config.mapping, labels.len())?,
         };
         let (jobs, job_rx) = mpsc::sync_channel::<Job>(config.queue);
         let (result_tx, results) = mpsc::channel();
@@ -764,7 +664,7 @@ impl Pipeline {
     pub fn checkpoint(
         &mut self,
         dir: &std::path::Path,
-        extra: serde_json::Value,
+        run: Option<crate::run::ResumeState>,
     ) -> Result<Checkpoint> {
         let bad = |message: String| PipelineError::Checkpoint {
             path: dir.to_path_buf(),
@@ -785,7 +685,7 @@ impl Pipeline {
             keyframes_file: format!("keyframes-{frames_pushed}.tum"),
             next_keyframe_id: self.prefix.keyframe_offset + self.anchors.len() as u64,
             stats: self.stats(),
-            extra,
+            run,
         };
         self.queue_reanchor();
         self.feed(true)?;
@@ -855,7 +755,7 @@ impl Pipeline {
         match (&outcome.state, outcome.world_from_camera) {
             (TrackingState::Lost(reason), _) => events.push(Event::Lost {
                 frame: frame_offset + outcome.frame_index,
-                reason: reason.to_string(),
+                reason: reason.clone(),
             }),
             (_, Some(pose)) => {
                 self.last_tracked = true;
@@ -906,8 +806,10 @@ impl Pipeline {
                 frame: Box::new(frame),
             });
         }
-        if self.config.mapping.reanchor_every_loops > 0
-            && self.loops_since_reanchor >= self.config.mapping.reanchor_every_loops
+        if self
+            .config
+            .reanchor_every_loops
+            .is_some_and(|n| self.loops_since_reanchor >= n.get())
         {
             self.queue_reanchor();
         }

@@ -206,11 +206,11 @@ fn map_and_eval_commands() {
     );
 
     // A value out of range is refused naming the field.
-    std::fs::write(&bad, "[tracking]\nmax_depth_m = -1.0\n").unwrap();
+    std::fs::write(&bad, "[tracking.depth]\nmax_depth_m = -1.0\n").unwrap();
     let (ok, _, err) = pvmap(&["map", seq_s, "--config", bad.to_str().unwrap()]);
     assert!(!ok);
     assert!(
-        err.contains("tracking.max_depth_m = -1 must be positive"),
+        err.contains("tracking.depth.max_depth_m = -1 must be positive"),
         "{err}"
     );
 
@@ -219,13 +219,34 @@ fn map_and_eval_commands() {
     assert_eq!(parsed, PipelineConfig::default());
 
     // The dense refinement is chosen by name; an unknown name is refused naming the field.
-    let config = "[tracking]\ndense = \"keyframes\"\n";
+    let config = "[tracking.dense]\nmode = \"keyframes\"\n";
     let keyframes = PipelineConfig::from_toml(config, "k.toml".as_ref()).unwrap();
     assert_eq!(
-        keyframes.slam_config().dense.mode,
+        keyframes.tracking.dense.mode,
         pvmap::slam::dense::DenseMode::Keyframes
     );
-    let err = PipelineConfig::from_toml("[tracking]\ndense = \"often\"\n", "k.toml".as_ref())
+    // The sections a file leaves out, and the knobs a section leaves out, keep their defaults.
+    let mut expected = PipelineConfig::default();
+    expected.tracking.dense.mode = pvmap::slam::dense::DenseMode::Keyframes;
+    assert_eq!(keyframes, expected);
+    // An optional knob is turned off by name, and the word reads back.
+    let off = PipelineConfig::from_toml(
+        "reanchor_every_loops = \"off\"\n[tracking.dense]\nphotometric_sigma = \"off\"\n",
+        "k.toml".as_ref(),
+    )
+    .unwrap();
+    assert_eq!(
+        (
+            off.reanchor_every_loops,
+            off.tracking.dense.photometric_sigma
+        ),
+        (None, None)
+    );
+    assert_eq!(
+        PipelineConfig::from_toml(&off.to_toml(), "k.toml".as_ref()).unwrap(),
+        off
+    );
+    let err = PipelineConfig::from_toml("[tracking.dense]\nmode = \"often\"\n", "k.toml".as_ref())
         .unwrap_err()
         .to_string();
     assert!(err.contains("dense") && err.contains("k.toml"), "{err}");

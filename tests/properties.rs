@@ -190,11 +190,15 @@ proptest! {
     ) {
         let mut config = PipelineConfig::default();
         config.mapping.voxel_size_m = voxel;
-        config.mapping.top_k = top_k;
+        config.mapping.storage = match top_k {
+            0 => pvmap::map::LabelStorage::Full,
+            k => pvmap::map::LabelStorage::TopK(k),
+        };
         config.mapping.pixel_stride = stride;
-        config.tracking.features = features;
+        config.tracking.orb.features = features;
         config.tracking.seed = seed;
-        config.tracking.loop_closure = loop_closure;
+        config.tracking.loop_closure.enabled = loop_closure;
+        config.reanchor_every_loops = std::num::NonZeroUsize::new(top_k % 3);
         let text = toml::to_string(&config).unwrap();
         prop_assert_eq!(PipelineConfig::from_toml(&text, Path::new("c.toml")).unwrap(), config);
     }

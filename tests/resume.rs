@@ -118,3 +118,84 @@ fn a_killed_run_resumes_from_its_last_checkpoint() {
         map_a.voxel_count()
     );
 }
+
+/// The same through `pvmap::run` alone: a run stopped by its stop flag after its checkpoint
+/// at frame ≥ 60 is dropped unwritten; a second `Runner` resumes from the checkpoint.
+/// Expected: 150 frames, each once in the trajectory, tracked, ATE under 2 cm, the stop and
+/// the resume in the report's notes, and a typed resume state in checkpoint.json.
+#[test]
+fn a_stopped_run_resumes_through_the_library() {
+    use pvmap::core::{Sequence, SequenceOptions};
+    use pvmap::run::{CheckpointPolicy, RunOptions, RunReport, Runner};
+    use pvmap::semantics::{FnSegmenter, LabelSet, ProbabilityImage};
+    use std::sync::atomic::Ordering;
+
+    let dir = tempfile::tempdir().unwrap();
+    let sequence = dir.path().join("seq");
+    let config = SynthConfig {
+        frames: FRAMES,
+        gt_cloud_spacing_m: None,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
+    let segmenter = || {
+        let labels = LabelSet::sun_rgbd_37();
+        let classes = labels.len();
+        Box::new(FnSegmenter::new(
+            "uniform",
+            labels,
+            move |f: &pvmap::core::RgbdFrame, _: &_| {
+                ProbabilityImage::uniform(f.width(), f.height(), classes)
+            },
+        ))
+    };
+    let open = || Sequence::open(&sequence, &SequenceOptions::default()).unwrap();
+    let out = dir.path().join("run");
+    let options = |resume| RunOptions {
+        checkpoints: CheckpointPolicy::every(out.join("checkpoint"), 30),
+        resume,
+        ..RunOptions::default()
+    };
+
+    let runner = Runner::new(open(), segmenter(), options(false)).unwrap();
+    let stop = runner.stop_flag();
+    let index = out.join("checkpoint/checkpoint.json");
+    let stopped = runner
+        .run(|_| {
+            let pushed = std::fs::read_to_string(&index)
+                .ok()
+                .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+                .and_then(|c| c["frames_pushed"].as_u64());
+            if pushed.is_some_and(|f| f >= 60) {
+                stop.store(true, Ordering::SeqCst);
+            }
+        })
+        .unwrap();
+    assert!(stopped.interrupted);
+    assert!(stopped.output.stats.slam.frames < FRAMES);
+    drop(stopped);
+    let checkpoint: Value =
+        serde_json::from_str(&std::fs::read_to_string(&index).unwrap()).unwrap();
+    let at = checkpoint["run"]["sequence_index"].as_u64().unwrap();
+    assert!(at >= 59, "{checkpoint}");
+
+    let runner = Runner::new(open(), segmenter(), options(true)).unwrap();
+    assert_eq!(runner.first_frame().0 as u64, at);
+    let report: RunReport = runner.run(|_| {}).unwrap().write(&out).unwrap();
+    assert_eq!(report.summary.frames, FRAMES, "{report:?}");
+    assert_eq!(report.summary.tracked, FRAMES);
+    assert!(report.notes.iter().any(|n| n.starts_with("resumed from")));
+    let ate = report.summary.ate_rmse_m.unwrap();
+    assert!(ate < 0.02, "ATE {ate}");
+    let trajectory = Trajectory::read_tum(out.join("trajectory.tum")).unwrap();
+    assert_eq!(trajectory.len(), FRAMES);
+    // report.json reads back into the same typed report.
+    let read: RunReport =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    // (serde_json parses floats to within an ulp, not always exactly.)
+    assert_eq!(read.summary.frames, report.summary.frames);
+    assert_eq!(read.lost_frames, report.lost_frames);
+    assert!((read.summary.ate_rmse_m.unwrap() - ate).abs() < 1e-15);
+    assert_eq!(read.to_markdown(), report.to_markdown());
+    assert!(out.join("report.md").is_file() && out.join("map.png").is_file());
+}

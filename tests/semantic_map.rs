@@ -156,7 +156,7 @@ fn keyframe_budget_freezes_the_oldest() {
     let make = |max_kept: usize| {
         let mut map = SemanticVoxelMap::new(
             MapConfig {
-                max_kept_keyframes: max_kept,
+                max_kept_keyframes: std::num::NonZeroUsize::new(max_kept),
                 ..MapConfig::default()
             },
             CLASSES,

@@ -356,6 +356,8 @@ fn run_map(args: &MapArgs) -> Result<ExitCode> {
             SemanticVoxelMap::new(
                 MapConfig {
                     storage: *s,
+                    // Every pixel of the frame (the figure is per full 640×480 frame).
+                    pixel_stride: 1,
                     ..MapConfig::default()
                 },
                 classes,

@@ -2,6 +2,7 @@
 //!
 //! - [`image`]: colour, depth (metres) and label images;
 //! - [`camera`]: the pinhole model and sensor presets;
+//! - [`config`]: how every component's config reads and writes (TOML, `"off"` knobs);
 //! - [`distortion`]: Brown–Conrady lens distortion and the undistortion of frames;
 //! - [`cpu`]: the CPU model and vector extensions that benchmark figures are printed beside;
 //! - [`frame`]: registered RGB-D frames;
@@ -26,6 +27,7 @@
 
 pub mod camera;
 pub mod cloud;
+pub mod config;
 pub mod cpu;
 pub mod distortion;
 pub mod error;

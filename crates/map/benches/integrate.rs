@@ -36,6 +36,7 @@ fn bench(c: &mut Criterion) {
                 || match SemanticVoxelMap::new(
                     MapConfig {
                         storage,
+                        pixel_stride: 1,
                         ..MapConfig::default()
                     },
                     classes,

@@ -232,7 +232,7 @@ impl SemanticVoxelMap {
             w.extend_from_slice(&pixels);
             w.extend_from_slice(&obs.probabilities);
         }
-        w.extend_from_slice(&(c.max_kept_keyframes as u32).to_le_bytes());
+        w.extend_from_slice(&(c.max_kept_keyframes.map_or(0, |n| n.get()) as u32).to_le_bytes());
         w.extend_from_slice(&(self.frozen_ids.len() as u64).to_le_bytes());
         for id in &self.frozen_ids {
             w.extend_from_slice(&id.to_le_bytes());
@@ -383,7 +383,7 @@ impl SemanticVoxelMap {
             }
         }
         if version >= 2 {
-            map.config.max_kept_keyframes = r.u32()? as usize;
+            map.config.max_kept_keyframes = std::num::NonZeroUsize::new(r.u32()? as usize);
             let frozen = r.count(8)?;
             for _ in 0..frozen {
                 let id = r.u64()?;

@@ -25,6 +25,7 @@
 //! Within a block cells are fused in observation order, so results do not depend on threads.
 
 use std::collections::BTreeMap;
+use std::num::NonZeroUsize;
 
 use rustc_hash::FxHashMap as HashMap;
 
@@ -43,7 +44,8 @@ pub const BLOCK_EDGE: i32 = 8;
 pub const BLOCK_VOXELS: usize = 512;
 
 /// How each voxel stores its label distribution.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum LabelStorage {
     /// All C log-probabilities (f32).
     Full,
@@ -51,8 +53,11 @@ pub enum LabelStorage {
     TopK(usize),
 }
 
-/// Configuration of a map; `Default` gives the documented defaults.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Configuration of a map; `Default` gives the documented defaults. In TOML (as part of
+/// `pvmap map`'s config, section `[mapping]`) the storage reads `storage = "full"` or
+/// `storage = { top_k = 4 }`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct MapConfig {
     /// Voxel edge, metres (default 0.02).
     pub voxel_size_m: f32,
@@ -64,12 +69,15 @@ pub struct MapConfig {
     pub max_depth_m: f32,
     /// Likelihood floor ε: observations are mixed with ε of a uniform distribution (default 1e-3).
     pub likelihood_floor: f32,
-    /// Integrate every `pixel_stride`-th pixel in each direction (default 1: all).
+    /// Integrate every `pixel_stride`-th pixel in each direction (default 2: a quarter of the
+    /// pixels, which at 2 cm voxels and indoor depths still gives each surface voxel several;
+    /// 1 integrates all).
     pub pixel_stride: usize,
     /// Keyframe observations kept for re-anchoring; past it the oldest keyframe is frozen
-    /// (see the module documentation). 0 keeps all (default 100, about 200 MB: an observation
-    /// is about 2 MB at 640×480 with 38 classes).
-    pub max_kept_keyframes: usize,
+    /// (see the module documentation). `None` keeps all (default 100, about 200 MB at pixel
+    /// stride 1: an observation is about 2 MB at 640×480 with 38 classes).
+    #[serde(with = "pvmap_core::config::off")]
+    pub max_kept_keyframes: Option<NonZeroUsize>,
 }
 
 impl Default for MapConfig {
@@ -80,8 +88,8 @@ impl Default for MapConfig {
             min_depth_m: 0.1,
             max_depth_m: 4.0,
             likelihood_floor: 1e-3,
-            pixel_stride: 1,
-            max_kept_keyframes: 100,
+            pixel_stride: 2,
+            max_kept_keyframes: NonZeroUsize::new(100),
         }
     }
 }
@@ -411,10 +419,9 @@ impl SemanticVoxelMap {
 
     /// Freezes the oldest kept keyframes while more than the budget are kept.
     fn enforce_budget(&mut self) {
-        let max = self.config.max_kept_keyframes;
-        if max == 0 {
+        let Some(max) = self.config.max_kept_keyframes.map(NonZeroUsize::get) else {
             return;
-        }
+        };
         while self.keyframes.len() > max {
             let Some((id, (pose, obs))) = self.keyframes.pop_first() else {
                 break;

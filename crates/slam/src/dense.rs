@@ -24,7 +24,8 @@ use crate::lie::{self, Se3};
 use crate::refine::depth_sigma_m;
 
 /// When dense refinement runs in the tracker.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum DenseMode {
     /// Never: poses come from features alone.
     Off,
@@ -36,7 +37,8 @@ pub enum DenseMode {
 }
 
 /// Dense refinement settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DenseConfig {
     /// When it runs (default [`DenseMode::EveryFrame`]).
     pub mode: DenseMode,
@@ -67,6 +69,7 @@ pub struct DenseConfig {
     /// 0.04 halves the drift, but real Kinect colour (rolling shutter, auto-exposure, a
     /// calibration that is only the sensor model's) is less consistent: 0.1 lowers the drift
     /// on 7-Scenes by a fifth where 0.04 raises it (ARCHITECTURE.md, issue #17).
+    #[serde(with = "pvmap_core::config::off")]
     pub photometric_sigma: Option<f64>,
 }
 

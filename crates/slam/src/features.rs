@@ -176,7 +176,8 @@ pub trait FeatureExtractor: Send {
 }
 
 /// ORB settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct OrbConfig {
     /// Keypoints wanted per frame (fewer where texture does not allow).
     pub features: usize,
@@ -698,7 +699,8 @@ impl RollingShutter {
 }
 
 /// Depth settings for lifting keypoints to 3D.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DepthRange {
     /// Nearest depth used, metres.
     pub min_depth_m: f32,

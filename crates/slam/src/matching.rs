@@ -19,7 +19,8 @@ pub struct Match {
 }
 
 /// Matching thresholds.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct MatchConfig {
     /// Largest accepted Hamming distance (of 256 bits).
     pub max_distance: u32,

@@ -76,7 +76,8 @@ impl Sampler for UniformSampler {
 }
 
 /// RANSAC settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct RansacConfig {
     /// Iteration cap.
     pub max_iterations: usize,
@@ -237,7 +238,8 @@ impl Estimator for RigidEstimator {
 
 /// Inliers are correspondences with `residual ≤ base_m + per_m2 · z²` (z the depth of the
 /// point in camera b); the score is the inlier count, ties broken by lower total residual.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DepthScaledThreshold {
     /// Threshold at zero depth, metres.
     pub base_m: f64,

@@ -55,7 +55,8 @@ use crate::ransac::{
 use crate::refine::{refine_pose, Observation};
 
 /// When a tracked frame becomes a keyframe.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct KeyframePolicy {
     /// Translation from the reference keyframe, metres (default 0.15).
     pub max_translation_m: f64,
@@ -87,7 +88,8 @@ impl Default for KeyframePolicy {
 }
 
 /// Loop-closure settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LoopConfig {
     /// Whether loop closure runs (default true).
     pub enabled: bool,
@@ -128,7 +130,8 @@ impl Default for LoopConfig {
 }
 
 /// Everything [`Slam`] can be tuned with; every default is documented on its field.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SlamConfig {
     /// ORB settings (default: 1000 features, 8 levels, scale 1.2).
     pub orb: OrbConfig,
@@ -166,6 +169,7 @@ pub struct SlamConfig {
     /// rooms a window of 10 halves the drift, but on real Kinect frames (7-Scenes) it doubles
     /// it, the covisibility registrations over longer baselines being the less accurate ones
     /// there (ARCHITECTURE.md, issue #17).
+    #[serde(with = "pvmap_core::config::off")]
     pub local_window: Option<NonZeroUsize>,
     /// The colour camera's rolling-shutter readout, first row to last, seconds (`None`: a
     /// global shutter). With it, keypoints are moved to the frame's timestamp by the motion
@@ -173,10 +177,13 @@ pub struct SlamConfig {
     /// refinement leaves its photometric term out (colour rows are shifted against depth).
     /// Fast-rotation synthetic room with a 30 ms readout: ATE 5.2 → 3.4 cm by the keypoint
     /// correction, → 2.0 cm without the photometric term (0.67 cm with a global shutter).
+    #[serde(with = "pvmap_core::config::off")]
     pub rolling_shutter_readout_s: Option<f64>,
     /// Dense point-to-plane refinement (default: on every frame).
     pub dense: DenseConfig,
-    /// The first keyframe's `world_from_camera` (default identity).
+    /// The first keyframe's `world_from_camera` (default identity; not part of a config
+    /// file: [`Slam::set_initial_pose`] sets it from data).
+    #[serde(skip)]
     pub initial_world_from_camera: Se3,
     /// Seed of RANSAC sampling.
     pub seed: u64,
