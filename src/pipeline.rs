@@ -778,24 +778,16 @@ impl Pipeline {
         }
         // A new keyframe, or a frame where a keyframe was due and tracking reused an old one
         // instead: both are segmented and fused (the map sees the same frames either way).
-        let anchor = match (
-            outcome.keyframe,
-            outcome.reused_keyframe,
-            outcome.world_from_camera,
-        ) {
-            (Some(id), _, _) => {
-                events.push(Event::Keyframe {
-                    id,
-                    frame: frame_offset + outcome.frame_index,
-                });
-                Some((id, Se3::identity()))
-            }
-            (None, Some(k), Some(pose)) => self
-                .slam
-                .keyframe_pose(k)
-                .map(|world_from_k| (k, world_from_k.inverse() * pose)),
-            _ => None,
-        };
+        // The tracker says where the frame hangs in its graph.
+        if let Some(id) = outcome.keyframe {
+            events.push(Event::Keyframe {
+                id,
+                frame: frame_offset + outcome.frame_index,
+            });
+        }
+        let anchor = outcome
+            .anchor
+            .filter(|_| outcome.keyframe.is_some() || outcome.reused_keyframe.is_some());
         if let Some((k, k_from_camera)) = anchor {
             let id = self.prefix.keyframe_offset as usize + self.anchors.len();
             self.anchors.push((k, k_from_camera));

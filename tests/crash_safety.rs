@@ -45,6 +45,7 @@ fn map(shift: f64) -> SemanticVoxelMap {
         MapConfig {
             storage: LabelStorage::Full,
             voxel_size_m: 0.01,
+            pixel_stride: 1,
             ..MapConfig::default()
         },
         classes,

@@ -52,8 +52,8 @@ fn a_real_frame_maps_over_ade20k_classes() {
         .unwrap();
     let p = segmenter.segment(&frame, sequence.camera()).unwrap();
     assert_eq!(p.classes(), 151);
-    let mut map = SemanticVoxelMap::new(MapConfig::default(), 151).unwrap();
-    let small = SemanticVoxelMap::new(MapConfig::default(), 38).unwrap();
+    let mut map = SemanticVoxelMap::new(full_resolution(), 151).unwrap();
+    let small = SemanticVoxelMap::new(full_resolution(), 38).unwrap();
     assert_eq!(map.label_bytes_per_voxel(), small.label_bytes_per_voxel());
     map.integrate(
         0,
@@ -150,4 +150,12 @@ fn pvmap_segment_writes_labels_pictures_and_scores() {
         out.path().to_str().unwrap(),
     ]);
     assert!(!ok && stderr.contains("nope.png"), "{stderr}");
+}
+
+/// The map config these tests were written for: every pixel integrated.
+fn full_resolution() -> MapConfig {
+    MapConfig {
+        pixel_stride: 1,
+        ..MapConfig::default()
+    }
 }

@@ -249,7 +249,10 @@ fn map_and_eval_commands() {
     let err = PipelineConfig::from_toml("[tracking.dense]\nmode = \"often\"\n", "k.toml".as_ref())
         .unwrap_err()
         .to_string();
-    assert!(err.contains("dense") && err.contains("k.toml"), "{err}");
+    assert!(
+        err.contains("often") && err.contains("mode") && err.contains("k.toml"),
+        "{err}"
+    );
 }
 
 /// Ctrl-C (SIGINT) during `pvmap map` stops reading frames and still writes every output,

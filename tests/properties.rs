@@ -224,7 +224,13 @@ proptest! {
             probabilities.extend(e.iter().map(|v| v / sum));
         }
         let probabilities = ProbabilityImage::new(w, h, classes, probabilities).unwrap();
-        let mut map = SemanticVoxelMap::new(MapConfig::default(), classes).unwrap();
+        let mut map = SemanticVoxelMap::new(
+            MapConfig {
+                pixel_stride: 1,
+                ..MapConfig::default()
+            },
+            classes,
+        ).unwrap();
         map.integrate(keyframe, &at, &frame, &camera, &probabilities).unwrap();
         let bytes = map.to_bytes();
         let again = SemanticVoxelMap::from_bytes(&bytes, Path::new("m.pvmap")).unwrap();

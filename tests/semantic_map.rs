@@ -70,6 +70,7 @@ fn build(
     let mut map = SemanticVoxelMap::new(
         MapConfig {
             storage,
+            pixel_stride: 1,
             ..MapConfig::default()
         },
         CLASSES,
@@ -157,6 +158,7 @@ fn keyframe_budget_freezes_the_oldest() {
         let mut map = SemanticVoxelMap::new(
             MapConfig {
                 max_kept_keyframes: std::num::NonZeroUsize::new(max_kept),
+                pixel_stride: 1,
                 ..MapConfig::default()
             },
             CLASSES,

@@ -3,7 +3,6 @@
 pub mod camera_file;
 pub mod color_to_depth;
 pub mod images;
-pub mod scannet;
 pub mod sequence;
 pub(crate) mod text;
 pub mod tum;

@@ -36,23 +36,27 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use nalgebra::Matrix4;
-
 use crate::camera::{CameraPreset, PinholeCamera};
 use crate::distortion::{BrownConrady, UndistortionMap};
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
-use crate::io::color_to_depth::{self, ColorToDepth};
+use crate::io::color_to_depth::ColorToDepth;
 use crate::io::images::{read_depth, read_rgb};
-use crate::io::scannet;
-use crate::io::text::{data_lines, parse_numbers, read_text, Skips};
-use crate::io::tum::{
-    associate, parse_associations_with, parse_image_list_with, DEFAULT_MAX_TIME_DIFFERENCE_S,
-    TUM_DEPTH_FACTOR,
+use crate::io::text::Skips;
+use crate::io::tum::DEFAULT_MAX_TIME_DIFFERENCE_S;
+use crate::se3::Se3;
+use crate::trajectory::Trajectory;
+
+mod files;
+mod redwood;
+mod scannet;
+mod threedmatch;
+mod tum;
+
+pub(crate) use files::{
+    check_exists, frame_number, numbered_images, per_frame_trajectory, read_matrix,
 };
-use crate::se3::{self, Se3};
-use crate::trajectory::{read_log, StampedPose, Trajectory};
 
 /// Raw depth units per metre in the Redwood and 3DMatch layouts (millimetres).
 pub const MILLIMETRE_DEPTH_FACTOR: f32 = 1000.0;
@@ -273,22 +277,7 @@ impl Sequence {
         }
         let mut sink = Vec::new();
         let mut skips = Skips(options.skip_bad_entries.then_some(&mut sink));
-        let scan = if path.join("rgb.txt").is_file() || path.join("associations.txt").is_file() {
-            scan_tum(path, options, &mut skips)
-        } else if scannet::is_scannet(path) {
-            scannet::scan(path, options)
-        } else if path.join("color").is_dir() && path.join("depth").is_dir() {
-            scan_redwood(path, options, &mut skips)
-        } else if let Some(seq_dir) = find_threedmatch_sequence(path)? {
-            scan_threedmatch(&seq_dir, options)
-        } else {
-            return Err(Error::UnknownLayout {
-                path: path.to_path_buf(),
-                reason: "found no rgb.txt, no color/ and depth/ folders, no \
-                         frame-*.color.png or frame-*.color.jpg"
-                    .into(),
-            });
-        };
+        let scan = detect(path).and_then(|(layout, dir)| scan(layout, &dir, options, &mut skips));
         let skipped: Vec<SkippedEntry> = sink.iter().map(SkippedEntry::from_error).collect();
         let first_skipped = skipped.first().cloned();
         let count = skipped.len();
@@ -616,426 +605,41 @@ impl Sequence {
     }
 }
 
-/// Whether `path` exists; a missing one is skipped (`Ok(false)`) or an error.
-fn check_exists(path: &Path, list: &Path, line: usize, skips: &mut Skips<'_>) -> Result<bool> {
-    if path.is_file() {
-        Ok(true)
+/// The layout of the sequence at `path` and the folder its frames are in (a 3DMatch /
+/// 7-Scenes sequence may sit in a `seq-NN/` below `path`).
+fn detect(path: &Path) -> Result<(SequenceLayout, PathBuf)> {
+    let layout = if path.join("rgb.txt").is_file() || path.join("associations.txt").is_file() {
+        SequenceLayout::Tum
+    } else if scannet::is_scannet(path) {
+        SequenceLayout::ScanNet
+    } else if path.join("color").is_dir() && path.join("depth").is_dir() {
+        SequenceLayout::Redwood
+    } else if let Some(dir) = threedmatch::find_sequence(path)? {
+        return Ok((SequenceLayout::ThreeDMatch, dir));
     } else {
-        skips.skip(Error::MissingFile {
+        return Err(Error::UnknownLayout {
             path: path.to_path_buf(),
-            referenced_by: Some((list.to_path_buf(), line)),
-        })?;
-        Ok(false)
-    }
-}
-
-fn scan_tum(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>) -> Result<Scan> {
-    let assoc_path = root.join("associations.txt");
-    let rgb_path = root.join("rgb.txt");
-    let depth_path = root.join("depth.txt");
-    let mut entries = Vec::new();
-    let mut unpaired = 0;
-    if assoc_path.is_file() {
-        for a in parse_associations_with(&read_text(&assoc_path)?, &assoc_path, skips)? {
-            let rgb = root.join(&a.rgb.relative_path);
-            let depth = root.join(&a.depth.relative_path);
-            if !(check_exists(&rgb, &assoc_path, a.rgb.line, skips)?
-                && check_exists(&depth, &assoc_path, a.depth.line, skips)?)
-            {
-                continue;
-            }
-            entries.push(FrameEntry {
-                timestamp_s: a.rgb.timestamp_s,
-                depth_timestamp_s: Some(a.depth.timestamp_s),
-                rgb_path: rgb,
-                depth_path: depth,
-            });
-        }
-    } else {
-        if !depth_path.is_file() {
-            return Err(Error::MissingFile {
-                path: depth_path,
-                referenced_by: None,
-            });
-        }
-        let rgb_list = parse_image_list_with(&read_text(&rgb_path)?, &rgb_path, skips)?;
-        let depth_list = parse_image_list_with(&read_text(&depth_path)?, &depth_path, skips)?;
-        for (list, entries) in [(&rgb_path, &rgb_list), (&depth_path, &depth_list)] {
-            if entries.is_empty() {
-                return Err(Error::EmptySequence {
-                    path: root.to_path_buf(),
-                    reason: format!("{} lists no images", list.display()),
-                });
-            }
-        }
-        let pairs = associate(&rgb_list, &depth_list, options.max_time_difference_s);
-        unpaired = rgb_list.len() + depth_list.len() - 2 * pairs.len();
-        for (i, j) in pairs {
-            let (r, d) = (&rgb_list[i], &depth_list[j]);
-            let rgb = root.join(&r.relative_path);
-            let depth = root.join(&d.relative_path);
-            if !(check_exists(&rgb, &rgb_path, r.line, skips)?
-                && check_exists(&depth, &depth_path, d.line, skips)?)
-            {
-                continue;
-            }
-            entries.push(FrameEntry {
-                timestamp_s: r.timestamp_s,
-                depth_timestamp_s: Some(d.timestamp_s),
-                rgb_path: rgb,
-                depth_path: depth,
-            });
-        }
-    }
-    let gt_path = root.join("groundtruth.txt");
-    let ground_truth = if gt_path.is_file() {
-        Some(Trajectory::parse_tum_with(
-            &read_text(&gt_path)?,
-            &gt_path,
-            skips,
-        )?)
-    } else {
-        None
-    };
-    Ok(Scan {
-        root: root.to_path_buf(),
-        layout: SequenceLayout::Tum,
-        entries,
-        ground_truth,
-        layout_camera: None,
-        default_depth_factor: TUM_DEPTH_FACTOR,
-        timestamps_synthesised: false,
-        unpaired,
-        rotation_deviation: None,
-        color_to_depth: None,
-    })
-}
-
-/// The number in a file name (`00012.png` → 12, `frame-000003.color.png` → 3), for ordering.
-pub(super) fn frame_number(name: &str) -> Option<u64> {
-    let digits: String = name
-        .chars()
-        .skip_while(|c| !c.is_ascii_digit())
-        .take_while(|c| c.is_ascii_digit())
-        .collect();
-    digits.parse().ok()
-}
-
-/// Image files in `dir` with one of `extensions`, ordered by the number in their name, then
-/// by name.
-pub(super) fn numbered_images(dir: &Path, extensions: &[&str]) -> Result<Vec<PathBuf>> {
-    let mut files = Vec::new();
-    for item in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
-        let item = item.map_err(|e| Error::io(dir, e))?;
-        let path = item.path();
-        let matches = path
-            .extension()
-            .and_then(|e| e.to_str())
-            .is_some_and(|e| extensions.iter().any(|x| x.eq_ignore_ascii_case(e)));
-        if matches && path.is_file() {
-            files.push(path);
-        }
-    }
-    files.sort_by_cached_key(|p| {
-        let name = p
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        (frame_number(&name), name)
-    });
-    Ok(files)
-}
-
-fn scan_redwood(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>) -> Result<Scan> {
-    let match_path = root.join("rgbd.match");
-    let pairs: Vec<(PathBuf, PathBuf)> = if match_path.is_file() {
-        // Lines `depth/NNNNN.png color/NNNNN.jpg`.
-        let text = read_text(&match_path)?;
-        let mut pairs = Vec::new();
-        for (line_no, line) in data_lines(&text) {
-            let fields: Vec<&str> = line.split_whitespace().collect();
-            let [depth, color] = fields.as_slice() else {
-                skips.skip(Error::parse(
-                    &match_path,
-                    line_no,
-                    "expected 2 columns (depth_path color_path)",
-                ))?;
-                continue;
-            };
-            let (depth, color) = (root.join(depth), root.join(color));
-            if check_exists(&depth, &match_path, line_no, skips)?
-                && check_exists(&color, &match_path, line_no, skips)?
-            {
-                pairs.push((color, depth));
-            }
-        }
-        pairs
-    } else {
-        let colors = numbered_images(&root.join("color"), &["png", "jpg", "jpeg"])?;
-        let depths = numbered_images(&root.join("depth"), &["png"])?;
-        if colors.len() != depths.len() {
-            return Err(Error::format(
-                root,
-                format!(
-                    "color/ has {} images but depth/ has {}; pair them in rgbd.match",
-                    colors.len(),
-                    depths.len()
-                ),
-            ));
-        }
-        colors.into_iter().zip(depths).collect()
-    };
-    let entries: Vec<FrameEntry> = pairs
-        .into_iter()
-        .enumerate()
-        .map(|(i, (rgb_path, depth_path))| FrameEntry {
-            timestamp_s: i as f64 / options.frame_rate_hz,
-            depth_timestamp_s: None,
-            rgb_path,
-            depth_path,
-        })
-        .collect();
-
-    let log_path = root.join("trajectory.log");
-    let pose_path = root.join("pose.txt");
-    let poses: Option<Vec<(usize, Se3)>> = if log_path.is_file() {
-        let mut poses = Vec::new();
-        for e in read_log(&log_path)? {
-            let frame = e.metadata[1];
-            if frame < 0 {
-                return Err(Error::format(
-                    &log_path,
-                    format!("frame id {frame} is negative"),
-                ));
-            }
-            poses.push((frame as usize, e.world_from_camera));
-        }
-        Some(poses)
-    } else if pose_path.is_file() {
-        let text = read_text(&pose_path)?;
-        let mut poses = Vec::new();
-        for (i, (line_no, line)) in data_lines(&text).enumerate() {
-            let v = parse_numbers::<7>(&pose_path, line_no, line, "tx ty tz qx qy qz qw")?;
-            let pose = se3::pose_from_tum(v).map_err(|m| Error::parse(&pose_path, line_no, m))?;
-            poses.push((i, pose));
-        }
-        Some(poses)
-    } else {
-        None
-    };
-    let ground_truth = poses
-        .map(|p| per_frame_trajectory(&p, options.frame_rate_hz, root))
-        .transpose()?;
-    Ok(Scan {
-        root: root.to_path_buf(),
-        layout: SequenceLayout::Redwood,
-        entries,
-        ground_truth,
-        layout_camera: None,
-        default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
-        timestamps_synthesised: true,
-        unpaired: 0,
-        rotation_deviation: None,
-        color_to_depth: None,
-    })
-}
-
-/// A trajectory from per-frame poses, stamped at the synthesised frame times.
-pub(super) fn per_frame_trajectory(
-    poses: &[(usize, Se3)],
-    frame_rate_hz: f64,
-    root: &Path,
-) -> Result<Trajectory> {
-    let mut sorted: Vec<(usize, Se3)> = poses.to_vec();
-    sorted.sort_by_key(|p| p.0);
-    if let Some(w) = sorted.windows(2).find(|w| w[0].0 == w[1].0) {
-        return Err(Error::format(
-            root,
-            format!("ground truth lists frame {} twice", w[0].0),
-        ));
-    }
-    Trajectory::new(
-        sorted
-            .into_iter()
-            .map(|(i, pose)| StampedPose {
-                timestamp_s: i as f64 / frame_rate_hz,
-                world_from_camera: pose,
-            })
-            .collect(),
-    )
-}
-
-/// The colour-image suffixes of the 3DMatch / 7-Scenes layout (7-Scenes ships PNG, copies
-/// passed around are often JPEG).
-const THREEDMATCH_COLOR_SUFFIXES: [&str; 3] = [".color.png", ".color.jpg", ".color.jpeg"];
-
-/// `frame-000003` for `frame-000003.color.jpg`; `None` for other names.
-fn threedmatch_stem(name: &str) -> Option<&str> {
-    THREEDMATCH_COLOR_SUFFIXES
-        .iter()
-        .find_map(|suffix| name.strip_suffix(suffix))
-}
-
-/// The `seq-NN` folder to read: `path` itself if it holds frames, else its only `seq-*` child.
-fn find_threedmatch_sequence(path: &Path) -> Result<Option<PathBuf>> {
-    let has_frames = |dir: &Path| -> Result<bool> {
-        Ok(std::fs::read_dir(dir)
-            .map_err(|e| Error::io(dir, e))?
-            .filter_map(|e| e.ok())
-            .any(|e| threedmatch_stem(&e.file_name().to_string_lossy()).is_some()))
-    };
-    if has_frames(path)? {
-        return Ok(Some(path.to_path_buf()));
-    }
-    let mut seqs: Vec<PathBuf> = std::fs::read_dir(path)
-        .map_err(|e| Error::io(path, e))?
-        .filter_map(|e| e.ok())
-        .map(|e| e.path())
-        .filter(|p| {
-            p.is_dir()
-                && p.file_name()
-                    .is_some_and(|n| n.to_string_lossy().starts_with("seq-"))
-        })
-        .collect();
-    seqs.sort();
-    match seqs.len() {
-        0 => Ok(None),
-        1 => Ok(seqs.pop()),
-        _ => Err(Error::UnknownLayout {
-            path: path.to_path_buf(),
-            reason: format!(
-                "a 3DMatch scene with {} sequences ({}); open one seq-NN folder",
-                seqs.len(),
-                seqs.iter()
-                    .filter_map(|s| s.file_name().map(|n| n.to_string_lossy().into_owned()))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ),
-        }),
-    }
-}
-
-/// The size of the first frame's depth image, if there is a frame.
-fn first_depth_size(entries: &[FrameEntry]) -> Result<Option<(u32, u32)>> {
-    let Some(first) = entries.first() else {
-        return Ok(None);
-    };
-    let size = image::image_dimensions(&first.depth_path).map_err(|e| Error::Decode {
-        path: first.depth_path.clone(),
-        message: e.to_string(),
-    })?;
-    Ok(Some(size))
-}
-
-/// Reads a whitespace-separated matrix of `R × C` numbers.
-pub(super) fn read_matrix<const R: usize, const C: usize>(path: &Path) -> Result<[[f64; C]; R]> {
-    let text = read_text(path)?;
-    let rows: Vec<(usize, &str)> = data_lines(&text).collect();
-    if rows.len() != R {
-        return Err(Error::format(
-            path,
-            format!("expected a {R}x{C} matrix, found {} rows", rows.len()),
-        ));
-    }
-    let mut out = [[0.0; C]; R];
-    for (slot, (line_no, line)) in out.iter_mut().zip(rows) {
-        *slot = parse_numbers::<C>(path, line_no, line, "one matrix row")?;
-    }
-    Ok(out)
-}
-
-fn scan_threedmatch(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
-    let colors: Vec<PathBuf> = numbered_images(seq_dir, &["png", "jpg", "jpeg"])?
-        .into_iter()
-        .filter(|p| {
-            p.file_name()
-                .is_some_and(|n| threedmatch_stem(&n.to_string_lossy()).is_some())
-        })
-        .collect();
-    let mut entries = Vec::with_capacity(colors.len());
-    let mut poses = Vec::new();
-    let mut any_pose_file = false;
-    let mut rotation_deviation: Option<f64> = None;
-    for (i, rgb_path) in colors.into_iter().enumerate() {
-        let name = rgb_path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let stem = threedmatch_stem(&name).unwrap_or(&name);
-        if entries
-            .last()
-            .is_some_and(|e: &FrameEntry| e.depth_path == seq_dir.join(format!("{stem}.depth.png")))
-        {
-            return Err(Error::format(
-                seq_dir,
-                format!("frame {stem} has colour images of two types; keep one"),
-            ));
-        }
-        let depth_path = seq_dir.join(format!("{stem}.depth.png"));
-        if !depth_path.is_file() {
-            return Err(Error::MissingFile {
-                path: depth_path,
-                referenced_by: None,
-            });
-        }
-        let pose_path = seq_dir.join(format!("{stem}.pose.txt"));
-        if pose_path.is_file() {
-            any_pose_file = true;
-            let rows = read_matrix::<4, 4>(&pose_path)?;
-            let m = Matrix4::from_fn(|r, c| rows[r][c]);
-            // 3DMatch marks frames without a pose by non-finite matrices: skip those.
-            if m.iter().all(|v| v.is_finite()) {
-                let (pose, deviation) = se3::pose_from_matrix_with_deviation(&m)
-                    .map_err(|msg| Error::format(&pose_path, msg))?;
-                rotation_deviation = Some(rotation_deviation.unwrap_or(0.0).max(deviation));
-                poses.push((i, pose));
-            }
-        }
-        entries.push(FrameEntry {
-            timestamp_s: i as f64 / options.frame_rate_hz,
-            depth_timestamp_s: None,
-            rgb_path,
-            depth_path,
+            reason: "found no rgb.txt, no color/ and depth/ folders, no \
+                     frame-*.color.png or frame-*.color.jpg"
+                .into(),
         });
+    };
+    Ok((layout, path.to_path_buf()))
+}
+
+/// The frames, ground truth and camera files of a sequence of `layout` in `dir`.
+fn scan(
+    layout: SequenceLayout,
+    dir: &Path,
+    options: &SequenceOptions,
+    skips: &mut Skips<'_>,
+) -> Result<Scan> {
+    match layout {
+        SequenceLayout::Tum => tum::scan(dir, options, skips),
+        SequenceLayout::Redwood => redwood::scan(dir, options, skips),
+        SequenceLayout::ThreeDMatch => threedmatch::scan(dir, options),
+        SequenceLayout::ScanNet => scannet::scan(dir, options),
     }
-    let intrinsics = [seq_dir.join("camera-intrinsics.txt")]
-        .into_iter()
-        .chain(seq_dir.parent().map(|p| p.join("camera-intrinsics.txt")))
-        .find(|p| p.is_file());
-    let layout_camera = match intrinsics {
-        Some(path) => {
-            let k = read_matrix::<3, 3>(&path)?;
-            Some((path, nalgebra::Matrix3::from_fn(|r, c| k[r][c])))
-        }
-        None => None,
-    };
-    // 7-Scenes' colour is not registered to its depth: resample it with the Kinect calibration
-    // (a camera.toml with a `[color]` table overrides this).
-    let color_to_depth = match (&layout_camera, first_depth_size(&entries)?) {
-        (Some((_, k)), Some(size)) => color_to_depth::seven_scenes(k, size),
-        _ => None,
-    };
-    let ground_truth = if any_pose_file {
-        Some(per_frame_trajectory(
-            &poses,
-            options.frame_rate_hz,
-            seq_dir,
-        )?)
-    } else {
-        None
-    };
-    Ok(Scan {
-        root: seq_dir.to_path_buf(),
-        layout: SequenceLayout::ThreeDMatch,
-        entries,
-        ground_truth,
-        color_to_depth,
-        layout_camera,
-        default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
-        timestamps_synthesised: true,
-        unpaired: 0,
-        rotation_deviation,
-    })
 }
 
 #[cfg(test)]

@@ -20,12 +20,12 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Matrix4};
 
-use crate::error::{Error, Result};
-use crate::io::color_to_depth::ColorToDepth;
-use crate::io::sequence::{
+use super::{
     frame_number, numbered_images, per_frame_trajectory, read_matrix, FrameEntry, Scan,
     SequenceLayout, SequenceOptions, MILLIMETRE_DEPTH_FACTOR,
 };
+use crate::error::{Error, Result};
+use crate::io::color_to_depth::ColorToDepth;
 use crate::io::text::{data_lines, read_text};
 use crate::se3;
 
