@@ -42,15 +42,23 @@
 //! ```
 
 use std::collections::{BTreeMap, VecDeque};
-use std::num::NonZeroUsize;
 use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
 use std::thread::JoinHandle;
 
 use pvmap_core::{LabelImage, PinholeCamera, RgbdFrame, Se3, Trajectory};
-use pvmap_map::{LabelStorage, MapConfig, SemanticVoxelMap};
+use pvmap_map::SemanticVoxelMap;
 use pvmap_semantics::{ConfusionMatrix, LabelSet, Segmenter};
-use pvmap_slam::{LostReason, Slam, SlamConfig, SlamStats, TrackingState};
+use pvmap_slam::{LostReason, Slam, SlamStats, TrackingState};
 use serde::{Deserialize, Serialize};
+
+mod checkpoint;
+mod config;
+mod worker;
+
+use checkpoint::Prefix;
+pub use checkpoint::{Checkpoint, CHECKPOINT_FILE};
+pub use config::PipelineConfig;
+use worker::{Job, WorkerOutput, WorkerResult};
 
 /// Errors of the pipeline.
 #[derive(Debug, thiserror::Error)]
@@ -83,122 +91,6 @@ pub enum PipelineError {
 
 /// Result alias of the pipeline.
 pub type Result<T, E = PipelineError> = std::result::Result<T, E>;
-
-/// Every setting of the pipeline: the SLAM system's [`SlamConfig`] as `[tracking]` (with its
-/// sub-tables `[tracking.orb]`, `[tracking.keyframe]`, `[tracking.dense]`, …), the map's
-/// [`MapConfig`] as `[mapping]`, and the pipeline's own knobs at the top. TOML; every struct
-/// takes its defaults for what a file leaves out, and unknown fields are errors that name the
-/// field. `pvmap map --print-config` prints every knob; a printed config read back is the
-/// same config.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PipelineConfig {
-    /// Keyframes that may wait in the worker's queue before the backlog holds them (default 4).
-    pub queue: usize,
-    /// Re-anchor the map after this many loop-closing optimisations (default 10; `"off"`: only
-    /// at the end, where it always happens). The closures found for one keyframe are applied
-    /// together and count once.
-    #[serde(with = "pvmap_core::config::off")]
-    pub reanchor_every_loops: Option<NonZeroUsize>,
-    /// SLAM.
-    pub tracking: SlamConfig,
-    /// The semantic map.
-    pub mapping: MapConfig,
-}
-
-impl Default for PipelineConfig {
-    fn default() -> Self {
-        Self {
-            queue: 4,
-            reanchor_every_loops: NonZeroUsize::new(10),
-            tracking: SlamConfig::default(),
-            mapping: MapConfig::default(),
-        }
-    }
-}
-
-impl PipelineConfig {
-    /// Parses a TOML config; `path` names the file in errors.
-    pub fn from_toml(text: &str, path: &std::path::Path) -> Result<Self> {
-        let config: Self = toml::from_str(text)
-            .map_err(|e| PipelineError::Config(format!("{}: {e}", path.display())))?;
-        config.validate().map_err(|e| match e {
-            PipelineError::Config(m) => PipelineError::Config(format!("{}: {m}", path.display())),
-            other => other,
-        })?;
-        Ok(config)
-    }
-
-    /// The config as TOML (every knob; [`PipelineConfig::from_toml`] reads it back).
-    pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_default()
-    }
-
-    /// The defaults as TOML.
-    pub fn default_toml() -> String {
-        Self::default().to_toml()
-    }
-
-    fn validate(&self) -> Result<()> {
-        let (t, m) = (&self.tracking, &self.mapping);
-        let positive = [
-            ("mapping.voxel_size_m", f64::from(m.voxel_size_m)),
-            ("mapping.max_depth_m", f64::from(m.max_depth_m)),
-            ("tracking.depth.max_depth_m", f64::from(t.depth.max_depth_m)),
-            (
-                "tracking.keyframe.max_translation_m",
-                t.keyframe.max_translation_m,
-            ),
-            (
-                "tracking.keyframe.max_rotation_deg",
-                t.keyframe.max_rotation_deg,
-            ),
-            (
-                "tracking.loop_closure.search_radius_m",
-                t.loop_closure.search_radius_m,
-            ),
-        ];
-        if let Some((name, value)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
-            return Err(PipelineError::Config(format!(
-                "{name} = {value} must be positive"
-            )));
-        }
-        if let Some(r) = t.rolling_shutter_readout_s {
-            if !(r.is_finite() && (0.0..1.0).contains(&r)) {
-                return Err(PipelineError::Config(format!(
-                    "tracking.rolling_shutter_readout_s = {r} must be in [0, 1) seconds"
-                )));
-            }
-        }
-        let reuse = t.keyframe.reuse_fraction;
-        if !(reuse.is_finite() && (0.0..=1.0).contains(&reuse)) {
-            return Err(PipelineError::Config(format!(
-                "tracking.keyframe.reuse_fraction = {reuse} must be in [0, 1]"
-            )));
-        }
-        if t.orb.features == 0 {
-            return Err(PipelineError::Config(
-                "tracking.orb.features must be at least 1".into(),
-            ));
-        }
-        if let LabelStorage::TopK(k) = m.storage {
-            if !(1..=64).contains(&k) {
-                return Err(PipelineError::Config(format!(
-                    "mapping.storage = {{ top_k = {k} }}: k must be 1 to 64 (storage = \"full\" keeps every class)"
-                )));
-            }
-        }
-        if m.pixel_stride == 0 {
-            return Err(PipelineError::Config(
-                "mapping.pixel_stride must be at least 1".into(),
-            ));
-        }
-        if self.queue == 0 {
-            return Err(PipelineError::Config("queue must be at least 1".into()));
-        }
-        Ok(())
-    }
-}
 
 /// What happened on a frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -302,74 +194,6 @@ pub struct PipelineOutput {
 /// Ground-truth labels of a frame, for scoring the segmenter in 2D (optional).
 pub type LabelTruth = Box<dyn FnMut(&RgbdFrame) -> Option<LabelImage> + Send>;
 
-enum Job {
-    Keyframe {
-        id: usize,
-        world_from_camera: Se3,
-        frame: Box<RgbdFrame>,
-    },
-    Reanchor(BTreeMap<u64, Se3>),
-    /// Save the map to this path and report.
-    Save(
-        std::path::PathBuf,
-        mpsc::Sender<std::result::Result<(), String>>,
-    ),
-}
-
-/// `checkpoint.json`: what a checkpoint folder holds (see the module documentation).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Checkpoint {
-    /// Format version (1).
-    pub version: u32,
-    /// Frames pushed when it was written, over every resumed run; the last was tracked.
-    pub frames_pushed: usize,
-    /// The map file, in the checkpoint folder.
-    pub map_file: String,
-    /// The trajectory so far (TUM), in the checkpoint folder.
-    pub trajectory_file: String,
-    /// The keyframe poses so far (TUM, one line a keyframe, in id order), in the folder.
-    pub keyframes_file: String,
-    /// Map id of the next keyframe.
-    pub next_keyframe_id: u64,
-    /// Counters so far.
-    pub stats: PipelineStats,
-    /// Where the [`crate::run::Runner`] that took it was in its sequence, and what it skipped
-    /// and lost before (`None` for a checkpoint taken through [`Pipeline::checkpoint`] alone).
-    /// Checkpoints of pvmap 0.1 called it `extra`.
-    #[serde(default, alias = "extra")]
-    pub run: Option<crate::run::ResumeState>,
-}
-
-/// The name of a checkpoint's index file.
-pub const CHECKPOINT_FILE: &str = "checkpoint.json";
-
-/// What a resumed pipeline carries from before its checkpoint.
-#[derive(Debug, Default)]
-struct Prefix {
-    trajectory: Vec<pvmap_core::StampedPose>,
-    keyframes: Vec<KeyframeRecord>,
-    stats: PipelineStats,
-    /// Map id of this run's keyframe 0.
-    keyframe_offset: u64,
-    /// Sequence index of this run's frame 0.
-    frame_offset: usize,
-}
-
-struct WorkerResult {
-    keyframe: usize,
-    /// What went wrong segmenting or fusing it, if anything.
-    result: std::result::Result<(), String>,
-    /// Time in the segmenter and in fusion, microseconds.
-    segment_us: u64,
-    fuse_us: u64,
-}
-
-/// The worker's state returned when it finishes.
-struct WorkerOutput {
-    map: SemanticVoxelMap,
-    confusion: Option<ConfusionMatrix>,
-}
-
 /// The pipeline.
 pub struct Pipeline {
     slam: Slam,
@@ -424,71 +248,17 @@ impl Pipeline {
         Self::build(camera, config, segmenter, truth, None)
     }
 
-    /// Continues the run whose checkpoint is in `dir` (written by [`Pipeline::checkpoint`]).
-    /// Returns the pipeline and the checkpoint. Push next the checkpoint's last frame (the
-    /// last one pushed before it was written): the fresh tracker takes it again at its known
-    /// pose, and it counts once.
-    pub fn resume(
+    fn build(
         camera: PinholeCamera,
         config: PipelineConfig,
         segmenter: Box<dyn Segmenter>,
         truth: Option<LabelTruth>,
-        dir: &std::path::Path,
-    ) -> Result<(Self, Checkpoint)> {
-        let index = dir.join(CHECKPOINT_FILE);
-        let bad = |message: String| PipelineError::Checkpoint {
-            path: index.clone(),
-            message,
-        };
-        let text = std::fs::read_to_string(&index).map_err(|e| bad(e.to_string()))?;
-        let checkpoint: Checkpoint = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-        if checkpoint.version != 1 || checkpoint.frames_pushed == 0 {
-            return Err(bad(format!(
-                "version {} with {} frames: not a checkpoint this pvmap can resume",
-                checkpoint.version, checkpoint.frames_pushed
-            )));
-        }
-        let map = SemanticVoxelMap::load(dir.join(&checkpoint.map_file))?;
-        let trajectory = Trajectory::read_tum(dir.join(&checkpoint.trajectory_file))
-            .map_err(|e| bad(e.to_string()))?;
-        let keyframes = Trajectory::read_tum(dir.join(&checkpoint.keyframes_file))
-            .map_err(|e| bad(e.to_string()))?;
-        let Some(last) = trajectory.poses().last().copied() else {
-            return Err(bad("the trajectory is empty".into()));
-        };
-        let mut pipeline = Self::build(camera, config, segmenter, truth, Some(map))?;
-        pipeline.prefix = Prefix {
-            // The last pose is tracked again as this run's first frame.
-            trajectory: trajectory.poses()[..trajectory.len() - 1].to_vec(),
-            keyframes: keyframes
-                .poses()
-                .iter()
-                .enumerate()
-                .map(|(id, p)| KeyframeRecord {
-                    id,
-                    timestamp_s: p.timestamp_s,
-                    world_from_camera: p.world_from_camera,
-                })
-                .collect(),
-            stats: checkpoint.stats,
-            keyframe_offset: checkpoint.next_keyframe_id,
-            frame_offset: checkpoint.frames_pushed - 1,
-        };
-        pipeline.set_initial_pose(last.world_from_camera);
-        Ok((pipeline, checkpoint))
-    }
-
-    fn build(
-        camera: PinholeCamera,
-        config: PipelineConfig,
-        mut segmenter: Box<dyn Segmenter>,
-        mut truth: Option<LabelTruth>,
         initial_map: Option<SemanticVoxelMap>,
     ) -> Result<Self> {
         config.validate()?;
         let slam = Slam::new(camera, config.tracking.clone())?;
         let labels = segmenter.label_set().clone();
-        let mut map = match initial_map {
+        let map = match initial_map {
             Some(map) if map.classes() != labels.len() => {
                 return Err(PipelineError::Config(format!(
                     "the checkpoint's map has {} classes but the segmenter {}",
@@ -501,80 +271,7 @@ impl Pipeline {
         };
         let (jobs, job_rx) = mpsc::sync_channel::<Job>(config.queue);
         let (result_tx, results) = mpsc::channel();
-        let void = labels.void();
-        let classes = labels.len();
-        let worker = std::thread::Builder::new()
-            .name("pvmap-segment".into())
-            .spawn(move || -> WorkerOutput {
-                let mut confusion: Option<ConfusionMatrix> = None;
-                for job in job_rx {
-                    match job {
-                        Job::Keyframe {
-                            id,
-                            world_from_camera,
-                            frame,
-                        } => {
-                            // A keyframe the segmenter or the map cannot take is reported and
-                            // skipped; the run and the map built so far go on.
-                            let (mut segment_us, mut fuse_us) = (0u64, 0u64);
-                            let mut segment_and_fuse = || -> std::result::Result<(), String> {
-                                let started = std::time::Instant::now();
-                                let probabilities = segmenter
-                                    .segment(&frame, &camera)
-                                    .and_then(|p| {
-                                        pvmap_semantics::check_output(
-                                            segmenter.as_ref(),
-                                            &frame,
-                                            &p,
-                                        )?;
-                                        Ok(p)
-                                    })
-                                    .map_err(|e| e.to_string())?;
-                                segment_us = started.elapsed().as_micros() as u64;
-                                if let Some(gt) = truth.as_mut().and_then(|t| t(&frame)) {
-                                    confusion
-                                        .get_or_insert_with(|| ConfusionMatrix::new(classes, void))
-                                        .add_images(&gt, &probabilities.argmax())
-                                        .map_err(|e| format!("ground-truth labels: {e}"))?;
-                                }
-                                let started = std::time::Instant::now();
-                                let fused = map
-                                    .integrate(
-                                        id as u64,
-                                        &world_from_camera,
-                                        &frame,
-                                        &camera,
-                                        &probabilities,
-                                    )
-                                    .map(|_| ())
-                                    .map_err(|e| e.to_string());
-                                fuse_us = started.elapsed().as_micros() as u64;
-                                segmenter.recycle(probabilities);
-                                fused
-                            };
-                            let result = segment_and_fuse();
-                            let _ = result_tx.send(WorkerResult {
-                                keyframe: id,
-                                result,
-                                segment_us,
-                                fuse_us,
-                            });
-                        }
-                        Job::Reanchor(mut poses) => {
-                            // Keyframes whose segmentation failed are not in the map.
-                            let known = map.keyframe_poses();
-                            poses.retain(|id, _| known.contains_key(id));
-                            // Every id is known, so this cannot fail.
-                            let _ = map.reanchor(&poses);
-                        }
-                        Job::Save(path, reply) => {
-                            let _ = reply.send(map.save(&path).map_err(|e| e.to_string()));
-                        }
-                    }
-                }
-                WorkerOutput { map, confusion }
-            })
-            .map_err(|e| PipelineError::Worker(e.to_string()))?;
+        let worker = worker::spawn(camera, segmenter, truth, map, job_rx, result_tx)?;
         Ok(Self {
             slam,
             jobs: Some(jobs),
@@ -655,89 +352,6 @@ impl Pipeline {
             world_from_camera: self.slam.keyframe_pose(k.id).unwrap_or_else(Se3::identity),
         }));
         out
-    }
-
-    /// Writes a checkpoint into `dir` (created if needed): re-anchors the map to the current
-    /// poses, waits for the worker to integrate every keyframe so far, saves the map, the
-    /// trajectory and the keyframes, then `checkpoint.json`, then deletes the files of older
-    /// checkpoints. Only after a tracked frame. Tracking waits for this (a full map save).
-    pub fn checkpoint(
-        &mut self,
-        dir: &std::path::Path,
-        run: Option<crate::run::ResumeState>,
-    ) -> Result<Checkpoint> {
-        let bad = |message: String| PipelineError::Checkpoint {
-            path: dir.to_path_buf(),
-            message,
-        };
-        if !self.last_tracked {
-            return Err(bad(
-                "the last frame was not tracked; checkpoint after one that is".into(),
-            ));
-        }
-        std::fs::create_dir_all(dir).map_err(|e| bad(e.to_string()))?;
-        let frames_pushed = self.prefix.frame_offset + self.slam.stats().frames;
-        let checkpoint = Checkpoint {
-            version: 1,
-            frames_pushed,
-            map_file: format!("map-{frames_pushed}.pvmap"),
-            trajectory_file: format!("trajectory-{frames_pushed}.tum"),
-            keyframes_file: format!("keyframes-{frames_pushed}.tum"),
-            next_keyframe_id: self.prefix.keyframe_offset + self.anchors.len() as u64,
-            stats: self.stats(),
-            run,
-        };
-        self.queue_reanchor();
-        self.feed(true)?;
-        let (reply, answer) = mpsc::channel();
-        let jobs = self
-            .jobs
-            .clone()
-            .ok_or_else(|| PipelineError::Worker("it stopped".into()))?;
-        jobs.send(Job::Save(dir.join(&checkpoint.map_file), reply))
-            .map_err(|_| self.worker_failure())?;
-        match answer.recv() {
-            Ok(Ok(())) => {}
-            Ok(Err(message)) => return Err(bad(message)),
-            Err(_) => return Err(self.worker_failure()),
-        }
-        self.trajectory_so_far()
-            .write_tum(dir.join(&checkpoint.trajectory_file))
-            .map_err(|e| bad(e.to_string()))?;
-        let keyframes = Trajectory::new(
-            self.keyframes_so_far()
-                .iter()
-                .map(|k| pvmap_core::StampedPose {
-                    timestamp_s: k.timestamp_s,
-                    world_from_camera: k.world_from_camera,
-                })
-                .collect(),
-        )
-        .map_err(|e| bad(e.to_string()))?;
-        keyframes
-            .write_tum(dir.join(&checkpoint.keyframes_file))
-            .map_err(|e| bad(e.to_string()))?;
-        let json = serde_json::to_string_pretty(&checkpoint).map_err(|e| bad(e.to_string()))?;
-        pvmap_core::io::write_atomic(&dir.join(CHECKPOINT_FILE), json.as_bytes())
-            .map_err(|e| bad(e.to_string()))?;
-        // Older checkpoints' files are unreferenced now.
-        let current = [
-            checkpoint.map_file.as_str(),
-            checkpoint.trajectory_file.as_str(),
-            checkpoint.keyframes_file.as_str(),
-        ];
-        if let Ok(entries) = std::fs::read_dir(dir) {
-            for entry in entries.flatten() {
-                let name = entry.file_name().to_string_lossy().into_owned();
-                let ours = ["map-", "trajectory-", "keyframes-"]
-                    .iter()
-                    .any(|p| name.starts_with(p));
-                if ours && !current.contains(&name.as_str()) {
-                    let _ = std::fs::remove_file(entry.path());
-                }
-            }
-        }
-        Ok(checkpoint)
     }
 
     /// The settings.

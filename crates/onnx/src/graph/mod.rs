@@ -1,0 +1,610 @@
+//! An ONNX graph compiled for pvmap's engine: read once, planned once per input size.
+//!
+//! **Planning.** For an input of `h × w` every value's shape is worked out node by node.
+//! Everything computable from constants alone is computed then and kept as a constant: the
+//! weights behind `DequantizeLinear`, and the shape arithmetic exporters write around resizes
+//! (`Shape`, `Slice`, `Gather`, `Concat`, `Unsqueeze`, `Cast`, …: PyTorch's
+//! `F.interpolate(size=x.shape[-2:])`). What is left runs on images: each becomes a step with its
+//! weights laid out for its kernel. A batch norm after a convolution is folded into it; an
+//! activation after a convolution, an addition or a multiplication that is its only reader
+//! runs inside it.
+//!
+//! **Layout.** Images are one batch, channel-last (`h × w × c`), although ONNX's are NCHW: the
+//! engine converts axes where an operator names one (`Concat`'s `axis = 1` is the channel axis).
+//! Values of other ranks are refused, naming the node, unless they are constants.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use prost::Message;
+
+mod planner;
+use planner::Planner;
+
+use crate::error::{OnnxError, Result};
+use crate::kernels::{
+    self, Activation, Binary, DenseWeights, DepthwiseWeights, PoolKind, TransposedWeights, Window,
+};
+use crate::proto::{AttributeProto, ModelProto, NodeProto};
+use crate::tensor::{self, Constant};
+
+/// The operators the engine runs on images (others only on constants at planning).
+pub const SUPPORTED_OPERATORS: &str =
+    "Conv (dense or depthwise, any stride, dilation and padding), \
+BatchNormalization, Relu, Clip, LeakyRelu, Sigmoid, HardSigmoid, HardSwish, Add, Sub, Mul, Div, \
+ConvTranspose (no groups, explicit pads), Softmax over channels, \
+GlobalAveragePool, AveragePool, MaxPool, Resize and Upsample (linear, nearest), Concat, Identity, \
+Dropout, Transpose of an NHWC input or to an NHWC output; on constants also Shape, Slice, Gather, Unsqueeze, Squeeze, Cast, Constant, \
+DequantizeLinear, Floor, Ceil";
+
+/// A value during planning: a constant, or an image of known size.
+#[derive(Debug, Clone)]
+enum Planned {
+    Constant(Constant),
+    /// An image `[h, w, c]` in slot `slot`.
+    Image {
+        slot: usize,
+        shape: [usize; 3],
+    },
+}
+
+/// One operator on images.
+#[derive(Debug)]
+enum Op {
+    Dense {
+        window: Window,
+        weights: DenseWeights,
+    },
+    Depthwise {
+        window: Window,
+        weights: DepthwiseWeights,
+    },
+    Transposed {
+        weights: TransposedWeights,
+    },
+    /// Softmax over each pixel's channels.
+    Softmax,
+    /// `image ∘ constant` (`b_first`: `constant ∘ image`); the constant is as large as the
+    /// image, one per channel, or one value.
+    BinaryConstant {
+        op: Binary,
+        constant: Vec<f32>,
+        b_first: bool,
+    },
+    /// `a ∘ b` of two images; `b` as large as `a` or one value per channel.
+    BinaryImages {
+        op: Binary,
+        b_first: bool,
+    },
+    Activation,
+    GlobalAverage,
+    Pool {
+        window: Window,
+        kind: PoolKind,
+    },
+    Resize {
+        ys: Vec<(usize, usize, f32)>,
+        xs: Vec<(usize, usize, f32)>,
+    },
+    Concat,
+}
+
+impl Op {
+    fn kind(&self) -> &'static str {
+        match self {
+            Self::Dense { window, .. } if window.kernel == [1, 1] => "conv 1x1",
+            Self::Dense { .. } => "conv",
+            Self::Depthwise { .. } => "depthwise",
+            Self::Transposed { .. } => "conv transpose",
+            Self::Softmax => "softmax",
+            Self::BinaryConstant { .. } | Self::BinaryImages { .. } => "elementwise",
+            Self::Activation => "activation",
+            Self::GlobalAverage => "global pool",
+            Self::Pool { .. } => "pool",
+            Self::Resize { .. } => "resize",
+            Self::Concat => "concat",
+        }
+    }
+}
+
+#[derive(Debug)]
+struct Step {
+    op: Op,
+    activation: Activation,
+    inputs: Vec<usize>,
+    output: usize,
+    /// Input shapes `[h, w, c]`.
+    input_shapes: Vec<[usize; 3]>,
+    output_shape: [usize; 3],
+    /// The node, for errors.
+    node: String,
+}
+
+/// The steps for one input size, with each slot's last reader.
+#[derive(Debug)]
+struct Plan {
+    steps: Vec<Step>,
+    slots: usize,
+    /// Slots to free after step `i`.
+    frees: Vec<Vec<usize>>,
+    output_slot: usize,
+    output_shape: [usize; 3],
+}
+
+/// One step of a profiled forward ([`OnnxModel::run_profiled`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepTime {
+    /// The node (or the first of the nodes folded into the step).
+    pub node: String,
+    /// The operator kind (`conv 1x1`, `depthwise`, `resize`, …).
+    pub kind: &'static str,
+    /// The output's `[h, w, c]`.
+    pub output_shape: [usize; 3],
+    /// Milliseconds.
+    pub ms: f64,
+}
+
+/// A model's output for one image: `h × w × c`, channel-last.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scores {
+    /// Rows.
+    pub height: usize,
+    /// Columns.
+    pub width: usize,
+    /// Channels (classes).
+    pub channels: usize,
+    /// `height · width · channels` values, the channels of a pixel together.
+    pub data: Vec<f32>,
+}
+
+/// An ONNX model compiled for pvmap's CPU engine.
+///
+/// ```no_run
+/// let model = pvmap_onnx::OnnxModel::read("model.onnx")?;
+/// let image = vec![0.0f32; 64 * 64 * 3]; // h × w × c, normalised as the model expects
+/// let scores = model.run(&image, [64, 64])?;
+/// println!("{} classes at {}x{}", scores.channels, scores.width, scores.height);
+/// # Ok::<(), pvmap_onnx::OnnxError>(())
+/// ```
+#[derive(Debug)]
+pub struct OnnxModel {
+    path: PathBuf,
+    nodes: Vec<NodeProto>,
+    initializers: HashMap<String, Constant>,
+    input: String,
+    input_channels: Option<usize>,
+    input_size: [Option<usize>; 2],
+    output: String,
+    producer: String,
+    /// Whether the input is NHWC (the graph opens with a Transpose to NCHW).
+    nhwc: bool,
+    /// The default domain's operator-set version.
+    opset: i64,
+    plans: Mutex<HashMap<[usize; 2], Arc<Plan>>>,
+    /// Image buffers kept between forwards (see [`OnnxModel::recycle`]).
+    pool: Mutex<Vec<Vec<f32>>>,
+}
+
+/// Buffers the pool keeps between forwards.
+pub const POOL_BUFFERS: usize = 12;
+
+fn attr<'a>(node: &'a NodeProto, name: &str) -> Option<&'a AttributeProto> {
+    node.attribute.iter().find(|a| a.name == name)
+}
+
+fn attr_i(node: &NodeProto, name: &str, default: i64) -> i64 {
+    attr(node, name).map_or(default, |a| a.i)
+}
+
+fn attr_f(node: &NodeProto, name: &str, default: f32) -> f32 {
+    attr(node, name).map_or(default, |a| a.f)
+}
+
+fn attr_ints(node: &NodeProto, name: &str) -> Option<Vec<i64>> {
+    attr(node, name).map(|a| a.ints.clone())
+}
+
+fn attr_s(node: &NodeProto, name: &str) -> Option<String> {
+    attr(node, name).map(|a| String::from_utf8_lossy(&a.s).into_owned())
+}
+
+fn node_name(node: &NodeProto) -> String {
+    if node.name.is_empty() {
+        node.output.first().cloned().unwrap_or_default()
+    } else {
+        node.name.clone()
+    }
+}
+
+impl OnnxModel {
+    /// Reads an ONNX file.
+    pub fn read(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|e| pvmap_core::Error::io(path, e))?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Reads an ONNX model from bytes; `path` names it in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self> {
+        let decode = |message: String| OnnxError::Decode {
+            path: path.to_path_buf(),
+            message,
+        };
+        let model = ModelProto::decode(bytes).map_err(|e| decode(e.to_string()))?;
+        let graph = model
+            .graph
+            .ok_or_else(|| decode("the file holds no graph".into()))?;
+        if let Some(set) = model
+            .opset_import
+            .iter()
+            .find(|s| !s.domain.is_empty() && s.domain != "ai.onnx")
+        {
+            if graph.node.iter().any(|n| n.domain == set.domain) {
+                return Err(decode(format!(
+                    "operators of domain {:?} are used; only the default ONNX operators run",
+                    set.domain
+                )));
+            }
+        }
+        let mut initializers = HashMap::new();
+        for t in &graph.initializer {
+            let c =
+                tensor::read(t).map_err(|m| decode(format!("initializer {:?}: {m}", t.name)))?;
+            initializers.insert(t.name.clone(), c);
+        }
+        let inputs: Vec<_> = graph
+            .input
+            .iter()
+            .filter(|i| !initializers.contains_key(&i.name))
+            .collect();
+        let [input] = inputs.as_slice() else {
+            return Err(decode(format!(
+                "the graph has {} inputs besides its weights; pvmap runs models of one image input",
+                inputs.len()
+            )));
+        };
+        let [output] = graph.output.as_slice() else {
+            return Err(decode(format!(
+                "the graph has {} outputs; pvmap runs models of one output (the class scores)",
+                graph.output.len()
+            )));
+        };
+        let dims: Vec<Option<usize>> = input
+            .r#type
+            .as_ref()
+            .and_then(|t| t.tensor_type.as_ref())
+            .and_then(|t| t.shape.as_ref())
+            .map(|s| {
+                s.dim
+                    .iter()
+                    .map(|d| usize::try_from(d.dim_value).ok().filter(|&v| v > 0))
+                    .collect()
+            })
+            .unwrap_or_default();
+        if !dims.is_empty() && dims.len() != 4 {
+            return Err(decode(format!(
+                "input {:?} has {} dimensions; pvmap runs image models of input [1, C, H, W]",
+                input.name,
+                dims.len()
+            )));
+        }
+        let dim = |i: usize| dims.get(i).copied().flatten();
+        // TensorFlow exports (tf2onnx) take NHWC and open with a Transpose to NCHW: the
+        // engine's images are channel-last already, so that Transpose is a no-op.
+        let nhwc = graph.node.iter().any(|n| {
+            n.op_type == "Transpose"
+                && n.input.first() == Some(&input.name)
+                && attr_ints(n, "perm").as_deref() == Some(&[0, 3, 1, 2][..])
+        });
+        let (c_axis, h_axis) = if nhwc { (3, 1) } else { (1, 2) };
+        Ok(Self {
+            path: path.to_path_buf(),
+            nodes: graph.node,
+            initializers,
+            input: input.name.clone(),
+            input_channels: dim(c_axis),
+            input_size: [dim(h_axis), dim(h_axis + 1)],
+            nhwc,
+            opset: model
+                .opset_import
+                .iter()
+                .filter(|s| s.domain.is_empty() || s.domain == "ai.onnx")
+                .map(|s| s.version)
+                .max()
+                .unwrap_or(1),
+            output: output.name.clone(),
+            producer: if model.producer_version.is_empty() {
+                model.producer_name
+            } else {
+                format!("{} {}", model.producer_name, model.producer_version)
+            },
+            plans: Mutex::new(HashMap::new()),
+            pool: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// The file the model was read from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The input's name.
+    pub fn input_name(&self) -> &str {
+        &self.input
+    }
+
+    /// The output's name.
+    pub fn output_name(&self) -> &str {
+        &self.output
+    }
+
+    /// The input's channels, where the file fixes them.
+    pub fn input_channels(&self) -> Option<usize> {
+        self.input_channels
+    }
+
+    /// The input's `[height, width]`, each where the file fixes it.
+    pub fn input_size(&self) -> [Option<usize>; 2] {
+        self.input_size
+    }
+
+    /// Whether the model takes NHWC input (TensorFlow's layout, opened by a Transpose to
+    /// NCHW); else NCHW.
+    pub fn input_is_nhwc(&self) -> bool {
+        self.nhwc
+    }
+
+    /// The tool that wrote the file.
+    pub fn producer(&self) -> &str {
+        &self.producer
+    }
+
+    /// Checks that the model runs at `size` (plans it) and returns its output's
+    /// `[height, width, channels]` there.
+    pub fn output_shape(&self, size: [usize; 2]) -> Result<[usize; 3]> {
+        Ok(self.plan(size)?.output_shape)
+    }
+
+    /// Runs the model on an `h × w × c` channel-last image (`size = [h, w]`).
+    pub fn run(&self, image: &[f32], size: [usize; 2]) -> Result<Scores> {
+        self.run_timed(image, size, None)
+    }
+
+    /// [`OnnxModel::run`], with the time of each step in order.
+    pub fn run_profiled(&self, image: &[f32], size: [usize; 2]) -> Result<(Scores, Vec<StepTime>)> {
+        let mut times = Vec::new();
+        let scores = self.run_timed(image, size, Some(&mut times))?;
+        Ok((scores, times))
+    }
+
+    fn run_timed(
+        &self,
+        image: &[f32],
+        size: [usize; 2],
+        mut times: Option<&mut Vec<StepTime>>,
+    ) -> Result<Scores> {
+        let plan = self.plan(size)?;
+        let channels = self.input_channels.unwrap_or(3);
+        if image.len() != size[0] * size[1] * channels {
+            return Err(OnnxError::Input(format!(
+                "{}: an image of {}x{} pixels and {channels} channels needs {} values, got {}",
+                self.path.display(),
+                size[1],
+                size[0],
+                size[0] * size[1] * channels,
+                image.len()
+            )));
+        }
+        let mut slots: Vec<Option<Vec<f32>>> = vec![None; plan.slots];
+        let mut first = kernels::fit(self.take_buffer(image.len()), image.len());
+        first.copy_from_slice(image);
+        slots[0] = Some(first);
+        for (i, step) in plan.steps.iter().enumerate() {
+            let started = std::time::Instant::now();
+            let out = self.execute(step, &mut slots, &plan.frees[i])?;
+            if let Some(t) = times.as_deref_mut() {
+                t.push(StepTime {
+                    node: step.node.clone(),
+                    kind: step.op.kind(),
+                    output_shape: step.output_shape,
+                    ms: started.elapsed().as_secs_f64() * 1e3,
+                });
+            }
+            slots[step.output] = Some(out);
+            for &s in &plan.frees[i] {
+                if let Some(b) = slots[s].take() {
+                    self.recycle(b);
+                }
+            }
+        }
+        let data = slots[plan.output_slot]
+            .take()
+            .ok_or_else(|| OnnxError::Graph {
+                path: self.path.clone(),
+                node: self.output.clone(),
+                message: "the output was never computed".into(),
+            })?;
+        let [height, width, channels] = plan.output_shape;
+        Ok(Scores {
+            height,
+            width,
+            channels,
+            data,
+        })
+    }
+
+    /// A buffer for `len` values: the pool's smallest that holds them, else a new one (the
+    /// kernels size it).
+    fn take_buffer(&self, len: usize) -> Vec<f32> {
+        if let Ok(mut pool) = self.pool.lock() {
+            let best = pool
+                .iter()
+                .enumerate()
+                .filter(|(_, b)| b.capacity() >= len)
+                .min_by_key(|(_, b)| b.capacity())
+                .map(|(i, _)| i);
+            if let Some(i) = best {
+                return pool.swap_remove(i);
+            }
+        }
+        Vec::with_capacity(len)
+    }
+
+    /// Gives a buffer back to the pool for later forwards (at most [`POOL_BUFFERS`], the
+    /// largest kept).
+    pub fn recycle(&self, buffer: Vec<f32>) {
+        if let Ok(mut pool) = self.pool.lock() {
+            pool.push(buffer);
+            if pool.len() > POOL_BUFFERS {
+                pool.sort_by_key(|b| std::cmp::Reverse(b.capacity()));
+                pool.truncate(POOL_BUFFERS);
+            }
+        }
+    }
+
+    /// Bytes held by the buffer pool between forwards.
+    pub fn held_bytes(&self) -> usize {
+        self.pool.lock().map_or(0, |p| {
+            p.iter()
+                .map(|b| b.capacity() * std::mem::size_of::<f32>())
+                .sum()
+        })
+    }
+
+    fn execute(
+        &self,
+        step: &Step,
+        slots: &mut [Option<Vec<f32>>],
+        frees: &[usize],
+    ) -> Result<Vec<f32>> {
+        let missing = || OnnxError::Graph {
+            path: self.path.clone(),
+            node: step.node.clone(),
+            message: "an input was freed before it was read (engine defect)".into(),
+        };
+        // The first input, owned: moved out of its slot where this step is its last reader
+        // (and reads it once), else copied into a pooled buffer.
+        let owned = |slots: &mut [Option<Vec<f32>>]| -> Result<Vec<f32>> {
+            let s = step.inputs[0];
+            if frees.contains(&s) && step.inputs.iter().filter(|&&i| i == s).count() == 1 {
+                return slots[s].take().ok_or_else(missing);
+            }
+            let src = slots[s].as_deref().ok_or_else(missing)?;
+            let mut v = kernels::fit(self.take_buffer(src.len()), src.len());
+            v.copy_from_slice(src);
+            Ok(v)
+        };
+        let [oh, ow, oc] = step.output_shape;
+        let out = self.take_buffer(oh * ow * oc);
+        let borrow = |i: usize| slots[step.inputs[i]].as_deref().ok_or_else(missing);
+        Ok(match &step.op {
+            Op::Dense { window, weights } => {
+                kernels::conv_dense(borrow(0)?, window, weights, step.activation, out)
+            }
+            Op::Depthwise { window, weights } => {
+                kernels::conv_depthwise(borrow(0)?, window, weights, step.activation, out)
+            }
+            Op::Transposed { weights } => {
+                let [h, w, _] = step.input_shapes[0];
+                let [oh, ow, _] = step.output_shape;
+                kernels::conv_transpose(borrow(0)?, [h, w], [oh, ow], weights, step.activation, out)
+            }
+            Op::Softmax => {
+                self.recycle(out);
+                let mut a = owned(slots)?;
+                let c = step.output_shape[2];
+                if !kernels::softmax_pixels(&mut a, c) {
+                    return Err(OnnxError::Graph {
+                        path: self.path.clone(),
+                        node: step.node.clone(),
+                        message: "Softmax of non-finite scores (NaN or infinite)".into(),
+                    });
+                }
+                step.activation.apply_slice(&mut a);
+                a
+            }
+            Op::GlobalAverage => {
+                let mut v = kernels::global_average(borrow(0)?, step.input_shapes[0][2]);
+                step.activation.apply_slice(&mut v);
+                self.recycle(out);
+                v
+            }
+            Op::Pool { window, kind } => {
+                let c = step.input_shapes[0][2];
+                let mut v = kernels::pool(borrow(0)?, c, window, *kind, out);
+                step.activation.apply_slice(&mut v);
+                v
+            }
+            Op::Resize { ys, xs } => {
+                let [h, w, c] = step.input_shapes[0];
+                let mut v = kernels::resize(borrow(0)?, c, [h, w], ys, xs, out);
+                step.activation.apply_slice(&mut v);
+                v
+            }
+            Op::Concat => {
+                let mut parts = Vec::with_capacity(step.inputs.len());
+                for (i, shape) in step.input_shapes.iter().enumerate() {
+                    parts.push((borrow(i)?, shape[2]));
+                }
+                let [h, w, _] = step.output_shape;
+                let mut v = kernels::concat_channels(&parts, h * w, out);
+                step.activation.apply_slice(&mut v);
+                v
+            }
+            Op::BinaryConstant {
+                op,
+                constant,
+                b_first,
+            } => {
+                self.recycle(out);
+                let mut a = owned(slots)?;
+                kernels::binary(&mut a, constant, *op, *b_first, step.activation);
+                a
+            }
+            Op::BinaryImages { op, b_first } => {
+                self.recycle(out);
+                let mut a = owned(slots)?;
+                let b = slots[step.inputs[1]].as_deref().ok_or_else(missing)?;
+                kernels::binary(&mut a, b, *op, *b_first, step.activation);
+                a
+            }
+            Op::Activation => {
+                self.recycle(out);
+                let mut a = owned(slots)?;
+                let act = step.activation;
+                use rayon::prelude::*;
+                a.par_chunks_mut(4096).for_each(|c| act.apply_slice(c));
+                a
+            }
+        })
+    }
+
+    fn plan(&self, size: [usize; 2]) -> Result<Arc<Plan>> {
+        if let Ok(plans) = self.plans.lock() {
+            if let Some(p) = plans.get(&size) {
+                return Ok(Arc::clone(p));
+            }
+        }
+        for (axis, (&fixed, &asked)) in self.input_size.iter().zip(&size).enumerate() {
+            if let Some(f) = fixed {
+                if f != asked {
+                    return Err(OnnxError::Input(format!(
+                        "{}: the model's input is fixed to {} {} but {asked} was asked for",
+                        self.path.display(),
+                        f,
+                        ["rows", "columns"][axis]
+                    )));
+                }
+            }
+        }
+        if size.contains(&0) {
+            return Err(OnnxError::Input("an image of zero size".into()));
+        }
+        let plan = Arc::new(Planner::new(self, size).run()?);
+        if let Ok(mut plans) = self.plans.lock() {
+            plans.insert(size, Arc::clone(&plan));
+        }
+        Ok(plan)
+    }
+}

@@ -1,0 +1,679 @@
+//! The planner's operators that lay out weights or windows: concat, elementwise, convolution,
+//! transposed convolution, batch norm, pools, resize.
+
+use super::super::{attr, attr_f, attr_i, attr_ints, attr_s, Op, Planned};
+use super::Planner;
+use crate::error::Result;
+use crate::kernels::{
+    self, Binary, Coordinates, DenseWeights, DepthwiseWeights, Interpolation, NearestMode,
+    PoolKind, TransposedWeights, Window,
+};
+use crate::proto::NodeProto;
+use crate::tensor::{Constant, Values};
+
+impl Planner<'_> {
+    pub(super) fn concat(&mut self, node: &NodeProto) -> Result<()> {
+        let parts: Vec<Planned> = (0..node.input.len())
+            .map(|i| self.get(node, i).cloned())
+            .collect::<Result<_>>()?;
+        let axis = attr_i(node, "axis", 0);
+        if parts.iter().all(|p| matches!(p, Planned::Constant(_))) {
+            let mut ints = Vec::new();
+            let mut floats = Vec::new();
+            let mut any_float = false;
+            for p in &parts {
+                if let Planned::Constant(c) = p {
+                    if c.dims.len() > 1 {
+                        return Err(self
+                            .unsupported(node, "Concat of constants of more than one dimension"));
+                    }
+                    match &c.values {
+                        Values::I64(v) => {
+                            ints.extend_from_slice(v);
+                            floats.extend(v.iter().map(|&x| x as f32));
+                        }
+                        Values::F32(v) => {
+                            any_float = true;
+                            floats.extend_from_slice(v);
+                        }
+                    }
+                }
+            }
+            let c = if any_float {
+                Constant {
+                    dims: vec![floats.len()],
+                    values: Values::F32(floats),
+                }
+            } else {
+                Constant {
+                    dims: vec![ints.len()],
+                    values: Values::I64(ints),
+                }
+            };
+            return self.set_constant(node, c);
+        }
+        if axis != 1 && axis != -3 {
+            return Err(self.unsupported(
+                node,
+                format!("Concat of images along axis {axis}; only channels (axis 1) are"),
+            ));
+        }
+        let mut inputs = Vec::new();
+        for i in 0..parts.len() {
+            inputs.push(self.image(node, i)?);
+        }
+        let [h, w, _] = inputs[0].1;
+        if inputs.iter().any(|(_, s)| s[0] != h || s[1] != w) {
+            let sizes: Vec<_> = inputs
+                .iter()
+                .map(|(_, s)| format!("{}x{}", s[1], s[0]))
+                .collect();
+            return Err(self.err(
+                node,
+                format!("Concat of images of different sizes: {}", sizes.join(", ")),
+            ));
+        }
+        let c = inputs.iter().map(|(_, s)| s[2]).sum();
+        self.push(node, Op::Concat, inputs, [h, w, c])
+    }
+
+    pub(super) fn binary(&mut self, node: &NodeProto) -> Result<()> {
+        let op = match node.op_type.as_str() {
+            "Add" => Binary::Add,
+            "Sub" => Binary::Sub,
+            "Mul" => Binary::Mul,
+            _ => Binary::Div,
+        };
+        let a = self.get(node, 0)?.clone();
+        let b = self.get(node, 1)?.clone();
+        match (a, b) {
+            (Planned::Constant(x), Planned::Constant(y)) => {
+                let (xv, yv) = (x.floats(), y.floats());
+                let ints = matches!((&x.values, &y.values), (Values::I64(_), Values::I64(_)));
+                let (long, dims) = if xv.len() >= yv.len() {
+                    (xv.len(), x.dims.clone())
+                } else {
+                    (yv.len(), y.dims.clone())
+                };
+                if xv.len() != yv.len() && xv.len() != 1 && yv.len() != 1 {
+                    return Err(self.unsupported(
+                        node,
+                        "broadcasting between constants other than with one value",
+                    ));
+                }
+                let values: Vec<f32> = (0..long)
+                    .map(|i| op.apply(xv[i % xv.len()], yv[i % yv.len()]))
+                    .collect();
+                let values = if ints {
+                    let xi = x.ints().unwrap_or_default();
+                    let yi = y.ints().unwrap_or_default();
+                    Values::I64(
+                        (0..long)
+                            .map(|i| {
+                                let (p, q) = (xi[i % xi.len()], yi[i % yi.len()]);
+                                match op {
+                                    Binary::Add => p + q,
+                                    Binary::Sub => p - q,
+                                    Binary::Mul => p * q,
+                                    Binary::Div => {
+                                        if q == 0 {
+                                            0
+                                        } else {
+                                            p / q
+                                        }
+                                    }
+                                }
+                            })
+                            .collect(),
+                    )
+                } else {
+                    Values::F32(values)
+                };
+                self.set_constant(node, Constant { dims, values })
+            }
+            (Planned::Image { slot, shape }, Planned::Constant(c)) => {
+                self.binary_constant(node, op, slot, shape, &c, false)
+            }
+            (Planned::Constant(c), Planned::Image { slot, shape }) => {
+                self.binary_constant(node, op, slot, shape, &c, true)
+            }
+            (Planned::Image { slot: sa, shape: a }, Planned::Image { slot: sb, shape: b }) => {
+                let per_channel =
+                    |s: [usize; 3], other: [usize; 3]| s[0] == 1 && s[1] == 1 && s[2] == other[2];
+                if a == b || per_channel(b, a) {
+                    self.push(
+                        node,
+                        Op::BinaryImages { op, b_first: false },
+                        vec![(sa, a), (sb, b)],
+                        a,
+                    )
+                } else if per_channel(a, b) {
+                    self.push(
+                        node,
+                        Op::BinaryImages { op, b_first: true },
+                        vec![(sb, b), (sa, a)],
+                        b,
+                    )
+                } else {
+                    Err(self.err(
+                        node,
+                        format!(
+                            "{} of images of shapes {:?} and {:?} (h, w, c)",
+                            node.op_type, a, b
+                        ),
+                    ))
+                }
+            }
+        }
+    }
+
+    pub(super) fn binary_constant(
+        &mut self,
+        node: &NodeProto,
+        op: Binary,
+        slot: usize,
+        shape: [usize; 3],
+        c: &Constant,
+        b_first: bool,
+    ) -> Result<()> {
+        let v = c.floats();
+        let [h, w, ch] = shape;
+        // A constant as large as the image is NCHW in the file: reorder it channel-last.
+        let constant = if v.len() == 1
+            || (v.len() == ch
+                && c.dims.iter().filter(|&&d| d != 1).count() <= 1
+                && (c.dims.len() < 3 || c.dims[c.dims.len() - 3] == ch || ch == 1))
+        {
+            v
+        } else if v.len() == h * w * ch {
+            let mut out = vec![0.0; v.len()];
+            for k in 0..ch {
+                for p in 0..h * w {
+                    out[p * ch + k] = v[k * h * w + p];
+                }
+            }
+            out
+        } else {
+            return Err(self.err(
+                node,
+                format!(
+                    "{} of an image {:?} (h, w, c) and a constant {:?}",
+                    node.op_type, shape, c.dims
+                ),
+            ));
+        };
+        self.push(
+            node,
+            Op::BinaryConstant {
+                op,
+                constant,
+                b_first,
+            },
+            vec![(slot, shape)],
+            shape,
+        )
+    }
+
+    pub(super) fn window(
+        &self,
+        node: &NodeProto,
+        input: [usize; 2],
+        kernel: [usize; 2],
+    ) -> Result<Window> {
+        let two = |name: &str, default: usize| -> Result<[usize; 2]> {
+            match attr_ints(node, name) {
+                None => Ok([default; 2]),
+                Some(v) if v.len() == 2 && v.iter().all(|&x| x >= 1) => {
+                    Ok([v[0] as usize, v[1] as usize])
+                }
+                Some(v) => Err(self.unsupported(
+                    node,
+                    format!("{name} {v:?} (2-D windows of positive sizes only)"),
+                )),
+            }
+        };
+        let stride = two("strides", 1)?;
+        let dilation = two("dilations", 1)?;
+        let span = |a: usize| (kernel[a] - 1) * dilation[a] + 1;
+        let auto = attr_s(node, "auto_pad").unwrap_or_else(|| "NOTSET".into());
+        let (begin, end) = match auto.as_str() {
+            "NOTSET" => {
+                let p = attr_ints(node, "pads").unwrap_or_else(|| vec![0; 4]);
+                if p.len() != 4 || p.iter().any(|&x| x < 0) {
+                    return Err(self.unsupported(node, format!("pads {p:?}")));
+                }
+                (
+                    [p[0] as usize, p[1] as usize],
+                    [p[2] as usize, p[3] as usize],
+                )
+            }
+            "VALID" => ([0, 0], [0, 0]),
+            "SAME_UPPER" | "SAME_LOWER" => {
+                let mut b = [0; 2];
+                let mut e = [0; 2];
+                for a in 0..2 {
+                    let out = input[a].div_ceil(stride[a]);
+                    let total = ((out - 1) * stride[a] + span(a)).saturating_sub(input[a]);
+                    let small = total / 2;
+                    (b[a], e[a]) = if auto == "SAME_UPPER" {
+                        (small, total - small)
+                    } else {
+                        (total - small, small)
+                    };
+                }
+                (b, e)
+            }
+            other => return Err(self.unsupported(node, format!("auto_pad {other}"))),
+        };
+        let mut output = [0; 2];
+        for a in 0..2 {
+            let padded = input[a] + begin[a] + end[a];
+            if padded < span(a) {
+                return Err(self.err(
+                    node,
+                    format!(
+                        "a window of {} does not fit an input of {} (padded {padded})",
+                        span(a),
+                        input[a]
+                    ),
+                ));
+            }
+            output[a] = (padded - span(a)) / stride[a] + 1;
+        }
+        if attr_i(node, "ceil_mode", 0) != 0 {
+            return Err(self.unsupported(node, "ceil_mode"));
+        }
+        Ok(Window {
+            kernel,
+            stride,
+            dilation,
+            pad_begin: begin,
+            input,
+            output,
+        })
+    }
+
+    pub(super) fn conv(&mut self, node: &NodeProto) -> Result<()> {
+        let (slot, [h, w, cin]) = self.image(node, 0)?;
+        let weight = self.constant(node, 1, "weight")?;
+        let bias = match self.optional(node, 2) {
+            Some(Planned::Constant(b)) => Some(b.floats()),
+            Some(Planned::Image { .. }) => {
+                return Err(self.unsupported(node, "a bias computed from the image"))
+            }
+            None => None,
+        };
+        let &[cout, cin_g, kh, kw] = weight.dims.as_slice() else {
+            return Err(self.unsupported(
+                node,
+                format!(
+                    "weights of shape {:?}; 2-D convolutions ([out, in, kh, kw]) only",
+                    weight.dims
+                ),
+            ));
+        };
+        let group = attr_i(node, "group", 1).max(1) as usize;
+        if cin_g * group != cin {
+            return Err(self.err(
+                node,
+                format!(
+                    "weights for {} input channels in {group} groups, but the image has {cin}",
+                    cin_g * group
+                ),
+            ));
+        }
+        let bias = bias.unwrap_or_else(|| vec![0.0; cout]);
+        if bias.len() != cout {
+            return Err(self.err(
+                node,
+                format!("a bias of {} values for {cout} output channels", bias.len()),
+            ));
+        }
+        let window = self.window(node, [h, w], [kh, kw])?;
+        let wv = weight.floats();
+        let taps = kh * kw;
+        let op = if group == 1 {
+            // [cout, cin, kh, kw] → rows (dy, dx, ci), columns co.
+            let mut matrix = vec![0.0; taps * cin * cout];
+            for co in 0..cout {
+                for ci in 0..cin {
+                    for t in 0..taps {
+                        matrix[(t * cin + ci) * cout + co] = wv[(co * cin + ci) * taps + t];
+                    }
+                }
+            }
+            Op::Dense {
+                window,
+                weights: DenseWeights {
+                    cin,
+                    cout,
+                    matrix,
+                    bias,
+                },
+            }
+        } else if group == cin && cout == cin {
+            let mut t = vec![0.0; taps * cin];
+            for c in 0..cin {
+                for k in 0..taps {
+                    t[k * cin + c] = wv[c * taps + k];
+                }
+            }
+            Op::Depthwise {
+                window,
+                weights: DepthwiseWeights {
+                    channels: cin,
+                    taps: t,
+                    bias,
+                },
+            }
+        } else {
+            return Err(self.unsupported(node, format!("a grouped convolution of {group} groups ({cin} → {cout} channels); dense and depthwise ones run")));
+        };
+        let [oh, ow] = window.output;
+        self.push(node, op, vec![(slot, [h, w, cin])], [oh, ow, cout])
+    }
+
+    pub(super) fn conv_transpose(&mut self, node: &NodeProto) -> Result<()> {
+        let (slot, [h, w, cin]) = self.image(node, 0)?;
+        let weight = self.constant(node, 1, "weight")?;
+        let &[wcin, cout, kh, kw] = weight.dims.as_slice() else {
+            return Err(self.unsupported(
+                node,
+                format!(
+                    "weights of shape {:?}; 2-D ones ([in, out, kh, kw]) only",
+                    weight.dims
+                ),
+            ));
+        };
+        if attr_i(node, "group", 1) != 1 {
+            return Err(self.unsupported(node, "grouped transposed convolutions"));
+        }
+        if wcin != cin {
+            return Err(self.err(
+                node,
+                format!("weights for {wcin} input channels on an image of {cin}"),
+            ));
+        }
+        let bias = match self.optional(node, 2) {
+            Some(Planned::Constant(b)) => b.floats(),
+            Some(Planned::Image { .. }) => {
+                return Err(self.unsupported(node, "a bias computed from the image"))
+            }
+            None => vec![0.0; cout],
+        };
+        if bias.len() != cout {
+            return Err(self.err(
+                node,
+                format!("a bias of {} values for {cout} output channels", bias.len()),
+            ));
+        }
+        let two = |name: &str, default: usize| -> Result<[usize; 2]> {
+            match attr_ints(node, name) {
+                None => Ok([default; 2]),
+                Some(v) if v.len() == 2 && v.iter().all(|&x| x >= 0) => {
+                    Ok([v[0] as usize, v[1] as usize])
+                }
+                Some(v) => Err(self.unsupported(node, format!("{name} {v:?}"))),
+            }
+        };
+        let stride = two("strides", 1)?;
+        let dilation = two("dilations", 1)?;
+        let extra = two("output_padding", 0)?;
+        if stride.contains(&0) || dilation.contains(&0) {
+            return Err(self.unsupported(node, "zero strides or dilations"));
+        }
+        match attr_s(node, "auto_pad").as_deref() {
+            None | Some("NOTSET") | Some("VALID") => {}
+            Some(other) => {
+                return Err(self.unsupported(node, format!("auto_pad {other} (explicit pads only)")))
+            }
+        }
+        if attr(node, "output_shape").is_some() {
+            return Err(self.unsupported(node, "output_shape (give pads and output_padding)"));
+        }
+        let p = attr_ints(node, "pads").unwrap_or_else(|| vec![0; 4]);
+        if p.len() != 4 || p.iter().any(|&x| x < 0) {
+            return Err(self.unsupported(node, format!("pads {p:?}")));
+        }
+        let mut output = [0usize; 2];
+        for (a, (&n, &k)) in [h, w].iter().zip(&[kh, kw]).enumerate() {
+            let full = stride[a] * (n - 1) + extra[a] + (k - 1) * dilation[a] + 1;
+            let cut = p[a] as usize + p[a + 2] as usize;
+            if full <= cut {
+                return Err(self.err(node, format!("pads {p:?} remove the whole output")));
+            }
+            output[a] = full - cut;
+        }
+        let wv = weight.floats();
+        let taps = kh * kw;
+        // [cin, cout, kh, kw] → rows ci, columns (ky, kx, co).
+        let mut matrix = vec![0.0; cin * taps * cout];
+        for ci in 0..cin {
+            for co in 0..cout {
+                for t in 0..taps {
+                    matrix[ci * taps * cout + t * cout + co] = wv[(ci * cout + co) * taps + t];
+                }
+            }
+        }
+        let weights = TransposedWeights {
+            cin,
+            cout,
+            kernel: [kh, kw],
+            stride,
+            dilation,
+            pad_begin: [p[0] as usize, p[1] as usize],
+            matrix,
+            bias,
+        };
+        self.push(
+            node,
+            Op::Transposed { weights },
+            vec![(slot, [h, w, cin])],
+            [output[0], output[1], cout],
+        )
+    }
+
+    pub(super) fn batch_norm(&mut self, node: &NodeProto) -> Result<()> {
+        let (slot, shape) = self.image(node, 0)?;
+        let get = |i: usize, what: &str| -> Result<Vec<f32>> {
+            Ok(self.constant(node, i, what)?.floats())
+        };
+        let (gamma, beta, mean, var) = (
+            get(1, "scale")?,
+            get(2, "bias")?,
+            get(3, "mean")?,
+            get(4, "variance")?,
+        );
+        let c = shape[2];
+        if [gamma.len(), beta.len(), mean.len(), var.len()] != [c; 4] {
+            return Err(self.err(
+                node,
+                format!(
+                    "batch norm parameters for {} channels on an image of {c}",
+                    gamma.len()
+                ),
+            ));
+        }
+        let eps = f64::from(attr_f(node, "epsilon", 1e-5));
+        let scale: Vec<f64> = gamma
+            .iter()
+            .zip(&var)
+            .map(|(&g, &v)| f64::from(g) / (f64::from(v) + eps).sqrt())
+            .collect();
+        let shift: Vec<f64> = (0..c)
+            .map(|k| f64::from(beta[k]) - f64::from(mean[k]) * scale[k])
+            .collect();
+        if let Some(s) = self.foldable(node, slot) {
+            let folded = match &mut self.steps[s].op {
+                Op::Dense { weights, .. } => {
+                    for (i, v) in weights.matrix.iter_mut().enumerate() {
+                        *v = (f64::from(*v) * scale[i % c]) as f32;
+                    }
+                    Some(&mut weights.bias)
+                }
+                Op::Depthwise { weights, .. } => {
+                    for (i, v) in weights.taps.iter_mut().enumerate() {
+                        *v = (f64::from(*v) * scale[i % c]) as f32;
+                    }
+                    Some(&mut weights.bias)
+                }
+                Op::Transposed { weights } => {
+                    // Columns are (ky, kx, co): the output channel is the column mod c.
+                    for (i, v) in weights.matrix.iter_mut().enumerate() {
+                        *v = (f64::from(*v) * scale[i % c]) as f32;
+                    }
+                    Some(&mut weights.bias)
+                }
+                _ => None,
+            };
+            if let Some(bias) = folded {
+                for (k, b) in bias.iter_mut().enumerate() {
+                    *b = (f64::from(*b) * scale[k] + shift[k]) as f32;
+                }
+                return self.alias(node, slot, shape);
+            }
+        }
+        // Not after a convolution: a per-channel multiply-add, as two steps.
+        let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
+        let shift32: Vec<f32> = shift.iter().map(|&v| v as f32).collect();
+        self.push(
+            node,
+            Op::BinaryConstant {
+                op: Binary::Mul,
+                constant: scale32,
+                b_first: false,
+            },
+            vec![(slot, shape)],
+            shape,
+        )?;
+        let mid = self.slots - 1;
+        self.push(
+            node,
+            Op::BinaryConstant {
+                op: Binary::Add,
+                constant: shift32,
+                b_first: false,
+            },
+            vec![(mid, shape)],
+            shape,
+        )
+    }
+
+    pub(super) fn pool(&mut self, node: &NodeProto) -> Result<()> {
+        let (slot, [h, w, c]) = self.image(node, 0)?;
+        let k = attr_ints(node, "kernel_shape")
+            .ok_or_else(|| self.err(node, "a pool without kernel_shape"))?;
+        let [kh, kw] = k.as_slice() else {
+            return Err(self.unsupported(node, "pools of other than 2-D windows"));
+        };
+        let window = self.window(node, [h, w], [*kh as usize, *kw as usize])?;
+        if window.dilation != [1, 1] {
+            return Err(self.unsupported(node, "dilated pools"));
+        }
+        let kind = if node.op_type == "MaxPool" {
+            PoolKind::Max
+        } else {
+            PoolKind::Average(attr_i(node, "count_include_pad", 0) != 0)
+        };
+        let [oh, ow] = window.output;
+        self.push(
+            node,
+            Op::Pool { window, kind },
+            vec![(slot, [h, w, c])],
+            [oh, ow, c],
+        )
+    }
+
+    pub(super) fn resize(&mut self, node: &NodeProto) -> Result<()> {
+        let (slot, [h, w, c]) = self.image(node, 0)?;
+        let read = |i: usize| -> Result<Option<Vec<f32>>> {
+            match self.optional(node, i) {
+                Some(Planned::Constant(k)) if k.len() > 0 => Ok(Some(k.floats())),
+                Some(Planned::Image { .. }) => {
+                    Err(self.unsupported(node, format!("input {i} computed from the image")))
+                }
+                _ => Ok(None),
+            }
+        };
+        let (scales, sizes) = if node.op_type == "Upsample" {
+            (
+                read(1)?.or_else(|| attr(node, "scales").map(|a| a.floats.clone())),
+                None,
+            )
+        } else if node.input.len() == 2 {
+            (read(1)?, None) // opset 10: X, scales
+        } else {
+            (read(2)?, read(3)?)
+        };
+        let (out, scale) = match (sizes, scales) {
+            (Some(s), _) if s.len() == 4 => {
+                if s[0] as usize != 1 || s[1] as usize != c {
+                    return Err(self.unsupported(node, "resizing the batch or channel axes"));
+                }
+                let out = [s[2] as usize, s[3] as usize];
+                (out, [out[0] as f32 / h as f32, out[1] as f32 / w as f32])
+            }
+            (None, Some(s)) if s.len() == 4 => {
+                if s[0] != 1.0 || s[1] != 1.0 {
+                    return Err(self.unsupported(node, "resizing the batch or channel axes"));
+                }
+                (
+                    [
+                        (h as f32 * s[2]).floor() as usize,
+                        (w as f32 * s[3]).floor() as usize,
+                    ],
+                    [s[2], s[3]],
+                )
+            }
+            _ => return Err(self.err(node, "a resize needs 4 scales or 4 sizes")),
+        };
+        if out.contains(&0) {
+            return Err(self.err(node, "a resize to zero size"));
+        }
+        let mode = attr_s(node, "mode").unwrap_or_else(|| "nearest".into());
+        let default_coords = if node.op_type == "Upsample" {
+            "asymmetric"
+        } else {
+            "half_pixel"
+        };
+        let coords = match attr_s(node, "coordinate_transformation_mode")
+            .as_deref()
+            .unwrap_or(default_coords)
+        {
+            "half_pixel" => Coordinates::HalfPixel,
+            "pytorch_half_pixel" => Coordinates::PytorchHalfPixel,
+            "align_corners" => Coordinates::AlignCorners,
+            "asymmetric" => Coordinates::Asymmetric,
+            "tf_half_pixel_for_nn" => Coordinates::TfHalfPixelForNn,
+            other => {
+                return Err(
+                    self.unsupported(node, format!("coordinate_transformation_mode {other}"))
+                )
+            }
+        };
+        let interpolation = match mode.as_str() {
+            "linear" | "bilinear" => Interpolation::Linear,
+            "nearest" => Interpolation::Nearest(
+                match attr_s(node, "nearest_mode")
+                    .as_deref()
+                    .unwrap_or("round_prefer_floor")
+                {
+                    "round_prefer_floor" => NearestMode::RoundPreferFloor,
+                    "round_prefer_ceil" => NearestMode::RoundPreferCeil,
+                    "floor" => NearestMode::Floor,
+                    "ceil" => NearestMode::Ceil,
+                    other => return Err(self.unsupported(node, format!("nearest_mode {other}"))),
+                },
+            ),
+            other => return Err(self.unsupported(node, format!("mode {other}"))),
+        };
+        let ys = kernels::axis_taps(h, out[0], scale[0], coords, interpolation);
+        let xs = kernels::axis_taps(w, out[1], scale[1], coords, interpolation);
+        self.push(
+            node,
+            Op::Resize { ys, xs },
+            vec![(slot, [h, w, c])],
+            [out[0], out[1], c],
+        )
+    }
+}

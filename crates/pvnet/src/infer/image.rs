@@ -1,0 +1,278 @@
+//! Channel-last images in pooled buffers, and channel-major resizes.
+
+use rayon::prelude::*;
+use std::sync::Arc;
+
+use super::{Kernels, Workspace};
+use crate::{PvNetError, Result};
+
+/// A channel-last image with zero borders: `(h + 2·pad + 1) × (w + 2·pad) × c`, its buffer
+/// from (and, when dropped, back to) its network's [`Workspace`].
+#[derive(Debug)]
+pub(super) struct Image {
+    pub(super) h: usize,
+    pub(super) w: usize,
+    pub(super) c: usize,
+    pub(super) pad: usize,
+    pub(super) data: Vec<f32>,
+    pub(super) ws: Arc<Workspace>,
+}
+
+impl Drop for Image {
+    fn drop(&mut self) {
+        self.ws.pool.give(std::mem::take(&mut self.data));
+    }
+}
+
+impl Clone for Image {
+    fn clone(&self) -> Self {
+        let mut data = self.take(self.data.len());
+        data.copy_from_slice(&self.data);
+        Self {
+            data,
+            ws: Arc::clone(&self.ws),
+            ..*self
+        }
+    }
+}
+
+impl Image {
+    /// A zero image in `ws`.
+    pub(super) fn zeros_in(ws: &Arc<Workspace>, h: usize, w: usize, c: usize, pad: usize) -> Self {
+        Self {
+            h,
+            w,
+            c,
+            pad,
+            data: ws.pool.take_zeroed((h + 2 * pad + 1) * (w + 2 * pad) * c),
+            ws: Arc::clone(ws),
+        }
+    }
+
+    /// A zero image in this image's workspace.
+    pub(super) fn blank(&self, h: usize, w: usize, c: usize, pad: usize) -> Self {
+        Self::zeros_in(&self.ws, h, w, c, pad)
+    }
+
+    /// An image in `ws` whose border is zero and whose interior is unspecified (stale
+    /// values of a reused buffer): for producers that write every interior value, which
+    /// saves clearing tens of megabytes a layer.
+    pub(super) fn bordered_in(
+        ws: &Arc<Workspace>,
+        h: usize,
+        w: usize,
+        c: usize,
+        pad: usize,
+    ) -> Self {
+        let wp = w + 2 * pad;
+        let mut data = ws.pool.take((h + 2 * pad + 1) * wp * c);
+        let (top, rest) = data.split_at_mut(pad * wp * c);
+        top.fill(0.0);
+        let (interior, bottom) = rest.split_at_mut(h * wp * c);
+        bottom.fill(0.0);
+        for row in interior.chunks_exact_mut(wp * c) {
+            row[..pad * c].fill(0.0);
+            row[(pad + w) * c..].fill(0.0);
+        }
+        Self {
+            h,
+            w,
+            c,
+            pad,
+            data,
+            ws: Arc::clone(ws),
+        }
+    }
+
+    /// [`Image::bordered_in`] this image's workspace.
+    pub(super) fn bordered(&self, h: usize, w: usize, c: usize, pad: usize) -> Self {
+        Self::bordered_in(&self.ws, h, w, c, pad)
+    }
+
+    /// A scratch buffer of `len` values from the workspace (contents unspecified).
+    pub(super) fn take(&self, len: usize) -> Vec<f32> {
+        self.ws.pool.take(len)
+    }
+
+    /// Gives a scratch buffer back to the workspace.
+    pub(super) fn give(&self, buf: Vec<f32>) {
+        self.ws.pool.give(buf);
+    }
+
+    /// The kernels this image's layers run on.
+    pub(super) fn kernels(&self) -> Kernels {
+        self.ws.kernels
+    }
+
+    pub(super) fn padded_width(&self) -> usize {
+        self.w + 2 * self.pad
+    }
+
+    /// Pixel `(y, x)` of the unpadded image.
+    pub(super) fn at(&self, y: usize, x: usize) -> usize {
+        ((y + self.pad) * self.padded_width() + x + self.pad) * self.c
+    }
+
+    /// From channel-major `c × h × w` values.
+    pub(super) fn from_planes(
+        ws: &Arc<Workspace>,
+        planes: &[f32],
+        c: usize,
+        h: usize,
+        w: usize,
+        pad: usize,
+    ) -> Self {
+        let mut img = Self::bordered_in(ws, h, w, c, pad);
+        for y in 0..h {
+            for x in 0..w {
+                let i = img.at(y, x);
+                for (k, v) in img.data[i..i + c].iter_mut().enumerate() {
+                    *v = planes[(k * h + y) * w + x];
+                }
+            }
+        }
+        img
+    }
+
+    /// Channel-major `c × h × w` values.
+    pub(super) fn to_planes(&self) -> Vec<f32> {
+        let (h, w, c) = (self.h, self.w, self.c);
+        let mut out = vec![0.0; c * h * w];
+        for y in 0..h {
+            for x in 0..w {
+                let i = self.at(y, x);
+                for (k, v) in self.data[i..i + c].iter().enumerate() {
+                    out[(k * h + y) * w + x] = *v;
+                }
+            }
+        }
+        out
+    }
+
+    /// A 2×2 max pool with stride 2 (`h`, `w` even), padded by `pad`.
+    pub(super) fn max_pool(&self, pad: usize) -> Self {
+        let (h, w, c) = (self.h / 2, self.w / 2, self.c);
+        let mut out = self.bordered(h, w, c, pad);
+        let wp = out.padded_width();
+        let rows = out.data[pad * wp * c..(pad + h) * wp * c].par_chunks_mut(wp * c);
+        rows.enumerate().for_each(|(y, row)| {
+            for x in 0..w {
+                let o = &mut row[(x + pad) * c..(x + pad + 1) * c];
+                let taps = [
+                    self.at(2 * y, 2 * x),
+                    self.at(2 * y, 2 * x + 1),
+                    self.at(2 * y + 1, 2 * x),
+                    self.at(2 * y + 1, 2 * x + 1),
+                ];
+                o.copy_from_slice(&self.data[taps[0]..taps[0] + c]);
+                for &t in &taps[1..] {
+                    for (a, &b) in o.iter_mut().zip(&self.data[t..t + c]) {
+                        *a = a.max(b);
+                    }
+                }
+            }
+        });
+        out
+    }
+
+    /// A 3×3 max pool with stride 2 and padding 1 (`h`, `w` even; values ≥ 0, as after a
+    /// ReLU, so the zero border never wins over a real pixel), padded by 1.
+    pub(super) fn max_pool3(&self) -> Self {
+        let (h, w, c) = (self.h / 2, self.w / 2, self.c);
+        let mut out = self.blank(h, w, c, 1);
+        let wp = out.padded_width();
+        let rows = out.data[wp * c..(h + 1) * wp * c].par_chunks_mut(wp * c);
+        rows.enumerate().for_each(|(y, row)| {
+            for x in 0..w {
+                let o = &mut row[(x + 1) * c..(x + 2) * c];
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        let (sy, sx) = (2 * y + dy, 2 * x + dx);
+                        if sy == 0 || sx == 0 || sy > self.h || sx > self.w {
+                            continue;
+                        }
+                        let t = self.at(sy - 1, sx - 1);
+                        for (a, &b) in o.iter_mut().zip(&self.data[t..t + c]) {
+                            *a = a.max(b);
+                        }
+                    }
+                }
+            }
+        });
+        out
+    }
+
+    /// `relu(self + other)` for images of the same shape and padding (borders stay zero).
+    pub(super) fn add_relu(mut self, other: &Image) -> Result<Self> {
+        if (self.h, self.w, self.c, self.pad) != (other.h, other.w, other.c, other.pad) {
+            return Err(PvNetError::Input(format!(
+                "a residual sum of a {}x{}x{} and a {}x{}x{} image",
+                self.h, self.w, self.c, other.h, other.w, other.c
+            )));
+        }
+        for (a, &b) in self.data.iter_mut().zip(&other.data) {
+            *a = (*a + b).max(0.0);
+        }
+        Ok(self)
+    }
+
+    /// The same image with another padding.
+    pub(super) fn repad(&self, pad: usize) -> Self {
+        if pad == self.pad {
+            return self.clone();
+        }
+        let mut out = self.bordered(self.h, self.w, self.c, pad);
+        let n = self.w * self.c;
+        for y in 0..self.h {
+            let (i, o) = (self.at(y, 0), out.at(y, 0));
+            out.data[o..o + n].copy_from_slice(&self.data[i..i + n]);
+        }
+        out
+    }
+}
+
+/// For each of `out` output positions over `n` inputs, half-pixel centres (PyTorch's and
+/// burn's `align_corners = false`): the two inputs and the weight of the second.
+pub(crate) fn bilinear_axis(out: usize, n: usize) -> Vec<(usize, usize, f32)> {
+    (0..out)
+        .map(|i| {
+            let f = ((i as f64 + 0.5) * n as f64 / out as f64 - 0.5).clamp(0.0, (n - 1) as f64);
+            let i0 = f.floor() as usize;
+            (i0, (i0 + 1).min(n - 1), (f - f.floor()) as f32)
+        })
+        .collect()
+}
+
+/// Bilinear resize of channel-major `c × h × w` maps, half-pixel centres (PyTorch's and
+/// burn's `align_corners = false`).
+pub(super) fn resize_planes(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
+    if from == to {
+        return p.to_vec();
+    }
+    let ([h, w], [rows, columns]) = (from, to);
+    let (ys, xs) = (bilinear_axis(rows, h), bilinear_axis(columns, w));
+    let mut out = vec![0.0f32; c * rows * columns];
+    // Separable: each output row blends its two input rows (contiguous, vectorised), then
+    // samples the blend along the row.
+    out.par_chunks_mut(rows * columns)
+        .zip(p.par_chunks(h * w))
+        .for_each(|(o, src)| {
+            let mut blend = vec![0.0f32; w];
+            for (row, &(y0, y1, ty)) in o.chunks_exact_mut(columns).zip(&ys) {
+                let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
+                for ((b, &a), &c) in blend.iter_mut().zip(r0).zip(r1) {
+                    *b = a + (c - a) * ty;
+                }
+                for (v, &(x0, x1, tx)) in row.iter_mut().zip(&xs) {
+                    *v = blend[x0] + (blend[x1] - blend[x0]) * tx;
+                }
+            }
+        });
+    out
+}
+
+pub(super) fn add_into(a: &mut [f32], b: &[f32]) {
+    for (x, y) in a.iter_mut().zip(b) {
+        *x += y;
+    }
+}

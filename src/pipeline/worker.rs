@@ -1,0 +1,124 @@
+//! The pipeline's worker thread: it owns the segmenter and the map, and takes keyframes,
+//! re-anchor and save jobs in order from a bounded channel.
+
+use std::collections::BTreeMap;
+use std::sync::mpsc::{self, Receiver, Sender};
+use std::thread::JoinHandle;
+
+use pvmap_core::{PinholeCamera, RgbdFrame, Se3};
+use pvmap_map::SemanticVoxelMap;
+use pvmap_semantics::{ConfusionMatrix, Segmenter};
+
+use super::{LabelTruth, PipelineError, Result};
+
+/// A job for the worker.
+pub(super) enum Job {
+    Keyframe {
+        id: usize,
+        world_from_camera: Se3,
+        frame: Box<RgbdFrame>,
+    },
+    Reanchor(BTreeMap<u64, Se3>),
+    /// Save the map to this path and report.
+    Save(
+        std::path::PathBuf,
+        mpsc::Sender<std::result::Result<(), String>>,
+    ),
+}
+
+/// What the worker says about a keyframe.
+pub(super) struct WorkerResult {
+    pub(super) keyframe: usize,
+    /// What went wrong segmenting or fusing it, if anything.
+    pub(super) result: std::result::Result<(), String>,
+    /// Time in the segmenter and in fusion, microseconds.
+    pub(super) segment_us: u64,
+    pub(super) fuse_us: u64,
+}
+
+/// The worker's state returned when it finishes.
+pub(super) struct WorkerOutput {
+    pub(super) map: SemanticVoxelMap,
+    pub(super) confusion: Option<ConfusionMatrix>,
+}
+
+/// Starts the worker on `map`; it runs until the job channel closes and returns the map.
+pub(super) fn spawn(
+    camera: PinholeCamera,
+    mut segmenter: Box<dyn Segmenter>,
+    mut truth: Option<LabelTruth>,
+    mut map: SemanticVoxelMap,
+    job_rx: Receiver<Job>,
+    result_tx: Sender<WorkerResult>,
+) -> Result<JoinHandle<WorkerOutput>> {
+    let void = segmenter.label_set().void();
+    let classes = segmenter.label_set().len();
+    std::thread::Builder::new()
+        .name("pvmap-segment".into())
+        .spawn(move || -> WorkerOutput {
+            let mut confusion: Option<ConfusionMatrix> = None;
+            for job in job_rx {
+                match job {
+                    Job::Keyframe {
+                        id,
+                        world_from_camera,
+                        frame,
+                    } => {
+                        // A keyframe the segmenter or the map cannot take is reported and
+                        // skipped; the run and the map built so far go on.
+                        let (mut segment_us, mut fuse_us) = (0u64, 0u64);
+                        let mut segment_and_fuse = || -> std::result::Result<(), String> {
+                            let started = std::time::Instant::now();
+                            let probabilities = segmenter
+                                .segment(&frame, &camera)
+                                .and_then(|p| {
+                                    pvmap_semantics::check_output(segmenter.as_ref(), &frame, &p)?;
+                                    Ok(p)
+                                })
+                                .map_err(|e| e.to_string())?;
+                            segment_us = started.elapsed().as_micros() as u64;
+                            if let Some(gt) = truth.as_mut().and_then(|t| t(&frame)) {
+                                confusion
+                                    .get_or_insert_with(|| ConfusionMatrix::new(classes, void))
+                                    .add_images(&gt, &probabilities.argmax())
+                                    .map_err(|e| format!("ground-truth labels: {e}"))?;
+                            }
+                            let started = std::time::Instant::now();
+                            let fused = map
+                                .integrate(
+                                    id as u64,
+                                    &world_from_camera,
+                                    &frame,
+                                    &camera,
+                                    &probabilities,
+                                )
+                                .map(|_| ())
+                                .map_err(|e| e.to_string());
+                            fuse_us = started.elapsed().as_micros() as u64;
+                            segmenter.recycle(probabilities);
+                            fused
+                        };
+                        let result = segment_and_fuse();
+                        let _ = result_tx.send(WorkerResult {
+                            keyframe: id,
+                            result,
+                            segment_us,
+                            fuse_us,
+                        });
+                    }
+                    Job::Reanchor(mut poses) => {
+                        // Keyframes whose segmentation failed are not in the map.
+                        let known = map.keyframe_poses();
+                        poses.retain(|id, _| known.contains_key(id));
+                        // Every id is known, so this cannot fail.
+                        let _ = map.reanchor(&poses);
+                    }
+                    Job::Save(path, reply) => {
+                        let _ = reply.send(map.save(&path).map_err(|e| e.to_string()));
+                    }
+                }
+            }
+            WorkerOutput { map, confusion }
+        })
+        .map_err(|e| PipelineError::Worker(e.to_string()))
+}
