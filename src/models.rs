@@ -1,7 +1,6 @@
 //! Models shipped inside the `pvmap` library (see `models/README.md`).
 
-use pvmap_pvnet::burn::tensor::Device;
-use pvmap_pvnet::{PvNetSegmenter, Result};
+use pvmap_pvnet::{Backend, PvNetSegmenter, Result};
 use pvmap_semantics::LabelSet;
 
 /// The small Pixel-Voxel network's model card (TOML).
@@ -18,14 +17,13 @@ pub const PVNET_SMALL_RECORD: &[u8] = include_bytes!("../models/pvnet-small-synt
 /// # Ok::<(), pvmap::pvnet::PvNetError>(())
 /// ```
 pub fn shipped_pvnet() -> Result<PvNetSegmenter> {
-    let device = Device::flex();
-    let (net, config, _) = pvmap_pvnet::weights::load_from_bytes(
+    PvNetSegmenter::from_weight_bytes(
         PVNET_SMALL_CARD,
         PVNET_SMALL_RECORD,
         "models/pvnet-small-synthetic.bpk".as_ref(),
-        &device,
-    )?;
-    PvNetSegmenter::new(net, config, LabelSet::sun_rgbd_37(), device)
+        LabelSet::sun_rgbd_37(),
+        Backend::Cpu,
+    )
 }
 
 /// The ADE20K model's input size in `pvmap map` unless `--input-size` says otherwise. On the

@@ -625,7 +625,7 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
     }
     use pvmap::core::{DepthImage, PinholeCamera, RgbImage, RgbdFrame};
     use pvmap::pvnet::backbone::BackboneKind;
-    use pvmap::pvnet::burn::tensor::Device;
+
     use pvmap::pvnet::data::{batch, prepare};
     use pvmap::pvnet::infer::{CpuCloud, CpuPvNet};
     use pvmap::pvnet::{Branch, PvNetConfig, PvNetSegmenter};
@@ -646,7 +646,7 @@ fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
         config.input_size = parse_pair(size, "--size")?;
     }
     let [fw, fh] = parse_pair(&args.frame, "--frame")?;
-    let device = Device::flex();
+    let device = pvmap::pvnet::Backend::Cpu.device();
     let net = config.init(&device)?;
     // A synthetic frame: a tilted plane with a colour gradient.
     let camera = PinholeCamera::new(

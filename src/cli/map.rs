@@ -189,10 +189,10 @@ fn make_segmenter(
             let Some(path) = weights else {
                 return Ok(Box::new(pvmap::models::shipped_pvnet()?));
             };
-            let device = pvmap::pvnet::burn::tensor::Device::flex();
-            let (net, config, _) = pvmap::pvnet::weights::load(path, &device)?;
-            Ok(Box::new(pvmap::pvnet::PvNetSegmenter::new(
-                net, config, labels, device,
+            Ok(Box::new(pvmap::pvnet::PvNetSegmenter::from_weights(
+                path,
+                labels,
+                pvmap::pvnet::Backend::Cpu,
             )?))
         }
         other => {

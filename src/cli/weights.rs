@@ -5,7 +5,6 @@ use std::process::ExitCode;
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
-use pvmap::pvnet::burn::tensor::Device;
 use pvmap::pvnet::weights::{self, export_safetensors, import_into, ModelCard, NameMap};
 
 /// What to do with weights.
@@ -49,7 +48,7 @@ pub struct ExportArgs {
 
 /// Runs `pvmap weights ...`.
 pub fn run(command: &WeightsCommand) -> Result<ExitCode> {
-    let device = Device::flex();
+    let device = pvmap::pvnet::Backend::Cpu.device();
     match command {
         WeightsCommand::Import(args) => {
             let card = ModelCard::read(&args.card)?;

@@ -11,43 +11,11 @@
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use pvmap_core::{is_valid_depth, LabelImage, PinholeCamera, RgbdFrame};
 
+pub use crate::input::ResizeKind;
+use crate::input::{PointGrid, PvInput, POINT_STRIDES};
 use crate::layers::resize;
-use crate::net::{PointGrid, PvInput, PvNetConfig, POINT_STRIDES};
+use crate::net::PvNetConfig;
 use crate::{PvNetError, Result};
-
-/// How [`prepare`] resizes colour images to the network's input size.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum ResizeKind {
-    /// Bilinear interpolation with half-pixel centres.
-    #[default]
-    Bilinear,
-    /// The paper's edge-preserving resize: each output pixel is a joint-bilateral mean of the
-    /// input pixels under its footprint (a Gaussian of half the scale factor, at least half a
-    /// pixel, over a window of twice that), weighted by colour similarity to the bilinear sample
-    /// the input pixel nearest its centre (σ = 0.1 of the colour range). Flat regions come out as an area average;
-    /// across an edge, pixels of the other side barely count, so edges stay sharp instead of
-    /// blending into a band of intermediate colours.
-    Bilateral,
-}
-
-impl ResizeKind {
-    /// Parses `bilinear` or `bilateral`.
-    pub fn parse(name: &str) -> Option<Self> {
-        match name {
-            "bilinear" => Some(Self::Bilinear),
-            "bilateral" => Some(Self::Bilateral),
-            _ => None,
-        }
-    }
-
-    /// The name [`ResizeKind::parse`] reads.
-    pub fn name(&self) -> &'static str {
-        match self {
-            Self::Bilinear => "bilinear",
-            Self::Bilateral => "bilateral",
-        }
-    }
-}
 
 /// Colour similarity scale of the bilateral resize, in units of the 0–1 colour range.
 const BILATERAL_SIGMA_RANGE: f32 = 0.1;

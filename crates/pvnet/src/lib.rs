@@ -3,12 +3,15 @@
 //! - [`dataset`]: labelled RGB-D datasets ([`dataset::LabelledRgbdDataset`], SUN RGB-D and
 //!   NYUv2 readers, frames with mostly invalid depth left out).
 //! - [`data`]: preprocessing of frames and labels, batches, flips.
+//! - [`backend`]: [`Backend`], where the network runs (CPU, or wgpu behind the feature), so
+//!   that embedding code does not name burn.
 //! - [`backbone`]: truncated trunks (VGG-16, ResNet-18/34/101, and a small CPU trunk).
 //! - [`pixelnet`]: PixelNet — trunk, context stack, skip architecture.
 //! - [`voxelnet`]: VoxelNet — PointNet-style per-point MLPs, global max pool, the reshape R.
 //! - [`fusion`]: softmax weighted fusion of any number of score maps, and equal weights.
 //! - [`infer`]: the CPU inference engine, compiled from a trained network (the same scores as
 //!   burn's forward, faster: folded batch norm, GEMMs in place, Winograd convolutions).
+//! - [`input`]: what the network consumes ([`PvInput`], the point samplings, the colour resize).
 //! - [`net`]: the whole network and how its three fusion stacks are wired.
 //! - [`loss`]: the class-weighted negative log-likelihood.
 //! - [`train`]: the three training stages, learning-rate policies, evaluation.
@@ -31,11 +34,13 @@
 #![deny(missing_docs)]
 
 pub mod backbone;
+pub mod backend;
 pub mod data;
 pub mod dataset;
 pub mod error;
 pub mod fusion;
 pub mod infer;
+pub mod input;
 pub mod layers;
 pub mod loss;
 pub mod net;
@@ -45,6 +50,7 @@ pub mod train;
 pub mod voxelnet;
 pub mod weights;
 
+pub use backend::Backend;
 pub use burn;
 pub use error::{PvNetError, Result};
 pub use net::{Branch, PvInput, PvNet, PvNetConfig};

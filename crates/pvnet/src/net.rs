@@ -15,14 +15,62 @@
 //! One VoxelNet (shared weights: a PointNet is indifferent to the number of points) scores the
 //! three samplings. The three stacks are fine-tuned one after another in training stage 3,
 //! matching the paper's "3 times fine-tuning".
+//!
+//! [`WIRING`] states this table once; both forwards (burn's and the CPU engine's) walk it.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
 use crate::fusion::{Fusion, FusionKind};
+pub use crate::input::{PointGrid, PvInput, ResizeKind, POINT_STRIDES};
 use crate::layers::resize;
 use crate::pixelnet::{PixelNet, PixelNetConfig};
 use crate::voxelnet::{VoxelNet, VoxelNetConfig};
+
+/// A PixelNet skip score map a fusion stack takes (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SkipLevel {
+    /// pool4's skip score, stride 16.
+    Pool4,
+    /// pool3's skip score, stride 8.
+    Pool3,
+    /// pool2's skip score, stride 4.
+    Pool2,
+}
+
+/// One fusion stack of the wiring.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FusionStage {
+    /// The stride of its maps (16, 8 or 4); also which stack of [`PvNet`] it is.
+    pub stride: usize,
+    /// PixelNet's skip score it fuses, at whose resolution it works.
+    pub skip: SkipLevel,
+    /// The index into [`PvInput::clouds`] of the sampling VoxelNet scores for it.
+    pub cloud: usize,
+}
+
+/// The wiring of the module documentation, in order: each stage fuses the previous stage's
+/// output (the first: PixelNet's context score) upsampled to its skip map, the skip map, and
+/// VoxelNet's scores on its sampling resized there; the last stage's output, upsampled to the
+/// input, is the network's. Both forwards, burn's ([`PvNet::forward`]) and the CPU engine's
+/// ([`crate::infer::CpuPvNet::forward`]), walk this table.
+pub const WIRING: [FusionStage; 3] = [
+    FusionStage {
+        stride: 16,
+        skip: SkipLevel::Pool4,
+        cloud: 2,
+    },
+    FusionStage {
+        stride: 8,
+        skip: SkipLevel::Pool3,
+        cloud: 1,
+    },
+    FusionStage {
+        stride: 4,
+        skip: SkipLevel::Pool2,
+        cloud: 0,
+    },
+];
 
 /// Which part of the network produces the scores.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,26 +81,6 @@ pub enum Branch {
     Voxel,
     /// The whole Pixel-Voxel network.
     Fused,
-}
-
-/// One point sampling for VoxelNet.
-#[derive(Debug, Clone)]
-pub struct PointGrid {
-    /// `[batch, 6, grid[0]·grid[1]]`: x, y, z (metres), R, G, B (centred on 0).
-    pub points: Tensor<3>,
-    /// `[batch, 1, n]`: 1 where the cell has a point.
-    pub valid: Tensor<3>,
-    /// Grid rows and columns.
-    pub grid: [usize; 2],
-}
-
-/// A batch the network consumes.
-#[derive(Debug, Clone)]
-pub struct PvInput {
-    /// `[batch, 3, h, w]` normalised colour.
-    pub rgb: Tensor<4>,
-    /// Samplings at strides 4, 8 and 16 (16384, 4096, 1024 points at 512×512).
-    pub clouds: [PointGrid; 3],
 }
 
 /// The whole network's shape.
@@ -67,11 +95,8 @@ pub struct PvNetConfig {
     /// Network input size (rows, columns), multiples of 32 (paper: 512×512).
     pub input_size: [usize; 2],
     /// How colour images are resized to the input size (the paper: bilateral).
-    pub resize: crate::data::ResizeKind,
+    pub resize: ResizeKind,
 }
-
-/// Strides of the three VoxelNet samplings.
-pub const POINT_STRIDES: [usize; 3] = [4, 8, 16];
 
 impl PvNetConfig {
     /// The paper's network on `backbone` at 512×512.
@@ -81,7 +106,7 @@ impl PvNetConfig {
             voxel: VoxelNetConfig::paper(classes),
             fusion: FusionKind::SoftmaxWeighted,
             input_size: [512, 512],
-            resize: crate::data::ResizeKind::Bilateral,
+            resize: ResizeKind::Bilateral,
         }
     }
 
@@ -93,7 +118,7 @@ impl PvNetConfig {
             voxel: VoxelNetConfig::small(classes),
             fusion: FusionKind::SoftmaxWeighted,
             input_size: [224, 288],
-            resize: crate::data::ResizeKind::Bilinear,
+            resize: ResizeKind::Bilinear,
         }
     }
 
@@ -149,6 +174,15 @@ pub struct PvNet {
 }
 
 impl PvNet {
+    /// The fusion stack of a stage of [`WIRING`].
+    pub fn stack(&self, stage: &FusionStage) -> &Fusion {
+        match stage.skip {
+            SkipLevel::Pool4 => &self.fuse16,
+            SkipLevel::Pool3 => &self.fuse8,
+            SkipLevel::Pool2 => &self.fuse4,
+        }
+    }
+
     /// Class scores (logits) at the input resolution from `branch`.
     ///
     /// # Shapes
@@ -162,26 +196,22 @@ impl PvNet {
             Branch::Voxel => resize(self.voxel.forward(c4.points, c4.valid, c4.grid), [h, w]),
             Branch::Fused => {
                 let s = self.pixel.scores(input.rgb);
-                let size = |t: &Tensor<4>| {
-                    let [_, _, hh, ww] = t.dims();
-                    [hh, ww]
-                };
-                let v16 = self.voxel.forward(c16.points, c16.valid, c16.grid);
-                let v8 = self.voxel.forward(c8.points, c8.valid, c8.grid);
-                let v4 = self.voxel.forward(c4.points, c4.valid, c4.grid);
-                let at16 = size(&s.pool4);
-                let f16 =
-                    self.fuse16
-                        .forward(vec![resize(s.context, at16), s.pool4, resize(v16, at16)]);
-                let at8 = size(&s.pool3);
-                let f8 = self
-                    .fuse8
-                    .forward(vec![resize(f16, at8), s.pool3, resize(v8, at8)]);
-                let at4 = size(&s.pool2);
-                let f4 = self
-                    .fuse4
-                    .forward(vec![resize(f8, at4), s.pool2, resize(v4, at4)]);
-                resize(f4, [h, w])
+                let clouds = [c4, c8, c16];
+                let mut coarse = s.context.clone();
+                for stage in WIRING {
+                    let skip = s.skip(stage.skip).clone();
+                    let [_, _, hh, ww] = skip.dims();
+                    let cloud = &clouds[stage.cloud];
+                    let v =
+                        self.voxel
+                            .forward(cloud.points.clone(), cloud.valid.clone(), cloud.grid);
+                    coarse = self.stack(&stage).forward(vec![
+                        resize(coarse, [hh, ww]),
+                        skip,
+                        resize(v, [hh, ww]),
+                    ]);
+                }
+                resize(coarse, [h, w])
             }
         }
     }

@@ -115,6 +115,17 @@ pub struct PixelScores {
     pub pool2: Tensor<4>,
 }
 
+impl PixelScores {
+    /// A skip score by level.
+    pub fn skip(&self, level: crate::net::SkipLevel) -> &Tensor<4> {
+        match level {
+            crate::net::SkipLevel::Pool4 => &self.pool4,
+            crate::net::SkipLevel::Pool3 => &self.pool3,
+            crate::net::SkipLevel::Pool2 => &self.pool2,
+        }
+    }
+}
+
 /// The PixelNet module.
 #[derive(Module, Debug)]
 pub struct PixelNet {

@@ -57,6 +57,32 @@ impl PvNetSegmenter {
         })
     }
 
+    /// Loads `FILE.bpk` with its model card `FILE.toml` (as `pvmap train` writes them) onto
+    /// `backend`; the card's class count must equal `labels`'.
+    pub fn from_weights(
+        path: impl AsRef<std::path::Path>,
+        labels: LabelSet,
+        backend: crate::Backend,
+    ) -> Result<Self> {
+        let device = backend.device();
+        let (net, config, _) = crate::weights::load(path.as_ref(), &device)?;
+        Self::new(net, config, labels, device)
+    }
+
+    /// [`PvNetSegmenter::from_weights`] from a record and card held in memory (`origin`
+    /// names them in errors).
+    pub fn from_weight_bytes(
+        card_text: &str,
+        record: &[u8],
+        origin: &std::path::Path,
+        labels: LabelSet,
+        backend: crate::Backend,
+    ) -> Result<Self> {
+        let device = backend.device();
+        let (net, config, _) = crate::weights::load_from_bytes(card_text, record, origin, &device)?;
+        Self::new(net, config, labels, device)
+    }
+
     /// Runs on the CPU inference engine (`true`, the default on the CPU device where the
     /// trunk allows it) or on burn's forward (`false`). Asking for the engine on a network it
     /// does not cover is an error naming why.

@@ -53,7 +53,7 @@ use burn::tensor::Tensor;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
-use crate::net::{PvNet, POINT_STRIDES};
+use crate::net::{FusionStage, PvNet, SkipLevel, POINT_STRIDES, WIRING};
 use crate::{PvNetError, Result};
 
 mod conv;
@@ -142,6 +142,15 @@ impl CpuPvNet {
         })
     }
 
+    /// The fusion stack of a stage of [`WIRING`].
+    fn stack(&self, stage: &FusionStage) -> &CpuFusion {
+        match stage.skip {
+            SkipLevel::Pool4 => &self.fuse16,
+            SkipLevel::Pool3 => &self.fuse8,
+            SkipLevel::Pool2 => &self.fuse4,
+        }
+    }
+
     /// The kernels PixelNet's engine runs on ([`CpuPixelNet::kernels`]).
     pub fn kernels(&self) -> Kernels {
         self.pixel.kernels()
@@ -185,21 +194,18 @@ impl CpuPvNet {
             }
             crate::Branch::Fused => {
                 let s = self.pixel.scores(rgb, size)?;
-                let [c4, c8, c16] = &clouds;
-                let fuse = |f: &CpuFusion,
-                            coarse: (&[f32], [usize; 2]),
-                            skip: &(Vec<f32>, [usize; 2]),
-                            cloud: &CpuCloud<'_>|
-                 -> Result<Vec<f32>> {
-                    let at = skip.1;
-                    let up = resize_planes(coarse.0, c, coarse.1, at);
-                    let v = resize_planes(&voxel(cloud)?, c, cloud.grid, at);
-                    f.forward(&[&up, &skip.0, &v], c, at[0] * at[1])
-                };
-                let f16 = fuse(&self.fuse16, (&s.context.0, s.context.1), &s.pool4, c16)?;
-                let f8 = fuse(&self.fuse8, (&f16, s.pool4.1), &s.pool3, c8)?;
-                let f4 = fuse(&self.fuse4, (&f8, s.pool3.1), &s.pool2, c4)?;
-                Ok(resize_planes(&f4, c, s.pool2.1, [h, w]))
+                let (mut coarse, mut coarse_size) = s.context.clone();
+                for stage in WIRING {
+                    let (skip, at) = s.skip(stage.skip);
+                    let cloud = &clouds[stage.cloud];
+                    let up = resize_planes(&coarse, c, coarse_size, *at);
+                    let v = resize_planes(&voxel(cloud)?, c, cloud.grid, *at);
+                    coarse = self
+                        .stack(&stage)
+                        .forward(&[&up, skip, &v], c, at[0] * at[1])?;
+                    coarse_size = *at;
+                }
+                Ok(resize_planes(&coarse, c, coarse_size, [h, w]))
             }
         }
     }

@@ -42,6 +42,17 @@ pub struct CpuPixelScores {
     pub pool2: (Vec<f32>, [usize; 2]),
 }
 
+impl CpuPixelScores {
+    /// A skip score and its size, by level.
+    pub fn skip(&self, level: crate::net::SkipLevel) -> &(Vec<f32>, [usize; 2]) {
+        match level {
+            crate::net::SkipLevel::Pool4 => &self.pool4,
+            crate::net::SkipLevel::Pool3 => &self.pool3,
+            crate::net::SkipLevel::Pool2 => &self.pool2,
+        }
+    }
+}
+
 /// A residual block: its convolutions (ReLU after all but the last) and the shortcut.
 #[derive(Debug, Clone)]
 pub(super) struct CpuBlock {
