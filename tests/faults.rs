@@ -448,7 +448,7 @@ fn nan_and_zero_depth_frames_through_the_api() {
             }
         }
     }
-    let lost_frames: Vec<usize> = lost.iter().map(|(f, _)| *f).collect();
+    let lost_frames: Vec<usize> = lost.iter().map(|(f, _)| f.0).collect();
     assert_eq!(lost_frames, vec![30, 31], "{lost:?}");
     let output = pipeline.finish().unwrap();
     assert_eq!(output.trajectory.len(), 58);

@@ -225,8 +225,8 @@ fn run_slam(
         let keyframes = slam.keyframes();
         for closure in slam.loop_closures() {
             let (Some(a), Some(b)) = (
-                gt.nearest(keyframes[closure.matched].timestamp_s, 0.01),
-                gt.nearest(keyframes[closure.keyframe].timestamp_s, 0.01),
+                gt.nearest(keyframes[closure.matched.0].timestamp_s, 0.01),
+                gt.nearest(keyframes[closure.keyframe.0].timestamp_s, 0.01),
             ) else {
                 continue;
             };
@@ -235,7 +235,7 @@ fn run_slam(
                 .graph()
                 .edges
                 .iter()
-                .find(|e| e.from == closure.matched && e.to == closure.keyframe);
+                .find(|e| e.from == closure.matched.0 && e.to == closure.keyframe.0);
             if let Some(e) = edge {
                 let err = truth.inverse() * e.measurement;
                 if err.translation.vector.norm() > 0.10 || err.rotation.angle().to_degrees() > 5.0 {

@@ -48,7 +48,7 @@ use std::thread::JoinHandle;
 use pvmap_core::{LabelImage, PinholeCamera, RgbdFrame, Se3, Trajectory};
 use pvmap_map::SemanticVoxelMap;
 use pvmap_semantics::{ConfusionMatrix, LabelSet, Segmenter};
-use pvmap_slam::{LostReason, Slam, SlamStats, TrackingState};
+use pvmap_slam::{KeyframeId, LostReason, Slam, SlamStats, TrackingState};
 use serde::{Deserialize, Serialize};
 
 mod checkpoint;
@@ -92,36 +92,49 @@ pub enum PipelineError {
 /// Result alias of the pipeline.
 pub type Result<T, E = PipelineError> = std::result::Result<T, E>;
 
+/// A frame's position in the input (0-based, over every resumed run).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize,
+)]
+#[serde(transparent)]
+pub struct FrameIndex(pub usize);
+
+impl std::fmt::Display for FrameIndex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
 /// What happened on a frame.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Event {
     /// The frame was tracked.
     Tracked {
-        /// Frame index.
-        frame: usize,
+        /// The frame's index in the input (over every resumed run).
+        frame: FrameIndex,
         /// Its pose.
         world_from_camera: Se3,
     },
     /// The frame was not tracked.
     Lost {
-        /// Frame index.
-        frame: usize,
+        /// The frame's index in the input (over every resumed run).
+        frame: FrameIndex,
         /// Why (its `Display` says it in words).
         reason: LostReason,
     },
     /// The frame became a keyframe.
     Keyframe {
         /// Keyframe id (the SLAM system's, counted from 0 in each resumed run).
-        id: usize,
-        /// Frame index.
-        frame: usize,
+        id: KeyframeId,
+        /// The frame's index in the input (over every resumed run).
+        frame: FrameIndex,
     },
     /// A loop closure moved keyframes.
     LoopClosure {
         /// The new keyframe.
-        keyframe: usize,
+        keyframe: KeyframeId,
         /// The older keyframe it matched.
-        matched: usize,
+        matched: KeyframeId,
     },
     /// A keyframe was segmented and fused into the map (also a frame where a keyframe was
     /// due and tracking reused an existing one instead: the map takes the same frames either
@@ -215,7 +228,7 @@ pub struct Pipeline {
     /// `prefix.keyframe_offset + index`) → (SLAM keyframe, pose of the frame in it). A SLAM
     /// keyframe is its own anchor; a frame where tracking reused an old keyframe instead of
     /// making one is anchored to it, so it moves with that keyframe on loop closures.
-    anchors: Vec<(usize, Se3)>,
+    anchors: Vec<(KeyframeId, Se3)>,
     /// Whether the last frame pushed was tracked (checkpoints are taken only then).
     last_tracked: bool,
 }
@@ -347,7 +360,7 @@ impl Pipeline {
         let offset = self.prefix.keyframes.len();
         let mut out = self.prefix.keyframes.clone();
         out.extend(self.slam.keyframes().iter().map(|k| KeyframeRecord {
-            id: offset + k.id,
+            id: offset + k.id.0,
             timestamp_s: k.timestamp_s,
             world_from_camera: self.slam.keyframe_pose(k.id).unwrap_or_else(Se3::identity),
         }));
@@ -368,13 +381,13 @@ impl Pipeline {
         let mut events = Vec::new();
         match (&outcome.state, outcome.world_from_camera) {
             (TrackingState::Lost(reason), _) => events.push(Event::Lost {
-                frame: frame_offset + outcome.frame_index,
+                frame: FrameIndex(frame_offset + outcome.frame_index),
                 reason: reason.clone(),
             }),
             (_, Some(pose)) => {
                 self.last_tracked = true;
                 events.push(Event::Tracked {
-                    frame: frame_offset + outcome.frame_index,
+                    frame: FrameIndex(frame_offset + outcome.frame_index),
                     world_from_camera: pose,
                 })
             }
@@ -396,7 +409,7 @@ impl Pipeline {
         if let Some(id) = outcome.keyframe {
             events.push(Event::Keyframe {
                 id,
-                frame: frame_offset + outcome.frame_index,
+                frame: FrameIndex(frame_offset + outcome.frame_index),
             });
         }
         let anchor = outcome

@@ -44,6 +44,7 @@ use pvmap_core::{LabelImage, RgbdFrame, Sequence};
 use pvmap_semantics::{LabelSet, Segmenter};
 use serde::{Deserialize, Serialize};
 
+pub use crate::pipeline::FrameIndex;
 use crate::pipeline::{
     Event, LabelTruth, Pipeline, PipelineConfig, PipelineError, PipelineOutput, PipelineStats,
 };
@@ -96,19 +97,6 @@ pub enum RunError {
 
 /// Result alias of a run.
 pub type Result<T, E = RunError> = std::result::Result<T, E>;
-
-/// A frame's position in its sequence (0-based, over every resumed run).
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize,
-)]
-#[serde(transparent)]
-pub struct FrameIndex(pub usize);
-
-impl std::fmt::Display for FrameIndex {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        self.0.fmt(f)
-    }
-}
 
 /// When and where a run writes checkpoints.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -44,6 +44,6 @@ pub use chordal::chordal_initialize;
 pub use error::{Result, SlamError};
 pub use pose_graph::{Edge, PoseGraph, RobustKernel, SolverConfig, SolverReport, SolverStatus};
 pub use system::{
-    Keyframe, KeyframePolicy, LoopClosure, LoopConfig, LostReason, Slam, SlamConfig, SlamStats,
-    TrackOutcome, TrackingState,
+    Keyframe, KeyframeId, KeyframePolicy, LoopClosure, LoopConfig, LostReason, Slam, SlamConfig,
+    SlamStats, TrackOutcome, TrackingState,
 };

@@ -50,10 +50,10 @@ impl KeyframeStore {
 
     /// Adds a keyframe (its id must be [`Self::next_id`]) at `world_from_camera`.
     pub fn insert(&mut self, keyframe: Keyframe, world_from_camera: &Se3) {
-        debug_assert_eq!(keyframe.id, self.keyframes.len());
+        debug_assert_eq!(keyframe.id.0, self.keyframes.len());
         self.places.add(&keyframe.features.descriptors);
         let t = world_from_camera.translation.vector;
-        self.positions.add(&[t.x, t.y, t.z], keyframe.id as u64);
+        self.positions.add(&[t.x, t.y, t.z], keyframe.id.0 as u64);
         self.keyframes.push(keyframe);
     }
 

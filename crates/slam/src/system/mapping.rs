@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use super::config::{COVISIBILITY_HUBER, LOCAL_WINDOW_ITERATIONS};
 use super::loops::{self, GraphTransaction};
-use super::{edge_information, Keyframe, LoopClosure, Registration, Slam};
+use super::{edge_information, Keyframe, KeyframeId, LoopClosure, Registration, Slam};
 use crate::dense::{DenseCloud, DepthGrid};
 use crate::features::FrameFeatures;
 use crate::lie::Se3;
@@ -41,7 +41,7 @@ impl Slam {
         }
         self.store.insert(
             Keyframe {
-                id,
+                id: KeyframeId(id),
                 frame_index,
                 timestamp_s,
                 features,
@@ -195,8 +195,8 @@ impl Slam {
         let closures: Vec<LoopClosure> = accepted
             .iter()
             .map(|(k, reg)| LoopClosure {
-                keyframe: id,
-                matched: *k,
+                keyframe: KeyframeId(id),
+                matched: KeyframeId(*k),
                 inliers: reg.inliers,
                 optimise_ms,
             })

@@ -68,7 +68,8 @@ pub use config::{
     WIDE_SEARCH_RADIUS_FACTOR,
 };
 pub use outcome::{
-    Keyframe, LoopClosure, LostReason, SlamStats, TrackOutcome, TrackTimings, TrackingState,
+    Keyframe, KeyframeId, LoopClosure, LostReason, SlamStats, TrackOutcome, TrackTimings,
+    TrackingState,
 };
 pub use registration::Registration;
 
@@ -186,8 +187,8 @@ impl Slam {
     }
 
     /// A keyframe's current `world_from_camera`.
-    pub fn keyframe_pose(&self, id: usize) -> Option<Se3> {
-        self.graph.poses.get(id).copied()
+    pub fn keyframe_pose(&self, id: KeyframeId) -> Option<Se3> {
+        self.graph.poses.get(id.0).copied()
     }
 
     /// The keyframe pose graph.
@@ -213,7 +214,7 @@ impl Slam {
     pub fn keyframe_trajectory(&self) -> Trajectory {
         increasing(self.store.all().iter().map(|k| StampedPose {
             timestamp_s: k.timestamp_s,
-            world_from_camera: self.graph.poses[k.id],
+            world_from_camera: self.graph.poses[k.id.0],
         }))
     }
 
@@ -318,7 +319,12 @@ impl Slam {
         let tracked = match motion {
             None => self
                 .relocalise(&features, frame_index, reference)
-                .map(|(kf, reg)| (kf, reg, TrackingState::Relocalised { keyframe: kf }))
+                .map(|(kf, reg)| {
+                    let state = TrackingState::Relocalised {
+                        keyframe: KeyframeId(kf),
+                    };
+                    (kf, reg, state)
+                })
                 .ok_or((LostReason::NotRelocalised, 0, 0)),
             Some(m) => {
                 let world_from_ref = self.graph.poses[reference];
@@ -395,7 +401,7 @@ impl Slam {
         let next = if let Some((k, k_from_camera)) = reuse {
             world_from_camera = self.graph.poses[k] * k_from_camera;
             self.stats.keyframes_reused += 1;
-            outcome.reused_keyframe = Some(k);
+            outcome.reused_keyframe = Some(KeyframeId(k));
             self.record(frame.timestamp_s, k, k_from_camera, &mut outcome);
             Motion {
                 reference: k,
@@ -419,7 +425,7 @@ impl Slam {
                 world_from_camera,
                 Some((reference, &registration)),
             );
-            outcome.keyframe = Some(id);
+            outcome.keyframe = Some(KeyframeId(id));
             self.record(frame.timestamp_s, id, Se3::identity(), &mut outcome);
             self.add_covisibility_edges(id, reference, frame_index, grid.as_ref());
             if self.optimize_window(id) {
@@ -469,7 +475,7 @@ impl Slam {
             keyframe,
             keyframe_from_camera,
         });
-        outcome.anchor = Some((keyframe, keyframe_from_camera));
+        outcome.anchor = Some((KeyframeId(keyframe), keyframe_from_camera));
     }
 
     /// The first keyframe, from the first frame with enough features.
@@ -500,7 +506,7 @@ impl Slam {
         self.stats.tracked += 1;
         outcome.world_from_camera = Some(pose);
         outcome.state = TrackingState::Initialised;
-        outcome.keyframe = Some(id);
+        outcome.keyframe = Some(KeyframeId(id));
         if let Some(grid) = grid {
             self.grid_buffer = grid;
         }

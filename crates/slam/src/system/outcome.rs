@@ -4,6 +4,30 @@ use crate::dense::DenseCloud;
 use crate::features::FrameFeatures;
 use crate::lie::Se3;
 
+/// A keyframe's id: its index among [`super::Slam::keyframes`] and its node in the pose graph
+/// (counted from 0 in each [`super::Slam`]).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(transparent)]
+pub struct KeyframeId(pub usize);
+
+impl std::fmt::Display for KeyframeId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
 /// Why a frame was not tracked.
 #[derive(Debug, Clone, PartialEq)]
 pub enum LostReason {
@@ -66,7 +90,7 @@ pub enum TrackingState {
     /// Recovered after being lost, against this keyframe.
     Relocalised {
         /// The keyframe it was relocalised against.
-        keyframe: usize,
+        keyframe: KeyframeId,
     },
     /// Not tracked; the run goes on.
     Lost(LostReason),
@@ -76,9 +100,9 @@ pub enum TrackingState {
 #[derive(Debug, Clone, PartialEq)]
 pub struct LoopClosure {
     /// The new keyframe.
-    pub keyframe: usize,
+    pub keyframe: KeyframeId,
     /// The older keyframe it closed a loop with.
-    pub matched: usize,
+    pub matched: KeyframeId,
     /// Refined inliers of the verification.
     pub inliers: usize,
     /// Time spent verifying and optimising, milliseconds.
@@ -108,10 +132,10 @@ pub struct TrackOutcome {
     /// The state.
     pub state: TrackingState,
     /// The keyframe this frame became, if any.
-    pub keyframe: Option<usize>,
+    pub keyframe: Option<KeyframeId>,
     /// When a keyframe was due but tracking switched to this existing keyframe instead
     /// ([`super::KeyframePolicy::reuse_fraction`]).
-    pub reused_keyframe: Option<usize>,
+    pub reused_keyframe: Option<KeyframeId>,
     /// Matches with the reference keyframe.
     pub matches: usize,
     /// Inliers after refinement.
@@ -119,7 +143,7 @@ pub struct TrackOutcome {
     /// Where the frame hangs in the graph: its keyframe and `keyframe_from_camera` (`None`
     /// when lost). Its pose is [`super::Slam::keyframe_pose`] of the keyframe times this, now
     /// and after any later optimisation.
-    pub anchor: Option<(usize, Se3)>,
+    pub anchor: Option<(KeyframeId, Se3)>,
     /// Loop closures accepted on this frame.
     pub loop_closures: Vec<LoopClosure>,
     /// Stage times.
@@ -130,7 +154,7 @@ pub struct TrackOutcome {
 #[derive(Debug, Clone)]
 pub struct Keyframe {
     /// Its id (index into [`Slam::keyframes`] and node of the pose graph).
-    pub id: usize,
+    pub id: KeyframeId,
     /// The frame it was made from.
     pub frame_index: usize,
     /// The frame's timestamp.
