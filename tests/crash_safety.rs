@@ -52,8 +52,14 @@ fn map(shift: f64) -> SemanticVoxelMap {
     )
     .unwrap();
     let pose = Se3::translation(shift, 0.0, 0.0);
-    map.integrate(0, &pose, &frame, &camera, &probabilities)
-        .unwrap();
+    map.integrate(
+        pvmap::map::KeyframeId(0),
+        &pose,
+        &frame,
+        &camera,
+        &probabilities,
+    )
+    .unwrap();
     map
 }
 

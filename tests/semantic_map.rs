@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use pvmap::core::{read_ply, CameraPreset, RgbdFrame, Se3};
-use pvmap::map::{evaluate, LabelStorage, MapConfig, PointColors, SemanticVoxelMap};
+use pvmap::map::{evaluate, KeyframeId, LabelStorage, MapConfig, PointColors, SemanticVoxelMap};
 use pvmap::semantics::{LabelSet, ProbabilityImage};
 use pvmap::sim::{render_with_sensor, RenderedFrame, ScenePreset, SensorModel, SynthConfig};
 
@@ -77,7 +77,8 @@ fn build(
     )
     .unwrap();
     for (i, ((_, _, frame, probs), pose)) in data.iter().zip(poses).enumerate() {
-        map.integrate(i as u64, pose, frame, camera, probs).unwrap();
+        map.integrate(KeyframeId(i as u64), pose, frame, camera, probs)
+            .unwrap();
     }
     map
 }
@@ -107,7 +108,7 @@ fn reanchor_equals_integration_from_scratch() {
                 &shifted
                     .iter()
                     .enumerate()
-                    .map(|(i, p)| (i as u64, *p))
+                    .map(|(i, p)| (KeyframeId(i as u64), *p))
                     .collect::<BTreeMap<_, _>>(),
             )
             .unwrap();
@@ -118,9 +119,9 @@ fn reanchor_equals_integration_from_scratch() {
     }
     let mut map = build(LabelStorage::TopK(4), &data, &config.camera, &poses);
     assert!(map
-        .reanchor(&BTreeMap::from([(99, Se3::identity())]))
+        .reanchor(&BTreeMap::from([(KeyframeId(99), Se3::identity())]))
         .is_err());
-    map.remove_keyframe(3).unwrap();
+    map.remove_keyframe(KeyframeId(3)).unwrap();
     assert_eq!(
         map,
         build(
@@ -165,7 +166,7 @@ fn keyframe_budget_freezes_the_oldest() {
         )
         .unwrap();
         for (i, (_, _, frame, probs)) in data.iter().enumerate() {
-            map.integrate(i as u64, &poses[i], frame, camera, probs)
+            map.integrate(KeyframeId(i as u64), &poses[i], frame, camera, probs)
                 .unwrap();
         }
         map
@@ -177,7 +178,7 @@ fn keyframe_budget_freezes_the_oldest() {
         bounded
             .frozen_keyframes()
             .iter()
-            .copied()
+            .map(|k| k.0)
             .collect::<Vec<_>>(),
         vec![0, 1, 2]
     );
@@ -187,9 +188,13 @@ fn keyframe_budget_freezes_the_oldest() {
         nalgebra::Vector3::new(0.02, 0.0, 0.01),
         nalgebra::Vector3::new(0.0, 0.01, 0.0),
     );
-    let all: BTreeMap<u64, Se3> = (0..6).map(|i| (i, shift * poses[i as usize])).collect();
+    let all: BTreeMap<KeyframeId, Se3> = (0..6)
+        .map(|i| (KeyframeId(i), shift * poses[i as usize]))
+        .collect();
     bounded.reanchor(&all).unwrap();
-    let kept: BTreeMap<u64, Se3> = (3..6).map(|i| (i, shift * poses[i as usize])).collect();
+    let kept: BTreeMap<KeyframeId, Se3> = (3..6)
+        .map(|i| (KeyframeId(i), shift * poses[i as usize]))
+        .collect();
     unbounded.reanchor(&kept).unwrap();
     assert_eq!(sorted_voxels(&bounded), sorted_voxels(&unbounded));
     let bytes = bounded.to_bytes();

@@ -477,13 +477,13 @@ impl Pipeline {
     }
 
     /// Current poses of this run's observations `range` (indices into the anchors), by map id.
-    fn anchor_poses(&self, range: std::ops::Range<usize>) -> BTreeMap<u64, Se3> {
+    fn anchor_poses(&self, range: std::ops::Range<usize>) -> BTreeMap<pvmap_map::KeyframeId, Se3> {
         let offset = self.prefix.keyframe_offset;
         range
             .filter_map(|i| {
                 let (k, k_from_camera) = self.anchors.get(i)?;
                 let pose = self.slam.keyframe_pose(*k)? * k_from_camera;
-                Some((offset + i as u64, pose))
+                Some((pvmap_map::KeyframeId(offset + i as u64), pose))
             })
             .collect()
     }

@@ -6,7 +6,7 @@ use std::sync::mpsc::{self, Receiver, Sender};
 use std::thread::JoinHandle;
 
 use pvmap_core::{PinholeCamera, RgbdFrame, Se3};
-use pvmap_map::SemanticVoxelMap;
+use pvmap_map::{KeyframeId as MapKeyframeId, SemanticVoxelMap};
 use pvmap_semantics::{ConfusionMatrix, Segmenter};
 
 use super::{LabelTruth, PipelineError, Result};
@@ -18,7 +18,7 @@ pub(super) enum Job {
         world_from_camera: Se3,
         frame: Box<RgbdFrame>,
     },
-    Reanchor(BTreeMap<u64, Se3>),
+    Reanchor(BTreeMap<MapKeyframeId, Se3>),
     /// Save the map to this path and report.
     Save(
         std::path::PathBuf,
@@ -86,7 +86,7 @@ pub(super) fn spawn(
                             let started = std::time::Instant::now();
                             let fused = map
                                 .integrate(
-                                    id as u64,
+                                    MapKeyframeId(id as u64),
                                     &world_from_camera,
                                     &frame,
                                     &camera,

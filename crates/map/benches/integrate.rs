@@ -45,8 +45,14 @@ fn bench(c: &mut Criterion) {
                     Err(e) => panic!("{e}"),
                 },
                 |mut map| {
-                    map.integrate(0, &pose, &frame, &config.camera, &probabilities)
-                        .map(|s| s.cells)
+                    map.integrate(
+                        pvmap_map::KeyframeId(0),
+                        &pose,
+                        &frame,
+                        &config.camera,
+                        &probabilities,
+                    )
+                    .map(|s| s.cells)
                 },
                 criterion::BatchSize::LargeInput,
             )

@@ -17,7 +17,7 @@ pub enum MapError {
     Shape(String),
     /// A keyframe id the map does not hold.
     #[error("keyframe {0} is not in the map")]
-    UnknownKeyframe(u64),
+    UnknownKeyframe(crate::KeyframeId),
     /// A native map file is corrupt, truncated or of another version.
     #[error("{path}: {message}")]
     File {

@@ -38,7 +38,7 @@ use pvmap_semantics::LabelSet;
 
 use crate::error::{MapError, Result};
 use crate::fusion::TopKEntry;
-use crate::map::{Block, LabelStorage, MapConfig, SemanticVoxelMap, VoxelGeometry};
+use crate::map::{Block, KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap, VoxelGeometry};
 use crate::observation::Observation;
 
 const MAGIC: &[u8; 8] = b"PVMAPVOX";
@@ -215,7 +215,7 @@ impl SemanticVoxelMap {
         write_blocks(&mut w, &self.blocks);
         w.extend_from_slice(&(self.keyframes.len() as u64).to_le_bytes());
         for (id, (pose, obs)) in &self.keyframes {
-            w.extend_from_slice(&id.to_le_bytes());
+            w.extend_from_slice(&id.0.to_le_bytes());
             for v in tum_from_pose(pose) {
                 w.extend_from_slice(&v.to_le_bytes());
             }
@@ -235,7 +235,7 @@ impl SemanticVoxelMap {
         w.extend_from_slice(&(c.max_kept_keyframes.map_or(0, |n| n.get()) as u32).to_le_bytes());
         w.extend_from_slice(&(self.frozen_ids.len() as u64).to_le_bytes());
         for id in &self.frozen_ids {
-            w.extend_from_slice(&id.to_le_bytes());
+            w.extend_from_slice(&id.0.to_le_bytes());
         }
         if self.frozen_ids.is_empty() {
             w.extend_from_slice(&0u64.to_le_bytes());
@@ -353,7 +353,7 @@ impl SemanticVoxelMap {
         map.blocks = read_blocks(&mut r, storage, classes)?;
         let keyframes = r.count(8 + 56 + 8)?;
         for _ in 0..keyframes {
-            let id = r.u64()?;
+            let id = KeyframeId(r.u64()?);
             let mut v = [0.0f64; 7];
             for x in &mut v {
                 *x = r.f64()?;
@@ -386,7 +386,7 @@ impl SemanticVoxelMap {
             map.config.max_kept_keyframes = std::num::NonZeroUsize::new(r.u32()? as usize);
             let frozen = r.count(8)?;
             for _ in 0..frozen {
-                let id = r.u64()?;
+                let id = KeyframeId(r.u64()?);
                 if map.keyframes.contains_key(&id) || !map.frozen_ids.insert(id) {
                     return Err(err(format!("frozen keyframe {id} appears twice")));
                 }
@@ -591,9 +591,10 @@ mod version_tests {
             .collect();
         let p = ProbabilityImage::new(64, 48, 5, data).unwrap();
         let moved = Se3::translation(0.05, 0.0, 0.0);
-        map.integrate(0, &Se3::identity(), &frame, &camera, &p)
+        map.integrate(KeyframeId(0), &Se3::identity(), &frame, &camera, &p)
             .unwrap();
-        map.integrate(1, &moved, &frame, &camera, &p).unwrap();
+        map.integrate(KeyframeId(1), &moved, &frame, &camera, &p)
+            .unwrap();
         map
     }
 
@@ -615,8 +616,8 @@ mod version_tests {
             assert!(v3.len() < v2.len(), "{} against {}", v3.len(), v2.len());
             // Re-anchoring the loaded maps gives what re-anchoring the map in memory gives.
             let poses = std::collections::BTreeMap::from([
-                (0, Se3::translation(0.0, 0.01, 0.0)),
-                (1, Se3::translation(0.04, 0.0, 0.02)),
+                (KeyframeId(0), Se3::translation(0.0, 0.01, 0.0)),
+                (KeyframeId(1), Se3::translation(0.04, 0.0, 0.02)),
             ]);
             let (mut mem, mut a, mut b) = (map.clone(), from_v2, from_v3);
             for m in [&mut mem, &mut a, &mut b] {

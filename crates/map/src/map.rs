@@ -94,8 +94,17 @@ impl Default for MapConfig {
     }
 }
 
-/// Identifies a keyframe.
-pub type KeyframeId = u64;
+/// The id of an observation in the map: a frame fused with [`SemanticVoxelMap::integrate`]
+/// (a keyframe, or in `pvmap`'s pipeline also a frame anchored to a reused keyframe), by which
+/// it is re-anchored, removed or frozen. The caller chooses the ids; the map orders them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]
+pub struct KeyframeId(pub u64);
+
+impl std::fmt::Display for KeyframeId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
 
 /// Geometry of one voxel: 12 bytes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

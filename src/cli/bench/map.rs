@@ -1,0 +1,177 @@
+//! `pvmap bench map`: fusion time, bytes per voxel, 2D against fused 3D mIoU.
+
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{ensure, Result};
+
+use super::{median_ms, p90_ms, MapArgs};
+
+pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
+    use pvmap::map::{evaluate, LabelStorage, MapConfig, SemanticVoxelMap};
+    use pvmap::semantics::{ConfusionMatrix, LabelSet, OracleConfig, OracleSegmenter};
+    use pvmap::sim::{generate_trajectory, render_with_sensor, ScenePreset, SynthConfig};
+    ensure!(args.keyframes > 0, "--keyframes must be at least 1");
+    let preset = ScenePreset::from_name(&args.scene).ok_or_else(|| {
+        anyhow::anyhow!(
+            "--scene {}: choose living-room, bedroom, office or random",
+            args.scene
+        )
+    })?;
+    let config = SynthConfig {
+        scene: preset,
+        seed: args.seed,
+        ..SynthConfig::default()
+    };
+    let scene = preset.build(args.seed);
+    let labels = LabelSet::sun_rgbd_37();
+    let classes = labels.len();
+    let poses = generate_trajectory(
+        config.trajectory,
+        &scene.free_space(),
+        &scene.interior(),
+        args.keyframes * 10,
+        config.frame_rate_hz,
+        &config.motion,
+        args.seed,
+        &pvmap::sim::interior_raycast(scene.interior()),
+    );
+    let oracle = OracleSegmenter::new(
+        labels.clone(),
+        OracleConfig {
+            seed: args.seed,
+            label_noise: args.label_noise,
+            boundary_blobs: args.boundary_blobs,
+            ..OracleConfig::default()
+        },
+        Box::new(|_| None),
+    );
+    let storages = [
+        ("full", LabelStorage::Full),
+        ("topk4", LabelStorage::TopK(4)),
+    ];
+    let mut maps: Vec<SemanticVoxelMap> = storages
+        .iter()
+        .map(|(_, s)| {
+            SemanticVoxelMap::new(
+                MapConfig {
+                    storage: *s,
+                    // Every pixel of the frame (the figure is per full 640×480 frame).
+                    pixel_stride: 1,
+                    ..MapConfig::default()
+                },
+                classes,
+            )
+        })
+        .collect::<Result<_, _>>()?;
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); storages.len()];
+    let mut confusion_2d = ConfusionMatrix::new(classes, labels.void());
+    for k in 0..args.keyframes {
+        let pose = poses[k * 10];
+        let (rendered, frame) = render_with_sensor(&config, &scene, &pose, &pose, k);
+        let (predicted, probabilities) = oracle.corrupt(&rendered.labels, k as u64)?;
+        confusion_2d.add_images(&rendered.labels, &predicted)?;
+        for (m, map) in maps.iter_mut().enumerate() {
+            let start = Instant::now();
+            map.integrate(
+                pvmap::map::KeyframeId(k as u64),
+                &pose,
+                &frame,
+                &config.camera,
+                &probabilities,
+            )?;
+            times[m].push(start.elapsed().as_secs_f64());
+        }
+    }
+    let gt = pvmap::sim::ground_truth_cloud(&scene, &labels, 0.01);
+    println!(
+        "{} keyframes of {} at 640x480, {classes} classes, 2 cm voxels, {} threads",
+        args.keyframes,
+        preset.name(),
+        rayon::current_num_threads()
+    );
+    println!(
+        "oracle_2d pixel_accuracy {:.3} mIoU {:.3} (FCN: classes in GT or prediction), mIoU_present {:.3} (classes in GT)",
+        confusion_2d.pixel_accuracy().unwrap_or(0.0),
+        confusion_2d.mean_iou().unwrap_or(0.0),
+        confusion_2d.mean_iou_present().unwrap_or(0.0)
+    );
+    for ((name, _), (map, t)) in storages.iter().zip(maps.iter().zip(times)) {
+        if let (Some(path), LabelStorage::TopK(_)) = (&args.write_ply, map.config().storage) {
+            map.write_ply(path, &labels, pvmap::map::PointColors::Label)?;
+        }
+        let eval = evaluate(map, &gt, labels.void())?;
+        // mIoU over the ground truth the map observed (a missed point is not a label error).
+        let observed: pvmap::core::PointCloud = {
+            let voxel = map.config().voxel_size_m;
+            let keep: Vec<usize> = (0..gt.len())
+                .filter(|&i| {
+                    let p = gt.positions[i];
+                    map.query(&p).is_some()
+                        || [-1.0f32, 1.0].iter().any(|d| {
+                            map.query(&(p + nalgebra::Vector3::new(d * voxel, 0.0, 0.0)))
+                                .is_some()
+                                || map
+                                    .query(&(p + nalgebra::Vector3::new(0.0, d * voxel, 0.0)))
+                                    .is_some()
+                                || map
+                                    .query(&(p + nalgebra::Vector3::new(0.0, 0.0, d * voxel)))
+                                    .is_some()
+                        })
+                })
+                .collect();
+            pvmap::core::PointCloud {
+                positions: keep.iter().map(|&i| gt.positions[i]).collect(),
+                colors: None,
+                properties: gt
+                    .properties
+                    .iter()
+                    .map(|p| pvmap::core::PointProperty {
+                        values: keep.iter().map(|&i| p.values[i]).collect(),
+                        ..p.clone()
+                    })
+                    .collect(),
+            }
+        };
+        let eval_observed = evaluate(map, &observed, labels.void())?;
+        if args.per_class {
+            let iou2 = confusion_2d.class_iou();
+            for (c, (a, b)) in iou2
+                .iter()
+                .zip(eval_observed.confusion.class_iou())
+                .enumerate()
+            {
+                if a.is_some() || b.is_some() {
+                    println!(
+                        "  class {c:2} {:<14} 2d {:>6} 3d {:>6}",
+                        labels.class(c as u16).map_or("", |l| l.name.as_str()),
+                        a.map_or("-".into(), |v| format!("{v:.3}")),
+                        b.map_or("-".into(), |v| format!("{v:.3}"))
+                    );
+                }
+            }
+        }
+        let voxels = map.voxel_count();
+        println!(
+            "{name}: integrate_ms_median {:.2} (p90 {:.2}); voxels {voxels}; label_bytes_per_voxel {}; \
+             voxel_bytes_per_voxel {:.1} (geometry, labels, blocks, table)",
+            median_ms(t.clone()),
+            p90_ms(t.clone()),
+            map.label_bytes_per_voxel(),
+            map.voxel_memory_bytes() as f64 / voxels.max(1) as f64
+        );
+        println!(
+            "{name}: kept observations {:.2} MB per keyframe (for re-anchoring)",
+            map.observation_bytes() as f64 / 1e6 / args.keyframes as f64
+        );
+        println!(
+            "{name}: mIoU_3d_observed {:.3} (present {:.3}), mIoU_3d_all {:.3}, completeness {:.3}, accuracy_mm {:.2}",
+            eval_observed.mean_iou.unwrap_or(0.0),
+            eval_observed.confusion.mean_iou_present().unwrap_or(0.0),
+            eval.mean_iou.unwrap_or(0.0),
+            eval.completeness,
+            eval.accuracy_m * 1e3
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

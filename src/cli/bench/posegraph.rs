@@ -1,0 +1,133 @@
+//! `pvmap bench posegraph`: a g2o file's optimisation, or the synthetic scaling table.
+
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{ensure, Result};
+
+use super::PosegraphArgs;
+
+pub(super) fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
+    use anyhow::Context;
+    use pvmap::slam::g2o::{read_g2o, InformationPolicy};
+    use pvmap::slam::SolverConfig;
+    let Some(file) = &args.file else {
+        if let Some(out) = &args.write_synthetic {
+            use pvmap::slam::synthetic::{sphere_graph, SphereGraphConfig};
+            let [nodes] = args.synthetic.as_slice() else {
+                anyhow::bail!("--write-synthetic takes one --synthetic size");
+            };
+            let g = sphere_graph(&SphereGraphConfig {
+                nodes: *nodes,
+                translation_sigma_m: args.translation_noise_m,
+                rotation_sigma_rad: args.rotation_noise_rad,
+                seed: args.seed,
+                ..SphereGraphConfig::default()
+            });
+            pvmap::slam::g2o::G2oGraph::from_pose_graph(g.graph).write(out)?;
+            println!(
+                "wrote {} ({nodes} nodes, noise {} m / {} rad, seed {})",
+                out.display(),
+                args.translation_noise_m,
+                args.rotation_noise_rad,
+                args.seed
+            );
+            return Ok(ExitCode::SUCCESS);
+        }
+        return run_posegraph_scaling(args);
+    };
+    let policy = if args.repair {
+        InformationPolicy::Repair
+    } else {
+        InformationPolicy::Reject
+    };
+    let start = Instant::now();
+    let mut g = read_g2o(file, policy).with_context(|| format!("reading {}", file.display()))?;
+    let read_s = start.elapsed().as_secs_f64();
+    let (chi2_before, cost_before) = (g.g2o_chi2(), g.graph.cost());
+    let start = Instant::now();
+    if args.chordal {
+        pvmap::slam::chordal_initialize(&mut g.graph)?;
+        println!(
+            "chordal initialisation {:.3} s, g2o_chi2 {:.6}",
+            start.elapsed().as_secs_f64(),
+            g.g2o_chi2()
+        );
+    }
+    let report = g.graph.optimize(&SolverConfig {
+        max_iterations: args.max_iterations,
+        ..SolverConfig::default()
+    })?;
+    let solve_s = start.elapsed().as_secs_f64();
+    println!(
+        "{}: {} poses, {} edges ({} repaired), read in {:.3} s",
+        file.display(),
+        g.graph.poses.len(),
+        g.graph.edges.len(),
+        g.repaired,
+        read_s
+    );
+    println!(
+        "status {:?}, iterations {}, solve_s {:.3}",
+        report.status, report.iterations, solve_s
+    );
+    println!(
+        "g2o_chi2 {chi2_before:.6} -> {:.6} (sum e'We, e = [dt; q_vec])",
+        g.g2o_chi2()
+    );
+    println!("pvmap_cost {cost_before:.6} -> {:.6} (1/2 sum r'Wr, r = Log(Z^-1 Ti^-1 Tj) = [rho; omega])", g.graph.cost());
+    if let Some(out) = &args.out {
+        g.write(out)?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Time per iteration against graph size on synthetic sphere graphs.
+pub(super) fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
+    use pvmap::slam::synthetic::{sphere_graph, SphereGraphConfig};
+    use pvmap::slam::SolverConfig;
+    println!(
+        "synthetic sphere graphs, 50 nodes a ring, noise 0.05 m / 0.01 rad, LM from the chained \
+         odometry, {} threads",
+        rayon::current_num_threads()
+    );
+    println!(
+        "| nodes | edges | iterations | setup s | per iteration ms | per iteration per node µs \
+         | factor entries | final χ²/dof | status |"
+    );
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---|");
+    for &nodes in &args.synthetic {
+        ensure!(
+            nodes >= 2,
+            "--synthetic: a graph needs at least 2 nodes, got {nodes}"
+        );
+        let mut g = sphere_graph(&SphereGraphConfig {
+            nodes,
+            translation_sigma_m: args.translation_noise_m,
+            rotation_sigma_rad: args.rotation_noise_rad,
+            seed: args.seed,
+            ..SphereGraphConfig::default()
+        })
+        .graph;
+        let start = Instant::now();
+        let report = g.optimize(&SolverConfig {
+            max_iterations: args.max_iterations,
+            ..SolverConfig::default()
+        })?;
+        let total_s = start.elapsed().as_secs_f64();
+        let per_iteration_s = (total_s - report.setup_seconds) / report.iterations.max(1) as f64;
+        let dof = 6.0 * (g.edges.len() as f64 - (nodes as f64 - 1.0));
+        println!(
+            "| {nodes} | {} | {} | {:.3} | {:.2} | {:.2} | {} | {:.3} | {:?} |",
+            g.edges.len(),
+            report.iterations,
+            report.setup_seconds,
+            per_iteration_s * 1e3,
+            per_iteration_s * 1e6 / nodes as f64,
+            report.factor_entries,
+            2.0 * g.cost() / dof,
+            report.status
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
