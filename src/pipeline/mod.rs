@@ -76,6 +76,9 @@ pub enum PipelineError {
     /// The segmenter failed.
     #[error(transparent)]
     Semantics(#[from] pvmap_semantics::SemanticsError),
+    /// A keyframe's ground-truth labels (for the 2D scores) do not fit its prediction.
+    #[error("ground-truth labels: {0}")]
+    Truth(#[source] pvmap_semantics::SemanticsError),
     /// The worker thread stopped unexpectedly.
     #[error("the segmentation worker stopped: {0}")]
     Worker(String),
@@ -534,7 +537,8 @@ impl Pipeline {
                     self.stats.segmented += 1;
                     events.push(Event::Segmented { keyframe });
                 }
-                Err(message) => {
+                Err(error) => {
+                    let message = with_sources(&error);
                     self.stats.segmentation_failures += 1;
                     self.failures
                         .push(format!("keyframe {keyframe}: {message}"));
@@ -575,4 +579,18 @@ impl Pipeline {
             segmentation_failures: self.failures,
         })
     }
+}
+
+/// An error's message followed by those of its sources that it does not already include.
+fn with_sources(error: &dyn std::error::Error) -> String {
+    let mut message = error.to_string();
+    let mut source = error.source();
+    while let Some(s) = source {
+        let text = s.to_string();
+        if !message.contains(&text) {
+            message = format!("{message}: {text}");
+        }
+        source = s.source();
+    }
+    message
 }

@@ -30,7 +30,7 @@ pub(super) enum Job {
 pub(super) struct WorkerResult {
     pub(super) keyframe: usize,
     /// What went wrong segmenting or fusing it, if anything.
-    pub(super) result: std::result::Result<(), String>,
+    pub(super) result: Result<()>,
     /// Time in the segmenter and in fusion, microseconds.
     pub(super) segment_us: u64,
     pub(super) fuse_us: u64,
@@ -67,21 +67,19 @@ pub(super) fn spawn(
                         // A keyframe the segmenter or the map cannot take is reported and
                         // skipped; the run and the map built so far go on.
                         let (mut segment_us, mut fuse_us) = (0u64, 0u64);
-                        let mut segment_and_fuse = || -> std::result::Result<(), String> {
+                        let mut segment_and_fuse = || -> Result<()> {
                             let started = std::time::Instant::now();
-                            let probabilities = segmenter
-                                .segment(&frame, &camera)
-                                .and_then(|p| {
+                            let probabilities =
+                                segmenter.segment(&frame, &camera).and_then(|p| {
                                     pvmap_semantics::check_output(segmenter.as_ref(), &frame, &p)?;
                                     Ok(p)
-                                })
-                                .map_err(|e| e.to_string())?;
+                                })?;
                             segment_us = started.elapsed().as_micros() as u64;
                             if let Some(gt) = truth.as_mut().and_then(|t| t(&frame)) {
                                 confusion
                                     .get_or_insert_with(|| ConfusionMatrix::new(classes, void))
                                     .add_images(&gt, &probabilities.argmax())
-                                    .map_err(|e| format!("ground-truth labels: {e}"))?;
+                                    .map_err(PipelineError::Truth)?;
                             }
                             let started = std::time::Instant::now();
                             let fused = map
@@ -93,7 +91,7 @@ pub(super) fn spawn(
                                     &probabilities,
                                 )
                                 .map(|_| ())
-                                .map_err(|e| e.to_string());
+                                .map_err(PipelineError::from);
                             fuse_us = started.elapsed().as_micros() as u64;
                             segmenter.recycle(probabilities);
                             fused
