@@ -21,7 +21,7 @@
 //!
 //! Dense refinement ([`crate::dense`], point-to-plane ICP on the depth images) then polishes
 //! the feature estimate: of every tracked frame, or only of the graph's edges, as
-//! [`DenseConfig::mode`] says; it is kept only where it is well conditioned and close to the
+//! [`crate::dense::DenseConfig::mode`] says; it is kept only where it is well conditioned and close to the
 //! feature estimate.
 //!
 //! Every frame's pose is stored relative to its keyframe, so the trajectory follows the graph's

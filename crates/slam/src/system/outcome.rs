@@ -120,7 +120,7 @@ pub struct TrackTimings {
     pub mapping_ms: f64,
 }
 
-/// What [`Slam::track`] says about a frame.
+/// What [`super::Slam::track`] says about a frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrackOutcome {
     /// Index of the frame among those given to this system.
@@ -153,7 +153,7 @@ pub struct TrackOutcome {
 /// A keyframe.
 #[derive(Debug, Clone)]
 pub struct Keyframe {
-    /// Its id (index into [`Slam::keyframes`] and node of the pose graph).
+    /// Its id (index into [`super::Slam::keyframes`] and node of the pose graph).
     pub id: KeyframeId,
     /// The frame it was made from.
     pub frame_index: usize,
