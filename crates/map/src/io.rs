@@ -1,12 +1,21 @@
 //! Export to PLY and the native map file.
 //!
-//! Native file, version 3, little-endian. Versions 2 and 1 (1 without the frozen section) are
-//! read too; version 3 is version 2 with everything after the header deflated. Values are
+//! Native file, version 4, little-endian. Versions 3, 2 and 1 (1 without the frozen section)
+//! are read too; version 3 is version 2 with everything after the header deflated, and version
+//! 4 splits that payload into five deflate streams (below). Values are
 //! unchanged, so a loaded map equals the saved one exactly. (Storing each keyframe's arrays
 //! column by column was tried: with deflate it made the built-in living room's file 4–45 %
 //! larger, not smaller.)
 //!
 //! ```text
+//! version 4: "PVMAPVOX" u32 4, the header below (up to u32 k), then for each of 5 streams
+//!   u64 raw bytes and u64 deflated bytes, then the 5 deflated streams, u32 CRC-32 of everything
+//!   before it. Stream 0 is version 2's payload from "u64 blocks" to the frozen base without the
+//!   keyframes' arrays (each keyframe keeps u64 id, pose, u64 cells); streams 1–4 hold those
+//!   arrays, keyframe after keyframe: 1 the points as integers on the grid of 1/8192 m (per
+//!   keyframe and axis, the first value and then differences, zigzag u32, as four byte planes), 2 the
+//!   colours (3 × u8), 3 the pixel counts (u32), 4 the probabilities (C × u8).
+//!
 //! version 3: "PVMAPVOX" u32 3, the header below (up to u32 k), u64 payload bytes,
 //!   deflate(payload), u32 CRC-32 of everything before it; the payload is version 2's from
 //!   "u64 blocks" to the frozen base.
@@ -40,10 +49,11 @@ use crate::error::{MapError, Result};
 use crate::fusion::TopKEntry;
 use crate::map::{Block, KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap, VoxelGeometry};
 use crate::observation::Observation;
+use crate::observation::{grid_point, POINT_STEPS_PER_M};
 
 const MAGIC: &[u8; 8] = b"PVMAPVOX";
 /// The native format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 3;
+pub const FORMAT_VERSION: u32 = 4;
 
 /// The deflate level of version-3 payloads. On the built-in living room's map (185.6 MB as
 /// version 2, 485 k voxels, 38 classes) levels 1 / 3 / 6 give 48.5 / 39.4 / 37.2 MB, and the
@@ -183,12 +193,12 @@ impl SemanticVoxelMap {
         Ok(())
     }
 
-    /// The native encoding of the map (see the module documentation), version 3.
+    /// The native encoding of the map (see the module documentation), version 4.
     pub fn to_bytes(&self) -> Vec<u8> {
-        self.encode(3)
+        self.encode(FORMAT_VERSION)
     }
 
-    /// The encoding of `version` 2 (uncompressed, rows) or 3.
+    /// The encoding of `version` 2 (uncompressed, rows), 3 (deflated) or 4 (streams).
     fn encode(&self, version: u32) -> Vec<u8> {
         let mut w = Vec::with_capacity(64 + self.voxel_memory_bytes() + self.observation_bytes());
         w.extend_from_slice(MAGIC);
@@ -212,6 +222,9 @@ impl SemanticVoxelMap {
         w.extend_from_slice(&k.to_le_bytes());
         let compressed = version >= 3;
         let header = w.len();
+        // Version 4: the keyframes' points, colours, pixel counts and probabilities each in a
+        // stream of their own (deflate's window then sees like beside like).
+        let mut streams: [Vec<u8>; 4] = Default::default();
         write_blocks(&mut w, &self.blocks);
         w.extend_from_slice(&(self.keyframes.len() as u64).to_le_bytes());
         for (id, (pose, obs)) in &self.keyframes {
@@ -220,6 +233,13 @@ impl SemanticVoxelMap {
                 w.extend_from_slice(&v.to_le_bytes());
             }
             w.extend_from_slice(&(obs.len() as u64).to_le_bytes());
+            if version >= 4 {
+                write_grid_points(&mut streams[0], &obs.points_in_camera);
+                streams[1].extend(obs.colors.iter().flatten());
+                streams[2].extend(obs.pixels.iter().flat_map(|p| p.to_le_bytes()));
+                streams[3].extend_from_slice(&obs.probabilities);
+                continue;
+            }
             let points: Vec<u8> = obs
                 .points_in_camera
                 .iter()
@@ -242,16 +262,23 @@ impl SemanticVoxelMap {
         } else {
             write_blocks(&mut w, &self.frozen);
         }
-        if compressed {
+        if version >= 4 {
+            let payload = w.split_off(header);
+            let packed: Vec<(usize, Vec<u8>)> = std::iter::once(payload)
+                .chain(streams)
+                .map(|s| (s.len(), deflate(&s)))
+                .collect();
+            for (raw, z) in &packed {
+                w.extend_from_slice(&(*raw as u64).to_le_bytes());
+                w.extend_from_slice(&(z.len() as u64).to_le_bytes());
+            }
+            for (_, z) in &packed {
+                w.extend_from_slice(z);
+            }
+        } else if compressed {
             let payload = w.split_off(header);
             w.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-            let mut z = flate2::write::DeflateEncoder::new(
-                std::mem::take(&mut w),
-                flate2::Compression::new(DEFLATE_LEVEL),
-            );
-            // Writing into a Vec cannot fail.
-            let _ = std::io::Write::write_all(&mut z, &payload);
-            w = z.finish().unwrap_or_default();
+            w.extend_from_slice(&deflate(&payload));
         }
         let crc = crc32fast::hash(&w);
         w.extend_from_slice(&crc.to_le_bytes());
@@ -321,8 +348,35 @@ impl SemanticVoxelMap {
         };
         let mut map = SemanticVoxelMap::new(config, classes).map_err(|e| err(e.to_string()))?;
         let storage = map.config.storage;
-        let compressed = version >= 3;
-        if compressed {
+        // Version 4's streams: the structure, then points, colours, pixels, probabilities.
+        let mut streams: Vec<Vec<u8>> = Vec::new();
+        if version >= 4 {
+            let mut sizes = Vec::with_capacity(STREAMS);
+            for _ in 0..STREAMS {
+                sizes.push((r.u64()?, r.u64()?));
+            }
+            for (raw, packed) in sizes {
+                let packed = usize::try_from(packed)
+                    .ok()
+                    .filter(|&n| n <= body.len() - r.pos)
+                    .ok_or_else(|| err(format!("a stream claims {packed} compressed bytes")))?;
+                let bytes = &body[r.pos..r.pos + packed];
+                r.pos += packed;
+                streams.push(inflate(bytes, raw).map_err(err)?);
+            }
+            if r.pos != body.len() {
+                return Err(err(format!(
+                    "{} unexpected bytes after the streams",
+                    body.len() - r.pos
+                )));
+            }
+            inflated = streams.remove(0);
+            r = Reader {
+                bytes: &inflated,
+                pos: 0,
+                path,
+            };
+        } else if version == 3 {
             let payload = r.u64()?;
             let packed = &body[r.pos..];
             // Deflate expands at most ~1032×; a larger claim is a forged or corrupt header.
@@ -349,6 +403,14 @@ impl SemanticVoxelMap {
                 path,
             };
         }
+        let mut arrays: Vec<Reader<'_>> = streams
+            .iter()
+            .map(|s| Reader {
+                bytes: s,
+                pos: 0,
+                path,
+            })
+            .collect();
         let body_len = r.bytes.len();
         map.blocks = read_blocks(&mut r, storage, classes)?;
         let keyframes = r.count(8 + 56 + 8)?;
@@ -359,12 +421,29 @@ impl SemanticVoxelMap {
                 *x = r.f64()?;
             }
             let pose = pose_from_tum(v).map_err(|m| err(format!("keyframe {id}: {m}")))?;
-            let cells = r.count(12 + 3 + 4 + classes)?;
             let mut obs = Observation {
                 classes,
                 ..Observation::default()
             };
-            {
+            if let [points, colors, pixels, probabilities] = arrays.as_mut_slice() {
+                let cells = r.u64()?;
+                let cells = usize::try_from(cells)
+                    .ok()
+                    .filter(|&n| n <= pixels.bytes.len() / 4)
+                    .ok_or_else(|| err(format!("keyframe {id}: {cells} cells")))?;
+                obs.points_in_camera = read_grid_points(points, cells)?;
+                for _ in 0..cells {
+                    obs.colors.push([colors.u8()?, colors.u8()?, colors.u8()?]);
+                }
+                for _ in 0..cells {
+                    obs.pixels.push(pixels.u32()?);
+                }
+                probabilities.need(cells * classes)?;
+                for _ in 0..cells * classes {
+                    obs.probabilities.push(probabilities.u8()?);
+                }
+            } else {
+                let cells = r.count(12 + 3 + 4 + classes)?;
                 for _ in 0..cells {
                     obs.points_in_camera.push([r.f32()?, r.f32()?, r.f32()?]);
                 }
@@ -376,6 +455,10 @@ impl SemanticVoxelMap {
                 }
                 for _ in 0..cells * classes {
                     obs.probabilities.push(r.u8()?);
+                }
+                // Maps of versions 1–3 kept points unrounded: onto the grid the map fuses.
+                for p in &mut obs.points_in_camera {
+                    *p = p.map(grid_point);
                 }
             }
             if map.keyframes.insert(id, (pose, obs)).is_some() {
@@ -399,8 +482,95 @@ impl SemanticVoxelMap {
                 body_len - r.pos
             )));
         }
+        if let Some(a) = arrays.iter().find(|a| a.pos != a.bytes.len()) {
+            return Err(err(format!(
+                "{} unexpected bytes after the keyframes' arrays",
+                a.bytes.len() - a.pos
+            )));
+        }
         Ok(map)
     }
+}
+
+/// Streams of a version-4 payload.
+const STREAMS: usize = 5;
+
+/// `bytes` deflated.
+fn deflate(bytes: &[u8]) -> Vec<u8> {
+    let mut z = flate2::write::DeflateEncoder::new(
+        Vec::with_capacity(bytes.len() / 4),
+        flate2::Compression::new(DEFLATE_LEVEL),
+    );
+    // Writing into a Vec cannot fail.
+    let _ = std::io::Write::write_all(&mut z, bytes);
+    z.finish().unwrap_or_default()
+}
+
+/// `packed` inflated, which must give `raw` bytes.
+fn inflate(packed: &[u8], raw: u64) -> std::result::Result<Vec<u8>, String> {
+    // Deflate expands at most ~1032×; a larger claim is a forged or corrupt header.
+    if raw > (packed.len() as u64).saturating_mul(1100) {
+        return Err(format!(
+            "a stream claims {raw} bytes from {} compressed ones",
+            packed.len()
+        ));
+    }
+    let mut out = Vec::with_capacity(raw as usize);
+    std::io::Read::read_to_end(&mut flate2::read::DeflateDecoder::new(packed), &mut out)
+        .map_err(|e| format!("a compressed stream is corrupt: {e}"))?;
+    if out.len() as u64 != raw {
+        return Err(format!(
+            "a stream holds {} bytes, not the {raw} its header says",
+            out.len()
+        ));
+    }
+    Ok(out)
+}
+
+/// Points on the grid of [`POINT_STEPS_PER_M`] as integers: per axis, the first value and then
+/// the difference to the one before (cells are in image order, so neighbours are close),
+/// zigzag-coded into a u32, each axis's bytes split into four planes (least significant first).
+fn write_grid_points(w: &mut Vec<u8>, points: &[[f32; 3]]) {
+    for axis in 0..3 {
+        let mut previous = 0i32;
+        let deltas: Vec<[u8; 4]> = points
+            .iter()
+            .map(|p| {
+                // On the grid by construction (`grid_point`): the product is an integer.
+                let q = (p[axis] * POINT_STEPS_PER_M) as i32;
+                let d = q.wrapping_sub(previous);
+                previous = q;
+                // Zigzag: small differences of either sign have zero high bytes.
+                (((d << 1) ^ (d >> 31)) as u32).to_le_bytes()
+            })
+            .collect();
+        for plane in 0..4 {
+            w.extend(deltas.iter().map(|d| d[plane]));
+        }
+    }
+}
+
+/// Reads `cells` points written by [`write_grid_points`].
+fn read_grid_points(r: &mut Reader<'_>, cells: usize) -> Result<Vec<[f32; 3]>> {
+    r.need(cells * 12)?;
+    let mut points = vec![[0.0f32; 3]; cells];
+    for axis in 0..3 {
+        let planes = &r.bytes[r.pos..r.pos + 4 * cells];
+        let mut q = 0i32;
+        for (i, p) in points.iter_mut().enumerate() {
+            let z = u32::from_le_bytes([
+                planes[i],
+                planes[cells + i],
+                planes[2 * cells + i],
+                planes[3 * cells + i],
+            ]);
+            let d = (z >> 1) as i32 ^ -((z & 1) as i32);
+            q = q.wrapping_add(d);
+            p[axis] = q as f32 / POINT_STEPS_PER_M;
+        }
+        r.pos += 4 * cells;
+    }
+    Ok(points)
 }
 
 /// Blocks in the native encoding, sorted by key (deterministic files).
@@ -598,58 +768,88 @@ mod version_tests {
         map
     }
 
-    /// Files of version 2 (uncompressed) still load, into the same map version 3 holds;
-    /// version 3 is smaller, reads back exactly, and re-anchors as the map in memory does.
+    /// Files of versions 2 (uncompressed) and 3 (one deflate stream) still load, into the same
+    /// map version 4 holds; each reads back exactly and re-anchors as the map in memory does.
     #[test]
-    fn version_2_files_still_load() {
+    fn older_versions_still_load() {
         for storage in [LabelStorage::Full, LabelStorage::TopK(3)] {
             let map = small_map(storage);
             assert!(map.observation_bytes() > 0);
-            let v2 = map.encode(2);
-            assert_eq!(u32::from_le_bytes([v2[8], v2[9], v2[10], v2[11]]), 2);
-            let v3 = map.to_bytes();
-            assert_eq!(u32::from_le_bytes([v3[8], v3[9], v3[10], v3[11]]), 3);
-            let from_v2 = SemanticVoxelMap::from_bytes(&v2, Path::new("v2.pvmap")).unwrap();
-            let from_v3 = SemanticVoxelMap::from_bytes(&v3, Path::new("v3.pvmap")).unwrap();
-            assert_eq!(from_v2, map);
-            assert_eq!(from_v3, map);
-            assert!(v3.len() < v2.len(), "{} against {}", v3.len(), v2.len());
+            let files = [map.encode(2), map.encode(3), map.to_bytes()];
+            for (file, version) in files.iter().zip([2u32, 3, 4]) {
+                assert_eq!(
+                    u32::from_le_bytes([file[8], file[9], file[10], file[11]]),
+                    version
+                );
+            }
+            assert!(files[1].len() < files[0].len());
+            let loaded: Vec<SemanticVoxelMap> = files
+                .iter()
+                .map(|f| SemanticVoxelMap::from_bytes(f, Path::new("m.pvmap")).unwrap())
+                .collect();
+            for m in &loaded {
+                assert_eq!(m, &map);
+            }
             // Re-anchoring the loaded maps gives what re-anchoring the map in memory gives.
             let poses = std::collections::BTreeMap::from([
                 (KeyframeId(0), Se3::translation(0.0, 0.01, 0.0)),
                 (KeyframeId(1), Se3::translation(0.04, 0.0, 0.02)),
             ]);
-            let (mut mem, mut a, mut b) = (map.clone(), from_v2, from_v3);
-            for m in [&mut mem, &mut a, &mut b] {
+            let mut mem = map.clone();
+            mem.reanchor(&poses).unwrap();
+            for mut m in loaded {
                 m.reanchor(&poses).unwrap();
+                assert_eq!(m, mem);
             }
-            assert_eq!(a, mem);
-            assert_eq!(b, mem);
             assert_ne!(mem, map, "the poses moved the map");
         }
     }
 
-    /// A version-3 payload whose claimed size is absurd, or whose deflate stream is cut, is
+    /// Points are kept on the grid the file stores exactly: a version-3 file written before the
+    /// grid (points off it) loads with its points moved onto the grid, by at most half a step.
+    #[test]
+    fn points_are_on_the_grid() {
+        let map = small_map(LabelStorage::TopK(3));
+        for (_, obs) in map.keyframes.values() {
+            for p in &obs.points_in_camera {
+                for v in p {
+                    assert_eq!(grid_point(*v), *v);
+                }
+            }
+        }
+        let mut off_grid = map.clone();
+        for (_, obs) in off_grid.keyframes.values_mut() {
+            for p in &mut obs.points_in_camera {
+                p[0] += 0.3 / POINT_STEPS_PER_M;
+            }
+        }
+        let loaded =
+            SemanticVoxelMap::from_bytes(&off_grid.encode(3), Path::new("old.pvmap")).unwrap();
+        assert_eq!(loaded, map);
+    }
+
+    /// A version-3 or -4 payload whose claimed size is absurd, or whose deflate stream is cut, is
     /// refused with the file named (checksums fixed up so only the payload is wrong).
     #[test]
     fn forged_payloads_are_refused() {
         let map = small_map(LabelStorage::TopK(3));
-        let v3 = map.to_bytes();
-        let header = 8 + 4 + 4 * 4 + 4 + 4 + 1 + 4;
-        let seal = |mut b: Vec<u8>| {
-            let crc = crc32fast::hash(&b);
-            b.extend_from_slice(&crc.to_le_bytes());
-            b
-        };
-        let mut huge = v3[..v3.len() - 4].to_vec();
-        huge[header..header + 8].copy_from_slice(&u64::MAX.to_le_bytes());
-        let e = SemanticVoxelMap::from_bytes(&seal(huge), Path::new("huge.pvmap")).unwrap_err();
-        assert!(
-            e.to_string().contains("huge.pvmap") && e.to_string().contains("claims"),
-            "{e}"
-        );
-        let cut = v3[..header + 8 + 10].to_vec();
-        let e = SemanticVoxelMap::from_bytes(&seal(cut), Path::new("cut.pvmap")).unwrap_err();
-        assert!(e.to_string().contains("cut.pvmap"), "{e}");
+        for v3 in [map.encode(3), map.to_bytes()] {
+            let header = 8 + 4 + 4 * 4 + 4 + 4 + 1 + 4;
+            let seal = |mut b: Vec<u8>| {
+                let crc = crc32fast::hash(&b);
+                b.extend_from_slice(&crc.to_le_bytes());
+                b
+            };
+            let mut huge = v3[..v3.len() - 4].to_vec();
+            huge[header..header + 8].copy_from_slice(&u64::MAX.to_le_bytes());
+            let e = SemanticVoxelMap::from_bytes(&seal(huge), Path::new("huge.pvmap")).unwrap_err();
+            assert!(
+                e.to_string().contains("huge.pvmap") && e.to_string().contains("claims"),
+                "{e}"
+            );
+            let cut = v3[..header + 8 + 10].to_vec();
+            let e = SemanticVoxelMap::from_bytes(&seal(cut), Path::new("cut.pvmap")).unwrap_err();
+            assert!(e.to_string().contains("cut.pvmap"), "{e}");
+        }
     }
 }

@@ -17,10 +17,21 @@ use rayon::prelude::*;
 
 use crate::error::{MapError, Result};
 
+/// Grid steps per metre of an observation's points (1/8192 m ≈ 0.12 mm, far below a depth
+/// sensor's noise and a voxel): points are kept on it so that the map file stores them as
+/// integers, which compress to about half of raw `f32`s, and loads them back exactly.
+pub const POINT_STEPS_PER_M: f32 = 8192.0;
+
+/// `v` on the grid of [`POINT_STEPS_PER_M`] (exact for |v| < 2048 m: a multiple of 2⁻¹³).
+pub fn grid_point(v: f32) -> f32 {
+    (v * POINT_STEPS_PER_M).round() / POINT_STEPS_PER_M
+}
+
 /// One keyframe's aggregated cells, all in the camera frame.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Observation {
-    /// Mean point of each cell, camera frame, metres.
+    /// Mean point of each cell, camera frame, metres, on the grid of [`POINT_STEPS_PER_M`]:
+    /// the map fuses the gridded values, so a file stores them exactly as integers.
     pub points_in_camera: Vec<[f32; 3]>,
     /// Mean colour of each cell.
     pub colors: Vec<[u8; 3]>,
@@ -231,9 +242,9 @@ pub fn observe(
         let cell = &bands[b].0[c].1;
         let n = cell.pixels as f32;
         obs.points_in_camera.push([
-            cell.sum_point[0] / n,
-            cell.sum_point[1] / n,
-            cell.sum_point[2] / n,
+            grid_point(cell.sum_point[0] / n),
+            grid_point(cell.sum_point[1] / n),
+            grid_point(cell.sum_point[2] / n),
         ]);
         let color = |k: usize| ((cell.sum_color[k] as f32 / n) + 0.5) as u8;
         obs.colors.push([color(0), color(1), color(2)]);
