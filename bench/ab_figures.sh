@@ -49,4 +49,28 @@ for r in $(seq 1 "$rounds"); do
         map "$side" map-living "$r" "$out/living" --segmenter oracle
     done
 done
+# Summary: one line per figure and side, every round.
+summary() { # NAME PATTERN
+    for side in a b; do
+        printf '%s %-22s' "$side" "$1"
+        for r in $(seq 1 "$rounds"); do
+            printf ' | %s' "$(grep -ohE "$2" "$out/$side-$1-$r.txt" 2>/dev/null | tr '\n' ' ')"
+        done
+        echo
+    done
+}
+summary track-synthetic 'ATE_m [0-9.]+|track_ms median [0-9.]+'
+summary track-7scenes 'ATE_m [0-9.]+|track_ms median [0-9.]+'
+summary posegraph-sphere2500 'iterations [0-9]+|solve_s [0-9.]+'
+summary posegraph-garage 'iterations [0-9]+|solve_s [0-9.]+'
+summary fusion 'integrate_ms_median [0-9.]+|mIoU_3d_observed [0-9.]+'
+summary pvnet '(Pixel|Voxel|Fused)_ms [0-9.]+'
+for side in a b; do
+    for name in map-7scenes map-living; do
+        for r in $(seq 1 "$rounds"); do
+            python3 -c "import json,sys; r=json.load(open(sys.argv[1])); s=r['summary']; print(sys.argv[2], sys.argv[3], 'frames/s %.1f' % s['frames_per_s'], 'ATE_m', s['ate_rmse_m'], 'voxels', r['map']['voxels'])" \
+                "$out/$side-$name-$r.json" "$side" "$name" 2>/dev/null || true
+        done
+    done
+done
 echo "outputs in $out"
