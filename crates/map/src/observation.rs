@@ -22,9 +22,14 @@ use crate::error::{MapError, Result};
 /// integers, which compress to about half of raw `f32`s, and loads them back exactly.
 pub const POINT_STEPS_PER_M: f32 = 8192.0;
 
-/// `v` on the grid of [`POINT_STEPS_PER_M`] (exact for |v| < 2048 m: a multiple of 2⁻¹³).
+/// `v` on the grid of [`POINT_STEPS_PER_M`], rounding half away from zero as `f32::round`
+/// does (exact for |v| < 1024 m: the result is a multiple of 2⁻¹³). Written with a truncating
+/// conversion rather than `round`, which is a libm call on x86-64 (three per cell).
+#[inline]
 pub fn grid_point(v: f32) -> f32 {
-    (v * POINT_STEPS_PER_M).round() / POINT_STEPS_PER_M
+    let q = v * POINT_STEPS_PER_M;
+    let rounded = (q.abs() + 0.5) as i32 as f32;
+    rounded.copysign(q) / POINT_STEPS_PER_M
 }
 
 /// One keyframe's aggregated cells, all in the camera frame.
@@ -257,4 +262,28 @@ pub fn observe(
         );
     }
     Ok(obs)
+}
+
+#[cfg(test)]
+mod grid_tests {
+    use super::*;
+
+    /// `grid_point` equals rounding with `f32::round` on a sweep of values (both signs, halves,
+    /// the limits of the sensor range), and is idempotent.
+    #[test]
+    fn grid_point_is_round() {
+        let mut v = -12.0f32;
+        while v < 12.0 {
+            for x in [
+                v,
+                v + 0.5 / POINT_STEPS_PER_M,
+                -(v + 0.5 / POINT_STEPS_PER_M),
+            ] {
+                let expected = (x * POINT_STEPS_PER_M).round() / POINT_STEPS_PER_M;
+                assert_eq!(grid_point(x), expected, "{x}");
+                assert_eq!(grid_point(grid_point(x)), grid_point(x));
+            }
+            v += 0.000_731;
+        }
+    }
 }
