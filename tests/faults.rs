@@ -447,6 +447,13 @@ fn nan_and_zero_depth_frames_through_the_api() {
                 lost.push((frame, reason));
             }
         }
+        // The tracker says why it is lost while it is, and nothing once it tracks again.
+        let now = pipeline.slam().lost_reason();
+        if (30..32).contains(&i) {
+            assert_eq!(now, Some(&pvmap::slam::LostReason::NoDepth), "frame {i}");
+        } else {
+            assert_eq!(now, None, "frame {i}");
+        }
     }
     let lost_frames: Vec<usize> = lost.iter().map(|(f, _)| f.0).collect();
     assert_eq!(lost_frames, vec![30, 31], "{lost:?}");

@@ -28,6 +28,18 @@ fn pvmap_map(sequence: &Path, out: &Path, extra: &[&str]) -> Command {
     c
 }
 
+/// The built-in living room, FRAMES frames, without a ground-truth cloud, in `dir/seq`.
+fn synthetic_sequence(dir: &Path) -> std::path::PathBuf {
+    let sequence = dir.join("seq");
+    let config = SynthConfig {
+        frames: FRAMES,
+        gt_cloud_spacing_m: None,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
+    sequence
+}
+
 fn report(out: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
 }
@@ -37,13 +49,7 @@ fn report(out: &Path) -> Value {
 #[test]
 fn a_killed_run_resumes_from_its_last_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
-    let sequence = dir.path().join("seq");
-    let config = SynthConfig {
-        frames: FRAMES,
-        gt_cloud_spacing_m: None,
-        ..SynthConfig::default()
-    };
-    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
+    let sequence = synthetic_sequence(dir.path());
 
     let reference = dir.path().join("reference");
     let out = pvmap_map(&sequence, &reference, &["--checkpoint-every", "0"])
@@ -131,13 +137,7 @@ fn a_stopped_run_resumes_through_the_library() {
     use std::sync::atomic::Ordering;
 
     let dir = tempfile::tempdir().unwrap();
-    let sequence = dir.path().join("seq");
-    let config = SynthConfig {
-        frames: FRAMES,
-        gt_cloud_spacing_m: None,
-        ..SynthConfig::default()
-    };
-    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
+    let sequence = synthetic_sequence(dir.path());
     let segmenter = || {
         let labels = LabelSet::sun_rgbd_37();
         let classes = labels.len();

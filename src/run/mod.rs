@@ -255,7 +255,6 @@ pub struct Runner {
     sequence: Sequence,
     pipeline: Pipeline,
     segmenter_name: String,
-    first_frame: FrameIndex,
     state: ResumeState,
     notes: Vec<String>,
     checkpoints: CheckpointPolicy,
@@ -267,7 +266,7 @@ impl std::fmt::Debug for Runner {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Runner")
             .field("sequence", &self.sequence.root())
-            .field("first_frame", &self.first_frame)
+            .field("first_frame", &self.state.sequence_index)
             .finish_non_exhaustive()
     }
 }
@@ -347,7 +346,7 @@ impl Runner {
             _ => None,
         };
         let checkpoint_dir = options.checkpoints.dir.clone();
-        let (pipeline, first_frame, state) = if options.resume {
+        let (pipeline, state) = if options.resume {
             let bad = |message: String| RunError::Resume {
                 path: checkpoint_dir.clone(),
                 message,
@@ -376,7 +375,7 @@ impl Runner {
                 "resumed from the checkpoint at frame {index} ({} frames pushed before)",
                 checkpoint.frames_pushed
             ));
-            (pipeline, index, state)
+            (pipeline, state)
         } else {
             let mut pipeline =
                 Pipeline::with_truth(*sequence.camera(), options.config, segmenter, truth)?;
@@ -389,13 +388,12 @@ impl Runner {
                 sequence: sequence.root().display().to_string(),
                 ..ResumeState::default()
             };
-            (pipeline, FrameIndex(0), state)
+            (pipeline, state)
         };
         Ok(Self {
             sequence,
             pipeline,
             segmenter_name,
-            first_frame,
             state,
             notes,
             checkpoints: options.checkpoints,
@@ -406,7 +404,7 @@ impl Runner {
 
     /// The first frame this run pushes (0, or a resumed checkpoint's frame).
     pub fn first_frame(&self) -> FrameIndex {
-        self.first_frame
+        self.state.sequence_index
     }
 
     /// The sequence.
@@ -436,7 +434,7 @@ impl Runner {
     pub fn run(mut self, mut progress: impl FnMut(&Progress<'_>)) -> Result<RunOutcome> {
         let (tx, rx) = std::sync::mpsc::sync_channel(self.prefetch_frames);
         let loader_sequence = self.sequence.clone();
-        let first = self.first_frame.0;
+        let first = self.state.sequence_index.0;
         // The loader returns the seconds it spent reading and decoding.
         let loader = std::thread::Builder::new()
             .name("pvmap-load".into())

@@ -26,14 +26,4 @@ impl Backend {
             Self::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
         }
     }
-
-    /// `cpu`, or `wgpu` in a build with the feature.
-    pub fn parse(name: &str) -> Option<Self> {
-        match name {
-            "cpu" => Some(Self::Cpu),
-            #[cfg(feature = "wgpu")]
-            "wgpu" => Some(Self::Wgpu),
-            _ => None,
-        }
-    }
 }

@@ -71,7 +71,7 @@ pub use outcome::{
     Keyframe, KeyframeId, LoopClosure, LostReason, SlamStats, TrackOutcome, TrackTimings,
     TrackingState,
 };
-pub use registration::Registration;
+use registration::Registration;
 
 use keyframes::{angle_deg, reuse_candidates, KeyframeStore};
 use registration::Registrar;
@@ -189,6 +189,15 @@ impl Slam {
     /// A keyframe's current `world_from_camera`.
     pub fn keyframe_pose(&self, id: KeyframeId) -> Option<Se3> {
         self.graph.poses.get(id.0).copied()
+    }
+
+    /// Why tracking is lost now (the reason of the last frame lost since the map started);
+    /// `None` while tracking or before the first keyframe.
+    pub fn lost_reason(&self) -> Option<&LostReason> {
+        match &self.state {
+            TrackerState::Lost { reason, .. } => Some(reason),
+            _ => None,
+        }
     }
 
     /// The keyframe pose graph.
