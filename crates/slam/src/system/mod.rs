@@ -35,7 +35,7 @@
 //! | `config` | [`SlamConfig`] and its parts; the tuned numbers that are constants |
 //! | `outcome` | what a frame gives: [`TrackOutcome`], [`TrackingState`], [`LostReason`], counters |
 //! | `tracker` | the tracker's state between frames: uninitialised, tracking (reference keyframe and motion model), lost (with why) |
-//! | `registration` | one [`Registration`] of a frame against a keyframe: matching, RANSAC, refinement |
+//! | `registration` | one `Registration` of a frame against a keyframe: matching, RANSAC, refinement |
 //! | `keyframes` | the keyframes with their appearance and position indices; the reuse policy's candidates |
 //! | `loops` | loop candidates, and a pose-graph transaction that rolls itself back |
 //! | `mapping` | a new keyframe's node and edges, covisibility edges, the sliding window, loop closing |
