@@ -27,9 +27,11 @@
 pub mod error;
 pub mod eval;
 pub mod fusion;
+mod integrate;
 pub mod io;
 pub mod map;
 pub mod observation;
+mod table;
 
 pub use error::{MapError, Result};
 pub use eval::{evaluate, Evaluation3d};

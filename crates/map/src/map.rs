@@ -36,6 +36,7 @@ use rayon::prelude::*;
 
 use crate::error::{MapError, Result};
 use crate::fusion::{self, TopKEntry};
+use crate::integrate::fuse_into;
 use crate::observation::{observe, Observation};
 
 /// Voxels per block edge.
@@ -139,7 +140,7 @@ impl Block {
         Some(self.rank(local))
     }
 
-    fn rank(&self, local: usize) -> usize {
+    pub(crate) fn rank(&self, local: usize) -> usize {
         let (word, bit) = (local / 64, local % 64);
         let below: u32 = self.mask[..word].iter().map(|m| m.count_ones()).sum();
         let partial = if bit == 0 {
@@ -150,45 +151,8 @@ impl Block {
         (below + partial) as usize
     }
 
-    /// The slot of `local`, inserting an unobserved voxel (uniform labels) if needed.
-    fn slot_or_insert(&mut self, local: usize, classes: usize, storage: LabelStorage) -> usize {
-        if let Some(s) = self.slot(local) {
-            return s;
-        }
-        let s = self.rank(local);
-        self.mask[local / 64] |= 1 << (local % 64);
-        self.geometry.insert(s, VoxelGeometry::default());
-        match storage {
-            LabelStorage::Full => {
-                let uniform = -(classes as f32).ln();
-                let at = s * classes;
-                self.full
-                    .splice(at..at, std::iter::repeat_n(uniform, classes));
-            }
-            LabelStorage::TopK(k) => {
-                let mut entries = [TopKEntry::default(); fusion::MAX_TOPK];
-                let r = fusion::uniform_topk(k, classes, &mut entries[..k]);
-                let at = s * k;
-                self.topk.splice(at..at, entries[..k].iter().copied());
-                self.residual.insert(s, r);
-            }
-        }
-        s
-    }
-
     fn voxels(&self) -> usize {
         self.geometry.len()
-    }
-
-    fn reserve_exact(&mut self, voxels: usize, classes: usize, storage: LabelStorage) {
-        self.geometry.reserve_exact(voxels);
-        match storage {
-            LabelStorage::Full => self.full.reserve_exact(voxels * classes),
-            LabelStorage::TopK(k) => {
-                self.topk.reserve_exact(voxels * k);
-                self.residual.reserve_exact(voxels);
-            }
-        }
     }
 }
 
@@ -233,9 +197,6 @@ pub struct SemanticVoxelMap {
     pub(crate) frozen_ids: std::collections::BTreeSet<KeyframeId>,
 }
 
-/// A cell placed in the world: (block, voxel within the block, offset within the voxel, cell).
-type PlacedCell = ([i32; 3], usize, [u16; 3], usize);
-
 /// Heap bytes of a block table: entries at its capacity plus each block's payload.
 fn blocks_memory_bytes(blocks: &HashMap<[i32; 3], Block>) -> usize {
     // A hashbrown entry: key (12) + value + ~1 control byte, at the table's capacity.
@@ -253,7 +214,7 @@ fn blocks_memory_bytes(blocks: &HashMap<[i32; 3], Block>) -> usize {
     table + payload
 }
 
-fn split_key(voxel: [i64; 3]) -> ([i32; 3], usize) {
+pub(crate) fn split_key(voxel: [i64; 3]) -> ([i32; 3], usize) {
     let e = i64::from(BLOCK_EDGE);
     let block = [
         voxel[0].div_euclid(e) as i32,
@@ -586,124 +547,5 @@ impl SemanticVoxelMap {
                 })
             })
             .collect()
-    }
-}
-
-/// Fuses an observation at a pose into a block table.
-fn fuse_into(
-    blocks: &mut HashMap<[i32; 3], Block>,
-    config: &MapConfig,
-    classes: usize,
-    obs: &Observation,
-    world_from_camera: &Se3,
-) -> IntegrationStats {
-    let storage = config.storage;
-    let floor = config.likelihood_floor;
-    let inv_voxel = 1.0 / config.voxel_size_m;
-    let pose = world_from_camera.cast::<f32>();
-    // (block, local voxel, offset within voxel, cell) for every cell, grouped by block.
-    let mut placed: Vec<PlacedCell> = obs
-        .points_in_camera
-        .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
-            let w = pose * Point3::new(p[0], p[1], p[2]);
-            let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
-            let voxel = [
-                scaled[0].floor() as i64,
-                scaled[1].floor() as i64,
-                scaled[2].floor() as i64,
-            ];
-            let offset = std::array::from_fn(|k| {
-                ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
-            });
-            let (block, local) = split_key(voxel);
-            (block, local, offset, i)
-        })
-        .collect();
-    // Cell indices are unique, so an unstable sort is deterministic.
-    placed.par_sort_unstable_by_key(|e| (e.0, e.3));
-    let mut groups: Vec<([i32; 3], std::ops::Range<usize>)> = Vec::new();
-    let mut start = 0;
-    for i in 1..=placed.len() {
-        if i == placed.len() || placed[i].0 != placed[start].0 {
-            groups.push((placed[start].0, start..i));
-            start = i;
-        }
-    }
-    let mut work: Vec<(Block, &[PlacedCell], [i32; 3])> = groups
-        .iter()
-        .map(|(key, range)| {
-            (
-                blocks.remove(key).unwrap_or_default(),
-                &placed[range.clone()],
-                *key,
-            )
-        })
-        .collect();
-    let new_voxels: usize = work
-        .par_iter_mut()
-        .map(|(block, cells, _)| {
-            let mut log_q = vec![0.0f32; classes];
-            let mut p_cell = vec![0.0f32; classes];
-            let mut scratch = vec![0.0f32; classes];
-            let mut created = 0;
-            // Reserve exactly for the voxels this frame adds, so vectors carry no growth
-            // slack (the memory per voxel stays at its payload).
-            let mut seen = [0u64; 8];
-            let mut adding = 0;
-            for &(_, local, _, _) in cells.iter() {
-                let (word, bit) = (local / 64, 1u64 << (local % 64));
-                if block.mask[word] & bit == 0 && seen[word] & bit == 0 {
-                    seen[word] |= bit;
-                    adding += 1;
-                }
-            }
-            block.reserve_exact(adding, classes, storage);
-            for &(_, local, offset, cell) in cells.iter() {
-                let before = block.voxels();
-                let slot = block.slot_or_insert(local, classes, storage);
-                created += block.voxels() - before;
-                let g = &mut block.geometry[slot];
-                let (n, wgt) = (f32::from(g.count), 1.0f32);
-                let blend = wgt / (n + wgt);
-                #[allow(clippy::needless_range_loop)] // three arrays indexed together
-                for k in 0..3 {
-                    let o = f32::from(g.offset[k]);
-                    g.offset[k] = (o + (f32::from(offset[k]) - o) * blend + 0.5) as u16;
-                    let c = f32::from(g.color[k]);
-                    g.color[k] = (c + (f32::from(obs.colors[cell][k]) - c) * blend + 0.5)
-                        .clamp(0.0, 255.0) as u8;
-                }
-                g.count = g.count.saturating_add(1);
-                obs.distribution(cell, &mut p_cell);
-                let p = &p_cell[..];
-                match storage {
-                    LabelStorage::Full => {
-                        fusion::log_likelihood(p, floor, &mut log_q);
-                        fusion::update_full(
-                            &mut block.full[slot * classes..(slot + 1) * classes],
-                            &log_q,
-                        );
-                    }
-                    LabelStorage::TopK(k) => fusion::update_topk(
-                        &mut block.topk[slot * k..(slot + 1) * k],
-                        &mut block.residual[slot],
-                        p,
-                        floor,
-                        &mut scratch,
-                    ),
-                }
-            }
-            created
-        })
-        .sum();
-    for (block, _, key) in work {
-        blocks.insert(key, block);
-    }
-    IntegrationStats {
-        cells: obs.len(),
-        pixels: obs.pixels.iter().map(|&p| p as usize).sum(),
-        new_voxels,
     }
 }

@@ -9,13 +9,12 @@
 //! 2 cm voxel from 2 m as one measurement, not 25 independent ones (which would make the
 //! posterior overconfident after a single frame).
 
-use rustc_hash::FxHashMap as HashMap;
-
 use pvmap_core::{is_valid_depth, PinholeCamera, RgbdFrame};
 use pvmap_semantics::ProbabilityImage;
 use rayon::prelude::*;
 
 use crate::error::{MapError, Result};
+use crate::table::{self, KeyTable};
 
 /// Grid steps per metre of an observation's points (1/8192 m ≈ 0.12 mm, far below a depth
 /// sensor's noise and a voxel): points are kept on it so that the map file stores them as
@@ -83,13 +82,17 @@ impl Observation {
     }
 }
 
-/// Accumulator of one cell.
-#[derive(Clone)]
+/// The key of a pixel without valid depth (no packed key is `u64::MAX`).
+const INVALID: u64 = u64::MAX;
+
+/// Accumulator of one cell within a band; its class sums are `sums[index × C ..]`.
+#[derive(Clone, Copy)]
 struct Cell {
+    /// The packed cell coordinates ([`table::pack`]).
+    key: u64,
     sum_point: [f32; 3],
     sum_color: [u32; 3],
     pixels: u32,
-    first_prob: usize,
 }
 
 /// `⌊x⌋` as an integer without a libm call.
@@ -103,8 +106,58 @@ pub(crate) fn floor_i32(x: f32) -> i32 {
 /// Rows per parallel band.
 const BAND_ROWS: usize = 32;
 
+/// `acc[i] += add[i]`, eight lanes at a time through local arrays, which the compiler turns
+/// into vector adds (slices of one element type may alias once inlined, which keeps the plain
+/// loop scalar). Every lane is still one sum, so the result equals the plain loop's.
+#[inline(always)]
+fn add_into(acc: &mut [f32], add: &[f32]) {
+    let mut a8 = acc.chunks_exact_mut(8);
+    let mut b8 = add.chunks_exact(8);
+    for (a, b) in (&mut a8).zip(&mut b8) {
+        let mut x = [0.0f32; 8];
+        let mut y = [0.0f32; 8];
+        x.copy_from_slice(a);
+        y.copy_from_slice(b);
+        for k in 0..8 {
+            x[k] += y[k];
+        }
+        a.copy_from_slice(&x);
+    }
+    for (a, b) in a8.into_remainder().iter_mut().zip(b8.remainder()) {
+        *a += b;
+    }
+}
+
+/// `Σ values`, in eight interleaved partial sums (vectorised; the order of the additions
+/// differs from a plain left-to-right sum by rounding only).
+#[inline(always)]
+pub(crate) fn lane_sum(values: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let mut chunks = values.chunks_exact(8);
+    for chunk in &mut chunks {
+        for k in 0..8 {
+            lanes[k] += chunk[k];
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().sum();
+    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5]))
+        + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
+        + tail
+}
+
+/// One band's cells, in order of first sight, with their class sums.
+struct Band {
+    cells: Vec<Cell>,
+    sums: Vec<f32>,
+}
+
 /// Aggregates a frame's valid pixels (depth in `[min_depth_m, max_depth_m]`, every `stride`-th
 /// pixel in each direction) into cells of `cell_m`.
+///
+/// Cells are numbered in order of first sight in row-major scan order, so the result does
+/// not depend on the number of threads. Each band of rows aggregates on its own; a pixel's
+/// cell is looked up in a hash table only when neither its left neighbour nor the pixel above
+/// it lies in the same cell (about one pixel in ten at indoor depths).
 #[allow(clippy::too_many_arguments)]
 pub fn observe(
     frame: &RgbdFrame,
@@ -137,130 +190,182 @@ pub fn observe(
     let depth = frame.depth_m.as_slice();
     let rgb = frame.rgb.as_slice();
     let probs = probabilities.as_slice();
+    let columns = wu.div_ceil(stride);
 
-    // Each band of rows aggregates into its own table; bands merge in order afterwards.
-    type Band = (Vec<([i32; 3], Cell)>, Vec<f32>);
-    let bands: Vec<Band> = (0..hu.div_ceil(BAND_ROWS))
+    // The farthest a pixel reaches from the optical axis, in cells: packed keys hold
+    // ±2²⁰ cells on each axis (`table::LIMIT`).
+    let reach = |rays: &[f32]| rays.iter().fold(1.0f32, |m, r| m.max(r.abs()));
+    let limit_m = (table::LIMIT - 1) as f32 * cell_m / reach(&ray_x).max(reach(&ray_y));
+
+    let bands: Vec<std::result::Result<Band, (usize, usize, f32)>> = (0..hu.div_ceil(BAND_ROWS))
         .into_par_iter()
         .map(|band| {
-            // Sized for about one cell per 4 pixels, so tables rarely grow.
-            let expected = wu * BAND_ROWS / (4 * stride * stride);
-            let mut index: HashMap<[i32; 3], usize> =
-                HashMap::with_capacity_and_hasher(expected, Default::default());
-            let mut cells: Vec<([i32; 3], Cell)> = Vec::with_capacity(expected);
+            // Sized for about one cell per 6 pixels; the tables grow if a frame needs more.
+            let expected = (wu * BAND_ROWS / (6 * stride * stride)).max(16);
+            let mut index = KeyTable::with_capacity(expected);
+            let mut cells: Vec<Cell> = Vec::with_capacity(expected);
             let mut sums: Vec<f32> = Vec::with_capacity(expected * classes);
-            let mut last: Option<([i32; 3], usize)> = None;
-            for v in
-                (band * BAND_ROWS..((band + 1) * BAND_ROWS).min(hu)).filter(|v| v % stride == 0)
-            {
-                for u in (0..wu).step_by(stride) {
-                    let i = v * wu + u;
-                    let d = depth[i];
-                    if !is_valid_depth(d) || d < min_depth_m || d > max_depth_m {
-                        continue;
-                    }
-                    let p = [ray_x[u] * d, ray_y[v] * d, d];
-                    let key = [
-                        floor_i32(p[0] * inv_cell),
-                        floor_i32(p[1] * inv_cell),
-                        floor_i32(p[2] * inv_cell),
+            // This row's and the previous row's packed keys (`INVALID`: no valid depth) and
+            // the previous row's cells, by column.
+            let mut keys = vec![INVALID; columns];
+            let mut above_keys = vec![INVALID; columns];
+            let mut above_slots = vec![0u32; columns];
+            let mut slots = vec![0u32; columns];
+            let first_row = (band * BAND_ROWS).div_ceil(stride) * stride;
+            for v in (first_row..((band + 1) * BAND_ROWS).min(hu)).step_by(stride) {
+                let row = &depth[v * wu..(v + 1) * wu];
+                // Keys of the row, without branches.
+                let mut out_of_range = None;
+                for (column, key) in keys.iter_mut().enumerate() {
+                    let u = column * stride;
+                    let d = row[u];
+                    let valid = is_valid_depth(d) && d >= min_depth_m && d <= max_depth_m;
+                    let coords = [
+                        floor_i32(ray_x[u] * d * inv_cell),
+                        floor_i32(ray_y[v] * d * inv_cell),
+                        floor_i32(d * inv_cell),
                     ];
-                    let slot = match last {
-                        Some((k, s)) if k == key => s,
-                        _ => {
-                            let s = *index.entry(key).or_insert_with(|| {
-                                cells.push((
-                                    key,
-                                    Cell {
-                                        sum_point: [0.0; 3],
-                                        sum_color: [0; 3],
-                                        pixels: 0,
-                                        first_prob: sums.len(),
-                                    },
-                                ));
-                                sums.resize(sums.len() + classes, 0.0);
-                                cells.len() - 1
-                            });
-                            last = Some((key, s));
-                            s
+                    let packed = table::pack(coords);
+                    *key = match (valid, packed) {
+                        (false, _) => INVALID,
+                        (true, Some(k)) => k,
+                        (true, None) => {
+                            out_of_range = Some((u, v, d));
+                            INVALID
                         }
                     };
-                    let cell = &mut cells[slot].1;
-                    for k in 0..3 {
-                        cell.sum_point[k] += p[k];
-                        cell.sum_color[k] += u32::from(rgb[i][k]);
-                    }
-                    cell.pixels += 1;
-                    let acc = &mut sums[cell.first_prob..cell.first_prob + classes];
-                    for (a, &q) in acc.iter_mut().zip(&probs[i * classes..(i + 1) * classes]) {
-                        *a += q;
-                    }
                 }
+                if let Some(bad) = out_of_range {
+                    return Err(bad);
+                }
+                // Runs of equal keys: one lookup a run, skipped when the pixel above the
+                // run's start lies in the same cell.
+                let mut start = 0;
+                while start < columns {
+                    let key = keys[start];
+                    let mut end = start + 1;
+                    while end < columns && keys[end] == key {
+                        end += 1;
+                    }
+                    if key != INVALID {
+                        let slot = if above_keys[start] == key {
+                            above_slots[start]
+                        } else {
+                            index.get_or_insert_with(key, || {
+                                cells.push(Cell {
+                                    key,
+                                    sum_point: [0.0; 3],
+                                    sum_color: [0; 3],
+                                    pixels: 0,
+                                });
+                                sums.resize(sums.len() + classes, 0.0);
+                                (cells.len() - 1) as u32
+                            })
+                        };
+                        slots[start..end].fill(slot);
+                        let s = slot as usize;
+                        let cell = &mut cells[s];
+                        let acc = &mut sums[s * classes..(s + 1) * classes];
+                        for column in start..end {
+                            let u = column * stride;
+                            let i = v * wu + u;
+                            let d = row[u];
+                            let p = [ray_x[u] * d, ray_y[v] * d, d];
+                            for k in 0..3 {
+                                cell.sum_point[k] += p[k];
+                                cell.sum_color[k] += u32::from(rgb[i][k]);
+                            }
+                            add_into(acc, &probs[i * classes..(i + 1) * classes]);
+                        }
+                        cell.pixels += (end - start) as u32;
+                    }
+                    start = end;
+                }
+                std::mem::swap(&mut keys, &mut above_keys);
+                std::mem::swap(&mut slots, &mut above_slots);
             }
-            (cells, sums)
+            Ok(Band { cells, sums })
         })
         .collect();
+    let mut bands = bands
+        .into_iter()
+        .collect::<std::result::Result<Vec<Band>, _>>()
+        .map_err(|(u, v, d)| {
+            MapError::Config(format!(
+                "pixel ({u}, {v}) at depth {d} m lies beyond the {limit_m:.0} m that cells of \
+                 {cell_m} m can address; lower max_depth_m or use larger voxels"
+            ))
+        })?;
 
     // Merge bands: a cell may straddle two bands. Duplicates are added into their first
-    // occurrence (in band order, for determinism); sums stay in the band buffers.
-    let total: usize = bands.iter().map(|b| b.0.len()).sum();
-    let mut index: HashMap<[i32; 3], (usize, usize)> =
-        HashMap::with_capacity_and_hasher(total, Default::default());
-    let mut order: Vec<(usize, usize)> = Vec::with_capacity(total);
-    let mut bands = bands;
+    // occurrence (in band order, for determinism).
+    let total: usize = bands.iter().map(|b| b.cells.len()).sum();
+    let mut index = KeyTable::with_capacity(total);
+    let mut order: Vec<(u32, u32)> = Vec::with_capacity(total);
     for b in 0..bands.len() {
-        for c in 0..bands[b].0.len() {
-            let key = bands[b].0[c].0;
-            match index.get(&key) {
-                Some(&(fb, fc)) => {
-                    let cell = bands[b].0[c].1.clone();
-                    let src: Vec<f32> =
-                        bands[b].1[cell.first_prob..cell.first_prob + classes].to_vec();
-                    let (first_cells, first_sums) = &mut bands[fb];
-                    let m = &mut first_cells[fc].1;
-                    for k in 0..3 {
-                        m.sum_point[k] += cell.sum_point[k];
-                        m.sum_color[k] += cell.sum_color[k];
-                    }
-                    m.pixels += cell.pixels;
-                    let first = m.first_prob;
-                    for (a, x) in first_sums[first..first + classes].iter_mut().zip(&src) {
-                        *a += x;
-                    }
-                }
-                None => {
-                    index.insert(key, (b, c));
-                    order.push((b, c));
-                }
+        let (earlier, later) = bands.split_at_mut(b);
+        let this = &later[0];
+        for (c, cell) in this.cells.iter().enumerate() {
+            let next = order.len() as u32;
+            let first = index.get_or_insert_with(cell.key, || next);
+            if first == next {
+                order.push((b as u32, c as u32));
+                continue;
             }
+            // The first occurrence lies in an earlier band.
+            let (fb, fc) = order[first as usize];
+            let (fb, fc) = (fb as usize, fc as usize);
+            let into = &mut earlier[fb];
+            let m = &mut into.cells[fc];
+            for k in 0..3 {
+                m.sum_point[k] += cell.sum_point[k];
+                m.sum_color[k] += cell.sum_color[k];
+            }
+            m.pixels += cell.pixels;
+            add_into(
+                &mut into.sums[fc * classes..(fc + 1) * classes],
+                &this.sums[c * classes..(c + 1) * classes],
+            );
         }
     }
 
+    // The cells' means, in parallel chunks.
+    let cells = order.len();
     let mut obs = Observation {
-        points_in_camera: Vec::with_capacity(order.len()),
-        colors: Vec::with_capacity(order.len()),
-        pixels: Vec::with_capacity(order.len()),
-        probabilities: Vec::with_capacity(order.len() * classes),
+        points_in_camera: vec![[0.0; 3]; cells],
+        colors: vec![[0; 3]; cells],
+        pixels: vec![0; cells],
+        probabilities: vec![0; cells * classes],
         classes,
     };
-    for &(b, c) in &order {
-        let cell = &bands[b].0[c].1;
-        let n = cell.pixels as f32;
-        obs.points_in_camera.push([
-            grid_point(cell.sum_point[0] / n),
-            grid_point(cell.sum_point[1] / n),
-            grid_point(cell.sum_point[2] / n),
-        ]);
-        let color = |k: usize| ((cell.sum_color[k] as f32 / n) + 0.5) as u8;
-        obs.colors.push([color(0), color(1), color(2)]);
-        obs.pixels.push(cell.pixels);
-        let dist = &bands[b].1[cell.first_prob..cell.first_prob + classes];
-        let inv_total = 1.0 / dist.iter().sum::<f32>();
-        obs.probabilities.extend(
-            dist.iter()
-                .map(|p| (p * inv_total * 255.0 + 0.5).min(255.0) as u8),
-        );
-    }
+    const CHUNK: usize = 512;
+    obs.points_in_camera
+        .par_chunks_mut(CHUNK)
+        .zip(obs.colors.par_chunks_mut(CHUNK))
+        .zip(obs.pixels.par_chunks_mut(CHUNK))
+        .zip(obs.probabilities.par_chunks_mut(CHUNK * classes.max(1)))
+        .zip(order.par_chunks(CHUNK))
+        .for_each(|((((points, colors), pixels), probabilities), order)| {
+            for (c, &(b, i)) in order.iter().enumerate() {
+                let band = &bands[b as usize];
+                let i = i as usize;
+                let cell = &band.cells[i];
+                let n = cell.pixels as f32;
+                points[c] = std::array::from_fn(|k| grid_point(cell.sum_point[k] / n));
+                colors[c] = std::array::from_fn(|k| ((cell.sum_color[k] as f32 / n) + 0.5) as u8);
+                pixels[c] = cell.pixels;
+                let dist = &band.sums[i * classes..(i + 1) * classes];
+                let inv_total = 1.0 / dist.iter().sum::<f32>();
+                let _ = lane_sum;
+                for (o, p) in probabilities[c * classes..(c + 1) * classes]
+                    .iter_mut()
+                    .zip(dist)
+                {
+                    // In [0, 255.5]: the conversion truncates, so this rounds.
+                    *o = (p * inv_total * 255.0 + 0.5).min(255.0) as u8;
+                }
+            }
+        });
     Ok(obs)
 }
 

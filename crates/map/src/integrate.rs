@@ -1,0 +1,278 @@
+//! Fusing an observation into the block table: the per-frame core of
+//! [`SemanticVoxelMap::integrate`](crate::SemanticVoxelMap::integrate) and of every rebuild.
+//!
+//! 1. Each cell is placed in the world: its block, its voxel within the block, and its
+//!    offset within the voxel.
+//! 2. Cells are grouped by block, in order of each block's first cell (a counting sort, so a
+//!    group keeps its cells in observation order), and each group is sorted by (voxel, cell).
+//! 3. Groups run in parallel, each on its own block, which it takes out of the table: the
+//!    block grows once to hold every voxel the frame adds (one merge of old and new slots,
+//!    at exact capacity), then each cell is fused into its voxel.
+//!
+//! A voxel's cells are fused in observation order whatever the grouping, and distinct voxels
+//! do not interact, so the map does not depend on the number of threads.
+
+use rustc_hash::FxHashMap as HashMap;
+
+use nalgebra::Point3;
+use pvmap_core::Se3;
+use rayon::prelude::*;
+
+use crate::fusion::{self, TopKEntry};
+use crate::map::{split_key, Block, IntegrationStats, LabelStorage, MapConfig, VoxelGeometry};
+use crate::observation::Observation;
+
+/// A cell placed in the world.
+#[derive(Clone, Copy)]
+struct Placed {
+    /// Voxel within the block (`0..512`) in the high half, cell index in the low half: the
+    /// order in which a block's cells are fused.
+    order: u64,
+    /// Offset within the voxel, in 1/65535 of its edge.
+    offset: [u16; 3],
+}
+
+impl Placed {
+    fn local(&self) -> usize {
+        (self.order >> 32) as usize
+    }
+
+    fn cell(&self) -> usize {
+        (self.order & 0xFFFF_FFFF) as usize
+    }
+}
+
+/// Fuses an observation at a pose into a block table.
+pub(crate) fn fuse_into(
+    blocks: &mut HashMap<[i32; 3], Block>,
+    config: &MapConfig,
+    classes: usize,
+    obs: &Observation,
+    world_from_camera: &Se3,
+) -> IntegrationStats {
+    let inv_voxel = 1.0 / config.voxel_size_m;
+    let pose = world_from_camera.cast::<f32>();
+    // 1. Place every cell.
+    let placed: Vec<([i32; 3], Placed)> = obs
+        .points_in_camera
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let w = pose * Point3::new(p[0], p[1], p[2]);
+            let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
+            let voxel = [
+                scaled[0].floor() as i64,
+                scaled[1].floor() as i64,
+                scaled[2].floor() as i64,
+            ];
+            let offset = std::array::from_fn(|k| {
+                ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
+            });
+            let (block, local) = split_key(voxel);
+            (
+                block,
+                Placed {
+                    order: (local as u64) << 32 | i as u64,
+                    offset,
+                },
+            )
+        })
+        .collect();
+    // 2. Group by block: consecutive cells mostly share one, so the table is asked once a
+    // run.
+    let mut group_of: HashMap<[i32; 3], u32> = HashMap::default();
+    let mut keys: Vec<[i32; 3]> = Vec::new();
+    let mut counts: Vec<u32> = Vec::new();
+    let mut groups: Vec<u32> = Vec::with_capacity(placed.len());
+    let mut last: Option<([i32; 3], u32)> = None;
+    for (block, _) in &placed {
+        let g = match last {
+            Some((key, g)) if key == *block => g,
+            _ => {
+                let g = *group_of.entry(*block).or_insert_with(|| {
+                    keys.push(*block);
+                    counts.push(0);
+                    (keys.len() - 1) as u32
+                });
+                last = Some((*block, g));
+                g
+            }
+        };
+        counts[g as usize] += 1;
+        groups.push(g);
+    }
+    let mut starts: Vec<usize> = Vec::with_capacity(counts.len() + 1);
+    let mut next = 0;
+    for &c in &counts {
+        starts.push(next);
+        next += c as usize;
+    }
+    starts.push(next);
+    let mut fill = starts.clone();
+    let mut sorted: Vec<Placed> = vec![
+        Placed {
+            order: 0,
+            offset: [0; 3]
+        };
+        placed.len()
+    ];
+    for ((_, p), &g) in placed.iter().zip(&groups) {
+        sorted[fill[g as usize]] = *p;
+        fill[g as usize] += 1;
+    }
+    // 3. Each group on its own block.
+    let mut work: Vec<(Block, &mut [Placed])> = Vec::with_capacity(keys.len());
+    let mut rest: &mut [Placed] = &mut sorted;
+    for (g, key) in keys.iter().enumerate() {
+        let (group, tail) = rest.split_at_mut(starts[g + 1] - starts[g]);
+        rest = tail;
+        work.push((blocks.remove(key).unwrap_or_default(), group));
+    }
+    let new_voxels: usize = work
+        .par_iter_mut()
+        .map(|(block, cells)| {
+            cells.sort_unstable_by_key(|p| p.order);
+            fuse_block(block, cells, obs, config, classes)
+        })
+        .sum();
+    for (key, (block, _)) in keys.into_iter().zip(work) {
+        blocks.insert(key, block);
+    }
+    IntegrationStats {
+        cells: obs.len(),
+        pixels: obs.pixels.iter().map(|&p| p as usize).sum(),
+        new_voxels,
+    }
+}
+
+/// The slot of `local` in a block of occupancy `mask` whose words below each word hold
+/// `below[word]` voxels.
+#[inline(always)]
+fn slot_of(mask: &[u64; 8], below: &[u32; 8], local: usize) -> usize {
+    let (word, bit) = (local / 64, local % 64);
+    let partial = (mask[word] & ((1u64 << bit) - 1)).count_ones();
+    (below[word] + partial) as usize
+}
+
+/// Voxels in the words below each word of `mask`.
+fn words_below(mask: &[u64; 8]) -> [u32; 8] {
+    let mut below = [0u32; 8];
+    for w in 1..8 {
+        below[w] = below[w - 1] + mask[w - 1].count_ones();
+    }
+    below
+}
+
+/// Grows `block` to hold the voxels of `mask` (a superset of its own): old voxels keep their
+/// state, new ones start unobserved (uniform labels). One pass, vectors at exact capacity.
+fn grow_block(block: &mut Block, mask: [u64; 8], classes: usize, storage: LabelStorage) {
+    let voxels: usize = mask.iter().map(|m| m.count_ones() as usize).sum();
+    let mut geometry = Vec::with_capacity(voxels);
+    let mut full = Vec::new();
+    let mut topk = Vec::new();
+    let mut residual = Vec::new();
+    let uniform_full = -(classes as f32).ln();
+    let mut uniform_topk = [TopKEntry::default(); fusion::MAX_TOPK];
+    let mut uniform_residual = 0;
+    match storage {
+        LabelStorage::Full => full.reserve_exact(voxels * classes),
+        LabelStorage::TopK(k) => {
+            topk.reserve_exact(voxels * k);
+            residual.reserve_exact(voxels);
+            uniform_residual = fusion::uniform_topk(k, classes, &mut uniform_topk[..k]);
+        }
+    }
+    let mut old = 0;
+    for (word, &bits) in mask.iter().enumerate() {
+        let mut rest = bits;
+        while rest != 0 {
+            let bit = rest.trailing_zeros();
+            rest &= rest - 1;
+            if block.mask[word] >> bit & 1 == 1 {
+                geometry.push(block.geometry[old]);
+                match storage {
+                    LabelStorage::Full => {
+                        full.extend_from_slice(&block.full[old * classes..(old + 1) * classes]);
+                    }
+                    LabelStorage::TopK(k) => {
+                        topk.extend_from_slice(&block.topk[old * k..(old + 1) * k]);
+                        residual.push(block.residual[old]);
+                    }
+                }
+                old += 1;
+            } else {
+                geometry.push(VoxelGeometry::default());
+                match storage {
+                    LabelStorage::Full => full.extend(std::iter::repeat_n(uniform_full, classes)),
+                    LabelStorage::TopK(k) => {
+                        topk.extend_from_slice(&uniform_topk[..k]);
+                        residual.push(uniform_residual);
+                    }
+                }
+            }
+        }
+    }
+    block.mask = mask;
+    block.geometry = geometry;
+    block.full = full;
+    block.topk = topk;
+    block.residual = residual;
+}
+
+/// Fuses a block's cells, sorted by (voxel, cell); returns the voxels created.
+fn fuse_block(
+    block: &mut Block,
+    cells: &[Placed],
+    obs: &Observation,
+    config: &MapConfig,
+    classes: usize,
+) -> usize {
+    let storage = config.storage;
+    let floor = config.likelihood_floor;
+    let before = block.geometry.len();
+    let mut mask = block.mask;
+    for p in cells {
+        let local = p.local();
+        mask[local / 64] |= 1 << (local % 64);
+    }
+    if mask != block.mask {
+        grow_block(block, mask, classes, storage);
+    }
+    let below = words_below(&block.mask);
+    let mut log_q = vec![0.0f32; classes];
+    let mut p_cell = vec![0.0f32; classes];
+    let mut scratch = vec![0.0f32; classes];
+    for p in cells {
+        let (local, cell) = (p.local(), p.cell());
+        let slot = slot_of(&block.mask, &below, local);
+        let g = &mut block.geometry[slot];
+        let (n, wgt) = (f32::from(g.count), 1.0f32);
+        let blend = wgt / (n + wgt);
+        for k in 0..3 {
+            let o = f32::from(g.offset[k]);
+            g.offset[k] = (o + (f32::from(p.offset[k]) - o) * blend + 0.5) as u16;
+            let c = f32::from(g.color[k]);
+            g.color[k] =
+                (c + (f32::from(obs.colors[cell][k]) - c) * blend + 0.5).clamp(0.0, 255.0) as u8;
+        }
+        g.count = g.count.saturating_add(1);
+        obs.distribution(cell, &mut p_cell);
+        match storage {
+            LabelStorage::Full => {
+                fusion::log_likelihood(&p_cell, floor, &mut log_q);
+                fusion::update_full(
+                    &mut block.full[slot * classes..(slot + 1) * classes],
+                    &log_q,
+                );
+            }
+            LabelStorage::TopK(k) => fusion::update_topk(
+                &mut block.topk[slot * k..(slot + 1) * k],
+                &mut block.residual[slot],
+                &p_cell,
+                floor,
+                &mut scratch,
+            ),
+        }
+    }
+    block.geometry.len() - before
+}
