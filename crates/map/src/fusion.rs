@@ -43,22 +43,24 @@ pub fn fast_ln(x: f32) -> f32 {
 
 /// `e^x` for `x` in about `[−87, 0]`, to 2e-5 relative: `2^(x log2 e)` split into integer and
 /// fractional parts.
+///
+/// Written without float-to-integer conversions (which Rust saturates, and which keep a loop
+/// of them scalar): the integer part comes from the magic-number rounding `(y + 1.5·2²³) −
+/// 1.5·2²³`, and `2^i` from the bits of `i + 127 + 1.5·2²³`.
 #[inline(always)]
 pub fn fast_exp(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5 · 2²³: adding it rounds to an integer.
     let y = (x * std::f32::consts::LOG2_E).max(-126.0);
-    // ⌊y⌋ without a libm call.
-    let truncated = y as i32 as f32;
-    let i = if truncated > y {
-        truncated - 1.0
-    } else {
-        truncated
-    };
+    let nearest = (y + MAGIC) - MAGIC;
+    let i = if nearest > y { nearest - 1.0 } else { nearest }; // ⌊y⌋
     let f = y - i;
     // 2^f on [0, 1).
     let p = 0.999_999_9
         + f * (0.693_154_6
             + f * (0.240_140_8 + f * (0.055_863_3 + f * (0.008_946_2 + f * 0.001_895_1))));
-    f32::from_bits(((i as i32 + 127) as u32) << 23) * p
+    // i + 127 in [1, 127] sits in the low mantissa bits of i + 127 + MAGIC.
+    let biased = (i + (127.0 + MAGIC)).to_bits() & 0x3F_FFFF;
+    f32::from_bits(biased << 23) * p
 }
 
 /// The floored log-likelihood `log q` of an observation.
@@ -106,7 +108,11 @@ pub struct TopKEntry {
 /// Quantises a log-probability.
 #[inline]
 pub fn quantise(log_prob: f32) -> i16 {
-    (log_prob.max(LOG_PROB_MIN) * LOG_PROB_SCALE).round() as i16
+    // Rounding half away from zero, as `f32::round` (a libm call on x86-64) does: the
+    // truncating conversion of |x| + 0.5, with the sign put back.
+    let x = log_prob.max(LOG_PROB_MIN) * LOG_PROB_SCALE;
+    let rounded = (x.abs() + 0.5) as i32 as f32;
+    rounded.copysign(x) as i16
 }
 
 /// Dequantises a log-probability.
@@ -135,106 +141,260 @@ pub fn uniform_topk(k: usize, classes: usize, entries: &mut [TopKEntry]) -> i16 
 
 /// TopK update of one voxel with an observation's class probabilities `p` (length C, summing
 /// to 1) and likelihood floor ε: `entries` (length k) and `residual` are replaced by the
-/// posterior. `scratch` must hold C values.
+/// posterior.
 ///
 /// Cost O(C) comparisons plus O(k) logarithms and exponentials: the normaliser uses
-/// `Σ_j q_j = 1`, so the untracked classes' mass is `R / (C − k) · (1 − Σ_tracked q)`, and the
-/// best untracked candidates are simply the untracked classes with the largest `q`.
-pub fn update_topk(
+/// `Σ_j q_j = (1 − ε) Σ_j p_j + ε`, so the untracked classes' mass is `R / (C − k) · (1 −
+/// Σ_tracked q)`, and the best untracked candidates are simply the untracked classes with the
+/// largest `p`.
+pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], floor: f32) {
+    let total = lane_sum(p);
+    topk_dispatch(entries, residual, p, 1.0, total, floor);
+}
+
+/// [`update_topk`] with the observation given as counts (a cell's quantised distribution,
+/// [`crate::Observation::probabilities`]): `p_j = counts_j / Σ counts`, uniform when all
+/// are zero. The same arithmetic as [`update_topk`] on [`crate::Observation::distribution`],
+/// without converting the C counts first.
+pub fn update_topk_counts(
     entries: &mut [TopKEntry],
     residual: &mut i16,
-    p: &[f32],
+    counts: &[u8],
     floor: f32,
-    scratch: &mut [f32],
 ) {
-    let c = p.len();
-    let k = entries.len().min(MAX_TOPK).min(c);
-    let uniform = floor / c as f32;
-    let q = &mut scratch[..c];
-    let mut sum_q = 0.0;
-    for (qj, &pj) in q.iter_mut().zip(p) {
-        *qj = (1.0 - floor) * pj + uniform;
-        sum_q += *qj;
+    let total: u32 = counts.iter().map(|&c| u32::from(c)).sum();
+    if total == 0 {
+        let c = counts.len().max(1);
+        let uniform = vec![1.0 / c as f32; c];
+        return update_topk(entries, residual, &uniform, floor);
     }
+    let scale = 1.0 / total as f32;
+    topk_dispatch(
+        entries,
+        residual,
+        counts,
+        scale,
+        total as f32 * scale,
+        floor,
+    );
+}
+
+/// Full update from counts (see [`update_topk_counts`]): `posterior += log q`, normalised,
+/// clamped at [`LOG_PROB_MIN`]; the same arithmetic as [`log_likelihood`] on
+/// [`crate::Observation::distribution`] followed by [`update_full`], in one pass over
+/// eight-wide lanes.
+pub fn update_full_counts(posterior: &mut [f32], counts: &[u8], floor: f32) {
+    let c = counts.len();
+    let total: u32 = counts.iter().map(|&v| u32::from(v)).sum();
+    let (scale, fill) = if total == 0 {
+        (0.0, 1.0 / c as f32)
+    } else {
+        (1.0 / total as f32, 0.0)
+    };
+    let uniform = floor / c as f32;
+    let keep = 1.0 - floor;
+    // posterior += log q, tracking the maximum per lane.
+    let mut max = [f32::NEG_INFINITY; 8];
+    let mut post8 = posterior.chunks_exact_mut(8);
+    let mut counts8 = counts.chunks_exact(8);
+    for (post, cnt) in (&mut post8).zip(&mut counts8) {
+        let mut x = [0.0f32; 8];
+        x.copy_from_slice(post);
+        for k in 0..8 {
+            let p = f32::from(cnt[k]) * scale + fill;
+            x[k] += fast_ln(keep * p + uniform);
+            max[k] = max[k].max(x[k]);
+        }
+        post.copy_from_slice(&x);
+    }
+    let mut tail_max = f32::NEG_INFINITY;
+    for (post, &cnt) in post8.into_remainder().iter_mut().zip(counts8.remainder()) {
+        let p = f32::from(cnt) * scale + fill;
+        *post += fast_ln(keep * p + uniform);
+        tail_max = tail_max.max(*post);
+    }
+    let max = max.iter().fold(tail_max, |m, &v| m.max(v));
+    if !max.is_finite() {
+        return;
+    }
+    let mut sum = [0.0f32; 8];
+    let mut post8 = posterior.chunks_exact(8);
+    for post in &mut post8 {
+        for k in 0..8 {
+            sum[k] += fast_exp(post[k] - max);
+        }
+    }
+    let tail: f32 = post8.remainder().iter().map(|&v| fast_exp(v - max)).sum();
+    let z = max
+        + fast_ln(
+            ((sum[0] + sum[4]) + (sum[1] + sum[5]))
+                + ((sum[2] + sum[6]) + (sum[3] + sum[7]))
+                + tail,
+        );
+    for v in posterior.iter_mut() {
+        *v = (*v - z).max(LOG_PROB_MIN);
+    }
+}
+
+/// `Σ values`, in eight interleaved partial sums (vectorised; the result differs from a
+/// left-to-right sum by rounding only).
+#[inline]
+pub(crate) fn lane_sum(values: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let mut chunks = values.chunks_exact(8);
+    for chunk in &mut chunks {
+        for k in 0..8 {
+            lanes[k] += chunk[k];
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().sum();
+    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5]))
+        + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
+        + tail
+}
+
+/// Small k on candidate arrays sized for it (the common TopK(4) works on 8 candidates, not
+/// 128).
+#[inline]
+fn topk_dispatch<V: Copy + PartialOrd + Into<f32>>(
+    entries: &mut [TopKEntry],
+    residual: &mut i16,
+    values: &[V],
+    scale: f32,
+    sum_p: f32,
+    floor: f32,
+) {
+    if entries.len() <= 4 {
+        topk_core::<V, 8>(entries, residual, values, scale, sum_p, floor);
+    } else if entries.len() <= 8 {
+        topk_core::<V, 16>(entries, residual, values, scale, sum_p, floor);
+    } else {
+        topk_core::<V, { 2 * MAX_TOPK }>(entries, residual, values, scale, sum_p, floor);
+    }
+}
+
+/// The TopK update on `p_j = values_j · scale` with `Σ p = sum_p`; `CAP ≥ 2k` candidates.
+///
+/// The logarithms and exponentials of the (at most 2k) candidates run as whole arrays, which
+/// the compiler vectorises, and each candidate's exponential serves both the normaliser and
+/// the kept mass.
+#[inline(always)]
+fn topk_core<V: Copy + PartialOrd + Into<f32>, const CAP: usize>(
+    entries: &mut [TopKEntry],
+    residual: &mut i16,
+    values: &[V],
+    scale: f32,
+    sum_p: f32,
+    floor: f32,
+) {
+    let c = values.len();
+    let k = entries.len().min(MAX_TOPK).min(c).min(CAP / 2);
+    if k == 0 {
+        return;
+    }
+    let uniform = floor / c as f32;
+    let keep = 1.0 - floor;
+    let q_of = |v: V| keep * (v.into() * scale) + uniform;
+    let sum_q = keep * sum_p + floor;
     let untracked = c - k;
     let log_each_untracked = if untracked > 0 {
         dequantise(*residual) - fast_ln(untracked as f32)
     } else {
         f32::NEG_INFINITY
     };
-    // Candidates: (score, label). Tracked classes first, then the best untracked ones.
-    let mut cand_s = [f32::NEG_INFINITY; 2 * MAX_TOPK];
-    let mut cand_l = [0u16; 2 * MAX_TOPK];
+    // Candidates: prior log-probability, likelihood q and label. Tracked classes first, then
+    // the best untracked ones. Unused slots score −∞ (q = 1 keeps their logarithm finite).
+    let mut prior = [f32::NEG_INFINITY; CAP];
+    let mut q = [1.0f32; CAP];
+    let mut label = [0u16; CAP];
     let mut n = 0;
     let mut tracked_q = 0.0;
-    for e in entries.iter().take(k) {
+    for (i, e) in entries.iter().enumerate().take(k) {
         let j = usize::from(e.label);
-        if j < c && q[j] >= 0.0 {
-            tracked_q += q[j];
-            cand_s[n] = dequantise(e.log_prob) + fast_ln(q[j]);
-            cand_l[n] = e.label;
-            n += 1;
-            q[j] = -1.0; // mark tracked
+        // A label out of range, or seen in an earlier entry, is no candidate.
+        if j >= c || entries[..i].iter().any(|f| f.label == e.label) {
+            continue;
         }
+        q[n] = q_of(values[j]);
+        tracked_q += q[n];
+        prior[n] = dequantise(e.log_prob);
+        label[n] = e.label;
+        n += 1;
     }
     let n_tracked = n;
     if untracked > 0 {
-        // The k largest q among untracked classes (ties: lower id), by insertion.
-        let mut best_q = [-1.0f32; MAX_TOPK];
-        let mut best_l = [0u16; MAX_TOPK];
+        // The k largest values among untracked classes (ties: lower id), by insertion.
+        let mut best_v = [values[0]; CAP];
+        let mut best_l = [0u16; CAP];
         let mut filled = 0;
-        for (j, &qj) in q.iter().enumerate() {
-            if qj < 0.0 || (filled == k && qj <= best_q[k - 1]) {
+        let tracked = &entries[..k];
+        for (j, &v) in values.iter().enumerate() {
+            if filled == k && v <= best_v[k - 1] {
+                continue;
+            }
+            if tracked.iter().any(|e| usize::from(e.label) == j) {
                 continue;
             }
             let mut pos = filled.min(k - 1);
             if filled < k {
                 filled += 1;
             }
-            while pos > 0 && best_q[pos - 1] < qj {
-                best_q[pos] = best_q[pos - 1];
+            while pos > 0 && best_v[pos - 1] < v {
+                best_v[pos] = best_v[pos - 1];
                 best_l[pos] = best_l[pos - 1];
                 pos -= 1;
             }
-            best_q[pos] = qj;
+            best_v[pos] = v;
             best_l[pos] = j as u16;
         }
         for i in 0..filled {
-            cand_s[n] = log_each_untracked + fast_ln(best_q[i]);
-            cand_l[n] = best_l[i];
+            q[n] = q_of(best_v[i]);
+            prior[n] = log_each_untracked;
+            label[n] = best_l[i];
             n += 1;
         }
     }
+    // Scores log P + log q, as one array.
+    let mut score = [0.0f32; CAP];
+    for i in 0..CAP {
+        score[i] = prior[i] + fast_ln(q[i]);
+    }
     // Normaliser: tracked posterior mass plus all untracked mass.
-    let max = cand_s[..n]
+    let max = score[..n]
         .iter()
         .copied()
         .fold(log_each_untracked, f32::max);
-    let mut total = 0.0;
-    for &s in &cand_s[..n_tracked] {
-        total += fast_exp(s - max);
+    let mut e = [0.0f32; CAP];
+    for i in 0..CAP {
+        e[i] = fast_exp(score[i] - max);
     }
+    let mut total: f32 = e[..n_tracked].iter().sum();
     if untracked > 0 {
         total += fast_exp(log_each_untracked - max) * (sum_q - tracked_q).max(0.0);
     }
-    let z = max + fast_ln(total);
-    // The k best candidates (ties: lower id).
-    let mut order: [usize; 2 * MAX_TOPK] = std::array::from_fn(|i| i);
-    order[..n].sort_unstable_by(|&a, &b| {
-        cand_s[b]
-            .total_cmp(&cand_s[a])
-            .then(cand_l[a].cmp(&cand_l[b]))
-    });
+    let log_total = fast_ln(total);
+    // The k best candidates (ties: lower id), by insertion into `order`.
+    let mut order = [0usize; CAP];
+    for i in 0..n {
+        let mut pos = i;
+        while pos > 0 && {
+            let o = order[pos - 1];
+            score[o] < score[i] || (score[o] == score[i] && label[o] > label[i])
+        } {
+            order[pos] = order[pos - 1];
+            pos -= 1;
+        }
+        order[pos] = i;
+    }
     let mut kept = 0.0;
-    for (e, &i) in entries.iter_mut().zip(&order[..k.min(n)]) {
-        let log_post = cand_s[i] - z;
-        kept += fast_exp(log_post);
-        *e = TopKEntry {
-            label: cand_l[i],
-            log_prob: quantise(log_post),
+    for (entry, &i) in entries.iter_mut().zip(&order[..k.min(n)]) {
+        kept += e[i];
+        *entry = TopKEntry {
+            label: label[i],
+            log_prob: quantise(score[i] - max - log_total),
         };
     }
-    let rest = 1.0 - kept;
+    let rest = 1.0 - kept / total;
     *residual = if untracked == 0 || rest <= 1e-7 {
         quantise(LOG_PROB_MIN)
     } else {
@@ -302,11 +462,10 @@ mod tests {
             }
             let mut entries = vec![TopKEntry::default(); 3];
             let mut residual = uniform_topk(3, c, &mut entries);
-            let mut scratch = vec![0.0; c];
-            update_topk(&mut entries, &mut residual, &obs, 1e-3, &mut scratch);
+            update_topk(&mut entries, &mut residual, &obs, 1e-3);
             let mut before = vec![0.0; c];
             topk_distribution(&entries, residual, &mut before);
-            update_topk(&mut entries, &mut residual, &vec![1.0 / c as f32; c], 1e-3, &mut scratch);
+            update_topk(&mut entries, &mut residual, &vec![1.0 / c as f32; c], 1e-3);
             let mut after = vec![0.0; c];
             topk_distribution(&entries, residual, &mut after);
             for (a, b) in before.iter().zip(&after) {
@@ -322,9 +481,8 @@ mod tests {
             prop_assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-4);
             let mut entries = vec![TopKEntry::default(); 3];
             let mut residual = uniform_topk(3, 8, &mut entries);
-            let mut scratch = vec![0.0; 8];
             for o in [&o1, &o2] {
-                update_topk(&mut entries, &mut residual, o, 1e-3, &mut scratch);
+                update_topk(&mut entries, &mut residual, o, 1e-3);
             }
             let mass: f32 = entries.iter().map(|e| dequantise(e.log_prob).exp()).sum::<f32>() + dequantise(residual).exp();
             prop_assert!((mass - 1.0).abs() < 0.01, "{}", mass);
@@ -346,9 +504,8 @@ mod tests {
             let full = full_from(&obs, 6);
             let mut entries = vec![TopKEntry::default(); 6];
             let mut residual = uniform_topk(6, 6, &mut entries);
-            let mut scratch = vec![0.0; 6];
             for o in &obs {
-                update_topk(&mut entries, &mut residual, o, 1e-3, &mut scratch);
+                update_topk(&mut entries, &mut residual, o, 1e-3);
             }
             let mut top = vec![0.0; 6];
             topk_distribution(&entries, residual, &mut top);

@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use crate::fusion::{self, TopKEntry};
 use crate::map::{split_key, Block, IntegrationStats, LabelStorage, MapConfig, VoxelGeometry};
-use crate::observation::Observation;
+use crate::observation::{floor_i32, Observation};
 
 /// A cell placed in the world.
 #[derive(Clone, Copy)]
@@ -60,11 +60,8 @@ pub(crate) fn fuse_into(
         .map(|(i, p)| {
             let w = pose * Point3::new(p[0], p[1], p[2]);
             let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
-            let voxel = [
-                scaled[0].floor() as i64,
-                scaled[1].floor() as i64,
-                scaled[2].floor() as i64,
-            ];
+            // ⌊·⌋ without a libm call (exact for the ±2³¹ voxels an i32 holds).
+            let voxel = scaled.map(|x| i64::from(floor_i32(x)));
             let offset = std::array::from_fn(|k| {
                 ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
             });
@@ -239,9 +236,6 @@ fn fuse_block(
         grow_block(block, mask, classes, storage);
     }
     let below = words_below(&block.mask);
-    let mut log_q = vec![0.0f32; classes];
-    let mut p_cell = vec![0.0f32; classes];
-    let mut scratch = vec![0.0f32; classes];
     for p in cells {
         let (local, cell) = (p.local(), p.cell());
         let slot = slot_of(&block.mask, &below, local);
@@ -256,21 +250,18 @@ fn fuse_block(
                 (c + (f32::from(obs.colors[cell][k]) - c) * blend + 0.5).clamp(0.0, 255.0) as u8;
         }
         g.count = g.count.saturating_add(1);
-        obs.distribution(cell, &mut p_cell);
+        let counts = &obs.probabilities[cell * classes..(cell + 1) * classes];
         match storage {
-            LabelStorage::Full => {
-                fusion::log_likelihood(&p_cell, floor, &mut log_q);
-                fusion::update_full(
-                    &mut block.full[slot * classes..(slot + 1) * classes],
-                    &log_q,
-                );
-            }
-            LabelStorage::TopK(k) => fusion::update_topk(
+            LabelStorage::Full => fusion::update_full_counts(
+                &mut block.full[slot * classes..(slot + 1) * classes],
+                counts,
+                floor,
+            ),
+            LabelStorage::TopK(k) => fusion::update_topk_counts(
                 &mut block.topk[slot * k..(slot + 1) * k],
                 &mut block.residual[slot],
-                &p_cell,
+                counts,
                 floor,
-                &mut scratch,
             ),
         }
     }

@@ -128,21 +128,16 @@ fn add_into(acc: &mut [f32], add: &[f32]) {
     }
 }
 
-/// `Σ values`, in eight interleaved partial sums (vectorised; the order of the additions
-/// differs from a plain left-to-right sum by rounding only).
+/// `x` clamped to `[0, 255]` and rounded half up, as `(x + 0.5) as u8` does, in float
+/// arithmetic only, so that a loop of it vectorises: `⌊x + 0.5⌋` by magic-number rounding
+/// (adding 1.5·2²³ rounds to an integer), the integer read from the low bits.
 #[inline(always)]
-pub(crate) fn lane_sum(values: &[f32]) -> f32 {
-    let mut lanes = [0.0f32; 8];
-    let mut chunks = values.chunks_exact(8);
-    for chunk in &mut chunks {
-        for k in 0..8 {
-            lanes[k] += chunk[k];
-        }
-    }
-    let tail: f32 = chunks.remainder().iter().sum();
-    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5]))
-        + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
-        + tail
+fn round_u8(x: f32) -> u8 {
+    const MAGIC: f32 = 12_582_912.0;
+    let y = x.clamp(0.0, 255.0) + 0.5;
+    let nearest = (y + MAGIC) - MAGIC;
+    let floor = if nearest > y { nearest - 1.0 } else { nearest };
+    ((floor.min(255.0) + MAGIC).to_bits() & 0xFF) as u8
 }
 
 /// One band's cells, in order of first sight, with their class sums.
@@ -214,29 +209,26 @@ pub fn observe(
             let first_row = (band * BAND_ROWS).div_ceil(stride) * stride;
             for v in (first_row..((band + 1) * BAND_ROWS).min(hu)).step_by(stride) {
                 let row = &depth[v * wu..(v + 1) * wu];
-                // Keys of the row, without branches.
-                let mut out_of_range = None;
+                // Keys of the row, without branches (a loop the compiler vectorises).
+                let mut farthest = 0.0f32;
                 for (column, key) in keys.iter_mut().enumerate() {
                     let u = column * stride;
                     let d = row[u];
                     let valid = is_valid_depth(d) && d >= min_depth_m && d <= max_depth_m;
-                    let coords = [
-                        floor_i32(ray_x[u] * d * inv_cell),
-                        floor_i32(ray_y[v] * d * inv_cell),
-                        floor_i32(d * inv_cell),
-                    ];
-                    let packed = table::pack(coords);
-                    *key = match (valid, packed) {
-                        (false, _) => INVALID,
-                        (true, Some(k)) => k,
-                        (true, None) => {
-                            out_of_range = Some((u, v, d));
-                            INVALID
-                        }
-                    };
+                    let packed = table::pack_floor([
+                        ray_x[u] * d * inv_cell,
+                        ray_y[v] * d * inv_cell,
+                        d * inv_cell,
+                    ]);
+                    *key = if valid { packed } else { INVALID };
+                    farthest = farthest.max(if valid { d } else { 0.0 });
                 }
-                if let Some(bad) = out_of_range {
-                    return Err(bad);
+                if farthest > limit_m {
+                    let u = (0..wu)
+                        .step_by(stride)
+                        .find(|&u| row[u] > limit_m && row[u] <= max_depth_m)
+                        .unwrap_or(0);
+                    return Err((u, v, row[u]));
                 }
                 // Runs of equal keys: one lookup a run, skipped when the pixel above the
                 // run's start lies in the same cell.
@@ -355,14 +347,12 @@ pub fn observe(
                 colors[c] = std::array::from_fn(|k| ((cell.sum_color[k] as f32 / n) + 0.5) as u8);
                 pixels[c] = cell.pixels;
                 let dist = &band.sums[i * classes..(i + 1) * classes];
-                let inv_total = 1.0 / dist.iter().sum::<f32>();
-                let _ = lane_sum;
+                let inv_total = 1.0 / crate::fusion::lane_sum(dist);
                 for (o, p) in probabilities[c * classes..(c + 1) * classes]
                     .iter_mut()
                     .zip(dist)
                 {
-                    // In [0, 255.5]: the conversion truncates, so this rounds.
-                    *o = (p * inv_total * 255.0 + 0.5).min(255.0) as u8;
+                    *o = round_u8(p * inv_total * 255.0);
                 }
             }
         });
@@ -372,6 +362,19 @@ pub fn observe(
 #[cfg(test)]
 mod grid_tests {
     use super::*;
+
+    /// `round_u8` equals `(x + 0.5) as u8` (round half up, saturating) on a fine sweep over
+    /// and beyond `[0, 255]`, ties included.
+    #[test]
+    fn round_u8_rounds_half_up() {
+        let mut x = -3.0f32;
+        while x < 260.0 {
+            for v in [x, x.floor() + 0.5] {
+                assert_eq!(round_u8(v), (v + 0.5).clamp(0.0, 255.0) as u8, "{v}");
+            }
+            x += 0.0137;
+        }
+    }
 
     /// `grid_point` equals rounding with `f32::round` on a sweep of values (both signs, halves,
     /// the limits of the sensor range), and is idempotent.

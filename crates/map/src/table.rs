@@ -11,9 +11,9 @@
 pub(crate) const LIMIT: i32 = 1 << 20;
 
 /// Packs three coordinates in `[-LIMIT, LIMIT)` into one key (never `u64::MAX`), or `None`
-/// when one is out of range.
-#[inline(always)]
-pub(crate) fn pack(key: [i32; 3]) -> Option<u64> {
+/// when one is out of range: the reference [`pack_floor`] is tested against.
+#[cfg(test)]
+fn pack(key: [i32; 3]) -> Option<u64> {
     let field = |k: i32| {
         let shifted = i64::from(k) + i64::from(LIMIT);
         (0..2 * i64::from(LIMIT))
@@ -23,9 +23,24 @@ pub(crate) fn pack(key: [i32; 3]) -> Option<u64> {
     Some(field(key[0])? | field(key[1])? << 21 | field(key[2])? << 42)
 }
 
+/// `pack(⌊x⌋)` for coordinates with `|x| < LIMIT − 1` (the caller guarantees the range),
+/// in float arithmetic only, so that a loop of it vectorises: `⌊x⌋` by magic-number rounding
+/// (`(x + 1.5·2²³) − 1.5·2²³` is the nearest integer), the integer `⌊x⌋ + LIMIT` read from the
+/// low mantissa bits of `⌊x⌋ + LIMIT + 1.5·2²³`.
+#[inline(always)]
+pub(crate) fn pack_floor(x: [f32; 3]) -> u64 {
+    const MAGIC: f32 = 12_582_912.0;
+    let field = |x: f32| {
+        let nearest = (x + MAGIC) - MAGIC;
+        let floor = if nearest > x { nearest - 1.0 } else { nearest };
+        u64::from((floor + (LIMIT as f32 + MAGIC)).to_bits() & 0x3F_FFFF)
+    };
+    field(x[0]) | field(x[1]) << 21 | field(x[2]) << 42
+}
+
 /// The coordinates of a packed key.
 #[cfg(test)]
- fn unpack(key: u64) -> [i32; 3] {
+fn unpack(key: u64) -> [i32; 3] {
     let field = |shift: u32| ((key >> shift) & 0x1F_FFFF) as i32 - LIMIT;
     [field(0), field(21), field(42)]
 }
@@ -138,6 +153,28 @@ mod tests {
         assert_eq!(pack([LIMIT, 0, 0]), None);
         assert_eq!(pack([0, -LIMIT - 1, 0]), None);
         assert_eq!(pack([0, 0, i32::MIN]), None);
+    }
+
+    /// `pack_floor` equals `pack` of the floored coordinates over a sweep of values (both
+    /// signs, integers, near the range's ends).
+    #[test]
+    fn pack_floor_is_pack_of_floor() {
+        let mut x = -1000.0f32;
+        while x < 1000.0 {
+            for v in [
+                x,
+                -x,
+                x + 0.5,
+                x.floor(),
+                (LIMIT - 2) as f32 + x.fract(),
+                -(LIMIT - 2) as f32 - x.fract().abs(),
+            ] {
+                let key = [v, -v, v * 0.37];
+                let floored = key.map(|c| c.floor() as i32);
+                assert_eq!(Some(pack_floor(key)), pack(floored), "{key:?}");
+            }
+            x += 0.173;
+        }
     }
 
     /// The table agrees with std's HashMap over a seeded stream of inserts and lookups that
