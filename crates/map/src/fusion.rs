@@ -156,6 +156,7 @@ pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], flo
 /// [`crate::Observation::probabilities`]): `p_j = counts_j / Σ counts`, uniform when all
 /// are zero. The same arithmetic as [`update_topk`] on [`crate::Observation::distribution`],
 /// without converting the C counts first.
+#[inline(always)]
 pub fn update_topk_counts(
     entries: &mut [TopKEntry],
     residual: &mut i16,
@@ -183,6 +184,7 @@ pub fn update_topk_counts(
 /// clamped at [`LOG_PROB_MIN`]; the same arithmetic as [`log_likelihood`] on
 /// [`crate::Observation::distribution`] followed by [`update_full`], in one pass over
 /// eight-wide lanes.
+#[inline(always)]
 pub fn update_full_counts(posterior: &mut [f32], counts: &[u8], floor: f32) {
     let c = counts.len();
     let total: u32 = counts.iter().map(|&v| u32::from(v)).sum();
@@ -238,7 +240,7 @@ pub fn update_full_counts(posterior: &mut [f32], counts: &[u8], floor: f32) {
 
 /// `Σ values`, in eight interleaved partial sums (vectorised; the result differs from a
 /// left-to-right sum by rounding only).
-#[inline]
+#[inline(always)]
 pub(crate) fn lane_sum(values: &[f32]) -> f32 {
     let mut lanes = [0.0f32; 8];
     let mut chunks = values.chunks_exact(8);
@@ -255,7 +257,7 @@ pub(crate) fn lane_sum(values: &[f32]) -> f32 {
 
 /// Small k on candidate arrays sized for it (the common TopK(4) works on 8 candidates, not
 /// 128).
-#[inline]
+#[inline(always)]
 fn topk_dispatch<V: Copy + PartialOrd + Into<f32>>(
     entries: &mut [TopKEntry],
     residual: &mut i16,

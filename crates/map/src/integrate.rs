@@ -161,63 +161,106 @@ fn words_below(mask: &[u64; 8]) -> [u32; 8] {
 }
 
 /// Grows `block` to hold the voxels of `mask` (a superset of its own): old voxels keep their
-/// state, new ones start unobserved (uniform labels). One pass, vectors at exact capacity.
+/// state, new ones start unobserved (uniform labels).
+///
+/// In place: each vector grows at exact capacity, then slots move up to their new ranks from
+/// the top down, stopping at the lowest new voxel (slots below it do not move).
 fn grow_block(block: &mut Block, mask: [u64; 8], classes: usize, storage: LabelStorage) {
-    let voxels: usize = mask.iter().map(|m| m.count_ones() as usize).sum();
-    let mut geometry = Vec::with_capacity(voxels);
-    let mut full = Vec::new();
-    let mut topk = Vec::new();
-    let mut residual = Vec::new();
-    let uniform_full = -(classes as f32).ln();
+    let old_len = block.geometry.len();
+    let new_len: usize = mask.iter().map(|m| m.count_ones() as usize).sum();
+    let added = new_len - old_len;
     let mut uniform_topk = [TopKEntry::default(); fusion::MAX_TOPK];
     let mut uniform_residual = 0;
+    block.geometry.reserve_exact(added);
+    block.geometry.resize(new_len, VoxelGeometry::default());
     match storage {
-        LabelStorage::Full => full.reserve_exact(voxels * classes),
+        LabelStorage::Full => {
+            block.full.reserve_exact(added * classes);
+            block.full.resize(new_len * classes, 0.0);
+        }
         LabelStorage::TopK(k) => {
-            topk.reserve_exact(voxels * k);
-            residual.reserve_exact(voxels);
+            block.topk.reserve_exact(added * k);
+            block.topk.resize(new_len * k, TopKEntry::default());
+            block.residual.reserve_exact(added);
+            block.residual.resize(new_len, 0);
             uniform_residual = fusion::uniform_topk(k, classes, &mut uniform_topk[..k]);
         }
     }
-    let mut old = 0;
-    for (word, &bits) in mask.iter().enumerate() {
-        let mut rest = bits;
+    let uniform_full = -(classes as f32).ln();
+    // Walk the new mask's voxels from the top: `old` counts the old voxels not yet moved.
+    let mut old = old_len;
+    let mut slot = new_len;
+    'words: for word in (0..8).rev() {
+        let mut rest = mask[word];
         while rest != 0 {
-            let bit = rest.trailing_zeros();
-            rest &= rest - 1;
+            if old == slot {
+                // Every voxel below is old and already in place.
+                break 'words;
+            }
+            let bit = 63 - rest.leading_zeros();
+            rest &= !(1u64 << bit);
+            slot -= 1;
             if block.mask[word] >> bit & 1 == 1 {
-                geometry.push(block.geometry[old]);
+                old -= 1;
+                block.geometry[slot] = block.geometry[old];
                 match storage {
-                    LabelStorage::Full => {
-                        full.extend_from_slice(&block.full[old * classes..(old + 1) * classes]);
-                    }
+                    LabelStorage::Full => block
+                        .full
+                        .copy_within(old * classes..(old + 1) * classes, slot * classes),
                     LabelStorage::TopK(k) => {
-                        topk.extend_from_slice(&block.topk[old * k..(old + 1) * k]);
-                        residual.push(block.residual[old]);
+                        block.topk.copy_within(old * k..(old + 1) * k, slot * k);
+                        block.residual[slot] = block.residual[old];
                     }
                 }
-                old += 1;
             } else {
-                geometry.push(VoxelGeometry::default());
+                block.geometry[slot] = VoxelGeometry::default();
                 match storage {
-                    LabelStorage::Full => full.extend(std::iter::repeat_n(uniform_full, classes)),
+                    LabelStorage::Full => {
+                        block.full[slot * classes..(slot + 1) * classes].fill(uniform_full)
+                    }
                     LabelStorage::TopK(k) => {
-                        topk.extend_from_slice(&uniform_topk[..k]);
-                        residual.push(uniform_residual);
+                        block.topk[slot * k..(slot + 1) * k].copy_from_slice(&uniform_topk[..k]);
+                        block.residual[slot] = uniform_residual;
                     }
                 }
             }
         }
     }
     block.mask = mask;
-    block.geometry = geometry;
-    block.full = full;
-    block.topk = topk;
-    block.residual = residual;
 }
 
-/// Fuses a block's cells, sorted by (voxel, cell); returns the voxels created.
+/// Fuses a block's cells, sorted by (voxel, cell); returns the voxels created. On the widest
+/// vector instructions this CPU has ([`crate::simd`]: the same arithmetic on every path).
 fn fuse_block(
+    block: &mut Block,
+    cells: &[Placed],
+    obs: &Observation,
+    config: &MapConfig,
+    classes: usize,
+) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::has_avx2() {
+        #[allow(unsafe_code)]
+        // SAFETY: `has_avx2` checked at run time that the CPU has AVX2.
+        return unsafe { fuse_block_avx2(block, cells, obs, config, classes) };
+    }
+    fuse_block_portable(block, cells, obs, config, classes)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn fuse_block_avx2(
+    block: &mut Block,
+    cells: &[Placed],
+    obs: &Observation,
+    config: &MapConfig,
+    classes: usize,
+) -> usize {
+    fuse_block_portable(block, cells, obs, config, classes)
+}
+
+#[inline(always)]
+fn fuse_block_portable(
     block: &mut Block,
     cells: &[Placed],
     obs: &Observation,

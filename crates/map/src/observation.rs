@@ -146,6 +146,149 @@ struct Band {
     sums: Vec<f32>,
 }
 
+/// What every band of one frame reads.
+struct Scan<'a> {
+    depth: &'a [f32],
+    rgb: &'a [[u8; 3]],
+    probs: &'a [f32],
+    ray_x: &'a [f32],
+    ray_y: &'a [f32],
+    width: usize,
+    height: usize,
+    stride: usize,
+    columns: usize,
+    classes: usize,
+    inv_cell: f32,
+    min_depth_m: f32,
+    max_depth_m: f32,
+    limit_m: f32,
+}
+
+/// The position, row and depth of a pixel too far for packed keys.
+type TooFar = (usize, usize, f32);
+
+impl Scan<'_> {
+    /// Aggregates band `band`, on the widest vector instructions this CPU has (the same
+    /// arithmetic on every path, so the result does not depend on the CPU).
+    fn band(&self, band: usize) -> std::result::Result<Band, TooFar> {
+        #[cfg(target_arch = "x86_64")]
+        if crate::simd::has_avx2() {
+            #[allow(unsafe_code)]
+            // SAFETY: `has_avx2` checked at run time that the CPU has AVX2.
+            return unsafe { self.band_avx2(band) };
+        }
+        self.band_portable(band)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn band_avx2(&self, band: usize) -> std::result::Result<Band, TooFar> {
+        self.band_portable(band)
+    }
+
+    #[inline(always)]
+    fn band_portable(&self, band: usize) -> std::result::Result<Band, TooFar> {
+        let Scan {
+            depth,
+            rgb,
+            probs,
+            ray_x,
+            ray_y,
+            width: wu,
+            height: hu,
+            stride,
+            columns,
+            classes,
+            inv_cell,
+            min_depth_m,
+            max_depth_m,
+            limit_m,
+        } = *self;
+        // Sized for about one cell per 6 pixels; the tables grow if a frame needs more.
+        let expected = (wu * BAND_ROWS / (6 * stride * stride)).max(16);
+        let mut index = KeyTable::with_capacity(expected);
+        let mut cells: Vec<Cell> = Vec::with_capacity(expected);
+        let mut sums: Vec<f32> = Vec::with_capacity(expected * classes);
+        // This row's and the previous row's packed keys (`INVALID`: no valid depth) and
+        // the previous row's cells, by column.
+        let mut keys = vec![INVALID; columns];
+        let mut above_keys = vec![INVALID; columns];
+        let mut above_slots = vec![0u32; columns];
+        let mut slots = vec![0u32; columns];
+        let first_row = (band * BAND_ROWS).div_ceil(stride) * stride;
+        for v in (first_row..((band + 1) * BAND_ROWS).min(hu)).step_by(stride) {
+            let row = &depth[v * wu..(v + 1) * wu];
+            // Keys of the row, without branches (a loop the compiler vectorises).
+            let mut farthest = 0.0f32;
+            for (column, key) in keys.iter_mut().enumerate() {
+                let u = column * stride;
+                let d = row[u];
+                let valid = is_valid_depth(d) && d >= min_depth_m && d <= max_depth_m;
+                let packed = table::pack_floor([
+                    ray_x[u] * d * inv_cell,
+                    ray_y[v] * d * inv_cell,
+                    d * inv_cell,
+                ]);
+                *key = if valid { packed } else { INVALID };
+                farthest = farthest.max(if valid { d } else { 0.0 });
+            }
+            if farthest > limit_m {
+                let u = (0..wu)
+                    .step_by(stride)
+                    .find(|&u| row[u] > limit_m && row[u] <= max_depth_m)
+                    .unwrap_or(0);
+                return Err((u, v, row[u]));
+            }
+            // Runs of equal keys: one lookup a run, skipped when the pixel above the
+            // run's start lies in the same cell.
+            let mut start = 0;
+            while start < columns {
+                let key = keys[start];
+                let mut end = start + 1;
+                while end < columns && keys[end] == key {
+                    end += 1;
+                }
+                if key != INVALID {
+                    let slot = if above_keys[start] == key {
+                        above_slots[start]
+                    } else {
+                        index.get_or_insert_with(key, || {
+                            cells.push(Cell {
+                                key,
+                                sum_point: [0.0; 3],
+                                sum_color: [0; 3],
+                                pixels: 0,
+                            });
+                            sums.resize(sums.len() + classes, 0.0);
+                            (cells.len() - 1) as u32
+                        })
+                    };
+                    slots[start..end].fill(slot);
+                    let s = slot as usize;
+                    let cell = &mut cells[s];
+                    let acc = &mut sums[s * classes..(s + 1) * classes];
+                    for column in start..end {
+                        let u = column * stride;
+                        let i = v * wu + u;
+                        let d = row[u];
+                        let p = [ray_x[u] * d, ray_y[v] * d, d];
+                        for k in 0..3 {
+                            cell.sum_point[k] += p[k];
+                            cell.sum_color[k] += u32::from(rgb[i][k]);
+                        }
+                        add_into(acc, &probs[i * classes..(i + 1) * classes]);
+                    }
+                    cell.pixels += (end - start) as u32;
+                }
+                start = end;
+            }
+            std::mem::swap(&mut keys, &mut above_keys);
+            std::mem::swap(&mut slots, &mut above_slots);
+        }
+        Ok(Band { cells, sums })
+    }
+}
+
 /// Aggregates a frame's valid pixels (depth in `[min_depth_m, max_depth_m]`, every `stride`-th
 /// pixel in each direction) into cells of `cell_m`.
 ///
@@ -192,92 +335,25 @@ pub fn observe(
     let reach = |rays: &[f32]| rays.iter().fold(1.0f32, |m, r| m.max(r.abs()));
     let limit_m = (table::LIMIT - 1) as f32 * cell_m / reach(&ray_x).max(reach(&ray_y));
 
-    let bands: Vec<std::result::Result<Band, (usize, usize, f32)>> = (0..hu.div_ceil(BAND_ROWS))
+    let scan = Scan {
+        depth,
+        rgb,
+        probs,
+        ray_x: &ray_x,
+        ray_y: &ray_y,
+        width: wu,
+        height: hu,
+        stride,
+        columns,
+        classes,
+        inv_cell,
+        min_depth_m,
+        max_depth_m,
+        limit_m,
+    };
+    let bands: Vec<std::result::Result<Band, TooFar>> = (0..hu.div_ceil(BAND_ROWS))
         .into_par_iter()
-        .map(|band| {
-            // Sized for about one cell per 6 pixels; the tables grow if a frame needs more.
-            let expected = (wu * BAND_ROWS / (6 * stride * stride)).max(16);
-            let mut index = KeyTable::with_capacity(expected);
-            let mut cells: Vec<Cell> = Vec::with_capacity(expected);
-            let mut sums: Vec<f32> = Vec::with_capacity(expected * classes);
-            // This row's and the previous row's packed keys (`INVALID`: no valid depth) and
-            // the previous row's cells, by column.
-            let mut keys = vec![INVALID; columns];
-            let mut above_keys = vec![INVALID; columns];
-            let mut above_slots = vec![0u32; columns];
-            let mut slots = vec![0u32; columns];
-            let first_row = (band * BAND_ROWS).div_ceil(stride) * stride;
-            for v in (first_row..((band + 1) * BAND_ROWS).min(hu)).step_by(stride) {
-                let row = &depth[v * wu..(v + 1) * wu];
-                // Keys of the row, without branches (a loop the compiler vectorises).
-                let mut farthest = 0.0f32;
-                for (column, key) in keys.iter_mut().enumerate() {
-                    let u = column * stride;
-                    let d = row[u];
-                    let valid = is_valid_depth(d) && d >= min_depth_m && d <= max_depth_m;
-                    let packed = table::pack_floor([
-                        ray_x[u] * d * inv_cell,
-                        ray_y[v] * d * inv_cell,
-                        d * inv_cell,
-                    ]);
-                    *key = if valid { packed } else { INVALID };
-                    farthest = farthest.max(if valid { d } else { 0.0 });
-                }
-                if farthest > limit_m {
-                    let u = (0..wu)
-                        .step_by(stride)
-                        .find(|&u| row[u] > limit_m && row[u] <= max_depth_m)
-                        .unwrap_or(0);
-                    return Err((u, v, row[u]));
-                }
-                // Runs of equal keys: one lookup a run, skipped when the pixel above the
-                // run's start lies in the same cell.
-                let mut start = 0;
-                while start < columns {
-                    let key = keys[start];
-                    let mut end = start + 1;
-                    while end < columns && keys[end] == key {
-                        end += 1;
-                    }
-                    if key != INVALID {
-                        let slot = if above_keys[start] == key {
-                            above_slots[start]
-                        } else {
-                            index.get_or_insert_with(key, || {
-                                cells.push(Cell {
-                                    key,
-                                    sum_point: [0.0; 3],
-                                    sum_color: [0; 3],
-                                    pixels: 0,
-                                });
-                                sums.resize(sums.len() + classes, 0.0);
-                                (cells.len() - 1) as u32
-                            })
-                        };
-                        slots[start..end].fill(slot);
-                        let s = slot as usize;
-                        let cell = &mut cells[s];
-                        let acc = &mut sums[s * classes..(s + 1) * classes];
-                        for column in start..end {
-                            let u = column * stride;
-                            let i = v * wu + u;
-                            let d = row[u];
-                            let p = [ray_x[u] * d, ray_y[v] * d, d];
-                            for k in 0..3 {
-                                cell.sum_point[k] += p[k];
-                                cell.sum_color[k] += u32::from(rgb[i][k]);
-                            }
-                            add_into(acc, &probs[i * classes..(i + 1) * classes]);
-                        }
-                        cell.pixels += (end - start) as u32;
-                    }
-                    start = end;
-                }
-                std::mem::swap(&mut keys, &mut above_keys);
-                std::mem::swap(&mut slots, &mut above_slots);
-            }
-            Ok(Band { cells, sums })
-        })
+        .map(|band| scan.band(band))
         .collect();
     let mut bands = bands
         .into_iter()
@@ -362,6 +438,31 @@ pub fn observe(
 #[cfg(test)]
 mod grid_tests {
     use super::*;
+
+    /// Cells too small for the depth (more than 2²⁰ cells from the optical axis) are refused
+    /// with an error naming the pixel and the remedy, not folded onto other cells.
+    #[test]
+    fn cells_too_small_for_the_depth_are_refused() {
+        use pvmap_core::{CameraPreset, DepthImage, RgbImage};
+        let camera = CameraPreset::PrimeSense.camera().scaled_to(64, 48).unwrap();
+        let frame = RgbdFrame::new(
+            0.0,
+            RgbImage::filled(64, 48, [0; 3]),
+            DepthImage::filled(64, 48, 1.5),
+        )
+        .unwrap();
+        let probabilities = ProbabilityImage::uniform(64, 48, 3).unwrap();
+        let err = observe(&frame, &camera, &probabilities, 1e-6, 0.1, 4.0, 1).unwrap_err();
+        let message = err.to_string();
+        assert!(message.contains("pixel (0, 0) at depth 1.5 m"), "{message}");
+        assert!(
+            message.contains("lower max_depth_m or use larger voxels"),
+            "{message}"
+        );
+        // The same frame at 1 mm cells is fine: 1.5 m is far inside the 1000 m reach.
+        let obs = observe(&frame, &camera, &probabilities, 1e-3, 0.1, 4.0, 1).unwrap();
+        assert!(!obs.is_empty());
+    }
 
     /// `round_u8` equals `(x + 0.5) as u8` (round half up, saturating) on a fine sweep over
     /// and beyond `[0, 255]`, ties included.

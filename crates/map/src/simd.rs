@@ -1,0 +1,113 @@
+//! The run-time choice of vector instructions for the map's hot loops.
+//!
+//! The aggregation of a band of rows ([`crate::observe`]) and the fusion of a block are
+//! compiled twice on x86-64: for the baseline (SSE2) and with AVX2 enabled, and chosen at run
+//! time. Both paths perform the same IEEE operations in the same order (Rust never contracts
+//! `a · b + c` into a fused multiply-add, and no FMA is enabled), so maps are bit-identical
+//! across CPUs; the test below checks it. AVX2 makes the Full update about a fifth faster.
+
+#[cfg(test)]
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Tests set this to run the portable path (the paths agree, so other tests are unaffected).
+#[cfg(test)]
+static PORTABLE_ONLY: AtomicBool = AtomicBool::new(false);
+
+/// Whether this CPU has AVX2 (cached by the standard library after the first call).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+pub(crate) fn has_avx2() -> bool {
+    #[cfg(test)]
+    if PORTABLE_ONLY.load(Ordering::Relaxed) {
+        return false;
+    }
+    std::arch::is_x86_feature_detected!("avx2")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{observe, KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap};
+    use pvmap_semantics::ProbabilityImage;
+    use pvmap_sim::{look_pose, render_with_sensor, ScenePreset, SynthConfig};
+
+    /// The portable and the AVX2 paths give bit-identical observations and maps (Full and
+    /// TopK(4), two overlapping frames of the synthetic living room with seeded random
+    /// probabilities).
+    #[test]
+    fn vector_paths_agree() {
+        let config = SynthConfig::default();
+        let scene = ScenePreset::LivingRoom.build(3);
+        let poses = [
+            look_pose(nalgebra::Vector3::new(2.5, 2.0, 1.4), 2.6, -0.2),
+            look_pose(nalgebra::Vector3::new(2.3, 2.1, 1.4), 2.5, -0.25),
+        ];
+        let classes = 38;
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let frames: Vec<_> = poses
+            .iter()
+            .enumerate()
+            .map(|(i, pose)| {
+                let (_, frame) = render_with_sensor(&config, &scene, pose, pose, i);
+                let n = (frame.width() * frame.height()) as usize;
+                let mut probs = Vec::with_capacity(n * classes);
+                for _ in 0..n {
+                    let row: Vec<f32> = (0..classes)
+                        .map(|_| {
+                            state ^= state << 13;
+                            state ^= state >> 7;
+                            state ^= state << 17;
+                            ((state >> 40) as f32 / (1u64 << 24) as f32).powi(6)
+                        })
+                        .collect();
+                    let total: f32 = row.iter().sum();
+                    probs.extend(row.iter().map(|p| p / total));
+                }
+                let probabilities =
+                    ProbabilityImage::new(frame.width(), frame.height(), classes, probs).unwrap();
+                (frame, probabilities)
+            })
+            .collect();
+        let run = |portable: bool, storage: LabelStorage| {
+            PORTABLE_ONLY.store(portable, Ordering::Relaxed);
+            let mut map = SemanticVoxelMap::new(
+                MapConfig {
+                    storage,
+                    pixel_stride: 1,
+                    ..MapConfig::default()
+                },
+                classes,
+            )
+            .unwrap();
+            let mut observations = Vec::new();
+            for (i, ((frame, probabilities), pose)) in frames.iter().zip(&poses).enumerate() {
+                observations.push(
+                    observe(frame, &config.camera, probabilities, 0.02, 0.1, 4.0, 1).unwrap(),
+                );
+                map.integrate(
+                    KeyframeId(i as u64),
+                    pose,
+                    frame,
+                    &config.camera,
+                    probabilities,
+                )
+                .unwrap();
+            }
+            PORTABLE_ONLY.store(false, Ordering::Relaxed);
+            (observations, map)
+        };
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            eprintln!("this CPU has no AVX2: only the portable path runs");
+        }
+        for storage in [LabelStorage::Full, LabelStorage::TopK(4)] {
+            let (obs_portable, map_portable) = run(true, storage);
+            let (obs_vector, map_vector) = run(false, storage);
+            assert!(map_portable.voxel_count() > 10_000);
+            assert!(
+                obs_portable == obs_vector,
+                "{storage:?}: observations differ"
+            );
+            assert!(map_portable == map_vector, "{storage:?}: maps differ");
+        }
+    }
+}
