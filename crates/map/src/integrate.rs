@@ -22,8 +22,21 @@ use crate::fusion::{self, TopKEntry};
 use crate::map::{split_key, Block, IntegrationStats, LabelStorage, MapConfig, VoxelGeometry};
 use crate::observation::{floor_i32, Observation};
 
+/// Buffers of [`fuse_into`] kept between frames (a map keeps one), so that a frame reuses
+/// memory already mapped.
+#[derive(Debug, Default)]
+pub(crate) struct FuseScratch {
+    placed: Vec<([i32; 3], Placed)>,
+    group_of: HashMap<[i32; 3], u32>,
+    keys: Vec<[i32; 3]>,
+    counts: Vec<u32>,
+    groups: Vec<u32>,
+    starts: Vec<usize>,
+    sorted: Vec<Placed>,
+}
+
 /// A cell placed in the world.
-#[derive(Clone, Copy)]
+#[derive(Debug, Clone, Copy, Default)]
 struct Placed {
     /// Voxel within the block (`0..512`) in the high half, cell index in the low half: the
     /// order in which a block's cells are fused.
@@ -44,6 +57,7 @@ impl Placed {
 
 /// Fuses an observation at a pose into a block table.
 pub(crate) fn fuse_into(
+    scratch: &mut FuseScratch,
     blocks: &mut HashMap<[i32; 3], Block>,
     config: &MapConfig,
     classes: usize,
@@ -52,37 +66,42 @@ pub(crate) fn fuse_into(
 ) -> IntegrationStats {
     let inv_voxel = 1.0 / config.voxel_size_m;
     let pose = world_from_camera.cast::<f32>();
+    let FuseScratch {
+        placed,
+        group_of,
+        keys,
+        counts,
+        groups,
+        starts,
+        sorted,
+    } = scratch;
     // 1. Place every cell.
-    let placed: Vec<([i32; 3], Placed)> = obs
-        .points_in_camera
-        .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
-            let w = pose * Point3::new(p[0], p[1], p[2]);
-            let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
-            // ⌊·⌋ without a libm call (exact for the ±2³¹ voxels an i32 holds).
-            let voxel = scaled.map(|x| i64::from(floor_i32(x)));
-            let offset = std::array::from_fn(|k| {
-                ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
-            });
-            let (block, local) = split_key(voxel);
-            (
-                block,
-                Placed {
-                    order: (local as u64) << 32 | i as u64,
-                    offset,
-                },
-            )
-        })
-        .collect();
+    placed.clear();
+    placed.par_extend(obs.points_in_camera.par_iter().enumerate().map(|(i, p)| {
+        let w = pose * Point3::new(p[0], p[1], p[2]);
+        let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
+        // ⌊·⌋ without a libm call (exact for the ±2³¹ voxels an i32 holds).
+        let voxel = scaled.map(|x| i64::from(floor_i32(x)));
+        let offset = std::array::from_fn(|k| {
+            ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
+        });
+        let (block, local) = split_key(voxel);
+        (
+            block,
+            Placed {
+                order: (local as u64) << 32 | i as u64,
+                offset,
+            },
+        )
+    }));
     // 2. Group by block: consecutive cells mostly share one, so the table is asked once a
     // run.
-    let mut group_of: HashMap<[i32; 3], u32> = HashMap::default();
-    let mut keys: Vec<[i32; 3]> = Vec::new();
-    let mut counts: Vec<u32> = Vec::new();
-    let mut groups: Vec<u32> = Vec::with_capacity(placed.len());
+    group_of.clear();
+    keys.clear();
+    counts.clear();
+    groups.clear();
     let mut last: Option<([i32; 3], u32)> = None;
-    for (block, _) in &placed {
+    for (block, _) in placed.iter() {
         let g = match last {
             Some((key, g)) if key == *block => g,
             _ => {
@@ -98,28 +117,23 @@ pub(crate) fn fuse_into(
         counts[g as usize] += 1;
         groups.push(g);
     }
-    let mut starts: Vec<usize> = Vec::with_capacity(counts.len() + 1);
+    starts.clear();
     let mut next = 0;
-    for &c in &counts {
+    for &c in counts.iter() {
         starts.push(next);
         next += c as usize;
     }
     starts.push(next);
     let mut fill = starts.clone();
-    let mut sorted: Vec<Placed> = vec![
-        Placed {
-            order: 0,
-            offset: [0; 3]
-        };
-        placed.len()
-    ];
-    for ((_, p), &g) in placed.iter().zip(&groups) {
+    sorted.clear();
+    sorted.resize(placed.len(), Placed::default());
+    for ((_, p), &g) in placed.iter().zip(groups.iter()) {
         sorted[fill[g as usize]] = *p;
         fill[g as usize] += 1;
     }
     // 3. Each group on its own block.
     let mut work: Vec<(Block, &mut [Placed])> = Vec::with_capacity(keys.len());
-    let mut rest: &mut [Placed] = &mut sorted;
+    let mut rest: &mut [Placed] = sorted;
     for (g, key) in keys.iter().enumerate() {
         let (group, tail) = rest.split_at_mut(starts[g + 1] - starts[g]);
         rest = tail;
@@ -132,8 +146,8 @@ pub(crate) fn fuse_into(
             fuse_block(block, cells, obs, config, classes)
         })
         .sum();
-    for (key, (block, _)) in keys.into_iter().zip(work) {
-        blocks.insert(key, block);
+    for (key, (block, _)) in keys.iter().zip(work) {
+        blocks.insert(*key, block);
     }
     IntegrationStats {
         cells: obs.len(),

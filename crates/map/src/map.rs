@@ -36,8 +36,8 @@ use rayon::prelude::*;
 
 use crate::error::{MapError, Result};
 use crate::fusion::{self, TopKEntry};
-use crate::integrate::fuse_into;
-use crate::observation::{observe, Observation};
+use crate::integrate::{fuse_into, FuseScratch};
+use crate::observation::{observe_with, Observation, ObserveScratch};
 
 /// Voxels per block edge.
 pub const BLOCK_EDGE: i32 = 8;
@@ -195,6 +195,29 @@ pub struct SemanticVoxelMap {
     pub(crate) frozen: HashMap<[i32; 3], Block>,
     /// Keyframes frozen (their observations dropped).
     pub(crate) frozen_ids: std::collections::BTreeSet<KeyframeId>,
+    /// Buffers reused from frame to frame (not part of the map's value).
+    scratch: Scratch,
+}
+
+/// The per-frame buffers of integration, kept so that a frame reuses memory already mapped
+/// rather than faulting in ~15 MB of fresh pages. Not part of a map's value: a clone starts
+/// empty, and any two compare equal.
+#[derive(Debug, Default)]
+struct Scratch {
+    observe: ObserveScratch,
+    fuse: FuseScratch,
+}
+
+impl Clone for Scratch {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl PartialEq for Scratch {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
 }
 
 /// Heap bytes of a block table: entries at its capacity plus each block's payload.
@@ -279,6 +302,7 @@ impl SemanticVoxelMap {
             keyframes: BTreeMap::new(),
             frozen: HashMap::default(),
             frozen_ids: std::collections::BTreeSet::new(),
+            scratch: Scratch::default(),
         })
     }
 
@@ -361,7 +385,8 @@ impl SemanticVoxelMap {
                 self.classes
             )));
         }
-        let obs = observe(
+        let obs = observe_with(
+            &mut self.scratch.observe,
             frame,
             camera,
             probabilities,
@@ -396,7 +421,14 @@ impl SemanticVoxelMap {
             let Some((id, (pose, obs))) = self.keyframes.pop_first() else {
                 break;
             };
-            fuse_into(&mut self.frozen, &self.config, self.classes, &obs, &pose);
+            fuse_into(
+                &mut self.scratch.fuse,
+                &mut self.frozen,
+                &self.config,
+                self.classes,
+                &obs,
+                &pose,
+            );
             self.frozen_ids.insert(id);
         }
     }
@@ -454,6 +486,7 @@ impl SemanticVoxelMap {
     /// Fuses an observation at a pose.
     fn fuse(&mut self, obs: &Observation, world_from_camera: &Se3) -> IntegrationStats {
         fuse_into(
+            &mut self.scratch.fuse,
             &mut self.blocks,
             &self.config,
             self.classes,

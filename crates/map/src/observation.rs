@@ -86,7 +86,7 @@ impl Observation {
 const INVALID: u64 = u64::MAX;
 
 /// Accumulator of one cell within a band; its class sums are `sums[index × C ..]`.
-#[derive(Clone, Copy)]
+#[derive(Debug, Clone, Copy)]
 struct Cell {
     /// The packed cell coordinates ([`table::pack`]).
     key: u64,
@@ -140,10 +140,45 @@ fn round_u8(x: f32) -> u8 {
     ((floor.min(255.0) + MAGIC).to_bits() & 0xFF) as u8
 }
 
-/// One band's cells, in order of first sight, with their class sums.
+/// One band's cells, in order of first sight, with their class sums, and the buffers that
+/// found them. Kept in an [`ObserveScratch`] between frames, so that a frame reuses memory
+/// already mapped rather than faulting in ~10 MB of fresh pages.
+#[derive(Debug, Default)]
 struct Band {
     cells: Vec<Cell>,
     sums: Vec<f32>,
+    index: KeyTable,
+    /// This row's and the previous row's packed keys (`INVALID`: no valid depth) and the
+    /// cells of this row and the previous one, by column.
+    keys: Vec<u64>,
+    above_keys: Vec<u64>,
+    slots: Vec<u32>,
+    above_slots: Vec<u32>,
+}
+
+impl Band {
+    /// Empties the band for a frame of `columns` columns and about `expected` cells.
+    fn reset(&mut self, columns: usize, expected: usize) {
+        self.cells.clear();
+        self.sums.clear();
+        self.index.reset(expected);
+        for row in [&mut self.keys, &mut self.above_keys] {
+            row.clear();
+            row.resize(columns, INVALID);
+        }
+        for row in [&mut self.slots, &mut self.above_slots] {
+            row.clear();
+            row.resize(columns, 0);
+        }
+    }
+}
+
+/// Buffers of [`observe`] kept between frames (a map keeps one).
+#[derive(Debug, Default)]
+pub(crate) struct ObserveScratch {
+    bands: Vec<Band>,
+    index: KeyTable,
+    order: Vec<(u32, u32)>,
 }
 
 /// What every band of one frame reads.
@@ -170,24 +205,24 @@ type TooFar = (usize, usize, f32);
 impl Scan<'_> {
     /// Aggregates band `band`, on the widest vector instructions this CPU has (the same
     /// arithmetic on every path, so the result does not depend on the CPU).
-    fn band(&self, band: usize) -> std::result::Result<Band, TooFar> {
+    fn band(&self, band: usize, buffers: &mut Band) -> std::result::Result<(), TooFar> {
         #[cfg(target_arch = "x86_64")]
         if crate::simd::has_avx2() {
             #[allow(unsafe_code)]
             // SAFETY: `has_avx2` checked at run time that the CPU has AVX2.
-            return unsafe { self.band_avx2(band) };
+            return unsafe { self.band_avx2(band, buffers) };
         }
-        self.band_portable(band)
+        self.band_portable(band, buffers)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn band_avx2(&self, band: usize) -> std::result::Result<Band, TooFar> {
-        self.band_portable(band)
+    fn band_avx2(&self, band: usize, buffers: &mut Band) -> std::result::Result<(), TooFar> {
+        self.band_portable(band, buffers)
     }
 
     #[inline(always)]
-    fn band_portable(&self, band: usize) -> std::result::Result<Band, TooFar> {
+    fn band_portable(&self, band: usize, buffers: &mut Band) -> std::result::Result<(), TooFar> {
         let Scan {
             depth,
             rgb,
@@ -206,15 +241,16 @@ impl Scan<'_> {
         } = *self;
         // Sized for about one cell per 6 pixels; the tables grow if a frame needs more.
         let expected = (wu * BAND_ROWS / (6 * stride * stride)).max(16);
-        let mut index = KeyTable::with_capacity(expected);
-        let mut cells: Vec<Cell> = Vec::with_capacity(expected);
-        let mut sums: Vec<f32> = Vec::with_capacity(expected * classes);
-        // This row's and the previous row's packed keys (`INVALID`: no valid depth) and
-        // the previous row's cells, by column.
-        let mut keys = vec![INVALID; columns];
-        let mut above_keys = vec![INVALID; columns];
-        let mut above_slots = vec![0u32; columns];
-        let mut slots = vec![0u32; columns];
+        buffers.reset(columns, expected);
+        let Band {
+            cells,
+            sums,
+            index,
+            keys,
+            above_keys,
+            slots,
+            above_slots,
+        } = buffers;
         let first_row = (band * BAND_ROWS).div_ceil(stride) * stride;
         for v in (first_row..((band + 1) * BAND_ROWS).min(hu)).step_by(stride) {
             let row = &depth[v * wu..(v + 1) * wu];
@@ -282,10 +318,10 @@ impl Scan<'_> {
                 }
                 start = end;
             }
-            std::mem::swap(&mut keys, &mut above_keys);
-            std::mem::swap(&mut slots, &mut above_slots);
+            std::mem::swap(keys, above_keys);
+            std::mem::swap(slots, above_slots);
         }
-        Ok(Band { cells, sums })
+        Ok(())
     }
 }
 
@@ -298,6 +334,30 @@ impl Scan<'_> {
 /// it lies in the same cell (about one pixel in ten at indoor depths).
 #[allow(clippy::too_many_arguments)]
 pub fn observe(
+    frame: &RgbdFrame,
+    camera: &PinholeCamera,
+    probabilities: &ProbabilityImage,
+    cell_m: f32,
+    min_depth_m: f32,
+    max_depth_m: f32,
+    stride: usize,
+) -> Result<Observation> {
+    observe_with(
+        &mut ObserveScratch::default(),
+        frame,
+        camera,
+        probabilities,
+        cell_m,
+        min_depth_m,
+        max_depth_m,
+        stride,
+    )
+}
+
+/// [`observe`] on buffers kept from earlier frames.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn observe_with(
+    scratch: &mut ObserveScratch,
     frame: &RgbdFrame,
     camera: &PinholeCamera,
     probabilities: &ProbabilityImage,
@@ -351,25 +411,31 @@ pub fn observe(
         max_depth_m,
         limit_m,
     };
-    let bands: Vec<std::result::Result<Band, TooFar>> = (0..hu.div_ceil(BAND_ROWS))
-        .into_par_iter()
-        .map(|band| scan.band(band))
+    let band_count = hu.div_ceil(BAND_ROWS);
+    let ObserveScratch {
+        bands,
+        index,
+        order,
+    } = scratch;
+    bands.resize_with(band_count, Band::default);
+    let bands = &mut bands[..band_count];
+    let scanned: Vec<std::result::Result<(), TooFar>> = bands
+        .par_iter_mut()
+        .enumerate()
+        .map(|(band, buffers)| scan.band(band, buffers))
         .collect();
-    let mut bands = bands
-        .into_iter()
-        .collect::<std::result::Result<Vec<Band>, _>>()
-        .map_err(|(u, v, d)| {
-            MapError::Config(format!(
-                "pixel ({u}, {v}) at depth {d} m lies beyond the {limit_m:.0} m that cells of \
-                 {cell_m} m can address; lower max_depth_m or use larger voxels"
-            ))
-        })?;
+    if let Some(Err((u, v, d))) = scanned.into_iter().find(|r| r.is_err()) {
+        return Err(MapError::Config(format!(
+            "pixel ({u}, {v}) at depth {d} m lies beyond the {limit_m:.0} m that cells of \
+             {cell_m} m can address; lower max_depth_m or use larger voxels"
+        )));
+    }
 
     // Merge bands: a cell may straddle two bands. Duplicates are added into their first
     // occurrence (in band order, for determinism).
     let total: usize = bands.iter().map(|b| b.cells.len()).sum();
-    let mut index = KeyTable::with_capacity(total);
-    let mut order: Vec<(u32, u32)> = Vec::with_capacity(total);
+    index.reset(total);
+    order.clear();
     for b in 0..bands.len() {
         let (earlier, later) = bands.split_at_mut(b);
         let this = &later[0];

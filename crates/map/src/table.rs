@@ -56,6 +56,12 @@ pub(crate) struct KeyTable {
     shift: u32,
 }
 
+impl Default for KeyTable {
+    fn default() -> Self {
+        Self::with_capacity(0)
+    }
+}
+
 impl KeyTable {
     /// A table that holds `expected` keys without growing.
     pub(crate) fn with_capacity(expected: usize) -> Self {
@@ -65,6 +71,16 @@ impl KeyTable {
             values: vec![0; slots],
             len: 0,
             shift: 64 - slots.trailing_zeros(),
+        }
+    }
+
+    /// Empties the table, keeping its memory when it holds `expected` keys without growing.
+    pub(crate) fn reset(&mut self, expected: usize) {
+        if self.keys.len() < 2 * expected.max(8) {
+            *self = Self::with_capacity(expected);
+        } else {
+            self.keys.fill(EMPTY);
+            self.len = 0;
         }
     }
 
