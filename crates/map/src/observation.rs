@@ -329,9 +329,12 @@ impl Scan<'_> {
 /// pixel in each direction) into cells of `cell_m`.
 ///
 /// Cells are numbered in order of first sight in row-major scan order, so the result does
-/// not depend on the number of threads. Each band of rows aggregates on its own; a pixel's
-/// cell is looked up in a hash table only when neither its left neighbour nor the pixel above
-/// it lies in the same cell (about one pixel in ten at indoor depths).
+/// not depend on the number of threads. Each band of rows aggregates on its own: a row's keys
+/// are computed first, then each run of equal keys is looked up once (in a hash table only
+/// when the pixel above the run's start lies in another cell); bands are then merged.
+///
+/// Errors: the frame, camera and probabilities disagree in size, or a valid pixel lies more
+/// than 2²⁰ cells from the optical axis (packed keys hold no more; 21 km at 2 cm).
 #[allow(clippy::too_many_arguments)]
 pub fn observe(
     frame: &RgbdFrame,
