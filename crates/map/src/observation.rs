@@ -88,11 +88,14 @@ const INVALID: u64 = u64::MAX;
 /// Accumulator of one cell within a band; its class sums are `sums[index × C ..]`.
 #[derive(Debug, Clone, Copy)]
 struct Cell {
-    /// The packed cell coordinates ([`table::pack`]).
+    /// The packed cell coordinates ([`table::pack_floor`]).
     key: u64,
     sum_point: [f32; 3],
     sum_color: [u32; 3],
     pixels: u32,
+    /// The cell's cube projects inside its band's rows, so no other band can see it and the
+    /// merge need not look it up.
+    alone: bool,
 }
 
 /// `⌊x⌋` as an integer without a libm call.
@@ -197,6 +200,10 @@ struct Scan<'a> {
     min_depth_m: f32,
     max_depth_m: f32,
     limit_m: f32,
+    cell_m: f32,
+    /// Focal length and principal point's row, pixels.
+    fy: f32,
+    cy: f32,
 }
 
 /// The position, row and depth of a pixel too far for packed keys.
@@ -238,6 +245,9 @@ impl Scan<'_> {
             min_depth_m,
             max_depth_m,
             limit_m,
+            cell_m,
+            fy,
+            cy,
         } = *self;
         // Sized for about one cell per 6 pixels; the tables grow if a frame needs more.
         let expected = (wu * BAND_ROWS / (6 * stride * stride)).max(16);
@@ -276,7 +286,8 @@ impl Scan<'_> {
                 return Err((u, v, row[u]));
             }
             // Runs of equal keys: one lookup a run, skipped when the pixel above the
-            // run's start lies in the same cell.
+            // run's first or last pixel, or the pixel two to the left, lies in the same
+            // cell (a quarter fewer lookups).
             let mut start = 0;
             while start < columns {
                 let key = keys[start];
@@ -287,6 +298,11 @@ impl Scan<'_> {
                 if key != INVALID {
                     let slot = if above_keys[start] == key {
                         above_slots[start]
+                    } else if above_keys[end - 1] == key {
+                        above_slots[end - 1]
+                    } else if start >= 2 && keys[start - 2] == key {
+                        // A one-pixel flicker of the depth into the next cell and back.
+                        slots[start - 2]
                     } else {
                         index.get_or_insert_with(key, || {
                             cells.push(Cell {
@@ -294,6 +310,7 @@ impl Scan<'_> {
                                 sum_point: [0.0; 3],
                                 sum_color: [0; 3],
                                 pixels: 0,
+                                alone: false,
                             });
                             sums.resize(sums.len() + classes, 0.0);
                             (cells.len() - 1) as u32
@@ -320,6 +337,26 @@ impl Scan<'_> {
             }
             std::mem::swap(keys, above_keys);
             std::mem::swap(slots, above_slots);
+        }
+        // Which cells no other band can see: those whose cube projects strictly inside this
+        // band's rows (a pixel sees a cell only through the cell's projection; half a row of
+        // margin covers rounding).
+        let (top, bottom) = (
+            (band * BAND_ROWS) as f32 - 0.5,
+            (((band + 1) * BAND_ROWS).min(hu)) as f32 - 0.5,
+        );
+        for cell in cells.iter_mut() {
+            let [_, y, z] = table::unpack(cell.key);
+            let (y0, y1) = (y as f32 * cell_m, (y + 1) as f32 * cell_m);
+            let (z0, z1) = (z as f32 * cell_m, (z + 1) as f32 * cell_m);
+            if z0 <= 0.0 {
+                continue;
+            }
+            let row = |y: f32, z: f32| fy * y / z + cy;
+            let rows = [row(y0, z0), row(y0, z1), row(y1, z0), row(y1, z1)];
+            let first = rows.iter().fold(f32::INFINITY, |m, &r| m.min(r));
+            let last = rows.iter().fold(f32::NEG_INFINITY, |m, &r| m.max(r));
+            cell.alone = first >= top && last <= bottom;
         }
         Ok(())
     }
@@ -413,6 +450,9 @@ pub(crate) fn observe_with(
         min_depth_m,
         max_depth_m,
         limit_m,
+        cell_m,
+        fy: camera.fy as f32,
+        cy: camera.cy as f32,
     };
     let band_count = hu.div_ceil(BAND_ROWS);
     let ObserveScratch {
@@ -443,6 +483,10 @@ pub(crate) fn observe_with(
         let (earlier, later) = bands.split_at_mut(b);
         let this = &later[0];
         for (c, cell) in this.cells.iter().enumerate() {
+            if cell.alone {
+                order.push((b as u32, c as u32));
+                continue;
+            }
             let next = order.len() as u32;
             let first = index.get_or_insert_with(cell.key, || next);
             if first == next {
@@ -507,6 +551,112 @@ pub(crate) fn observe_with(
 #[cfg(test)]
 mod grid_tests {
     use super::*;
+
+    /// `observe` agrees with a plain aggregation (one hash map over every pixel in scan order)
+    /// on a floor seen from 0.15 m to 3.5 m with noisy depth, holes and random probabilities,
+    /// at strides 1 and 3: the same cells in the same order with the same pixels and colours,
+    /// points and distributions to rounding. Near the camera a 2 cm cell spans up to 70 rows,
+    /// so cells straddle several bands.
+    #[test]
+    fn observe_equals_a_plain_aggregation() {
+        use pvmap_core::{CameraPreset, DepthImage, RgbImage};
+        use std::collections::HashMap as StdMap;
+        let camera = CameraPreset::PrimeSense.camera();
+        let (w, h) = (camera.width, camera.height);
+        let (wu, hu) = (w as usize, h as usize);
+        let classes = 5;
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let mut depth = Vec::with_capacity(wu * hu);
+        let mut rgb = Vec::with_capacity(wu * hu);
+        let mut probs = Vec::with_capacity(wu * hu * classes);
+        for v in 0..hu {
+            for u in 0..wu {
+                let base =
+                    0.15 + 3.35 * (v as f32 / hu as f32).powi(2) + 0.2 * u as f32 / wu as f32;
+                let r = next();
+                depth.push(if r < 0.03 {
+                    0.0
+                } else {
+                    base * (1.0 + 0.01 * (next() - 0.5))
+                });
+                rgb.push([(u % 256) as u8, (v % 256) as u8, (r * 255.0) as u8]);
+                let row: Vec<f32> = (0..classes).map(|_| next() + 0.01).collect();
+                let total: f32 = row.iter().sum();
+                probs.extend(row.iter().map(|p| p / total));
+            }
+        }
+        let frame = RgbdFrame::new(
+            0.0,
+            RgbImage::from_vec(w, h, rgb.clone()).unwrap(),
+            DepthImage::from_vec(w, h, depth.clone()).unwrap(),
+        )
+        .unwrap();
+        let probabilities = ProbabilityImage::new(w, h, classes, probs.clone()).unwrap();
+        let (ray_x, ray_y) = camera.ray_tables();
+        for stride in [1, 3] {
+            let obs = observe(&frame, &camera, &probabilities, 0.02, 0.1, 4.0, stride).unwrap();
+            // The reference: f64 sums in one map, cells in order of first sight.
+            let mut index: StdMap<[i32; 3], usize> = StdMap::new();
+            // (Σ point, Σ colour, pixels, Σ probabilities) of each cell.
+            type Sums = ([f64; 3], [u32; 3], u32, Vec<f64>);
+            let mut cells: Vec<Sums> = Vec::new();
+            for v in (0..hu).step_by(stride) {
+                for u in (0..wu).step_by(stride) {
+                    let i = v * wu + u;
+                    let d = depth[i];
+                    if !(0.1..=4.0).contains(&d) {
+                        continue;
+                    }
+                    let p = [ray_x[u] * d, ray_y[v] * d, d];
+                    let key = p.map(|x| (x * (1.0f32 / 0.02)).floor() as i32);
+                    let c = *index.entry(key).or_insert_with(|| {
+                        cells.push(([0.0; 3], [0; 3], 0, vec![0.0; classes]));
+                        cells.len() - 1
+                    });
+                    let cell = &mut cells[c];
+                    for k in 0..3 {
+                        cell.0[k] += f64::from(p[k]);
+                        cell.1[k] += u32::from(rgb[i][k]);
+                    }
+                    cell.2 += 1;
+                    for (a, &q) in cell
+                        .3
+                        .iter_mut()
+                        .zip(&probs[i * classes..(i + 1) * classes])
+                    {
+                        *a += f64::from(q);
+                    }
+                }
+            }
+            assert_eq!(obs.len(), cells.len(), "stride {stride}");
+            assert!(cells.iter().any(|c| c.2 > 200), "some cells span many rows");
+            for (c, (sum_point, sum_color, pixels, sum_probs)) in cells.iter().enumerate() {
+                assert_eq!(obs.pixels[c], *pixels, "cell {c}");
+                let n = f64::from(*pixels);
+                for k in 0..3 {
+                    let mean = sum_point[k] / n;
+                    assert!(
+                        (f64::from(obs.points_in_camera[c][k]) - mean).abs() < 2e-4,
+                        "cell {c}"
+                    );
+                    let color = (f64::from(sum_color[k]) / n + 0.5) as u8;
+                    assert!(obs.colors[c][k].abs_diff(color) <= 1, "cell {c}");
+                }
+                let total: f64 = sum_probs.iter().sum();
+                for (j, q) in sum_probs.iter().enumerate() {
+                    let expected = q / total * 255.0;
+                    let got = f64::from(obs.probabilities[c * classes + j]);
+                    assert!((got - expected).abs() <= 0.5 + 1e-3, "cell {c} class {j}");
+                }
+            }
+        }
+    }
 
     /// Cells too small for the depth (more than 2²⁰ cells from the optical axis) are refused
     /// with an error naming the pixel and the remedy, not folded onto other cells.

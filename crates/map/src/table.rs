@@ -39,8 +39,8 @@ pub(crate) fn pack_floor(x: [f32; 3]) -> u64 {
 }
 
 /// The coordinates of a packed key.
-#[cfg(test)]
-fn unpack(key: u64) -> [i32; 3] {
+#[inline]
+pub(crate) fn unpack(key: u64) -> [i32; 3] {
     let field = |shift: u32| ((key >> shift) & 0x1F_FFFF) as i32 - LIMIT;
     [field(0), field(21), field(42)]
 }
