@@ -124,6 +124,12 @@ pub struct SolverConfig {
     pub initial_lambda: f64,
     /// Stop when every gradient component is below this (the cost is stationary).
     pub gradient_tolerance: f64,
+    /// Factorise on faer's global parallelism (rayon) instead of one thread (default
+    /// `false`). On 2 cores the one-thread factorisation was faster at every size measured
+    /// (synthetic spheres of 1 k to 50 k nodes: 2× to 1.1×; sphere2500 0.54 → 0.38 s), as
+    /// faer's parallel kernels pay more in scheduling than the small supernodes of a pose
+    /// graph return; machines with many cores may gain on large graphs.
+    pub parallel_factorisation: bool,
 }
 
 impl Default for SolverConfig {
@@ -133,6 +139,7 @@ impl Default for SolverConfig {
             relative_tolerance: 1e-9,
             initial_lambda: 1e-5,
             gradient_tolerance: 1e-10,
+            parallel_factorisation: false,
         }
     }
 }
@@ -282,7 +289,11 @@ impl PoseGraph {
             },
         )
         .map_err(|e| SlamError::Solver(format!("symbolic Cholesky: {e:?}")))?;
-        let par = faer::get_global_parallelism();
+        let par = if config.parallel_factorisation {
+            faer::get_global_parallelism()
+        } else {
+            faer::Par::Seq
+        };
         let mut l_values = vec![0.0f64; symbolic_llt.len_val()];
         let mut factor_mem = MemBuffer::new(
             symbolic_llt.factorize_numeric_llt_scratch::<f64>(par, Default::default()),

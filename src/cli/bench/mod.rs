@@ -119,6 +119,10 @@ pub struct PosegraphArgs {
     /// Start from the chordal initialisation instead of the file's poses.
     #[arg(long)]
     chordal: bool,
+    /// Factorise on all threads (faer's parallel kernels) instead of one
+    /// (`SolverConfig::parallel_factorisation`).
+    #[arg(long)]
+    parallel_factorisation: bool,
     /// With --synthetic N (one size): write that sphere graph (its initial estimate the
     /// chained noisy odometry) as a g2o file here instead of timing, e.g. to compare
     /// initialisations on graphs with large rotation noise (`bench/compare_posegraph.py --init`).

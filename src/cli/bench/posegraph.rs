@@ -56,6 +56,7 @@ pub(super) fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
     }
     let report = g.graph.optimize(&SolverConfig {
         max_iterations: args.max_iterations,
+        parallel_factorisation: args.parallel_factorisation,
         ..SolverConfig::default()
     })?;
     let solve_s = start.elapsed().as_secs_f64();
@@ -68,8 +69,11 @@ pub(super) fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
         read_s
     );
     println!(
-        "status {:?}, iterations {}, solve_s {:.3}",
-        report.status, report.iterations, solve_s
+        "status {:?}, iterations {}, solve_s {:.3} (factorisation on {})",
+        report.status,
+        report.iterations,
+        solve_s,
+        factorisation_threads(args)
     );
     println!(
         "g2o_chi2 {chi2_before:.6} -> {:.6} (sum e'We, e = [dt; q_vec])",
@@ -88,8 +92,9 @@ pub(super) fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
     use pvmap::slam::SolverConfig;
     println!(
         "synthetic sphere graphs, 50 nodes a ring, noise 0.05 m / 0.01 rad, LM from the chained \
-         odometry, {} threads",
-        rayon::current_num_threads()
+         odometry, {} threads, factorisation on {}",
+        rayon::current_num_threads(),
+        factorisation_threads(args)
     );
     println!(
         "| nodes | edges | iterations | setup s | per iteration ms | per iteration per node µs \
@@ -112,6 +117,7 @@ pub(super) fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
         let start = Instant::now();
         let report = g.optimize(&SolverConfig {
             max_iterations: args.max_iterations,
+            parallel_factorisation: args.parallel_factorisation,
             ..SolverConfig::default()
         })?;
         let total_s = start.elapsed().as_secs_f64();
@@ -130,4 +136,13 @@ pub(super) fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// How many threads the factorisation runs on, in words.
+fn factorisation_threads(args: &PosegraphArgs) -> String {
+    if args.parallel_factorisation {
+        format!("{} threads", rayon::current_num_threads())
+    } else {
+        "one thread".into()
+    }
 }
