@@ -120,6 +120,9 @@ pub struct SolverConfig {
     pub max_iterations: usize,
     /// Stop when an accepted step lowers the cost by less than this fraction.
     pub relative_tolerance: f64,
+    /// Or by less than this, absolutely (default 1e-5, GTSAM's `absoluteErrorTol`; a step that
+    /// small no longer moves g2o's χ² in its fourth decimal on sphere2500 or parking-garage).
+    pub absolute_tolerance: f64,
     /// Initial damping λ (relative to the Hessian's diagonal).
     pub initial_lambda: f64,
     /// Stop when every gradient component is below this (the cost is stationary).
@@ -137,6 +140,7 @@ impl Default for SolverConfig {
         Self {
             max_iterations: 100,
             relative_tolerance: 1e-9,
+            absolute_tolerance: 1e-5,
             initial_lambda: 1e-5,
             gradient_tolerance: 1e-10,
             parallel_factorisation: false,
@@ -439,12 +443,15 @@ impl PoseGraph {
                 let new_cost = self.cost();
                 if new_cost.is_finite() && new_cost < cost {
                     let decrease = (cost - new_cost) / cost.max(1e-300);
+                    let cost_before = cost;
                     cost = new_cost;
                     history.push(cost);
                     lambda = (lambda / 10.0).max(1e-12);
                     rejections = 0;
                     accepted = true;
-                    if decrease < config.relative_tolerance {
+                    if decrease < config.relative_tolerance
+                        || cost_before - new_cost < config.absolute_tolerance
+                    {
                         status = SolverStatus::Converged;
                     }
                     break;
