@@ -123,7 +123,9 @@ pub struct SolverConfig {
     /// Or by less than this, absolutely (default 1e-5, GTSAM's `absoluteErrorTol`; a step that
     /// small no longer moves g2o's χ² in its fourth decimal on sphere2500 or parking-garage).
     pub absolute_tolerance: f64,
-    /// Initial damping λ (relative to the Hessian's diagonal).
+    /// Initial damping λ, relative to the Hessian's diagonal (default 1e-9: near
+    /// Gauss–Newton, of the order of GTSAM's 1e-5 · I on these graphs; a rejected step
+    /// raises it fourfold).
     pub initial_lambda: f64,
     /// Stop when every gradient component is below this (the cost is stationary).
     pub gradient_tolerance: f64,
@@ -141,7 +143,7 @@ impl Default for SolverConfig {
             max_iterations: 100,
             relative_tolerance: 1e-9,
             absolute_tolerance: 1e-5,
-            initial_lambda: 1e-5,
+            initial_lambda: 1e-9,
             gradient_tolerance: 1e-10,
             parallel_factorisation: false,
         }
