@@ -342,15 +342,18 @@ impl PoseGraph {
         let mut iterations = 0;
         let mut rejections = 0;
         while iterations < config.max_iterations {
-            // Linearise every edge in parallel.
-            type Linearised = (
-                usize,
-                usize,
-                Matrix6<f64>,
-                Matrix6<f64>,
-                Vector6<f64>,
-                Matrix6<f64>,
-            );
+            // Linearise every edge in parallel, with its Hessian blocks and gradient terms
+            // (the 6×6 products are most of the assembly); the scatter into the Hessian's
+            // values stays sequential.
+            struct Linearised {
+                a: usize,
+                b: usize,
+                h_ii: Matrix6<f64>,
+                h_jj: Matrix6<f64>,
+                h_ij: Matrix6<f64>,
+                g_i: Vector6<f64>,
+                g_j: Vector6<f64>,
+            }
             let lin: Vec<Linearised> = self
                 .edges
                 .par_iter()
@@ -360,30 +363,37 @@ impl PoseGraph {
                     let jj = jr;
                     let ji = -jr * lie::adjoint(&(self.poses[e.to].inverse() * self.poses[e.from]));
                     let s = (r.transpose() * e.information * r)[0];
-                    let w = e.kernel.weight(s);
-                    (e.from, e.to, ji, jj, r, e.information * w)
+                    let omega = e.information * e.kernel.weight(s);
+                    let (ji_t_omega, jj_t_omega) = (ji.transpose() * omega, jj.transpose() * omega);
+                    Linearised {
+                        a: var[e.from],
+                        b: var[e.to],
+                        h_ii: ji_t_omega * ji,
+                        h_jj: jj_t_omega * jj,
+                        h_ij: ji_t_omega * jj,
+                        g_i: ji_t_omega * r,
+                        g_j: jj_t_omega * r,
+                    }
                 })
                 .collect();
             let mut values = vec![0.0; indices.len()];
             let mut gradient = vec![0.0; dim];
-            for (i, j, ji, jj, r, omega) in &lin {
-                let (a, b) = (var[*i], var[*j]);
-                let gi = ji.transpose() * omega * r;
-                let gj = jj.transpose() * omega * r;
+            for l in &lin {
+                let (a, b) = (l.a, l.b);
                 if a != usize::MAX {
-                    add_block(&mut values, a, a, &(ji.transpose() * omega * ji));
+                    add_block(&mut values, a, a, &l.h_ii);
                     for k in 0..6 {
-                        gradient[6 * a + k] += gi[k];
+                        gradient[6 * a + k] += l.g_i[k];
                     }
                 }
                 if b != usize::MAX {
-                    add_block(&mut values, b, b, &(jj.transpose() * omega * jj));
+                    add_block(&mut values, b, b, &l.h_jj);
                     for k in 0..6 {
-                        gradient[6 * b + k] += gj[k];
+                        gradient[6 * b + k] += l.g_j[k];
                     }
                 }
                 if a != usize::MAX && b != usize::MAX {
-                    add_block(&mut values, a, b, &(ji.transpose() * omega * jj));
+                    add_block(&mut values, a, b, &l.h_ij);
                 }
             }
             if gradient.iter().all(|g| g.abs() < config.gradient_tolerance) {
