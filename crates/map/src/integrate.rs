@@ -35,6 +35,18 @@ pub(crate) struct FuseScratch {
     sorted: Vec<Placed>,
 }
 
+impl FuseScratch {
+    /// Heap bytes held (the group table at its capacity, ~ 13 bytes an entry).
+    pub(crate) fn bytes(&self) -> usize {
+        self.placed.capacity() * std::mem::size_of::<([i32; 3], Placed)>()
+            + self.group_of.capacity() * 17
+            + self.keys.capacity() * 12
+            + (self.counts.capacity() + self.groups.capacity()) * 4
+            + self.starts.capacity() * 8
+            + self.sorted.capacity() * std::mem::size_of::<Placed>()
+    }
+}
+
 /// A cell placed in the world.
 #[derive(Debug, Clone, Copy, Default)]
 struct Placed {
@@ -323,4 +335,68 @@ fn fuse_block_portable(
         }
     }
     block.geometry.len() - before
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::{KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap};
+    use pvmap_core::{CameraPreset, DepthImage, RgbImage, RgbdFrame, Se3};
+    use pvmap_semantics::ProbabilityImage;
+
+    /// The buffers a map keeps between frames change no value: a map whose buffers were
+    /// released, or that was cloned (empty buffers) between frames, equals one that kept them;
+    /// `buffer_bytes` reports them and `release_buffers` frees them.
+    #[test]
+    fn kept_buffers_change_no_value() {
+        let camera = CameraPreset::PrimeSense
+            .camera()
+            .scaled_to(160, 120)
+            .unwrap();
+        let frames: Vec<(RgbdFrame, ProbabilityImage, Se3)> = (0..3)
+            .map(|k| {
+                let depth: Vec<f32> = (0..160 * 120)
+                    .map(|i| 1.0 + 0.004 * (i % 160) as f32 + 0.1 * k as f32)
+                    .collect();
+                let frame = RgbdFrame::new(
+                    k as f64,
+                    RgbImage::filled(160, 120, [10 * k as u8, 100, 200]),
+                    DepthImage::from_vec(160, 120, depth).unwrap(),
+                )
+                .unwrap();
+                let probs: Vec<f32> = (0..160 * 120 * 4)
+                    .map(|i| if i % 4 == k % 4 { 0.7 } else { 0.1 })
+                    .collect();
+                let probabilities = ProbabilityImage::new(160, 120, 4, probs).unwrap();
+                let pose = Se3::translation(0.03 * k as f64, 0.0, 0.0);
+                (frame, probabilities, pose)
+            })
+            .collect();
+        for storage in [LabelStorage::Full, LabelStorage::TopK(2)] {
+            let config = MapConfig {
+                storage,
+                ..MapConfig::default()
+            };
+            let integrate = |map: &mut SemanticVoxelMap, k: usize| {
+                let (frame, probabilities, pose) = &frames[k];
+                map.integrate(KeyframeId(k as u64), pose, frame, &camera, probabilities)
+                    .unwrap();
+            };
+            let mut kept = SemanticVoxelMap::new(config, 4).unwrap();
+            for k in 0..3 {
+                integrate(&mut kept, k);
+            }
+            assert!(kept.buffer_bytes() > 0);
+            let mut released = SemanticVoxelMap::new(config, 4).unwrap();
+            integrate(&mut released, 0);
+            released.release_buffers();
+            assert_eq!(released.buffer_bytes(), 0);
+            integrate(&mut released, 1);
+            let mut cloned = released.clone();
+            assert_eq!(cloned.buffer_bytes(), 0);
+            integrate(&mut cloned, 2);
+            assert!(kept.voxel_count() > 1000);
+            assert!(kept == cloned, "{storage:?}");
+            assert_eq!(kept.voxels(), cloned.voxels(), "{storage:?}");
+        }
+    }
 }

@@ -367,6 +367,21 @@ impl SemanticVoxelMap {
         self.keyframes.values().map(|(_, o)| o.memory_bytes()).sum()
     }
 
+    /// Bytes of the per-frame buffers the map keeps between integrations, so that a frame
+    /// does not fault in fresh pages (`pvmap bench map`: 34 MB at 640×480 with 38 classes;
+    /// the class sums, most of it, grow with the class count). Not counted by
+    /// [`SemanticVoxelMap::voxel_memory_bytes`]; [`SemanticVoxelMap::release_buffers`] frees
+    /// them.
+    pub fn buffer_bytes(&self) -> usize {
+        self.scratch.observe.bytes() + self.scratch.fuse.bytes()
+    }
+
+    /// Frees the per-frame buffers (the next integration allocates them again), e.g. when a
+    /// map is kept only for queries.
+    pub fn release_buffers(&mut self) {
+        self.scratch = Scratch::default();
+    }
+
     /// Integrates a keyframe: aggregates its labelled pixels, keeps them for re-anchoring, and
     /// fuses them at `world_from_camera`. A keyframe id seen before is replaced (its old
     /// contribution removed by rebuilding).

@@ -184,6 +184,20 @@ pub(crate) struct ObserveScratch {
     order: Vec<(u32, u32)>,
 }
 
+impl ObserveScratch {
+    /// Heap bytes held.
+    pub(crate) fn bytes(&self) -> usize {
+        let band = |b: &Band| {
+            b.cells.capacity() * std::mem::size_of::<Cell>()
+                + b.sums.capacity() * 4
+                + b.index.bytes()
+                + (b.keys.capacity() + b.above_keys.capacity()) * 8
+                + (b.slots.capacity() + b.above_slots.capacity()) * 4
+        };
+        self.bands.iter().map(band).sum::<usize>() + self.index.bytes() + self.order.capacity() * 8
+    }
+}
+
 /// What every band of one frame reads.
 struct Scan<'a> {
     depth: &'a [f32],

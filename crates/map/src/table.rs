@@ -57,8 +57,14 @@ pub(crate) struct KeyTable {
 }
 
 impl Default for KeyTable {
+    /// An empty table that holds no memory (it allocates on its first insert or reset).
     fn default() -> Self {
-        Self::with_capacity(0)
+        Self {
+            keys: Vec::new(),
+            values: Vec::new(),
+            len: 0,
+            shift: 64,
+        }
     }
 }
 
@@ -84,6 +90,11 @@ impl KeyTable {
         }
     }
 
+    /// Heap bytes held.
+    pub(crate) fn bytes(&self) -> usize {
+        self.keys.capacity() * 8 + self.values.capacity() * 4
+    }
+
     /// Keys held.
     #[cfg(test)]
     pub(crate) fn len(&self) -> usize {
@@ -98,6 +109,9 @@ impl KeyTable {
     /// The index of `key`, if present.
     #[cfg(test)]
     fn get(&self, key: u64) -> Option<u32> {
+        if self.keys.is_empty() {
+            return None;
+        }
         let mask = self.keys.len() - 1;
         let mut at = self.home(key);
         loop {
@@ -116,6 +130,9 @@ impl KeyTable {
     #[inline]
     pub(crate) fn get_or_insert_with(&mut self, key: u64, make: impl FnOnce() -> u32) -> u32 {
         debug_assert_ne!(key, EMPTY);
+        if self.keys.is_empty() {
+            *self = Self::with_capacity(8);
+        }
         let mask = self.keys.len() - 1;
         let mut at = self.home(key);
         loop {
@@ -197,7 +214,9 @@ mod tests {
     /// makes it grow several times.
     #[test]
     fn agrees_with_std_hash_map() {
-        let mut table = KeyTable::with_capacity(4);
+        // From an empty default table, which allocates on its first insert.
+        let mut table = KeyTable::default();
+        assert_eq!(table.get(pack([0, 0, 0]).unwrap()), None);
         let mut reference = std::collections::HashMap::new();
         let mut state = 0x2545_F491_4F6C_DD1Du64;
         for i in 0..20_000u32 {

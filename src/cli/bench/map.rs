@@ -161,8 +161,9 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
             map.voxel_memory_bytes() as f64 / voxels.max(1) as f64
         );
         println!(
-            "{name}: kept observations {:.2} MB per keyframe (for re-anchoring)",
-            map.observation_bytes() as f64 / 1e6 / args.keyframes as f64
+            "{name}: kept observations {:.2} MB per keyframe (for re-anchoring); per-frame buffers {:.1} MB",
+            map.observation_bytes() as f64 / 1e6 / args.keyframes as f64,
+            map.buffer_bytes() as f64 / 1e6
         );
         println!(
             "{name}: mIoU_3d_observed {:.3} (present {:.3}), mIoU_3d_all {:.3}, completeness {:.3}, accuracy_mm {:.2}",
