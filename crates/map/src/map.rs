@@ -202,10 +202,19 @@ pub struct SemanticVoxelMap {
 /// The per-frame buffers of integration, kept so that a frame reuses memory already mapped
 /// rather than faulting in ~15 MB of fresh pages. Not part of a map's value: a clone starts
 /// empty, and any two compare equal.
-#[derive(Debug, Default)]
+#[derive(Default)]
 struct Scratch {
     observe: ObserveScratch,
     fuse: FuseScratch,
+}
+
+impl std::fmt::Debug for Scratch {
+    /// Its size only: the buffers are tens of megabytes of numbers.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Scratch")
+            .field("bytes", &(self.observe.bytes() + self.fuse.bytes()))
+            .finish()
+    }
 }
 
 impl Clone for Scratch {
