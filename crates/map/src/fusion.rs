@@ -18,6 +18,8 @@
 //!   untracked class `R / (C − k) · q_j`, keeps the `k` best and folds the rest into the new
 //!   residual. With `k = C` it is the Full update (to quantisation).
 
+use crate::rounding;
+
 /// Quantisation of stored log-probabilities: 1/256 nat per unit.
 pub const LOG_PROB_SCALE: f32 = 256.0;
 /// Smallest stored log-probability, nats (the i16 range at [`LOG_PROB_SCALE`] reaches −128).
@@ -44,23 +46,19 @@ pub fn fast_ln(x: f32) -> f32 {
 /// `e^x` for `x` in about `[−87, 0]`, to 2e-5 relative: `2^(x log2 e)` split into integer and
 /// fractional parts.
 ///
-/// Written without float-to-integer conversions (which Rust saturates, and which keep a loop
-/// of them scalar): the integer part comes from the magic-number rounding `(y + 1.5·2²³) −
-/// 1.5·2²³`, and `2^i` from the bits of `i + 127 + 1.5·2²³`.
+/// Written without float-to-integer conversions, so that a loop of it vectorises
+/// ([`crate::rounding`]).
 #[inline(always)]
 pub fn fast_exp(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0; // 1.5 · 2²³: adding it rounds to an integer.
     let y = (x * std::f32::consts::LOG2_E).max(-126.0);
-    let nearest = (y + MAGIC) - MAGIC;
-    let i = if nearest > y { nearest - 1.0 } else { nearest }; // ⌊y⌋
+    let i = rounding::floor_small(y);
     let f = y - i;
     // 2^f on [0, 1).
     let p = 0.999_999_9
         + f * (0.693_154_6
             + f * (0.240_140_8 + f * (0.055_863_3 + f * (0.008_946_2 + f * 0.001_895_1))));
-    // i + 127 in [1, 127] sits in the low mantissa bits of i + 127 + MAGIC.
-    let biased = (i + (127.0 + MAGIC)).to_bits() & 0x3F_FFFF;
-    f32::from_bits(biased << 23) * p
+    // 2^i from its biased exponent i + 127, in [1, 127].
+    f32::from_bits(rounding::small_integer(i + 127.0) << 23) * p
 }
 
 /// The floored log-likelihood `log q` of an observation.
@@ -108,11 +106,7 @@ pub struct TopKEntry {
 /// Quantises a log-probability.
 #[inline]
 pub fn quantise(log_prob: f32) -> i16 {
-    // Rounding half away from zero, as `f32::round` (a libm call on x86-64) does: the
-    // truncating conversion of |x| + 0.5, with the sign put back.
-    let x = log_prob.max(LOG_PROB_MIN) * LOG_PROB_SCALE;
-    let rounded = (x.abs() + 0.5) as i32 as f32;
-    rounded.copysign(x) as i16
+    rounding::round_half_away(log_prob.max(LOG_PROB_MIN) * LOG_PROB_SCALE) as i16
 }
 
 /// Dequantises a log-probability.

@@ -31,6 +31,7 @@ mod integrate;
 pub mod io;
 pub mod map;
 pub mod observation;
+mod rounding;
 mod simd;
 mod table;
 

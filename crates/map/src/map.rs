@@ -502,11 +502,6 @@ impl SemanticVoxelMap {
         self.keyframes = keyframes;
     }
 
-    #[doc(hidden)]
-    pub fn fuse_observation(&mut self, obs: &Observation, world_from_camera: &Se3) {
-        self.fuse(obs, world_from_camera);
-    }
-
     /// Fuses an observation at a pose.
     fn fuse(&mut self, obs: &Observation, world_from_camera: &Se3) -> IntegrationStats {
         fuse_into(

@@ -14,6 +14,7 @@ use pvmap_semantics::ProbabilityImage;
 use rayon::prelude::*;
 
 use crate::error::{MapError, Result};
+use crate::rounding;
 use crate::table::{self, KeyTable};
 
 /// Grid steps per metre of an observation's points (1/8192 m ≈ 0.12 mm, far below a depth
@@ -22,13 +23,11 @@ use crate::table::{self, KeyTable};
 pub const POINT_STEPS_PER_M: f32 = 8192.0;
 
 /// `v` on the grid of [`POINT_STEPS_PER_M`], rounding half away from zero as `f32::round`
-/// does (exact for |v| < 1024 m: the result is a multiple of 2⁻¹³). Written with a truncating
-/// conversion rather than `round`, which is a libm call on x86-64 (three per cell).
+/// does (exact for |v| < 1024 m: the result is a multiple of 2⁻¹³), without its libm call
+/// ([`crate::rounding`]).
 #[inline]
 pub fn grid_point(v: f32) -> f32 {
-    let q = v * POINT_STEPS_PER_M;
-    let rounded = (q.abs() + 0.5) as i32 as f32;
-    rounded.copysign(q) / POINT_STEPS_PER_M
+    crate::rounding::round_half_away(v * POINT_STEPS_PER_M) / POINT_STEPS_PER_M
 }
 
 /// One keyframe's aggregated cells, all in the camera frame.
@@ -132,15 +131,11 @@ fn add_into(acc: &mut [f32], add: &[f32]) {
 }
 
 /// `x` clamped to `[0, 255]` and rounded half up, as `(x + 0.5) as u8` does, in float
-/// arithmetic only, so that a loop of it vectorises: `⌊x + 0.5⌋` by magic-number rounding
-/// (adding 1.5·2²³ rounds to an integer), the integer read from the low bits.
+/// arithmetic only, so that a loop of it vectorises ([`crate::rounding`]).
 #[inline(always)]
 fn round_u8(x: f32) -> u8 {
-    const MAGIC: f32 = 12_582_912.0;
-    let y = x.clamp(0.0, 255.0) + 0.5;
-    let nearest = (y + MAGIC) - MAGIC;
-    let floor = if nearest > y { nearest - 1.0 } else { nearest };
-    ((floor.min(255.0) + MAGIC).to_bits() & 0xFF) as u8
+    let floor = rounding::floor_small(x.clamp(0.0, 255.0) + 0.5);
+    rounding::small_integer(floor.min(255.0)) as u8
 }
 
 /// One band's cells, in order of first sight, with their class sums, and the buffers that

@@ -6,6 +6,8 @@
 //! `u64` ([`pack`]: three 21-bit coordinates), hashed by one multiplication, and probed
 //! linearly in a power-of-two table kept at most half full.
 
+use crate::rounding;
+
 /// Coordinates a packed key can hold: `[-LIMIT, LIMIT)` on each axis (about 21 km of 2 cm
 /// cells, or 168 km of 8³ blocks of them).
 pub(crate) const LIMIT: i32 = 1 << 20;
@@ -24,16 +26,13 @@ fn pack(key: [i32; 3]) -> Option<u64> {
 }
 
 /// `pack(⌊x⌋)` for coordinates with `|x| < LIMIT − 1` (the caller guarantees the range),
-/// in float arithmetic only, so that a loop of it vectorises: `⌊x⌋` by magic-number rounding
-/// (`(x + 1.5·2²³) − 1.5·2²³` is the nearest integer), the integer `⌊x⌋ + LIMIT` read from the
-/// low mantissa bits of `⌊x⌋ + LIMIT + 1.5·2²³`.
+/// in float arithmetic only, so that a loop of it vectorises ([`crate::rounding`]).
 #[inline(always)]
 pub(crate) fn pack_floor(x: [f32; 3]) -> u64 {
-    const MAGIC: f32 = 12_582_912.0;
     let field = |x: f32| {
-        let nearest = (x + MAGIC) - MAGIC;
-        let floor = if nearest > x { nearest - 1.0 } else { nearest };
-        u64::from((floor + (LIMIT as f32 + MAGIC)).to_bits() & 0x3F_FFFF)
+        u64::from(rounding::small_integer(
+            rounding::floor_small(x) + LIMIT as f32,
+        ))
     };
     field(x[0]) | field(x[1]) << 21 | field(x[2]) << 42
 }
