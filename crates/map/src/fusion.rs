@@ -142,8 +142,29 @@ pub fn uniform_topk(k: usize, classes: usize, entries: &mut [TopKEntry]) -> i16 
 /// Σ_tracked q)`, and the best untracked candidates are simply the untracked classes with the
 /// largest `p`.
 pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], floor: f32) {
+    let constants = TopKConstants::new(entries.len(), p.len(), floor);
     let total = lane_sum(p);
-    topk_dispatch(entries, residual, p, 1.0, total, floor);
+    topk_dispatch(entries, residual, p, 1.0, total, constants);
+}
+
+/// What the TopK update needs of a map beyond one voxel and one observation: the likelihood
+/// floor ε and `ln(C − k)`, the share of each untracked class in the residual. Computed once
+/// a frame by the map rather than once a voxel.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct TopKConstants {
+    floor: f32,
+    ln_untracked: f32,
+}
+
+impl TopKConstants {
+    /// For `k` tracked classes of `classes` and floor `floor`.
+    pub(crate) fn new(k: usize, classes: usize, floor: f32) -> Self {
+        let untracked = classes - k.min(MAX_TOPK).min(classes);
+        Self {
+            floor,
+            ln_untracked: fast_ln(untracked.max(1) as f32),
+        }
+    }
 }
 
 /// [`update_topk`] with the observation given as counts (a cell's quantised distribution,
@@ -157,11 +178,23 @@ pub fn update_topk_counts(
     counts: &[u8],
     floor: f32,
 ) {
+    let constants = TopKConstants::new(entries.len(), counts.len(), floor);
+    update_topk_counts_with(entries, residual, counts, constants);
+}
+
+/// [`update_topk_counts`] with the map's constants computed beforehand.
+#[inline(always)]
+pub(crate) fn update_topk_counts_with(
+    entries: &mut [TopKEntry],
+    residual: &mut i16,
+    counts: &[u8],
+    constants: TopKConstants,
+) {
     let total: u32 = counts.iter().map(|&c| u32::from(c)).sum();
     if total == 0 {
         let c = counts.len().max(1);
         let uniform = vec![1.0 / c as f32; c];
-        return update_topk(entries, residual, &uniform, floor);
+        return update_topk(entries, residual, &uniform, constants.floor);
     }
     let scale = 1.0 / total as f32;
     topk_dispatch(
@@ -170,7 +203,7 @@ pub fn update_topk_counts(
         counts,
         scale,
         total as f32 * scale,
-        floor,
+        constants,
     );
 }
 
@@ -258,14 +291,14 @@ fn topk_dispatch<V: Copy + PartialOrd + Into<f32>>(
     values: &[V],
     scale: f32,
     sum_p: f32,
-    floor: f32,
+    constants: TopKConstants,
 ) {
     if entries.len() <= 4 {
-        topk_core::<V, 8>(entries, residual, values, scale, sum_p, floor);
+        topk_core::<V, 8>(entries, residual, values, scale, sum_p, constants);
     } else if entries.len() <= 8 {
-        topk_core::<V, 16>(entries, residual, values, scale, sum_p, floor);
+        topk_core::<V, 16>(entries, residual, values, scale, sum_p, constants);
     } else {
-        topk_core::<V, { 2 * MAX_TOPK }>(entries, residual, values, scale, sum_p, floor);
+        topk_core::<V, { 2 * MAX_TOPK }>(entries, residual, values, scale, sum_p, constants);
     }
 }
 
@@ -281,8 +314,9 @@ fn topk_core<V: Copy + PartialOrd + Into<f32>, const CAP: usize>(
     values: &[V],
     scale: f32,
     sum_p: f32,
-    floor: f32,
+    constants: TopKConstants,
 ) {
+    let floor = constants.floor;
     let c = values.len();
     let k = entries.len().min(MAX_TOPK).min(c).min(CAP / 2);
     if k == 0 {
@@ -294,7 +328,7 @@ fn topk_core<V: Copy + PartialOrd + Into<f32>, const CAP: usize>(
     let sum_q = keep * sum_p + floor;
     let untracked = c - k;
     let log_each_untracked = if untracked > 0 {
-        dequantise(*residual) - fast_ln(untracked as f32)
+        dequantise(*residual) - constants.ln_untracked
     } else {
         f32::NEG_INFINITY
     };

@@ -151,11 +151,12 @@ pub(crate) fn fuse_into(
         rest = tail;
         work.push((blocks.remove(key).unwrap_or_default(), group));
     }
+    let fusion = BlockFusion::new(obs, config, classes);
     let new_voxels: usize = work
         .par_iter_mut()
         .map(|(block, cells)| {
             cells.sort_unstable_by_key(|p| p.order);
-            fuse_block(block, cells, obs, config, classes)
+            fusion.fuse(block, cells)
         })
         .sum();
     for (key, (block, _)) in keys.iter().zip(work) {
@@ -255,86 +256,99 @@ fn grow_block(block: &mut Block, mask: [u64; 8], classes: usize, storage: LabelS
     block.mask = mask;
 }
 
-/// Fuses a block's cells, sorted by (voxel, cell); returns the voxels created. On the widest
-/// vector instructions this CPU has ([`crate::simd`]: the same arithmetic on every path).
-fn fuse_block(
-    block: &mut Block,
-    cells: &[Placed],
-    obs: &Observation,
-    config: &MapConfig,
+/// What every block of one frame's fusion reads, worked out once a frame.
+struct BlockFusion<'a> {
+    obs: &'a Observation,
     classes: usize,
-) -> usize {
+    storage: LabelStorage,
+    floor: f32,
+    /// The TopK update's per-map constants (unused by `Full`).
+    topk: fusion::TopKConstants,
+    /// Whether this CPU runs the AVX2 build ([`crate::simd`]).
+    avx2: bool,
+}
+
+impl<'a> BlockFusion<'a> {
+    fn new(obs: &'a Observation, config: &MapConfig, classes: usize) -> Self {
+        let k = match config.storage {
+            LabelStorage::TopK(k) => k,
+            LabelStorage::Full => classes,
+        };
+        Self {
+            obs,
+            classes,
+            storage: config.storage,
+            floor: config.likelihood_floor,
+            topk: fusion::TopKConstants::new(k, classes, config.likelihood_floor),
+            #[cfg(target_arch = "x86_64")]
+            avx2: crate::simd::has_avx2(),
+            #[cfg(not(target_arch = "x86_64"))]
+            avx2: false,
+        }
+    }
+
+    /// Fuses a block's cells, sorted by (voxel, cell); returns the voxels created. On the
+    /// widest vector instructions this CPU has (the same arithmetic on every path).
+    fn fuse(&self, block: &mut Block, cells: &[Placed]) -> usize {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            #[allow(unsafe_code)]
+            // SAFETY: `avx2` is set only where `has_avx2` found AVX2 at run time.
+            return unsafe { self.fuse_avx2(block, cells) };
+        }
+        self.fuse_portable(block, cells)
+    }
+
     #[cfg(target_arch = "x86_64")]
-    if crate::simd::has_avx2() {
-        #[allow(unsafe_code)]
-        // SAFETY: `has_avx2` checked at run time that the CPU has AVX2.
-        return unsafe { fuse_block_avx2(block, cells, obs, config, classes) };
+    #[target_feature(enable = "avx2")]
+    fn fuse_avx2(&self, block: &mut Block, cells: &[Placed]) -> usize {
+        self.fuse_portable(block, cells)
     }
-    fuse_block_portable(block, cells, obs, config, classes)
-}
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn fuse_block_avx2(
-    block: &mut Block,
-    cells: &[Placed],
-    obs: &Observation,
-    config: &MapConfig,
-    classes: usize,
-) -> usize {
-    fuse_block_portable(block, cells, obs, config, classes)
-}
-
-#[inline(always)]
-fn fuse_block_portable(
-    block: &mut Block,
-    cells: &[Placed],
-    obs: &Observation,
-    config: &MapConfig,
-    classes: usize,
-) -> usize {
-    let storage = config.storage;
-    let floor = config.likelihood_floor;
-    let before = block.geometry.len();
-    let mut mask = block.mask;
-    for p in cells {
-        let local = p.local();
-        mask[local / 64] |= 1 << (local % 64);
-    }
-    if mask != block.mask {
-        grow_block(block, mask, classes, storage);
-    }
-    let below = words_below(&block.mask);
-    for p in cells {
-        let (local, cell) = (p.local(), p.cell());
-        let slot = slot_of(&block.mask, &below, local);
-        let g = &mut block.geometry[slot];
-        let (n, wgt) = (f32::from(g.count), 1.0f32);
-        let blend = wgt / (n + wgt);
-        for k in 0..3 {
-            let o = f32::from(g.offset[k]);
-            g.offset[k] = (o + (f32::from(p.offset[k]) - o) * blend + 0.5) as u16;
-            let c = f32::from(g.color[k]);
-            g.color[k] =
-                (c + (f32::from(obs.colors[cell][k]) - c) * blend + 0.5).clamp(0.0, 255.0) as u8;
+    #[inline(always)]
+    fn fuse_portable(&self, block: &mut Block, cells: &[Placed]) -> usize {
+        let (obs, classes) = (self.obs, self.classes);
+        let before = block.geometry.len();
+        let mut mask = block.mask;
+        for p in cells {
+            let local = p.local();
+            mask[local / 64] |= 1 << (local % 64);
         }
-        g.count = g.count.saturating_add(1);
-        let counts = &obs.probabilities[cell * classes..(cell + 1) * classes];
-        match storage {
-            LabelStorage::Full => fusion::update_full_counts(
-                &mut block.full[slot * classes..(slot + 1) * classes],
-                counts,
-                floor,
-            ),
-            LabelStorage::TopK(k) => fusion::update_topk_counts(
-                &mut block.topk[slot * k..(slot + 1) * k],
-                &mut block.residual[slot],
-                counts,
-                floor,
-            ),
+        if mask != block.mask {
+            grow_block(block, mask, classes, self.storage);
         }
+        let below = words_below(&block.mask);
+        for p in cells {
+            let (local, cell) = (p.local(), p.cell());
+            let slot = slot_of(&block.mask, &below, local);
+            let g = &mut block.geometry[slot];
+            let (n, wgt) = (f32::from(g.count), 1.0f32);
+            let blend = wgt / (n + wgt);
+            for k in 0..3 {
+                let o = f32::from(g.offset[k]);
+                g.offset[k] = (o + (f32::from(p.offset[k]) - o) * blend + 0.5) as u16;
+                let c = f32::from(g.color[k]);
+                g.color[k] = (c + (f32::from(obs.colors[cell][k]) - c) * blend + 0.5)
+                    .clamp(0.0, 255.0) as u8;
+            }
+            g.count = g.count.saturating_add(1);
+            let counts = &obs.probabilities[cell * classes..(cell + 1) * classes];
+            match self.storage {
+                LabelStorage::Full => fusion::update_full_counts(
+                    &mut block.full[slot * classes..(slot + 1) * classes],
+                    counts,
+                    self.floor,
+                ),
+                LabelStorage::TopK(k) => fusion::update_topk_counts_with(
+                    &mut block.topk[slot * k..(slot + 1) * k],
+                    &mut block.residual[slot],
+                    counts,
+                    self.topk,
+                ),
+            }
+        }
+        block.geometry.len() - before
     }
-    block.geometry.len() - before
 }
 
 #[cfg(test)]

@@ -213,6 +213,8 @@ struct Scan<'a> {
     /// Focal length and principal point's row, pixels.
     fy: f32,
     cy: f32,
+    /// Whether this CPU runs the AVX2 build ([`crate::simd`]).
+    avx2: bool,
 }
 
 /// The position, row and depth of a pixel too far for packed keys.
@@ -223,9 +225,9 @@ impl Scan<'_> {
     /// arithmetic on every path, so the result does not depend on the CPU).
     fn band(&self, band: usize, buffers: &mut Band) -> std::result::Result<(), TooFar> {
         #[cfg(target_arch = "x86_64")]
-        if crate::simd::has_avx2() {
+        if self.avx2 {
             #[allow(unsafe_code)]
-            // SAFETY: `has_avx2` checked at run time that the CPU has AVX2.
+            // SAFETY: `avx2` is set only where `has_avx2` found AVX2 at run time.
             return unsafe { self.band_avx2(band, buffers) };
         }
         self.band_portable(band, buffers)
@@ -257,6 +259,7 @@ impl Scan<'_> {
             cell_m,
             fy,
             cy,
+            avx2: _,
         } = *self;
         // Sized for about one cell per 6 pixels; the tables grow if a frame needs more.
         let expected = (wu * BAND_ROWS / (6 * stride * stride)).max(16);
@@ -462,6 +465,10 @@ pub(crate) fn observe_with(
         cell_m,
         fy: camera.fy as f32,
         cy: camera.cy as f32,
+        #[cfg(target_arch = "x86_64")]
+        avx2: crate::simd::has_avx2(),
+        #[cfg(not(target_arch = "x86_64"))]
+        avx2: false,
     };
     let band_count = hu.div_ceil(BAND_ROWS);
     let ObserveScratch {
