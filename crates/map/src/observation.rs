@@ -568,56 +568,47 @@ pub(crate) fn observe_with(
 mod grid_tests {
     use super::*;
 
-    /// `observe` agrees with a plain aggregation (one hash map over every pixel in scan order)
-    /// on a floor seen from 0.15 m to 3.5 m with noisy depth, holes and random probabilities,
-    /// at strides 1 and 3: the same cells in the same order with the same pixels and colours,
-    /// points and distributions to rounding. Near the camera a 2 cm cell spans up to 70 rows,
-    /// so cells straddle several bands.
-    #[test]
-    fn observe_equals_a_plain_aggregation() {
-        use pvmap_core::{CameraPreset, DepthImage, RgbImage};
-        use std::collections::HashMap as StdMap;
-        let camera = CameraPreset::PrimeSense.camera();
-        let (w, h) = (camera.width, camera.height);
-        let (wu, hu) = (w as usize, h as usize);
-        let classes = 5;
-        let mut state = 0x2545_F491_4F6C_DD1Du64;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
-        let mut depth = Vec::with_capacity(wu * hu);
-        let mut rgb = Vec::with_capacity(wu * hu);
-        let mut probs = Vec::with_capacity(wu * hu * classes);
-        for v in 0..hu {
-            for u in 0..wu {
-                let base =
-                    0.15 + 3.35 * (v as f32 / hu as f32).powi(2) + 0.2 * u as f32 / wu as f32;
-                let r = next();
-                depth.push(if r < 0.03 {
-                    0.0
-                } else {
-                    base * (1.0 + 0.01 * (next() - 0.5))
-                });
-                rgb.push([(u % 256) as u8, (v % 256) as u8, (r * 255.0) as u8]);
-                let row: Vec<f32> = (0..classes).map(|_| next() + 0.01).collect();
-                let total: f32 = row.iter().sum();
-                probs.extend(row.iter().map(|p| p / total));
-            }
+    /// Seeded random class distributions, `pixels × classes`.
+    fn random_probabilities(pixels: usize, classes: usize, seed: u64) -> Vec<f32> {
+        let mut state = seed | 1;
+        let mut probs = Vec::with_capacity(pixels * classes);
+        for _ in 0..pixels {
+            let row: Vec<f32> = (0..classes)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state >> 40) as f32 / (1u64 << 24) as f32 + 0.01
+                })
+                .collect();
+            let total: f32 = row.iter().sum();
+            probs.extend(row.iter().map(|p| p / total));
         }
-        let frame = RgbdFrame::new(
-            0.0,
-            RgbImage::from_vec(w, h, rgb.clone()).unwrap(),
-            DepthImage::from_vec(w, h, depth.clone()).unwrap(),
-        )
-        .unwrap();
-        let probabilities = ProbabilityImage::new(w, h, classes, probs.clone()).unwrap();
+        probs
+    }
+
+    /// Asserts that `observe` (2 cm cells, 0.1–4 m) agrees with a plain aggregation (one hash
+    /// map over every pixel in scan order, f64 sums) at each stride: the same cells in the same
+    /// order with the same pixels and colours, points and distributions to rounding. Returns the
+    /// most pixels any cell holds.
+    fn assert_matches_plain_aggregation(
+        frame: &RgbdFrame,
+        camera: &PinholeCamera,
+        probabilities: &ProbabilityImage,
+        strides: &[usize],
+    ) -> u32 {
+        use std::collections::HashMap as StdMap;
+        let (wu, hu) = (frame.width() as usize, frame.height() as usize);
+        let classes = probabilities.classes();
+        let (depth, rgb, probs) = (
+            frame.depth_m.as_slice(),
+            frame.rgb.as_slice(),
+            probabilities.as_slice(),
+        );
         let (ray_x, ray_y) = camera.ray_tables();
-        for stride in [1, 3] {
-            let obs = observe(&frame, &camera, &probabilities, 0.02, 0.1, 4.0, stride).unwrap();
-            // The reference: f64 sums in one map, cells in order of first sight.
+        let mut most = 0;
+        for &stride in strides {
+            let obs = observe(frame, camera, probabilities, 0.02, 0.1, 4.0, stride).unwrap();
             let mut index: StdMap<[i32; 3], usize> = StdMap::new();
             // (Σ point, Σ colour, pixels, Σ probabilities) of each cell.
             type Sums = ([f64; 3], [u32; 3], u32, Vec<f64>);
@@ -651,9 +642,9 @@ mod grid_tests {
                 }
             }
             assert_eq!(obs.len(), cells.len(), "stride {stride}");
-            assert!(cells.iter().any(|c| c.2 > 200), "some cells span many rows");
             for (c, (sum_point, sum_color, pixels, sum_probs)) in cells.iter().enumerate() {
                 assert_eq!(obs.pixels[c], *pixels, "cell {c}");
+                most = most.max(*pixels);
                 let n = f64::from(*pixels);
                 for k in 0..3 {
                     let mean = sum_point[k] / n;
@@ -671,6 +662,77 @@ mod grid_tests {
                     assert!((got - expected).abs() <= 0.5 + 1e-3, "cell {c} class {j}");
                 }
             }
+        }
+        most
+    }
+
+    /// `observe` agrees with a plain aggregation on a floor seen from 0.15 m to 3.5 m with
+    /// noisy depth, holes and random probabilities, at strides 1 and 3. Near the camera a 2 cm
+    /// cell spans up to 70 rows, so cells straddle several bands.
+    #[test]
+    fn observe_equals_a_plain_aggregation() {
+        use pvmap_core::{CameraPreset, DepthImage, RgbImage};
+        let camera = CameraPreset::PrimeSense.camera();
+        let (w, h) = (camera.width, camera.height);
+        let (wu, hu) = (w as usize, h as usize);
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let mut depth = Vec::with_capacity(wu * hu);
+        let mut rgb = Vec::with_capacity(wu * hu);
+        for v in 0..hu {
+            for u in 0..wu {
+                let base =
+                    0.15 + 3.35 * (v as f32 / hu as f32).powi(2) + 0.2 * u as f32 / wu as f32;
+                let r = next();
+                depth.push(if r < 0.03 {
+                    0.0
+                } else {
+                    base * (1.0 + 0.01 * (next() - 0.5))
+                });
+                rgb.push([(u % 256) as u8, (v % 256) as u8, (r * 255.0) as u8]);
+            }
+        }
+        let frame = RgbdFrame::new(
+            0.0,
+            RgbImage::from_vec(w, h, rgb).unwrap(),
+            DepthImage::from_vec(w, h, depth).unwrap(),
+        )
+        .unwrap();
+        let probabilities =
+            ProbabilityImage::new(w, h, 5, random_probabilities(wu * hu, 5, 7)).unwrap();
+        let most = assert_matches_plain_aggregation(&frame, &camera, &probabilities, &[1, 3]);
+        assert!(most > 200, "some cells span many rows: {most}");
+    }
+
+    /// The same on real Kinect frames: three frames of the 7-Scenes kitchen in
+    /// `../shared/data` (skipped where it is absent), with seeded random 38-class
+    /// probabilities, at strides 1 and 2.
+    #[test]
+    fn observe_equals_a_plain_aggregation_on_real_frames() {
+        use pvmap_core::{Sequence, SequenceOptions};
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/rgbd/7scenes_redkitchen_300");
+        if !root.exists() {
+            eprintln!("skipping: {} is not present", root.display());
+            return;
+        }
+        let seq = Sequence::open(&root, &SequenceOptions::default()).unwrap();
+        for i in [0, 150, 299] {
+            let frame = seq.load_frame(i).unwrap();
+            let (w, h) = (frame.width(), frame.height());
+            let probs = random_probabilities((w * h) as usize, 38, i as u64 + 11);
+            let probabilities = ProbabilityImage::new(w, h, 38, probs).unwrap();
+            let most =
+                assert_matches_plain_aggregation(&frame, seq.camera(), &probabilities, &[1, 2]);
+            assert!(
+                most > 10,
+                "frame {i}: cells aggregate several pixels ({most})"
+            );
         }
     }
 
