@@ -8,6 +8,9 @@ use anyhow::{ensure, Result};
 use super::{median_ms, p90_ms, MapArgs};
 
 pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
+    if let Some(path) = &args.sequence {
+        return run_map_real(args, path);
+    }
     use pvmap::map::{evaluate, LabelStorage, MapConfig, SemanticVoxelMap};
     use pvmap::semantics::{ConfusionMatrix, LabelSet, OracleConfig, OracleSegmenter};
     use pvmap::sim::{generate_trajectory, render_with_sensor, ScenePreset, SynthConfig};
@@ -172,6 +175,97 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
             eval.mean_iou.unwrap_or(0.0),
             eval.completeness,
             eval.accuracy_m * 1e3
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `bench map --sequence`: integration time on real frames at their ground-truth poses.
+fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
+    use pvmap::core::{Sequence, SequenceOptions};
+    use pvmap::map::{KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap};
+    use pvmap::semantics::ProbabilityImage;
+    ensure!(args.keyframes > 0, "--keyframes must be at least 1");
+    let sequence = Sequence::open(path, &SequenceOptions::default())?;
+    ensure!(
+        sequence.ground_truth().is_some(),
+        "{}: bench map --sequence needs ground-truth poses (groundtruth.txt or per-frame pose files)",
+        path.display()
+    );
+    let classes = 38;
+    let storages = [
+        ("full", LabelStorage::Full),
+        ("topk4", LabelStorage::TopK(4)),
+    ];
+    let mut maps: Vec<SemanticVoxelMap> = storages
+        .iter()
+        .map(|(_, s)| {
+            SemanticVoxelMap::new(
+                MapConfig {
+                    storage: *s,
+                    pixel_stride: 1,
+                    ..MapConfig::default()
+                },
+                classes,
+            )
+        })
+        .collect::<Result<_, _>>()?;
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); storages.len()];
+    let mut used = 0;
+    for index in (0..sequence.len()).step_by(10).take(args.keyframes) {
+        let Some(pose) = sequence.ground_truth_pose(index, 0.05) else {
+            continue;
+        };
+        let frame = sequence.load_frame(index)?;
+        let (w, h) = (frame.width() as usize, frame.height() as usize);
+        let mut probs = Vec::with_capacity(w * h * classes);
+        for v in 0..h {
+            for u in 0..w {
+                // A label per 16×16 tile, from a hash of the tile and the seed.
+                let tile = ((v / 16) * 1000 + u / 16) as u64 ^ args.seed;
+                let label = (tile.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 58) as usize % classes;
+                probs.extend((0..classes).map(|k| {
+                    if k == label {
+                        0.7
+                    } else {
+                        0.3 / (classes - 1) as f32
+                    }
+                }));
+            }
+        }
+        let probabilities = ProbabilityImage::new(frame.width(), frame.height(), classes, probs)?;
+        for (m, map) in maps.iter_mut().enumerate() {
+            let start = Instant::now();
+            map.integrate(
+                KeyframeId(index as u64),
+                &pose,
+                &frame,
+                sequence.camera(),
+                &probabilities,
+            )?;
+            times[m].push(start.elapsed().as_secs_f64());
+        }
+        used += 1;
+    }
+    ensure!(
+        used > 0,
+        "{}: no frame has a ground-truth pose",
+        path.display()
+    );
+    println!(
+        "{used} real frames of {} (every 10th) at {}x{}, {classes} synthetic classes, 2 cm voxels, {} threads",
+        path.display(),
+        sequence.camera().width,
+        sequence.camera().height,
+        rayon::current_num_threads()
+    );
+    for ((name, _), (map, t)) in storages.iter().zip(maps.iter().zip(times)) {
+        println!(
+            "{name}: integrate_ms_median {:.2} (p90 {:.2}); voxels {}; voxel_bytes_per_voxel {:.1}",
+            median_ms(t.clone()),
+            p90_ms(t),
+            map.voxel_count(),
+            map.voxel_memory_bytes() as f64 / map.voxel_count().max(1) as f64
         );
     }
     Ok(ExitCode::SUCCESS)

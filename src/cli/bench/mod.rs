@@ -164,6 +164,11 @@ pub struct MapArgs {
     /// Also write the TopK(4) map as a PLY here (x y z, label colour, label, confidence).
     #[arg(long)]
     write_ply: Option<std::path::PathBuf>,
+    /// Instead of the synthetic room: real frames, every 10th of this sequence (it needs
+    /// ground-truth poses), with synthetic 38-class probabilities (0.7 on a label constant over
+    /// 16×16-pixel tiles); prints integration time and voxels only, as there are no labels.
+    #[arg(long)]
+    sequence: Option<std::path::PathBuf>,
 }
 
 /// Arguments of `pvmap bench render`.
