@@ -46,8 +46,8 @@ pub fn fast_ln(x: f32) -> f32 {
 /// `e^x` for `x` in about `[−87, 0]`, to 2e-5 relative: `2^(x log2 e)` split into integer and
 /// fractional parts.
 ///
-/// Written without float-to-integer conversions, so that a loop of it vectorises
-/// ([`crate::rounding`]).
+/// Written without float-to-integer conversions, so that a loop of it vectorises (the
+/// crate's magic-number rounding).
 #[inline(always)]
 pub fn fast_exp(x: f32) -> f32 {
     let y = (x * std::f32::consts::LOG2_E).max(-126.0);

@@ -23,8 +23,7 @@ use crate::table::{self, KeyTable};
 pub const POINT_STEPS_PER_M: f32 = 8192.0;
 
 /// `v` on the grid of [`POINT_STEPS_PER_M`], rounding half away from zero as `f32::round`
-/// does (exact for |v| < 1024 m: the result is a multiple of 2⁻¹³), without its libm call
-/// ([`crate::rounding`]).
+/// does (exact for |v| < 1024 m: the result is a multiple of 2⁻¹³), without its libm call.
 #[inline]
 pub fn grid_point(v: f32) -> f32 {
     crate::rounding::round_half_away(v * POINT_STEPS_PER_M) / POINT_STEPS_PER_M
