@@ -10,17 +10,17 @@
 //!
 //! The cost is `½ Σ ρ(r_ijᵀ Ω_ij r_ij)` with a robust kernel ρ (iteratively reweighted).
 //! The normal equations are assembled in parallel over edges into a block-sparse upper
-//! triangle whose pattern, and symbolic factorisation, are computed once; each iteration only
-//! refactorises numerically (supernodal Cholesky with a fill-reducing ordering, from faer).
-
-use std::collections::BTreeSet;
+//! triangle, built directly in a fill-reducing elimination order (approximate minimum degree on
+//! the block graph); the pattern and the symbolic factorisation are computed once, and each
+//! iteration only refactorises numerically (supernodal Cholesky, from faer).
 
 use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::sparse::linalg::amd;
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, CholeskySymbolicParams, SymmetricOrdering,
 };
 use faer::sparse::linalg::SupernodalThreshold;
-use faer::sparse::{Pair, SparseColMat, SymbolicSparseColMat};
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMat, SymbolicSparseColMatRef};
 use faer::{Conj, Side};
 use nalgebra::{Matrix6, Vector6};
 use rayon::prelude::*;
@@ -253,43 +253,14 @@ impl PoseGraph {
             });
         }
         let setup_start = std::time::Instant::now();
-        // Block pattern (upper triangle): diagonal blocks and one block per joined pair.
-        let mut pairs: BTreeSet<(usize, usize)> = (0..n_vars).map(|v| (v, v)).collect();
-        for e in &self.edges {
-            let (a, b) = (var[e.from], var[e.to]);
-            if a != usize::MAX && b != usize::MAX {
-                pairs.insert((a.min(b), a.max(b)));
-            }
-        }
-        let pairs: Vec<(usize, usize)> = pairs.into_iter().collect();
-        let mut indices: Vec<Pair<usize, usize>> = Vec::with_capacity(pairs.len() * 36);
-        for &(a, b) in &pairs {
-            for c in 0..6 {
-                for r in 0..6 {
-                    let (row, col) = (6 * a + r, 6 * b + c);
-                    if row <= col {
-                        indices.push(Pair { row, col });
-                    }
-                }
-            }
-        }
-        let slot_of = |a: usize, b: usize| pairs.binary_search(&(a.min(b), a.max(b))).ok();
-        // Offsets of each pair's entries in `indices` (diagonal blocks hold 21, others 36).
-        let mut offsets = Vec::with_capacity(pairs.len());
-        let mut acc = 0;
-        for &(a, b) in &pairs {
-            offsets.push(acc);
-            acc += if a == b { 21 } else { 36 };
-        }
-        let (symbolic, argsort) = SymbolicSparseColMat::try_new_from_indices(dim, dim, &indices)
-            .map_err(|e| SlamError::Solver(format!("sparsity pattern: {e:?}")))?;
-        // Supernodal: pose-graph Hessians have dense 6×6 blocks, which supernodes turn into
-        // dense kernels (faer's heuristic picks simplicial for them, 2× slower here).
+        let pattern = BlockPattern::new(&self.edges, &var, n_vars)?;
         let symbolic_llt = factorize_symbolic_cholesky(
-            symbolic.as_ref(),
+            pattern.symbolic.as_ref(),
             Side::Upper,
-            SymmetricOrdering::Amd,
+            SymmetricOrdering::Identity,
             CholeskySymbolicParams {
+                // Supernodal: pose-graph Hessians have dense 6×6 blocks, which supernodes turn
+                // into dense kernels (faer's heuristic picks simplicial for them, 2× slower).
                 supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
                 ..Default::default()
             },
@@ -305,35 +276,8 @@ impl PoseGraph {
             symbolic_llt.factorize_numeric_llt_scratch::<f64>(par, Default::default()),
         );
         let mut solve_mem = MemBuffer::new(symbolic_llt.solve_in_place_scratch::<f64>(1, par));
-
-        let add_block = |values: &mut [f64], a: usize, b: usize, block: &Matrix6<f64>| {
-            let Some(p) = slot_of(a, b) else { return };
-            let base = offsets[p];
-            if a == b {
-                let mut k = 0;
-                for c in 0..6 {
-                    for r in 0..6 {
-                        if r <= c {
-                            values[base + k] += block[(r, c)];
-                            k += 1;
-                        }
-                    }
-                }
-            } else {
-                // Stored block is (min, max); transpose when a > b.
-                let m = if a < b { *block } else { block.transpose() };
-                for c in 0..6 {
-                    for r in 0..6 {
-                        values[base + 6 * c + r] += m[(r, c)];
-                    }
-                }
-            }
-        };
-
-        // Entries of the value array that lie on the Hessian's diagonal (for damping).
-        let diagonal: Vec<usize> = (0..indices.len())
-            .filter(|&k| indices[k].row == indices[k].col)
-            .collect();
+        let mut values = vec![0.0; pattern.len()];
+        let mut damped = vec![0.0; pattern.len()];
         let setup_seconds = setup_start.elapsed().as_secs_f64();
         let mut lambda = config.initial_lambda;
         let mut cost = self.cost();
@@ -341,21 +285,21 @@ impl PoseGraph {
         let mut status = SolverStatus::MaxIterations;
         let mut iterations = 0;
         let mut rejections = 0;
+        struct Linearised {
+            a: usize,
+            b: usize,
+            h_ii: Matrix6<f64>,
+            h_jj: Matrix6<f64>,
+            h_ij: Matrix6<f64>,
+            g_i: Vector6<f64>,
+            g_j: Vector6<f64>,
+        }
+        let mut lin: Vec<Linearised> = Vec::with_capacity(self.edges.len());
         while iterations < config.max_iterations {
             // Linearise every edge in parallel, with its Hessian blocks and gradient terms
             // (the 6×6 products are most of the assembly); the scatter into the Hessian's
             // values stays sequential.
-            struct Linearised {
-                a: usize,
-                b: usize,
-                h_ii: Matrix6<f64>,
-                h_jj: Matrix6<f64>,
-                h_ij: Matrix6<f64>,
-                g_i: Vector6<f64>,
-                g_j: Vector6<f64>,
-            }
-            let lin: Vec<Linearised> = self
-                .edges
+            self.edges
                 .par_iter()
                 .map(|e| {
                     let r = self.residual(e);
@@ -375,25 +319,25 @@ impl PoseGraph {
                         g_j: jj_t_omega * r,
                     }
                 })
-                .collect();
-            let mut values = vec![0.0; indices.len()];
+                .collect_into_vec(&mut lin);
+            values.fill(0.0);
             let mut gradient = vec![0.0; dim];
             for l in &lin {
                 let (a, b) = (l.a, l.b);
                 if a != usize::MAX {
-                    add_block(&mut values, a, a, &l.h_ii);
+                    pattern.add(&mut values, a, a, &l.h_ii);
                     for k in 0..6 {
                         gradient[6 * a + k] += l.g_i[k];
                     }
                 }
                 if b != usize::MAX {
-                    add_block(&mut values, b, b, &l.h_jj);
+                    pattern.add(&mut values, b, b, &l.h_jj);
                     for k in 0..6 {
                         gradient[6 * b + k] += l.g_j[k];
                     }
                 }
                 if a != usize::MAX && b != usize::MAX {
-                    add_block(&mut values, a, b, &l.h_ij);
+                    pattern.add(&mut values, a, b, &l.h_ij);
                 }
             }
             if gradient.iter().all(|g| g.abs() < config.gradient_tolerance) {
@@ -401,22 +345,16 @@ impl PoseGraph {
                 break;
             }
             // Marquardt damping on the diagonal.
-            let base_diag: Vec<f64> = diagonal.iter().map(|&k| values[k]).collect();
             let mut accepted = false;
             while rejections < 20 {
-                let mut damped = values.clone();
-                for (&k, &d) in diagonal.iter().zip(&base_diag) {
-                    damped[k] = d + lambda * d.max(1e-9);
+                damped.copy_from_slice(&values);
+                for &k in &pattern.diagonal {
+                    damped[k] = values[k] + lambda * values[k].max(1e-9);
                 }
-                let h = SparseColMat::<usize, f64>::new_from_argsort(
-                    symbolic.clone(),
-                    &argsort,
-                    &damped,
-                )
-                .map_err(|e| SlamError::Solver(format!("assembly: {e:?}")))?;
+                let h = SparseColMatRef::new(pattern.symbolic.as_ref(), &damped);
                 let step = match symbolic_llt.factorize_numeric_llt(
                     &mut l_values,
-                    h.as_ref(),
+                    h,
                     Side::Upper,
                     Default::default(),
                     par,
@@ -424,7 +362,13 @@ impl PoseGraph {
                     Default::default(),
                 ) {
                     Ok(llt) => {
-                        let mut rhs = faer::Mat::<f64>::from_fn(dim, 1, |i, _| -gradient[i]);
+                        // The system is in elimination order: variable v at position[v].
+                        let mut rhs = faer::Mat::<f64>::zeros(dim, 1);
+                        for (v, &p) in pattern.position.iter().enumerate() {
+                            for k in 0..6 {
+                                rhs[(6 * p + k, 0)] = -gradient[6 * v + k];
+                            }
+                        }
                         llt.solve_in_place_with_conj(
                             Conj::No,
                             rhs.as_mut(),
@@ -448,7 +392,8 @@ impl PoseGraph {
                 let previous = self.poses.clone();
                 for (node, &v) in var.iter().enumerate() {
                     if v != usize::MAX {
-                        let delta = Vector6::from_fn(|k, _| step[(6 * v + k, 0)]);
+                        let p = pattern.position[v];
+                        let delta = Vector6::from_fn(|k, _| step[(6 * p + k, 0)]);
                         self.poses[node] *= lie::exp(&delta);
                     }
                 }
@@ -497,6 +442,148 @@ impl PoseGraph {
     }
 }
 
+/// The Hessian's block pattern, in elimination order: an upper-triangular CSC pattern with one
+/// dense 6×6 block per joined pair of variables (21 stored entries per diagonal block).
+///
+/// The fill-reducing ordering is faer's approximate minimum degree on the *block* graph (one
+/// node per variable), expanded to the six columns of each; the scalar matrix is built directly
+/// in that order, so each numeric factorisation reads it as it is (no permutation, no
+/// argsort), and the symbolic analysis works on a 36× smaller graph.
+struct BlockPattern {
+    /// The scalar pattern, columns and rows in elimination order.
+    symbolic: SymbolicSparseColMat<usize>,
+    /// Elimination position of each variable.
+    position: Vec<usize>,
+    /// For the variable at position `p`: its joined variables at earlier positions,
+    /// ascending, are `lower[lower_start[p]..lower_start[p + 1]]`.
+    lower_start: Vec<usize>,
+    lower: Vec<usize>,
+    /// Value indices of the diagonal entries (for the damping).
+    diagonal: Vec<usize>,
+}
+
+impl BlockPattern {
+    /// The pattern of the free variables joined by `edges` (`var[node]`: the node's variable,
+    /// `usize::MAX` when fixed), `n_vars` of them.
+    fn new(edges: &[Edge], var: &[usize], n_vars: usize) -> Result<Self> {
+        // Block adjacency, both directions, no diagonal.
+        let mut pairs: Vec<(usize, usize)> = Vec::with_capacity(2 * edges.len());
+        for e in edges {
+            let (a, b) = (var[e.from], var[e.to]);
+            if a != usize::MAX && b != usize::MAX && a != b {
+                pairs.push((a, b));
+                pairs.push((b, a));
+            }
+        }
+        pairs.sort_unstable();
+        pairs.dedup();
+        // Sorted by (a, b), both directions: column a's rows b arrive in ascending order.
+        let mut col_ptr = vec![0usize; n_vars + 1];
+        for &(a, _) in &pairs {
+            col_ptr[a + 1] += 1;
+        }
+        for v in 0..n_vars {
+            col_ptr[v + 1] += col_ptr[v];
+        }
+        let row_idx: Vec<usize> = pairs.iter().map(|&(_, b)| b).collect();
+        let graph = SymbolicSparseColMatRef::new_checked(n_vars, n_vars, &col_ptr, None, &row_idx);
+        let mut order = vec![0usize; n_vars];
+        let mut order_inv = vec![0usize; n_vars];
+        let mut mem = MemBuffer::new(amd::order_scratch::<usize>(n_vars, row_idx.len()));
+        amd::order(
+            &mut order,
+            &mut order_inv,
+            graph,
+            amd::Control::default(),
+            MemStack::new(&mut mem),
+        )
+        .map_err(|e| SlamError::Solver(format!("ordering: {e:?}")))?;
+        // order[k]: the variable eliminated k-th.
+        let mut position = vec![0usize; n_vars];
+        for (k, &v) in order.iter().enumerate() {
+            position[v] = k;
+        }
+        // Earlier-positioned neighbours of each position.
+        let mut lower_start = vec![0usize; n_vars + 1];
+        let mut lower = Vec::with_capacity(pairs.len() / 2);
+        for (p, &v) in order.iter().enumerate() {
+            let start = lower.len();
+            for &a in &row_idx[col_ptr[v]..col_ptr[v + 1]] {
+                if position[a] < p {
+                    lower.push(position[a]);
+                }
+            }
+            lower[start..].sort_unstable();
+            lower_start[p + 1] = lower.len();
+        }
+        // The scalar upper pattern: column 6p + c holds the six rows of each earlier joined
+        // block, then rows 6p..=6p + c of the diagonal block.
+        let dim = 6 * n_vars;
+        let mut s_col_ptr = Vec::with_capacity(dim + 1);
+        let mut s_row_idx = Vec::with_capacity(36 * lower.len() + 21 * n_vars);
+        let mut diagonal = Vec::with_capacity(dim);
+        s_col_ptr.push(0usize);
+        for p in 0..n_vars {
+            for c in 0..6 {
+                for &q in &lower[lower_start[p]..lower_start[p + 1]] {
+                    s_row_idx.extend((0..6).map(|r| 6 * q + r));
+                }
+                s_row_idx.extend((0..=c).map(|r| 6 * p + r));
+                diagonal.push(s_row_idx.len() - 1);
+                s_col_ptr.push(s_row_idx.len());
+            }
+        }
+        let symbolic = SymbolicSparseColMat::new_checked(dim, dim, s_col_ptr, None, s_row_idx);
+        Ok(Self {
+            symbolic,
+            position,
+            lower_start,
+            lower,
+            diagonal,
+        })
+    }
+
+    /// Stored entries.
+    fn len(&self) -> usize {
+        self.symbolic.row_idx().len()
+    }
+
+    /// Adds the Hessian block `H_ab` (rows of variable `a`, columns of `b`) into `values`.
+    fn add(&self, values: &mut [f64], a: usize, b: usize, block: &Matrix6<f64>) {
+        let (pa, pb) = (self.position[a], self.position[b]);
+        let col_ptr = self.symbolic.col_ptr();
+        if pa == pb {
+            for c in 0..6 {
+                let base = col_ptr[6 * pa + c + 1] - (c + 1);
+                for r in 0..=c {
+                    values[base + r] += block[(r, c)];
+                }
+            }
+            return;
+        }
+        // Stored as (earlier, later): the block itself when a comes first, else its transpose.
+        let (q, p, transpose) = if pa < pb {
+            (pa, pb, false)
+        } else {
+            (pb, pa, true)
+        };
+        let lower = &self.lower[self.lower_start[p]..self.lower_start[p + 1]];
+        let Ok(j) = lower.binary_search(&q) else {
+            return;
+        };
+        for c in 0..6 {
+            let base = col_ptr[6 * p + c] + 6 * j;
+            for r in 0..6 {
+                values[base + r] += if transpose {
+                    block[(c, r)]
+                } else {
+                    block[(r, c)]
+                };
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -504,6 +591,89 @@ mod tests {
 
     fn random_pose(rng: &mut Rng, scale: f64) -> Se3 {
         lie::exp(&Vector6::from_fn(|_, _| rng.range(-scale, scale)))
+    }
+
+    /// The block pattern in elimination order holds every block where a dense assembly in
+    /// variable order puts it (random graph, a fixed node, blocks of random values).
+    #[test]
+    fn block_pattern_places_every_block() {
+        let mut rng = Rng::new(11);
+        let n = 25;
+        let var: Vec<usize> = (0..n)
+            .map(|i| {
+                if i == 3 {
+                    usize::MAX
+                } else if i < 3 {
+                    i
+                } else {
+                    i - 1
+                }
+            })
+            .collect();
+        let n_vars = n - 1;
+        let mut edges = Vec::new();
+        for k in 0..60 {
+            let from = if k < n - 1 { k } else { rng.below(n) };
+            let to = if k < n - 1 { k + 1 } else { rng.below(n) };
+            if from != to {
+                edges.push(Edge {
+                    from,
+                    to,
+                    measurement: Se3::identity(),
+                    information: Matrix6::identity(),
+                    kernel: RobustKernel::None,
+                });
+            }
+        }
+        let pattern = BlockPattern::new(&edges, &var, n_vars).unwrap();
+        let dim = 6 * n_vars;
+        let mut values = vec![0.0; pattern.len()];
+        let mut dense = nalgebra::DMatrix::<f64>::zeros(dim, dim);
+        let mut add = |a: usize, b: usize, block: Matrix6<f64>| {
+            pattern.add(&mut values, a, b, &block);
+            let mut view = dense.view_mut((6 * a, 6 * b), (6, 6));
+            view += block;
+            if a != b {
+                let mut view = dense.view_mut((6 * b, 6 * a), (6, 6));
+                view += block.transpose();
+            }
+        };
+        for e in &edges {
+            let (a, b) = (var[e.from], var[e.to]);
+            let random = |rng: &mut Rng| Matrix6::from_fn(|_, _| rng.range(-1.0, 1.0));
+            for v in [a, b] {
+                if v != usize::MAX {
+                    let m = random(&mut rng);
+                    add(v, v, m + m.transpose());
+                }
+            }
+            if a != usize::MAX && b != usize::MAX {
+                add(a, b, random(&mut rng));
+            }
+        }
+        // Read the pattern back into variable order: entry (i, j) of the upper triangle in
+        // elimination order is H[(var of i, var of j)].
+        let mut variable_of = vec![0; n_vars];
+        for (v, &p) in pattern.position.iter().enumerate() {
+            variable_of[p] = v;
+        }
+        let scalar = |i: usize| 6 * variable_of[i / 6] + i % 6;
+        let mut back = nalgebra::DMatrix::<f64>::zeros(dim, dim);
+        let col_ptr = pattern.symbolic.col_ptr();
+        let row_idx = pattern.symbolic.row_idx();
+        for col in 0..dim {
+            for k in col_ptr[col]..col_ptr[col + 1] {
+                let row = row_idx[k];
+                assert!(row <= col, "upper triangle only");
+                back[(scalar(row), scalar(col))] = values[k];
+                back[(scalar(col), scalar(row))] = values[k];
+            }
+        }
+        assert!((back - &dense).abs().max() < 1e-12);
+        assert_eq!(pattern.diagonal.len(), dim);
+        for (i, &k) in pattern.diagonal.iter().enumerate() {
+            assert_eq!(row_idx[k], i);
+        }
     }
 
     /// Analytic Jacobians of the residual agree with central differences (small residuals).
