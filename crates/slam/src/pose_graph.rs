@@ -17,7 +17,7 @@
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::sparse::linalg::amd;
 use faer::sparse::linalg::cholesky::{
-    factorize_symbolic_cholesky, CholeskySymbolicParams, SymmetricOrdering,
+    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymmetricOrdering,
 };
 use faer::sparse::linalg::SupernodalThreshold;
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat, SymbolicSparseColMatRef};
@@ -135,6 +135,9 @@ pub struct SolverConfig {
     /// faer's parallel kernels pay more in scheduling than the small supernodes of a pose
     /// graph return; machines with many cores may gain on large graphs.
     pub parallel_factorisation: bool,
+    /// Chord steps at most after each accepted iteration near the minimum (default 4; 0:
+    /// plain LM). See [`PoseGraph::optimize`].
+    pub chord_steps: usize,
 }
 
 impl Default for SolverConfig {
@@ -146,6 +149,7 @@ impl Default for SolverConfig {
             initial_lambda: 1e-9,
             gradient_tolerance: 1e-10,
             parallel_factorisation: false,
+            chord_steps: 4,
         }
     }
 }
@@ -167,8 +171,10 @@ pub enum SolverStatus {
 pub struct SolverReport {
     /// Why it stopped.
     pub status: SolverStatus,
-    /// Iterations (linear solves) performed.
+    /// Iterations (numeric factorisations, each with its linear solve) performed.
     pub iterations: usize,
+    /// Chord steps tried (linear solves on an earlier iteration's factorisation).
+    pub chord_steps: usize,
     /// Cost `½ Σ ρ(rᵀΩr)` before each accepted step, and at the end.
     pub cost_history: Vec<f64>,
     /// Wall seconds spent once before the iterations: the block pattern and the symbolic
@@ -223,8 +229,59 @@ impl PoseGraph {
             .sum()
     }
 
+    /// The gradient of the cost at the current state, over the free variables (`var[node]`:
+    /// the node's variable, `usize::MAX` when fixed), with each edge's robust weight.
+    fn gradient(&self, var: &[usize], dim: usize) -> Vec<f64> {
+        let terms: Vec<(Vector6<f64>, Vector6<f64>)> = self
+            .edges
+            .par_iter()
+            .map(|e| {
+                let r = self.residual(e);
+                let s = (r.transpose() * e.information * r)[0];
+                let omega_r = e.information * r * e.kernel.weight(s);
+                // g_j = J_jᵀ Ω r with J_j = J_r⁻¹; g_i = J_iᵀ Ω r = −Adᵀ g_j.
+                let g_j = lie::right_jacobian_inverse(&r).transpose() * omega_r;
+                let ad = lie::adjoint(&(self.poses[e.to].inverse() * self.poses[e.from]));
+                (-(ad.transpose() * g_j), g_j)
+            })
+            .collect();
+        let mut gradient = vec![0.0; dim];
+        for (e, (g_i, g_j)) in self.edges.iter().zip(&terms) {
+            for (v, g) in [(var[e.from], g_i), (var[e.to], g_j)] {
+                if v != usize::MAX {
+                    for k in 0..6 {
+                        gradient[6 * v + k] += g[k];
+                    }
+                }
+            }
+        }
+        gradient
+    }
+
+    /// Applies the step `T ← T · Exp(δ)` to every free node; variable `v`'s δ is in rows
+    /// `6p..6p + 6` of `step`, `p = position[v]` (elimination order).
+    fn retract(&mut self, var: &[usize], position: &[usize], step: &faer::Mat<f64>) {
+        for (node, &v) in var.iter().enumerate() {
+            if v != usize::MAX {
+                let p = position[v];
+                let delta = Vector6::from_fn(|k, _| step[(6 * p + k, 0)]);
+                self.poses[node] *= lie::exp(&delta);
+            }
+        }
+    }
+
     /// Minimises the cost by Levenberg–Marquardt. With no fixed node, node 0 is held fixed
     /// (the gauge). Returns the report; the graph holds the best state found.
+    ///
+    /// Near the minimum (an accepted step lowered the cost by less than 0.1 %) each iteration
+    /// is followed by up to [`SolverConfig::chord_steps`] chord steps (Shamanskii's method):
+    /// the gradient at the new state, solved with the iteration's factorisation, which is most
+    /// of an iteration's cost. A chord step is kept when it lowers the cost; the steps stop
+    /// at the first that does not, or that lowers it by more than a quarter of the step before
+    /// (too slow to beat a fresh factorisation). The iterations end, as after a full step,
+    /// when a kept step's decrease is below a tolerance, or when the model's decrease
+    /// `½ gᵀ(H + λD)⁻¹g` of a chord step is (the Hessian barely changes there, so the
+    /// model's decrease measures how far the minimum still is).
     pub fn optimize(&mut self, config: &SolverConfig) -> Result<SolverReport> {
         let mut fixed = self.fixed.clone();
         if !fixed.iter().any(|&f| f) {
@@ -247,6 +304,7 @@ impl PoseGraph {
             return Ok(SolverReport {
                 status: SolverStatus::Converged,
                 iterations: 0,
+                chord_steps: 0,
                 cost_history: vec![cost],
                 setup_seconds: 0.0,
                 factor_entries: 0,
@@ -279,11 +337,17 @@ impl PoseGraph {
         let mut values = vec![0.0; pattern.len()];
         let mut damped = vec![0.0; pattern.len()];
         let setup_seconds = setup_start.elapsed().as_secs_f64();
+        // A decrease that ends the iterations (of a cost that was `before`).
+        let small = |decrease: f64, before: f64| {
+            decrease / before.max(1e-300) < config.relative_tolerance
+                || decrease < config.absolute_tolerance
+        };
         let mut lambda = config.initial_lambda;
         let mut cost = self.cost();
         let mut history = vec![cost];
         let mut status = SolverStatus::MaxIterations;
         let mut iterations = 0;
+        let mut chord_steps = 0;
         let mut rejections = 0;
         struct Linearised {
             a: usize,
@@ -390,26 +454,65 @@ impl PoseGraph {
                     continue;
                 };
                 let previous = self.poses.clone();
-                for (node, &v) in var.iter().enumerate() {
-                    if v != usize::MAX {
-                        let p = pattern.position[v];
-                        let delta = Vector6::from_fn(|k, _| step[(6 * p + k, 0)]);
-                        self.poses[node] *= lie::exp(&delta);
-                    }
-                }
+                self.retract(&var, &pattern.position, &step);
                 let new_cost = self.cost();
                 if new_cost.is_finite() && new_cost < cost {
-                    let decrease = (cost - new_cost) / cost.max(1e-300);
                     let cost_before = cost;
                     cost = new_cost;
                     history.push(cost);
                     lambda = (lambda / 10.0).max(1e-12);
                     rejections = 0;
                     accepted = true;
-                    if decrease < config.relative_tolerance
-                        || cost_before - new_cost < config.absolute_tolerance
-                    {
+                    if small(cost_before - new_cost, cost_before) {
                         status = SolverStatus::Converged;
+                    } else if (cost_before - new_cost) < POLISHING * cost_before {
+                        // Near the minimum the Hessian barely changes from one state to the
+                        // next: chord steps on this factorisation.
+                        let llt = LltRef::new(&symbolic_llt, &l_values);
+                        let mut last_decrease = cost_before - new_cost;
+                        for _ in 0..config.chord_steps {
+                            chord_steps += 1;
+                            let gradient = self.gradient(&var, dim);
+                            let mut step = faer::Mat::<f64>::zeros(dim, 1);
+                            for (v, &p) in pattern.position.iter().enumerate() {
+                                for k in 0..6 {
+                                    step[(6 * p + k, 0)] = -gradient[6 * v + k];
+                                }
+                            }
+                            let rhs = step.clone();
+                            llt.solve_in_place_with_conj(
+                                Conj::No,
+                                step.as_mut(),
+                                par,
+                                MemStack::new(&mut solve_mem),
+                            );
+                            pvmap_core::cpu::clear_upper_vector_state_everywhere();
+                            // The model's decrease ½ gᵀ (H + λD)⁻¹ g, with rhs = −g.
+                            let predicted =
+                                0.5 * (0..dim).map(|i| rhs[(i, 0)] * step[(i, 0)]).sum::<f64>();
+                            let previous = self.poses.clone();
+                            self.retract(&var, &pattern.position, &step);
+                            let chord_cost = self.cost();
+                            let decrease = cost - chord_cost;
+                            let lowered = chord_cost.is_finite() && decrease > 0.0;
+                            if lowered {
+                                cost = chord_cost;
+                                history.push(cost);
+                            } else {
+                                self.poses = previous;
+                            }
+                            if small(predicted, cost)
+                                || (lowered && small(decrease, cost + decrease))
+                            {
+                                status = SolverStatus::Converged;
+                                break;
+                            }
+                            if !lowered || decrease > 0.25 * last_decrease {
+                                // Too slow to beat a fresh factorisation.
+                                break;
+                            }
+                            last_decrease = decrease;
+                        }
                     }
                     break;
                 }
@@ -435,12 +538,16 @@ impl PoseGraph {
         Ok(SolverReport {
             status,
             iterations,
+            chord_steps,
             cost_history: history,
             setup_seconds,
             factor_entries: symbolic_llt.len_val(),
         })
     }
 }
+
+/// An accepted step that lowers the cost by less than this fraction starts chord steps.
+const POLISHING: f64 = 1e-3;
 
 /// The Hessian's block pattern, in elimination order: an upper-triangular CSC pattern with one
 /// dense 6×6 block per joined pair of variables (21 stored entries per diagonal block).
@@ -673,6 +780,42 @@ mod tests {
         assert_eq!(pattern.diagonal.len(), dim);
         for (i, &k) in pattern.diagonal.iter().enumerate() {
             assert_eq!(row_idx[k], i);
+        }
+    }
+
+    /// Chord steps reach plain Levenberg–Marquardt's optimum, in fewer factorisations
+    /// (a noisy 600-node sphere from its chained odometry).
+    #[test]
+    fn chord_steps_reach_the_same_optimum() {
+        use crate::synthetic::{sphere_graph, SphereGraphConfig};
+        let graph = sphere_graph(&SphereGraphConfig {
+            nodes: 600,
+            nodes_per_ring: 30,
+            rotation_sigma_rad: 0.02,
+            seed: 4,
+            ..SphereGraphConfig::default()
+        })
+        .graph;
+        let (mut plain, mut chord) = (graph.clone(), graph);
+        let plain_report = plain
+            .optimize(&SolverConfig {
+                chord_steps: 0,
+                ..SolverConfig::default()
+            })
+            .unwrap();
+        let chord_report = chord.optimize(&SolverConfig::default()).unwrap();
+        assert_eq!(plain_report.status, SolverStatus::Converged);
+        assert_eq!(chord_report.status, SolverStatus::Converged);
+        assert_eq!(plain_report.chord_steps, 0);
+        assert!(chord_report.chord_steps > 0, "{chord_report:?}");
+        assert!(
+            chord_report.iterations < plain_report.iterations,
+            "{chord_report:?}"
+        );
+        let (a, b) = (plain.cost(), chord.cost());
+        assert!((a - b).abs() < 1e-5 + 1e-9 * a, "plain {a}, chord {b}");
+        for (p, q) in plain.poses.iter().zip(&chord.poses) {
+            assert!(lie::log(&(p.inverse() * q)).norm() < 1e-5);
         }
     }
 

@@ -123,6 +123,10 @@ pub struct PosegraphArgs {
     /// (`SolverConfig::parallel_factorisation`).
     #[arg(long)]
     parallel_factorisation: bool,
+    /// Chord steps at most after each iteration near the minimum (`SolverConfig::chord_steps`;
+    /// 0: plain Levenberg–Marquardt).
+    #[arg(long, default_value_t = pvmap::slam::SolverConfig::default().chord_steps)]
+    chord_steps: usize,
     /// With --synthetic N (one size): write that sphere graph (its initial estimate the
     /// chained noisy odometry) as a g2o file here instead of timing, e.g. to compare
     /// initialisations on graphs with large rotation noise (`bench/compare_posegraph.py --init`).

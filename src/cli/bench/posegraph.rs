@@ -57,6 +57,7 @@ pub(super) fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
     let report = g.graph.optimize(&SolverConfig {
         max_iterations: args.max_iterations,
         parallel_factorisation: args.parallel_factorisation,
+        chord_steps: args.chord_steps,
         ..SolverConfig::default()
     })?;
     let solve_s = start.elapsed().as_secs_f64();
@@ -69,9 +70,10 @@ pub(super) fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
         read_s
     );
     println!(
-        "status {:?}, iterations {}, solve_s {:.3} (factorisation on {})",
+        "status {:?}, iterations {} (+{} chord steps), solve_s {:.3} (factorisation on {})",
         report.status,
         report.iterations,
+        report.chord_steps,
         solve_s,
         factorisation_threads(args)
     );
@@ -118,6 +120,7 @@ pub(super) fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
         let report = g.optimize(&SolverConfig {
             max_iterations: args.max_iterations,
             parallel_factorisation: args.parallel_factorisation,
+            chord_steps: args.chord_steps,
             ..SolverConfig::default()
         })?;
         let total_s = start.elapsed().as_secs_f64();
