@@ -197,6 +197,10 @@ struct Scan<'a> {
     depth: &'a [f32],
     rgb: &'a [[u8; 3]],
     probs: &'a [f32],
+    /// The probability pixel each frame column and row reads (nearest: `⌊u · pw / w⌋`).
+    prob_column: &'a [u32],
+    prob_row: &'a [u32],
+    prob_width: usize,
     ray_x: &'a [f32],
     ray_y: &'a [f32],
     width: usize,
@@ -244,6 +248,9 @@ impl Scan<'_> {
             depth,
             rgb,
             probs,
+            prob_column,
+            prob_row,
+            prob_width,
             ray_x,
             ray_y,
             width: wu,
@@ -331,6 +338,7 @@ impl Scan<'_> {
                     let s = slot as usize;
                     let cell = &mut cells[s];
                     let acc = &mut sums[s * classes..(s + 1) * classes];
+                    let prob_row_start = prob_row[v] as usize * prob_width;
                     for column in start..end {
                         let u = column * stride;
                         let i = v * wu + u;
@@ -340,7 +348,8 @@ impl Scan<'_> {
                             cell.sum_point[k] += p[k];
                             cell.sum_color[k] += u32::from(rgb[i][k]);
                         }
-                        add_into(acc, &probs[i * classes..(i + 1) * classes]);
+                        let pi = prob_row_start + prob_column[u] as usize;
+                        add_into(acc, &probs[pi * classes..(pi + 1) * classes]);
                     }
                     cell.pixels += (end - start) as u32;
                 }
@@ -381,8 +390,14 @@ impl Scan<'_> {
 /// are computed first, then each run of equal keys is looked up once (in a hash table only
 /// when the pixel above the run's start lies in another cell); bands are then merged.
 ///
-/// Errors: the frame, camera and probabilities disagree in size, or a valid pixel lies more
-/// than 2²⁰ cells from the optical axis (packed keys hold no more; 21 km at 2 cm).
+/// The probabilities may be smaller than the frame (a segmenter's native resolution, e.g.
+/// 160×128 for 640×480): pixel `(u, v)` then reads probability pixel `(⌊u·pw/w⌋, ⌊v·ph/h⌋)`,
+/// which gives exactly the observation of their nearest-neighbour upsampling, without making
+/// it (16× less to read at a quarter of the resolution).
+///
+/// Errors: the frame and camera disagree in size, the probabilities are larger than the frame,
+/// or a valid pixel lies more than 2²⁰ cells from the optical axis (packed keys hold no more;
+/// 21 km at 2 cm).
 #[allow(clippy::too_many_arguments)]
 pub fn observe(
     frame: &RgbdFrame,
@@ -424,11 +439,11 @@ pub(crate) fn observe_with(
             camera.width, camera.height
         )));
     }
-    if (probabilities.width(), probabilities.height()) != (w, h) {
+    let (pw, ph) = (probabilities.width(), probabilities.height());
+    if pw > w || ph > h || pw == 0 || ph == 0 {
         return Err(MapError::Shape(format!(
-            "probabilities are {}x{} but the frame is {w}x{h}",
-            probabilities.width(),
-            probabilities.height()
+            "probabilities are {pw}x{ph} but the frame is {w}x{h}: they may be smaller (a \
+             segmenter's native resolution), not larger or empty"
         )));
     }
     let classes = probabilities.classes();
@@ -440,6 +455,13 @@ pub(crate) fn observe_with(
     let rgb = frame.rgb.as_slice();
     let probs = probabilities.as_slice();
     let columns = wu.div_ceil(stride);
+    // Nearest probability pixel of each frame column and row (the identity at full size).
+    let nearest = |n: u32, of: u32| -> Vec<u32> {
+        (0..u64::from(of))
+            .map(|x| (x * u64::from(n) / u64::from(of)) as u32)
+            .collect()
+    };
+    let (prob_column, prob_row) = (nearest(pw, w), nearest(ph, h));
 
     // The farthest a pixel reaches from the optical axis, in cells: packed keys hold
     // ±2²⁰ cells on each axis (`table::LIMIT`).
@@ -450,6 +472,9 @@ pub(crate) fn observe_with(
         depth,
         rgb,
         probs,
+        prob_column: &prob_column,
+        prob_row: &prob_row,
+        prob_width: pw as usize,
         ray_x: &ray_x,
         ray_y: &ray_y,
         width: wu,
@@ -733,6 +758,65 @@ mod grid_tests {
                 "frame {i}: cells aggregate several pixels ({most})"
             );
         }
+    }
+
+    /// Probabilities at a segmenter's native resolution (160×120 and 160×128 for a 640×480
+    /// Kinect frame of the 7-Scenes kitchen, where present, else a synthetic floor) give
+    /// exactly the observation of their nearest-neighbour upsampling to the frame, built here
+    /// block by block; larger probabilities are refused.
+    #[test]
+    fn native_resolution_equals_its_nearest_upsampling() {
+        use pvmap_core::{CameraPreset, DepthImage, RgbImage, Sequence, SequenceOptions};
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/rgbd/7scenes_redkitchen_300");
+        let (frame, camera) = if root.exists() {
+            let seq = Sequence::open(&root, &SequenceOptions::default()).unwrap();
+            (seq.load_frame(40).unwrap(), seq.camera().clone())
+        } else {
+            let camera = CameraPreset::PrimeSense.camera();
+            let (w, h) = (camera.width, camera.height);
+            let depth = (0..w * h)
+                .map(|i| 0.5 + 2.5 * (i / w) as f32 / h as f32)
+                .collect();
+            let frame = RgbdFrame::new(
+                0.0,
+                RgbImage::filled(w, h, [90, 120, 30]),
+                DepthImage::from_vec(w, h, depth).unwrap(),
+            )
+            .unwrap();
+            (frame, camera)
+        };
+        let (w, h) = (frame.width() as usize, frame.height() as usize);
+        let classes = 6;
+        for (pw, ph) in [(160usize, 120usize), (160, 128)] {
+            let low = random_probabilities(pw * ph, classes, (pw + ph) as u64);
+            // Upsample by filling each low-resolution pixel's block: columns ⌈x·w/pw⌉ up to
+            // ⌈(x + 1)·w/pw⌉, and the same for rows.
+            let mut up = vec![0.0f32; w * h * classes];
+            let edge = |x: usize, n: usize, of: usize| (x * of).div_ceil(n);
+            for y in 0..ph {
+                for x in 0..pw {
+                    let src = &low[(y * pw + x) * classes..(y * pw + x + 1) * classes];
+                    for v in edge(y, ph, h)..edge(y + 1, ph, h) {
+                        for u in edge(x, pw, w)..edge(x + 1, pw, w) {
+                            up[(v * w + u) * classes..(v * w + u + 1) * classes]
+                                .copy_from_slice(src);
+                        }
+                    }
+                }
+            }
+            let low = ProbabilityImage::new(pw as u32, ph as u32, classes, low).unwrap();
+            let up = ProbabilityImage::new(w as u32, h as u32, classes, up).unwrap();
+            for stride in [1, 2] {
+                let a = observe(&frame, &camera, &low, 0.02, 0.1, 4.0, stride).unwrap();
+                let b = observe(&frame, &camera, &up, 0.02, 0.1, 4.0, stride).unwrap();
+                assert!(a.len() > 1000, "{} cells", a.len());
+                assert_eq!(a, b, "{pw}x{ph}, stride {stride}");
+            }
+        }
+        let large = ProbabilityImage::uniform(w as u32 + 1, h as u32, classes).unwrap();
+        let err = observe(&frame, &camera, &large, 0.02, 0.1, 4.0, 1).unwrap_err();
+        assert!(err.to_string().contains("not larger"), "{err}");
     }
 
     /// Cells too small for the depth (more than 2²⁰ cells from the optical axis) are refused

@@ -7,6 +7,38 @@ use anyhow::{ensure, Result};
 
 use super::{median_ms, p90_ms, MapArgs};
 
+/// `probabilities` at 1/`scale` of their resolution: each `scale`×`scale` block's centre pixel.
+fn decimate(
+    probabilities: pvmap::semantics::ProbabilityImage,
+    scale: u32,
+) -> Result<pvmap::semantics::ProbabilityImage> {
+    ensure!(scale >= 1, "--probability-scale must be at least 1");
+    if scale == 1 {
+        return Ok(probabilities);
+    }
+    let (w, h, c) = (
+        probabilities.width(),
+        probabilities.height(),
+        probabilities.classes(),
+    );
+    let (pw, ph) = (w / scale, h / scale);
+    ensure!(
+        pw > 0 && ph > 0,
+        "--probability-scale {scale} leaves no pixel of a {w}x{h} frame"
+    );
+    let data = probabilities.as_slice();
+    let mut low = Vec::with_capacity((pw * ph) as usize * c);
+    for y in 0..ph {
+        for x in 0..pw {
+            let i = ((y * scale + scale / 2) * w + x * scale + scale / 2) as usize;
+            low.extend_from_slice(&data[i * c..(i + 1) * c]);
+        }
+    }
+    Ok(pvmap::semantics::ProbabilityImage::from_normalised(
+        pw, ph, c, low,
+    )?)
+}
+
 pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
     if let Some(path) = &args.sequence {
         return run_map_real(args, path);
@@ -74,6 +106,7 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
         let (rendered, frame) = render_with_sensor(&config, &scene, &pose, &pose, k);
         let (predicted, probabilities) = oracle.corrupt(&rendered.labels, k as u64)?;
         confusion_2d.add_images(&rendered.labels, &predicted)?;
+        let probabilities = decimate(probabilities, args.probability_scale)?;
         for (m, map) in maps.iter_mut().enumerate() {
             let start = Instant::now();
             map.integrate(
@@ -88,9 +121,19 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
     }
     let gt = pvmap::sim::ground_truth_cloud(&scene, &labels, 0.01);
     println!(
-        "{} keyframes of {} at 640x480, {classes} classes, 2 cm voxels, {} threads",
+        "{} keyframes of {} at 640x480, {classes} classes{}, 2 cm voxels, {} threads",
         args.keyframes,
         preset.name(),
+        if args.probability_scale > 1 {
+            format!(
+                " at {}x{} (1/{} resolution)",
+                640 / args.probability_scale,
+                480 / args.probability_scale,
+                args.probability_scale
+            )
+        } else {
+            String::new()
+        },
         rayon::current_num_threads()
     );
     println!(

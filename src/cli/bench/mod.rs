@@ -168,6 +168,12 @@ pub struct MapArgs {
     /// Also write the TopK(4) map as a PLY here (x y z, label colour, label, confidence).
     #[arg(long)]
     write_ply: Option<std::path::PathBuf>,
+    /// Probabilities at 1/N of the frame's resolution, as a segmenter at its native
+    /// resolution gives them (the shipped networks output 1/4 to 1/5): the oracle's
+    /// probabilities sampled at each N×N block's centre pixel, which the map reads by nearest
+    /// neighbour. 1: the full 640×480.
+    #[arg(long, default_value_t = 1)]
+    probability_scale: u32,
     /// Instead of the synthetic room: real frames, every 10th of this sequence (it needs
     /// ground-truth poses), with synthetic 38-class probabilities (0.7 on a label constant over
     /// 16×16-pixel tiles); prints integration time and voxels only, as there are no labels.
