@@ -276,7 +276,10 @@ fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
                 }));
             }
         }
-        let probabilities = ProbabilityImage::new(frame.width(), frame.height(), classes, probs)?;
+        let probabilities = decimate(
+            ProbabilityImage::new(frame.width(), frame.height(), classes, probs)?,
+            args.probability_scale,
+        )?;
         for (m, map) in maps.iter_mut().enumerate() {
             let start = Instant::now();
             map.integrate(
@@ -296,10 +299,15 @@ fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
         path.display()
     );
     println!(
-        "{used} real frames of {} (every 10th) at {}x{}, {classes} synthetic classes, 2 cm voxels, {} threads",
+        "{used} real frames of {} (every 10th) at {}x{}, {classes} synthetic classes{}, 2 cm voxels, {} threads",
         path.display(),
         sequence.camera().width,
         sequence.camera().height,
+        if args.probability_scale > 1 {
+            format!(" at 1/{} resolution", args.probability_scale)
+        } else {
+            String::new()
+        },
         rayon::current_num_threads()
     );
     for ((name, _), (map, t)) in storages.iter().zip(maps.iter().zip(times)) {
