@@ -771,7 +771,7 @@ mod grid_tests {
             .join("../../../shared/data/rgbd/7scenes_redkitchen_300");
         let (frame, camera) = if root.exists() {
             let seq = Sequence::open(&root, &SequenceOptions::default()).unwrap();
-            (seq.load_frame(40).unwrap(), seq.camera().clone())
+            (seq.load_frame(40).unwrap(), *seq.camera())
         } else {
             let camera = CameraPreset::PrimeSense.camera();
             let (w, h) = (camera.width, camera.height);
