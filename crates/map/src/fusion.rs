@@ -152,7 +152,7 @@ pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], flo
 /// a frame by the map rather than once a voxel.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct TopKConstants {
-    floor: f32,
+    pub(crate) floor: f32,
     ln_untracked: f32,
 }
 

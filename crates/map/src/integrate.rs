@@ -261,8 +261,7 @@ struct BlockFusion<'a> {
     obs: &'a Observation,
     classes: usize,
     storage: LabelStorage,
-    floor: f32,
-    /// The TopK update's per-map constants (unused by `Full`).
+    /// The likelihood floor and the TopK update's per-map constants.
     topk: fusion::TopKConstants,
     /// Whether this CPU runs the AVX2 build ([`crate::simd`]).
     avx2: bool,
@@ -278,12 +277,8 @@ impl<'a> BlockFusion<'a> {
             obs,
             classes,
             storage: config.storage,
-            floor: config.likelihood_floor,
             topk: fusion::TopKConstants::new(k, classes, config.likelihood_floor),
-            #[cfg(target_arch = "x86_64")]
             avx2: crate::simd::has_avx2(),
-            #[cfg(not(target_arch = "x86_64"))]
-            avx2: false,
         }
     }
 
@@ -337,7 +332,7 @@ impl<'a> BlockFusion<'a> {
                 LabelStorage::Full => fusion::update_full_counts(
                     &mut block.full[slot * classes..(slot + 1) * classes],
                     counts,
-                    self.floor,
+                    self.topk.floor,
                 ),
                 LabelStorage::TopK(k) => fusion::update_topk_counts_with(
                     &mut block.topk[slot * k..(slot + 1) * k],

@@ -303,6 +303,7 @@ impl Scan<'_> {
                     .unwrap_or(0);
                 return Err((u, v, row[u]));
             }
+            let prob_row_start = prob_row[v] as usize * prob_width;
             // Runs of equal keys: one lookup a run, skipped when the pixel above the
             // run's first or last pixel, or the pixel two to the left, lies in the same
             // cell (a quarter fewer lookups).
@@ -338,7 +339,6 @@ impl Scan<'_> {
                     let s = slot as usize;
                     let cell = &mut cells[s];
                     let acc = &mut sums[s * classes..(s + 1) * classes];
-                    let prob_row_start = prob_row[v] as usize * prob_width;
                     for column in start..end {
                         let u = column * stride;
                         let i = v * wu + u;
@@ -388,7 +388,8 @@ impl Scan<'_> {
 /// Cells are numbered in order of first sight in row-major scan order, so the result does
 /// not depend on the number of threads. Each band of rows aggregates on its own: a row's keys
 /// are computed first, then each run of equal keys is looked up once (in a hash table only
-/// when the pixel above the run's start lies in another cell); bands are then merged.
+/// when neither the pixels above the run's ends nor the pixel two to its left lie in the same
+/// cell); bands are then merged.
 ///
 /// The probabilities may be smaller than the frame (a segmenter's native resolution, e.g.
 /// 160×128 for 640×480): pixel `(u, v)` then reads probability pixel `(⌊u·pw/w⌋, ⌊v·ph/h⌋)`,
@@ -489,10 +490,7 @@ pub(crate) fn observe_with(
         cell_m,
         fy: camera.fy as f32,
         cy: camera.cy as f32,
-        #[cfg(target_arch = "x86_64")]
         avx2: crate::simd::has_avx2(),
-        #[cfg(not(target_arch = "x86_64"))]
-        avx2: false,
     };
     let band_count = hu.div_ceil(BAND_ROWS);
     let ObserveScratch {
@@ -591,6 +589,12 @@ pub(crate) fn observe_with(
 #[cfg(test)]
 mod grid_tests {
     use super::*;
+
+    /// The real 7-Scenes kitchen sequence in `../shared/data` (absent on some machines).
+    fn kitchen() -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/rgbd/7scenes_redkitchen_300")
+    }
 
     /// Seeded random class distributions, `pixels × classes`.
     fn random_probabilities(pixels: usize, classes: usize, seed: u64) -> Vec<f32> {
@@ -739,8 +743,7 @@ mod grid_tests {
     #[test]
     fn observe_equals_a_plain_aggregation_on_real_frames() {
         use pvmap_core::{Sequence, SequenceOptions};
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/rgbd/7scenes_redkitchen_300");
+        let root = kitchen();
         if !root.exists() {
             eprintln!("skipping: {} is not present", root.display());
             return;
@@ -767,8 +770,7 @@ mod grid_tests {
     #[test]
     fn native_resolution_equals_its_nearest_upsampling() {
         use pvmap_core::{CameraPreset, DepthImage, RgbImage, Sequence, SequenceOptions};
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/rgbd/7scenes_redkitchen_300");
+        let root = kitchen();
         let (frame, camera) = if root.exists() {
             let seq = Sequence::open(&root, &SequenceOptions::default()).unwrap();
             (seq.load_frame(40).unwrap(), *seq.camera())

@@ -13,15 +13,18 @@ use std::sync::atomic::{AtomicBool, Ordering};
 #[cfg(test)]
 static PORTABLE_ONLY: AtomicBool = AtomicBool::new(false);
 
-/// Whether this CPU has AVX2 (cached by the standard library after the first call).
-#[cfg(target_arch = "x86_64")]
+/// Whether this CPU has AVX2 (cached by the standard library after the first call; always
+/// `false` off x86-64, where only the portable path is compiled).
 #[inline]
 pub(crate) fn has_avx2() -> bool {
     #[cfg(test)]
     if PORTABLE_ONLY.load(Ordering::Relaxed) {
         return false;
     }
-    std::arch::is_x86_feature_detected!("avx2")
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    return false;
 }
 
 #[cfg(test)]

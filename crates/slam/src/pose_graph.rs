@@ -427,12 +427,7 @@ impl PoseGraph {
                 ) {
                     Ok(llt) => {
                         // The system is in elimination order: variable v at position[v].
-                        let mut rhs = faer::Mat::<f64>::zeros(dim, 1);
-                        for (v, &p) in pattern.position.iter().enumerate() {
-                            for k in 0..6 {
-                                rhs[(6 * p + k, 0)] = -gradient[6 * v + k];
-                            }
-                        }
+                        let mut rhs = pattern.descent_rhs(&gradient);
                         llt.solve_in_place_with_conj(
                             Conj::No,
                             rhs.as_mut(),
@@ -473,13 +468,7 @@ impl PoseGraph {
                         for _ in 0..config.chord_steps {
                             chord_steps += 1;
                             let gradient = self.gradient(&var, dim);
-                            let mut step = faer::Mat::<f64>::zeros(dim, 1);
-                            for (v, &p) in pattern.position.iter().enumerate() {
-                                for k in 0..6 {
-                                    step[(6 * p + k, 0)] = -gradient[6 * v + k];
-                                }
-                            }
-                            let rhs = step.clone();
+                            let mut step = pattern.descent_rhs(&gradient);
                             llt.solve_in_place_with_conj(
                                 Conj::No,
                                 step.as_mut(),
@@ -487,9 +476,8 @@ impl PoseGraph {
                                 MemStack::new(&mut solve_mem),
                             );
                             pvmap_core::cpu::clear_upper_vector_state_everywhere();
-                            // The model's decrease ½ gᵀ (H + λD)⁻¹ g, with rhs = −g.
-                            let predicted =
-                                0.5 * (0..dim).map(|i| rhs[(i, 0)] * step[(i, 0)]).sum::<f64>();
+                            // The model's decrease ½ gᵀ (H + λD)⁻¹ g = −½ gᵀ δ.
+                            let predicted = -0.5 * pattern.dot_in_order(&gradient, &step);
                             let previous = self.poses.clone();
                             self.retract(&var, &pattern.position, &step);
                             let chord_cost = self.cost();
@@ -648,6 +636,29 @@ impl BlockPattern {
             lower,
             diagonal,
         })
+    }
+
+    /// `−gradient` (variable order) in elimination order: the right-hand side whose solution
+    /// is the step.
+    fn descent_rhs(&self, gradient: &[f64]) -> faer::Mat<f64> {
+        let mut rhs = faer::Mat::<f64>::zeros(gradient.len(), 1);
+        for (v, &p) in self.position.iter().enumerate() {
+            for k in 0..6 {
+                rhs[(6 * p + k, 0)] = -gradient[6 * v + k];
+            }
+        }
+        rhs
+    }
+
+    /// `gradientᵀ step`, the gradient in variable order, the step in elimination order.
+    fn dot_in_order(&self, gradient: &[f64], step: &faer::Mat<f64>) -> f64 {
+        let mut dot = 0.0;
+        for (v, &p) in self.position.iter().enumerate() {
+            for k in 0..6 {
+                dot += gradient[6 * v + k] * step[(6 * p + k, 0)];
+            }
+        }
+        dot
     }
 
     /// Stored entries.

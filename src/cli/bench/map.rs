@@ -7,6 +7,40 @@ use anyhow::{ensure, Result};
 
 use super::{median_ms, p90_ms, MapArgs};
 
+/// The two storages timed, and an empty map of each: every pixel of the frame (the figure is
+/// per full frame), 2 cm voxels.
+type Storages = [(&'static str, pvmap::map::LabelStorage); 2];
+fn storage_maps(classes: usize) -> Result<(Storages, Vec<pvmap::map::SemanticVoxelMap>)> {
+    use pvmap::map::{LabelStorage, MapConfig, SemanticVoxelMap};
+    let storages = [
+        ("full", LabelStorage::Full),
+        ("topk4", LabelStorage::TopK(4)),
+    ];
+    let maps = storages
+        .iter()
+        .map(|(_, storage)| {
+            SemanticVoxelMap::new(
+                MapConfig {
+                    storage: *storage,
+                    pixel_stride: 1,
+                    ..MapConfig::default()
+                },
+                classes,
+            )
+        })
+        .collect::<Result<_, _>>()?;
+    Ok((storages, maps))
+}
+
+/// The header's note on the probabilities' resolution (empty at full resolution).
+fn scale_note(scale: u32) -> String {
+    if scale > 1 {
+        format!(" at 1/{scale} resolution")
+    } else {
+        String::new()
+    }
+}
+
 /// `probabilities` at 1/`scale` of their resolution: each `scale`×`scale` block's centre pixel.
 fn decimate(
     probabilities: pvmap::semantics::ProbabilityImage,
@@ -43,7 +77,7 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
     if let Some(path) = &args.sequence {
         return run_map_real(args, path);
     }
-    use pvmap::map::{evaluate, LabelStorage, MapConfig, SemanticVoxelMap};
+    use pvmap::map::{evaluate, LabelStorage};
     use pvmap::semantics::{ConfusionMatrix, LabelSet, OracleConfig, OracleSegmenter};
     use pvmap::sim::{generate_trajectory, render_with_sensor, ScenePreset, SynthConfig};
     ensure!(args.keyframes > 0, "--keyframes must be at least 1");
@@ -81,24 +115,7 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
         },
         Box::new(|_| None),
     );
-    let storages = [
-        ("full", LabelStorage::Full),
-        ("topk4", LabelStorage::TopK(4)),
-    ];
-    let mut maps: Vec<SemanticVoxelMap> = storages
-        .iter()
-        .map(|(_, s)| {
-            SemanticVoxelMap::new(
-                MapConfig {
-                    storage: *s,
-                    // Every pixel of the frame (the figure is per full 640×480 frame).
-                    pixel_stride: 1,
-                    ..MapConfig::default()
-                },
-                classes,
-            )
-        })
-        .collect::<Result<_, _>>()?;
+    let (storages, mut maps) = storage_maps(classes)?;
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); storages.len()];
     let mut confusion_2d = ConfusionMatrix::new(classes, labels.void());
     for k in 0..args.keyframes {
@@ -124,16 +141,7 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
         "{} keyframes of {} at 640x480, {classes} classes{}, 2 cm voxels, {} threads",
         args.keyframes,
         preset.name(),
-        if args.probability_scale > 1 {
-            format!(
-                " at {}x{} (1/{} resolution)",
-                640 / args.probability_scale,
-                480 / args.probability_scale,
-                args.probability_scale
-            )
-        } else {
-            String::new()
-        },
+        scale_note(args.probability_scale),
         rayon::current_num_threads()
     );
     println!(
@@ -226,7 +234,7 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
 /// `bench map --sequence`: integration time on real frames at their ground-truth poses.
 fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
     use pvmap::core::{Sequence, SequenceOptions};
-    use pvmap::map::{KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap};
+    use pvmap::map::KeyframeId;
     use pvmap::semantics::ProbabilityImage;
     ensure!(args.keyframes > 0, "--keyframes must be at least 1");
     let sequence = Sequence::open(path, &SequenceOptions::default())?;
@@ -236,23 +244,7 @@ fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
         path.display()
     );
     let classes = 38;
-    let storages = [
-        ("full", LabelStorage::Full),
-        ("topk4", LabelStorage::TopK(4)),
-    ];
-    let mut maps: Vec<SemanticVoxelMap> = storages
-        .iter()
-        .map(|(_, s)| {
-            SemanticVoxelMap::new(
-                MapConfig {
-                    storage: *s,
-                    pixel_stride: 1,
-                    ..MapConfig::default()
-                },
-                classes,
-            )
-        })
-        .collect::<Result<_, _>>()?;
+    let (storages, mut maps) = storage_maps(classes)?;
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); storages.len()];
     let mut used = 0;
     for index in (0..sequence.len()).step_by(10).take(args.keyframes) {
@@ -303,11 +295,7 @@ fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
         path.display(),
         sequence.camera().width,
         sequence.camera().height,
-        if args.probability_scale > 1 {
-            format!(" at 1/{} resolution", args.probability_scale)
-        } else {
-            String::new()
-        },
+        scale_note(args.probability_scale),
         rayon::current_num_threads()
     );
     for ((name, _), (map, t)) in storages.iter().zip(maps.iter().zip(times)) {

@@ -99,10 +99,10 @@ pub(super) fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
         factorisation_threads(args)
     );
     println!(
-        "| nodes | edges | iterations | setup s | per iteration ms | per iteration per node µs \
+        "| nodes | edges | iterations | chord steps | setup s | per iteration ms | per iteration per node µs \
          | factor entries | final χ²/dof | status |"
     );
-    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---|");
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|");
     for &nodes in &args.synthetic {
         ensure!(
             nodes >= 2,
@@ -124,12 +124,14 @@ pub(super) fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
             ..SolverConfig::default()
         })?;
         let total_s = start.elapsed().as_secs_f64();
+        // Per factorisation, its chord steps included.
         let per_iteration_s = (total_s - report.setup_seconds) / report.iterations.max(1) as f64;
         let dof = 6.0 * (g.edges.len() as f64 - (nodes as f64 - 1.0));
         println!(
-            "| {nodes} | {} | {} | {:.3} | {:.2} | {:.2} | {} | {:.3} | {:?} |",
+            "| {nodes} | {} | {} | {} | {:.3} | {:.2} | {:.2} | {} | {:.3} | {:?} |",
             g.edges.len(),
             report.iterations,
+            report.chord_steps,
             report.setup_seconds,
             per_iteration_s * 1e3,
             per_iteration_s * 1e6 / nodes as f64,
