@@ -598,17 +598,10 @@ mod grid_tests {
 
     /// Seeded random class distributions, `pixels × classes`.
     fn random_probabilities(pixels: usize, classes: usize, seed: u64) -> Vec<f32> {
-        let mut state = seed | 1;
+        let mut rng = pvmap_core::rng::Rng::new(seed);
         let mut probs = Vec::with_capacity(pixels * classes);
         for _ in 0..pixels {
-            let row: Vec<f32> = (0..classes)
-                .map(|_| {
-                    state ^= state << 13;
-                    state ^= state >> 7;
-                    state ^= state << 17;
-                    (state >> 40) as f32 / (1u64 << 24) as f32 + 0.01
-                })
-                .collect();
+            let row: Vec<f32> = (0..classes).map(|_| rng.range(0.01, 1.01) as f32).collect();
             let total: f32 = row.iter().sum();
             probs.extend(row.iter().map(|p| p / total));
         }
@@ -703,13 +696,8 @@ mod grid_tests {
         let camera = CameraPreset::PrimeSense.camera();
         let (w, h) = (camera.width, camera.height);
         let (wu, hu) = (w as usize, h as usize);
-        let mut state = 0x2545_F491_4F6C_DD1Du64;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut rng = pvmap_core::rng::Rng::new(0x2545_F491_4F6C_DD1D);
+        let mut next = || rng.uniform() as f32;
         let mut depth = Vec::with_capacity(wu * hu);
         let mut rgb = Vec::with_capacity(wu * hu);
         for v in 0..hu {

@@ -46,7 +46,7 @@ mod tests {
             look_pose(nalgebra::Vector3::new(2.3, 2.1, 1.4), 2.5, -0.25),
         ];
         let classes = 38;
-        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut rng = pvmap_core::rng::Rng::new(0x9E37_79B9_7F4A_7C15);
         let frames: Vec<_> = poses
             .iter()
             .enumerate()
@@ -56,12 +56,7 @@ mod tests {
                 let mut probs = Vec::with_capacity(n * classes);
                 for _ in 0..n {
                     let row: Vec<f32> = (0..classes)
-                        .map(|_| {
-                            state ^= state << 13;
-                            state ^= state >> 7;
-                            state ^= state << 17;
-                            ((state >> 40) as f32 / (1u64 << 24) as f32).powi(6)
-                        })
+                        .map(|_| (rng.uniform() as f32).powi(6))
                         .collect();
                     let total: f32 = row.iter().sum();
                     probs.extend(row.iter().map(|p| p / total));
