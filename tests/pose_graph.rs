@@ -32,6 +32,40 @@ fn benchmark_graphs_reach_published_optima() {
     }
 }
 
+/// On the benchmark graphs (sphere2500, parking-garage, smallGrid3D), chord steps reach plain
+/// Levenberg–Marquardt's g2o χ² to 1e-5 relative, with no more factorisations, and fewer on
+/// sphere2500 (7 → 5 on this solver).
+#[test]
+fn chord_steps_reach_plain_lm_optima_on_benchmarks() {
+    for name in ["sphere2500.g2o", "parking-garage.g2o", "smallGrid3D.g2o"] {
+        let Some(path) = common::shared_data(&format!("posegraphs/{name}")) else {
+            return;
+        };
+        let solve = |chord_steps: usize| {
+            let mut g = read_g2o(&path, InformationPolicy::Reject).unwrap();
+            let report = g
+                .graph
+                .optimize(&SolverConfig {
+                    chord_steps,
+                    ..SolverConfig::default()
+                })
+                .unwrap();
+            assert_eq!(report.status, SolverStatus::Converged, "{name}");
+            (g.g2o_chi2(), report.iterations)
+        };
+        let (plain, plain_iterations) = solve(0);
+        let (chord, chord_iterations) = solve(4);
+        assert!(
+            (plain - chord).abs() <= 1e-5 * plain,
+            "{name}: χ² {chord} with chord steps, {plain} without"
+        );
+        assert!(chord_iterations <= plain_iterations, "{name}");
+        if name == "sphere2500.g2o" {
+            assert!(chord_iterations < plain_iterations, "{name}");
+        }
+    }
+}
+
 /// The bundled tiny grid optimises, and write → read keeps every pose to 1e-12.
 #[test]
 fn tiny_grid_round_trip() {
