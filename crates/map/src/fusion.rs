@@ -94,6 +94,10 @@ pub fn update_full(posterior: &mut [f32], log_q: &[f32]) {
 /// The largest k a TopK map may track.
 pub const MAX_TOPK: usize = 64;
 
+/// Margin, nats, by which the TopK update's pruning of untracked classes stays on the safe
+/// side: ten times the error of [`fast_ln`] plus [`fast_exp`] (1.2e-4).
+const COMPETE_MARGIN: f32 = 1e-3;
+
 /// A tracked class of a TopK voxel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct TopKEntry {
@@ -209,19 +213,34 @@ pub(crate) fn update_topk_counts_with(
 
 /// Full update from counts (see [`update_topk_counts`]): `posterior += log q`, normalised,
 /// clamped at [`LOG_PROB_MIN`]; the same arithmetic as [`log_likelihood`] on
-/// [`crate::Observation::distribution`] followed by [`update_full`], in one pass over
-/// eight-wide lanes.
-#[inline(always)]
+/// [`crate::Observation::distribution`] followed by [`update_full`], over eight-wide lanes.
+///
+/// The normaliser sums `exp(post − max)` in eight lanes: class `i` of the whole chunks of
+/// eight in lane `i mod 8`, and the last `C mod 8` classes in the last lanes (where `C ≥ 8`,
+/// as the last eight classes would fall in a vector; the first lanes where `C < 8`).
+///
+/// Runs the AVX2 kernel where the CPU has it (the same result).
 pub fn update_full_counts(posterior: &mut [f32], counts: &[u8], floor: f32) {
-    let c = counts.len();
-    let total: u32 = counts.iter().map(|&v| u32::from(v)).sum();
-    let (scale, fill) = if total == 0 {
-        (0.0, 1.0 / c as f32)
-    } else {
-        (1.0 / total as f32, 0.0)
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::has_avx2() {
+        #[allow(unsafe_code)]
+        // SAFETY: `has_avx2` found AVX2 on this CPU.
+        return unsafe { update_full_counts_avx2(posterior, counts, floor) };
+    }
+    update_full_counts_portable(posterior, counts, floor)
+}
+
+/// [`update_full_counts`] on the baseline instruction set.
+#[inline(always)]
+pub(crate) fn update_full_counts_portable(posterior: &mut [f32], counts: &[u8], floor: f32) {
+    let Some(law) = FullLaw::new(posterior, counts, floor) else {
+        return;
     };
-    let uniform = floor / c as f32;
-    let keep = 1.0 - floor;
+    let c = counts.len();
+    let log_q = |v: u8| {
+        let p = f32::from(v) * law.scale + law.fill;
+        fast_ln(law.keep * p + law.uniform)
+    };
     // posterior += log q, tracking the maximum per lane.
     let mut max = [f32::NEG_INFINITY; 8];
     let mut post8 = posterior.chunks_exact_mut(8);
@@ -230,16 +249,14 @@ pub fn update_full_counts(posterior: &mut [f32], counts: &[u8], floor: f32) {
         let mut x = [0.0f32; 8];
         x.copy_from_slice(post);
         for k in 0..8 {
-            let p = f32::from(cnt[k]) * scale + fill;
-            x[k] += fast_ln(keep * p + uniform);
+            x[k] += log_q(cnt[k]);
             max[k] = max[k].max(x[k]);
         }
         post.copy_from_slice(&x);
     }
     let mut tail_max = f32::NEG_INFINITY;
     for (post, &cnt) in post8.into_remainder().iter_mut().zip(counts8.remainder()) {
-        let p = f32::from(cnt) * scale + fill;
-        *post += fast_ln(keep * p + uniform);
+        *post += log_q(cnt);
         tail_max = tail_max.max(*post);
     }
     let max = max.iter().fold(tail_max, |m, &v| m.max(v));
@@ -253,16 +270,237 @@ pub fn update_full_counts(posterior: &mut [f32], counts: &[u8], floor: f32) {
             sum[k] += fast_exp(post[k] - max);
         }
     }
-    let tail: f32 = post8.remainder().iter().map(|&v| fast_exp(v - max)).sum();
-    let z = max
-        + fast_ln(
-            ((sum[0] + sum[4]) + (sum[1] + sum[5]))
-                + ((sum[2] + sum[6]) + (sum[3] + sum[7]))
-                + tail,
-        );
+    let tail = post8.remainder();
+    let first = if c >= 8 { 8 - tail.len() } else { 0 };
+    for (lane, &v) in sum[first..].iter_mut().zip(tail) {
+        *lane += fast_exp(v - max);
+    }
+    let z = normaliser(max, sum);
     for v in posterior.iter_mut() {
         *v = (*v - z).max(LOG_PROB_MIN);
     }
+}
+
+/// What the Full update from counts works out before its lanes, shared by the portable and
+/// the AVX2 kernel so that both do the same arithmetic.
+#[derive(Clone, Copy)]
+struct FullLaw {
+    scale: f32,
+    fill: f32,
+    keep: f32,
+    uniform: f32,
+}
+
+impl FullLaw {
+    /// The law of one update; `None` when the posterior and counts differ in length.
+    #[inline(always)]
+    fn new(posterior: &[f32], counts: &[u8], floor: f32) -> Option<Self> {
+        let c = counts.len();
+        if posterior.len() != c || c == 0 {
+            return None;
+        }
+        let total: u32 = counts.iter().map(|&v| u32::from(v)).sum();
+        let (scale, fill) = if total == 0 {
+            (0.0, 1.0 / c as f32)
+        } else {
+            (1.0 / total as f32, 0.0)
+        };
+        Some(Self {
+            scale,
+            fill,
+            keep: 1.0 - floor,
+            uniform: floor / c as f32,
+        })
+    }
+}
+
+/// `log Σ exp`, from the eight lanes' sums of `exp(post − max)`.
+#[inline(always)]
+fn normaliser(max: f32, sum: [f32; 8]) -> f32 {
+    max + fast_ln(((sum[0] + sum[4]) + (sum[1] + sum[5])) + ((sum[2] + sum[6]) + (sum[3] + sum[7])))
+}
+
+/// [`update_full_counts`] on 256-bit vectors: the same IEEE operations lane for lane (the
+/// vector [`fast_ln`] and [`fast_exp`] below repeat the scalar ones step by step; no FMA).
+/// With `C ≥ 8` the last `C mod 8` classes are the top lanes of a vector over the last eight
+/// classes, whose other lanes repeat the last whole chunk's arithmetic on the same inputs.
+///
+/// # Safety
+/// The CPU must have AVX2 ([`crate::simd::has_avx2`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code)]
+pub(crate) unsafe fn update_full_counts_avx2(posterior: &mut [f32], counts: &[u8], floor: f32) {
+    use std::arch::x86_64::*;
+    let c = counts.len();
+    if c < 8 {
+        return update_full_counts_portable(posterior, counts, floor);
+    }
+    let Some(law) = FullLaw::new(posterior, counts, floor) else {
+        return;
+    };
+    let (scale, fill) = (_mm256_set1_ps(law.scale), _mm256_set1_ps(law.fill));
+    let (keep, uniform) = (_mm256_set1_ps(law.keep), _mm256_set1_ps(law.uniform));
+    let whole = c / 8 * 8;
+    let last = c - 8;
+    let rest = c - whole;
+    let (post, cnt) = (posterior.as_mut_ptr(), counts.as_ptr());
+    let log_q = |at: usize| {
+        // SAFETY: eight floats and eight bytes from `at ≤ c − 8`, within both slices.
+        unsafe {
+            let bytes = _mm_loadl_epi64(cnt.add(at) as *const __m128i);
+            let p = _mm256_add_ps(
+                _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(bytes)), scale),
+                fill,
+            );
+            _mm256_add_ps(
+                _mm256_loadu_ps(post.add(at)),
+                fast_ln_avx2(_mm256_add_ps(_mm256_mul_ps(keep, p), uniform)),
+            )
+        }
+    };
+    // posterior += log q: the last eight classes first, from the inputs the whole chunks
+    // also read (their common lanes agree), stored last.
+    let tail = log_q(last);
+    // `max.max(x)`: x is never NaN, and max_ps keeps its second operand on NaN.
+    let mut max = _mm256_max_ps(tail, _mm256_set1_ps(f32::NEG_INFINITY));
+    for at in (0..whole).step_by(8) {
+        let x = log_q(at);
+        max = _mm256_max_ps(x, max);
+        // SAFETY: eight floats from `at + 8 ≤ c`.
+        unsafe { _mm256_storeu_ps(post.add(at), x) };
+    }
+    // SAFETY: eight floats from `last + 8 = c`.
+    unsafe { _mm256_storeu_ps(post.add(last), tail) };
+    let max = lanes(max).iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    if !max.is_finite() {
+        return;
+    }
+    let shift = _mm256_set1_ps(max);
+    let mut sum = _mm256_setzero_ps();
+    // SAFETY: eight floats from `at + 8 ≤ c`, and from `last`.
+    unsafe {
+        for at in (0..whole).step_by(8) {
+            sum = _mm256_add_ps(
+                sum,
+                fast_exp_avx2(_mm256_sub_ps(_mm256_loadu_ps(post.add(at)), shift)),
+            );
+        }
+        if rest > 0 {
+            // Only the top `rest` lanes are new classes; the others add +0.
+            let index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let new = _mm256_cmpgt_epi32(index, _mm256_set1_epi32(7 - rest as i32));
+            let e = fast_exp_avx2(_mm256_sub_ps(_mm256_loadu_ps(post.add(last)), shift));
+            sum = _mm256_add_ps(sum, _mm256_and_ps(e, _mm256_castsi256_ps(new)));
+        }
+    }
+    let z = _mm256_set1_ps(normaliser(max, lanes(sum)));
+    let least = _mm256_set1_ps(LOG_PROB_MIN);
+    // `(v − z).max(MIN)`: max_ps returns its second operand on NaN, as f32::max does. The
+    // last eight first, from the same inputs as the whole chunks, stored last.
+    // SAFETY: eight floats from `at + 8 ≤ c`, and from `last`.
+    unsafe {
+        let tail = _mm256_max_ps(_mm256_sub_ps(_mm256_loadu_ps(post.add(last)), z), least);
+        for at in (0..whole).step_by(8) {
+            let v = _mm256_sub_ps(_mm256_loadu_ps(post.add(at)), z);
+            _mm256_storeu_ps(post.add(at), _mm256_max_ps(v, least));
+        }
+        _mm256_storeu_ps(post.add(last), tail);
+    }
+}
+
+/// The eight lanes of a vector.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn lanes(v: std::arch::x86_64::__m256) -> [f32; 8] {
+    let mut out = [0.0f32; 8];
+    #[allow(unsafe_code)]
+    // SAFETY: a store of eight floats into an array of that size.
+    unsafe {
+        std::arch::x86_64::_mm256_storeu_ps(out.as_mut_ptr(), v)
+    };
+    out
+}
+
+/// `c + x · acc`, one step of a Horner scheme.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn horner_step(
+    c: f32,
+    x: std::arch::x86_64::__m256,
+    acc: std::arch::x86_64::__m256,
+) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::{_mm256_add_ps, _mm256_mul_ps, _mm256_set1_ps};
+    _mm256_add_ps(_mm256_set1_ps(c), _mm256_mul_ps(x, acc))
+}
+
+/// [`fast_ln`] on eight lanes, step by step.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn fast_ln_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let bits = _mm256_castps_si256(x);
+    let exponent = _mm256_sub_epi32(
+        _mm256_and_si256(_mm256_srli_epi32(bits, 23), _mm256_set1_epi32(0xFF)),
+        _mm256_set1_epi32(127),
+    );
+    let m = _mm256_castsi256_ps(_mm256_or_si256(
+        _mm256_and_si256(bits, _mm256_set1_epi32(0x007F_FFFF)),
+        _mm256_set1_epi32(0x3F80_0000),
+    ));
+    let t = _mm256_sub_ps(m, _mm256_set1_ps(1.0));
+    let acc = _mm256_add_ps(
+        _mm256_set1_ps(-0.078_158_2),
+        _mm256_mul_ps(t, _mm256_set1_ps(0.015_127_9)),
+    );
+    let acc = horner_step(0.192_385_1, t, acc);
+    let acc = horner_step(-0.324_616_4, t, acc);
+    let acc = horner_step(0.473_113_3, t, acc);
+    let acc = horner_step(-0.720_515_5, t, acc);
+    let acc = horner_step(1.442_664, t, acc);
+    let log2_m = _mm256_mul_ps(t, acc);
+    _mm256_mul_ps(
+        _mm256_add_ps(_mm256_cvtepi32_ps(exponent), log2_m),
+        _mm256_set1_ps(std::f32::consts::LN_2),
+    )
+}
+
+/// [`fast_exp`] on eight lanes, step by step.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn fast_exp_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    // `(x · log2 e).max(−126)`: max_ps returns its second operand on NaN, as f32::max does.
+    let y = _mm256_max_ps(
+        _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)),
+        _mm256_set1_ps(-126.0),
+    );
+    let magic = _mm256_set1_ps(rounding::MAGIC);
+    let nearest = _mm256_sub_ps(_mm256_add_ps(y, magic), magic);
+    let above = _mm256_cmp_ps::<_CMP_GT_OQ>(nearest, y);
+    let i = _mm256_blendv_ps(nearest, _mm256_sub_ps(nearest, _mm256_set1_ps(1.0)), above);
+    let f = _mm256_sub_ps(y, i);
+    let acc = _mm256_add_ps(
+        _mm256_set1_ps(0.008_946_2),
+        _mm256_mul_ps(f, _mm256_set1_ps(0.001_895_1)),
+    );
+    let acc = horner_step(0.055_863_3, f, acc);
+    let acc = horner_step(0.240_140_8, f, acc);
+    let acc = horner_step(0.693_154_6, f, acc);
+    let p = horner_step(0.999_999_9, f, acc);
+    let biased = _mm256_and_si256(
+        _mm256_castps_si256(_mm256_add_ps(
+            _mm256_add_ps(i, _mm256_set1_ps(127.0)),
+            magic,
+        )),
+        _mm256_set1_epi32(0x3F_FFFF),
+    );
+    _mm256_mul_ps(_mm256_castsi256_ps(_mm256_slli_epi32(biased, 23)), p)
 }
 
 /// `Σ values`, in eight interleaved partial sums (vectorised; the result differs from a
@@ -352,14 +590,29 @@ fn topk_core<V: Copy + PartialOrd + Into<f32>, const CAP: usize>(
         n += 1;
     }
     let n_tracked = n;
-    if untracked > 0 {
+    // The least value an untracked class needs to score within `COMPETE_MARGIN` of the
+    // lowest tracked score: below it, a class cannot enter the posterior's k best (the k
+    // tracked classes all score higher) and only adds to the residual, whose mass comes from
+    // `sum_q` whichever classes are candidates. Skipping it leaves the result unchanged.
+    let mut least = f32::NEG_INFINITY;
+    if untracked > 0 && n_tracked == k {
+        let lowest = (0..n_tracked).fold(f32::INFINITY, |m, i| m.min(prior[i] + fast_ln(q[i])));
+        let log_need = lowest - log_each_untracked - COMPETE_MARGIN;
+        // An untracked class's q is at most `keep · sum_p + uniform` (all mass on it).
+        least = if log_need >= fast_ln(keep * sum_p + uniform) {
+            f32::INFINITY
+        } else {
+            (fast_exp(log_need.max(-87.0)) - uniform) / (keep * scale)
+        };
+    }
+    if untracked > 0 && least != f32::INFINITY {
         // The k largest values among untracked classes (ties: lower id), by insertion.
         let mut best_v = [values[0]; CAP];
         let mut best_l = [0u16; CAP];
         let mut filled = 0;
         let tracked = &entries[..k];
         for (j, &v) in values.iter().enumerate() {
-            if filled == k && v <= best_v[k - 1] {
+            if v.into() < least || (filled == k && v <= best_v[k - 1]) {
                 continue;
             }
             if tracked.iter().any(|e| usize::from(e.label) == j) {
@@ -541,6 +794,87 @@ mod tests {
             topk_distribution(&entries, residual, &mut top);
             for (x, y) in full.iter().zip(&top) {
                 prop_assert!((x - y).abs() < 0.01, "{:?} vs {:?}", full, top);
+            }
+        }
+    }
+
+    /// Seeded posteriors (a few random Full updates from uniform) and quantised counts
+    /// (some all zero) for `c` classes.
+    fn posterior_and_counts(c: usize, seed: u64) -> (Vec<f32>, Vec<u8>) {
+        let mut rng = pvmap_core::rng::Rng::new(seed);
+        let mut post = vec![-(c as f32).ln(); c];
+        let mut lq = vec![0.0; c];
+        for _ in 0..3 {
+            let p: Vec<f32> = (0..c).map(|_| (rng.uniform() as f32).powi(4)).collect();
+            let total: f32 = p.iter().sum::<f32>().max(1e-6);
+            let p: Vec<f32> = p.iter().map(|v| v / total).collect();
+            log_likelihood(&p, 0.05, &mut lq);
+            update_full(&mut post, &lq);
+        }
+        let counts = if seed % 5 == 0 {
+            vec![0; c]
+        } else {
+            (0..c).map(|_| (rng.uniform() * 256.0) as u8).collect()
+        };
+        (post, counts)
+    }
+
+    /// The Full update from counts equals the reference (the counts' distribution, the floored
+    /// log-likelihood and `update_full`) to 1e-4 nat, for 1 to 41 classes, whole chunks of
+    /// eight, a tail, and all-zero counts.
+    #[test]
+    fn full_update_from_counts_equals_the_reference() {
+        for c in 1..=41 {
+            for seed in 0..6 {
+                let (post, counts) = posterior_and_counts(c, seed * 131 + c as u64);
+                let total: u32 = counts.iter().map(|&v| u32::from(v)).sum();
+                let p: Vec<f32> = counts
+                    .iter()
+                    .map(|&v| {
+                        if total == 0 {
+                            1.0 / c as f32
+                        } else {
+                            f32::from(v) / total as f32
+                        }
+                    })
+                    .collect();
+                let mut expected = post.clone();
+                let mut lq = vec![0.0; c];
+                log_likelihood(&p, 0.1, &mut lq);
+                update_full(&mut expected, &lq);
+                let mut got = post.clone();
+                update_full_counts(&mut got, &counts, 0.1);
+                for (g, e) in got.iter().zip(&expected) {
+                    assert!((g - e).abs() < 1e-4, "{c} classes, seed {seed}: {g} vs {e}");
+                }
+            }
+        }
+    }
+
+    /// The AVX2 Full kernel equals the portable one bit for bit (where this CPU has AVX2),
+    /// for 1 to 41 classes.
+    #[test]
+    fn full_kernels_agree_bit_for_bit() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if !std::arch::is_x86_feature_detected!("avx2") {
+                eprintln!("this CPU has no AVX2: nothing to compare");
+                return;
+            }
+            for c in 1..=41 {
+                for seed in 0..10 {
+                    let (post, counts) = posterior_and_counts(c, seed * 977 + c as u64);
+                    let mut portable = post.clone();
+                    update_full_counts_portable(&mut portable, &counts, 0.02);
+                    let mut vector = post.clone();
+                    #[allow(unsafe_code)]
+                    // SAFETY: AVX2 was detected above.
+                    unsafe {
+                        update_full_counts_avx2(&mut vector, &counts, 0.02)
+                    };
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&portable), bits(&vector), "{c} classes, seed {seed}");
+                }
             }
         }
     }

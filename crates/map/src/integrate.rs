@@ -291,17 +291,18 @@ impl<'a> BlockFusion<'a> {
             // SAFETY: `avx2` is set only where `has_avx2` found AVX2 at run time.
             return unsafe { self.fuse_avx2(block, cells) };
         }
-        self.fuse_portable(block, cells)
+        self.fuse_portable::<false>(block, cells)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn fuse_avx2(&self, block: &mut Block, cells: &[Placed]) -> usize {
-        self.fuse_portable(block, cells)
+        self.fuse_portable::<true>(block, cells)
     }
 
+    /// The block's fusion; `AVX2` only from `fuse_avx2`.
     #[inline(always)]
-    fn fuse_portable(&self, block: &mut Block, cells: &[Placed]) -> usize {
+    fn fuse_portable<const AVX2: bool>(&self, block: &mut Block, cells: &[Placed]) -> usize {
         let (obs, classes) = (self.obs, self.classes);
         let before = block.geometry.len();
         let mut mask = block.mask;
@@ -329,11 +330,20 @@ impl<'a> BlockFusion<'a> {
             g.count = g.count.saturating_add(1);
             let counts = &obs.probabilities[cell * classes..(cell + 1) * classes];
             match self.storage {
-                LabelStorage::Full => fusion::update_full_counts(
-                    &mut block.full[slot * classes..(slot + 1) * classes],
-                    counts,
-                    self.topk.floor,
-                ),
+                LabelStorage::Full => {
+                    let posterior = &mut block.full[slot * classes..(slot + 1) * classes];
+                    #[cfg(target_arch = "x86_64")]
+                    if AVX2 {
+                        #[allow(unsafe_code)]
+                        // SAFETY: `AVX2` is true only in `fuse_avx2`, run where `has_avx2`
+                        // holds.
+                        unsafe {
+                            fusion::update_full_counts_avx2(posterior, counts, self.topk.floor)
+                        };
+                        continue;
+                    }
+                    fusion::update_full_counts_portable(posterior, counts, self.topk.floor)
+                }
                 LabelStorage::TopK(k) => fusion::update_topk_counts_with(
                     &mut block.topk[slot * k..(slot + 1) * k],
                     &mut block.residual[slot],

@@ -129,6 +129,19 @@ fn add_into(acc: &mut [f32], add: &[f32]) {
     }
 }
 
+/// [`add_into`], on AVX2 where `AVX2` (set only in code compiled for it and run where
+/// [`crate::simd::has_avx2`] found it): the same additions.
+#[inline(always)]
+fn add_lanes<const AVX2: bool>(acc: &mut [f32], add: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 {
+        #[allow(unsafe_code)]
+        // SAFETY: `AVX2` is true only in `band_avx2`, which runs where `has_avx2` holds.
+        return unsafe { crate::simd::add_assign_avx2(acc, add) };
+    }
+    add_into(acc, add)
+}
+
 /// `x` clamped to `[0, 255]` and rounded half up, as `(x + 0.5) as u8` does, in float
 /// arithmetic only, so that a loop of it vectorises ([`crate::rounding`]).
 #[inline(always)]
@@ -233,17 +246,22 @@ impl Scan<'_> {
             // SAFETY: `avx2` is set only where `has_avx2` found AVX2 at run time.
             return unsafe { self.band_avx2(band, buffers) };
         }
-        self.band_portable(band, buffers)
+        self.band_portable::<false>(band, buffers)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn band_avx2(&self, band: usize, buffers: &mut Band) -> std::result::Result<(), TooFar> {
-        self.band_portable(band, buffers)
+        self.band_portable::<true>(band, buffers)
     }
 
+    /// The band's scan; `AVX2` only from `band_avx2`.
     #[inline(always)]
-    fn band_portable(&self, band: usize, buffers: &mut Band) -> std::result::Result<(), TooFar> {
+    fn band_portable<const AVX2: bool>(
+        &self,
+        band: usize,
+        buffers: &mut Band,
+    ) -> std::result::Result<(), TooFar> {
         let Scan {
             depth,
             rgb,
@@ -283,18 +301,33 @@ impl Scan<'_> {
         for v in (first_row..((band + 1) * BAND_ROWS).min(hu)).step_by(stride) {
             let row = &depth[v * wu..(v + 1) * wu];
             // Keys of the row, without branches (a loop the compiler vectorises).
-            let mut farthest = 0.0f32;
-            for (column, key) in keys.iter_mut().enumerate() {
-                let u = column * stride;
-                let d = row[u];
+            let key_of = |d: f32, ray_x: f32| {
                 let valid = is_valid_depth(d) && d >= min_depth_m && d <= max_depth_m;
                 let packed = table::pack_floor([
-                    ray_x[u] * d * inv_cell,
+                    ray_x * d * inv_cell,
                     ray_y[v] * d * inv_cell,
                     d * inv_cell,
                 ]);
-                *key = if valid { packed } else { INVALID };
-                farthest = farthest.max(if valid { d } else { 0.0 });
+                (
+                    if valid { packed } else { INVALID },
+                    if valid { d } else { 0.0 },
+                )
+            };
+            let mut farthest = 0.0f32;
+            if stride == 1 {
+                // Contiguous: eight pixels a vector.
+                for ((key, &d), &r) in keys.iter_mut().zip(row).zip(ray_x) {
+                    let (k, reach) = key_of(d, r);
+                    *key = k;
+                    farthest = farthest.max(reach);
+                }
+            } else {
+                for (column, key) in keys.iter_mut().enumerate() {
+                    let u = column * stride;
+                    let (k, reach) = key_of(row[u], ray_x[u]);
+                    *key = k;
+                    farthest = farthest.max(reach);
+                }
             }
             if farthest > limit_m {
                 let u = (0..wu)
@@ -349,7 +382,7 @@ impl Scan<'_> {
                             cell.sum_color[k] += u32::from(rgb[i][k]);
                         }
                         let pi = prob_row_start + prob_column[u] as usize;
-                        add_into(acc, &probs[pi * classes..(pi + 1) * classes]);
+                        add_lanes::<AVX2>(acc, &probs[pi * classes..(pi + 1) * classes]);
                     }
                     cell.pixels += (end - start) as u32;
                 }

@@ -7,7 +7,7 @@
 
 /// 1.5 · 2²³: for |x| < 2²², `(x + MAGIC) − MAGIC` is `x` rounded to the nearest integer (ties
 /// to even), and an integer `n` in `[0, 2²²)` sits in the low 22 mantissa bits of `n + MAGIC`.
-const MAGIC: f32 = 12_582_912.0;
+pub(crate) const MAGIC: f32 = 12_582_912.0;
 
 /// `⌊x⌋` for |x| < 2²², as a float.
 #[inline(always)]

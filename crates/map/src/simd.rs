@@ -27,6 +27,45 @@ pub(crate) fn has_avx2() -> bool {
     return false;
 }
 
+/// `acc[i] += add[i]` over the shorter of the two, in 256-bit lanes: the same IEEE additions
+/// as the portable loop, one per element.
+///
+/// # Safety
+/// The CPU must have AVX2 ([`has_avx2`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code)]
+pub(crate) unsafe fn add_assign_avx2(acc: &mut [f32], add: &[f32]) {
+    use std::arch::x86_64::{
+        _mm256_add_ps, _mm256_loadu_ps, _mm256_storeu_ps, _mm_add_ps, _mm_loadu_ps, _mm_storeu_ps,
+    };
+    let n = acc.len().min(add.len());
+    let (a, b) = (acc.as_mut_ptr(), add.as_ptr());
+    let mut i = 0;
+    // SAFETY: every access is below `n`, within both slices; unaligned loads and stores.
+    unsafe {
+        while i + 8 <= n {
+            _mm256_storeu_ps(
+                a.add(i),
+                _mm256_add_ps(_mm256_loadu_ps(a.add(i)), _mm256_loadu_ps(b.add(i))),
+            );
+            i += 8;
+        }
+        if i + 4 <= n {
+            _mm_storeu_ps(
+                a.add(i),
+                _mm_add_ps(_mm_loadu_ps(a.add(i)), _mm_loadu_ps(b.add(i))),
+            );
+            i += 4;
+        }
+        while i < n {
+            *a.add(i) += *b.add(i);
+            i += 1;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
