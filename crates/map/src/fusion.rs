@@ -158,6 +158,8 @@ pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], flo
 pub(crate) struct TopKConstants {
     pub(crate) floor: f32,
     ln_untracked: f32,
+    /// `ln(1 − ε + ε/C)`, the largest log-likelihood of one class.
+    ln_q_max: f32,
 }
 
 impl TopKConstants {
@@ -167,6 +169,7 @@ impl TopKConstants {
         Self {
             floor,
             ln_untracked: fast_ln(untracked.max(1) as f32),
+            ln_q_max: fast_ln((1.0 - floor) * (1.0 + 1e-6) + floor / classes.max(1) as f32),
         }
     }
 }
@@ -175,7 +178,8 @@ impl TopKConstants {
 /// [`crate::Observation::probabilities`]): `p_j = counts_j / Σ counts`, uniform when all
 /// are zero. The same arithmetic as [`update_topk`] on [`crate::Observation::distribution`],
 /// without converting the C counts first.
-#[inline(always)]
+///
+/// Compiled for AVX2 too, and run so where the CPU has it (the same result).
 pub fn update_topk_counts(
     entries: &mut [TopKEntry],
     residual: &mut i16,
@@ -183,6 +187,29 @@ pub fn update_topk_counts(
     floor: f32,
 ) {
     let constants = TopKConstants::new(entries.len(), counts.len(), floor);
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::has_avx2() {
+        #[allow(unsafe_code)]
+        // SAFETY: `has_avx2` found AVX2 on this CPU.
+        return unsafe { update_topk_counts_avx2(entries, residual, counts, constants) };
+    }
+    update_topk_counts_with(entries, residual, counts, constants);
+}
+
+/// [`update_topk_counts_with`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must have AVX2 ([`crate::simd::has_avx2`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code)]
+pub(crate) unsafe fn update_topk_counts_avx2(
+    entries: &mut [TopKEntry],
+    residual: &mut i16,
+    counts: &[u8],
+    constants: TopKConstants,
+) {
     update_topk_counts_with(entries, residual, counts, constants);
 }
 
@@ -590,29 +617,30 @@ fn topk_core<V: Copy + PartialOrd + Into<f32>, const CAP: usize>(
         n += 1;
     }
     let n_tracked = n;
-    // The least value an untracked class needs to score within `COMPETE_MARGIN` of the
-    // lowest tracked score: below it, a class cannot enter the posterior's k best (the k
-    // tracked classes all score higher) and only adds to the residual, whose mass comes from
-    // `sum_q` whichever classes are candidates. Skipping it leaves the result unchanged.
-    let mut least = f32::NEG_INFINITY;
-    if untracked > 0 && n_tracked == k {
-        let lowest = (0..n_tracked).fold(f32::INFINITY, |m, i| m.min(prior[i] + fast_ln(q[i])));
-        let log_need = lowest - log_each_untracked - COMPETE_MARGIN;
-        // An untracked class's q is at most `keep · sum_p + uniform` (all mass on it).
-        least = if log_need >= fast_ln(keep * sum_p + uniform) {
-            f32::INFINITY
-        } else {
-            (fast_exp(log_need.max(-87.0)) - uniform) / (keep * scale)
-        };
+    // Whether an untracked class can enter the posterior's k best: not when even all of the
+    // observation's mass on it (q at most `keep + ε/C`) leaves it `COMPETE_MARGIN` below
+    // the lowest tracked score, as the k tracked classes then all score higher. The
+    // untracked classes' mass comes from `sum_q` whichever are candidates, so skipping
+    // them leaves the result unchanged.
+    let mut compete = untracked > 0;
+    if compete && n_tracked == k {
+        let mut tracked_score = [f32::INFINITY; CAP];
+        for i in 0..CAP {
+            tracked_score[i] = prior[i] + fast_ln(q[i]);
+        }
+        let lowest = tracked_score[..n_tracked]
+            .iter()
+            .fold(f32::INFINITY, |m, &v| m.min(v));
+        compete = lowest - log_each_untracked - COMPETE_MARGIN < constants.ln_q_max;
     }
-    if untracked > 0 && least != f32::INFINITY {
+    if compete {
         // The k largest values among untracked classes (ties: lower id), by insertion.
         let mut best_v = [values[0]; CAP];
         let mut best_l = [0u16; CAP];
         let mut filled = 0;
         let tracked = &entries[..k];
         for (j, &v) in values.iter().enumerate() {
-            if v.into() < least || (filled == k && v <= best_v[k - 1]) {
+            if filled == k && v <= best_v[k - 1] {
                 continue;
             }
             if tracked.iter().any(|e| usize::from(e.label) == j) {
