@@ -907,6 +907,81 @@ mod tests {
         }
     }
 
+    /// The TopK update equals a brute-force reference (every class scored in f64, the k best
+    /// kept, the rest pooled) over runs of observations that mostly agree, so that voxels
+    /// mature and the untracked classes stop competing (the update then skips them): the
+    /// same labels, log-probabilities within two quantisation steps.
+    #[test]
+    fn topk_counts_equal_a_brute_force_reference() {
+        let (c, k, floor) = (38usize, 4usize, 0.1f32);
+        let mut rng = pvmap_core::rng::Rng::new(0x5EED_70BC);
+        for run in 0..200 {
+            let peak = (rng.uniform() * c as f64) as usize % c;
+            let mut entries = vec![TopKEntry::default(); k];
+            let mut residual = uniform_topk(k, c, &mut entries);
+            for step in 0..12 {
+                let label = if rng.uniform() < 0.8 {
+                    peak
+                } else {
+                    (rng.uniform() * c as f64) as usize % c
+                };
+                let mut p = vec![0.3 / (c - 1) as f64; c];
+                p[label] = 0.7;
+                if run % 2 == 1 {
+                    p.iter_mut().for_each(|v| *v *= 0.5 + rng.uniform());
+                }
+                let sum: f64 = p.iter().sum();
+                let counts: Vec<u8> = p.iter().map(|v| (v / sum * 255.0 + 0.5) as u8).collect();
+                // Reference from the stored state.
+                let untracked = (c - k) as f64;
+                let each = f64::from(dequantise(residual)).exp() / untracked;
+                let total: f64 = counts.iter().map(|&v| f64::from(v)).sum();
+                let q = |j: usize| {
+                    (1.0 - f64::from(floor)) * f64::from(counts[j]) / total
+                        + f64::from(floor) / c as f64
+                };
+                let mut mass: Vec<(f64, usize)> = (0..c)
+                    .map(|j| {
+                        let prior = entries
+                            .iter()
+                            .find(|e| usize::from(e.label) == j)
+                            .map_or(each, |e| f64::from(dequantise(e.log_prob)).exp());
+                        (prior * q(j), j)
+                    })
+                    .collect();
+                let z: f64 = mass.iter().map(|m| m.0).sum();
+                mass.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+                update_topk_counts(&mut entries, &mut residual, &counts, floor);
+                let gap = mass[k - 1].0 / mass[k].0;
+                for (e, m) in entries.iter().zip(&mass) {
+                    let expected = (m.0 / z).ln().max(f64::from(LOG_PROB_MIN));
+                    let got = f64::from(dequantise(e.log_prob));
+                    assert!(
+                        (got - expected).abs() < 2.0 / f64::from(LOG_PROB_SCALE) + 1e-3,
+                        "run {run} step {step}: {got} vs {expected}"
+                    );
+                    // Labels agree unless two classes are within rounding of each other.
+                    if gap > 1.01 {
+                        assert_eq!(usize::from(e.label), m.1, "run {run} step {step}");
+                    }
+                }
+                let rest: f64 = mass[k..].iter().map(|m| m.0).sum::<f64>() / z;
+                let got_rest = f64::from(dequantise(residual));
+                // The residual is 1 − kept/total in f32 (floored at 1e-7): exact enough where
+                // it is not tiny, and tiny where it is.
+                if rest > 1e-5 {
+                    assert!(
+                        (got_rest - rest.ln()).abs() < 0.01 + 3e-7 / rest,
+                        "run {run} step {step}: residual {got_rest} vs {}",
+                        rest.ln()
+                    );
+                } else if rest < 1e-8 {
+                    assert!(got_rest < -13.0, "run {run} step {step}: {got_rest}");
+                }
+            }
+        }
+    }
+
     /// The fast ln and exp agree with the standard library over the ranges fusion uses.
     #[test]
     fn fast_math_accuracy() {
