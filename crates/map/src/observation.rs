@@ -301,6 +301,8 @@ impl Scan<'_> {
         for v in (first_row..((band + 1) * BAND_ROWS).min(hu)).step_by(stride) {
             let row = &depth[v * wu..(v + 1) * wu];
             // Keys of the row, without branches (a loop the compiler vectorises).
+            // A valid pixel beyond `limit_m` is flagged by an integer OR, which vectorises (a
+            // float maximum would keep the loop scalar).
             let key_of = |d: f32, ray_x: f32| {
                 let valid = is_valid_depth(d) && d >= min_depth_m && d <= max_depth_m;
                 let packed = table::pack_floor([
@@ -310,26 +312,26 @@ impl Scan<'_> {
                 ]);
                 (
                     if valid { packed } else { INVALID },
-                    if valid { d } else { 0.0 },
+                    u32::from(valid && d > limit_m),
                 )
             };
-            let mut farthest = 0.0f32;
+            let mut beyond = 0u32;
             if stride == 1 {
                 // Contiguous: eight pixels a vector.
                 for ((key, &d), &r) in keys.iter_mut().zip(row).zip(ray_x) {
-                    let (k, reach) = key_of(d, r);
+                    let (k, far) = key_of(d, r);
                     *key = k;
-                    farthest = farthest.max(reach);
+                    beyond |= far;
                 }
             } else {
                 for (column, key) in keys.iter_mut().enumerate() {
                     let u = column * stride;
-                    let (k, reach) = key_of(row[u], ray_x[u]);
+                    let (k, far) = key_of(row[u], ray_x[u]);
                     *key = k;
-                    farthest = farthest.max(reach);
+                    beyond |= far;
                 }
             }
-            if farthest > limit_m {
+            if beyond != 0 {
                 let u = (0..wu)
                     .step_by(stride)
                     .find(|&u| row[u] > limit_m && row[u] <= max_depth_m)
