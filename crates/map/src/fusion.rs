@@ -25,26 +25,39 @@ pub const LOG_PROB_SCALE: f32 = 256.0;
 /// Smallest stored log-probability, nats (the i16 range at [`LOG_PROB_SCALE`] reaches −128).
 pub const LOG_PROB_MIN: f32 = -120.0;
 
-/// `ln x` for positive normal `x`, to 1e-4 absolute: exponent bits plus a polynomial for the
-/// mantissa (least-squares fit, error 3e-7). Four times faster than `f32::ln`, and far finer than the 1/256-nat storage step.
+/// `log2(1 + t) / t` on `t ∈ [0, 1)` as a polynomial in `t` (least-squares fit towards
+/// minimax; [`fast_ln`] errs by at most 7.2e-5 nat).
+const LN_POLY: [f32; 4] = [1.439_017_4, -0.679_966_9, 0.325_645_6, -0.084_799_9];
+
+/// `2^f` on `f ∈ [0, 1)` as a polynomial in `f` (least-squares fit towards minimax;
+/// [`fast_exp`] errs by at most 2.7e-6 relative).
+const EXP_POLY: [f32; 5] = [
+    1.000_002_6,
+    0.693_003_5,
+    0.241_443_5,
+    0.052_011_25,
+    0.013_533_874,
+];
+
+/// `ln x` for positive normal `x`, to 1e-4 absolute (7.2e-5): exponent bits plus a
+/// polynomial for the mantissa ([`LN_POLY`]). Four times faster than `f32::ln`, and far
+/// finer than the 1/256-nat storage step.
 #[inline(always)]
 pub fn fast_ln(x: f32) -> f32 {
     let bits = x.to_bits();
     let exponent = ((bits >> 23) & 0xFF) as i32 - 127;
     let m = f32::from_bits((bits & 0x007F_FFFF) | 0x3F80_0000); // mantissa in [1, 2)
-                                                                // log2(m) on [1, 2): minimax polynomial in (m − 1).
     let t = m - 1.0;
-    let log2_m = t
-        * (1.442_664
-            + t * (-0.720_515_5
-                + t * (0.473_113_3
-                    + t * (-0.324_616_4
-                        + t * (0.192_385_1 + t * (-0.078_158_2 + t * 0.015_127_9))))));
-    (exponent as f32 + log2_m) * std::f32::consts::LN_2
+    // log2(m) = t · (c0 + t · (c1 + t · (c2 + t · c3))).
+    let mut acc = t * LN_POLY[LN_POLY.len() - 1];
+    for &c in LN_POLY[..LN_POLY.len() - 1].iter().rev() {
+        acc = t * (c + acc);
+    }
+    (exponent as f32 + acc) * std::f32::consts::LN_2
 }
 
-/// `e^x` for `x` in about `[−87, 0]`, to 2e-5 relative: `2^(x log2 e)` split into integer and
-/// fractional parts.
+/// `e^x` for `x` in about `[−87, 0]`, to 2e-5 relative (2.7e-6): `2^(x log2 e)` split into
+/// integer and fractional parts ([`EXP_POLY`]).
 ///
 /// Written without float-to-integer conversions, so that a loop of it vectorises (the
 /// crate's magic-number rounding).
@@ -53,10 +66,12 @@ pub fn fast_exp(x: f32) -> f32 {
     let y = (x * std::f32::consts::LOG2_E).max(-126.0);
     let i = rounding::floor_small(y);
     let f = y - i;
-    // 2^f on [0, 1).
-    let p = 0.999_999_9
-        + f * (0.693_154_6
-            + f * (0.240_140_8 + f * (0.055_863_3 + f * (0.008_946_2 + f * 0.001_895_1))));
+    // 2^f = c0 + f · (c1 + f · (c2 + f · (c3 + f · c4))).
+    let mut acc = f * EXP_POLY[EXP_POLY.len() - 1];
+    for &c in EXP_POLY[1..EXP_POLY.len() - 1].iter().rev() {
+        acc = f * (c + acc);
+    }
+    let p = EXP_POLY[0] + acc;
     // 2^i from its biased exponent i + 127, in [1, 127].
     f32::from_bits(rounding::small_integer(i + 127.0) << 23) * p
 }
@@ -95,7 +110,7 @@ pub fn update_full(posterior: &mut [f32], log_q: &[f32]) {
 pub const MAX_TOPK: usize = 64;
 
 /// Margin, nats, by which the TopK update's pruning of untracked classes stays on the safe
-/// side: ten times the error of [`fast_ln`] plus [`fast_exp`] (1.2e-4).
+/// side: over ten times the error of [`fast_ln`] plus [`fast_exp`] (7.5e-5).
 const COMPETE_MARGIN: f32 = 1e-3;
 
 /// A tracked class of a TopK voxel.
@@ -451,19 +466,6 @@ fn lanes(v: std::arch::x86_64::__m256) -> [f32; 8] {
     out
 }
 
-/// `c + x · acc`, one step of a Horner scheme.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[inline]
-fn horner_step(
-    c: f32,
-    x: std::arch::x86_64::__m256,
-    acc: std::arch::x86_64::__m256,
-) -> std::arch::x86_64::__m256 {
-    use std::arch::x86_64::{_mm256_add_ps, _mm256_mul_ps, _mm256_set1_ps};
-    _mm256_add_ps(_mm256_set1_ps(c), _mm256_mul_ps(x, acc))
-}
-
 /// [`fast_ln`] on eight lanes, step by step.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
@@ -480,18 +482,12 @@ fn fast_ln_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
         _mm256_set1_epi32(0x3F80_0000),
     ));
     let t = _mm256_sub_ps(m, _mm256_set1_ps(1.0));
-    let acc = _mm256_add_ps(
-        _mm256_set1_ps(-0.078_158_2),
-        _mm256_mul_ps(t, _mm256_set1_ps(0.015_127_9)),
-    );
-    let acc = horner_step(0.192_385_1, t, acc);
-    let acc = horner_step(-0.324_616_4, t, acc);
-    let acc = horner_step(0.473_113_3, t, acc);
-    let acc = horner_step(-0.720_515_5, t, acc);
-    let acc = horner_step(1.442_664, t, acc);
-    let log2_m = _mm256_mul_ps(t, acc);
+    let mut acc = _mm256_mul_ps(t, _mm256_set1_ps(LN_POLY[LN_POLY.len() - 1]));
+    for &c in LN_POLY[..LN_POLY.len() - 1].iter().rev() {
+        acc = _mm256_mul_ps(t, _mm256_add_ps(_mm256_set1_ps(c), acc));
+    }
     _mm256_mul_ps(
-        _mm256_add_ps(_mm256_cvtepi32_ps(exponent), log2_m),
+        _mm256_add_ps(_mm256_cvtepi32_ps(exponent), acc),
         _mm256_set1_ps(std::f32::consts::LN_2),
     )
 }
@@ -512,14 +508,11 @@ fn fast_exp_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     let above = _mm256_cmp_ps::<_CMP_GT_OQ>(nearest, y);
     let i = _mm256_blendv_ps(nearest, _mm256_sub_ps(nearest, _mm256_set1_ps(1.0)), above);
     let f = _mm256_sub_ps(y, i);
-    let acc = _mm256_add_ps(
-        _mm256_set1_ps(0.008_946_2),
-        _mm256_mul_ps(f, _mm256_set1_ps(0.001_895_1)),
-    );
-    let acc = horner_step(0.055_863_3, f, acc);
-    let acc = horner_step(0.240_140_8, f, acc);
-    let acc = horner_step(0.693_154_6, f, acc);
-    let p = horner_step(0.999_999_9, f, acc);
+    let mut acc = _mm256_mul_ps(f, _mm256_set1_ps(EXP_POLY[EXP_POLY.len() - 1]));
+    for &c in EXP_POLY[1..EXP_POLY.len() - 1].iter().rev() {
+        acc = _mm256_mul_ps(f, _mm256_add_ps(_mm256_set1_ps(c), acc));
+    }
+    let p = _mm256_add_ps(_mm256_set1_ps(EXP_POLY[0]), acc);
     let biased = _mm256_and_si256(
         _mm256_castps_si256(_mm256_add_ps(
             _mm256_add_ps(i, _mm256_set1_ps(127.0)),

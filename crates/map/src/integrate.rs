@@ -19,8 +19,12 @@ use pvmap_core::Se3;
 use rayon::prelude::*;
 
 use crate::fusion::{self, TopKEntry};
-use crate::map::{split_key, Block, IntegrationStats, LabelStorage, MapConfig, VoxelGeometry};
+use crate::map::{Block, IntegrationStats, LabelStorage, MapConfig, VoxelGeometry, BLOCK_EDGE};
 use crate::observation::{floor_i32, Observation};
+use crate::rounding;
+
+// Placing cells splits voxel coordinates into blocks by shifts of 3 bits.
+const _: () = assert!(BLOCK_EDGE == 8);
 
 /// Buffers of [`fuse_into`] kept between frames (a map keeps one), so that a frame reuses
 /// memory already mapped.
@@ -93,15 +97,21 @@ pub(crate) fn fuse_into(
         let w = pose * Point3::new(p[0], p[1], p[2]);
         let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
         // ⌊·⌋ without a libm call (exact for the ±2³¹ voxels an i32 holds).
-        let voxel = scaled.map(|x| i64::from(floor_i32(x)));
+        let voxel = scaled.map(floor_i32);
+        // The offset within the voxel, truncated as `as u16` truncates, in float arithmetic
+        // (a saturating conversion costs several instructions a coordinate).
         let offset = std::array::from_fn(|k| {
-            ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
+            let scaled_offset = ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0);
+            rounding::small_integer(rounding::floor_small(scaled_offset)) as u16
         });
-        let (block, local) = split_key(voxel);
+        // Blocks of 8³: the arithmetic shift floors, the low bits are the voxel within.
+        let block = voxel.map(|v| v >> 3);
+        let within = voxel.map(|v| (v & 7) as u64);
+        let local = within[0] + 8 * (within[1] + 8 * within[2]);
         (
             block,
             Placed {
-                order: (local as u64) << 32 | i as u64,
+                order: local << 32 | i as u64,
                 offset,
             },
         )
