@@ -19,12 +19,8 @@ use pvmap_core::Se3;
 use rayon::prelude::*;
 
 use crate::fusion::{self, TopKEntry};
-use crate::map::{Block, IntegrationStats, LabelStorage, MapConfig, VoxelGeometry, BLOCK_EDGE};
+use crate::map::{split_key, Block, IntegrationStats, LabelStorage, MapConfig, VoxelGeometry};
 use crate::observation::{floor_i32, Observation};
-use crate::rounding;
-
-// Placing cells splits voxel coordinates into blocks by shifts of 3 bits.
-const _: () = assert!(BLOCK_EDGE == 8);
 
 /// Buffers of [`fuse_into`] kept between frames (a map keeps one), so that a frame reuses
 /// memory already mapped.
@@ -97,21 +93,15 @@ pub(crate) fn fuse_into(
         let w = pose * Point3::new(p[0], p[1], p[2]);
         let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
         // ⌊·⌋ without a libm call (exact for the ±2³¹ voxels an i32 holds).
-        let voxel = scaled.map(floor_i32);
-        // The offset within the voxel, truncated as `as u16` truncates, in float arithmetic
-        // (a saturating conversion costs several instructions a coordinate).
+        let voxel = scaled.map(|x| i64::from(floor_i32(x)));
         let offset = std::array::from_fn(|k| {
-            let scaled_offset = ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0);
-            rounding::small_integer(rounding::floor_small(scaled_offset)) as u16
+            ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
         });
-        // Blocks of 8³: the arithmetic shift floors, the low bits are the voxel within.
-        let block = voxel.map(|v| v >> 3);
-        let within = voxel.map(|v| (v & 7) as u64);
-        let local = within[0] + 8 * (within[1] + 8 * within[2]);
+        let (block, local) = split_key(voxel);
         (
             block,
             Placed {
-                order: local << 32 | i as u64,
+                order: (local as u64) << 32 | i as u64,
                 offset,
             },
         )
@@ -200,70 +190,72 @@ fn words_below(mask: &[u64; 8]) -> [u32; 8] {
 /// Grows `block` to hold the voxels of `mask` (a superset of its own): old voxels keep their
 /// state, new ones start unobserved (uniform labels).
 ///
-/// In place: each vector grows at exact capacity, then slots move up to their new ranks from
-/// the top down, stopping at the lowest new voxel (slots below it do not move).
+/// Into fresh vectors at exact capacity: each run of old voxels is copied once, straight to
+/// its new place (growing in place copied most of a block twice, in the reallocation and
+/// in moving slots up).
 fn grow_block(block: &mut Block, mask: [u64; 8], classes: usize, storage: LabelStorage) {
-    let old_len = block.geometry.len();
     let new_len: usize = mask.iter().map(|m| m.count_ones() as usize).sum();
-    let added = new_len - old_len;
     let mut uniform_topk = [TopKEntry::default(); fusion::MAX_TOPK];
-    let mut uniform_residual = 0;
-    block.geometry.reserve_exact(added);
-    block.geometry.resize(new_len, VoxelGeometry::default());
-    match storage {
-        LabelStorage::Full => {
-            block.full.reserve_exact(added * classes);
-            block.full.resize(new_len * classes, 0.0);
-        }
-        LabelStorage::TopK(k) => {
-            block.topk.reserve_exact(added * k);
-            block.topk.resize(new_len * k, TopKEntry::default());
-            block.residual.reserve_exact(added);
-            block.residual.resize(new_len, 0);
-            uniform_residual = fusion::uniform_topk(k, classes, &mut uniform_topk[..k]);
-        }
-    }
+    let uniform_residual = match storage {
+        LabelStorage::TopK(k) => fusion::uniform_topk(k, classes, &mut uniform_topk[..k]),
+        LabelStorage::Full => 0,
+    };
     let uniform_full = -(classes as f32).ln();
-    // Walk the new mask's voxels from the top: `old` counts the old voxels not yet moved.
-    let mut old = old_len;
-    let mut slot = new_len;
-    'words: for word in (0..8).rev() {
-        let mut rest = mask[word];
-        while rest != 0 {
-            if old == slot {
-                // Every voxel below is old and already in place.
-                break 'words;
+    let mut grown = Block {
+        mask,
+        geometry: Vec::with_capacity(new_len),
+        full: Vec::new(),
+        topk: Vec::new(),
+        residual: Vec::new(),
+    };
+    match storage {
+        LabelStorage::Full => grown.full.reserve_exact(new_len * classes),
+        LabelStorage::TopK(k) => {
+            grown.topk.reserve_exact(new_len * k);
+            grown.residual.reserve_exact(new_len);
+        }
+    }
+    // Copies old voxels `run..old` of `block` to the end of `grown`.
+    let copy = |grown: &mut Block, run: usize, old: usize| {
+        grown.geometry.extend_from_slice(&block.geometry[run..old]);
+        match storage {
+            LabelStorage::Full => grown
+                .full
+                .extend_from_slice(&block.full[run * classes..old * classes]),
+            LabelStorage::TopK(k) => {
+                grown.topk.extend_from_slice(&block.topk[run * k..old * k]);
+                grown.residual.extend_from_slice(&block.residual[run..old]);
             }
-            let bit = 63 - rest.leading_zeros();
-            rest &= !(1u64 << bit);
-            slot -= 1;
-            if block.mask[word] >> bit & 1 == 1 {
-                old -= 1;
-                block.geometry[slot] = block.geometry[old];
-                match storage {
-                    LabelStorage::Full => block
-                        .full
-                        .copy_within(old * classes..(old + 1) * classes, slot * classes),
-                    LabelStorage::TopK(k) => {
-                        block.topk.copy_within(old * k..(old + 1) * k, slot * k);
-                        block.residual[slot] = block.residual[old];
-                    }
-                }
-            } else {
-                block.geometry[slot] = VoxelGeometry::default();
-                match storage {
-                    LabelStorage::Full => {
-                        block.full[slot * classes..(slot + 1) * classes].fill(uniform_full)
-                    }
-                    LabelStorage::TopK(k) => {
-                        block.topk[slot * k..(slot + 1) * k].copy_from_slice(&uniform_topk[..k]);
-                        block.residual[slot] = uniform_residual;
-                    }
+        }
+    };
+    // Old voxels `run..old` wait to be copied.
+    let (mut run, mut old) = (0, 0);
+    for (&new_bits, &old_bits) in mask.iter().zip(&block.mask) {
+        let mut added = new_bits & !old_bits;
+        let mut kept = old_bits;
+        while added != 0 {
+            let below = (1u64 << added.trailing_zeros()) - 1;
+            added &= added - 1;
+            // This word's old voxels below the new one come first.
+            old += (kept & below).count_ones() as usize;
+            kept &= !below;
+            copy(&mut grown, run, old);
+            run = old;
+            grown.geometry.push(VoxelGeometry::default());
+            match storage {
+                LabelStorage::Full => grown
+                    .full
+                    .extend(std::iter::repeat_n(uniform_full, classes)),
+                LabelStorage::TopK(k) => {
+                    grown.topk.extend_from_slice(&uniform_topk[..k]);
+                    grown.residual.push(uniform_residual);
                 }
             }
         }
+        old += kept.count_ones() as usize;
     }
-    block.mask = mask;
+    copy(&mut grown, run, old);
+    *block = grown;
 }
 
 /// What every block of one frame's fusion reads, worked out once a frame.
@@ -368,6 +360,103 @@ impl<'a> BlockFusion<'a> {
 
 #[cfg(test)]
 mod tests {
+    /// Growing a block keeps each old voxel's state at its voxel and starts each new voxel
+    /// unobserved, for random masks (Full and TopK(3)), checked voxel by voxel against a
+    /// map from voxel index to state.
+    #[test]
+    fn grow_keeps_old_voxels_and_starts_new_ones_uniform() {
+        use super::{grow_block, slot_of, words_below};
+        use crate::fusion::{self, TopKEntry};
+        use crate::map::{Block, VoxelGeometry};
+        use crate::LabelStorage;
+        let classes = 5;
+        let mut rng = pvmap_core::rng::Rng::new(0xB10C);
+        let mut random_mask = |density: f64| {
+            let mut mask = [0u64; 8];
+            for local in 0..512 {
+                if rng.uniform() < density {
+                    mask[local / 64] |= 1 << (local % 64);
+                }
+            }
+            mask
+        };
+        for round in 0..40 {
+            for storage in [LabelStorage::Full, LabelStorage::TopK(3)] {
+                let old_mask = random_mask(0.2 * (round % 5) as f64);
+                let extra = random_mask(0.1);
+                let new_mask: [u64; 8] = std::array::from_fn(|w| old_mask[w] | extra[w]);
+                // An old block whose voxel `local` holds values derived from `local`.
+                let mut block = Block {
+                    mask: old_mask,
+                    ..Block::default()
+                };
+                let state = |local: usize| VoxelGeometry {
+                    offset: [local as u16, 1, 2],
+                    color: [3, 4, (local % 251) as u8],
+                    count: local as u16 + 1,
+                };
+                for local in (0..512).filter(|l| old_mask[l / 64] >> (l % 64) & 1 == 1) {
+                    block.geometry.push(state(local));
+                    match storage {
+                        LabelStorage::Full => block
+                            .full
+                            .extend((0..classes).map(|c| -(local as f32) - c as f32)),
+                        LabelStorage::TopK(k) => {
+                            block.topk.extend((0..k).map(|c| TopKEntry {
+                                label: c as u16,
+                                log_prob: -(local as i16),
+                            }));
+                            block.residual.push(local as i16);
+                        }
+                    }
+                }
+                grow_block(&mut block, new_mask, classes, storage);
+                assert_eq!(block.mask, new_mask);
+                let below = words_below(&block.mask);
+                let mut uniform = [TopKEntry::default(); 3];
+                let uniform_residual = fusion::uniform_topk(3, classes, &mut uniform);
+                for local in (0..512).filter(|l| new_mask[l / 64] >> (l % 64) & 1 == 1) {
+                    let slot = slot_of(&block.mask, &below, local);
+                    let was_old = old_mask[local / 64] >> (local % 64) & 1 == 1;
+                    let geometry = if was_old {
+                        state(local)
+                    } else {
+                        VoxelGeometry::default()
+                    };
+                    assert_eq!(
+                        block.geometry[slot], geometry,
+                        "round {round} voxel {local}"
+                    );
+                    match storage {
+                        LabelStorage::Full => {
+                            let labels = &block.full[slot * classes..(slot + 1) * classes];
+                            for (c, &v) in labels.iter().enumerate() {
+                                let expected = if was_old {
+                                    -(local as f32) - c as f32
+                                } else {
+                                    -(classes as f32).ln()
+                                };
+                                assert_eq!(v, expected, "round {round} voxel {local}");
+                            }
+                        }
+                        LabelStorage::TopK(k) => {
+                            let entries = &block.topk[slot * k..(slot + 1) * k];
+                            if was_old {
+                                assert!(entries.iter().all(|e| e.log_prob == -(local as i16)));
+                                assert_eq!(block.residual[slot], local as i16);
+                            } else {
+                                assert_eq!(entries, &uniform[..]);
+                                assert_eq!(block.residual[slot], uniform_residual);
+                            }
+                        }
+                    }
+                }
+                let voxels: usize = new_mask.iter().map(|m| m.count_ones() as usize).sum();
+                assert_eq!(block.geometry.len(), voxels);
+            }
+        }
+    }
+
     use crate::{KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap};
     use pvmap_core::{CameraPreset, DepthImage, RgbImage, RgbdFrame, Se3};
     use pvmap_semantics::ProbabilityImage;
