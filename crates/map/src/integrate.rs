@@ -1,13 +1,14 @@
 //! Fusing an observation into the block table: the per-frame core of
 //! [`SemanticVoxelMap::integrate`](crate::SemanticVoxelMap::integrate) and of every rebuild.
 //!
-//! 1. Each cell is placed in the world: its block, its voxel within the block, and its
-//!    offset within the voxel.
-//! 2. Cells are grouped by block, in order of each block's first cell (a counting sort, so a
-//!    group keeps its cells in observation order), and each group is sorted by (voxel, cell).
-//! 3. Groups run in parallel, each on its own block, which it takes out of the table: the
-//!    block grows once to hold every voxel the frame adds (one merge of old and new slots,
-//!    at exact capacity), then each cell is fused into its voxel.
+//! 1. Cells are placed in the world (their block, their voxel within the block, their offset
+//!    within the voxel) and grouped by block, in parallel chunks of the observation: each
+//!    chunk lists its blocks in order of first cell and its cells block by block.
+//! 2. The chunks' block lists are joined in chunk order, so blocks are numbered in order of
+//!    their first cell whatever the chunking; each block learns which chunks hold its cells.
+//! 3. Blocks run in parallel, each on its own: it gathers its cells from the chunks, sorts
+//!    them by (voxel, cell), grows once to hold every voxel the frame adds (one copy of the
+//!    old slots, at exact capacity), then fuses each cell into its voxel.
 //!
 //! A voxel's cells are fused in observation order whatever the grouping, and distinct voxels
 //! do not interact, so the map does not depend on the number of threads.
@@ -22,28 +23,53 @@ use crate::fusion::{self, TopKEntry};
 use crate::map::{split_key, Block, IntegrationStats, LabelStorage, MapConfig, VoxelGeometry};
 use crate::observation::{floor_i32, Observation};
 
+/// Cells of the observation a chunk of [`fuse_into`]'s first step places and groups.
+const GROUP_CHUNK: usize = 8192;
+
+/// One chunk's cells, placed and grouped by block.
+#[derive(Debug, Default)]
+struct ChunkGroups {
+    /// Its blocks, in order of their first cell in the chunk.
+    keys: Vec<[i32; 3]>,
+    /// Its cells block by block: those of `keys[g]` are `cells[starts[g]..starts[g + 1]]`.
+    cells: Vec<Placed>,
+    starts: Vec<u32>,
+    /// Per cell, its block's index in `keys` (before the cells are grouped).
+    group: Vec<u32>,
+    placed: Vec<Placed>,
+    table: HashMap<[i32; 3], u32>,
+}
+
 /// Buffers of [`fuse_into`] kept between frames (a map keeps one), so that a frame reuses
 /// memory already mapped.
 #[derive(Debug, Default)]
 pub(crate) struct FuseScratch {
-    placed: Vec<([i32; 3], Placed)>,
+    chunks: Vec<ChunkGroups>,
     group_of: HashMap<[i32; 3], u32>,
     keys: Vec<[i32; 3]>,
-    counts: Vec<u32>,
-    groups: Vec<u32>,
-    starts: Vec<usize>,
-    sorted: Vec<Placed>,
+    /// Each block's pieces (chunk, the block's index in that chunk), block by block: those
+    /// of block `g` are `pieces[piece_starts[g]..piece_starts[g + 1]]`.
+    pieces: Vec<(u32, u32)>,
+    piece_starts: Vec<u32>,
+    /// (block, chunk, index in the chunk) in chunk order, before `pieces` sorts them.
+    joined: Vec<(u32, u32, u32)>,
 }
 
 impl FuseScratch {
-    /// Heap bytes held (the group table at its capacity, ~ 13 bytes an entry).
+    /// Heap bytes held (group tables at their capacity, ~ 17 bytes an entry).
     pub(crate) fn bytes(&self) -> usize {
-        self.placed.capacity() * std::mem::size_of::<([i32; 3], Placed)>()
+        let chunk = |c: &ChunkGroups| {
+            c.keys.capacity() * 12
+                + (c.cells.capacity() + c.placed.capacity()) * std::mem::size_of::<Placed>()
+                + (c.starts.capacity() + c.group.capacity()) * 4
+                + c.table.capacity() * 17
+        };
+        self.chunks.iter().map(chunk).sum::<usize>()
             + self.group_of.capacity() * 17
             + self.keys.capacity() * 12
-            + (self.counts.capacity() + self.groups.capacity()) * 4
-            + self.starts.capacity() * 8
-            + self.sorted.capacity() * std::mem::size_of::<Placed>()
+            + self.pieces.capacity() * 8
+            + self.piece_starts.capacity() * 4
+            + self.joined.capacity() * 12
     }
 }
 
@@ -79,82 +105,132 @@ pub(crate) fn fuse_into(
     let inv_voxel = 1.0 / config.voxel_size_m;
     let pose = world_from_camera.cast::<f32>();
     let FuseScratch {
-        placed,
+        chunks,
         group_of,
         keys,
-        counts,
-        groups,
-        starts,
-        sorted,
+        pieces,
+        piece_starts,
+        joined,
     } = scratch;
-    // 1. Place every cell.
-    placed.clear();
-    placed.par_extend(obs.points_in_camera.par_iter().enumerate().map(|(i, p)| {
-        let w = pose * Point3::new(p[0], p[1], p[2]);
-        let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
-        // ⌊·⌋ without a libm call (exact for the ±2³¹ voxels an i32 holds).
-        let voxel = scaled.map(|x| i64::from(floor_i32(x)));
-        let offset = std::array::from_fn(|k| {
-            ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
+    // 1. Place and group each chunk.
+    let chunk_count = obs.len().div_ceil(GROUP_CHUNK);
+    chunks.resize_with(chunk_count.max(chunks.len()), ChunkGroups::default);
+    chunks[..chunk_count]
+        .par_iter_mut()
+        .enumerate()
+        .for_each(|(c, chunk)| {
+            let first = c * GROUP_CHUNK;
+            let points = &obs.points_in_camera[first..(first + GROUP_CHUNK).min(obs.len())];
+            let ChunkGroups {
+                keys,
+                cells,
+                starts,
+                group,
+                placed,
+                table,
+            } = chunk;
+            keys.clear();
+            starts.clear();
+            group.clear();
+            placed.clear();
+            table.clear();
+            // Consecutive cells mostly share a block, so the table is asked once a run.
+            let mut last: Option<([i32; 3], u32)> = None;
+            for (j, p) in points.iter().enumerate() {
+                let w = pose * Point3::new(p[0], p[1], p[2]);
+                let scaled = [w.x * inv_voxel, w.y * inv_voxel, w.z * inv_voxel];
+                // ⌊·⌋ without a libm call (exact for the ±2³¹ voxels an i32 holds).
+                let voxel = scaled.map(|x| i64::from(floor_i32(x)));
+                let offset = std::array::from_fn(|k| {
+                    ((scaled[k] - voxel[k] as f32) * 65535.0).clamp(0.0, 65535.0) as u16
+                });
+                let (block, local) = split_key(voxel);
+                let g = match last {
+                    Some((key, g)) if key == block => g,
+                    _ => {
+                        let g = *table.entry(block).or_insert_with(|| {
+                            keys.push(block);
+                            starts.push(0);
+                            (keys.len() - 1) as u32
+                        });
+                        last = Some((block, g));
+                        g
+                    }
+                };
+                starts[g as usize] += 1;
+                group.push(g);
+                placed.push(Placed {
+                    order: (local as u64) << 32 | (first + j) as u64,
+                    offset,
+                });
+            }
+            // Counts to starts, then the cells block by block.
+            let mut next = 0;
+            for start in starts.iter_mut() {
+                let count = *start;
+                *start = next;
+                next += count;
+            }
+            starts.push(next);
+            let mut fill = starts.clone();
+            cells.clear();
+            cells.resize(placed.len(), Placed::default());
+            for (p, &g) in placed.iter().zip(group.iter()) {
+                cells[fill[g as usize] as usize] = *p;
+                fill[g as usize] += 1;
+            }
         });
-        let (block, local) = split_key(voxel);
-        (
-            block,
-            Placed {
-                order: (local as u64) << 32 | i as u64,
-                offset,
-            },
-        )
-    }));
-    // 2. Group by block: consecutive cells mostly share one, so the table is asked once a
-    // run.
+    let chunks = &chunks[..chunk_count];
+    // 2. Join the chunks' blocks in chunk order.
     group_of.clear();
     keys.clear();
-    counts.clear();
-    groups.clear();
-    let mut last: Option<([i32; 3], u32)> = None;
-    for (block, _) in placed.iter() {
-        let g = match last {
-            Some((key, g)) if key == *block => g,
-            _ => {
-                let g = *group_of.entry(*block).or_insert_with(|| {
-                    keys.push(*block);
-                    counts.push(0);
-                    (keys.len() - 1) as u32
-                });
-                last = Some((*block, g));
-                g
-            }
-        };
-        counts[g as usize] += 1;
-        groups.push(g);
+    joined.clear();
+    for (c, chunk) in chunks.iter().enumerate() {
+        for (local, key) in chunk.keys.iter().enumerate() {
+            let g = *group_of.entry(*key).or_insert_with(|| {
+                keys.push(*key);
+                (keys.len() - 1) as u32
+            });
+            joined.push((g, c as u32, local as u32));
+        }
     }
-    starts.clear();
-    let mut next = 0;
-    for &c in counts.iter() {
-        starts.push(next);
-        next += c as usize;
+    piece_starts.clear();
+    piece_starts.resize(keys.len() + 1, 0);
+    for &(g, _, _) in joined.iter() {
+        piece_starts[g as usize + 1] += 1;
     }
-    starts.push(next);
-    let mut fill = starts.clone();
-    sorted.clear();
-    sorted.resize(placed.len(), Placed::default());
-    for ((_, p), &g) in placed.iter().zip(groups.iter()) {
-        sorted[fill[g as usize]] = *p;
+    for g in 0..keys.len() {
+        piece_starts[g + 1] += piece_starts[g];
+    }
+    pieces.clear();
+    pieces.resize(joined.len(), (0, 0));
+    let mut fill = piece_starts.clone();
+    for &(g, c, local) in joined.iter() {
+        pieces[fill[g as usize] as usize] = (c, local);
         fill[g as usize] += 1;
     }
-    // 3. Each group on its own block.
-    let mut work: Vec<(Block, &mut [Placed])> = Vec::with_capacity(keys.len());
-    let mut rest: &mut [Placed] = sorted;
-    for (g, key) in keys.iter().enumerate() {
-        let (group, tail) = rest.split_at_mut(starts[g + 1] - starts[g]);
-        rest = tail;
-        work.push((blocks.remove(key).unwrap_or_default(), group));
-    }
+    // 3. Each block on its own.
+    let mut work: Vec<(Block, &[(u32, u32)])> = keys
+        .iter()
+        .enumerate()
+        .map(|(g, key)| {
+            let range = piece_starts[g] as usize..piece_starts[g + 1] as usize;
+            (blocks.remove(key).unwrap_or_default(), &pieces[range])
+        })
+        .collect();
     let fusion = BlockFusion::new(obs, config, classes);
     let new_voxels: usize = work
         .par_iter_mut()
-        .map(|(block, cells)| {
+        .map_init(Vec::new, |cells: &mut Vec<Placed>, (block, pieces)| {
+            cells.clear();
+            for &(c, local) in pieces.iter() {
+                let chunk = &chunks[c as usize];
+                let (from, to) = (
+                    chunk.starts[local as usize],
+                    chunk.starts[local as usize + 1],
+                );
+                cells.extend_from_slice(&chunk.cells[from as usize..to as usize]);
+            }
             cells.sort_unstable_by_key(|p| p.order);
             fusion.fuse(block, cells)
         })
