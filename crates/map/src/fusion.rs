@@ -40,7 +40,7 @@ const EXP_POLY: [f32; 5] = [
 ];
 
 /// `ln x` for positive normal `x`, to 1e-4 absolute (7.2e-5): exponent bits plus a
-/// polynomial for the mantissa ([`LN_POLY`]). Four times faster than `f32::ln`, and far
+/// polynomial for the mantissa (`LN_POLY`). Four times faster than `f32::ln`, and far
 /// finer than the 1/256-nat storage step.
 #[inline(always)]
 pub fn fast_ln(x: f32) -> f32 {
@@ -57,7 +57,7 @@ pub fn fast_ln(x: f32) -> f32 {
 }
 
 /// `e^x` for `x` in about `[−87, 0]`, to 2e-5 relative (2.7e-6): `2^(x log2 e)` split into
-/// integer and fractional parts ([`EXP_POLY`]).
+/// integer and fractional parts (`EXP_POLY`).
 ///
 /// Written without float-to-integer conversions, so that a loop of it vectorises (the
 /// crate's magic-number rounding).
