@@ -142,6 +142,111 @@ fn add_lanes<const AVX2: bool>(acc: &mut [f32], add: &[f32]) {
     add_into(acc, add)
 }
 
+/// What a row's keys depend on beyond its pixels.
+#[derive(Clone, Copy)]
+struct KeyRange {
+    ray_y: f32,
+    inv_cell: f32,
+    min_depth_m: f32,
+    max_depth_m: f32,
+    limit_m: f32,
+}
+
+/// The packed keys of a contiguous row's pixels (`INVALID` where the depth is not valid), eight
+/// at a time, for as many whole eights as `keys`, `row` and `ray_x` hold; returns how many
+/// pixels it did and whether a valid one lies beyond `limit_m`. The same values as the
+/// portable loop: `⌊x⌋` is exact in both (`floor_small` and `vroundps`), and the fields are
+/// small integers either way.
+///
+/// # Safety
+/// The CPU must have AVX2 ([`crate::simd::has_avx2`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code)]
+unsafe fn row_keys_avx2(
+    keys: &mut [u64],
+    row: &[f32],
+    ray_x: &[f32],
+    range: KeyRange,
+) -> (usize, u32) {
+    use std::arch::x86_64::*;
+    let n = keys.len().min(row.len()).min(ray_x.len()) / 8 * 8;
+    let inv = _mm256_set1_ps(range.inv_cell);
+    let ray_y = _mm256_set1_ps(range.ray_y);
+    let (lo, hi) = (
+        _mm256_set1_ps(range.min_depth_m),
+        _mm256_set1_ps(range.max_depth_m),
+    );
+    let (zero, inf) = (_mm256_setzero_ps(), _mm256_set1_ps(f32::INFINITY));
+    let limit = _mm256_set1_ps(range.limit_m);
+    let offset = _mm256_set1_ps(table::LIMIT as f32);
+    let invalid = _mm256_set1_epi64x(INVALID as i64);
+    let mut beyond = 0;
+    for i in (0..n).step_by(8) {
+        // SAFETY: eight floats from `i + 8 ≤ n`, within `row` and `ray_x`.
+        let (d, rx) = unsafe {
+            (
+                _mm256_loadu_ps(row.as_ptr().add(i)),
+                _mm256_loadu_ps(ray_x.as_ptr().add(i)),
+            )
+        };
+        // `is_valid_depth(d) && d >= min && d <= max`, false for NaN as each comparison is.
+        let valid = _mm256_and_ps(
+            _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GT_OQ>(d, zero),
+                _mm256_cmp_ps::<_CMP_LT_OQ>(d, inf),
+            ),
+            _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(d, lo),
+                _mm256_cmp_ps::<_CMP_LE_OQ>(d, hi),
+            ),
+        );
+        let far = _mm256_and_ps(valid, _mm256_cmp_ps::<_CMP_GT_OQ>(d, limit));
+        beyond |= _mm256_movemask_ps(far) as u32;
+        let field = |x: __m256| {
+            _mm256_cvttps_epi32(_mm256_add_ps(
+                _mm256_round_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(x),
+                offset,
+            ))
+        };
+        let x = field(_mm256_mul_ps(_mm256_mul_ps(rx, d), inv));
+        let y = field(_mm256_mul_ps(_mm256_mul_ps(ray_y, d), inv));
+        let z = field(_mm256_mul_ps(d, inv));
+        let valid = _mm256_castps_si256(valid);
+        for half in 0..2 {
+            let (xh, yh, zh, vh) = if half == 0 {
+                (
+                    _mm256_castsi256_si128(x),
+                    _mm256_castsi256_si128(y),
+                    _mm256_castsi256_si128(z),
+                    _mm256_castsi256_si128(valid),
+                )
+            } else {
+                (
+                    _mm256_extracti128_si256::<1>(x),
+                    _mm256_extracti128_si256::<1>(y),
+                    _mm256_extracti128_si256::<1>(z),
+                    _mm256_extracti128_si256::<1>(valid),
+                )
+            };
+            let packed = _mm256_or_si256(
+                _mm256_or_si256(
+                    _mm256_cvtepu32_epi64(xh),
+                    _mm256_slli_epi64::<21>(_mm256_cvtepu32_epi64(yh)),
+                ),
+                _mm256_slli_epi64::<42>(_mm256_cvtepu32_epi64(zh)),
+            );
+            let key = _mm256_blendv_epi8(invalid, packed, _mm256_cvtepi32_epi64(vh));
+            // SAFETY: four keys from `i + 4 · half + 4 ≤ n`, within `keys`.
+            unsafe {
+                _mm256_storeu_si256(keys.as_mut_ptr().add(i + 4 * half) as *mut __m256i, key)
+            };
+        }
+    }
+    (n, u32::from(beyond != 0))
+}
+
 /// `x` clamped to `[0, 255]` and rounded half up, as `(x + 0.5) as u8` does, in float
 /// arithmetic only, so that a loop of it vectorises ([`crate::rounding`]).
 #[inline(always)]
@@ -317,8 +422,28 @@ impl Scan<'_> {
             };
             let mut beyond = 0u32;
             if stride == 1 {
-                // Contiguous: eight pixels a vector.
-                for ((key, &d), &r) in keys.iter_mut().zip(row).zip(ray_x) {
+                // Contiguous: eight pixels a vector (on AVX2 by intrinsics, the same values).
+                let mut done = 0;
+                #[cfg(target_arch = "x86_64")]
+                if AVX2 {
+                    let range = KeyRange {
+                        ray_y: ray_y[v],
+                        inv_cell,
+                        min_depth_m,
+                        max_depth_m,
+                        limit_m,
+                    };
+                    #[allow(unsafe_code)]
+                    // SAFETY: `AVX2` is true only in `band_avx2`, run where `has_avx2` holds.
+                    let (whole, far) = unsafe { row_keys_avx2(keys, row, ray_x, range) };
+                    done = whole;
+                    beyond |= far;
+                }
+                for ((key, &d), &r) in keys[done..]
+                    .iter_mut()
+                    .zip(&row[done..])
+                    .zip(&ray_x[done..])
+                {
                     let (k, far) = key_of(d, r);
                     *key = k;
                     beyond |= far;
@@ -867,6 +992,70 @@ mod grid_tests {
         // The same frame at 1 mm cells is fine: 1.5 m is far inside the 1000 m reach.
         let obs = observe(&frame, &camera, &probabilities, 1e-3, 0.1, 4.0, 1).unwrap();
         assert!(!obs.is_empty());
+    }
+
+    /// The AVX2 row keys equal the portable ones (where this CPU has AVX2) on a row with NaN,
+    /// ±∞, zero, negative depths, depths at and beyond the range limits, and ordinary ones;
+    /// a valid depth beyond `limit_m` is flagged.
+    #[test]
+    fn avx2_row_keys_equal_the_portable_ones() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if !std::arch::is_x86_feature_detected!("avx2") {
+                eprintln!("this CPU has no AVX2: nothing to compare");
+                return;
+            }
+            let special = [
+                f32::NAN,
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+                0.0,
+                -1.0,
+                0.1,
+                0.099_999,
+                4.0,
+                4.000_001,
+                3.999,
+            ];
+            let mut rng = pvmap_core::rng::Rng::new(77);
+            let row: Vec<f32> = (0..203)
+                .map(|i| match i % 4 {
+                    0 => special[(i / 4) % special.len()],
+                    _ => rng.range(0.05, 4.5) as f32,
+                })
+                .collect();
+            let ray_x: Vec<f32> = (0..203).map(|i| (i as f32 - 101.5) / 525.0).collect();
+            let range = |limit_m: f32| KeyRange {
+                ray_y: -0.31,
+                inv_cell: 50.0,
+                min_depth_m: 0.1,
+                max_depth_m: 4.0,
+                limit_m,
+            };
+            for limit_m in [1000.0, 3.5] {
+                let r = range(limit_m);
+                let mut keys = vec![0u64; row.len()];
+                #[allow(unsafe_code)]
+                // SAFETY: AVX2 was detected above.
+                let (done, far) = unsafe { row_keys_avx2(&mut keys, &row, &ray_x, r) };
+                assert_eq!(done, 200);
+                let mut expected_far = 0;
+                for i in 0..done {
+                    let d = row[i];
+                    let valid = is_valid_depth(d) && d >= r.min_depth_m && d <= r.max_depth_m;
+                    let packed = table::pack_floor([
+                        ray_x[i] * d * r.inv_cell,
+                        r.ray_y * d * r.inv_cell,
+                        d * r.inv_cell,
+                    ]);
+                    let expected = if valid { packed } else { INVALID };
+                    assert_eq!(keys[i], expected, "pixel {i}, depth {d}");
+                    expected_far |= u32::from(valid && d > limit_m);
+                }
+                assert_eq!(far, expected_far, "limit {limit_m}");
+                assert_eq!(far, u32::from(limit_m < 4.0));
+            }
+        }
     }
 
     /// `round_u8` equals `(x + 0.5) as u8` (round half up, saturating) on a fine sweep over
