@@ -878,8 +878,7 @@ mod tests {
     fn full_kernels_agree_bit_for_bit() {
         #[cfg(target_arch = "x86_64")]
         {
-            if !std::arch::is_x86_feature_detected!("avx2") {
-                eprintln!("this CPU has no AVX2: nothing to compare");
+            if !crate::simd::avx2_to_compare() {
                 return;
             }
             for c in 1..=41 {

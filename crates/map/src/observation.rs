@@ -1001,8 +1001,7 @@ mod grid_tests {
     fn avx2_row_keys_equal_the_portable_ones() {
         #[cfg(target_arch = "x86_64")]
         {
-            if !std::arch::is_x86_feature_detected!("avx2") {
-                eprintln!("this CPU has no AVX2: nothing to compare");
+            if !crate::simd::avx2_to_compare() {
                 return;
             }
             let special = [

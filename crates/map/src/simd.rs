@@ -68,6 +68,18 @@ pub(crate) unsafe fn add_assign_avx2(acc: &mut [f32], add: &[f32]) {
     }
 }
 
+/// For tests of an AVX2 kernel: whether this CPU has AVX2, saying so when it has not (the
+/// test then has nothing to compare).
+#[cfg(test)]
+pub(crate) fn avx2_to_compare() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        return true;
+    }
+    eprintln!("this CPU has no AVX2: nothing to compare");
+    false
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
