@@ -269,6 +269,8 @@ struct Band {
     above_keys: Vec<u64>,
     slots: Vec<u32>,
     above_slots: Vec<u32>,
+    /// This row's depths by column (every `stride`-th pixel), when the stride is not 1.
+    depth_columns: Vec<f32>,
 }
 
 impl Band {
@@ -320,6 +322,8 @@ struct Scan<'a> {
     prob_row: &'a [u32],
     prob_width: usize,
     ray_x: &'a [f32],
+    /// `ray_x` by column (every `stride`-th pixel's).
+    ray_x_columns: &'a [f32],
     ray_y: &'a [f32],
     width: usize,
     height: usize,
@@ -375,6 +379,7 @@ impl Scan<'_> {
             prob_row,
             prob_width,
             ray_x,
+            ray_x_columns,
             ray_y,
             width: wu,
             height: hu,
@@ -401,6 +406,7 @@ impl Scan<'_> {
             above_keys,
             slots,
             above_slots,
+            depth_columns,
         } = buffers;
         let first_row = (band * BAND_ROWS).div_ceil(stride) * stride;
         for v in (first_row..((band + 1) * BAND_ROWS).min(hu)).step_by(stride) {
@@ -420,41 +426,40 @@ impl Scan<'_> {
                     u32::from(valid && d > limit_m),
                 )
             };
-            let mut beyond = 0u32;
-            if stride == 1 {
-                // Contiguous: eight pixels a vector (on AVX2 by intrinsics, the same values).
-                let mut done = 0;
-                #[cfg(target_arch = "x86_64")]
-                if AVX2 {
-                    let range = KeyRange {
-                        ray_y: ray_y[v],
-                        inv_cell,
-                        min_depth_m,
-                        max_depth_m,
-                        limit_m,
-                    };
-                    #[allow(unsafe_code)]
-                    // SAFETY: `AVX2` is true only in `band_avx2`, run where `has_avx2` holds.
-                    let (whole, far) = unsafe { row_keys_avx2(keys, row, ray_x, range) };
-                    done = whole;
-                    beyond |= far;
-                }
-                for ((key, &d), &r) in keys[done..]
-                    .iter_mut()
-                    .zip(&row[done..])
-                    .zip(&ray_x[done..])
-                {
-                    let (k, far) = key_of(d, r);
-                    *key = k;
-                    beyond |= far;
-                }
+            // The row's depths by column: contiguous, eight a vector (on AVX2 by intrinsics,
+            // the same values), whatever the stride.
+            let depths: &[f32] = if stride == 1 {
+                row
             } else {
-                for (column, key) in keys.iter_mut().enumerate() {
-                    let u = column * stride;
-                    let (k, far) = key_of(row[u], ray_x[u]);
-                    *key = k;
-                    beyond |= far;
-                }
+                depth_columns.clear();
+                depth_columns.extend(row.iter().step_by(stride));
+                depth_columns
+            };
+            let mut beyond = 0u32;
+            let mut done = 0;
+            #[cfg(target_arch = "x86_64")]
+            if AVX2 {
+                let range = KeyRange {
+                    ray_y: ray_y[v],
+                    inv_cell,
+                    min_depth_m,
+                    max_depth_m,
+                    limit_m,
+                };
+                #[allow(unsafe_code)]
+                // SAFETY: `AVX2` is true only in `band_avx2`, run where `has_avx2` holds.
+                let (whole, far) = unsafe { row_keys_avx2(keys, depths, ray_x_columns, range) };
+                done = whole;
+                beyond |= far;
+            }
+            for ((key, &d), &r) in keys[done..]
+                .iter_mut()
+                .zip(&depths[done..])
+                .zip(&ray_x_columns[done..])
+            {
+                let (k, far) = key_of(d, r);
+                *key = k;
+                beyond |= far;
             }
             if beyond != 0 {
                 let u = (0..wu)
@@ -612,6 +617,7 @@ pub(crate) fn observe_with(
     let inv_cell = 1.0 / cell_m;
     let (wu, hu) = (w as usize, h as usize);
     let (ray_x, ray_y) = camera.ray_tables();
+    let ray_x_columns: Vec<f32> = ray_x.iter().copied().step_by(stride).collect();
     let depth = frame.depth_m.as_slice();
     let rgb = frame.rgb.as_slice();
     let probs = probabilities.as_slice();
@@ -637,6 +643,7 @@ pub(crate) fn observe_with(
         prob_row: &prob_row,
         prob_width: pw as usize,
         ray_x: &ray_x,
+        ray_x_columns: &ray_x_columns,
         ray_y: &ray_y,
         width: wu,
         height: hu,

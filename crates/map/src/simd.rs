@@ -89,7 +89,7 @@ mod tests {
 
     /// The portable and the AVX2 paths give bit-identical observations and maps (Full and
     /// TopK(4), two overlapping frames of the synthetic living room with seeded random
-    /// probabilities).
+    /// probabilities, every pixel and every second one).
     #[test]
     fn vector_paths_agree() {
         let config = SynthConfig::default();
@@ -119,12 +119,12 @@ mod tests {
                 (frame, probabilities)
             })
             .collect();
-        let run = |portable: bool, storage: LabelStorage| {
+        let run = |portable: bool, storage: LabelStorage, stride: usize| {
             PORTABLE_ONLY.store(portable, Ordering::Relaxed);
             let mut map = SemanticVoxelMap::new(
                 MapConfig {
                     storage,
-                    pixel_stride: 1,
+                    pixel_stride: stride,
                     ..MapConfig::default()
                 },
                 classes,
@@ -133,7 +133,7 @@ mod tests {
             let mut observations = Vec::new();
             for (i, ((frame, probabilities), pose)) in frames.iter().zip(&poses).enumerate() {
                 observations.push(
-                    observe(frame, &config.camera, probabilities, 0.02, 0.1, 4.0, 1).unwrap(),
+                    observe(frame, &config.camera, probabilities, 0.02, 0.1, 4.0, stride).unwrap(),
                 );
                 map.integrate(
                     KeyframeId(i as u64),
@@ -150,15 +150,20 @@ mod tests {
         if !std::arch::is_x86_feature_detected!("avx2") {
             eprintln!("this CPU has no AVX2: only the portable path runs");
         }
-        for storage in [LabelStorage::Full, LabelStorage::TopK(4)] {
-            let (obs_portable, map_portable) = run(true, storage);
-            let (obs_vector, map_vector) = run(false, storage);
-            assert!(map_portable.voxel_count() > 10_000);
-            assert!(
-                obs_portable == obs_vector,
-                "{storage:?}: observations differ"
-            );
-            assert!(map_portable == map_vector, "{storage:?}: maps differ");
+        for stride in [1, 2] {
+            for storage in [LabelStorage::Full, LabelStorage::TopK(4)] {
+                let (obs_portable, map_portable) = run(true, storage, stride);
+                let (obs_vector, map_vector) = run(false, storage, stride);
+                assert!(map_portable.voxel_count() > 10_000);
+                assert!(
+                    obs_portable == obs_vector,
+                    "{storage:?}, stride {stride}: observations differ"
+                );
+                assert!(
+                    map_portable == map_vector,
+                    "{storage:?}, stride {stride}: maps differ"
+                );
+            }
         }
     }
 }
