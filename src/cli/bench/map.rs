@@ -7,10 +7,13 @@ use anyhow::{ensure, Result};
 
 use super::{median_ms, p90_ms, MapArgs};
 
-/// The two storages timed, and an empty map of each: every pixel of the frame (the figure is
-/// per full frame), 2 cm voxels.
+/// The two storages timed, and an empty map of each: every `pixel_stride`-th pixel of the
+/// frame (1 for the figure per full frame), 2 cm voxels.
 type Storages = [(&'static str, pvmap::map::LabelStorage); 2];
-fn storage_maps(classes: usize) -> Result<(Storages, Vec<pvmap::map::SemanticVoxelMap>)> {
+fn storage_maps(
+    classes: usize,
+    pixel_stride: usize,
+) -> Result<(Storages, Vec<pvmap::map::SemanticVoxelMap>)> {
     use pvmap::map::{LabelStorage, MapConfig, SemanticVoxelMap};
     let storages = [
         ("full", LabelStorage::Full),
@@ -22,7 +25,7 @@ fn storage_maps(classes: usize) -> Result<(Storages, Vec<pvmap::map::SemanticVox
             SemanticVoxelMap::new(
                 MapConfig {
                     storage: *storage,
-                    pixel_stride: 1,
+                    pixel_stride,
                     ..MapConfig::default()
                 },
                 classes,
@@ -36,6 +39,15 @@ fn storage_maps(classes: usize) -> Result<(Storages, Vec<pvmap::map::SemanticVox
 fn scale_note(scale: u32) -> String {
     if scale > 1 {
         format!(" at 1/{scale} resolution")
+    } else {
+        String::new()
+    }
+}
+
+/// The header's note on the pixel stride (empty when every pixel is integrated).
+fn stride_note(stride: usize) -> String {
+    if stride > 1 {
+        format!(", pixel stride {stride}")
     } else {
         String::new()
     }
@@ -115,7 +127,7 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
         },
         Box::new(|_| None),
     );
-    let (storages, mut maps) = storage_maps(classes)?;
+    let (storages, mut maps) = storage_maps(classes, args.pixel_stride)?;
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); storages.len()];
     let mut confusion_2d = ConfusionMatrix::new(classes, labels.void());
     for k in 0..args.keyframes {
@@ -138,10 +150,11 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
     }
     let gt = pvmap::sim::ground_truth_cloud(&scene, &labels, 0.01);
     println!(
-        "{} keyframes of {} at 640x480, {classes} classes{}, 2 cm voxels, {} threads",
+        "{} keyframes of {} at 640x480, {classes} classes{}, 2 cm voxels{}, {} threads",
         args.keyframes,
         preset.name(),
         scale_note(args.probability_scale),
+        stride_note(args.pixel_stride),
         rayon::current_num_threads()
     );
     println!(
@@ -244,7 +257,7 @@ fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
         path.display()
     );
     let classes = 38;
-    let (storages, mut maps) = storage_maps(classes)?;
+    let (storages, mut maps) = storage_maps(classes, args.pixel_stride)?;
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); storages.len()];
     let mut used = 0;
     for index in (0..sequence.len()).step_by(10).take(args.keyframes) {
@@ -291,11 +304,12 @@ fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
         path.display()
     );
     println!(
-        "{used} real frames of {} (every 10th) at {}x{}, {classes} synthetic classes{}, 2 cm voxels, {} threads",
+        "{used} real frames of {} (every 10th) at {}x{}, {classes} synthetic classes{}, 2 cm voxels{}, {} threads",
         path.display(),
         sequence.camera().width,
         sequence.camera().height,
         scale_note(args.probability_scale),
+        stride_note(args.pixel_stride),
         rayon::current_num_threads()
     );
     for ((name, _), (map, t)) in storages.iter().zip(maps.iter().zip(times)) {

@@ -174,6 +174,10 @@ pub struct MapArgs {
     /// neighbour. 1: the full 640×480.
     #[arg(long, default_value_t = 1)]
     probability_scale: u32,
+    /// Integrate every N-th pixel in each direction (the map's `pixel_stride`; the pipeline's
+    /// default is 2). 1: every pixel, the figure per full frame.
+    #[arg(long, default_value_t = 1)]
+    pixel_stride: usize,
     /// Instead of the synthetic room: real frames, every 10th of this sequence (it needs
     /// ground-truth poses), with synthetic 38-class probabilities (0.7 on a label constant over
     /// 16×16-pixel tiles); prints integration time and voxels only, as there are no labels.
