@@ -173,7 +173,8 @@ pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], flo
 pub(crate) struct TopKConstants {
     pub(crate) floor: f32,
     ln_untracked: f32,
-    /// `ln(1 − ε + ε/C)`, the largest log-likelihood of one class.
+    /// `ln(1 − ε + ε/C)`, the largest log-likelihood of one class (its `1 − ε` raised by
+    /// 1e-6 for the rounding of `Σ p`, which may exceed 1 by an ulp).
     ln_q_max: f32,
 }
 
@@ -193,8 +194,7 @@ impl TopKConstants {
 /// [`crate::Observation::probabilities`]): `p_j = counts_j / Σ counts`, uniform when all
 /// are zero. The same arithmetic as [`update_topk`] on [`crate::Observation::distribution`],
 /// without converting the C counts first.
-///
-/// Compiled for AVX2 too, and run so where the CPU has it (the same result).
+#[inline(always)]
 pub fn update_topk_counts(
     entries: &mut [TopKEntry],
     residual: &mut i16,
@@ -202,29 +202,6 @@ pub fn update_topk_counts(
     floor: f32,
 ) {
     let constants = TopKConstants::new(entries.len(), counts.len(), floor);
-    #[cfg(target_arch = "x86_64")]
-    if crate::simd::has_avx2() {
-        #[allow(unsafe_code)]
-        // SAFETY: `has_avx2` found AVX2 on this CPU.
-        return unsafe { update_topk_counts_avx2(entries, residual, counts, constants) };
-    }
-    update_topk_counts_with(entries, residual, counts, constants);
-}
-
-/// [`update_topk_counts_with`] compiled for AVX2.
-///
-/// # Safety
-/// The CPU must have AVX2 ([`crate::simd::has_avx2`]).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[inline]
-#[allow(unsafe_code)]
-pub(crate) unsafe fn update_topk_counts_avx2(
-    entries: &mut [TopKEntry],
-    residual: &mut i16,
-    counts: &[u8],
-    constants: TopKConstants,
-) {
     update_topk_counts_with(entries, residual, counts, constants);
 }
 
@@ -267,6 +244,23 @@ pub fn update_full_counts(posterior: &mut [f32], counts: &[u8], floor: f32) {
     if crate::simd::has_avx2() {
         #[allow(unsafe_code)]
         // SAFETY: `has_avx2` found AVX2 on this CPU.
+        return unsafe { update_full_counts_avx2(posterior, counts, floor) };
+    }
+    update_full_counts_portable(posterior, counts, floor)
+}
+
+/// [`update_full_counts`] on the AVX2 kernel where `AVX2`, which only code compiled for AVX2
+/// and run where [`crate::simd::has_avx2`] holds may set (the block fusion's AVX2 build).
+#[inline(always)]
+pub(crate) fn update_full_counts_on<const AVX2: bool>(
+    posterior: &mut [f32],
+    counts: &[u8],
+    floor: f32,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 {
+        #[allow(unsafe_code)]
+        // SAFETY: `AVX2` is set only in code run where `has_avx2` holds.
         return unsafe { update_full_counts_avx2(posterior, counts, floor) };
     }
     update_full_counts_portable(posterior, counts, floor)

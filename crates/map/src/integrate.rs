@@ -408,20 +408,11 @@ impl<'a> BlockFusion<'a> {
             g.count = g.count.saturating_add(1);
             let counts = &obs.probabilities[cell * classes..(cell + 1) * classes];
             match self.storage {
-                LabelStorage::Full => {
-                    let posterior = &mut block.full[slot * classes..(slot + 1) * classes];
-                    #[cfg(target_arch = "x86_64")]
-                    if AVX2 {
-                        #[allow(unsafe_code)]
-                        // SAFETY: `AVX2` is true only in `fuse_avx2`, run where `has_avx2`
-                        // holds.
-                        unsafe {
-                            fusion::update_full_counts_avx2(posterior, counts, self.topk.floor)
-                        };
-                        continue;
-                    }
-                    fusion::update_full_counts_portable(posterior, counts, self.topk.floor)
-                }
+                LabelStorage::Full => fusion::update_full_counts_on::<AVX2>(
+                    &mut block.full[slot * classes..(slot + 1) * classes],
+                    counts,
+                    self.topk.floor,
+                ),
                 LabelStorage::TopK(k) => fusion::update_topk_counts_with(
                     &mut block.topk[slot * k..(slot + 1) * k],
                     &mut block.residual[slot],
