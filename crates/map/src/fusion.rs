@@ -159,7 +159,9 @@ pub fn uniform_topk(k: usize, classes: usize, entries: &mut [TopKEntry]) -> i16 
 /// Cost O(C) comparisons plus O(k) logarithms and exponentials: the normaliser uses
 /// `Σ_j q_j = (1 − ε) Σ_j p_j + ε`, so the untracked classes' mass is `R / (C − k) · (1 −
 /// Σ_tracked q)`, and the best untracked candidates are simply the untracked classes with the
-/// largest `p`.
+/// largest `p`. Only those whose `p` exceeds a threshold are candidates at all: the value
+/// below which an untracked class would score 1e-3 nat under the lowest tracked one even with
+/// this observation, so that it cannot enter the k best (for counts, eight compared at once).
 pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], floor: f32) {
     let constants = TopKConstants::new(entries.len(), p.len(), floor);
     let total = lane_sum(p);
@@ -173,9 +175,6 @@ pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], flo
 pub(crate) struct TopKConstants {
     pub(crate) floor: f32,
     ln_untracked: f32,
-    /// `ln(1 − ε + ε/C)`, the largest log-likelihood of one class (its `1 − ε` raised by
-    /// 1e-6 for the rounding of `Σ p`, which may exceed 1 by an ulp).
-    ln_q_max: f32,
 }
 
 impl TopKConstants {
@@ -185,7 +184,6 @@ impl TopKConstants {
         Self {
             floor,
             ln_untracked: fast_ln(untracked.max(1) as f32),
-            ln_q_max: fast_ln((1.0 - floor) * (1.0 + 1e-6) + floor / classes.max(1) as f32),
         }
     }
 }
@@ -213,7 +211,7 @@ pub(crate) fn update_topk_counts_with(
     counts: &[u8],
     constants: TopKConstants,
 ) {
-    let total: u32 = counts.iter().map(|&c| u32::from(c)).sum();
+    let total = count_sum(counts);
     if total == 0 {
         let c = counts.len().max(1);
         let uniform = vec![1.0 / c as f32; c];
@@ -228,6 +226,38 @@ pub(crate) fn update_topk_counts_with(
         total as f32 * scale,
         constants,
     );
+}
+
+/// `Σ counts`, eight counts a step as one `u64`: bytes added in pairs into four 16-bit lanes
+/// (each at most 2 · 255 a step, so 128 steps fit before the lanes are emptied). Exact, as
+/// the plain sum; a loop over bytes kept its 38-class tail scalar and cost a fifth of a TopK
+/// update.
+#[inline(always)]
+pub(crate) fn count_sum(counts: &[u8]) -> u32 {
+    const PAIRS: u64 = 0x00FF_00FF_00FF_00FF;
+    let lanes = |acc: u64| {
+        ((acc & 0xFFFF) + ((acc >> 16) & 0xFFFF) + ((acc >> 32) & 0xFFFF) + (acc >> 48)) as u32
+    };
+    let (mut total, mut acc, mut steps) = (0u32, 0u64, 0);
+    let mut chunks = counts.chunks_exact(8);
+    for chunk in &mut chunks {
+        let mut word = [0u8; 8];
+        word.copy_from_slice(chunk);
+        let x = u64::from_le_bytes(word);
+        acc += (x & PAIRS) + ((x >> 8) & PAIRS);
+        steps += 1;
+        if steps == 128 {
+            total += lanes(acc);
+            (acc, steps) = (0, 0);
+        }
+    }
+    total
+        + lanes(acc)
+        + chunks
+            .remainder()
+            .iter()
+            .map(|&c| u32::from(c))
+            .sum::<u32>()
 }
 
 /// Full update from counts (see [`update_topk_counts`]): `posterior += log q`, normalised,
@@ -335,7 +365,7 @@ impl FullLaw {
         if posterior.len() != c || c == 0 {
             return None;
         }
-        let total: u32 = counts.iter().map(|&v| u32::from(v)).sum();
+        let total = count_sum(counts);
         let (scale, fill) = if total == 0 {
             (0.0, 1.0 / c as f32)
         } else {
@@ -534,10 +564,81 @@ pub(crate) fn lane_sum(values: &[f32]) -> f32 {
         + tail
 }
 
+/// An observation's value type for the TopK update: probabilities (`f32`) or a cell's counts
+/// (`u8`).
+pub(crate) trait Observed: Copy + PartialOrd + Into<f32> {
+    /// Calls `f(j, values[j])` for every `j` whose value exceeds `threshold`, in increasing
+    /// `j` (every `j` where `threshold` is below zero).
+    fn for_each_above(values: &[Self], threshold: f32, f: impl FnMut(usize, Self));
+}
+
+impl Observed for f32 {
+    #[inline(always)]
+    fn for_each_above(values: &[f32], threshold: f32, mut f: impl FnMut(usize, f32)) {
+        for (j, &v) in values.iter().enumerate() {
+            if v > threshold {
+                f(j, v);
+            }
+        }
+    }
+}
+
+const LOW: u64 = 0x7F7F_7F7F_7F7F_7F7F;
+const HIGH: u64 = 0x8080_8080_8080_8080;
+
+impl Observed for u8 {
+    /// Eight counts a step as one `u64`: a byte `b` exceeds `t` where `(b & 0x7F) + 127 −
+    /// (t & 0x7F)` reaches 128 (no carry crosses bytes, as both terms are at most 127),
+    /// or-ed with `b`'s top bit where `t < 128` and and-ed with it where `t ≥ 128`.
+    #[inline(always)]
+    fn for_each_above(values: &[u8], threshold: f32, mut f: impl FnMut(usize, u8)) {
+        if threshold >= 255.0 {
+            return;
+        }
+        // `b > threshold` is `b > ⌊threshold⌋` for integers (`t = 0` would drop zeros
+        // where the threshold is negative: those pass every value).
+        if threshold < 0.0 {
+            for (j, &v) in values.iter().enumerate() {
+                f(j, v);
+            }
+            return;
+        }
+        let t = threshold as u8;
+        let add = u64::from(127 - (t & 0x7F)) * 0x0101_0101_0101_0101;
+        let or = t < 128;
+        #[inline(always)]
+        fn visit(base: usize, word: [u8; 8], add: u64, or: bool, f: &mut impl FnMut(usize, u8)) {
+            let x = u64::from_le_bytes(word);
+            let s = (x & LOW) + add;
+            let mut flags = if or { (s | x) & HIGH } else { s & x & HIGH };
+            while flags != 0 {
+                let i = (flags.trailing_zeros() / 8) as usize;
+                f(base + i, word[i]);
+                flags &= flags - 1;
+            }
+        }
+        let mut chunks = values.chunks_exact(8);
+        let mut base = 0;
+        for chunk in &mut chunks {
+            let mut word = [0u8; 8];
+            word.copy_from_slice(chunk);
+            visit(base, word, add, or, &mut f);
+            base += 8;
+        }
+        let rest = chunks.remainder();
+        if !rest.is_empty() {
+            // Zero padding never exceeds `t ≥ 0`.
+            let mut word = [0u8; 8];
+            word[..rest.len()].copy_from_slice(rest);
+            visit(base, word, add, or, &mut f);
+        }
+    }
+}
+
 /// Small k on candidate arrays sized for it (the common TopK(4) works on 8 candidates, not
 /// 128).
 #[inline(always)]
-fn topk_dispatch<V: Copy + PartialOrd + Into<f32>>(
+fn topk_dispatch<V: Observed>(
     entries: &mut [TopKEntry],
     residual: &mut i16,
     values: &[V],
@@ -560,7 +661,7 @@ fn topk_dispatch<V: Copy + PartialOrd + Into<f32>>(
 /// the compiler vectorises, and each candidate's exponential serves both the normaliser and
 /// the kept mass.
 #[inline(always)]
-fn topk_core<V: Copy + PartialOrd + Into<f32>, const CAP: usize>(
+fn topk_core<V: Observed, const CAP: usize>(
     entries: &mut [TopKEntry],
     residual: &mut i16,
     values: &[V],
@@ -604,34 +705,37 @@ fn topk_core<V: Copy + PartialOrd + Into<f32>, const CAP: usize>(
         n += 1;
     }
     let n_tracked = n;
-    // Whether an untracked class can enter the posterior's k best: not when even all of the
-    // observation's mass on it (q at most `keep + ε/C`) leaves it `COMPETE_MARGIN` below
-    // the lowest tracked score, as the k tracked classes then all score higher. The
-    // untracked classes' mass comes from `sum_q` whichever are candidates, so skipping
-    // them leaves the result unchanged.
-    let mut compete = untracked > 0;
-    if compete && n_tracked == k {
-        let mut tracked_score = [f32::INFINITY; CAP];
-        for i in 0..CAP {
-            tracked_score[i] = prior[i] + fast_ln(q[i]);
-        }
-        let lowest = tracked_score[..n_tracked]
+    // Which untracked classes can enter the posterior's k best: none whose score, even as
+    // estimated from above, stays `COMPETE_MARGIN` below the lowest tracked score, as the k
+    // tracked classes then all score higher. Scores grow with the value, so that is every
+    // class whose value is at most the threshold's. The untracked classes' mass comes from
+    // `sum_q` whichever are candidates, so skipping them leaves the result unchanged.
+    // Scores log P + log q, as one array (unused slots: −∞).
+    let mut score = [0.0f32; CAP];
+    for i in 0..CAP {
+        score[i] = prior[i] + fast_ln(q[i]);
+    }
+    let mut threshold = f32::NEG_INFINITY;
+    if untracked > 0 && n_tracked == k && keep > 0.0 {
+        let lowest = score[..n_tracked]
             .iter()
             .fold(f32::INFINITY, |m, &v| m.min(v));
-        compete = lowest - log_each_untracked - COMPETE_MARGIN < constants.ln_q_max;
+        // q above which an untracked class may compete (capped where none can: q ≤ 1).
+        let q_min = fast_exp((lowest - log_each_untracked - COMPETE_MARGIN).min(1.0));
+        threshold = (q_min - uniform) / (keep * scale);
     }
-    if compete {
-        // The k largest values among untracked classes (ties: lower id), by insertion.
+    if untracked > 0 {
+        // The k largest values among the untracked candidates (ties: lower id), by insertion.
         let mut best_v = [values[0]; CAP];
         let mut best_l = [0u16; CAP];
         let mut filled = 0;
         let tracked = &entries[..k];
-        for (j, &v) in values.iter().enumerate() {
+        V::for_each_above(values, threshold, |j, v| {
             if filled == k && v <= best_v[k - 1] {
-                continue;
+                return;
             }
             if tracked.iter().any(|e| usize::from(e.label) == j) {
-                continue;
+                return;
             }
             let mut pos = filled.min(k - 1);
             if filled < k {
@@ -644,18 +748,19 @@ fn topk_core<V: Copy + PartialOrd + Into<f32>, const CAP: usize>(
             }
             best_v[pos] = v;
             best_l[pos] = j as u16;
-        }
+        });
         for i in 0..filled {
             q[n] = q_of(best_v[i]);
             prior[n] = log_each_untracked;
             label[n] = best_l[i];
             n += 1;
         }
-    }
-    // Scores log P + log q, as one array.
-    let mut score = [0.0f32; CAP];
-    for i in 0..CAP {
-        score[i] = prior[i] + fast_ln(q[i]);
+        if filled > 0 {
+            // The candidates' scores (the tracked ones' again: the same values).
+            for i in 0..CAP {
+                score[i] = prior[i] + fast_ln(q[i]);
+            }
+        }
     }
     // Normaliser: tracked posterior mass plus all untracked mass.
     let max = score[..n]
@@ -964,6 +1069,46 @@ mod tests {
                 } else if rest < 1e-8 {
                     assert!(got_rest < -13.0, "run {run} step {step}: {got_rest}");
                 }
+            }
+        }
+    }
+
+    /// The word-at-a-time count helpers equal plain loops over bytes: the sum over every
+    /// length up to 41 and past the 128-word flush of its 16-bit lanes (all 255s), and the
+    /// counts above each threshold (negative, fractional, every integer up to 255).
+    #[test]
+    fn count_helpers_equal_plain_loops() {
+        let mut rng = pvmap_core::rng::Rng::new(0xC0_0075);
+        for len in (0..=41).chain([1023, 1024, 1025, 4000]) {
+            let counts: Vec<u8> = (0..len)
+                .map(|i| {
+                    if len > 41 {
+                        255
+                    } else if i % 3 == 0 {
+                        (rng.uniform() * 256.0) as u8
+                    } else {
+                        (rng.uniform() * 6.0) as u8
+                    }
+                })
+                .collect();
+            let plain: u32 = counts.iter().map(|&c| u32::from(c)).sum();
+            assert_eq!(count_sum(&counts), plain, "length {len}");
+            if len > 41 {
+                continue;
+            }
+            let thresholds = [-1.0f32, -0.5, 0.5, 2.5, 127.5, 254.5, 255.0, 300.0]
+                .into_iter()
+                .chain((0..=255).map(|t| t as f32));
+            for t in thresholds {
+                let mut seen = Vec::new();
+                u8::for_each_above(&counts, t, |j, v| seen.push((j, v)));
+                let expected: Vec<(usize, u8)> = counts
+                    .iter()
+                    .copied()
+                    .enumerate()
+                    .filter(|&(_, v)| f32::from(v) > t)
+                    .collect();
+                assert_eq!(seen, expected, "length {len}, threshold {t}");
             }
         }
     }
