@@ -681,8 +681,13 @@ pub(crate) fn observe_with(
 
     // Merge bands: a cell may straddle two bands. Duplicates are added into their first
     // occurrence (in band order, for determinism).
-    let total: usize = bands.iter().map(|b| b.cells.len()).sum();
-    index.reset(total);
+    // Only cells another band may also see enter the table (a fifth of them, typically):
+    // sized for those, it stays in cache.
+    let shared: usize = bands
+        .iter()
+        .map(|b| b.cells.iter().filter(|c| !c.alone).count())
+        .sum();
+    index.reset(shared);
     order.clear();
     for b in 0..bands.len() {
         let (earlier, later) = bands.split_at_mut(b);
