@@ -165,7 +165,7 @@ pub fn uniform_topk(k: usize, classes: usize, entries: &mut [TopKEntry]) -> i16 
 pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], floor: f32) {
     let constants = TopKConstants::new(entries.len(), p.len(), floor);
     let total = lane_sum(p);
-    topk_dispatch(entries, residual, p, 1.0, total, constants);
+    topk_dispatch::<f32, false>(entries, residual, p, 1.0, total, constants);
 }
 
 /// What the TopK update needs of a map beyond one voxel and one observation: the likelihood
@@ -200,12 +200,14 @@ pub fn update_topk_counts(
     floor: f32,
 ) {
     let constants = TopKConstants::new(entries.len(), counts.len(), floor);
-    update_topk_counts_with(entries, residual, counts, constants);
+    update_topk_counts_with::<false>(entries, residual, counts, constants);
 }
 
-/// [`update_topk_counts`] with the map's constants computed beforehand.
+/// [`update_topk_counts`] with the map's constants computed beforehand; on AVX2 where `AVX2`
+/// (set only where [`crate::simd::has_avx2`] holds: the block fusion's AVX2 build), the same
+/// result.
 #[inline(always)]
-pub(crate) fn update_topk_counts_with(
+pub(crate) fn update_topk_counts_with<const AVX2: bool>(
     entries: &mut [TopKEntry],
     residual: &mut i16,
     counts: &[u8],
@@ -218,7 +220,7 @@ pub(crate) fn update_topk_counts_with(
         return update_topk(entries, residual, &uniform, constants.floor);
     }
     let scale = 1.0 / total as f32;
-    topk_dispatch(
+    topk_dispatch::<u8, AVX2>(
         entries,
         residual,
         counts,
@@ -570,6 +572,22 @@ pub(crate) trait Observed: Copy + PartialOrd + Into<f32> {
     /// Calls `f(j, values[j])` for every `j` whose value exceeds `threshold`, in increasing
     /// `j` (every `j` where `threshold` is below zero).
     fn for_each_above(values: &[Self], threshold: f32, f: impl FnMut(usize, Self));
+
+    /// The `k` largest values above `threshold` among the classes not in `tracked`, by value
+    /// then lower class, into `best_v` and `best_l`, by vector instructions where `AVX2` (set
+    /// only where [`crate::simd::has_avx2`] holds); how many there are, or `None` where this
+    /// type or these values have no vector path (the caller then searches).
+    #[inline(always)]
+    fn top_untracked<const AVX2: bool>(
+        _values: &[Self],
+        _tracked: &[TopKEntry],
+        _threshold: f32,
+        _k: usize,
+        _best_v: &mut [Self],
+        _best_l: &mut [u16],
+    ) -> Option<usize> {
+        None
+    }
 }
 
 impl Observed for f32 {
@@ -587,6 +605,25 @@ const LOW: u64 = 0x7F7F_7F7F_7F7F_7F7F;
 const HIGH: u64 = 0x8080_8080_8080_8080;
 
 impl Observed for u8 {
+    #[inline(always)]
+    fn top_untracked<const AVX2: bool>(
+        values: &[u8],
+        tracked: &[TopKEntry],
+        threshold: f32,
+        k: usize,
+        best_v: &mut [u8],
+        best_l: &mut [u16],
+    ) -> Option<usize> {
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 && values.len() <= 64 && k <= best_v.len().min(best_l.len()) {
+            #[allow(unsafe_code)]
+            // SAFETY: `AVX2` is set only where `has_avx2` holds; at most 64 classes.
+            return unsafe { top_counts_avx2(values, tracked, threshold, k, best_v, best_l) };
+        }
+        let _ = (values, tracked, threshold, k, best_v, best_l);
+        None
+    }
+
     /// Eight counts a step as one `u64`: a byte `b` exceeds `t` where `(b & 0x7F) + 127 −
     /// (t & 0x7F)` reaches 128 (no carry crosses bytes, as both terms are at most 127),
     /// or-ed with `b`'s top bit where `t < 128` and and-ed with it where `t ≥ 128`.
@@ -635,10 +672,93 @@ impl Observed for u8 {
     }
 }
 
+/// [`Observed::top_untracked`] for at most 64 counts, on AVX2: the counts in two vectors, the
+/// tracked classes and the counts not above the threshold zeroed, then rounds of a horizontal
+/// maximum, each taking the classes that hold it in class order (ties: lower id, as the
+/// search's insertion). Zero counts are never taken, so where the threshold is negative and
+/// fewer than `k` positive counts remain it returns `None` (the search then decides).
+///
+/// # Safety
+/// The CPU must have AVX2 ([`crate::simd::has_avx2`]); `counts.len() ≤ 64` and `k` at most
+/// the length of `best_v` and of `best_l`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code)]
+unsafe fn top_counts_avx2(
+    counts: &[u8],
+    tracked: &[TopKEntry],
+    threshold: f32,
+    k: usize,
+    best_v: &mut [u8],
+    best_l: &mut [u16],
+) -> Option<usize> {
+    use std::arch::x86_64::{
+        __m256i, _mm256_and_si256, _mm256_andnot_si256, _mm256_castsi256_si128, _mm256_cmpeq_epi8,
+        _mm256_extracti128_si256, _mm256_loadu_si256, _mm256_max_epu8, _mm256_movemask_epi8,
+        _mm256_set1_epi8, _mm_cvtsi128_si32, _mm_max_epu8, _mm_srli_si128,
+    };
+    if threshold >= 255.0 {
+        return Some(0);
+    }
+    let mut buffer = [0u8; 64];
+    buffer[..counts.len()].copy_from_slice(counts);
+    for e in tracked {
+        if let Some(b) = buffer.get_mut(usize::from(e.label)) {
+            *b = 0;
+        }
+    }
+    // SAFETY: two 32-byte loads within the 64-byte buffer (unaligned loads).
+    let (mut lo, mut hi): (__m256i, __m256i) = unsafe {
+        (
+            _mm256_loadu_si256(buffer.as_ptr().cast()),
+            _mm256_loadu_si256(buffer.as_ptr().add(32).cast()),
+        )
+    };
+    if threshold >= 0.0 {
+        // `b > threshold` is `b ≥ ⌊threshold⌋ + 1` for integers: `max(b, t + 1) = b`.
+        let above = _mm256_set1_epi8((threshold as u8 + 1) as i8);
+        lo = _mm256_and_si256(lo, _mm256_cmpeq_epi8(_mm256_max_epu8(lo, above), lo));
+        hi = _mm256_and_si256(hi, _mm256_cmpeq_epi8(_mm256_max_epu8(hi, above), hi));
+    }
+    let mut filled = 0;
+    while filled < k {
+        let m = _mm256_max_epu8(lo, hi);
+        let m = _mm_max_epu8(_mm256_castsi256_si128(m), _mm256_extracti128_si256::<1>(m));
+        let m = _mm_max_epu8(m, _mm_srli_si128::<8>(m));
+        let m = _mm_max_epu8(m, _mm_srli_si128::<4>(m));
+        let m = _mm_max_epu8(m, _mm_srli_si128::<2>(m));
+        let m = _mm_max_epu8(m, _mm_srli_si128::<1>(m));
+        let top = _mm_cvtsi128_si32(m) as u8;
+        if top == 0 {
+            break;
+        }
+        let broadcast = _mm256_set1_epi8(top as i8);
+        let (eq_lo, eq_hi) = (
+            _mm256_cmpeq_epi8(lo, broadcast),
+            _mm256_cmpeq_epi8(hi, broadcast),
+        );
+        let mut holders = u64::from(_mm256_movemask_epi8(eq_lo) as u32)
+            | u64::from(_mm256_movemask_epi8(eq_hi) as u32) << 32;
+        while filled < k && holders != 0 {
+            best_v[filled] = top;
+            best_l[filled] = holders.trailing_zeros() as u16;
+            filled += 1;
+            holders &= holders - 1;
+        }
+        lo = _mm256_andnot_si256(eq_lo, lo);
+        hi = _mm256_andnot_si256(eq_hi, hi);
+    }
+    if filled < k && threshold < 0.0 {
+        return None;
+    }
+    Some(filled)
+}
+
 /// Small k on candidate arrays sized for it (the common TopK(4) works on 8 candidates, not
 /// 128).
 #[inline(always)]
-fn topk_dispatch<V: Observed>(
+fn topk_dispatch<V: Observed, const AVX2: bool>(
     entries: &mut [TopKEntry],
     residual: &mut i16,
     values: &[V],
@@ -647,11 +767,11 @@ fn topk_dispatch<V: Observed>(
     constants: TopKConstants,
 ) {
     if entries.len() <= 4 {
-        topk_core::<V, 8>(entries, residual, values, scale, sum_p, constants);
+        topk_core::<V, 8, AVX2>(entries, residual, values, scale, sum_p, constants);
     } else if entries.len() <= 8 {
-        topk_core::<V, 16>(entries, residual, values, scale, sum_p, constants);
+        topk_core::<V, 16, AVX2>(entries, residual, values, scale, sum_p, constants);
     } else {
-        topk_core::<V, { 2 * MAX_TOPK }>(entries, residual, values, scale, sum_p, constants);
+        topk_core::<V, { 2 * MAX_TOPK }, AVX2>(entries, residual, values, scale, sum_p, constants);
     }
 }
 
@@ -661,7 +781,7 @@ fn topk_dispatch<V: Observed>(
 /// the compiler vectorises, and each candidate's exponential serves both the normaliser and
 /// the kept mass.
 #[inline(always)]
-fn topk_core<V: Observed, const CAP: usize>(
+fn topk_core<V: Observed, const CAP: usize, const AVX2: bool>(
     entries: &mut [TopKEntry],
     residual: &mut i16,
     values: &[V],
@@ -728,9 +848,23 @@ fn topk_core<V: Observed, const CAP: usize>(
         // The k largest values among the untracked candidates (ties: lower id), by insertion.
         let mut best_v = [values[0]; CAP];
         let mut best_l = [0u16; CAP];
-        let mut filled = 0;
         let tracked = &entries[..k];
-        V::for_each_above(values, threshold, |j, v| {
+        let vector = V::top_untracked::<AVX2>(
+            values,
+            tracked,
+            threshold,
+            k,
+            &mut best_v[..],
+            &mut best_l[..],
+        );
+        let mut filled = vector.unwrap_or(0);
+        // Otherwise the search, by insertion.
+        let search = if vector.is_some() {
+            f32::INFINITY
+        } else {
+            threshold
+        };
+        V::for_each_above(values, search, |j, v| {
             if filled == k && v <= best_v[k - 1] {
                 return;
             }
@@ -1068,6 +1202,52 @@ mod tests {
                     );
                 } else if rest < 1e-8 {
                     assert!(got_rest < -13.0, "run {run} step {step}: {got_rest}");
+                }
+            }
+        }
+    }
+
+    /// The TopK update on AVX2 (the vector selection of untracked candidates) gives the same
+    /// entries and residual as the portable search, bit for bit, over runs of observations
+    /// with flat tails, ties, zero counts and peaks, for k from 1 to 8 and up to 100 classes
+    /// (past 64 the vector path stands aside).
+    #[test]
+    fn topk_vector_selection_equals_the_search() {
+        if !crate::simd::avx2_to_compare() {
+            return;
+        }
+        let mut rng = pvmap_core::rng::Rng::new(0x70B_4A1);
+        let mut below = |n: usize| (rng.uniform() * n as f64) as usize % n;
+        for c in [2usize, 5, 8, 38, 63, 64, 65, 100] {
+            for k in [1usize, 2, 4, 8].into_iter().filter(|&k| k < c) {
+                let constants = TopKConstants::new(k, c, 0.1);
+                for run in 0..60 {
+                    let mut a = vec![TopKEntry::default(); k];
+                    let mut ra = uniform_topk(k, c, &mut a);
+                    let mut b = a.clone();
+                    let mut rb = ra;
+                    let peak = below(c);
+                    for step in 0..10 {
+                        let floor = [0u8, 1, 2, 3][below(4)];
+                        let mut counts: Vec<u8> = (0..c)
+                            .map(|_| {
+                                if below(3) == 0 {
+                                    floor + below(3) as u8
+                                } else {
+                                    floor
+                                }
+                            })
+                            .collect();
+                        if below(5) > 0 {
+                            counts[peak] = 150 + below(100) as u8;
+                        } else {
+                            counts[below(c)] = below(256) as u8;
+                        }
+                        update_topk_counts_with::<false>(&mut a, &mut ra, &counts, constants);
+                        update_topk_counts_with::<true>(&mut b, &mut rb, &counts, constants);
+                        assert_eq!(a, b, "c {c} k {k} run {run} step {step}: {counts:?}");
+                        assert_eq!(ra, rb, "c {c} k {k} run {run} step {step}");
+                    }
                 }
             }
         }

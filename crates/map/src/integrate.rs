@@ -413,7 +413,7 @@ impl<'a> BlockFusion<'a> {
                     counts,
                     self.topk.floor,
                 ),
-                LabelStorage::TopK(k) => fusion::update_topk_counts_with(
+                LabelStorage::TopK(k) => fusion::update_topk_counts_with::<AVX2>(
                     &mut block.topk[slot * k..(slot + 1) * k],
                     &mut block.residual[slot],
                     counts,

@@ -4,9 +4,10 @@
 //! compiled twice on x86-64: for the baseline (SSE2) and with AVX2 enabled, and chosen at run
 //! time. Both paths perform the same IEEE operations in the same order (Rust never contracts
 //! `a · b + c` into a fused multiply-add, and no FMA is enabled), so maps are bit-identical
-//! across CPUs; the test below checks it. The Full update and a pixel's probability sums are
-//! written with AVX2 intrinsics (in `fusion`, and `add_assign_avx2` here), repeating the
-//! portable arithmetic lane for lane; the rest is the portable code compiled for AVX2.
+//! across CPUs; the test below checks it. The Full update, the TopK update's choice of
+//! untracked candidates and a pixel's probability sums are written with AVX2 intrinsics (in
+//! `fusion`, and `add_assign_avx2` here), repeating the portable result (lane for lane, or the
+//! same candidates in the same order); the rest is the portable code compiled for AVX2.
 
 #[cfg(test)]
 use std::sync::atomic::{AtomicBool, Ordering};
