@@ -573,21 +573,9 @@ pub(crate) trait Observed: Copy + PartialOrd + Into<f32> {
     /// `j` (every `j` where `threshold` is below zero).
     fn for_each_above(values: &[Self], threshold: f32, f: impl FnMut(usize, Self));
 
-    /// The `k` largest values above `threshold` among the classes not in `tracked`, by value
-    /// then lower class, into `best_v` and `best_l`, by vector instructions where `AVX2` (set
-    /// only where [`crate::simd::has_avx2`] holds); how many there are, or `None` where this
-    /// type or these values have no vector path (the caller then searches).
-    #[inline(always)]
-    fn top_untracked<const AVX2: bool>(
-        _values: &[Self],
-        _tracked: &[TopKEntry],
-        _threshold: f32,
-        _k: usize,
-        _best_v: &mut [Self],
-        _best_l: &mut [u16],
-    ) -> Option<usize> {
-        None
-    }
+    /// The values as a cell's counts, where they are (the AVX2 choice of candidates,
+    /// [`top_counts`], works on counts).
+    fn as_counts(values: &[Self]) -> Option<&[u8]>;
 }
 
 impl Observed for f32 {
@@ -599,6 +587,11 @@ impl Observed for f32 {
             }
         }
     }
+
+    #[inline(always)]
+    fn as_counts(_: &[f32]) -> Option<&[u8]> {
+        None
+    }
 }
 
 const LOW: u64 = 0x7F7F_7F7F_7F7F_7F7F;
@@ -606,22 +599,8 @@ const HIGH: u64 = 0x8080_8080_8080_8080;
 
 impl Observed for u8 {
     #[inline(always)]
-    fn top_untracked<const AVX2: bool>(
-        values: &[u8],
-        tracked: &[TopKEntry],
-        threshold: f32,
-        k: usize,
-        best_v: &mut [u8],
-        best_l: &mut [u16],
-    ) -> Option<usize> {
-        #[cfg(target_arch = "x86_64")]
-        if AVX2 && values.len() <= 64 && k <= best_v.len().min(best_l.len()) {
-            #[allow(unsafe_code)]
-            // SAFETY: `AVX2` is set only where `has_avx2` holds; at most 64 classes.
-            return unsafe { top_counts_avx2(values, tracked, threshold, k, best_v, best_l) };
-        }
-        let _ = (values, tracked, threshold, k, best_v, best_l);
-        None
+    fn as_counts(values: &[u8]) -> Option<&[u8]> {
+        Some(values)
     }
 
     /// Eight counts a step as one `u64`: a byte `b` exceeds `t` where `(b & 0x7F) + 127 −
@@ -672,15 +651,38 @@ impl Observed for u8 {
     }
 }
 
-/// [`Observed::top_untracked`] for at most 64 counts, on AVX2: the counts in two vectors, the
-/// tracked classes and the counts not above the threshold zeroed, then rounds of a horizontal
-/// maximum, each taking the classes that hold it in class order (ties: lower id, as the
-/// search's insertion). Zero counts are never taken, so where the threshold is negative and
-/// fewer than `k` positive counts remain it returns `None` (the search then decides).
+/// The classes of the `k` largest counts above `threshold` among those not in `tracked`, by
+/// count then lower class (the search's order), into `best_l`, on AVX2 where `AVX2` (set only
+/// where [`crate::simd::has_avx2`] holds: the block fusion's AVX2 build); how many there are,
+/// or `None` where the search must decide (no AVX2, more than 64 classes, or see
+/// [`top_counts_avx2`]).
+#[inline(always)]
+fn top_counts<const AVX2: bool>(
+    counts: &[u8],
+    tracked: &[TopKEntry],
+    threshold: f32,
+    k: usize,
+    best_l: &mut [u16],
+) -> Option<usize> {
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 && counts.len() <= 64 && k <= best_l.len() {
+        #[allow(unsafe_code)]
+        // SAFETY: `AVX2` is set only where `has_avx2` holds; at most 64 counts and `k`
+        // labels.
+        return unsafe { top_counts_avx2(counts, tracked, threshold, k, best_l) };
+    }
+    let _ = (counts, tracked, threshold, k, best_l);
+    None
+}
+
+/// [`top_counts`] on AVX2: the counts in two vectors, the tracked classes and the counts not
+/// above the threshold zeroed, then rounds of a horizontal maximum, each taking the classes
+/// that hold it in class order. Zero counts are never taken, so where the threshold is
+/// negative and fewer than `k` positive counts remain it returns `None`.
 ///
 /// # Safety
-/// The CPU must have AVX2 ([`crate::simd::has_avx2`]); `counts.len() ≤ 64` and `k` at most
-/// the length of `best_v` and of `best_l`.
+/// The CPU must have AVX2 ([`crate::simd::has_avx2`]); `counts.len() ≤ 64` and `k ≤
+/// best_l.len()`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -690,7 +692,6 @@ unsafe fn top_counts_avx2(
     tracked: &[TopKEntry],
     threshold: f32,
     k: usize,
-    best_v: &mut [u8],
     best_l: &mut [u16],
 ) -> Option<usize> {
     use std::arch::x86_64::{
@@ -741,7 +742,6 @@ unsafe fn top_counts_avx2(
         let mut holders = u64::from(_mm256_movemask_epi8(eq_lo) as u32)
             | u64::from(_mm256_movemask_epi8(eq_hi) as u32) << 32;
         while filled < k && holders != 0 {
-            best_v[filled] = top;
             best_l[filled] = holders.trailing_zeros() as u16;
             filled += 1;
             holders &= holders - 1;
@@ -825,16 +825,16 @@ fn topk_core<V: Observed, const CAP: usize, const AVX2: bool>(
         n += 1;
     }
     let n_tracked = n;
-    // Which untracked classes can enter the posterior's k best: none whose score, even as
-    // estimated from above, stays `COMPETE_MARGIN` below the lowest tracked score, as the k
-    // tracked classes then all score higher. Scores grow with the value, so that is every
-    // class whose value is at most the threshold's. The untracked classes' mass comes from
-    // `sum_q` whichever are candidates, so skipping them leaves the result unchanged.
     // Scores log P + log q, as one array (unused slots: −∞).
     let mut score = [0.0f32; CAP];
     for i in 0..CAP {
         score[i] = prior[i] + fast_ln(q[i]);
     }
+    // Which untracked classes can enter the posterior's k best: none whose score, even as
+    // estimated from above, stays `COMPETE_MARGIN` below the lowest tracked score, as the k
+    // tracked classes then all score higher. Scores grow with the value, so that is every
+    // class whose value is at most the threshold's. The untracked classes' mass comes from
+    // `sum_q` whichever are candidates, so skipping them leaves the result unchanged.
     let mut threshold = f32::NEG_INFINITY;
     if untracked > 0 && n_tracked == k && keep > 0.0 {
         let lowest = score[..n_tracked]
@@ -845,44 +845,40 @@ fn topk_core<V: Observed, const CAP: usize, const AVX2: bool>(
         threshold = (q_min - uniform) / (keep * scale);
     }
     if untracked > 0 {
-        // The k largest values among the untracked candidates (ties: lower id), by insertion.
+        // The k largest values among the untracked candidates (ties: lower id): chosen on
+        // AVX2 from counts, else by insertion.
         let mut best_v = [values[0]; CAP];
         let mut best_l = [0u16; CAP];
         let tracked = &entries[..k];
-        let vector = V::top_untracked::<AVX2>(
-            values,
-            tracked,
-            threshold,
-            k,
-            &mut best_v[..],
-            &mut best_l[..],
-        );
-        let mut filled = vector.unwrap_or(0);
-        // Otherwise the search, by insertion.
-        let search = if vector.is_some() {
-            f32::INFINITY
+        let mut filled = 0;
+        let chosen = V::as_counts(values)
+            .and_then(|counts| top_counts::<AVX2>(counts, tracked, threshold, k, &mut best_l));
+        if let Some(found) = chosen {
+            filled = found;
+            for i in 0..found {
+                best_v[i] = values[usize::from(best_l[i])];
+            }
         } else {
-            threshold
-        };
-        V::for_each_above(values, search, |j, v| {
-            if filled == k && v <= best_v[k - 1] {
-                return;
-            }
-            if tracked.iter().any(|e| usize::from(e.label) == j) {
-                return;
-            }
-            let mut pos = filled.min(k - 1);
-            if filled < k {
-                filled += 1;
-            }
-            while pos > 0 && best_v[pos - 1] < v {
-                best_v[pos] = best_v[pos - 1];
-                best_l[pos] = best_l[pos - 1];
-                pos -= 1;
-            }
-            best_v[pos] = v;
-            best_l[pos] = j as u16;
-        });
+            V::for_each_above(values, threshold, |j, v| {
+                if filled == k && v <= best_v[k - 1] {
+                    return;
+                }
+                if tracked.iter().any(|e| usize::from(e.label) == j) {
+                    return;
+                }
+                let mut pos = filled.min(k - 1);
+                if filled < k {
+                    filled += 1;
+                }
+                while pos > 0 && best_v[pos - 1] < v {
+                    best_v[pos] = best_v[pos - 1];
+                    best_l[pos] = best_l[pos - 1];
+                    pos -= 1;
+                }
+                best_v[pos] = v;
+                best_l[pos] = j as u16;
+            });
+        }
         for i in 0..filled {
             q[n] = q_of(best_v[i]);
             prior[n] = log_each_untracked;
