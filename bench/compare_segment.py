@@ -8,7 +8,13 @@
    bilinear stretch to 513x513, x / 127.5 - 1; argmax labels back to the image by PIL nearest):
    the share of each image's pixels where pvmap's label equals TFLite's, and both pixel
    accuracies.
-2. Speed: the forward at 513x513 on 2 threads, in alternating rounds (this machine's noise comes
+2. Real kitchen frames (`--frames`, default 7-Scenes frames 100 and 200): each JPEG decoded by
+   Pillow and saved as PNG, so pvmap and the reference runtimes see the same pixels. The share of
+   pixels where `pvmap segment` (on the PNG) gives onnxruntime's labels (same ONNX file, Pillow's
+   preprocessing) and the TFLite runtime's, for the shipped card's output resize (nearest) and
+   for a copy of the card with `resize = "bilinear"`; and the same from the JPEGs themselves
+   (pvmap's own JPEG decoder against Pillow's libjpeg-turbo).
+3. Speed: the forward at 513x513 on 2 threads, in alternating rounds (this machine's noise comes
    in spells): `pvmap bench onnx`, onnxruntime on the same ONNX file, the TFLite runtime
    (XNNPACK) on the original. Medians over all rounds.
 """
@@ -28,6 +34,7 @@ SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared")
 TFLITE = f"{SHARED}/models/deeplabv3_mnv2_ade20k/deeplabv3_mnv2_ade20k_151.tflite"
 ONNX = os.path.join(os.path.dirname(__file__), "..", "models", "ade20k", "deeplabv3_mnv2_ade20k.onnx")
 ADE = f"{SHARED}/data/labels/ade20k_val_3"
+KITCHEN = f"{SHARED}/data/rgbd/7scenes_redkitchen_300"
 
 
 def preprocess(path, size=513):
@@ -44,6 +51,59 @@ def tflite_labels(interp, path):
     return np.asarray(Image.fromarray(lab).resize((w, h), Image.NEAREST))
 
 
+def ort_labels(sess, path):
+    (w, h), x = preprocess(path)
+    logits = sess.run(None, {"image": x.transpose(2, 0, 1)[None].copy()})[0][0]
+    lab = logits.argmax(0).astype(np.uint8)
+    return np.asarray(Image.fromarray(lab).resize((w, h), Image.NEAREST))
+
+
+def pvmap_labels(binary, images, card=None):
+    out = tempfile.mkdtemp(prefix="pvmap_segment_")
+    cmd = [binary, "segment", *images, "--out", out]
+    if card:
+        cmd += ["--model", card]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return {
+        p: np.asarray(Image.open(f"{out}/{os.path.splitext(os.path.basename(p))[0]}.labels.png")).astype(np.int64)
+        for p in images
+    }
+
+
+def real_frames(args, interp, sess):
+    """Agreement with the reference runtimes on real kitchen frames, from PNGs and JPEGs."""
+    tmp = tempfile.mkdtemp(prefix="pvmap_frames_")
+    jpgs = [f"{KITCHEN}/frame-{i:06d}.color.jpg" for i in args.frames]
+    pngs = []
+    for j in jpgs:
+        png = f"{tmp}/{os.path.basename(j)[:-4]}.png"
+        Image.open(j).convert("RGB").save(png)
+        pngs.append(png)
+    card = os.path.join(os.path.dirname(ONNX), "card.toml")
+    bilinear = f"{tmp}/card_bilinear.toml"
+    text = open(card).read().replace('resize = "nearest"', 'resize = "bilinear"')
+    text = text.replace('file = "deeplabv3_mnv2_ade20k.onnx"', f'file = "{os.path.abspath(ONNX)}"')
+    open(bilinear, "w").write(text)
+    runs = {
+        "png_nearest": pvmap_labels(args.pvmap, pngs),
+        "png_bilinear": pvmap_labels(args.pvmap, pngs, bilinear),
+        "jpeg_nearest": pvmap_labels(args.pvmap, jpgs),
+    }
+    rows = {}
+    for i, (j, p) in enumerate(zip(jpgs, pngs)):
+        ort = ort_labels(sess, p).astype(np.int64)
+        tfl = tflite_labels(interp, p).astype(np.int64)
+        row = {}
+        for name, labels in runs.items():
+            ours = labels[p if name.startswith("png") else j]
+            row[f"{name}_agree_onnxruntime"] = float((ours == ort).mean())
+            row[f"{name}_agree_tflite"] = float((ours == tfl).mean())
+        row["onnxruntime_agree_tflite"] = float((ort == tfl).mean())
+        rows[os.path.basename(j)] = row
+        print(os.path.basename(j), json.dumps(row))
+    return rows
+
+
 def pixel_accuracy(pred, gt):
     m = gt > 0
     return float((pred[m] == gt[m]).mean())
@@ -56,6 +116,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--images", nargs="*", default=sorted(glob.glob(f"{ADE}/images/*.jpg")))
     ap.add_argument("--gt", default=f"{ADE}/annotations")
+    ap.add_argument("--frames", type=int, nargs="*", default=[100, 200],
+                    help="7-Scenes kitchen frame numbers for the real-frame agreement")
     args = ap.parse_args()
     from ai_edge_litert.interpreter import Interpreter
     import onnxruntime as ort
@@ -81,13 +143,15 @@ def main():
         labels[stem] = row
         print(stem, json.dumps(row))
 
-    # Speed, alternating rounds.
-    image = args.images[0]
-    _, x = preprocess(image)
     so = ort.SessionOptions()
     so.intra_op_num_threads = 2
     so.inter_op_num_threads = 1
     sess = ort.InferenceSession(ONNX, so, providers=["CPUExecutionProvider"])
+    kitchen = real_frames(args, interp, sess) if args.frames and os.path.isdir(KITCHEN) else {}
+
+    # Speed, alternating rounds.
+    image = args.images[0]
+    _, x = preprocess(image)
     feed = {"image": x.transpose(2, 0, 1)[None].copy()}
     tin = interp.get_input_details()[0]["index"]
     times = {"pvmap": [], "onnxruntime": [], "tflite": []}
@@ -119,6 +183,7 @@ def main():
     med = {k: float(np.median(v)) for k, v in times.items()}
     summary = {
         "labels": labels,
+        "kitchen": kitchen,
         "forward_ms_median_513": med,
         "pvmap_over_onnxruntime": med["pvmap"] / med["onnxruntime"],
         "pvmap_over_tflite": med["pvmap"] / med["tflite"],

@@ -64,8 +64,10 @@ fn a_real_frame_maps_over_ade20k_classes() {
     )
     .unwrap();
     // Each voxel, projected back into the frame, carries the label the image has there
-    // (all but boundary voxels, whose pixels disagree among themselves).
-    let argmax = p.argmax();
+    // (all but boundary voxels, whose pixels disagree among themselves). The segmenter answers
+    // at its own 257 x 257; the frame reads it by nearest neighbour.
+    assert_eq!((p.width(), p.height()), (257, 257));
+    let argmax = p.argmax_at(frame.width(), frame.height());
     let voxels = map.voxels();
     assert!(voxels.len() > 1000, "{} voxels", voxels.len());
     let (mut agree, mut seen) = (0usize, 0usize);

@@ -86,6 +86,12 @@ impl Model {
             Self::Onnx(s) => s.probabilities(rgb)?,
             Self::Other(s) => s.segment(&frame, &camera)?,
         };
+        // A segmenter may answer at its own resolution; the files are at the image's.
+        let p = if p.width() != w || p.height() != h {
+            p.resized_nearest(w, h)?
+        } else {
+            p
+        };
         Ok((p.argmax(), Some(p)))
     }
 }

@@ -78,7 +78,10 @@ pub(super) fn spawn(
                             if let Some(gt) = truth.as_mut().and_then(|t| t(&frame)) {
                                 confusion
                                     .get_or_insert_with(|| ConfusionMatrix::new(classes, void))
-                                    .add_images(&gt, &probabilities.argmax())
+                                    .add_images(
+                                        &gt,
+                                        &probabilities.argmax_at(frame.width(), frame.height()),
+                                    )
                                     .map_err(PipelineError::Truth)?;
                             }
                             let started = std::time::Instant::now();

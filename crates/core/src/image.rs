@@ -22,6 +22,32 @@ pub type DepthImage = Image<f32>;
 pub type LabelImage = Image<u16>;
 
 impl<T: Clone> Image<T> {
+    /// The image resized to `width × height` by nearest neighbour with Pillow's indices
+    /// ([`crate::resample::nearest_indices`]), as labels are brought back to a frame's size.
+    /// An empty image stays empty.
+    pub fn resized_nearest(&self, width: u32, height: u32) -> Self {
+        if self.data.is_empty() {
+            return Self {
+                width: 0,
+                height: 0,
+                data: Vec::new(),
+            };
+        }
+        let xs = crate::resample::nearest_indices(self.width, width);
+        let ys = crate::resample::nearest_indices(self.height, height);
+        let w = self.width as usize;
+        let mut data = Vec::with_capacity(width as usize * height as usize);
+        for &y in &ys {
+            let row = &self.data[y as usize * w..][..w];
+            data.extend(xs.iter().map(|&x| row[x as usize].clone()));
+        }
+        Self {
+            width,
+            height,
+            data,
+        }
+    }
+
     /// An image with every pixel set to `value`.
     pub fn filled(width: u32, height: u32, value: T) -> Self {
         Self {

@@ -10,6 +10,7 @@
 //! - [`trajectory`]: timestamped poses, TUM and Redwood `.log` files;
 //! - [`cloud`]: point clouds and parallel depth back-projection;
 //! - [`ply`]: PLY read/write;
+//! - [`resample`]: resizing 8-bit images with Pillow's filters and arithmetic, to the bit;
 //! - [`rng`]: the frozen, seedable random number generator every pvmap component uses;
 //! - [`io`]: image files, `camera.toml`, and RGB-D sequences in the TUM, Redwood/ICL-NUIM,
 //!   3DMatch/7-Scenes and ScanNet layouts.
@@ -35,6 +36,7 @@ pub mod frame;
 pub mod image;
 pub mod io;
 pub mod ply;
+pub mod resample;
 pub mod rng;
 pub mod se3;
 pub mod trajectory;

@@ -393,8 +393,8 @@ impl SemanticVoxelMap {
 
     /// Integrates a keyframe: aggregates its labelled pixels, keeps them for re-anchoring, and
     /// fuses them at `world_from_camera`. A keyframe id seen before is replaced (its old
-    /// contribution removed by rebuilding). The probabilities may be smaller than the frame,
-    /// read by nearest neighbour ([`crate::observe`]).
+    /// contribution removed by rebuilding). The probabilities may be at the segmenter's own
+    /// resolution, read by Pillow's nearest neighbour ([`crate::observe`]).
     pub fn integrate(
         &mut self,
         keyframe: KeyframeId,

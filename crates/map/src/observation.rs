@@ -9,6 +9,7 @@
 //! 2 cm voxel from 2 m as one measurement, not 25 independent ones (which would make the
 //! posterior overconfident after a single frame).
 
+use pvmap_core::resample::nearest_indices;
 use pvmap_core::{is_valid_depth, PinholeCamera, RgbdFrame};
 use pvmap_semantics::ProbabilityImage;
 use rayon::prelude::*;
@@ -317,7 +318,7 @@ struct Scan<'a> {
     depth: &'a [f32],
     rgb: &'a [[u8; 3]],
     probs: &'a [f32],
-    /// The probability pixel each frame column and row reads (nearest: `⌊u · pw / w⌋`).
+    /// The probability pixel each frame column and row reads (Pillow's nearest neighbour).
     prob_column: &'a [u32],
     prob_row: &'a [u32],
     prob_width: usize,
@@ -556,13 +557,13 @@ impl Scan<'_> {
 /// when neither the pixels above the run's ends nor the pixel two to its left lie in the same
 /// cell); bands are then merged.
 ///
-/// The probabilities may be smaller than the frame (a segmenter's native resolution, e.g.
-/// 160×128 for 640×480): pixel `(u, v)` then reads probability pixel `(⌊u·pw/w⌋, ⌊v·ph/h⌋)`,
-/// which gives exactly the observation of their nearest-neighbour upsampling, without making
-/// it (16× less to read at a quarter of the resolution).
+/// The probabilities may have another size than the frame (a segmenter's own resolution, e.g.
+/// 160×128 or 513×513 for 640×480): pixel `(u, v)` then reads the probability pixel Pillow's
+/// nearest-neighbour resize gives it (`pvmap_core::resample::nearest_indices` along each axis),
+/// which gives exactly the observation of that resize, without making it (16× less to read at
+/// a quarter of the resolution).
 ///
-/// Errors: the frame and camera disagree in size, the probabilities are larger than the frame,
-/// or a valid pixel lies more than 2²⁰ cells from the optical axis (packed keys hold no more;
+/// Errors: the frame and camera disagree in size, the probabilities are empty, or a valid pixel lies more than 2²⁰ cells from the optical axis (packed keys hold no more;
 /// 21 km at 2 cm).
 #[allow(clippy::too_many_arguments)]
 pub fn observe(
@@ -606,10 +607,9 @@ pub(crate) fn observe_with(
         )));
     }
     let (pw, ph) = (probabilities.width(), probabilities.height());
-    if pw > w || ph > h || pw == 0 || ph == 0 {
+    if pw == 0 || ph == 0 {
         return Err(MapError::Shape(format!(
-            "probabilities are {pw}x{ph} but the frame is {w}x{h}: they may be smaller (a \
-             segmenter's native resolution), not larger or empty"
+            "probabilities are {pw}x{ph} (empty) for a {w}x{h} frame"
         )));
     }
     let classes = probabilities.classes();
@@ -623,12 +623,7 @@ pub(crate) fn observe_with(
     let probs = probabilities.as_slice();
     let columns = wu.div_ceil(stride);
     // Nearest probability pixel of each frame column and row (the identity at full size).
-    let nearest = |n: u32, of: u32| -> Vec<u32> {
-        (0..u64::from(of))
-            .map(|x| (x * u64::from(n) / u64::from(of)) as u32)
-            .collect()
-    };
-    let (prob_column, prob_row) = (nearest(pw, w), nearest(ph, h));
+    let (prob_column, prob_row) = (nearest_indices(pw, w), nearest_indices(ph, h));
 
     // The farthest a pixel reaches from the optical axis, in cells: packed keys hold
     // ±2²⁰ cells on each axis (`table::LIMIT`).
@@ -923,10 +918,10 @@ mod grid_tests {
         }
     }
 
-    /// Probabilities at a segmenter's native resolution (160×120 and 160×128 for a 640×480
+    /// Probabilities at a segmenter's own resolution (160×120 and 160×128 for a 640×480
     /// Kinect frame of the 7-Scenes kitchen, where present, else a synthetic floor) give
-    /// exactly the observation of their nearest-neighbour upsampling to the frame, built here
-    /// block by block; larger probabilities are refused.
+    /// exactly the observation of their nearest-neighbour resize to the frame, and so do larger
+    /// ones (513×513, the ADE20K model's); empty probabilities are refused.
     #[test]
     fn native_resolution_equals_its_nearest_upsampling() {
         use pvmap_core::{CameraPreset, DepthImage, RgbImage, Sequence, SequenceOptions};
@@ -950,25 +945,11 @@ mod grid_tests {
         };
         let (w, h) = (frame.width() as usize, frame.height() as usize);
         let classes = 6;
-        for (pw, ph) in [(160usize, 120usize), (160, 128)] {
+        for (pw, ph) in [(160usize, 120usize), (160, 128), (513, 513)] {
             let low = random_probabilities(pw * ph, classes, (pw + ph) as u64);
-            // Upsample by filling each low-resolution pixel's block: columns ⌈x·w/pw⌉ up to
-            // ⌈(x + 1)·w/pw⌉, and the same for rows.
-            let mut up = vec![0.0f32; w * h * classes];
-            let edge = |x: usize, n: usize, of: usize| (x * of).div_ceil(n);
-            for y in 0..ph {
-                for x in 0..pw {
-                    let src = &low[(y * pw + x) * classes..(y * pw + x + 1) * classes];
-                    for v in edge(y, ph, h)..edge(y + 1, ph, h) {
-                        for u in edge(x, pw, w)..edge(x + 1, pw, w) {
-                            up[(v * w + u) * classes..(v * w + u + 1) * classes]
-                                .copy_from_slice(src);
-                        }
-                    }
-                }
-            }
             let low = ProbabilityImage::new(pw as u32, ph as u32, classes, low).unwrap();
-            let up = ProbabilityImage::new(w as u32, h as u32, classes, up).unwrap();
+            // The frame-size image a segmenter would have made by Pillow's nearest resize.
+            let up = low.resized_nearest(w as u32, h as u32).unwrap();
             for stride in [1, 2] {
                 let a = observe(&frame, &camera, &low, 0.02, 0.1, 4.0, stride).unwrap();
                 let b = observe(&frame, &camera, &up, 0.02, 0.1, 4.0, stride).unwrap();
@@ -976,9 +957,9 @@ mod grid_tests {
                 assert_eq!(a, b, "{pw}x{ph}, stride {stride}");
             }
         }
-        let large = ProbabilityImage::uniform(w as u32 + 1, h as u32, classes).unwrap();
-        let err = observe(&frame, &camera, &large, 0.02, 0.1, 4.0, 1).unwrap_err();
-        assert!(err.to_string().contains("not larger"), "{err}");
+        let empty = ProbabilityImage::uniform(0, h as u32, classes).unwrap();
+        let err = observe(&frame, &camera, &empty, 0.02, 0.1, 4.0, 1).unwrap_err();
+        assert!(err.to_string().contains("empty"), "{err}");
     }
 
     /// Cells too small for the depth (more than 2²⁰ cells from the optical axis) are refused

@@ -13,6 +13,7 @@
 //!                          # leaves the size open; must equal it where the file fixes it)
 //! multiple_of = 1          # other sizes (`OnnxSegmenter::with_input_size`) must be multiples of this
 //! resize = "stretch"       # stretch: the whole frame to `size`, aspect ratio not kept
+//! filter = "bilinear"      # Pillow's filter for it, to the bit: bilinear, bicubic, lanczos or box
 //! color_order = "rgb"      # or "bgr"
 //! scale = 0.00784313725    # value = pixel (0–255) · scale + offset, per channel or one for all
 //! offset = -1.0
@@ -80,10 +81,39 @@ pub enum Layout {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum InputResize {
-    /// The whole frame resized to the input size (aspect ratio not kept), bilinear with a
-    /// triangle filter widened when shrinking (as PIL's `BILINEAR`), so no aliasing.
+    /// The whole frame resized to the input size (aspect ratio not kept) with the card's
+    /// `filter`.
     #[default]
     Stretch,
+}
+
+/// The filter a frame is resized with: Pillow's, with Pillow's arithmetic to the bit
+/// (`pvmap_core::resample`), as preprocessing is usually documented
+/// (`Image.resize(size, Image.BILINEAR)`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum InputFilter {
+    /// `BILINEAR`: the triangle filter, widened by the scale when shrinking.
+    #[default]
+    Bilinear,
+    /// `BICUBIC`: cubic convolution, a = −0.5.
+    Bicubic,
+    /// `LANCZOS`: three-lobed Lanczos.
+    Lanczos,
+    /// `BOX`: the average of the pixels under each output.
+    Box,
+}
+
+impl From<InputFilter> for pvmap_core::resample::Filter {
+    fn from(filter: InputFilter) -> Self {
+        use pvmap_core::resample::Filter;
+        match filter {
+            InputFilter::Bilinear => Filter::Bilinear,
+            InputFilter::Bicubic => Filter::Bicubic,
+            InputFilter::Lanczos => Filter::Lanczos,
+            InputFilter::Box => Filter::Box,
+        }
+    }
 }
 
 /// Colour channel order of the input.
@@ -132,6 +162,9 @@ pub struct InputSection {
     /// How frames are fitted to the size.
     #[serde(default)]
     pub resize: InputResize,
+    /// The resampling filter of that fit.
+    #[serde(default)]
+    pub filter: InputFilter,
     /// Channel order.
     #[serde(default)]
     pub color_order: ColorOrder,
@@ -160,6 +193,7 @@ impl Default for InputSection {
             size: None,
             multiple_of: 1,
             resize: InputResize::Stretch,
+            filter: InputFilter::Bilinear,
             color_order: ColorOrder::Rgb,
             scale: None,
             offset: None,

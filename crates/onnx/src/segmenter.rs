@@ -3,6 +3,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
+use pvmap_core::resample::{nearest_indices, Resize};
 use pvmap_core::{LabelImage, PinholeCamera, RgbImage, RgbdFrame};
 use pvmap_semantics::{LabelMap, LabelSet, ProbabilityImage, Segmenter, SemanticsError};
 use rayon::prelude::*;
@@ -29,6 +30,8 @@ pub struct OnnxSegmenter {
     card: ResolvedCard,
     model: Arc<OnnxModel>,
     input_size: [usize; 2],
+    /// The model's output `[height, width]` at that input size.
+    output_size: [usize; 2],
     /// Where the model's classes are summed into another set's.
     remap: Option<(LabelMap, LabelSet)>,
     /// A frame-size output buffer handed back by [`Segmenter::recycle`].
@@ -83,7 +86,7 @@ impl OnnxSegmenter {
                 ))
             }
         };
-        let [_, _, classes] = model.output_shape(input_size)?;
+        let [out_h, out_w, classes] = model.output_shape(input_size)?;
         if classes != card.labels.len() {
             return Err(disagree(format!(
                 "the model outputs {classes} channels but the card's label set {} has {} classes",
@@ -95,6 +98,7 @@ impl OnnxSegmenter {
             card,
             model: Arc::new(model),
             input_size,
+            output_size: [out_h, out_w],
             remap: None,
             spare: Arc::default(),
         };
@@ -142,8 +146,9 @@ impl OnnxSegmenter {
                 ),
             });
         }
-        self.model.output_shape(size)?;
+        let [h, w, _] = self.model.output_shape(size)?;
         self.input_size = size;
+        self.output_size = [h, w];
         Ok(self)
     }
 
@@ -165,27 +170,29 @@ impl OnnxSegmenter {
     /// The model's input for an image: resized, in the card's colour order, normalised,
     /// channel-last.
     pub fn input_for(&self, rgb: &RgbImage) -> Result<Vec<f32>> {
-        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-        if w == 0 || h == 0 {
-            return Err(OnnxError::Input("an image of zero size".into()));
-        }
+        let (w, h) = rgb.dimensions();
         let [oh, ow] = self.input_size;
-        let mut pixels = vec![0.0f32; w * h * 3];
+        let to = (ow as u32, oh as u32);
+        // Pillow's arithmetic to the bit (8-bit fixed point, two passes), as the model's
+        // preprocessing is documented; `Resize::new` refuses a zero size.
+        let stretched = Resize::new((w, h), to, self.card.card.input.filter.into())
+            .and_then(|r| r.apply(rgb))
+            .map_err(OnnxError::Core)?;
         let bgr = self.card.card.input.color_order == ColorOrder::Bgr;
-        for (dst, src) in pixels.chunks_exact_mut(3).zip(rgb.as_slice()) {
-            for c in 0..3 {
-                dst[c] = f32::from(src[if bgr { 2 - c } else { c }]);
-            }
-        }
-        let mut out = stretch(&pixels, [h, w], [oh, ow], 3);
+        // One value per channel and pixel level: a table, so each input costs one load.
         let (scale, offset) = (self.card.scale, self.card.offset);
-        out.par_chunks_mut(3 * 1024).for_each(|block| {
-            for px in block.chunks_exact_mut(3) {
-                for c in 0..3 {
-                    px[c] = px[c] * scale[c] + offset[c];
+        let table: [[f32; 256]; 3] =
+            std::array::from_fn(|c| std::array::from_fn(|v| v as f32 * scale[c] + offset[c]));
+        let mut out = vec![0.0f32; ow * oh * 3];
+        out.par_chunks_mut(3 * 1024)
+            .zip(stretched.as_slice().par_chunks(1024))
+            .for_each(|(block, pixels)| {
+                for (dst, src) in block.chunks_exact_mut(3).zip(pixels) {
+                    for c in 0..3 {
+                        dst[c] = table[c][usize::from(src[if bgr { 2 - c } else { c }])];
+                    }
                 }
-            }
-        });
+            });
         Ok(out)
     }
 
@@ -218,10 +225,10 @@ impl OnnxSegmenter {
             })
             .collect();
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-        let ys = nearest_taps(s.height, h);
-        let xs = nearest_taps(s.width, w);
+        let ys = nearest_indices(s.height as u32, h as u32);
+        let xs = nearest_indices(s.width as u32, w as u32);
         let data: Vec<u16> = (0..h * w)
-            .map(|i| arg[ys[i / w] * s.width + xs[i % w]])
+            .map(|i| arg[ys[i / w] as usize * s.width + xs[i % w] as usize])
             .collect();
         self.model.recycle(s.data);
         LabelImage::from_vec(w as u32, h as u32, data).map_err(OnnxError::Core)
@@ -235,15 +242,12 @@ impl OnnxSegmenter {
         })
     }
 
-    /// Class probabilities for every pixel of `rgb`, over the model's own classes (before any
-    /// remap: see [`OnnxSegmenter::remap_probabilities`]).
-    pub fn probabilities(&self, rgb: &RgbImage) -> Result<ProbabilityImage> {
-        let mut s = self.scores(rgb)?;
-        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-        let c = s.channels;
-        // `Some(true)`: a softmax made every pixel sum to one from finite scores, so the
-        // values need no second check.
-        let normalise = |data: &mut [f32]| match self.card.card.output.kind {
+    /// The scores made probabilities in place as the card's output kind says: `Some(true)`
+    /// where a softmax made every pixel sum to one from finite scores (no second check
+    /// needed), `Some(false)` where some score was not finite, `None` where the model gives
+    /// probabilities already (renormalised here; [`ProbabilityImage::new`] checks them).
+    fn normalise(&self, data: &mut [f32], c: usize) -> Option<bool> {
+        match self.card.card.output.kind {
             OutputKind::Logits => Some(kernels::softmax_pixels(data, c)),
             OutputKind::Probabilities => {
                 // Renormalise what the model rounded; negative values are the model's defect,
@@ -258,26 +262,70 @@ impl OnnxSegmenter {
                 });
                 None
             }
-        };
-        let data = match self.card.card.output.resize {
+        }
+    }
+
+    /// Wraps normalised values, or names the model whose scores were not finite.
+    fn wrap(
+        &self,
+        [w, h, c]: [usize; 3],
+        data: Vec<f32>,
+        normalised: Option<bool>,
+    ) -> Result<ProbabilityImage> {
+        match normalised {
+            Some(true) => Ok(ProbabilityImage::from_normalised(
+                w as u32, h as u32, c, data,
+            )?),
+            Some(false) => Err(OnnxError::Input(format!(
+                "{}: the model gave non-finite scores (NaN or infinite) for this image",
+                self.model.path().display()
+            ))),
+            None => Ok(ProbabilityImage::new(w as u32, h as u32, c, data)?),
+        }
+    }
+
+    /// Class probabilities at the model's own output resolution (e.g. 513×513 for any frame),
+    /// over the model's own classes: what [`Segmenter::segment`] answers where the card's
+    /// output resize is `nearest`, since a frame pixel reads its nearest model pixel
+    /// (`pvmap_core::resample::nearest_indices`) with no frame-size copy made.
+    pub fn native_probabilities(&self, rgb: &RgbImage) -> Result<ProbabilityImage> {
+        let mut s = self.scores(rgb)?;
+        let normalised = self.normalise(&mut s.data, s.channels);
+        self.wrap([s.width, s.height, s.channels], s.data, normalised)
+    }
+
+    /// Class probabilities for every pixel of `rgb`, at its size, over the model's own classes
+    /// (before any remap: see [`OnnxSegmenter::remap_probabilities`]).
+    pub fn probabilities(&self, rgb: &RgbImage) -> Result<ProbabilityImage> {
+        let (w, h) = rgb.dimensions();
+        match self.card.card.output.resize {
             OutputResize::Nearest => {
                 // Picking pixels commutes with the per-pixel softmax: normalise the (fewer)
                 // model pixels, then copy.
-                let normalised = normalise(&mut s.data);
-                let ys = nearest_taps(s.height, h);
-                let xs = nearest_taps(s.width, w);
+                let native = self.native_probabilities(rgb)?;
+                let c = native.classes();
+                let xs = nearest_indices(native.width(), w);
+                let ys = nearest_indices(native.height(), h);
+                let line = native.width() as usize * c;
                 // Every value is written below: a recycled buffer needs no clearing.
                 let spare = self.spare.lock().ok().and_then(|mut s| s.take());
-                let mut out = kernels::fit(spare.unwrap_or_default(), w * h * c);
-                out.par_chunks_mut(w * c).enumerate().for_each(|(y, row)| {
-                    let line = &s.data[ys[y] * s.width * c..(ys[y] + 1) * s.width * c];
-                    for (px, &x) in row.chunks_exact_mut(c).zip(&xs) {
-                        px.copy_from_slice(&line[x * c..(x + 1) * c]);
-                    }
-                });
-                (out, normalised)
+                let mut out = kernels::fit(spare.unwrap_or_default(), w as usize * h as usize * c);
+                let src = native.as_slice();
+                out.par_chunks_mut(w as usize * c)
+                    .zip(ys.par_iter())
+                    .for_each(|(row, &y)| {
+                        let from = &src[y as usize * line..][..line];
+                        for (px, &x) in row.chunks_exact_mut(c).zip(&xs) {
+                            px.copy_from_slice(&from[x as usize * c..][..c]);
+                        }
+                    });
+                self.model.recycle(native.into_vec());
+                Ok(ProbabilityImage::from_normalised(w, h, c, out)?)
             }
             OutputResize::Bilinear => {
+                let s = self.scores(rgb)?;
+                let (w, h) = (w as usize, h as usize);
+                let c = s.channels;
                 let tap = |from: usize, to: usize| {
                     kernels::axis_taps(
                         from,
@@ -295,87 +343,12 @@ impl OnnxSegmenter {
                     &tap(s.width, w),
                     Vec::new(),
                 );
-                let normalised = normalise(&mut out);
-                (out, normalised)
+                self.model.recycle(s.data);
+                let normalised = self.normalise(&mut out, c);
+                self.wrap([w, h, c], out, normalised)
             }
-        };
-        let (data, normalised) = data;
-        self.model.recycle(s.data);
-        match normalised {
-            Some(true) => Ok(ProbabilityImage::from_normalised(
-                w as u32, h as u32, c, data,
-            )?),
-            Some(false) => Err(OnnxError::Input(format!(
-                "{}: the model gave non-finite scores (NaN or infinite) for this image",
-                self.model.path().display()
-            ))),
-            None => Ok(ProbabilityImage::new(w as u32, h as u32, c, data)?),
         }
     }
-}
-
-/// PIL's `NEAREST` source index for each of `to` outputs over `from` inputs.
-fn nearest_taps(from: usize, to: usize) -> Vec<usize> {
-    let scale = from as f64 / to as f64;
-    (0..to)
-        .map(|o| (((o as f64 + 0.5) * scale) as usize).min(from - 1))
-        .collect()
-}
-
-/// Separable resampling weights of PIL's `BILINEAR` filter (a triangle widened by the scale
-/// when shrinking): per output, the first input and the normalised weights.
-fn triangle_taps(from: usize, to: usize) -> Vec<(usize, Vec<f32>)> {
-    let scale = from as f64 / to as f64;
-    let filter_scale = scale.max(1.0);
-    let support = filter_scale;
-    (0..to)
-        .map(|o| {
-            let center = (o as f64 + 0.5) * scale;
-            let lo = ((center - support + 0.5) as i64).max(0) as usize;
-            let hi = ((center + support + 0.5) as i64).clamp(0, from as i64) as usize;
-            let mut w: Vec<f64> = (lo..hi.max(lo + 1))
-                .map(|x| {
-                    let t = ((x as f64 - center + 0.5) / filter_scale).abs();
-                    (1.0 - t).max(0.0)
-                })
-                .collect();
-            let sum: f64 = w.iter().sum();
-            if sum > 0.0 {
-                w.iter_mut().for_each(|v| *v /= sum);
-            }
-            (lo.min(from - 1), w.into_iter().map(|v| v as f32).collect())
-        })
-        .collect()
-}
-
-/// Resizes an `h × w × c` image with PIL's `BILINEAR` (antialiased) filter.
-pub(crate) fn stretch(input: &[f32], from: [usize; 2], to: [usize; 2], c: usize) -> Vec<f32> {
-    let xs = triangle_taps(from[1], to[1]);
-    let ys = triangle_taps(from[0], to[0]);
-    // Horizontal pass: from[0] × to[1].
-    let mut mid = vec![0.0f32; from[0] * to[1] * c];
-    mid.par_chunks_mut(to[1] * c)
-        .enumerate()
-        .for_each(|(y, row)| {
-            let line = &input[y * from[1] * c..(y + 1) * from[1] * c];
-            for (px, (lo, w)) in row.chunks_exact_mut(c).zip(&xs) {
-                for (k, &wk) in w.iter().enumerate() {
-                    let src = &line[(lo + k).min(from[1] - 1) * c..][..c];
-                    px.iter_mut().zip(src).for_each(|(o, &s)| *o += wk * s);
-                }
-            }
-        });
-    let mut out = vec![0.0f32; to[0] * to[1] * c];
-    let stride = to[1] * c;
-    out.par_chunks_mut(stride).enumerate().for_each(|(y, row)| {
-        let (lo, w) = &ys[y];
-        for (k, &wk) in w.iter().enumerate() {
-            let r = (lo + k).min(from[0] - 1);
-            let src = &mid[r * stride..(r + 1) * stride];
-            row.iter_mut().zip(src).for_each(|(o, &s)| *o += wk * s);
-        }
-    });
-    out
 }
 
 impl Segmenter for OnnxSegmenter {
@@ -390,7 +363,11 @@ impl Segmenter for OnnxSegmenter {
     }
 
     fn recycle(&mut self, probabilities: ProbabilityImage) {
-        if let Ok(mut spare) = self.spare.lock() {
+        // Model-resolution outputs go back to the engine's pool, frame-size ones to the spare.
+        let [h, w] = self.output_size;
+        if (probabilities.width(), probabilities.height()) == (w as u32, h as u32) {
+            self.model.recycle(probabilities.into_vec());
+        } else if let Ok(mut spare) = self.spare.lock() {
             *spare = Some(probabilities.into_vec());
         }
     }
@@ -400,7 +377,12 @@ impl Segmenter for OnnxSegmenter {
         frame: &RgbdFrame,
         _camera: &PinholeCamera,
     ) -> pvmap_semantics::Result<ProbabilityImage> {
-        let p = self.probabilities(&frame.rgb);
+        // At the model's resolution where the card reads it by nearest neighbour: the map
+        // reads each frame pixel's nearest model pixel, so no frame-size copy is made.
+        let p = match self.card.card.output.resize {
+            OutputResize::Nearest => self.native_probabilities(&frame.rgb),
+            OutputResize::Bilinear => self.probabilities(&frame.rgb),
+        };
         match (&self.remap, p) {
             (Some((map, _)), Ok(p)) => map.map_probabilities(&p),
             (_, p) => p.map_err(|e| match e {
@@ -408,39 +390,5 @@ impl Segmenter for OnnxSegmenter {
                 other => SemanticsError::model(self.card.name.clone(), other),
             }),
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Shrinking a linear ramp by the triangle filter keeps it a ramp (PIL's filter is
-    /// symmetric and normalised), and growing a constant image keeps it constant.
-    #[test]
-    fn stretch_keeps_ramps_and_constants() {
-        let from = [4, 12];
-        let ramp: Vec<f32> = (0..4 * 12).map(|i| (i % 12) as f32).collect();
-        let out = stretch(&ramp, from, [4, 4], 1);
-        // Output pixel x covers inputs [3x, 3x + 3): centre 3x + 1 (interior ones exactly).
-        for y in 0..4 {
-            for x in 1..3 {
-                assert!(
-                    (out[y * 4 + x] - (3.0 * x as f32 + 1.0)).abs() < 1e-5,
-                    "{out:?}"
-                );
-            }
-        }
-        let flat = vec![7.0f32; 3 * 5 * 2];
-        let grown = stretch(&flat, [3, 5], [7, 11], 2);
-        assert!(grown.iter().all(|&v| (v - 7.0).abs() < 1e-5));
-    }
-
-    /// Nearest taps pick the source pixel whose cell holds the output pixel's centre.
-    #[test]
-    fn nearest_taps_follow_pil() {
-        assert_eq!(nearest_taps(4, 8), vec![0, 0, 1, 1, 2, 2, 3, 3]);
-        assert_eq!(nearest_taps(513, 640)[639], 512);
-        assert_eq!(nearest_taps(3, 1), vec![1]);
     }
 }

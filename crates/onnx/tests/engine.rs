@@ -125,8 +125,9 @@ fn a_card_that_disagrees_with_its_model_is_refused() {
     assert!(err.contains("sizes"), "{err}");
 }
 
-/// A card with a label set of the right size makes a segmenter whose probabilities are at the
-/// frame's size and sum to one.
+/// A card with a label set of the right size makes a segmenter: `segment` answers at the
+/// model's resolution (37 × 45, read by nearest neighbour), `probabilities` and `labels` at the
+/// frame's, and the two agree.
 #[test]
 fn a_card_makes_a_segmenter() {
     let dir = tempfile::tempdir().unwrap();
@@ -150,11 +151,81 @@ fn a_card_makes_a_segmenter() {
         .scaled_to(64, 48)
         .unwrap();
     let p = seg.segment(&frame, &camera).unwrap();
-    assert_eq!((p.width(), p.height(), p.classes()), (64, 48, 7));
+    assert_eq!((p.width(), p.height(), p.classes()), (45, 37, 7));
+    pvmap_semantics::check_output(&seg, &frame, &p).unwrap();
+    let full = seg.probabilities(&frame.rgb).unwrap();
+    assert_eq!((full.width(), full.height()), (64, 48));
+    assert_eq!(full, p.resized_nearest(64, 48).unwrap());
     let labels = seg.labels(&frame.rgb).unwrap();
     assert_eq!(labels.dimensions(), (64, 48));
+    assert_eq!(labels, p.argmax_at(64, 48));
     let seg = seg.with_input_size([21, 33]).unwrap();
     assert_eq!(seg.input_size(), [21, 33]);
+}
+
+fn pil(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/data/pil")
+        .join(name)
+}
+
+/// The shipped ADE20K model at its released 513 × 513 on a real 7-Scenes kitchen frame (as
+/// Pillow decoded it), preprocessed by pvmap (Pillow's bilinear stretch, to the bit): its
+/// logits within 1e-3 of onnxruntime's on the input Pillow stretched, and the same labels on
+/// ≥ 99.5 % of the pixels (`tests/data/pil`, by `bench/make_pil_fixture.py`).
+#[test]
+fn the_shipped_model_at_513_on_a_real_frame_gives_onnxruntimes_labels() {
+    let card = shipped_model().with_file_name("card.toml");
+    let seg = OnnxSegmenter::from_card(&card).unwrap();
+    assert_eq!(seg.input_size(), [513, 513]);
+    let rgb = pvmap_core::io::images::read_rgb(pil("kitchen_100.png")).unwrap();
+    let stretched = pvmap_core::io::images::read_rgb(pil("kitchen_100_513.png")).unwrap();
+    let expected_input: Vec<f32> = stretched
+        .as_slice()
+        .iter()
+        .flat_map(|p| p.iter().map(|&v| f32::from(v) / 127.5 - 1.0))
+        .collect();
+    let input = seg.input_for(&rgb).unwrap();
+    let worst_input = largest_difference(&input, &expected_input);
+    assert!(
+        worst_input <= 1e-6,
+        "the input differs from Pillow's by {worst_input}"
+    );
+    let got = seg.scores(&rgb).unwrap();
+    assert_eq!((got.height, got.width, got.channels), (513, 513, 151));
+    let text = std::fs::read_to_string(pil("kitchen_100_513_logits.txt")).unwrap();
+    let mut worst = 0.0f32;
+    for line in text.lines().filter(|l| !l.starts_with('#')) {
+        let (i, v) = line.split_once('\t').unwrap();
+        let (i, v): (usize, f32) = (i.parse().unwrap(), v.parse().unwrap());
+        worst = worst.max((got.data[i] - v).abs());
+    }
+    assert!(
+        worst < 1e-3,
+        "largest logit difference from onnxruntime {worst}"
+    );
+    let labels = pvmap_core::io::images::read_labels(pil("kitchen_100_513_labels.png")).unwrap();
+    let same = got
+        .data
+        .chunks_exact(151)
+        .zip(labels.as_slice())
+        .filter(|(px, &l)| {
+            let best = px
+                .iter()
+                .enumerate()
+                .fold(0, |b, (i, &v)| if v > px[b] { i } else { b });
+            best == usize::from(l)
+        })
+        .count();
+    eprintln!(
+        "ADE20K at 513 on kitchen frame 100: {same} of {} labels as onnxruntime's, logits within {worst:.2e}",
+        labels.as_slice().len()
+    );
+    assert!(
+        same as f64 >= 0.995 * labels.as_slice().len() as f64,
+        "{same} of {} labels agree with onnxruntime",
+        labels.as_slice().len()
+    );
 }
 
 /// Truncated files and unsupported operators are refused naming the file (and node).

@@ -1,6 +1,7 @@
 //! Per-pixel class probabilities.
 
 use pvmap_core::{Image, LabelImage};
+use rayon::prelude::*;
 
 use crate::error::{Result, SemanticsError};
 
@@ -81,7 +82,6 @@ impl ProbabilityImage {
     /// Checks that every value is finite and non-negative and every pixel sums to 1 within
     /// [`SUM_TOLERANCE`]; the error names the first bad pixel.
     pub fn validate(&self) -> Result<()> {
-        use rayon::prelude::*;
         let ok = |pixel: &[f32]| {
             pixel.iter().all(|p| p.is_finite() && *p >= 0.0)
                 && (pixel.iter().sum::<f32>() - 1.0).abs() <= SUM_TOLERANCE
@@ -158,6 +158,50 @@ impl ProbabilityImage {
                 }
             }
             best as u16
+        })
+    }
+
+    /// The most probable class of every pixel of a `width × height` frame this image covers
+    /// (a segmenter may answer at its own resolution): the argmax, brought to that size by
+    /// Pillow's nearest neighbour, which equals the argmax of the nearest-resized
+    /// probabilities ([`ProbabilityImage::resized_nearest`]) without making them.
+    pub fn argmax_at(&self, width: u32, height: u32) -> LabelImage {
+        let labels = self.argmax();
+        if labels.dimensions() == (width, height) {
+            labels
+        } else {
+            labels.resized_nearest(width, height)
+        }
+    }
+
+    /// The probabilities resized to `width × height` by nearest neighbour (Pillow's indices,
+    /// [`pvmap_core::resample::nearest_indices`]): how a frame's pixels read an image at a
+    /// segmenter's own resolution. Fails on a zero size.
+    pub fn resized_nearest(&self, width: u32, height: u32) -> Result<Self> {
+        if width == 0 || height == 0 {
+            return Err(SemanticsError::Shape(format!(
+                "cannot resize {}x{} probabilities to {width}x{height}",
+                self.width, self.height
+            )));
+        }
+        let c = self.classes;
+        let xs = pvmap_core::resample::nearest_indices(self.width, width);
+        let ys = pvmap_core::resample::nearest_indices(self.height, height);
+        let line = self.width as usize * c;
+        let mut data = vec![0.0f32; width as usize * height as usize * c];
+        data.par_chunks_mut(width as usize * c)
+            .zip(ys.par_iter())
+            .for_each(|(row, &y)| {
+                let src = &self.data[y as usize * line..][..line];
+                for (px, &x) in row.chunks_exact_mut(c).zip(&xs) {
+                    px.copy_from_slice(&src[x as usize * c..][..c]);
+                }
+            });
+        Ok(Self {
+            width,
+            height,
+            classes: c,
+            data,
         })
     }
 

@@ -8,8 +8,13 @@ use crate::probability::ProbabilityImage;
 
 /// A semantic segmentation model.
 ///
-/// Contract: `segment` returns a [`ProbabilityImage`] of the frame's width and height with
-/// `label_set().len()` channels; channel `i` is the probability of class id `i`.
+/// Contract: `segment` returns a [`ProbabilityImage`] with `label_set().len()` channels;
+/// channel `i` is the probability of class id `i`. Its size is the frame's, or the model's
+/// own resolution (any non-zero size, e.g. 160×128 or 513×513 for a 640×480 frame): frame pixel
+/// `(u, v)` then has the probabilities of the pixel Pillow's nearest-neighbour resize would
+/// give it ([`pvmap_core::resample::nearest_indices`] along each axis), which is how the map
+/// and [`ProbabilityImage::argmax_at`] read it. Answering at the model's resolution spares a
+/// frame-size copy per keyframe (640×480×151 values for an ADE20K model).
 pub trait Segmenter: Send {
     /// A short name for reports and errors.
     fn name(&self) -> &str {
@@ -41,9 +46,9 @@ pub fn check_output(
         name: segmenter.name().to_string(),
         message,
     };
-    if (output.width(), output.height()) != (frame.width(), frame.height()) {
+    if output.width() == 0 || output.height() == 0 {
         return Err(wrong(format!(
-            "returned {}x{} probabilities for a {}x{} frame",
+            "returned {}x{} probabilities (an empty image) for a {}x{} frame",
             output.width(),
             output.height(),
             frame.width(),
