@@ -70,6 +70,16 @@ def pvmap_labels(binary, images, card=None):
     }
 
 
+def bilinear_card(folder):
+    """A copy of the shipped card whose scores reach the frame by bilinear interpolation."""
+    card = os.path.join(os.path.dirname(ONNX), "card.toml")
+    path = f"{folder}/card_bilinear.toml"
+    text = open(card).read().replace('resize = "nearest"', 'resize = "bilinear"')
+    text = text.replace('file = "deeplabv3_mnv2_ade20k.onnx"', f'file = "{os.path.abspath(ONNX)}"')
+    open(path, "w").write(text)
+    return path
+
+
 def real_frames(args, interp, sess):
     """Agreement with the reference runtimes on real kitchen frames, from PNGs and JPEGs."""
     tmp = tempfile.mkdtemp(prefix="pvmap_frames_")
@@ -79,11 +89,7 @@ def real_frames(args, interp, sess):
         png = f"{tmp}/{os.path.basename(j)[:-4]}.png"
         Image.open(j).convert("RGB").save(png)
         pngs.append(png)
-    card = os.path.join(os.path.dirname(ONNX), "card.toml")
-    bilinear = f"{tmp}/card_bilinear.toml"
-    text = open(card).read().replace('resize = "nearest"', 'resize = "bilinear"')
-    text = text.replace('file = "deeplabv3_mnv2_ade20k.onnx"', f'file = "{os.path.abspath(ONNX)}"')
-    open(bilinear, "w").write(text)
+    bilinear = bilinear_card(tmp)
     runs = {
         "png_nearest": pvmap_labels(args.pvmap, pngs),
         "png_bilinear": pvmap_labels(args.pvmap, pngs, bilinear),
@@ -129,15 +135,20 @@ def main():
     if args.gt and os.path.isdir(args.gt):
         cmd += ["--gt", args.gt]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    bilinear = pvmap_labels(args.pvmap, args.images, bilinear_card(out))
     labels = {}
     for path in args.images:
         stem = os.path.splitext(os.path.basename(path))[0]
         ours = np.asarray(Image.open(f"{out}/{stem}.labels.png")).astype(np.int64)
         ref = tflite_labels(interp, path).astype(np.int64)
-        row = {"agree_with_tflite": float((ours == ref).mean())}
+        row = {
+            "agree_with_tflite": float((ours == ref).mean()),
+            "bilinear_agree_with_tflite": float((bilinear[path] == ref).mean()),
+        }
         gt_path = f"{args.gt}/{stem}.png"
         if os.path.isfile(gt_path):
             gt = np.asarray(Image.open(gt_path)).astype(np.int64)
+            row["pixel_accuracy_pvmap_bilinear"] = pixel_accuracy(bilinear[path], gt)
             row["pixel_accuracy_pvmap"] = pixel_accuracy(ours, gt)
             row["pixel_accuracy_tflite"] = pixel_accuracy(ref, gt)
         labels[stem] = row
@@ -149,6 +160,9 @@ def main():
     sess = ort.InferenceSession(ONNX, so, providers=["CPUExecutionProvider"])
     kitchen = real_frames(args, interp, sess) if args.frames and os.path.isdir(KITCHEN) else {}
 
+    if args.rounds == 0:
+        print(json.dumps({"labels": labels, "kitchen": kitchen}, indent=1))
+        return
     # Speed, alternating rounds.
     image = args.images[0]
     _, x = preprocess(image)

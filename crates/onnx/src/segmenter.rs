@@ -203,10 +203,12 @@ impl OnnxSegmenter {
     }
 
     /// The most likely class of every pixel of `rgb` (argmax of the scores, brought to the
-    /// image's size by nearest neighbour), in the remap's classes where there is one.
+    /// image's size as the card's output resize says), in the remap's classes where there is
+    /// one.
     pub fn labels(&self, rgb: &RgbImage) -> Result<LabelImage> {
-        if self.remap.is_some() {
-            // The argmax of summed probabilities is not the map of the argmax: sum, then pick.
+        if self.remap.is_some() || self.card.card.output.resize == OutputResize::Bilinear {
+            // The argmax of summed (or interpolated) probabilities is not the map of the
+            // argmax: sum or interpolate, then pick.
             let p = self.probabilities(rgb)?;
             return Ok(self.remap_probabilities(&p)?.argmax());
         }

@@ -161,6 +161,19 @@ fn a_card_makes_a_segmenter() {
     assert_eq!(labels, p.argmax_at(64, 48));
     let seg = seg.with_input_size([21, 33]).unwrap();
     assert_eq!(seg.input_size(), [21, 33]);
+    // With bilinear interpolation of the scores, `segment` answers at the frame's size and the
+    // labels are the argmax of the interpolated probabilities (not the nearest model labels).
+    let text = std::fs::read_to_string(&card).unwrap();
+    std::fs::write(
+        &card,
+        text.replace("[output]\n", "[output]\nresize = \"bilinear\"\n"),
+    )
+    .unwrap();
+    let mut seg = OnnxSegmenter::from_card(&card).unwrap();
+    let p = seg.segment(&frame, &camera).unwrap();
+    assert_eq!((p.width(), p.height()), (64, 48));
+    assert_eq!(seg.labels(&frame.rgb).unwrap(), p.argmax());
+    assert_ne!(p, full, "bilinear and nearest scores differ somewhere");
 }
 
 fn pil(name: &str) -> PathBuf {
