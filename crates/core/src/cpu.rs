@@ -244,13 +244,13 @@ pub fn isa() -> Isa {
 /// differs, so every copy computes the same values up to FMA rounding.
 #[macro_export]
 macro_rules! multiversion {
-    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        $crate::multiversion! { $(#[$meta])* fn $name($($arg: $ty),*) -> () $body }
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $crate::multiversion! { $(#[$meta])* $vis fn $name($($arg: $ty),*) -> () $body }
     };
-    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
         $(#[$meta])*
         #[allow(unsafe_code)]
-        fn $name($($arg: $ty),*) -> $ret {
+        $vis fn $name($($arg: $ty),*) -> $ret {
             #[inline(always)]
             fn portable($($arg: $ty),*) -> $ret $body
             #[cfg(target_arch = "x86_64")]

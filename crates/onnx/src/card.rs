@@ -7,6 +7,7 @@
 //! [model]
 //! name = "ade20k"                         # for reports; default: the file stem
 //! file = "deeplabv3_mnv2_ade20k.onnx"     # relative to the card
+//! arithmetic = "float"                    # or "int8": integer products on int8 weights
 //!
 //! [input]
 //! size = [513, 513]        # [height, width] the frame is resized to (required where the file
@@ -62,6 +63,22 @@ pub struct ModelSection {
     /// Free text: where the model comes from, its licence.
     #[serde(default)]
     pub description: Option<String>,
+    /// `f32` on the dequantised weights (onnxruntime's results), or integer arithmetic on int8
+    /// weights (TFLite's hybrid kernels' kind: faster, slightly different).
+    #[serde(default)]
+    pub arithmetic: Arithmetic,
+}
+
+/// How dense convolutions with int8 weights compute.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Arithmetic {
+    /// The weights dequantised to `f32` once, `f32` products (onnxruntime's arithmetic).
+    #[default]
+    Float,
+    /// int8 weights times activations quantised per pixel on the fly, exact integer sums
+    /// (see `OnnxModel::with_int8_arithmetic`).
+    Int8,
 }
 
 /// Memory layout of the input or output tensor.

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 
 /// Output pixels per convolution block (rows of its GEMM): measured on the ADE20K model at
 /// 513×513 (`pvmap bench onnx`), 1024 beat 128–512 and 2048 by 4–10 %.
-const BLOCK_PIXELS: usize = 1024;
+pub(crate) const BLOCK_PIXELS: usize = 1024;
 
 use pvmap_core::multiversion;
 
@@ -118,6 +118,9 @@ pub(crate) struct DenseWeights {
     pub cout: usize,
     pub matrix: Vec<f32>,
     pub bias: Vec<f32>,
+    /// The same weights as int8 codes, where the model's are and integer arithmetic is on
+    /// (`crate::int8`): then the convolution runs on them instead of `matrix`.
+    pub quantised: Option<Box<crate::int8::QuantisedDense>>,
 }
 
 /// A dense convolution of an `h × w × cin` image.
@@ -128,6 +131,9 @@ pub(crate) fn conv_dense(
     activation: Activation,
     out: Vec<f32>,
 ) -> Vec<f32> {
+    if let Some(q) = &weights.quantised {
+        return crate::int8::conv_dense(input, window, q, &weights.bias, activation, out);
+    }
     let [oh, ow] = window.output;
     let (cin, cout) = (weights.cin, weights.cout);
     let taps = window.kernel[0] * window.kernel[1];
@@ -153,24 +159,7 @@ pub(crate) fn conv_dense(
                 );
                 gemm(dst, lhs, rhs);
             } else {
-                cols.clear();
-                cols.resize(rows * depth, 0.0);
-                for (r, col) in cols.chunks_exact_mut(depth).enumerate() {
-                    let (oy, ox) = ((first + r) / ow, (first + r) % ow);
-                    for dy in 0..window.kernel[0] {
-                        let Some(iy) = window.source(0, oy, dy) else {
-                            continue;
-                        };
-                        for dx in 0..window.kernel[1] {
-                            let Some(ix) = window.source(1, ox, dx) else {
-                                continue;
-                            };
-                            let at = (dy * window.kernel[1] + dx) * cin;
-                            let src = (iy * window.input[1] + ix) * cin;
-                            col[at..at + cin].copy_from_slice(&input[src..src + cin]);
-                        }
-                    }
-                }
+                im2col(input, window, cin, first, rows, cols);
                 let lhs = MatRef::from_row_major_slice(cols, rows, depth);
                 gemm(dst, lhs, rhs);
             }
@@ -179,9 +168,41 @@ pub(crate) fn conv_dense(
     out
 }
 
+/// The `im2col` rows of output pixels `first .. first + rows` of a convolution over `cin`
+/// channels: each row the taps `(dy, dx, ci)` it reads, zeros in the padding.
+pub(crate) fn im2col(
+    input: &[f32],
+    window: &Window,
+    cin: usize,
+    first: usize,
+    rows: usize,
+    cols: &mut Vec<f32>,
+) {
+    let depth = window.kernel[0] * window.kernel[1] * cin;
+    let ow = window.output[1];
+    cols.clear();
+    cols.resize(rows * depth, 0.0);
+    for (r, col) in cols.chunks_exact_mut(depth).enumerate() {
+        let (oy, ox) = ((first + r) / ow, (first + r) % ow);
+        for dy in 0..window.kernel[0] {
+            let Some(iy) = window.source(0, oy, dy) else {
+                continue;
+            };
+            for dx in 0..window.kernel[1] {
+                let Some(ix) = window.source(1, ox, dx) else {
+                    continue;
+                };
+                let at = (dy * window.kernel[1] + dx) * cin;
+                let src = (iy * window.input[1] + ix) * cin;
+                col[at..at + cin].copy_from_slice(&input[src..src + cin]);
+            }
+        }
+    }
+}
+
 multiversion! {
     /// Bias and activation on a block of pixels.
-    fn epilogue(block: &mut [f32], bias: &[f32], activation: Activation) {
+    pub(crate) fn epilogue(block: &mut [f32], bias: &[f32], activation: Activation) {
         let c = bias.len();
         for px in block.chunks_exact_mut(c) {
             for (v, &b) in px.iter_mut().zip(bias) {

@@ -25,6 +25,7 @@
 pub mod card;
 pub mod error;
 pub mod graph;
+mod int8;
 mod kernels;
 pub mod proto;
 pub mod segmenter;

@@ -8,7 +8,7 @@ use pvmap_core::{LabelImage, PinholeCamera, RgbImage, RgbdFrame};
 use pvmap_semantics::{LabelMap, LabelSet, ProbabilityImage, Segmenter, SemanticsError};
 use rayon::prelude::*;
 
-use crate::card::{ColorOrder, ModelCard, OutputKind, OutputResize, ResolvedCard};
+use crate::card::{Arithmetic, ColorOrder, ModelCard, OutputKind, OutputResize, ResolvedCard};
 use crate::error::{OnnxError, Result};
 use crate::graph::{OnnxModel, Scores};
 use crate::kernels::{self, Coordinates, Interpolation};
@@ -48,6 +48,7 @@ impl OnnxSegmenter {
 
     /// A card and a model read elsewhere (e.g. embedded bytes); checks that they agree.
     pub fn new(card: ResolvedCard, model: OnnxModel) -> Result<Self> {
+        let model = model.with_int8_arithmetic(card.card.model.arithmetic == Arithmetic::Int8);
         let disagree = |message: String| OnnxError::Card {
             path: card.path.clone(),
             message: format!("{message} (model {})", model.path().display()),

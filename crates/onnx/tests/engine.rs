@@ -241,6 +241,41 @@ fn the_shipped_model_at_513_on_a_real_frame_gives_onnxruntimes_labels() {
     );
 }
 
+/// With integer arithmetic (card `arithmetic = "int8"`: the published int8 weights times
+/// activations quantised per pixel) the shipped model at 513 × 513 on the real kitchen frame
+/// stays close to the float path: onnxruntime's labels on ≥ 99 % of the pixels, which is
+/// closer than the TFLite runtime's int8 kernels come (98.99 % on this frame,
+/// `bench/compare_segment.py`).
+#[test]
+fn integer_arithmetic_stays_near_onnxruntime_on_a_real_frame() {
+    let model = OnnxModel::read(shipped_model()).unwrap();
+    assert!(!model.int8_arithmetic());
+    let model = model.with_int8_arithmetic(true);
+    let rgb = pvmap_core::io::images::read_rgb(pil("kitchen_100_513.png")).unwrap();
+    let input: Vec<f32> = rgb
+        .as_slice()
+        .iter()
+        .flat_map(|p| p.iter().map(|&v| f32::from(v) / 127.5 - 1.0))
+        .collect();
+    let got = model.run(&input, [513, 513]).unwrap();
+    let labels = pvmap_core::io::images::read_labels(pil("kitchen_100_513_labels.png")).unwrap();
+    let same = got
+        .data
+        .chunks_exact(151)
+        .zip(labels.as_slice())
+        .filter(|(px, &l)| {
+            let best = px
+                .iter()
+                .enumerate()
+                .fold(0, |b, (i, &v)| if v > px[b] { i } else { b });
+            best == usize::from(l)
+        })
+        .count();
+    let n = labels.as_slice().len();
+    eprintln!("int8 arithmetic: {same} of {n} labels as onnxruntime's");
+    assert!(same as f64 >= 0.99 * n as f64, "{same} of {n}");
+}
+
 /// Truncated files and unsupported operators are refused naming the file (and node).
 #[test]
 fn bad_files_are_refused_by_name() {

@@ -182,6 +182,8 @@ pub struct OnnxModel {
     /// The default domain's operator-set version.
     opset: i64,
     plans: Mutex<HashMap<[usize; 2], Arc<Plan>>>,
+    /// Whether dense convolutions with int8 weights run integer arithmetic (`crate::int8`).
+    int8: bool,
     /// Image buffers kept between forwards (see [`OnnxModel::recycle`]).
     pool: Mutex<Vec<Vec<f32>>>,
 }
@@ -320,8 +322,29 @@ impl OnnxModel {
                 format!("{} {}", model.producer_name, model.producer_version)
             },
             plans: Mutex::new(HashMap::new()),
+            int8: false,
             pool: Mutex::new(Vec::new()),
         })
+    }
+
+    /// The model with dense convolutions whose weights are int8 codes (`DequantizeLinear`
+    /// with zero point 0) run in integer arithmetic (`on`), or in `f32` on the dequantised
+    /// weights (the default, which gives onnxruntime's results): the activations are quantised
+    /// per pixel on the fly, as TFLite's hybrid kernels do, to the widest codes whose sums
+    /// cannot overflow `i32` (≥ 13 bits), and summed exactly.
+    pub fn with_int8_arithmetic(mut self, on: bool) -> Self {
+        if self.int8 != on {
+            self.int8 = on;
+            if let Ok(mut plans) = self.plans.lock() {
+                plans.clear();
+            }
+        }
+        self
+    }
+
+    /// Whether integer arithmetic is on ([`OnnxModel::with_int8_arithmetic`]).
+    pub fn int8_arithmetic(&self) -> bool {
+        self.int8
     }
 
     /// The file the model was read from.

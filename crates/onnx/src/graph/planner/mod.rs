@@ -23,6 +23,9 @@ pub(super) struct Planner<'a> {
     readers: HashMap<String, usize>,
     /// The step producing each slot.
     producer: HashMap<usize, usize>,
+    /// Values that `DequantizeLinear` made from int8 codes with zero point 0: the codes and
+    /// their scale (one, or one per index of the first axis), for integer arithmetic.
+    quantised: HashMap<String, (Vec<i8>, Vec<f32>)>,
 }
 
 impl<'a> Planner<'a> {
@@ -54,6 +57,7 @@ impl<'a> Planner<'a> {
             slots: 1,
             readers,
             producer: HashMap::new(),
+            quantised: HashMap::new(),
         }
     }
 
@@ -503,6 +507,21 @@ impl<'a> Planner<'a> {
                     _ => vec![0.0],
                 };
                 let axis = attr_i(node, "axis", 1);
+                // int8 codes with zero point 0 and a scale for all or per first axis: kept
+                // for integer arithmetic (`crate::int8`).
+                if let Values::I64(codes) = &x.values {
+                    let first_axis = matches!(axis, 0) || x.dims.len() == 1;
+                    let per =
+                        scale.len() == 1 || (first_axis && x.dims.first() == Some(&scale.len()));
+                    let codes: Option<Vec<i8>> =
+                        codes.iter().map(|&v| i8::try_from(v).ok()).collect();
+                    if let (Some(codes), true, true) = (codes, per, zero.iter().all(|&z| z == 0.0))
+                    {
+                        if let Some(name) = node.output.first() {
+                            self.quantised.insert(name.clone(), (codes, scale.clone()));
+                        }
+                    }
+                }
                 let q = x.floats();
                 let values = if scale.len() == 1 {
                     q.iter().map(|&v| (v - zero[0]) * scale[0]).collect()

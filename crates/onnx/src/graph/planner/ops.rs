@@ -4,6 +4,7 @@
 use super::super::{attr, attr_f, attr_i, attr_ints, attr_s, Op, Planned};
 use super::Planner;
 use crate::error::Result;
+use crate::int8::QuantisedDense;
 use crate::kernels::{
     self, Binary, Coordinates, DenseWeights, DepthwiseWeights, Interpolation, NearestMode,
     PoolKind, TransposedWeights, Window,
@@ -342,6 +343,24 @@ impl Planner<'_> {
                     }
                 }
             }
+            // The int8 codes in the same order, where the weights are int8 and the model runs
+            // integer arithmetic.
+            let quantised = self
+                .model
+                .int8_arithmetic()
+                .then(|| node.input.get(1).and_then(|n| self.quantised.get(n)))
+                .flatten()
+                .and_then(|(codes, scale)| {
+                    let mut q = vec![0i8; taps * cin * cout];
+                    for co in 0..cout {
+                        for ci in 0..cin {
+                            for t in 0..taps {
+                                q[(t * cin + ci) * cout + co] = codes[(co * cin + ci) * taps + t];
+                            }
+                        }
+                    }
+                    QuantisedDense::new(taps * cin, cout, &q, scale).map(Box::new)
+                });
             Op::Dense {
                 window,
                 weights: DenseWeights {
@@ -349,6 +368,7 @@ impl Planner<'_> {
                     cout,
                     matrix,
                     bias,
+                    quantised,
                 },
             }
         } else if group == cin && cout == cin {
@@ -508,6 +528,9 @@ impl Planner<'_> {
                 Op::Dense { weights, .. } => {
                     for (i, v) in weights.matrix.iter_mut().enumerate() {
                         *v = (f64::from(*v) * scale[i % c]) as f32;
+                    }
+                    if let Some(q) = &mut weights.quantised {
+                        q.scale_columns(|k| scale[k]);
                     }
                     Some(&mut weights.bias)
                 }
