@@ -12,11 +12,13 @@
    Pillow and saved as PNG, so pvmap and the reference runtimes see the same pixels. The share of
    pixels where `pvmap segment` (on the PNG) gives onnxruntime's labels (same ONNX file, Pillow's
    preprocessing) and the TFLite runtime's, for the shipped card's output resize (nearest) and
-   for a copy of the card with `resize = "bilinear"`; and the same from the JPEGs themselves
+   for a copy of the card with `resize = "bilinear"`, for one with `arithmetic = "float"` (the
+   shipped card's is "int8"); and the same from the JPEGs themselves
    (pvmap's own JPEG decoder against Pillow's libjpeg-turbo).
 3. Speed: the forward at 513x513 on 2 threads, in alternating rounds (this machine's noise comes
    in spells): `pvmap bench onnx`, onnxruntime on the same ONNX file, the TFLite runtime
-   (XNNPACK) on the original. Medians over all rounds.
+   (XNNPACK) on the original; pvmap with the shipped card (integer arithmetic) and with a copy
+   of it with `arithmetic = "float"`. Medians over all rounds.
 """
 
 import argparse
@@ -80,6 +82,16 @@ def bilinear_card(folder):
     return path
 
 
+def float_card(folder):
+    """A copy of the shipped card with float arithmetic (onnxruntime's; the shipped one is int8)."""
+    card = os.path.join(os.path.dirname(ONNX), "card.toml")
+    path = f"{folder}/card_float.toml"
+    text = open(card).read().replace('arithmetic = "int8"', 'arithmetic = "float"')
+    text = text.replace('file = "deeplabv3_mnv2_ade20k.onnx"', f'file = "{os.path.abspath(ONNX)}"')
+    open(path, "w").write(text)
+    return path
+
+
 def real_frames(args, interp, sess):
     """Agreement with the reference runtimes on real kitchen frames, from PNGs and JPEGs."""
     tmp = tempfile.mkdtemp(prefix="pvmap_frames_")
@@ -93,6 +105,7 @@ def real_frames(args, interp, sess):
     runs = {
         "png_nearest": pvmap_labels(args.pvmap, pngs),
         "png_bilinear": pvmap_labels(args.pvmap, pngs, bilinear),
+        "png_float": pvmap_labels(args.pvmap, pngs, float_card(tmp)),
         "jpeg_nearest": pvmap_labels(args.pvmap, jpgs),
     }
     rows = {}
@@ -168,7 +181,8 @@ def main():
     _, x = preprocess(image)
     feed = {"image": x.transpose(2, 0, 1)[None].copy()}
     tin = interp.get_input_details()[0]["index"]
-    times = {"pvmap": [], "onnxruntime": [], "tflite": []}
+    times = {"pvmap": [], "pvmap_float": [], "onnxruntime": [], "tflite": []}
+    floats = float_card(out)
 
     def timed(f, n):
         f()
@@ -186,6 +200,13 @@ def main():
         )
         line = [l for l in res.stdout.splitlines() if l.startswith("{")][-1]
         times["pvmap"].append(json.loads(line)["forward_ms_median"])
+        res = subprocess.run(
+            [args.pvmap, "bench", "onnx", "--model", floats, "--image", image, "--threads", "2",
+             "--repeats", str(args.repeats)],
+            check=True, capture_output=True, text=True,
+        )
+        line = [l for l in res.stdout.splitlines() if l.startswith("{")][-1]
+        times["pvmap_float"].append(json.loads(line)["forward_ms_median"])
         times["onnxruntime"] += timed(lambda: sess.run(None, feed), args.repeats)
 
         def tfl():
@@ -201,6 +222,8 @@ def main():
         "forward_ms_median_513": med,
         "pvmap_over_onnxruntime": med["pvmap"] / med["onnxruntime"],
         "pvmap_over_tflite": med["pvmap"] / med["tflite"],
+        "pvmap_float_over_onnxruntime": med["pvmap_float"] / med["onnxruntime"],
+        "pvmap_float_over_tflite": med["pvmap_float"] / med["tflite"],
         "threads": 2,
     }
     print(json.dumps(summary, indent=1))

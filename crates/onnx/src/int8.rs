@@ -26,6 +26,14 @@ use crate::kernels::{Activation, Window};
 const PANEL: usize = 16;
 /// GEMM rows per register tile.
 const TILE_ROWS: usize = 6;
+/// The shallowest weight matrix (rows, `kh · kw · cin`) and the narrowest (output channels)
+/// that run in integer arithmetic: below either, the per-row quantisation and the panel's
+/// padding cost more than the integer products save, and the float GEMM is as fast or faster
+/// (measured per layer on the ADE20K model at 513×513: depth 16–64 or 24–32 outputs were up to
+/// 1.7× slower in integers, depth ≥ 96 with ≥ 48 outputs 1.1–1.5× faster).
+pub(crate) const MIN_DEPTH: usize = 96;
+/// See [`MIN_DEPTH`].
+pub(crate) const MIN_COLUMNS: usize = 48;
 /// GEMM rows per cache tile: a tile's codes (rows × depth × 2 bytes) stay in L2 while every
 /// panel of weights passes over them.
 const CACHE_ROWS: usize = 96;
@@ -91,9 +99,38 @@ impl QuantisedDense {
     }
 }
 
-/// Quantises `rows` rows of `depth` values into codes (`2 · pairs` a row, zero-padded) and
-/// returns each row's scale.
+/// Quantises rows of `depth` values into codes (`2 · pairs` a row, zero-padded) and returns
+/// each row's scale: `max|a| / qmax`, 0 for a row of zeros, NaN for a row with a non-finite value
+/// (so its outputs are NaN, as the float path's would be, and the softmax reports them).
+// Unsafe: calls the AVX2 copy only where the CPU has AVX2.
+#[allow(unsafe_code)]
 fn quantise_rows(
+    lhs: &[f32],
+    depth: usize,
+    pairs: usize,
+    qmax: f32,
+    codes: &mut [i16],
+) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { quantise_rows_avx2(lhs, depth, pairs, qmax, codes) };
+    }
+    quantise_rows_portable(lhs, depth, pairs, qmax, codes)
+}
+
+/// One row's scale from its largest magnitude and whether every value was finite.
+fn row_scale(m: f32, finite: bool, qmax: f32) -> f32 {
+    if !finite {
+        f32::NAN
+    } else if m == 0.0 {
+        0.0
+    } else {
+        m / qmax
+    }
+}
+
+fn quantise_rows_portable(
     lhs: &[f32],
     depth: usize,
     pairs: usize,
@@ -103,18 +140,90 @@ fn quantise_rows(
     lhs.chunks_exact(depth)
         .zip(codes.chunks_exact_mut(2 * pairs))
         .map(|(row, code)| {
+            let finite = row.iter().all(|v| v.is_finite());
             let m = row.iter().fold(0.0f32, |m, &v| m.max(v.abs()));
-            if m == 0.0 || !m.is_finite() {
-                // Zeros give zero codes; a non-finite row is left to the float result's NaN.
+            let scale = row_scale(m, finite, qmax);
+            if scale == 0.0 || scale.is_nan() {
                 code.fill(0);
-                return if m == 0.0 { 0.0 } else { f32::NAN };
+                return scale;
             }
             let inv = qmax / m;
             for (q, &v) in code.iter_mut().zip(row) {
                 *q = (v * inv).round_ties_even() as i16;
             }
             code[depth..].fill(0);
-            m / qmax
+            scale
+        })
+        .collect()
+}
+
+/// [`quantise_rows_portable`] eight values at a time: the same maximum (exact), the same
+/// products and round-to-nearest-even conversion, so the same codes.
+// Unsafe: AVX2 intrinsics on loads and stores within each row's slice.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(unsafe_code)]
+unsafe fn quantise_rows_avx2(
+    lhs: &[f32],
+    depth: usize,
+    pairs: usize,
+    qmax: f32,
+    codes: &mut [i16],
+) -> Vec<f32> {
+    use std::arch::x86_64::*;
+    let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+    let inf = _mm256_set1_ps(f32::INFINITY);
+    let vectors = depth / 8;
+    lhs.chunks_exact(depth)
+        .zip(codes.chunks_exact_mut(2 * pairs))
+        .map(|(row, code)| {
+            let mut mv = _mm256_setzero_ps();
+            // Lanes that held a NaN or an infinity (|v| ≥ ∞ or unordered).
+            let mut bad = _mm256_setzero_ps();
+            for i in 0..vectors {
+                // SAFETY: `i · 8 + 8 ≤ depth`, within the row.
+                let v = _mm256_and_ps(_mm256_loadu_ps(row.as_ptr().add(8 * i)), abs_mask);
+                bad = _mm256_or_ps(bad, _mm256_cmp_ps::<_CMP_NLT_UQ>(v, inf));
+                mv = _mm256_max_ps(mv, v);
+            }
+            let mut lanes = [0.0f32; 8];
+            _mm256_storeu_ps(lanes.as_mut_ptr(), mv);
+            let mut m = lanes.iter().fold(0.0f32, |m, &v| m.max(v));
+            let mut finite = _mm256_movemask_ps(bad) == 0;
+            for &v in &row[8 * vectors..] {
+                finite &= v.is_finite();
+                m = m.max(v.abs());
+            }
+            let scale = row_scale(m, finite, qmax);
+            if scale == 0.0 || scale.is_nan() {
+                code.fill(0);
+                return scale;
+            }
+            let inv = qmax / m;
+            let iv = _mm256_set1_ps(inv);
+            let sixteens = depth / 16;
+            for i in 0..sixteens {
+                // SAFETY: 16 values from `16 i`, within the row and the codes.
+                let a = _mm256_cvtps_epi32(_mm256_mul_ps(
+                    _mm256_loadu_ps(row.as_ptr().add(16 * i)),
+                    iv,
+                ));
+                let b = _mm256_cvtps_epi32(_mm256_mul_ps(
+                    _mm256_loadu_ps(row.as_ptr().add(16 * i + 8)),
+                    iv,
+                ));
+                // `packs` interleaves 128-bit halves; the permute puts them back in order.
+                let packed = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packs_epi32(a, b));
+                _mm256_storeu_si256(code.as_mut_ptr().add(16 * i).cast(), packed);
+            }
+            for (q, &v) in code[16 * sixteens..depth]
+                .iter_mut()
+                .zip(&row[16 * sixteens..])
+            {
+                *q = (v * inv).round_ties_even() as i16;
+            }
+            code[depth..].fill(0);
+            scale
         })
         .collect()
 }
@@ -364,6 +473,31 @@ mod tests {
             // SAFETY: AVX2 checked above.
             unsafe { gemm_avx2(&q, &codes, &rs, &mut b) };
             assert_eq!(a, b, "{rows}x{depth}x{cout}");
+        }
+    }
+
+    /// The AVX2 quantisation gives the portable codes and scales bit for bit, NaN rows included.
+    #[test]
+    #[allow(unsafe_code)]
+    fn vector_and_portable_quantisation_agree() {
+        if !has_avx2() {
+            eprintln!("skipped: this CPU has no AVX2");
+            return;
+        }
+        for (rows, depth, seed) in [(3, 1, 1), (5, 27, 2), (4, 96, 3), (7, 961, 4)] {
+            let (q, mut lhs, _, _) = case(rows, depth, 3, seed);
+            lhs[depth] = f32::NAN;
+            let mut a = vec![0i16; rows * 2 * q.pairs()];
+            let mut b = vec![7i16; rows * 2 * q.pairs()];
+            let sa = quantise_rows_portable(&lhs, depth, q.pairs(), q.qmax, &mut a);
+            // SAFETY: AVX2 checked above.
+            let sb = unsafe { quantise_rows_avx2(&lhs, depth, q.pairs(), q.qmax, &mut b) };
+            assert_eq!(a, b, "{rows}x{depth}");
+            assert_eq!(format!("{sa:?}"), format!("{sb:?}"), "{rows}x{depth}");
+            assert!(
+                sa[1].is_nan() || rows < 2,
+                "the row with a NaN has a NaN scale"
+            );
         }
     }
 

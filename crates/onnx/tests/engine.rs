@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
+use pvmap_onnx::card::Arithmetic;
 use pvmap_onnx::{ModelCard, OnnxError, OnnxModel, OnnxSegmenter};
 use pvmap_semantics::Segmenter;
 
@@ -188,8 +189,12 @@ fn pil(name: &str) -> PathBuf {
 /// ≥ 99.5 % of the pixels (`tests/data/pil`, by `bench/make_pil_fixture.py`).
 #[test]
 fn the_shipped_model_at_513_on_a_real_frame_gives_onnxruntimes_labels() {
-    let card = shipped_model().with_file_name("card.toml");
-    let seg = OnnxSegmenter::from_card(&card).unwrap();
+    // The float arithmetic, which gives onnxruntime's results (the shipped card asks for int8:
+    // `integer_arithmetic_stays_near_onnxruntime_on_a_real_frame`).
+    let mut card = ModelCard::read(shipped_model().with_file_name("card.toml")).unwrap();
+    assert_eq!(card.card.model.arithmetic, Arithmetic::Int8);
+    card.card.model.arithmetic = Arithmetic::Float;
+    let seg = OnnxSegmenter::new(card, OnnxModel::read(shipped_model()).unwrap()).unwrap();
     assert_eq!(seg.input_size(), [513, 513]);
     let rgb = pvmap_core::io::images::read_rgb(pil("kitchen_100.png")).unwrap();
     let stretched = pvmap_core::io::images::read_rgb(pil("kitchen_100_513.png")).unwrap();
@@ -241,11 +246,11 @@ fn the_shipped_model_at_513_on_a_real_frame_gives_onnxruntimes_labels() {
     );
 }
 
-/// With integer arithmetic (card `arithmetic = "int8"`: the published int8 weights times
-/// activations quantised per pixel) the shipped model at 513 × 513 on the real kitchen frame
-/// stays close to the float path: onnxruntime's labels on ≥ 99 % of the pixels, which is
-/// closer than the TFLite runtime's int8 kernels come (98.99 % on this frame,
-/// `bench/compare_segment.py`).
+/// With integer arithmetic (the shipped card's `arithmetic = "int8"`: the published int8
+/// weights times activations quantised per pixel) the shipped model at 513 × 513 on the real
+/// kitchen frame stays close to the float path: onnxruntime's labels on ≥ 99.5 % of the pixels
+/// (measured 99.985 %), closer than the TFLite runtime's int8 kernels come (98.99 % on this
+/// frame, `bench/compare_segment.py`).
 #[test]
 fn integer_arithmetic_stays_near_onnxruntime_on_a_real_frame() {
     let model = OnnxModel::read(shipped_model()).unwrap();
@@ -273,7 +278,7 @@ fn integer_arithmetic_stays_near_onnxruntime_on_a_real_frame() {
         .count();
     let n = labels.as_slice().len();
     eprintln!("int8 arithmetic: {same} of {n} labels as onnxruntime's");
-    assert!(same as f64 >= 0.99 * n as f64, "{same} of {n}");
+    assert!(same as f64 >= 0.995 * n as f64, "{same} of {n}");
 }
 
 /// Truncated files and unsupported operators are refused naming the file (and node).

@@ -4,7 +4,7 @@
 use super::super::{attr, attr_f, attr_i, attr_ints, attr_s, Op, Planned};
 use super::Planner;
 use crate::error::Result;
-use crate::int8::QuantisedDense;
+use crate::int8::{self, QuantisedDense};
 use crate::kernels::{
     self, Binary, Coordinates, DenseWeights, DepthwiseWeights, Interpolation, NearestMode,
     PoolKind, TransposedWeights, Window,
@@ -348,8 +348,9 @@ impl Planner<'_> {
             let quantised = self
                 .model
                 .int8_arithmetic()
-                .then(|| node.input.get(1).and_then(|n| self.quantised.get(n)))
-                .flatten()
+                .then_some(())
+                .filter(|_| taps * cin >= int8::MIN_DEPTH && cout >= int8::MIN_COLUMNS)
+                .and_then(|_| node.input.get(1).and_then(|n| self.quantised.get(n)))
                 .and_then(|(codes, scale)| {
                     let mut q = vec![0i8; taps * cin * cout];
                     for co in 0..cout {
