@@ -218,31 +218,35 @@ impl ColorToDepth {
         );
         let dw = self.depth_size.0 as usize;
         let depths = depth_m.as_slice();
-        // Pixels are independent: in parallel (in order, so the image is the same).
+        // Each column's and row's ray component, computed once as each pixel computed it.
+        let ray_x: Vec<f64> = (0..dw).map(|u| (u as f64 - cxd) / fxd).collect();
+        // Rows are independent: in parallel, each written in place (no index division per
+        // pixel), so the image is the same as a sequential pass.
         use rayon::prelude::*;
-        let out = depths
-            .par_iter()
+        let mut out = vec![[0u8; 3]; depths.len()];
+        out.par_chunks_mut(dw)
+            .zip(depths.par_chunks(dw))
             .enumerate()
-            .map(|(i, &z)| {
-                let (u, v) = ((i % dw) as f64, (i / dw) as f64);
-                let ray = nalgebra::Vector3::new((u - cxd) / fxd, (v - cyd) / fyd, 1.0);
-                let q = if is_valid_depth(z) {
-                    rotation * (ray * f64::from(z)) + translation
-                } else {
-                    rotation * ray
-                };
-                if q.z <= 0.0 {
-                    return [0; 3];
+            .for_each(|(v, (row, zs))| {
+                let ray_y = (v as f64 - cyd) / fyd;
+                for ((px, &z), &ray_x) in row.iter_mut().zip(zs).zip(&ray_x) {
+                    let ray = nalgebra::Vector3::new(ray_x, ray_y, 1.0);
+                    let q = if is_valid_depth(z) {
+                        rotation * (ray * f64::from(z)) + translation
+                    } else {
+                        rotation * ray
+                    };
+                    if q.z > 0.0 {
+                        *px = bilinear(
+                            pixels,
+                            w,
+                            h,
+                            (fxc * q.x / q.z + cxc) as f32,
+                            (fyc * q.y / q.z + cyc) as f32,
+                        );
+                    }
                 }
-                bilinear(
-                    pixels,
-                    w,
-                    h,
-                    (fxc * q.x / q.z + cxc) as f32,
-                    (fyc * q.y / q.z + cyc) as f32,
-                )
-            })
-            .collect();
+            });
         RgbImage::from_vec(self.depth_size.0, self.depth_size.1, out)
     }
 
@@ -283,6 +287,7 @@ impl ColorToDepth {
 }
 
 /// Bilinear colour at `(su, sv)` of a `w × h` image; black outside.
+#[inline(always)]
 fn bilinear(pixels: &[[u8; 3]], w: usize, h: usize, su: f32, sv: f32) -> [u8; 3] {
     if !(su > -0.5 && sv > -0.5 && su < w as f32 - 0.5 && sv < h as f32 - 0.5) {
         return [0; 3];
