@@ -4,8 +4,24 @@
 //! one Intel Xeon as on an AMD EPYC), so every benchmark command prints [`CpuInfo::line`]
 //! beside its figures and records [`CpuInfo`] in its machine-readable output.
 //!
-//! It also holds [`clear_upper_vector_state`], which code that calls hand-written AVX
-//! kernels runs afterwards (see there).
+//! It also holds pvmap's one policy on vector instructions:
+//!
+//! - **Detection once, proof by token.** [`isa`] detects the instruction sets once per process.
+//!   Hand-written kernels take a token ([`Avx2`], or any [`Simd`]): a zero-sized value that only
+//!   detection makes ([`Avx2::detect`]), so a safe function that holds one may run AVX2 code,
+//!   and no safe function can reach an instruction the CPU lacks. Code generic over `S: Simd`
+//!   is compiled once per token type (`Portable` and `Avx2`), each copy specialised as a
+//!   `const` flag would be.
+//! - **Loops the compiler vectorises** go through [`multiversion!`](crate::multiversion), which
+//!   dispatches on [`isa`] the same way.
+//! - **Fused multiply-add.** Rust never contracts `a · b + c`. The semantic map's arithmetic
+//!   (observation, fusion, the colour-to-depth registration) never uses FMA on any path, so maps
+//!   are bit-identical across CPUs (tested in `pvmap-map`). The inference engines' float GEMMs
+//!   (faer) and `multiversion!` loops may use FMA where the CPU has it: their results agree
+//!   across CPUs to rounding, not to the bit; the engine's integer arithmetic
+//!   (`pvmap-onnx`'s int8 path) is exact and identical on every path.
+//! - [`clear_upper_vector_state`]: code that calls hand-written AVX kernels runs it
+//!   afterwards (see there).
 //!
 //! ```
 //! let cpu = pvmap_core::cpu::CpuInfo::detect();
@@ -199,6 +215,56 @@ mod tests {
             is_x86_feature_detected!("avx2")
         );
         assert!(here.line().contains(&here.model));
+    }
+}
+
+/// A vector instruction set as a value: the proof that this CPU has it (see the module doc).
+/// Kernels generic over `S: Simd` take the token and ask it for the instructions it proves.
+pub trait Simd: Copy + Send + Sync + std::fmt::Debug + 'static {
+    /// The AVX2 token this one includes, or `None` (on [`Portable`]); a constant for each
+    /// type, so generic code keeps one path per type.
+    fn avx2(self) -> Option<Avx2>;
+}
+
+/// No vector instructions beyond the build's baseline: every CPU has it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Portable;
+
+impl Simd for Portable {
+    #[inline(always)]
+    fn avx2(self) -> Option<Avx2> {
+        None
+    }
+}
+
+/// Proof that this CPU runs AVX2: only [`Avx2::detect`] makes one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Avx2 {
+    _detected: (),
+}
+
+impl Avx2 {
+    /// The token, where this CPU has AVX2 (detected once per process).
+    pub fn detect() -> Option<Self> {
+        static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        let has = *AVX2.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                std::arch::is_x86_feature_detected!("avx2")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                false
+            }
+        });
+        has.then_some(Self { _detected: () })
+    }
+}
+
+impl Simd for Avx2 {
+    #[inline(always)]
+    fn avx2(self) -> Option<Avx2> {
+        Some(self)
     }
 }
 

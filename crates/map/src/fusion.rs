@@ -18,6 +18,8 @@
 //!   untracked class `R / (C − k) · q_j`, keeps the `k` best and folds the rest into the new
 //!   residual. With `k = C` it is the Full update (to quantisation).
 
+use pvmap_core::cpu::{Portable, Simd};
+
 use crate::rounding;
 
 /// Quantisation of stored log-probabilities: 1/256 nat per unit.
@@ -165,7 +167,7 @@ pub fn uniform_topk(k: usize, classes: usize, entries: &mut [TopKEntry]) -> i16 
 pub fn update_topk(entries: &mut [TopKEntry], residual: &mut i16, p: &[f32], floor: f32) {
     let constants = TopKConstants::new(entries.len(), p.len(), floor);
     let total = lane_sum(p);
-    topk_dispatch::<f32, false>(entries, residual, p, 1.0, total, constants);
+    topk_dispatch::<f32, Portable>(Portable, entries, residual, p, 1.0, total, constants);
 }
 
 /// What the TopK update needs of a map beyond one voxel and one observation: the likelihood
@@ -200,14 +202,14 @@ pub fn update_topk_counts(
     floor: f32,
 ) {
     let constants = TopKConstants::new(entries.len(), counts.len(), floor);
-    update_topk_counts_with::<false>(entries, residual, counts, constants);
+    update_topk_counts_with(Portable, entries, residual, counts, constants);
 }
 
-/// [`update_topk_counts`] with the map's constants computed beforehand; on AVX2 where `AVX2`
-/// (set only where [`crate::simd::has_avx2`] holds: the block fusion's AVX2 build), the same
-/// result.
+/// [`update_topk_counts`] with the map's constants computed beforehand; on AVX2 where `simd`
+/// proves it (the block fusion's AVX2 build), the same result.
 #[inline(always)]
-pub(crate) fn update_topk_counts_with<const AVX2: bool>(
+pub(crate) fn update_topk_counts_with<S: Simd>(
+    simd: S,
     entries: &mut [TopKEntry],
     residual: &mut i16,
     counts: &[u8],
@@ -220,7 +222,8 @@ pub(crate) fn update_topk_counts_with<const AVX2: bool>(
         return update_topk(entries, residual, &uniform, constants.floor);
     }
     let scale = 1.0 / total as f32;
-    topk_dispatch::<u8, AVX2>(
+    topk_dispatch::<u8, S>(
+        simd,
         entries,
         residual,
         counts,
@@ -272,29 +275,28 @@ pub(crate) fn count_sum(counts: &[u8]) -> u32 {
 ///
 /// Runs the AVX2 kernel where the CPU has it (the same result).
 pub fn update_full_counts(posterior: &mut [f32], counts: &[u8], floor: f32) {
-    #[cfg(target_arch = "x86_64")]
-    if crate::simd::has_avx2() {
-        #[allow(unsafe_code)]
-        // SAFETY: `has_avx2` found AVX2 on this CPU.
-        return unsafe { update_full_counts_avx2(posterior, counts, floor) };
+    match crate::simd::avx2() {
+        Some(avx2) => update_full_counts_on(avx2, posterior, counts, floor),
+        None => update_full_counts_on(Portable, posterior, counts, floor),
     }
-    update_full_counts_portable(posterior, counts, floor)
 }
 
-/// [`update_full_counts`] on the AVX2 kernel where `AVX2`, which only code compiled for AVX2
-/// and run where [`crate::simd::has_avx2`] holds may set (the block fusion's AVX2 build).
+/// [`update_full_counts`] on the AVX2 kernel where `simd` proves this CPU has it (the block
+/// fusion's AVX2 build inlines it there).
 #[inline(always)]
-pub(crate) fn update_full_counts_on<const AVX2: bool>(
+pub(crate) fn update_full_counts_on<S: Simd>(
+    simd: S,
     posterior: &mut [f32],
     counts: &[u8],
     floor: f32,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if AVX2 {
+    if let Some(_avx2) = simd.avx2() {
         #[allow(unsafe_code)]
-        // SAFETY: `AVX2` is set only in code run where `has_avx2` holds.
+        // SAFETY: an `Avx2` token exists only where detection found AVX2.
         return unsafe { update_full_counts_avx2(posterior, counts, floor) };
     }
+    let _ = simd;
     update_full_counts_portable(posterior, counts, floor)
 }
 
@@ -394,7 +396,7 @@ fn normaliser(max: f32, sum: [f32; 8]) -> f32 {
 /// classes, whose other lanes repeat the last whole chunk's arithmetic on the same inputs.
 ///
 /// # Safety
-/// The CPU must have AVX2 ([`crate::simd::has_avx2`]).
+/// The CPU must have AVX2 (an [`Avx2`](pvmap_core::cpu::Avx2) token).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -652,12 +654,12 @@ impl Observed for u8 {
 }
 
 /// The classes of the `k` largest counts above `threshold` among those not in `tracked`, by
-/// count then lower class (the search's order), into `best_l`, on AVX2 where `AVX2` (set only
-/// where [`crate::simd::has_avx2`] holds: the block fusion's AVX2 build); how many there are,
-/// or `None` where the search must decide (no AVX2, more than 64 classes, or see
-/// [`top_counts_avx2`]).
+/// count then lower class (the search's order), into `best_l`, on AVX2 where `simd` proves it
+/// (the block fusion's AVX2 build); how many there are, or `None` where the search must decide
+/// (no AVX2, more than 64 classes, or see [`top_counts_avx2`]).
 #[inline(always)]
-fn top_counts<const AVX2: bool>(
+fn top_counts<S: Simd>(
+    simd: S,
     counts: &[u8],
     tracked: &[TopKEntry],
     threshold: f32,
@@ -665,13 +667,13 @@ fn top_counts<const AVX2: bool>(
     best_l: &mut [u16],
 ) -> Option<usize> {
     #[cfg(target_arch = "x86_64")]
-    if AVX2 && counts.len() <= 64 && k <= best_l.len() {
+    if simd.avx2().is_some() && counts.len() <= 64 && k <= best_l.len() {
         #[allow(unsafe_code)]
-        // SAFETY: `AVX2` is set only where `has_avx2` holds; at most 64 counts and `k`
-        // labels.
+        // SAFETY: an `Avx2` token exists only where detection found AVX2; at most 64 counts
+        // and `k` labels.
         return unsafe { top_counts_avx2(counts, tracked, threshold, k, best_l) };
     }
-    let _ = (counts, tracked, threshold, k, best_l);
+    let _ = (simd, counts, tracked, threshold, k, best_l);
     None
 }
 
@@ -681,7 +683,7 @@ fn top_counts<const AVX2: bool>(
 /// negative and fewer than `k` positive counts remain it returns `None`.
 ///
 /// # Safety
-/// The CPU must have AVX2 ([`crate::simd::has_avx2`]); `counts.len() ≤ 64` and `k ≤
+/// The CPU must have AVX2 (an [`Avx2`](pvmap_core::cpu::Avx2) token); `counts.len() ≤ 64` and `k ≤
 /// best_l.len()`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
@@ -758,7 +760,8 @@ unsafe fn top_counts_avx2(
 /// Small k on candidate arrays sized for it (the common TopK(4) works on 8 candidates, not
 /// 128).
 #[inline(always)]
-fn topk_dispatch<V: Observed, const AVX2: bool>(
+fn topk_dispatch<V: Observed, S: Simd>(
+    simd: S,
     entries: &mut [TopKEntry],
     residual: &mut i16,
     values: &[V],
@@ -767,11 +770,13 @@ fn topk_dispatch<V: Observed, const AVX2: bool>(
     constants: TopKConstants,
 ) {
     if entries.len() <= 4 {
-        topk_core::<V, 8, AVX2>(entries, residual, values, scale, sum_p, constants);
+        topk_core::<V, 8, S>(simd, entries, residual, values, scale, sum_p, constants);
     } else if entries.len() <= 8 {
-        topk_core::<V, 16, AVX2>(entries, residual, values, scale, sum_p, constants);
+        topk_core::<V, 16, S>(simd, entries, residual, values, scale, sum_p, constants);
     } else {
-        topk_core::<V, { 2 * MAX_TOPK }, AVX2>(entries, residual, values, scale, sum_p, constants);
+        topk_core::<V, { 2 * MAX_TOPK }, S>(
+            simd, entries, residual, values, scale, sum_p, constants,
+        );
     }
 }
 
@@ -781,7 +786,8 @@ fn topk_dispatch<V: Observed, const AVX2: bool>(
 /// the compiler vectorises, and each candidate's exponential serves both the normaliser and
 /// the kept mass.
 #[inline(always)]
-fn topk_core<V: Observed, const CAP: usize, const AVX2: bool>(
+fn topk_core<V: Observed, const CAP: usize, S: Simd>(
+    simd: S,
     entries: &mut [TopKEntry],
     residual: &mut i16,
     values: &[V],
@@ -852,7 +858,7 @@ fn topk_core<V: Observed, const CAP: usize, const AVX2: bool>(
         let tracked = &entries[..k];
         let mut filled = 0;
         let chosen = V::as_counts(values)
-            .and_then(|counts| top_counts::<AVX2>(counts, tracked, threshold, k, &mut best_l));
+            .and_then(|counts| top_counts(simd, counts, tracked, threshold, k, &mut best_l));
         if let Some(found) = chosen {
             filled = found;
             for i in 0..found {
@@ -1107,7 +1113,7 @@ mod tests {
     fn full_kernels_agree_bit_for_bit() {
         #[cfg(target_arch = "x86_64")]
         {
-            if !crate::simd::avx2_to_compare() {
+            if crate::simd::avx2_to_compare().is_none() {
                 return;
             }
             for c in 1..=41 {
@@ -1209,9 +1215,9 @@ mod tests {
     /// (past 64 the vector path stands aside).
     #[test]
     fn topk_vector_selection_equals_the_search() {
-        if !crate::simd::avx2_to_compare() {
+        let Some(avx2) = crate::simd::avx2_to_compare() else {
             return;
-        }
+        };
         let mut rng = pvmap_core::rng::Rng::new(0x70B_4A1);
         let mut below = |n: usize| (rng.uniform() * n as f64) as usize % n;
         for c in [2usize, 5, 8, 38, 63, 64, 65, 100] {
@@ -1239,8 +1245,8 @@ mod tests {
                         } else {
                             counts[below(c)] = below(256) as u8;
                         }
-                        update_topk_counts_with::<false>(&mut a, &mut ra, &counts, constants);
-                        update_topk_counts_with::<true>(&mut b, &mut rb, &counts, constants);
+                        update_topk_counts_with(Portable, &mut a, &mut ra, &counts, constants);
+                        update_topk_counts_with(avx2, &mut b, &mut rb, &counts, constants);
                         assert_eq!(a, b, "c {c} k {k} run {run} step {step}: {counts:?}");
                         assert_eq!(ra, rb, "c {c} k {k} run {run} step {step}");
                     }

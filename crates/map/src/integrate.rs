@@ -16,6 +16,7 @@
 use rustc_hash::FxHashMap as HashMap;
 
 use nalgebra::Point3;
+use pvmap_core::cpu::{Avx2, Portable, Simd};
 use pvmap_core::Se3;
 use rayon::prelude::*;
 
@@ -341,8 +342,8 @@ struct BlockFusion<'a> {
     storage: LabelStorage,
     /// The likelihood floor and the TopK update's per-map constants.
     topk: fusion::TopKConstants,
-    /// Whether this CPU runs the AVX2 build ([`crate::simd`]).
-    avx2: bool,
+    /// The AVX2 token where this CPU runs the AVX2 build ([`crate::simd`]).
+    avx2: Option<Avx2>,
 }
 
 impl<'a> BlockFusion<'a> {
@@ -356,7 +357,7 @@ impl<'a> BlockFusion<'a> {
             classes,
             storage: config.storage,
             topk: fusion::TopKConstants::new(k, classes, config.likelihood_floor),
-            avx2: crate::simd::has_avx2(),
+            avx2: crate::simd::avx2(),
         }
     }
 
@@ -364,23 +365,24 @@ impl<'a> BlockFusion<'a> {
     /// widest vector instructions this CPU has (the same arithmetic on every path).
     fn fuse(&self, block: &mut Block, cells: &[Placed]) -> usize {
         #[cfg(target_arch = "x86_64")]
-        if self.avx2 {
+        if let Some(avx2) = self.avx2 {
             #[allow(unsafe_code)]
-            // SAFETY: `avx2` is set only where `has_avx2` found AVX2 at run time.
-            return unsafe { self.fuse_avx2(block, cells) };
+            // SAFETY: an `Avx2` token exists only where detection found AVX2.
+            return unsafe { self.fuse_avx2(avx2, block, cells) };
         }
-        self.fuse_portable::<false>(block, cells)
+        self.fuse_with(Portable, block, cells)
     }
 
+    /// [`BlockFusion::fuse_with`] compiled for AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn fuse_avx2(&self, block: &mut Block, cells: &[Placed]) -> usize {
-        self.fuse_portable::<true>(block, cells)
+    fn fuse_avx2(&self, avx2: Avx2, block: &mut Block, cells: &[Placed]) -> usize {
+        self.fuse_with(avx2, block, cells)
     }
 
-    /// The block's fusion; `AVX2` only from `fuse_avx2`.
+    /// The block's fusion on the kernels `simd` proves this CPU runs.
     #[inline(always)]
-    fn fuse_portable<const AVX2: bool>(&self, block: &mut Block, cells: &[Placed]) -> usize {
+    fn fuse_with<S: Simd>(&self, simd: S, block: &mut Block, cells: &[Placed]) -> usize {
         let (obs, classes) = (self.obs, self.classes);
         let before = block.geometry.len();
         let mut mask = block.mask;
@@ -408,12 +410,14 @@ impl<'a> BlockFusion<'a> {
             g.count = g.count.saturating_add(1);
             let counts = &obs.probabilities[cell * classes..(cell + 1) * classes];
             match self.storage {
-                LabelStorage::Full => fusion::update_full_counts_on::<AVX2>(
+                LabelStorage::Full => fusion::update_full_counts_on(
+                    simd,
                     &mut block.full[slot * classes..(slot + 1) * classes],
                     counts,
                     self.topk.floor,
                 ),
-                LabelStorage::TopK(k) => fusion::update_topk_counts_with::<AVX2>(
+                LabelStorage::TopK(k) => fusion::update_topk_counts_with(
+                    simd,
                     &mut block.topk[slot * k..(slot + 1) * k],
                     &mut block.residual[slot],
                     counts,

@@ -9,6 +9,7 @@
 //! 2 cm voxel from 2 m as one measurement, not 25 independent ones (which would make the
 //! posterior overconfident after a single frame).
 
+use pvmap_core::cpu::{Avx2, Portable, Simd};
 use pvmap_core::resample::nearest_indices;
 use pvmap_core::{is_valid_depth, PinholeCamera, RgbdFrame};
 use pvmap_semantics::ProbabilityImage;
@@ -130,16 +131,14 @@ fn add_into(acc: &mut [f32], add: &[f32]) {
     }
 }
 
-/// [`add_into`], on AVX2 where `AVX2` (set only in code compiled for it and run where
-/// [`crate::simd::has_avx2`] found it): the same additions.
+/// [`add_into`], on AVX2 where `simd` proves it: the same additions.
 #[inline(always)]
-fn add_lanes<const AVX2: bool>(acc: &mut [f32], add: &[f32]) {
+fn add_lanes<S: Simd>(simd: S, acc: &mut [f32], add: &[f32]) {
     #[cfg(target_arch = "x86_64")]
-    if AVX2 {
-        #[allow(unsafe_code)]
-        // SAFETY: `AVX2` is true only in `band_avx2`, which runs where `has_avx2` holds.
-        return unsafe { crate::simd::add_assign_avx2(acc, add) };
+    if let Some(avx2) = simd.avx2() {
+        return crate::simd::add_assign(avx2, acc, add);
     }
+    let _ = simd;
     add_into(acc, add)
 }
 
@@ -160,7 +159,7 @@ struct KeyRange {
 /// small integers either way.
 ///
 /// # Safety
-/// The CPU must have AVX2 ([`crate::simd::has_avx2`]).
+/// The CPU must have AVX2 (an [`Avx2`] token).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -339,8 +338,8 @@ struct Scan<'a> {
     /// Focal length and principal point's row, pixels.
     fy: f32,
     cy: f32,
-    /// Whether this CPU runs the AVX2 build ([`crate::simd`]).
-    avx2: bool,
+    /// The AVX2 token where this CPU runs the AVX2 build ([`crate::simd`]).
+    avx2: Option<Avx2>,
 }
 
 /// The position, row and depth of a pixel too far for packed keys.
@@ -351,24 +350,31 @@ impl Scan<'_> {
     /// arithmetic on every path, so the result does not depend on the CPU).
     fn band(&self, band: usize, buffers: &mut Band) -> std::result::Result<(), TooFar> {
         #[cfg(target_arch = "x86_64")]
-        if self.avx2 {
+        if let Some(avx2) = self.avx2 {
             #[allow(unsafe_code)]
-            // SAFETY: `avx2` is set only where `has_avx2` found AVX2 at run time.
-            return unsafe { self.band_avx2(band, buffers) };
+            // SAFETY: an `Avx2` token exists only where detection found AVX2.
+            return unsafe { self.band_avx2(avx2, band, buffers) };
         }
-        self.band_portable::<false>(band, buffers)
+        self.band_with(Portable, band, buffers)
     }
 
+    /// [`Scan::band_with`] compiled for AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn band_avx2(&self, band: usize, buffers: &mut Band) -> std::result::Result<(), TooFar> {
-        self.band_portable::<true>(band, buffers)
+    fn band_avx2(
+        &self,
+        avx2: Avx2,
+        band: usize,
+        buffers: &mut Band,
+    ) -> std::result::Result<(), TooFar> {
+        self.band_with(avx2, band, buffers)
     }
 
-    /// The band's scan; `AVX2` only from `band_avx2`.
+    /// The band's scan on the kernels `simd` proves this CPU runs.
     #[inline(always)]
-    fn band_portable<const AVX2: bool>(
+    fn band_with<S: Simd>(
         &self,
+        simd: S,
         band: usize,
         buffers: &mut Band,
     ) -> std::result::Result<(), TooFar> {
@@ -439,7 +445,7 @@ impl Scan<'_> {
             let mut beyond = 0u32;
             let mut done = 0;
             #[cfg(target_arch = "x86_64")]
-            if AVX2 {
+            if let Some(_avx2) = simd.avx2() {
                 let range = KeyRange {
                     ray_y: ray_y[v],
                     inv_cell,
@@ -448,7 +454,7 @@ impl Scan<'_> {
                     limit_m,
                 };
                 #[allow(unsafe_code)]
-                // SAFETY: `AVX2` is true only in `band_avx2`, run where `has_avx2` holds.
+                // SAFETY: an `Avx2` token exists only where detection found AVX2.
                 let (whole, far) = unsafe { row_keys_avx2(keys, depths, ray_x_columns, range) };
                 done = whole;
                 beyond |= far;
@@ -515,7 +521,7 @@ impl Scan<'_> {
                             cell.sum_color[k] += u32::from(rgb[i][k]);
                         }
                         let pi = prob_row_start + prob_column[u] as usize;
-                        add_lanes::<AVX2>(acc, &probs[pi * classes..(pi + 1) * classes]);
+                        add_lanes(simd, acc, &probs[pi * classes..(pi + 1) * classes]);
                     }
                     cell.pixels += (end - start) as u32;
                 }
@@ -652,7 +658,7 @@ pub(crate) fn observe_with(
         cell_m,
         fy: camera.fy as f32,
         cy: camera.cy as f32,
-        avx2: crate::simd::has_avx2(),
+        avx2: crate::simd::avx2(),
     };
     let band_count = hu.div_ceil(BAND_ROWS);
     let ObserveScratch {
@@ -994,7 +1000,7 @@ mod grid_tests {
     fn avx2_row_keys_equal_the_portable_ones() {
         #[cfg(target_arch = "x86_64")]
         {
-            if !crate::simd::avx2_to_compare() {
+            if crate::simd::avx2_to_compare().is_none() {
                 return;
             }
             let special = [

@@ -8,6 +8,13 @@
 //! untracked candidates and a pixel's probability sums are written with AVX2 intrinsics (in
 //! `fusion`, and `add_assign_avx2` here), repeating the portable result (lane for lane, or the
 //! same candidates in the same order); the rest is the portable code compiled for AVX2.
+//!
+//! The choice follows `pvmap_core::cpu`'s policy: the hot loops are generic over a
+//! [`Simd`](pvmap_core::cpu::Simd) token, compiled once for `Portable` and once for `Avx2`
+//! (inside a `#[target_feature(enable = "avx2")]` function), and an AVX2 kernel is reached only
+//! through an [`Avx2`] token, which only detection makes.
+
+use pvmap_core::cpu::Avx2;
 
 #[cfg(test)]
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -16,30 +23,38 @@ use std::sync::atomic::{AtomicBool, Ordering};
 #[cfg(test)]
 static PORTABLE_ONLY: AtomicBool = AtomicBool::new(false);
 
-/// Whether this CPU has AVX2 (cached by the standard library after the first call; always
-/// `false` off x86-64, where only the portable path is compiled).
+/// The AVX2 token where this CPU has AVX2 (detected once; always `None` off x86-64, where
+/// only the portable path is compiled).
 #[inline]
-pub(crate) fn has_avx2() -> bool {
+pub(crate) fn avx2() -> Option<Avx2> {
     #[cfg(test)]
     if PORTABLE_ONLY.load(Ordering::Relaxed) {
-        return false;
+        return None;
     }
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    return false;
+    Avx2::detect()
+}
+
+/// `acc[i] += add[i]` over the shorter of the two, on AVX2 (the token proves this CPU has it):
+/// the same IEEE additions as the portable loop, one per element.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(unsafe_code)]
+pub(crate) fn add_assign(avx2: Avx2, acc: &mut [f32], add: &[f32]) {
+    let _ = avx2;
+    // SAFETY: an `Avx2` token exists only where detection found AVX2.
+    unsafe { add_assign_avx2(acc, add) }
 }
 
 /// `acc[i] += add[i]` over the shorter of the two, in 256-bit lanes: the same IEEE additions
 /// as the portable loop, one per element.
 ///
 /// # Safety
-/// The CPU must have AVX2 ([`has_avx2`]).
+/// The CPU must have AVX2 (an [`Avx2`] token: [`add_assign`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
 #[allow(unsafe_code)]
-pub(crate) unsafe fn add_assign_avx2(acc: &mut [f32], add: &[f32]) {
+unsafe fn add_assign_avx2(acc: &mut [f32], add: &[f32]) {
     use std::arch::x86_64::{
         _mm256_add_ps, _mm256_loadu_ps, _mm256_storeu_ps, _mm_add_ps, _mm_loadu_ps, _mm_storeu_ps,
     };
@@ -69,16 +84,15 @@ pub(crate) unsafe fn add_assign_avx2(acc: &mut [f32], add: &[f32]) {
     }
 }
 
-/// For tests of an AVX2 kernel: whether this CPU has AVX2, saying so when it has not (the
-/// test then has nothing to compare).
+/// For tests of an AVX2 kernel: the AVX2 token where this CPU has AVX2, saying so when it has
+/// not (the test then has nothing to compare).
 #[cfg(test)]
-pub(crate) fn avx2_to_compare() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        return true;
+pub(crate) fn avx2_to_compare() -> Option<Avx2> {
+    let token = Avx2::detect();
+    if token.is_none() {
+        eprintln!("this CPU has no AVX2: nothing to compare");
     }
-    eprintln!("this CPU has no AVX2: nothing to compare");
-    false
+    token
 }
 
 #[cfg(test)]
@@ -148,7 +162,7 @@ mod tests {
             PORTABLE_ONLY.store(false, Ordering::Relaxed);
             (observations, map)
         };
-        if !std::arch::is_x86_feature_detected!("avx2") {
+        if Avx2::detect().is_none() {
             eprintln!("this CPU has no AVX2: only the portable path runs");
         }
         for stride in [1, 2] {

@@ -18,6 +18,7 @@
 //! multiplications run in the same order (no fused multiply-add) on the AVX2 and portable paths,
 //! which are compared bit for bit in the tests.
 
+use pvmap_core::cpu::Avx2;
 use rayon::prelude::*;
 
 use crate::kernels::{Activation, Window};
@@ -102,7 +103,7 @@ impl QuantisedDense {
 /// Quantises rows of `depth` values into codes (`2 · pairs` a row, zero-padded) and returns
 /// each row's scale: `max|a| / qmax`, 0 for a row of zeros, NaN for a row with a non-finite value
 /// (so its outputs are NaN, as the float path's would be, and the softmax reports them).
-// Unsafe: calls the AVX2 copy only where the CPU has AVX2.
+// Unsafe: calls the AVX2 copy only where an `Avx2` token proves the CPU has it.
 #[allow(unsafe_code)]
 fn quantise_rows(
     lhs: &[f32],
@@ -112,8 +113,8 @@ fn quantise_rows(
     codes: &mut [i16],
 ) -> Vec<f32> {
     #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
-        // SAFETY: the CPU has AVX2 (checked just above).
+    if Avx2::detect().is_some() {
+        // SAFETY: an `Avx2` token exists only where detection found AVX2.
         return unsafe { quantise_rows_avx2(lhs, depth, pairs, qmax, codes) };
     }
     quantise_rows_portable(lhs, depth, pairs, qmax, codes)
@@ -229,32 +230,16 @@ unsafe fn quantise_rows_avx2(
 }
 
 /// `out[r][c] = (Σ_k code[r][k] · w[k][c]) · (row_scale[r] · scale[c])` for the rows of a block.
-// Unsafe: calls the AVX2 tiles only where the CPU has AVX2 (detected once by
-// `pvmap_core::cpu::isa`).
+// Unsafe: calls the AVX2 tiles only where an `Avx2` token proves the CPU has it.
 #[allow(unsafe_code)]
 fn gemm(q: &QuantisedDense, codes: &[i16], row_scale: &[f32], out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
-        // SAFETY: the CPU has AVX2 (checked just above).
+    if Avx2::detect().is_some() {
+        // SAFETY: an `Avx2` token exists only where detection found AVX2.
         unsafe { gemm_avx2(q, codes, row_scale, out) };
         return;
     }
     gemm_portable(q, codes, row_scale, out);
-}
-
-/// Whether this CPU runs the AVX2 tiles.
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        matches!(
-            pvmap_core::cpu::isa(),
-            pvmap_core::cpu::Isa::Avx2Fma | pvmap_core::cpu::Isa::Avx512
-        )
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
 }
 
 /// The integer GEMM without vector intrinsics: the same sums, the same final products.
@@ -455,7 +440,7 @@ mod tests {
     #[test]
     #[allow(unsafe_code)]
     fn vector_and_portable_paths_agree_bit_for_bit() {
-        if !has_avx2() {
+        if Avx2::detect().is_none() {
             eprintln!("skipped: this CPU has no AVX2");
             return;
         }
@@ -480,7 +465,7 @@ mod tests {
     #[test]
     #[allow(unsafe_code)]
     fn vector_and_portable_quantisation_agree() {
-        if !has_avx2() {
+        if Avx2::detect().is_none() {
             eprintln!("skipped: this CPU has no AVX2");
             return;
         }
