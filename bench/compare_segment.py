@@ -72,24 +72,26 @@ def pvmap_labels(binary, images, card=None):
     }
 
 
-def bilinear_card(folder):
-    """A copy of the shipped card whose scores reach the frame by bilinear interpolation."""
-    card = os.path.join(os.path.dirname(ONNX), "card.toml")
-    path = f"{folder}/card_bilinear.toml"
-    text = open(card).read().replace('resize = "nearest"', 'resize = "bilinear"')
+def card_copy(folder, name, **changes):
+    """A copy of the shipped card in `folder` with `key = "value"` lines changed (its model named
+    by its absolute path)."""
+    text = open(os.path.join(os.path.dirname(ONNX), "card.toml")).read()
     text = text.replace('file = "deeplabv3_mnv2_ade20k.onnx"', f'file = "{os.path.abspath(ONNX)}"')
+    for key, (old, new) in changes.items():
+        text = text.replace(f'{key} = "{old}"', f'{key} = "{new}"')
+    path = f"{folder}/card_{name}.toml"
     open(path, "w").write(text)
     return path
+
+
+def bilinear_card(folder):
+    """Scores reach the frame by bilinear interpolation."""
+    return card_copy(folder, "bilinear", resize=("nearest", "bilinear"))
 
 
 def float_card(folder):
-    """A copy of the shipped card with float arithmetic (onnxruntime's; the shipped one is int8)."""
-    card = os.path.join(os.path.dirname(ONNX), "card.toml")
-    path = f"{folder}/card_float.toml"
-    text = open(card).read().replace('arithmetic = "int8"', 'arithmetic = "float"')
-    text = text.replace('file = "deeplabv3_mnv2_ade20k.onnx"', f'file = "{os.path.abspath(ONNX)}"')
-    open(path, "w").write(text)
-    return path
+    """Float arithmetic (onnxruntime's; the shipped card's is int8)."""
+    return card_copy(folder, "float", arithmetic=("int8", "float"))
 
 
 def real_frames(args, interp, sess):

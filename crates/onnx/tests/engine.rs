@@ -177,6 +177,22 @@ fn a_card_makes_a_segmenter() {
     assert_ne!(p, full, "bilinear and nearest scores differ somewhere");
 }
 
+/// How many pixels' argmax of `scores` equals `labels` (the lowest class on ties).
+fn agreeing_labels(scores: &pvmap_onnx::Scores, labels: &[u16]) -> usize {
+    scores
+        .data
+        .chunks_exact(scores.channels)
+        .zip(labels)
+        .filter(|(px, &l)| {
+            let best = px
+                .iter()
+                .enumerate()
+                .fold(0, |b, (i, &v)| if v > px[b] { i } else { b });
+            best == usize::from(l)
+        })
+        .count()
+}
+
 fn pil(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../tests/data/pil")
@@ -223,18 +239,7 @@ fn the_shipped_model_at_513_on_a_real_frame_gives_onnxruntimes_labels() {
         "largest logit difference from onnxruntime {worst}"
     );
     let labels = pvmap_core::io::images::read_labels(pil("kitchen_100_513_labels.png")).unwrap();
-    let same = got
-        .data
-        .chunks_exact(151)
-        .zip(labels.as_slice())
-        .filter(|(px, &l)| {
-            let best = px
-                .iter()
-                .enumerate()
-                .fold(0, |b, (i, &v)| if v > px[b] { i } else { b });
-            best == usize::from(l)
-        })
-        .count();
+    let same = agreeing_labels(&got, labels.as_slice());
     eprintln!(
         "ADE20K at 513 on kitchen frame 100: {same} of {} labels as onnxruntime's, logits within {worst:.2e}",
         labels.as_slice().len()
@@ -264,18 +269,7 @@ fn integer_arithmetic_stays_near_onnxruntime_on_a_real_frame() {
         .collect();
     let got = model.run(&input, [513, 513]).unwrap();
     let labels = pvmap_core::io::images::read_labels(pil("kitchen_100_513_labels.png")).unwrap();
-    let same = got
-        .data
-        .chunks_exact(151)
-        .zip(labels.as_slice())
-        .filter(|(px, &l)| {
-            let best = px
-                .iter()
-                .enumerate()
-                .fold(0, |b, (i, &v)| if v > px[b] { i } else { b });
-            best == usize::from(l)
-        })
-        .count();
+    let same = agreeing_labels(&got, labels.as_slice());
     let n = labels.as_slice().len();
     eprintln!("int8 arithmetic: {same} of {n} labels as onnxruntime's");
     assert!(same as f64 >= 0.995 * n as f64, "{same} of {n}");
