@@ -637,103 +637,15 @@ pub(crate) fn binary(a: &mut [f32], b: &[f32], op: Binary, b_first: bool, activa
     }
 }
 
-/// `e^x` for `x ≤ 0` (softmax inputs after subtracting the maximum), branch-free so loops of
-/// it vectorise: `x = k ln 2 + r`, `|r| ≤ ln 2 / 2`, `e^r` by its degree-6 Taylor polynomial
-/// (truncation below 2e-7 there), times `2^k` built from the exponent bits. Below −87 it
-/// returns 0 (`e^-87 ≈ 1.6e-38`, where `f32` turns subnormal).
-#[inline(always)]
-fn exp_nonpositive(x_in: f32) -> f32 {
-    let x = x_in.max(-87.0);
-    // Round to nearest by adding and subtracting 1.5 · 2^23 (plain float arithmetic, so it
-    // vectorises where `f32::round` would be a call).
-    const ROUND: f32 = 12_582_912.0;
-    let k = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
-    // Cody–Waite: ln 2 in two parts, the first exact in few bits, so `k · LN2_HI` is exact
-    // and the reduction loses nothing for large `k`.
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let r = (x - k * LN2_HI) - k * LN2_LO;
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let scale = f32::from_bits(((k as i32 + 127).max(0) as u32) << 23);
-    // A select, not a branch: it compiles to a blend.
-    if x_in < -87.0 {
-        0.0
-    } else {
-        p * scale
-    }
-}
-
-multiversion! {
-    /// Softmax of each `c`-value pixel of a block; `false` where some pixel's scores were not
-    /// all finite (its values are then NaN or infinite).
-    fn softmax_block(block: &mut [f32], c: usize) -> bool {
-        // Max and sum over 16 lanes of partial results, so the compiler can vectorise the
-        // reductions (a single running `f32` would fix the order of additions).
-        const L: usize = 16;
-        let mut finite = true;
-        for px in block.chunks_exact_mut(c) {
-            let mut lanes = [f32::NEG_INFINITY; L];
-            let mut chunks = px.chunks_exact(L);
-            for ch in &mut chunks {
-                for (m, &v) in lanes.iter_mut().zip(ch) {
-                    *m = m.max(v);
-                }
-            }
-            let mut max = chunks.remainder().iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            max = lanes.iter().copied().fold(max, f32::max);
-            let mut bad = false;
-            for &v in px.iter() {
-                bad |= !v.is_finite();
-            }
-            px.iter_mut().for_each(|v| *v = exp_nonpositive(*v - max));
-            let mut sums = [0.0f32; L];
-            let mut chunks = px.chunks_exact(L);
-            for ch in &mut chunks {
-                for (s, &v) in sums.iter_mut().zip(ch) {
-                    *s += v;
-                }
-            }
-            let sum = sums.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
-            // `f32::max` skips NaN and the exponential clamps it, so the scores were checked
-            // for NaN and infinities directly, above.
-            finite &= !bad && max.is_finite() && sum.is_finite();
-            let inv = 1.0 / sum;
-            px.iter_mut().for_each(|v| *v *= inv);
-        }
-        finite
-    }
-}
-
 /// Per-pixel softmax over `c` channels, in place; `false` where some pixel's scores were not
-/// all finite.
+/// all finite: the softmax every segmenter shares ([`pvmap_semantics::softmax`]).
 pub(crate) fn softmax_pixels(data: &mut [f32], c: usize) -> bool {
-    data.par_chunks_mut(c * 256)
-        .map(|block| softmax_block(block, c))
-        .reduce(|| true, |a, b| a && b)
+    pvmap_semantics::softmax::softmax_pixels(data, c)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The branch-free exponential is within 1e-6 (relative) of `f32::exp` over softmax's range.
-    #[test]
-    fn fast_exp_matches_std() {
-        let mut worst = 0.0f64;
-        for i in 0..=200_000 {
-            let x = -87.0 * i as f32 / 200_000.0;
-            let (a, b) = (f64::from(exp_nonpositive(x)), f64::from(x.exp()));
-            worst = worst.max((a - b).abs() / b.max(f64::MIN_POSITIVE));
-        }
-        assert!(worst < 1e-6, "relative error {worst}");
-        assert_eq!(exp_nonpositive(0.0), 1.0);
-        assert_eq!(exp_nonpositive(-200.0), 0.0);
-        let mut v = vec![0.0, f32::NAN, 1.0];
-        assert!(!softmax_pixels(&mut v, 3));
-    }
 
     /// A depthwise convolution with a kernel taller than 16 rows sums every row: a 17×1 kernel
     /// of ones over a column ramp gives the sum of 17 consecutive rows.

@@ -168,7 +168,8 @@ impl Segmenter for PvNetSegmenter {
 }
 
 /// Channel-major `c × pixels` scores to pixel-major probabilities (`pixels × c`, a softmax
-/// over the classes of each pixel).
+/// over the classes of each pixel: the one every segmenter shares,
+/// [`pvmap_semantics::softmax`]).
 fn softmax_pixel_major(scores: &[f32], c: usize) -> Vec<f32> {
     let pixels = scores.len() / c.max(1);
     let mut out = vec![0.0f32; pixels * c];
@@ -180,17 +181,9 @@ fn softmax_pixel_major(scores: &[f32], c: usize) -> Vec<f32> {
                 for (k, v) in pixel.iter_mut().enumerate() {
                     *v = scores[k * pixels + p];
                 }
-                let max = pixel.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let mut sum = 0.0f32;
-                for v in pixel.iter_mut() {
-                    *v = (*v - max).exp();
-                    sum += *v;
-                }
-                for v in pixel.iter_mut() {
-                    *v /= sum;
-                }
             }
         });
+    pvmap_semantics::softmax::softmax_pixels(&mut out, c);
     out
 }
 

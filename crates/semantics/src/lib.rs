@@ -27,6 +27,7 @@ pub mod oracle;
 pub mod probability;
 pub mod remap;
 pub mod segmenter;
+pub mod softmax;
 
 pub use error::{Result, SemanticsError};
 pub use labels::{LabelClass, LabelSet, BUILTIN_LABEL_SETS};

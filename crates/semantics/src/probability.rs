@@ -63,6 +63,28 @@ impl ProbabilityImage {
         })
     }
 
+    /// A probability image from per-pixel scores (logits, pixel-major), made probabilities in
+    /// the same buffer by the shared softmax ([`crate::softmax::softmax_pixels`]); fails on a
+    /// length that does not match, or on a score that is not finite.
+    ///
+    /// ```
+    /// use pvmap_semantics::ProbabilityImage;
+    /// // One pixel, scores (0, ln 3): probabilities (1/4, 3/4).
+    /// let p = ProbabilityImage::from_logits(1, 1, 2, vec![0.0, 3f32.ln()])?;
+    /// assert!((p.as_slice()[1] - 0.75).abs() < 1e-6);
+    /// assert!(ProbabilityImage::from_logits(1, 1, 2, vec![0.0, f32::NAN]).is_err());
+    /// # Ok::<(), pvmap_semantics::SemanticsError>(())
+    /// ```
+    pub fn from_logits(width: u32, height: u32, classes: usize, data: Vec<f32>) -> Result<Self> {
+        let mut image = Self::from_normalised(width, height, classes, data)?;
+        if !crate::softmax::softmax_pixels(&mut image.data, classes) {
+            return Err(SemanticsError::InvalidProbabilities(
+                "the scores are not all finite (NaN or infinite)".into(),
+            ));
+        }
+        Ok(image)
+    }
+
     /// Every pixel uniform over `classes`.
     pub fn uniform(width: u32, height: u32, classes: usize) -> Result<Self> {
         if classes == 0 {
