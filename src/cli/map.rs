@@ -39,6 +39,10 @@ pub struct MapArgs {
     /// (ade20k: any 8k+1; 385 by default in `pvmap map`, 513 as released is slower).
     #[arg(long)]
     input_size: Option<String>,
+    /// The most memory an ONNX segmenter's forward may hold, in GB (default: half this
+    /// machine's); a larger input size is refused up front, naming what it would need.
+    #[arg(long, value_name = "GB")]
+    memory_limit: Option<f64>,
     /// Map in another label set's classes (nyuv2_13, nyuv2_40, sunrgbd37): an ONNX
     /// segmenter's probabilities summed by class name (ADE20K through a documented table).
     /// With sunrgbd37 a synthetic sequence's labels/ score the run.
@@ -120,11 +124,18 @@ pub(crate) fn onnx_segmenter(
     card: Option<&Path>,
     input_size: Option<&str>,
     remap: Option<&str>,
+    memory_limit_gb: Option<f64>,
 ) -> Result<pvmap::onnx::OnnxSegmenter> {
     let mut segmenter = match card {
         None => pvmap::models::shipped_ade20k()?,
         Some(path) => pvmap::onnx::OnnxSegmenter::from_card(path)?,
     };
+    if let Some(gb) = memory_limit_gb {
+        if !(gb.is_finite() && gb > 0.0) {
+            bail!("--memory-limit {gb}: give a positive number of GB");
+        }
+        segmenter.model().set_memory_limit(Some((gb * 1e9) as u64));
+    }
     if let Some(size) = input_size {
         segmenter = segmenter.with_input_size(parse_input_size(size)?)?;
     }
@@ -158,12 +169,14 @@ fn make_segmenter(
                 None,
                 Some(size),
                 args.remap.as_deref(),
+                args.memory_limit,
             )?))
         }
         "onnx" => Ok(Box::new(onnx_segmenter(
             args.model.as_deref(),
             args.input_size.as_deref(),
             args.remap.as_deref(),
+            args.memory_limit,
         )?)),
         "oracle" => {
             let Some(files) = label_files else {

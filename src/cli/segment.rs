@@ -28,6 +28,10 @@ pub struct SegmentArgs {
     /// Input size ROWSxCOLUMNS (or N) for an ONNX segmenter, instead of its card's.
     #[arg(long)]
     input_size: Option<String>,
+    /// The most memory an ONNX segmenter's forward may hold, in GB (default: half this
+    /// machine's); a larger input size is refused up front, naming what it would need.
+    #[arg(long, value_name = "GB")]
+    memory_limit: Option<f64>,
     /// Label in another built-in set's classes (nyuv2_13, nyuv2_40, sunrgbd37), an ONNX
     /// segmenter's probabilities summed by class name.
     #[arg(long)]
@@ -198,11 +202,13 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
             Some(card),
             args.input_size.as_deref(),
             args.remap.as_deref(),
+            args.memory_limit,
         )?)),
         (None, "ade20k") => Model::Onnx(Box::new(super::map::onnx_segmenter(
             None,
             args.input_size.as_deref(),
             args.remap.as_deref(),
+            args.memory_limit,
         )?)),
         (None, "pvnet") => {
             if args.input_size.is_some() || args.remap.is_some() {

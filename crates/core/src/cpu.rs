@@ -218,6 +218,15 @@ mod tests {
     }
 }
 
+/// This machine's memory in bytes (Linux's `MemTotal`), or `None` where it cannot be read; what
+/// memory budgets default to a share of.
+pub fn total_memory_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    kib.checked_mul(1024)
+}
+
 /// A vector instruction set as a value: the proof that this CPU has it (see the module doc).
 /// Kernels generic over `S: Simd` take the token and ask it for the instructions it proves.
 pub trait Simd: Copy + Send + Sync + std::fmt::Debug + 'static {

@@ -54,6 +54,31 @@ pub enum OnnxError {
         /// What is wrong, naming both sides where card and model disagree.
         message: String,
     },
+    /// A forward would need more memory than the model's limit allows; refused when the model
+    /// is planned for that size, before anything is allocated.
+    #[error(
+        "{path}: a forward at {width}x{height} needs {:.2} GB (node {node:?} makes a {shape:?} \
+         image there), over the memory limit of {:.2} GB; use a smaller input size, or raise the \
+         limit (`--memory-limit GB`, `OnnxModel::set_memory_limit`)",
+        *needed as f64 / 1e9,
+        *limit as f64 / 1e9
+    )]
+    Memory {
+        /// The model file.
+        path: PathBuf,
+        /// The input's columns.
+        width: usize,
+        /// The input's rows.
+        height: usize,
+        /// The node at the peak.
+        node: String,
+        /// That node's output `[h, w, c]`.
+        shape: [usize; 3],
+        /// Bytes the forward would hold at its peak.
+        needed: u64,
+        /// The limit, in bytes.
+        limit: u64,
+    },
     /// An input of the wrong size or kind.
     #[error("input: {0}")]
     Input(String),

@@ -95,6 +95,11 @@ impl QuantisedDense {
         }
     }
 
+    /// `f32`-sized values it holds (for memory budgets).
+    pub(crate) fn values(&self) -> usize {
+        self.packed.len() / 2 + self.scale.len()
+    }
+
     fn pairs(&self) -> usize {
         self.depth.div_ceil(2)
     }

@@ -275,6 +275,121 @@ fn integer_arithmetic_stays_near_onnxruntime_on_a_real_frame() {
     assert!(same as f64 >= 0.995 * n as f64, "{same} of {n}");
 }
 
+/// A forward's memory is known from its plan: the shipped model's peak grows with the input's
+/// pixels (about 16× from 513 to 2049), and a size over the limit is refused in well under a
+/// second, naming the model, the node, its shape and the bytes, before anything is allocated
+/// (`pvmap segment --input-size 8001` used to take the machine's 24 GB and be killed).
+#[test]
+fn a_forward_over_the_memory_limit_is_refused_before_it_allocates() {
+    let model = OnnxModel::read(shipped_model()).unwrap();
+    let small = model.peak_memory([513, 513]).unwrap();
+    let large = model.peak_memory([2049, 2049]).unwrap();
+    eprintln!(
+        "peak memory: 513: {:.3} GB, 2049: {:.3} GB",
+        small as f64 / 1e9,
+        large as f64 / 1e9
+    );
+    assert!(
+        small > 100_000_000 && small < 2_000_000_000,
+        "{small} bytes at 513"
+    );
+    let ratio = large as f64 / small as f64;
+    assert!((12.0..17.0).contains(&ratio), "2049 over 513: {ratio}");
+    model.set_memory_limit(Some(4_000_000_000));
+    let started = std::time::Instant::now();
+    let err = model.peak_memory([8001, 8001]).unwrap_err();
+    assert!(
+        started.elapsed().as_secs_f64() < 1.0,
+        "{:?}",
+        started.elapsed()
+    );
+    let text = err.to_string();
+    assert!(matches!(err, OnnxError::Memory { .. }), "{text}");
+    assert!(
+        text.contains("deeplabv3_mnv2_ade20k.onnx")
+            && text.contains("8001x8001")
+            && text.contains("node")
+            && text.contains("memory limit of 4.00 GB")
+            && text.contains("--memory-limit"),
+        "{text}"
+    );
+    // Within the limit it still plans; with no limit anything plans.
+    assert_eq!(model.output_shape([513, 513]).unwrap(), [513, 513, 151]);
+    model.set_memory_limit(None);
+    assert_eq!(model.memory_limit(), None);
+}
+
+/// A tiny model whose `Resize` asks for 3 × 100000 × 100000 values (120 GB) is refused when
+/// it is planned, naming the node and the bytes, instead of aborting on the allocation.
+#[test]
+fn a_resize_to_an_enormous_size_is_refused_when_planned() {
+    use prost::Message;
+    use pvmap_onnx::proto::*;
+    let dims = |d: &[i64]| TensorShapeProto {
+        dim: d
+            .iter()
+            .map(|&v| DimensionProto {
+                dim_value: v,
+                ..Default::default()
+            })
+            .collect(),
+    };
+    let value = |name: &str, d: &[i64]| ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            tensor_type: Some(TensorTypeProto {
+                elem_type: 1,
+                shape: Some(dims(d)),
+            }),
+        }),
+    };
+    let model = ModelProto {
+        ir_version: 8,
+        opset_import: vec![OperatorSetIdProto {
+            domain: String::new(),
+            version: 13,
+        }],
+        graph: Some(GraphProto {
+            node: vec![NodeProto {
+                input: vec!["image".into(), String::new(), "scales".into()],
+                output: vec!["logits".into()],
+                name: "huge_resize".into(),
+                op_type: "Resize".into(),
+                ..Default::default()
+            }],
+            initializer: vec![TensorProto {
+                dims: vec![4],
+                data_type: 1,
+                float_data: vec![1.0, 1.0, 12_500.0, 12_500.0],
+                name: "scales".into(),
+                ..Default::default()
+            }],
+            input: vec![value("image", &[1, 3, 8, 8])],
+            output: vec![value("logits", &[1, 3, 100_000, 100_000])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let bytes = model.encode_to_vec();
+    assert!(bytes.len() < 2048, "{} bytes", bytes.len());
+    let model = OnnxModel::from_bytes(&bytes, Path::new("huge_resize.onnx")).unwrap();
+    let started = std::time::Instant::now();
+    let err = model.output_shape([8, 8]).unwrap_err();
+    assert!(
+        started.elapsed().as_secs_f64() < 1.0,
+        "{:?}",
+        started.elapsed()
+    );
+    let text = err.to_string();
+    assert!(
+        matches!(err, OnnxError::Memory { .. })
+            && text.contains("huge_resize.onnx")
+            && text.contains("huge_resize")
+            && text.contains("[100000, 100000, 3]"),
+        "{text}"
+    );
+}
+
 /// Truncated files and unsupported operators are refused naming the file (and node).
 #[test]
 fn bad_files_are_refused_by_name() {

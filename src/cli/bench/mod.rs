@@ -54,6 +54,10 @@ pub struct OnnxArgs {
     /// Input size ROWSxCOLUMNS or N (default: the card's).
     #[arg(long)]
     input_size: Option<String>,
+    /// The most memory an ONNX segmenter's forward may hold, in GB (default: half this
+    /// machine's); a larger input size is refused up front, naming what it would need.
+    #[arg(long, value_name = "GB")]
+    memory_limit: Option<f64>,
     /// The image (default: a synthetic 640×480 pattern).
     #[arg(long)]
     image: Option<std::path::PathBuf>,

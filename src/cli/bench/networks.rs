@@ -159,8 +159,12 @@ pub(super) fn run_onnx(args: &OnnxArgs) -> Result<ExitCode> {
             .num_threads(t)
             .build_global()?;
     }
-    let segmenter =
-        super::super::map::onnx_segmenter(args.model.as_deref(), args.input_size.as_deref(), None)?;
+    let segmenter = super::super::map::onnx_segmenter(
+        args.model.as_deref(),
+        args.input_size.as_deref(),
+        None,
+        args.memory_limit,
+    )?;
     let rgb = match &args.image {
         Some(p) => pvmap::core::io::images::read_rgb(p)?,
         None => pvmap::core::RgbImage::from_fn(640, 480, |x, y| {

@@ -91,6 +91,32 @@ enum Op {
 }
 
 impl Op {
+    /// Values its weights hold.
+    fn weight_values(&self) -> usize {
+        match self {
+            Self::Dense { weights, .. } => {
+                weights.matrix.len()
+                    + weights.bias.len()
+                    + weights.quantised.as_ref().map_or(0, |q| q.values())
+            }
+            Self::Depthwise { weights, .. } => weights.taps.len() + weights.bias.len(),
+            Self::Transposed { weights } => weights.matrix.len() + weights.bias.len(),
+            Self::BinaryConstant { constant, .. } => constant.len(),
+            _ => 0,
+        }
+    }
+
+    /// Scratch values one thread holds while it runs (a convolution block's `im2col` rows).
+    fn scratch_values(&self) -> usize {
+        match self {
+            Self::Dense { window, weights } => {
+                let depth = window.kernel[0] * window.kernel[1] * weights.cin;
+                kernels::BLOCK_PIXELS.saturating_mul(depth)
+            }
+            _ => 0,
+        }
+    }
+
     fn kind(&self) -> &'static str {
         match self {
             Self::Dense { window, .. } if window.kernel == [1, 1] => "conv 1x1",
@@ -124,6 +150,8 @@ struct Step {
 /// The steps for one input size, with each slot's last reader.
 #[derive(Debug)]
 struct Plan {
+    /// The memory a forward holds at its peak (see `Plan::peak_memory`).
+    peak: Peak,
     steps: Vec<Step>,
     slots: usize,
     /// Slots to free after step `i`.
@@ -184,6 +212,9 @@ pub struct OnnxModel {
     plans: Mutex<HashMap<[usize; 2], Arc<Plan>>>,
     /// Whether dense convolutions with int8 weights run integer arithmetic (`crate::int8`).
     int8: bool,
+    /// The most bytes a forward may hold (`u64::MAX`: no limit); see
+    /// [`OnnxModel::set_memory_limit`].
+    memory_limit: std::sync::atomic::AtomicU64,
     /// Image buffers kept between forwards (see [`OnnxModel::recycle`]).
     pool: Mutex<Vec<Vec<f32>>>,
 }
@@ -323,6 +354,7 @@ impl OnnxModel {
             },
             plans: Mutex::new(HashMap::new()),
             int8: false,
+            memory_limit: std::sync::atomic::AtomicU64::new(default_memory_limit()),
             pool: Mutex::new(Vec::new()),
         })
     }
@@ -340,6 +372,29 @@ impl OnnxModel {
             }
         }
         self
+    }
+
+    /// Limits the memory a forward may hold (its activations, scratch and weights, known from
+    /// the plan before anything is allocated): planning for a size that needs more fails with
+    /// [`OnnxError::Memory`]. `None` removes the limit. The default is half this machine's
+    /// memory ([`pvmap_core::cpu::total_memory_bytes`]; none where it cannot be read).
+    pub fn set_memory_limit(&self, limit_bytes: Option<u64>) {
+        self.memory_limit.store(
+            limit_bytes.unwrap_or(u64::MAX),
+            std::sync::atomic::Ordering::Relaxed,
+        );
+    }
+
+    /// The memory limit ([`OnnxModel::set_memory_limit`]).
+    pub fn memory_limit(&self) -> Option<u64> {
+        let limit = self.memory_limit.load(std::sync::atomic::Ordering::Relaxed);
+        (limit != u64::MAX).then_some(limit)
+    }
+
+    /// The bytes a forward at `size` holds at its peak: activations alive at once, the
+    /// convolutions' scratch and the weights (the plan's count; checked against the limit).
+    pub fn peak_memory(&self, size: [usize; 2]) -> Result<u64> {
+        Ok(self.plan(size)?.peak.bytes)
     }
 
     /// Whether integer arithmetic is on ([`OnnxModel::with_int8_arithmetic`]).
@@ -606,7 +661,10 @@ impl OnnxModel {
     fn plan(&self, size: [usize; 2]) -> Result<Arc<Plan>> {
         if let Ok(plans) = self.plans.lock() {
             if let Some(p) = plans.get(&size) {
-                return Ok(Arc::clone(p));
+                let p = Arc::clone(p);
+                drop(plans);
+                self.check_memory(&p, size)?;
+                return Ok(p);
             }
         }
         for (axis, (&fixed, &asked)) in self.input_size.iter().zip(&size).enumerate() {
@@ -624,10 +682,108 @@ impl OnnxModel {
         if size.contains(&0) {
             return Err(OnnxError::Input("an image of zero size".into()));
         }
-        let plan = Arc::new(Planner::new(self, size).run()?);
+        let mut plan = Planner::new(self, size).run()?;
+        plan.peak = plan.peak_memory(size[0] * size[1] * self.input_channels.unwrap_or(3));
+        let plan = Arc::new(plan);
+        self.check_memory(&plan, size)?;
         if let Ok(mut plans) = self.plans.lock() {
             plans.insert(size, Arc::clone(&plan));
         }
         Ok(plan)
+    }
+
+    /// Refuses a plan whose peak exceeds the limit, naming the node at the peak.
+    fn check_memory(&self, plan: &Plan, size: [usize; 2]) -> Result<()> {
+        let Some(limit) = self.memory_limit() else {
+            return Ok(());
+        };
+        if plan.peak.bytes <= limit {
+            return Ok(());
+        }
+        let step = plan.peak.step.and_then(|i| plan.steps.get(i));
+        Err(OnnxError::Memory {
+            path: self.path.clone(),
+            width: size[1],
+            height: size[0],
+            node: step.map_or_else(|| self.input.clone(), |s| s.node.clone()),
+            shape: step.map_or([size[0], size[1], 0], |s| s.output_shape),
+            needed: plan.peak.bytes,
+            limit,
+        })
+    }
+}
+
+/// Half this machine's memory, or no limit where it cannot be read.
+fn default_memory_limit() -> u64 {
+    pvmap_core::cpu::total_memory_bytes().map_or(u64::MAX, |b| b / 2)
+}
+
+/// Where a forward holds the most memory.
+#[derive(Debug, Clone, Copy, Default)]
+struct Peak {
+    bytes: u64,
+    /// The step whose output is allocated at the peak (`None`: the input alone).
+    step: Option<usize>,
+}
+
+impl Plan {
+    /// Replays the allocations of two forwards in a row, buffer pool included (as
+    /// `take_buffer` and `recycle` do: the smallest pooled buffer that fits, else a new one;
+    /// the largest [`POOL_BUFFERS`] kept; the output handed back between the forwards), so the
+    /// figure is the steady state's: buffers held by steps and by the pool, the busiest step's
+    /// scratch, and the weights.
+    fn peak_memory(&self, input_values: usize) -> Peak {
+        let bytes = |n: usize| (n as u64).saturating_mul(4);
+        let threads = rayon::current_num_threads() as u64;
+        let weights: u64 = self.steps.iter().map(|s| bytes(s.op.weight_values())).sum();
+        let mut pool: Vec<u64> = Vec::new();
+        let take = |pool: &mut Vec<u64>, need: u64| -> u64 {
+            let best = pool
+                .iter()
+                .enumerate()
+                .filter(|(_, &c)| c >= need)
+                .min_by_key(|(_, &c)| c)
+                .map(|(i, _)| i);
+            best.map_or(need, |i| pool.swap_remove(i))
+        };
+        let give = |pool: &mut Vec<u64>, capacity: u64| {
+            if capacity > 0 {
+                pool.push(capacity);
+                if pool.len() > POOL_BUFFERS {
+                    pool.sort_by_key(|&c| std::cmp::Reverse(c));
+                    pool.truncate(POOL_BUFFERS);
+                }
+            }
+        };
+        let mut peak = Peak::default();
+        for _ in 0..2 {
+            let mut held_by = vec![0u64; self.slots];
+            held_by[0] = take(&mut pool, bytes(input_values));
+            for (i, step) in self.steps.iter().enumerate() {
+                let [h, w, c] = step.output_shape;
+                let out = take(&mut pool, bytes(h.saturating_mul(w).saturating_mul(c)));
+                let scratch = bytes(step.op.scratch_values()).saturating_mul(threads);
+                let held: u64 = held_by.iter().chain(&pool).sum();
+                let now = held
+                    .saturating_add(out)
+                    .saturating_add(scratch)
+                    .saturating_add(weights);
+                if now > peak.bytes {
+                    peak = Peak {
+                        bytes: now,
+                        step: Some(i),
+                    };
+                }
+                give(&mut pool, std::mem::replace(&mut held_by[step.output], out));
+                for &s in &self.frees[i] {
+                    give(&mut pool, std::mem::take(&mut held_by[s]));
+                }
+            }
+            // The caller hands the output back (`recycle`) before the next forward.
+            for capacity in held_by {
+                give(&mut pool, capacity);
+            }
+        }
+        peak
     }
 }

@@ -201,6 +201,7 @@ impl<'a> Planner<'a> {
             }
         }
         Ok(Plan {
+            peak: super::Peak::default(),
             steps: self.steps,
             slots: self.slots,
             frees,
