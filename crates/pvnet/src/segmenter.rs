@@ -28,6 +28,9 @@ pub struct PvNetSegmenter {
     branch: Branch,
     name: String,
     engine: Option<CpuPvNet>,
+    /// A frame-size output handed back by [`Segmenter::recycle`], refilled by the next
+    /// keyframe (its pages are mapped already).
+    spare: Option<Vec<f32>>,
 }
 
 impl PvNetSegmenter {
@@ -54,6 +57,7 @@ impl PvNetSegmenter {
             branch: Branch::Fused,
             name: "pvnet".into(),
             engine,
+            spare: None,
         })
     }
 
@@ -127,6 +131,10 @@ impl Segmenter for PvNetSegmenter {
         &self.labels
     }
 
+    fn recycle(&mut self, probabilities: ProbabilityImage) {
+        self.spare = Some(probabilities.into_vec());
+    }
+
     fn segment(
         &mut self,
         frame: &RgbdFrame,
@@ -162,7 +170,8 @@ impl Segmenter for PvNetSegmenter {
                 (p, c, [h, w])
             }
         };
-        let data = upsample_pixel_major(&softmax_pixel_major(&p, c), c, [h, w], [h0, w0]);
+        let spare = self.spare.take().unwrap_or_default();
+        let data = upsample_pixel_major(&softmax_pixel_major(&p, c), c, [h, w], [h0, w0], spare);
         ProbabilityImage::new(frame.width(), frame.height(), self.labels.len(), data)
     }
 }
@@ -188,14 +197,20 @@ fn softmax_pixel_major(scores: &[f32], c: usize) -> Vec<f32> {
 }
 
 /// Bilinear resize (half-pixel centres) of pixel-major `h × w × c` values to pixel-major
-/// `rows × columns × c`.
-fn upsample_pixel_major(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
+/// `rows × columns × c`, into `out` (a recycled buffer: every value is written).
+fn upsample_pixel_major(
+    p: &[f32],
+    c: usize,
+    from: [usize; 2],
+    to: [usize; 2],
+    mut out: Vec<f32>,
+) -> Vec<f32> {
     let ([h, w], [rows, columns]) = (from, to);
     let (ys, xs) = (
         crate::infer::bilinear_axis(rows, h),
         crate::infer::bilinear_axis(columns, w),
     );
-    let mut out = vec![0.0f32; rows * columns * c];
+    out.resize(rows * columns * c, 0.0);
     out.par_chunks_mut(columns * c)
         .zip(&ys)
         .for_each(|(row, &(y0, y1, ty))| {
@@ -229,7 +244,7 @@ mod tests {
             p.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-6),
             "{p:?}"
         );
-        let up = upsample_pixel_major(&[1.0, 0.0, 0.0, 1.0], 2, [1, 2], [1, 4]);
+        let up = upsample_pixel_major(&[1.0, 0.0, 0.0, 1.0], 2, [1, 2], [1, 4], vec![9.0; 3]);
         let expected = [1.0, 0.0, 0.75, 0.25, 0.25, 0.75, 0.0, 1.0];
         assert!(
             up.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-6),
