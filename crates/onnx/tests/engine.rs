@@ -74,30 +74,17 @@ fn the_shipped_model_matches_onnxruntime() {
         .collect();
     let got = model.run(&input, [129, 129]).unwrap();
     assert_eq!(got.channels, 151);
-    let text = std::fs::read_to_string(data("ade20k_129_logits.txt")).unwrap();
-    let mut worst = 0.0f32;
-    for line in text.lines().filter(|l| !l.starts_with('#')) {
-        let (i, v) = line.split_once('\t').unwrap();
-        let (i, v): (usize, f32) = (i.parse().unwrap(), v.parse().unwrap());
-        worst = worst.max((got.data[i] - v).abs());
-    }
+    let worst = worst_sampled_logit(&got, &data("ade20k_129_logits.txt"));
     assert!(
         worst < 1e-3,
         "largest logit difference from onnxruntime {worst}"
     );
-    let labels = std::fs::read(data("ade20k_129_labels.bin")).unwrap();
-    let same = got
-        .data
-        .chunks_exact(151)
-        .zip(&labels)
-        .filter(|(px, &l)| {
-            let best = px
-                .iter()
-                .enumerate()
-                .fold(0, |b, (i, &v)| if v > px[b] { i } else { b });
-            best == usize::from(l)
-        })
-        .count();
+    let labels: Vec<u16> = std::fs::read(data("ade20k_129_labels.bin"))
+        .unwrap()
+        .into_iter()
+        .map(u16::from)
+        .collect();
+    let same = agreeing_labels(&got, &labels);
     assert!(
         same as f64 >= 0.999 * labels.len() as f64,
         "{same} of {} labels agree",
@@ -177,6 +164,19 @@ fn a_card_makes_a_segmenter() {
     assert_ne!(p, full, "bilinear and nearest scores differ somewhere");
 }
 
+/// The largest difference between `scores` and the sampled logits of a fixture (lines of
+/// index into the `h × w × c` values, tab, onnxruntime's value).
+fn worst_sampled_logit(scores: &pvmap_onnx::Scores, fixture: &Path) -> f32 {
+    let text = std::fs::read_to_string(fixture).unwrap();
+    let mut worst = 0.0f32;
+    for line in text.lines().filter(|l| !l.starts_with('#')) {
+        let (i, v) = line.split_once('\t').unwrap();
+        let (i, v): (usize, f32) = (i.parse().unwrap(), v.parse().unwrap());
+        worst = worst.max((scores.data[i] - v).abs());
+    }
+    worst
+}
+
 /// How many pixels' argmax of `scores` equals `labels` (the lowest class on ties).
 fn agreeing_labels(scores: &pvmap_onnx::Scores, labels: &[u16]) -> usize {
     scores
@@ -227,13 +227,7 @@ fn the_shipped_model_at_513_on_a_real_frame_gives_onnxruntimes_labels() {
     );
     let got = seg.scores(&rgb).unwrap();
     assert_eq!((got.height, got.width, got.channels), (513, 513, 151));
-    let text = std::fs::read_to_string(pil("kitchen_100_513_logits.txt")).unwrap();
-    let mut worst = 0.0f32;
-    for line in text.lines().filter(|l| !l.starts_with('#')) {
-        let (i, v) = line.split_once('\t').unwrap();
-        let (i, v): (usize, f32) = (i.parse().unwrap(), v.parse().unwrap());
-        worst = worst.max((got.data[i] - v).abs());
-    }
+    let worst = worst_sampled_logit(&got, &pil("kitchen_100_513_logits.txt"));
     assert!(
         worst < 1e-3,
         "largest logit difference from onnxruntime {worst}"
