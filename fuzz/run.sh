@@ -10,7 +10,8 @@ secs=${1:-60}
 shift || true
 targets=("$@")
 if [ ${#targets[@]} -eq 0 ]; then
-    targets=(tum_list tum_trajectory g2o ply camera_toml pipeline_config map_file weights)
+    targets=(tum_list tum_trajectory g2o ply camera_toml pipeline_config map_file weights
+        onnx_model model_card)
 fi
 data=../tests/data
 seed() {
@@ -49,14 +50,34 @@ printf '\x01PVMAPVOX\x02\x00\x00\x00' > corpus/map_file/raw
 printf '\x00' > corpus/weights/reference
 printf '\x00\x00\x01\x00\x00\xff' > corpus/weights/edit
 { printf '\x01'; cat ../models/pvnet-small-synthetic.toml; } > corpus/weights/card
+# ONNX (crates/onnx/fuzz): edits of the three test models, with and without a forward, and
+# one raw; cards naming the test models and the shipped card.
+mkdir -p corpus/onnx_model corpus/model_card
+for m in 0 1 2; do
+    printf "\\x0$m" > "corpus/onnx_model/edit$m"
+    printf "\\x0$((m + 4))" > "corpus/onnx_model/run$m"
+done
+{ printf '\x07'; cat "$data"/onnx/tiny_upsample.onnx; } > corpus/onnx_model/raw_upsample
+printf '[model]\nname = "tiny"\nfile = "m.onnx"\n[input]\nsize = [37, 45]\nmean = [0.5, 0.5, 0.5]\nstd = 0.25\n[output]\nlabels = "seven.tsv"\n' \
+    > corpus/model_card/seven.toml
+printf '[model]\nfile = "nhwc.onnx"\narithmetic = "int8"\n[input]\nsize = [16, 24]\nlayout = "nhwc"\nmultiple_of = 8\nresize = "stretch"\ncolor_order = "bgr"\nfilter = "bicubic"\nscale = 0.0078\noffset = -1.0\n[output]\nkind = "probabilities"\nresize = "bilinear"\nlabels = "seven.tsv"\n' \
+    > corpus/model_card/nhwc.toml
+cp ../models/ade20k/card.toml corpus/model_card/ade20k.toml
 
 mkdir -p logs
 printf '| target | seconds | executions | execs/s | corpus | crashes |\n|---|---:|---:|---:|---:|---:|\n' > logs/summary.md
 for t in "${targets[@]}"; do
     mkdir -p "artifacts/$t"
     # -fork would survive crashes; a plain run stops at the first one, which we keep.
-    cargo +nightly fuzz run -O "$t" "corpus/$t" -- -max_total_time="$secs" \
-        -rss_limit_mb=4096 -max_len=65536 -timeout=20 > "logs/$t.log" 2>&1 || true
+    # The ONNX targets are a package of their own beside pvmap-onnx (its small dependency
+    # tree is all they instrument).
+    case $t in
+        onnx_model | model_card) crate=../crates/onnx ;;
+        *) crate=.. ;;
+    esac
+    (cd "$crate" && cargo +nightly fuzz run -O "$t" "$OLDPWD/corpus/$t" -- \
+        -artifact_prefix="$OLDPWD/artifacts/$t/" -max_total_time="$secs" \
+        -rss_limit_mb=4096 -max_len=65536 -timeout=20) > "logs/$t.log" 2>&1 || true
     # A run that stops on a crash prints no "Done" line: the last status line's count.
     runs=$(grep -oE '^Done [0-9]+ runs' "logs/$t.log" | awk '{print $2}' | tail -1 || true)
     if [ -z "$runs" ]; then

@@ -108,6 +108,104 @@ fn a_slow_segmenter_delays_but_loses_nothing() {
     );
 }
 
+/// A uniform segmenter over `labels` that takes `sleep_ms` a keyframe.
+fn uniform(labels: LabelSet, sleep_ms: u64) -> Box<dyn pvmap::semantics::Segmenter> {
+    let classes = labels.len();
+    Box::new(pvmap::semantics::FnSegmenter::new(
+        "uniform",
+        labels,
+        move |f: &pvmap::core::RgbdFrame, _: &_| {
+            std::thread::sleep(std::time::Duration::from_millis(sleep_ms));
+            pvmap::semantics::ProbabilityImage::uniform(f.width(), f.height(), classes)
+        },
+    ))
+}
+
+/// Frames and a label set whose buffers cannot fit the budget are refused before the first
+/// frame, with the figures and what to change; fewer kept observations make them fit.
+#[test]
+fn a_run_that_cannot_fit_its_memory_budget_is_refused_up_front() {
+    let camera = pvmap::core::CameraPreset::PrimeSense.camera();
+    let config = PipelineConfig {
+        memory_limit_gb: Some(0.5),
+        ..PipelineConfig::default()
+    };
+    let err =
+        Pipeline::new(camera, config.clone(), uniform(LabelSet::ade20k_150(), 0)).unwrap_err();
+    let pvmap::pipeline::PipelineError::Memory {
+        needed_bytes,
+        limit_bytes,
+        ..
+    } = &err
+    else {
+        panic!("not a memory error: {err}");
+    };
+    assert_eq!(*limit_bytes, 500_000_000);
+    // Two frame-size probability images of 151 classes alone are 0.37 GB; with 100 kept
+    // observations of up to 76800 cells of 170 bytes (stride 2) it is over 1.6 GB.
+    assert!(*needed_bytes > 1_600_000_000, "{needed_bytes}");
+    let message = err.to_string();
+    for part in [
+        "640x480",
+        "151 classes",
+        "0.50 GB",
+        "max_kept_keyframes",
+        "--memory-limit",
+    ] {
+        assert!(message.contains(part), "{part:?} not in {message}");
+    }
+    let mut fits = config;
+    fits.mapping.max_kept_keyframes = std::num::NonZeroUsize::new(2);
+    fits.memory_limit_gb = Some(0.6);
+    let pipeline = Pipeline::new(camera, fits, uniform(LabelSet::ade20k_150(), 0)).unwrap();
+    assert!(
+        pipeline.memory().fixed_bytes <= 600_000_000,
+        "{:?}",
+        pipeline.memory()
+    );
+}
+
+/// A budget that leaves the backlog room for one frame behind a slow segmenter: tracking
+/// waits for the worker instead of holding more, and the run gives the same trajectory and
+/// map as one without the bound.
+#[test]
+fn the_memory_budget_bounds_the_backlog_and_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let sequence = synth(dir.path(), 60);
+    let run = |limit_gb: Option<f64>| {
+        let config = PipelineConfig {
+            queue: 1,
+            memory_limit_gb: limit_gb,
+            ..PipelineConfig::default()
+        };
+        let mut pipeline = Pipeline::new(
+            *sequence.camera(),
+            config,
+            uniform(LabelSet::sun_rgbd_37(), 600),
+        )
+        .unwrap();
+        let plan = *pipeline.memory();
+        for frame in sequence.frames() {
+            pipeline.push(frame.unwrap()).unwrap();
+        }
+        (plan, pipeline.finish().unwrap())
+    };
+    let (plan, free) = run(None);
+    assert_eq!(free.stats.memory_waits, 0, "{:?}", free.stats);
+    assert!(
+        free.stats.delayed >= 2,
+        "the segmenter is not slow enough: {:?}",
+        free.stats
+    );
+    let tight = (plan.fixed_bytes + plan.frame_bytes * 3 / 2) as f64 / 1e9;
+    let (tight_plan, bounded) = run(Some(tight));
+    assert_eq!(tight_plan.backlog_frames(), 1);
+    assert!(bounded.stats.memory_waits > 0, "{:?}", bounded.stats);
+    assert_eq!(bounded.stats.segmented, bounded.stats.slam.keyframes);
+    assert_eq!(bounded.trajectory, free.trajectory);
+    assert_eq!(bounded.map.voxel_count(), free.map.voxel_count());
+}
+
 /// A segmenter that fails on every second keyframe: the run finishes, the failures are counted
 /// and named, and the map holds exactly the keyframes that were segmented.
 #[test]

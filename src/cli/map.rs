@@ -39,8 +39,10 @@ pub struct MapArgs {
     /// (ade20k: any 8k+1; 385 by default in `pvmap map`, 513 as released is slower).
     #[arg(long)]
     input_size: Option<String>,
-    /// The most memory an ONNX segmenter's forward may hold, in GB (default: half this
-    /// machine's); a larger input size is refused up front, naming what it would need.
+    /// The most memory, in GB, an ONNX segmenter's forward may hold and, separately, the
+    /// run's per-keyframe buffers may plan for (default: half this machine's memory each; the
+    /// config's memory_limit_gb for the second); what cannot fit is refused up front, naming
+    /// what it would need.
     #[arg(long, value_name = "GB")]
     memory_limit: Option<f64>,
     /// Map in another label set's classes (nyuv2_13, nyuv2_40, sunrgbd37): an ONNX
@@ -230,7 +232,10 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         print!("{}", PipelineConfig::default_toml());
         return Ok(ExitCode::SUCCESS);
     }
-    let config = read_config(args.config.as_deref())?;
+    let mut config = read_config(args.config.as_deref())?;
+    if let Some(gb) = args.memory_limit {
+        config.memory_limit_gb = Some(gb);
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let sequence_path = match &args.sequence {

@@ -139,7 +139,7 @@ impl Pipeline {
             run,
         };
         self.queue_reanchor();
-        self.feed(true)?;
+        self.feed(0)?;
         let (reply, answer) = mpsc::channel();
         let jobs = self
             .jobs

@@ -28,6 +28,11 @@ pub struct PipelineConfig {
     pub tracking: SlamConfig,
     /// The semantic map.
     pub mapping: MapConfig,
+    /// The most memory, in GB, the run's per-keyframe buffers may plan for: frames waiting
+    /// for the worker, probability images, the map's buffers and kept observations (default:
+    /// half this machine's memory, read when the pipeline starts). A run that cannot fit is
+    /// refused before its first frame; within it, the backlog is bounded by what is left.
+    pub memory_limit_gb: Option<f64>,
 }
 
 impl Default for PipelineConfig {
@@ -37,6 +42,7 @@ impl Default for PipelineConfig {
             reanchor_every_loops: NonZeroUsize::new(10),
             tracking: SlamConfig::default(),
             mapping: MapConfig::default(),
+            memory_limit_gb: None,
         }
     }
 }
@@ -61,6 +67,16 @@ impl PipelineConfig {
     /// The defaults as TOML.
     pub fn default_toml() -> String {
         Self::default().to_toml()
+    }
+
+    /// The memory budget in bytes: [`PipelineConfig::memory_limit_gb`], else half this
+    /// machine's memory ([`pvmap_core::cpu::total_memory_bytes`]; unbounded where it cannot be
+    /// read).
+    pub fn memory_limit_bytes(&self) -> u64 {
+        match self.memory_limit_gb {
+            Some(gb) => (gb * 1e9) as u64,
+            None => pvmap_core::cpu::total_memory_bytes().map_or(u64::MAX, |b| b / 2),
+        }
     }
 
     pub(super) fn validate(&self) -> Result<()> {
@@ -116,6 +132,13 @@ impl PipelineConfig {
             return Err(PipelineError::Config(
                 "mapping.pixel_stride must be at least 1".into(),
             ));
+        }
+        if let Some(gb) = self.memory_limit_gb {
+            if !(gb.is_finite() && gb > 0.0) {
+                return Err(PipelineError::Config(format!(
+                    "memory_limit_gb = {gb} must be a positive number of GB"
+                )));
+            }
         }
         if self.queue == 0 {
             return Err(PipelineError::Config("queue must be at least 1".into()));

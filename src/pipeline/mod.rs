@@ -53,11 +53,13 @@ use serde::{Deserialize, Serialize};
 
 mod checkpoint;
 mod config;
+mod memory;
 mod worker;
 
 use checkpoint::Prefix;
 pub use checkpoint::{Checkpoint, CHECKPOINT_FILE};
 pub use config::PipelineConfig;
+pub use memory::MemoryPlan;
 use worker::{Job, WorkerOutput, WorkerResult};
 
 /// Errors of the pipeline.
@@ -89,6 +91,23 @@ pub enum PipelineError {
         path: std::path::PathBuf,
         /// What went wrong.
         message: String,
+    },
+    /// The run's per-keyframe buffers cannot fit the memory budget
+    /// ([`PipelineConfig::memory_limit_gb`]).
+    #[error(
+        "{detail}: {needed} in all, but the memory limit is {limit}; raise it (memory_limit_gb \
+         in the config, pvmap map --memory-limit GB) or lower mapping.max_kept_keyframes, raise \
+         mapping.pixel_stride or give the segmenter a smaller input size",
+        needed = memory::gb(*needed_bytes),
+        limit = memory::gb(*limit_bytes)
+    )]
+    Memory {
+        /// Bytes the plan needs.
+        needed_bytes: u64,
+        /// The budget, bytes.
+        limit_bytes: u64,
+        /// What needs them.
+        detail: String,
     },
 }
 
@@ -169,6 +188,9 @@ pub struct PipelineStats {
     pub segmentation_failures: usize,
     /// Keyframes that waited in the backlog because the worker's queue was full.
     pub delayed: usize,
+    /// Frames at which tracking waited for the worker because the backlog's frames reached
+    /// what the memory budget leaves them.
+    pub memory_waits: usize,
     /// Map re-anchorings.
     pub reanchors: usize,
     /// Microseconds the worker spent in the segmenter (keyframes segmented so far).
@@ -234,6 +256,8 @@ pub struct Pipeline {
     anchors: Vec<(KeyframeId, Se3)>,
     /// Whether the last frame pushed was tracked (checkpoints are taken only then).
     last_tracked: bool,
+    /// The memory budget's plan (it bounds the backlog).
+    memory: MemoryPlan,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -272,6 +296,7 @@ impl Pipeline {
         initial_map: Option<SemanticVoxelMap>,
     ) -> Result<Self> {
         config.validate()?;
+        let memory = MemoryPlan::new(&config, camera.width, camera.height, segmenter.as_ref())?;
         let slam = Slam::new(camera, config.tracking.clone())?;
         let labels = segmenter.label_set().clone();
         let map = match initial_map {
@@ -303,6 +328,7 @@ impl Pipeline {
             prefix: Prefix::default(),
             anchors: Vec::new(),
             last_tracked: false,
+            memory,
         })
     }
 
@@ -314,6 +340,11 @@ impl Pipeline {
     /// The SLAM system (for its keyframes, graph and trajectory so far).
     pub fn slam(&self) -> &Slam {
         &self.slam
+    }
+
+    /// The memory the pipeline planned for its per-keyframe buffers, and its budget.
+    pub fn memory(&self) -> &MemoryPlan {
+        &self.memory
     }
 
     /// Counters so far.
@@ -337,6 +368,7 @@ impl Pipeline {
             segment_us: before.segment_us + self.stats.segment_us,
             fuse_us: before.fuse_us + self.stats.fuse_us,
             delayed: before.delayed + self.stats.delayed,
+            memory_waits: before.memory_waits + self.stats.memory_waits,
             reanchors: before.reanchors + self.stats.reanchors,
         }
     }
@@ -435,7 +467,12 @@ impl Pipeline {
         {
             self.queue_reanchor();
         }
-        self.feed(false)?;
+        // Frames past what the budget leaves the backlog wait for the worker.
+        let keep = self.memory.backlog_frames();
+        if self.backlog.len() > keep {
+            self.stats.memory_waits += 1;
+        }
+        self.feed(keep)?;
         // A keyframe still in the backlog could not be handed over in its own frame: delayed
         // (counted once, however many frames it waits).
         for job in &self.backlog {
@@ -491,13 +528,13 @@ impl Pipeline {
             .collect()
     }
 
-    /// Hands backlog jobs to the worker; `block` waits for room.
-    fn feed(&mut self, block: bool) -> Result<()> {
+    /// Hands backlog jobs to the worker, waiting for room while more than `keep` remain.
+    fn feed(&mut self, keep: usize) -> Result<()> {
         let Some(jobs) = self.jobs.clone() else {
             return Ok(());
         };
         while let Some(job) = self.backlog.pop_front() {
-            if block {
+            if self.backlog.len() >= keep {
                 if jobs.send(job).is_err() {
                     return Err(self.worker_failure());
                 }
@@ -551,7 +588,7 @@ impl Pipeline {
     /// Segments every keyframe still waiting, re-anchors the map to the final keyframe poses,
     /// and returns the result.
     pub fn finish(mut self) -> Result<PipelineOutput> {
-        self.feed(true)?;
+        self.feed(0)?;
         // Everything is queued: the final re-anchor covers every keyframe of this run (those
         // before a resumed checkpoint stay where it left them).
         let poses = self.anchor_poses(0..self.anchors.len());

@@ -213,6 +213,10 @@ pub struct SegmentationReport {
     pub failed_keyframes: Vec<String>,
     /// Keyframes that waited for the worker.
     pub delayed_keyframes: usize,
+    /// Frames at which tracking waited for the worker because the keyframes waiting had
+    /// reached what the memory budget leaves them.
+    #[serde(default)]
+    pub memory_waits: usize,
     /// Re-anchorings of the map.
     pub map_reanchors: usize,
     /// Scores against `labels/`.
@@ -422,6 +426,7 @@ pub(super) fn build(outcome: &RunOutcome) -> (RunReport, Option<AlignedTrack>) {
             segmented_keyframes: s.segmented,
             failed_keyframes: output.segmentation_failures.clone(),
             delayed_keyframes: s.delayed,
+            memory_waits: s.memory_waits,
             map_reanchors: s.reanchors,
             scores_2d: Scores2d::of(output.confusion_2d.as_ref()),
             confusion_png_classes: None,

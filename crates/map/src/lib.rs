@@ -38,5 +38,8 @@ mod table;
 pub use error::{MapError, Result};
 pub use eval::{evaluate, Evaluation3d};
 pub use io::{PointColors, FORMAT_VERSION};
-pub use map::{IntegrationStats, KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap, VoxelInfo};
+pub use map::{
+    FrameMemoryBound, IntegrationStats, KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap,
+    VoxelInfo,
+};
 pub use observation::{observe, Observation};

@@ -95,6 +95,15 @@ impl Default for MapConfig {
     }
 }
 
+/// Upper bounds of one frame's cost to a map ([`SemanticVoxelMap::frame_memory_bound`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameMemoryBound {
+    /// The frame's stored observation, kept for re-anchoring, bytes.
+    pub observation_bytes: u64,
+    /// The per-frame buffers the map keeps between integrations, bytes.
+    pub buffer_bytes: u64,
+}
+
 /// The id of an observation in the map: a frame fused with [`SemanticVoxelMap::integrate`]
 /// (a keyframe, or in `pvmap`'s pipeline also a frame anchored to a reused keyframe), by which
 /// it is re-anchored, removed or frozen. The caller chooses the ids; the map orders them.
@@ -383,6 +392,33 @@ impl SemanticVoxelMap {
     /// them.
     pub fn buffer_bytes(&self) -> usize {
         self.scratch.observe.bytes() + self.scratch.fuse.bytes()
+    }
+
+    /// Upper bounds of what one frame of `width × height` pixels costs a map of `config` with
+    /// `classes` classes, from those figures alone (before any frame is seen): its stored
+    /// observation (at most one cell per integrated pixel) and the per-frame buffers
+    /// ([`SemanticVoxelMap::buffer_bytes`]) it may grow to. A caller that plans memory (the
+    /// pipeline's budget) multiplies the first by [`MapConfig::max_kept_keyframes`].
+    pub fn frame_memory_bound(
+        config: &MapConfig,
+        classes: usize,
+        width: u32,
+        height: u32,
+    ) -> FrameMemoryBound {
+        let stride = config.pixel_stride.max(1) as u64;
+        let samples = u64::from(width).div_ceil(stride) * u64::from(height).div_ceil(stride);
+        let c = classes as u64;
+        FrameMemoryBound {
+            // Mean point (12), colour (3), pixel count (4) and one byte a class per cell.
+            observation_bytes: samples * (19 + c),
+            // Per cell at most: its band's cell (40 B) and class sums (4 B a class), each in a
+            // vector of up to twice its length; hash tables at up to four slots a cell (12 B
+            // each) in the band and in the merge; the merge order (8 B, doubled); the fusion's
+            // placed cells (two 16 B copies, doubled), block indices and block tables (~100 B).
+            // Rows of keys and slots by column per band: 28 B a column, 32 rows a band.
+            buffer_bytes: samples * (2 * (40 + 4 * c) + 2 * 48 + 16 + 64 + 100)
+                + u64::from(width).div_ceil(stride) * 28 * u64::from(height).div_ceil(32),
+        }
     }
 
     /// Frees the per-frame buffers (the next integration allocates them again), e.g. when a

@@ -365,6 +365,13 @@ impl Segmenter for OnnxSegmenter {
             .map_or(&self.card.labels, |(_, target)| target)
     }
 
+    fn output_size(&self, width: u32, height: u32) -> (u32, u32) {
+        match self.card.card.output.resize {
+            OutputResize::Nearest => (self.output_size[1] as u32, self.output_size[0] as u32),
+            OutputResize::Bilinear => (width, height),
+        }
+    }
+
     fn recycle(&mut self, probabilities: ProbabilityImage) {
         // Model-resolution outputs go back to the engine's pool, frame-size ones to the spare.
         let [h, w] = self.output_size;

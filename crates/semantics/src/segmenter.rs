@@ -27,6 +27,14 @@ pub trait Segmenter: Send {
     /// Class probabilities for every pixel of `frame`.
     fn segment(&mut self, frame: &RgbdFrame, camera: &PinholeCamera) -> Result<ProbabilityImage>;
 
+    /// The `(width, height)` of the probabilities [`Segmenter::segment`] answers for a frame of
+    /// `width × height` pixels, known before any frame is segmented (the pipeline plans its
+    /// memory from it). The default is the frame's size; a segmenter that answers at its own
+    /// resolution says so.
+    fn output_size(&self, width: u32, height: u32) -> (u32, u32) {
+        (width, height)
+    }
+
     /// Hands back an output of [`Segmenter::segment`] once the caller is done with it, so a
     /// segmenter can reuse its buffer for the next frame (a 640×480 image of 151 classes is
     /// 185 MB, whose fresh pages cost more to fault in than to fill). The pipeline calls it
