@@ -1,6 +1,7 @@
-//! PNG pictures of a run, drawn straight into pixel buffers (no fonts; the report says what
-//! each shows): the trajectory from above with its error coloured, the semantic map rendered
-//! from a virtual camera, and a row-normalised confusion matrix.
+//! PNG pictures of a run, drawn straight into pixel buffers (the report says what each shows):
+//! the trajectory from above with its error coloured, the semantic map rendered from a virtual
+//! camera with a legend of the classes present (font8x8's bitmap glyphs), and a
+//! row-normalised confusion matrix.
 
 use std::path::Path;
 
@@ -126,8 +127,117 @@ pub fn trajectory_top_view(
     save(&img, path)
 }
 
+/// Width of the legend beside a rendered map, pixels.
+pub const LEGEND_WIDTH: u32 = 400;
+/// Height of a legend row, pixels.
+const LEGEND_ROW: u32 = 22;
+/// Top of the first legend row, pixels.
+const LEGEND_TOP: u32 = 40;
+/// Glyphs are font8x8's 8×8 bitmaps drawn at this many pixels a dot.
+const GLYPH_SCALE: u32 = 2;
+/// Characters of a class name in the legend (longer names end in `.`).
+const LEGEND_NAME_CHARS: usize = 15;
+
+/// Draws `text` with its top-left corner at `(x, y)`, 16 px a character; characters outside
+/// ASCII are drawn as `?`.
+fn text(img: &mut image::RgbImage, x: u32, y: u32, text: &str, color: [u8; 3]) {
+    for (i, ch) in text.chars().enumerate() {
+        let code = if ch.is_ascii() {
+            ch as usize
+        } else {
+            '?' as usize
+        };
+        let glyph = font8x8::legacy::BASIC_LEGACY[code];
+        let left = i64::from(x) + (i as i64) * i64::from(8 * GLYPH_SCALE);
+        for (row, bits) in glyph.iter().enumerate() {
+            for col in 0..8 {
+                // Bit 0 is the leftmost dot.
+                if bits & (1 << col) == 0 {
+                    continue;
+                }
+                for dy in 0..GLYPH_SCALE {
+                    for dx in 0..GLYPH_SCALE {
+                        put(
+                            img,
+                            left + i64::from(col * GLYPH_SCALE + dx),
+                            i64::from(y) + (row as i64) * i64::from(GLYPH_SCALE) + i64::from(dy),
+                            color,
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The classes of `voxel_labels` by voxel count, largest first (ties by class id):
+/// `(class, voxels)`.
+pub fn classes_by_voxels(voxel_labels: impl IntoIterator<Item = u16>) -> Vec<(u16, usize)> {
+    let mut counts = std::collections::BTreeMap::<u16, usize>::new();
+    for label in voxel_labels {
+        *counts.entry(label).or_default() += 1;
+    }
+    let mut entries: Vec<(u16, usize)> = counts.into_iter().collect();
+    entries.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    entries
+}
+
+/// Rows the legend of a picture `height` pixels tall has room for.
+pub fn legend_rows(height: u32) -> usize {
+    (height.saturating_sub(LEGEND_TOP) / LEGEND_ROW) as usize
+}
+
+/// Draws a legend in the `LEGEND_WIDTH` columns from `x0`: a title, then per class present
+/// (largest first) a colour swatch, its name and its share of the voxels; classes past the
+/// rows there is room for are summed in a last row (`+ N more`).
+fn draw_legend(img: &mut image::RgbImage, x0: u32, entries: &[(u16, usize)], labels: &LabelSet) {
+    let ink = [30, 30, 30];
+    let total: usize = entries.iter().map(|e| e.1).sum();
+    text(img, x0 + 12, 12, "classes by voxels", ink);
+    let rows = legend_rows(img.height());
+    let shown = if entries.len() > rows {
+        rows.saturating_sub(1)
+    } else {
+        entries.len()
+    };
+    let percent = |n: usize| match 100.0 * n as f64 / total.max(1) as f64 {
+        p if p < 0.05 => " <0.1%".to_string(),
+        p => format!("{p:5.1}%"),
+    };
+    for (row, &(label, voxels)) in entries.iter().take(shown).enumerate() {
+        let y = LEGEND_TOP + row as u32 * LEGEND_ROW;
+        let (name, color) = labels
+            .class(label)
+            .map_or((format!("class {label}"), [128, 128, 128]), |c| {
+                (c.name.clone(), c.color)
+            });
+        for dy in 0..16 {
+            for dx in 0..16 {
+                put(img, i64::from(x0 + 12 + dx), i64::from(y + dy), color);
+            }
+        }
+        let name = if name.chars().count() > LEGEND_NAME_CHARS {
+            let mut cut: String = name.chars().take(LEGEND_NAME_CHARS - 1).collect();
+            cut.push('.');
+            cut
+        } else {
+            name
+        };
+        text(img, x0 + 36, y, &name, ink);
+        text(img, x0 + 292, y, &percent(voxels), ink);
+    }
+    if shown < entries.len() {
+        let rest: usize = entries[shown..].iter().map(|e| e.1).sum();
+        let y = LEGEND_TOP + shown as u32 * LEGEND_ROW;
+        let more = format!("+ {} more", entries.len() - shown);
+        text(img, x0 + 36, y, &more, ink);
+        text(img, x0 + 292, y, &percent(rest), ink);
+    }
+}
+
 /// The map's voxels in their label colours, seen from a virtual camera above and behind the
-/// map's centre looking down at 40°, with a z-buffer and depth shading.
+/// map's centre looking down at 40°, with a z-buffer and depth shading; to its right a legend
+/// of the classes present, largest first, with their share of the voxels.
 pub fn render_map(
     map: &SemanticVoxelMap,
     labels: &LabelSet,
@@ -136,8 +246,14 @@ pub fn render_map(
     path: &Path,
 ) -> Result<(), PictureError> {
     let (w, h) = (1024u32, 768u32);
-    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([245, 245, 245]));
+    let mut img = image::RgbImage::from_pixel(w + LEGEND_WIDTH, h, image::Rgb([245, 245, 245]));
     let voxels = map.voxels();
+    draw_legend(
+        &mut img,
+        w,
+        &classes_by_voxels(voxels.iter().map(|v| v.label)),
+        labels,
+    );
     if voxels.is_empty() {
         return save(&img, path);
     }
@@ -272,4 +388,113 @@ pub fn overlay(image: &RgbImage, colors: &RgbImage, alpha: f32) -> pvmap_core::R
         })
         .collect();
     RgbImage::from_vec(w, h, data)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use pvmap_core::{CameraPreset, DepthImage, RgbdFrame, Se3};
+    use pvmap_map::{KeyframeId, MapConfig};
+    use pvmap_semantics::ProbabilityImage;
+
+    const BACKGROUND: [u8; 3] = [245, 245, 245];
+
+    /// The colour at the centre of legend row `row`'s swatch.
+    fn swatch(img: &image::RgbImage, x0: u32, row: u32) -> [u8; 3] {
+        img.get_pixel(x0 + 20, LEGEND_TOP + row * LEGEND_ROW + 8).0
+    }
+
+    /// Whether any pixel of the box is dark (text).
+    fn inked(img: &image::RgbImage, x: std::ops::Range<u32>, y: std::ops::Range<u32>) -> bool {
+        x.flat_map(|x| y.clone().map(move |y| (x, y)))
+            .any(|(x, y)| img.get_pixel(x, y).0[0] < 100)
+    }
+
+    /// A wall whose left three quarters are one class and the rest another: map.png is wider by
+    /// the legend, whose rows give the larger class first, then the smaller, with text beside
+    /// each, and nothing after.
+    #[test]
+    fn the_map_picture_has_a_legend_of_the_classes_present_largest_first() {
+        let labels = LabelSet::nyuv2_13();
+        let (a, b) = (3u16, 11u16);
+        let camera = CameraPreset::PrimeSense.camera().scaled_to(64, 48).unwrap();
+        let frame = RgbdFrame::new(
+            0.0,
+            RgbImage::filled(64, 48, [90; 3]),
+            DepthImage::filled(64, 48, 1.5),
+        )
+        .unwrap();
+        let classes = labels.len();
+        let mut p = vec![0.0f32; 64 * 48 * classes];
+        for y in 0..48 {
+            for x in 0..64 {
+                let class = if x < 48 { a } else { b };
+                p[(y * 64 + x) * classes + usize::from(class)] = 1.0;
+            }
+        }
+        let p = ProbabilityImage::new(64, 48, classes, p).unwrap();
+        let mut map = SemanticVoxelMap::new(MapConfig::default(), classes).unwrap();
+        map.integrate(KeyframeId(0), &Se3::identity(), &frame, &camera, &p)
+            .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("map.png");
+        render_map(&map, &labels, &-Vector3::y(), &Vector3::z(), &path).unwrap();
+        let img = image::open(&path).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (1024 + LEGEND_WIDTH, 768));
+        let color = |id: u16| labels.class(id).unwrap().color;
+        assert_eq!(swatch(&img, 1024, 0), color(a));
+        assert_eq!(swatch(&img, 1024, 1), color(b));
+        assert_eq!(swatch(&img, 1024, 2), BACKGROUND);
+        for row in 0..2 {
+            let y = LEGEND_TOP + row * LEGEND_ROW;
+            assert!(
+                inked(&img, 1024 + 36..1024 + 276, y..y + 16),
+                "no name in row {row}"
+            );
+            assert!(
+                inked(&img, 1024 + 292..1024 + 388, y..y + 16),
+                "no share in row {row}"
+            );
+        }
+        assert!(!inked(
+            &img,
+            1024..1024 + LEGEND_WIDTH,
+            LEGEND_TOP + 2 * LEGEND_ROW..768
+        ));
+    }
+
+    /// More classes than rows: the last row sums the rest (`+ N more`, no swatch).
+    #[test]
+    fn a_legend_without_room_sums_the_rest_in_its_last_row() {
+        let labels = LabelSet::nyuv2_13();
+        let entries = classes_by_voxels([1u16, 1, 1, 1, 2, 2, 2, 3, 3, 4, 5]);
+        assert_eq!(entries, vec![(1, 4), (2, 3), (3, 2), (4, 1), (5, 1)]);
+        let mut img = image::RgbImage::from_pixel(
+            LEGEND_WIDTH,
+            LEGEND_TOP + 3 * LEGEND_ROW,
+            image::Rgb(BACKGROUND),
+        );
+        assert_eq!(legend_rows(img.height()), 3);
+        draw_legend(&mut img, 0, &entries, &labels);
+        assert_eq!(swatch(&img, 0, 0), labels.class(1).unwrap().color);
+        assert_eq!(swatch(&img, 0, 1), labels.class(2).unwrap().color);
+        assert_eq!(swatch(&img, 0, 2), BACKGROUND);
+        let y = LEGEND_TOP + 2 * LEGEND_ROW;
+        assert!(inked(&img, 36..276, y..y + 16), "no '+ 3 more'");
+    }
+
+    /// The glyph of `A` lands where font8x8 puts its dots, at twice their size.
+    #[test]
+    fn text_draws_font8x8_glyphs_at_twice_their_size() {
+        let mut img = image::RgbImage::from_pixel(16, 16, image::Rgb(BACKGROUND));
+        text(&mut img, 0, 0, "A", [0, 0, 0]);
+        let glyph = font8x8::legacy::BASIC_LEGACY['A' as usize];
+        for y in 0..16u32 {
+            for x in 0..16u32 {
+                let dot = glyph[(y / 2) as usize] & (1 << (x / 2)) != 0;
+                assert_eq!(img.get_pixel(x, y).0 == [0, 0, 0], dot, "({x}, {y})");
+            }
+        }
+    }
 }

@@ -562,7 +562,7 @@ impl RunReport {
              | per frame: load / track; per keyframe: segment / fuse | {} / {:.1} ms; {:.0} / {:.0} ms |\n\n\
              Pictures: `trajectory.png` (from above: ground truth grey, estimate green → red with \
              its ATE error; the bar is 1 m), `map.png` (the map's voxels in label colours from a \
-             virtual camera), `confusion.png` (rows: truth, columns: prediction, over the classes \
+             virtual camera, with a legend of the classes present by their share of the voxels), `confusion.png` (rows: truth, columns: prediction, over the classes \
              listed in report.json).\n\n",
             s.sequence,
             s.segmenter,
