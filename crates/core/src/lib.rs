@@ -51,6 +51,6 @@ pub use io::sequence::{
     CameraChoice, CameraSource, FrameEntry, Sequence, SequenceLayout, SequenceOptions, SkippedEntry,
 };
 pub use io::tum::TumWriter;
-pub use ply::{read_ply, write_ply, PlyEncoding};
+pub use ply::{read_ply, write_mesh_ply, write_ply, PlyEncoding};
 pub use se3::Se3;
 pub use trajectory::{StampedPose, Trajectory};

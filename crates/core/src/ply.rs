@@ -371,7 +371,27 @@ pub fn read_ply(path: impl AsRef<Path>) -> Result<PointCloud> {
 
 /// Encodes a cloud as PLY bytes (ASCII or binary little-endian).
 pub fn encode_ply(cloud: &PointCloud, encoding: PlyEncoding) -> Result<Vec<u8>> {
+    encode_mesh_ply(cloud, &[], encoding)
+}
+
+/// Encodes a triangle mesh as PLY bytes: `cloud` is its vertices (with their colours and
+/// properties), `triangles` index them (an `element face` of `list uchar int vertex_indices`,
+/// as Open3D, MeshLab and Blender read it; none written when empty).
+pub fn encode_mesh_ply(
+    cloud: &PointCloud,
+    triangles: &[[u32; 3]],
+    encoding: PlyEncoding,
+) -> Result<Vec<u8>> {
     cloud.validate()?;
+    if let Some(bad) = triangles.iter().find(|t| {
+        t.iter()
+            .any(|&i| i as usize >= cloud.len() || i > i32::MAX as u32)
+    }) {
+        return Err(Error::InvalidArgument(format!(
+            "triangle {bad:?} indexes past the {} vertices",
+            cloud.len()
+        )));
+    }
     for p in &cloud.properties {
         if let Some(bad) = p.values.iter().find(|&&v| !p.kind.holds(v)) {
             return Err(Error::InvalidArgument(format!(
@@ -400,6 +420,10 @@ pub fn encode_ply(cloud: &PointCloud, encoding: PlyEncoding) -> Result<Vec<u8>> 
     }
     for p in &cloud.properties {
         let _ = writeln!(header, "property {} {}", kind_name(p.kind), p.name);
+    }
+    if !triangles.is_empty() {
+        let _ = writeln!(header, "element face {}", triangles.len());
+        header.push_str("property list uchar int vertex_indices\n");
     }
     header.push_str("end_header\n");
     let mut out = header.into_bytes();
@@ -464,7 +488,34 @@ pub fn encode_ply(cloud: &PointCloud, encoding: PlyEncoding) -> Result<Vec<u8>> 
             }
         }
     }
+    match encoding {
+        PlyEncoding::Ascii => {
+            for [a, b, c] in triangles {
+                out.extend_from_slice(format!("3 {a} {b} {c}\n").as_bytes());
+            }
+        }
+        _ => {
+            out.reserve(13 * triangles.len());
+            for t in triangles {
+                out.push(3);
+                for &i in t {
+                    // Checked above: every index fits an int.
+                    out.extend_from_slice(&(i as i32).to_le_bytes());
+                }
+            }
+        }
+    }
     Ok(out)
+}
+
+/// Writes a triangle mesh as a PLY file atomically (see [`encode_mesh_ply`]).
+pub fn write_mesh_ply(
+    path: impl AsRef<Path>,
+    cloud: &PointCloud,
+    triangles: &[[u32; 3]],
+    encoding: PlyEncoding,
+) -> Result<()> {
+    write_atomic(path.as_ref(), &encode_mesh_ply(cloud, triangles, encoding)?)
 }
 
 /// Writes a PLY file atomically.
@@ -540,6 +591,34 @@ mod tests {
         let ascii_bad = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n\
             property float y\nproperty float z\nend_header\n1 2 zz\n";
         assert!(parse_ply(ascii_bad, Path::new("d.ply")).is_err());
+    }
+
+    /// A mesh's faces follow its vertices and read back as faces are skipped; a triangle past
+    /// the vertices is refused.
+    #[test]
+    fn mesh_faces_are_written_after_the_vertices() {
+        let triangles = [[0u32, 1, 1], [1, 0, 0]];
+        for encoding in [PlyEncoding::Ascii, PlyEncoding::BinaryLittleEndian] {
+            let bytes = encode_mesh_ply(&sample(), &triangles, encoding).unwrap();
+            let text = String::from_utf8_lossy(&bytes);
+            assert!(
+                text.contains("element face 2\nproperty list uchar int vertex_indices\nend_header")
+            );
+            assert_eq!(
+                parse_ply(&bytes, Path::new("m.ply")).unwrap(),
+                sample(),
+                "{encoding:?}"
+            );
+            if encoding == PlyEncoding::Ascii {
+                assert!(text.ends_with("3 0 1 1\n3 1 0 0\n"), "{text}");
+            } else {
+                let tail = &bytes[bytes.len() - 26..];
+                assert_eq!(tail[0], 3);
+                assert_eq!(&tail[1..5], &0i32.to_le_bytes());
+                assert_eq!(&tail[13..18], &[3, 1, 0, 0, 0]);
+            }
+        }
+        assert!(encode_mesh_ply(&sample(), &[[0, 1, 2]], PlyEncoding::Ascii).is_err());
     }
 
     /// A value that does not fit its declared type is refused on writing.

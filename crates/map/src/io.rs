@@ -1,13 +1,18 @@
 //! Export to PLY and the native map file.
 //!
-//! Native file, version 4, little-endian. Versions 3, 2 and 1 (1 without the frozen section)
-//! are read too; version 3 is version 2 with everything after the header deflated, and version
-//! 4 splits that payload into five deflate streams (below). Values are
-//! unchanged, so a loaded map equals the saved one exactly. (Storing each keyframe's arrays
+//! Native file, version 5, little-endian. Versions 4, 3, 2 and 1 (1 without the frozen
+//! section) are read too; version 5 is version 4 with the signed distance field of the frozen
+//! keyframes at the end of stream 0, version 4 splits version 3's payload into five deflate
+//! streams, and version 3 is version 2 with everything after the header deflated (all below).
+//! Values are unchanged, so a loaded map equals the saved one exactly. (Storing each keyframe's arrays
 //! column by column was tried: with deflate it made the built-in living room's file 4–45 %
 //! larger, not smaller.)
 //!
 //! ```text
+//! version 5: version 4 with "u32 5", and stream 0 ending in f32 truncation_voxels, then the
+//!   frozen keyframes' signed distance field (none until a keyframe freezes): u64 blocks, then
+//!   per block 3 × i32 key, 512 × f32 distance, 512 × f32 weight (see `crate::tsdf`).
+//!
 //! version 4: "PVMAPVOX" u32 4, the header below (up to u32 k), then for each of 5 streams
 //!   u64 raw bytes and u64 deflated bytes, then the 5 deflated streams, u32 CRC-32 of everything
 //!   before it. Stream 0 is version 2's payload from "u64 blocks" to the frozen base without the
@@ -53,7 +58,7 @@ use crate::observation::{grid_point, POINT_STEPS_PER_M};
 
 const MAGIC: &[u8; 8] = b"PVMAPVOX";
 /// The native format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 4;
+pub const FORMAT_VERSION: u32 = 5;
 
 /// The deflate level of version-3 payloads. On the built-in living room's map (185.6 MB as
 /// version 2, 485 k voxels, 38 classes) levels 1 / 3 / 6 give 48.5 / 39.4 / 37.2 MB, and the
@@ -193,7 +198,7 @@ impl SemanticVoxelMap {
         Ok(())
     }
 
-    /// The native encoding of the map (see the module documentation), version 4.
+    /// The native encoding of the map (see the module documentation), version 5.
     pub fn to_bytes(&self) -> Vec<u8> {
         self.encode(FORMAT_VERSION)
     }
@@ -261,6 +266,13 @@ impl SemanticVoxelMap {
             w.extend_from_slice(&0u64.to_le_bytes());
         } else {
             write_blocks(&mut w, &self.frozen);
+        }
+        if version >= 5 {
+            w.extend_from_slice(&c.truncation_voxels.to_le_bytes());
+            match &self.frozen_tsdf {
+                Some(tsdf) => tsdf.write_blocks(&mut w),
+                None => w.extend_from_slice(&0u64.to_le_bytes()),
+            }
         }
         if version >= 4 {
             let payload = w.split_off(header);
@@ -475,6 +487,31 @@ impl SemanticVoxelMap {
                 }
             }
             map.frozen = read_blocks(&mut r, storage, classes)?;
+        }
+        if version >= 5 {
+            map.config.truncation_voxels = r.f32()?;
+            // The same check as a new map's.
+            let tsdf_config = map.tsdf_config();
+            tsdf_config.validate().map_err(|e| err(e.to_string()))?;
+            let blocks = r.count(12 + 8 * crate::map::BLOCK_VOXELS)?;
+            if blocks > 0 {
+                let mut tsdf = crate::tsdf::TsdfVolume::unchecked(tsdf_config);
+                let mut values = vec![0.0f32; 2 * crate::map::BLOCK_VOXELS];
+                for _ in 0..blocks {
+                    let key = [r.i32()?, r.i32()?, r.i32()?];
+                    for v in &mut values {
+                        *v = r.f32()?;
+                    }
+                    let (sdf, weight) = values.split_at(crate::map::BLOCK_VOXELS);
+                    if !tsdf.insert_block(key, sdf, weight) {
+                        return Err(err(format!(
+                            "signed distance block {key:?} appears twice or holds a value that \
+                             is not finite or a negative weight"
+                        )));
+                    }
+                }
+                map.frozen_tsdf = Some(tsdf);
+            }
         }
         if r.pos != body_len {
             return Err(err(format!(
@@ -768,15 +805,16 @@ mod version_tests {
         map
     }
 
-    /// Files of versions 2 (uncompressed) and 3 (one deflate stream) still load, into the same
-    /// map version 4 holds; each reads back exactly and re-anchors as the map in memory does.
+    /// Files of versions 2 (uncompressed), 3 (one deflate stream) and 4 (five) still load,
+    /// into the same map version 5 holds; each reads back exactly and re-anchors as the map in
+    /// memory does.
     #[test]
     fn older_versions_still_load() {
         for storage in [LabelStorage::Full, LabelStorage::TopK(3)] {
             let map = small_map(storage);
             assert!(map.observation_bytes() > 0);
-            let files = [map.encode(2), map.encode(3), map.to_bytes()];
-            for (file, version) in files.iter().zip([2u32, 3, 4]) {
+            let files = [map.encode(2), map.encode(3), map.encode(4), map.to_bytes()];
+            for (file, version) in files.iter().zip([2u32, 3, 4, 5]) {
                 assert_eq!(
                     u32::from_le_bytes([file[8], file[9], file[10], file[11]]),
                     version

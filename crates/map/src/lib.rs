@@ -30,10 +30,13 @@ pub mod fusion;
 mod integrate;
 pub mod io;
 pub mod map;
+pub mod mesh;
 pub mod observation;
 mod rounding;
 mod simd;
+pub mod surface;
 mod table;
+pub mod tsdf;
 
 pub use error::{MapError, Result};
 pub use eval::{evaluate, Evaluation3d};
@@ -42,4 +45,7 @@ pub use map::{
     FrameMemoryBound, IntegrationStats, KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap,
     VoxelInfo,
 };
+pub use mesh::Mesh;
 pub use observation::{observe, Observation};
+pub use surface::{SemanticMesh, UNLABELLED};
+pub use tsdf::{TsdfConfig, TsdfVolume};

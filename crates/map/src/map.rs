@@ -79,6 +79,9 @@ pub struct MapConfig {
     /// stride 1: an observation is about 2 MB at 640×480 with 38 classes).
     #[serde(with = "pvmap_core::config::off")]
     pub max_kept_keyframes: Option<NonZeroUsize>,
+    /// Truncation of the signed distance field the map is meshed from, in voxels (default 4;
+    /// see [`crate::tsdf`]).
+    pub truncation_voxels: f32,
 }
 
 impl Default for MapConfig {
@@ -91,6 +94,7 @@ impl Default for MapConfig {
             likelihood_floor: 1e-3,
             pixel_stride: 2,
             max_kept_keyframes: NonZeroUsize::new(100),
+            truncation_voxels: 4.0,
         }
     }
 }
@@ -202,6 +206,9 @@ pub struct SemanticVoxelMap {
     pub(crate) keyframes: BTreeMap<KeyframeId, (Se3, Observation)>,
     /// The fused state of the frozen keyframes: where rebuilds start.
     pub(crate) frozen: HashMap<[i32; 3], Block>,
+    /// The signed distance field of the frozen keyframes, at [`SemanticVoxelMap::tsdf_config`]
+    /// (`None` until one freezes, and in a map loaded from a file).
+    pub(crate) frozen_tsdf: Option<crate::tsdf::TsdfVolume>,
     /// Keyframes frozen (their observations dropped).
     pub(crate) frozen_ids: std::collections::BTreeSet<KeyframeId>,
     /// Buffers reused from frame to frame (not part of the map's value).
@@ -313,12 +320,19 @@ impl SemanticVoxelMap {
         if config.pixel_stride == 0 {
             return Err(MapError::Config("pixel stride must be at least 1".into()));
         }
+        crate::tsdf::TsdfConfig {
+            voxel_size_m: config.voxel_size_m,
+            truncation_voxels: config.truncation_voxels,
+            ..crate::tsdf::TsdfConfig::default()
+        }
+        .validate()?;
         Ok(Self {
             config,
             classes,
             blocks: HashMap::default(),
             keyframes: BTreeMap::new(),
             frozen: HashMap::default(),
+            frozen_tsdf: None,
             frozen_ids: std::collections::BTreeSet::new(),
             scratch: Scratch::default(),
         })
@@ -490,6 +504,10 @@ impl SemanticVoxelMap {
                 &obs,
                 &pose,
             );
+            let tsdf_config = self.tsdf_config();
+            self.frozen_tsdf
+                .get_or_insert_with(|| crate::tsdf::TsdfVolume::unchecked(tsdf_config))
+                .integrate(&obs, &pose);
             self.frozen_ids.insert(id);
         }
     }
