@@ -122,9 +122,10 @@ impl PipelineConfig {
             ));
         }
         if let LabelStorage::TopK(k) = m.storage {
-            if !(1..=64).contains(&k) {
+            if !(1..=pvmap_map::fusion::MAX_TOPK).contains(&k) {
                 return Err(PipelineError::Config(format!(
-                    "mapping.storage = {{ top_k = {k} }}: k must be 1 to 64 (storage = \"full\" keeps every class)"
+                    "mapping.storage = {{ top_k = {k} }}: k must be 1 to {} (storage = \"full\" keeps every class)",
+                    pvmap_map::fusion::MAX_TOPK
                 )));
             }
         }

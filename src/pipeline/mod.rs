@@ -394,10 +394,14 @@ impl Pipeline {
     fn keyframes_so_far(&self) -> Vec<KeyframeRecord> {
         let offset = self.prefix.keyframes.len();
         let mut out = self.prefix.keyframes.clone();
-        out.extend(self.slam.keyframes().iter().map(|k| KeyframeRecord {
-            id: offset + k.id.0,
-            timestamp_s: k.timestamp_s,
-            world_from_camera: self.slam.keyframe_pose(k.id).unwrap_or_else(Se3::identity),
+        // Every keyframe the tracker lists has a pose in its graph; one without is left out
+        // rather than given a made-up pose.
+        out.extend(self.slam.keyframes().iter().filter_map(|k| {
+            Some(KeyframeRecord {
+                id: offset + k.id.0,
+                timestamp_s: k.timestamp_s,
+                world_from_camera: self.slam.keyframe_pose(k.id)?,
+            })
         }));
         out
     }
@@ -453,7 +457,14 @@ impl Pipeline {
         if let Some((k, k_from_camera)) = anchor {
             let id = self.prefix.keyframe_offset as usize + self.anchors.len();
             self.anchors.push((k, k_from_camera));
-            let pose = self.slam.keyframe_pose(k).unwrap_or_else(Se3::identity) * k_from_camera;
+            let world_from_k = self.slam.keyframe_pose(k).ok_or_else(|| {
+                PipelineError::Worker(format!(
+                    "the tracker anchored frame {} to keyframe {} that its graph does not hold",
+                    frame_offset + outcome.frame_index,
+                    k.0
+                ))
+            })?;
+            let pose = world_from_k * k_from_camera;
             self.backlog.push_back(Job::Keyframe {
                 id,
                 world_from_camera: pose,

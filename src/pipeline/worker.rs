@@ -100,12 +100,17 @@ pub(super) fn spawn(
                             fused
                         };
                         let result = segment_and_fuse();
-                        let _ = result_tx.send(WorkerResult {
+                        let sent = result_tx.send(WorkerResult {
                             keyframe: id,
                             result,
                             segment_us,
                             fuse_us,
                         });
+                        // The pipeline that would read the result is gone: nothing is left
+                        // to do for it.
+                        if sent.is_err() {
+                            break;
+                        }
                     }
                     Job::Reanchor(mut poses) => {
                         // Keyframes whose segmentation failed are not in the map.
