@@ -27,6 +27,8 @@ sequence="${1:-$root/tests/data/rgbd_dataset_freiburg2_desk_pair}"
 "$venv/bin/python" "$here/compare_io.py" --pvmap "$root/target/release/pvmap" --sequence "$sequence"
 echo
 "$venv/bin/python" "$here/compare_map.py" --pvmap "$root/target/release/pvmap"
+echo
+"$venv/bin/python" "$here/compare_mesh.py" --pvmap "$root/target/release/pvmap"
 graphs="$root/../shared/data/posegraphs"
 if [ -d "$graphs" ]; then
   echo

@@ -25,6 +25,8 @@ enum Command {
     Segment(cli::segment::SegmentArgs),
     /// Score a finished run against ground truth.
     Eval(cli::map::EvalArgs),
+    /// Mesh a finished run's map again (`mesh.ply`), e.g. at another voxel size.
+    Mesh(cli::mesh::MeshArgs),
     /// Describe an RGB-D sequence: frames, timing, resolution, intrinsics, depth, ground truth.
     Info(cli::info::InfoArgs),
     /// Render a synthetic RGB-D sequence with exact poses, labels and a labelled 3D reference.
@@ -59,6 +61,7 @@ fn main() -> std::process::ExitCode {
     let result = match args.command {
         Command::Map(a) => cli::map::run(&a),
         Command::Eval(a) => cli::map::run_eval(&a),
+        Command::Mesh(a) => cli::mesh::run(&a),
         Command::Segment(a) => cli::segment::run(&a),
         Command::Info(a) => cli::info::run(&a),
         Command::Synth(a) => cli::synth::run(&a),

@@ -190,10 +190,16 @@ pub fn legend_rows(height: u32) -> usize {
 /// Draws a legend in the `LEGEND_WIDTH` columns from `x0`: a title, then per class present
 /// (largest first) a colour swatch, its name and its share of the voxels; classes past the
 /// rows there is room for are summed in a last row (`+ N more`).
-fn draw_legend(img: &mut image::RgbImage, x0: u32, entries: &[(u16, usize)], labels: &LabelSet) {
+fn draw_legend(
+    img: &mut image::RgbImage,
+    x0: u32,
+    title: &str,
+    entries: &[(u16, usize)],
+    labels: &LabelSet,
+) {
     let ink = [30, 30, 30];
     let total: usize = entries.iter().map(|e| e.1).sum();
-    text(img, x0 + 12, 12, "classes by voxels", ink);
+    text(img, x0 + 12, 12, title, ink);
     let rows = legend_rows(img.height());
     let shown = if entries.len() > rows {
         rows.saturating_sub(1)
@@ -251,40 +257,27 @@ pub fn render_map(
     draw_legend(
         &mut img,
         w,
+        "classes by voxels",
         &classes_by_voxels(voxels.iter().map(|v| v.label)),
         labels,
     );
     if voxels.is_empty() {
         return save(&img, path);
     }
-    let n = voxels.len() as f64;
-    let centre = voxels
-        .iter()
-        .fold(Vector3::zeros(), |s, v| s + v.position.coords.cast::<f64>())
-        / n;
-    let extent = voxels
-        .iter()
-        .map(|v| (v.position.coords.cast::<f64>() - centre).norm())
-        .fold(0.0f64, f64::max)
-        .max(0.5);
-    let up = up.normalize();
-    let mut fwd = forward_hint - up * forward_hint.dot(&up);
-    if fwd.norm() < 1e-6 {
-        fwd = ground_axes(&up).0;
-    }
-    let fwd = fwd.normalize();
-    let eye = centre - fwd * (1.1 * extent) + up * (0.95 * extent);
-    let z_axis = (centre - eye).normalize();
-    let x_axis = z_axis.cross(&up).normalize();
-    let y_axis = z_axis.cross(&x_axis);
-    let f = 0.75 * f64::from(w);
+    let camera = ViewCamera::looking_at(
+        voxels.iter().map(|v| v.position.coords.cast::<f64>()),
+        up,
+        forward_hint,
+        w,
+        h,
+    );
+    let f = camera.f;
     let voxel = f64::from(map.config().voxel_size_m);
     let mut depth = vec![f64::MAX; (w * h) as usize];
     let (mut zmin, mut zmax) = (f64::MAX, 0.0f64);
     let mut splats = Vec::with_capacity(voxels.len());
     for v in &voxels {
-        let d = v.position.coords.cast::<f64>() - eye;
-        let p = Point3::new(d.dot(&x_axis), d.dot(&y_axis), d.dot(&z_axis));
+        let p = camera.to_view(&v.position.coords.cast::<f64>());
         if p.z <= 0.05 {
             continue;
         }
@@ -309,6 +302,156 @@ pub fn render_map(
                 if p.z < depth[i] {
                     depth[i] = p.z;
                     img.put_pixel(x as u32, y as u32, image::Rgb(c));
+                }
+            }
+        }
+    }
+    save(&img, path)
+}
+
+/// The virtual camera of the map pictures: it looks at the points' centroid from behind and
+/// above (along `forward_hint` levelled to the ground, from 1.1 and 0.95 times the points'
+/// extent), with `up` up in the image.
+struct ViewCamera {
+    eye: Vector3<f64>,
+    x_axis: Vector3<f64>,
+    y_axis: Vector3<f64>,
+    z_axis: Vector3<f64>,
+    /// Focal length, pixels.
+    f: f64,
+    width: u32,
+    height: u32,
+}
+
+impl ViewCamera {
+    fn looking_at(
+        points: impl Iterator<Item = Vector3<f64>> + Clone,
+        up: &Vector3<f64>,
+        forward_hint: &Vector3<f64>,
+        width: u32,
+        height: u32,
+    ) -> Self {
+        let n = points.clone().count().max(1) as f64;
+        let centre = points.clone().fold(Vector3::zeros(), |s, p| s + p) / n;
+        let extent = points
+            .map(|p| (p - centre).norm())
+            .fold(0.0f64, f64::max)
+            .max(0.5);
+        let up = up.normalize();
+        let mut fwd = forward_hint - up * forward_hint.dot(&up);
+        if fwd.norm() < 1e-6 {
+            fwd = ground_axes(&up).0;
+        }
+        let fwd = fwd.normalize();
+        let eye = centre - fwd * (1.1 * extent) + up * (0.95 * extent);
+        let z_axis = (centre - eye).normalize();
+        let x_axis = z_axis.cross(&up).normalize();
+        let y_axis = z_axis.cross(&x_axis);
+        Self {
+            eye,
+            x_axis,
+            y_axis,
+            z_axis,
+            f: 0.75 * f64::from(width),
+            width,
+            height,
+        }
+    }
+
+    /// `p` (world) in the camera's frame.
+    fn to_view(&self, p: &Vector3<f64>) -> Point3<f64> {
+        let d = p - self.eye;
+        Point3::new(
+            d.dot(&self.x_axis),
+            d.dot(&self.y_axis),
+            d.dot(&self.z_axis),
+        )
+    }
+
+    /// The pixel of a point in the camera's frame (z > 0).
+    fn pixel(&self, p: &Point3<f64>) -> (f64, f64) {
+        (
+            self.f * p.x / p.z + f64::from(self.width) / 2.0,
+            self.f * p.y / p.z + f64::from(self.height) / 2.0,
+        )
+    }
+}
+
+/// The semantic mesh from the virtual camera of [`render_map`]: triangles in the colour of
+/// their first vertex's class, lit from the camera (flat shading by the face normal), with the
+/// legend of the classes present by their share of the vertices.
+pub fn render_mesh(
+    mesh: &pvmap_map::SemanticMesh,
+    labels: &LabelSet,
+    up: &Vector3<f64>,
+    forward_hint: &Vector3<f64>,
+    path: &Path,
+) -> Result<(), PictureError> {
+    let (w, h) = (1024u32, 768u32);
+    let mut img = image::RgbImage::from_pixel(w + LEGEND_WIDTH, h, image::Rgb([245, 245, 245]));
+    draw_legend(
+        &mut img,
+        w,
+        "classes by vertices",
+        &classes_by_voxels(
+            mesh.labels
+                .iter()
+                .copied()
+                .filter(|&l| l != pvmap_map::UNLABELLED),
+        ),
+        labels,
+    );
+    let positions = &mesh.mesh.positions;
+    if positions.is_empty() {
+        return save(&img, path);
+    }
+    let as_vector = |p: &[f32; 3]| Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+    let camera = ViewCamera::looking_at(positions.iter().map(as_vector), up, forward_hint, w, h);
+    let view: Vec<Point3<f64>> = positions
+        .iter()
+        .map(|p| camera.to_view(&as_vector(p)))
+        .collect();
+    let mut depth = vec![f64::MAX; (w * h) as usize];
+    for t in &mesh.mesh.triangles {
+        let [a, b, c] = t.map(|i| view[i as usize]);
+        if a.z <= 0.05 || b.z <= 0.05 || c.z <= 0.05 {
+            continue;
+        }
+        let normal = (b - a).cross(&(c - a));
+        let len = normal.norm();
+        if len <= 0.0 {
+            continue;
+        }
+        // Lit from the camera: the face's angle to the ray through its centroid.
+        let centroid = (a.coords + b.coords + c.coords) / 3.0;
+        let light = (normal / len).dot(&centroid.normalize()).abs();
+        let label = mesh.labels[t[0] as usize];
+        let base = labels.class(label).map_or([128, 128, 128], |c| c.color);
+        let color = base.map(|x| (f64::from(x) * (0.3 + 0.7 * light)).min(255.0) as u8);
+        let [pa, pb, pc] = [a, b, c].map(|p| camera.pixel(&p));
+        let area = (pb.0 - pa.0) * (pc.1 - pa.1) - (pb.1 - pa.1) * (pc.0 - pa.0);
+        if area.abs() < 1e-12 {
+            continue;
+        }
+        let x0 = pa.0.min(pb.0).min(pc.0).floor().max(0.0) as u32;
+        let x1 = (pa.0.max(pb.0).max(pc.0).ceil() as i64).clamp(0, i64::from(w) - 1) as u32;
+        let y0 = pa.1.min(pb.1).min(pc.1).floor().max(0.0) as u32;
+        let y1 = (pa.1.max(pb.1).max(pc.1).ceil() as i64).clamp(0, i64::from(h) - 1) as u32;
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                let (px, py) = (f64::from(x) + 0.5, f64::from(y) + 0.5);
+                // Barycentric weights of the pixel centre.
+                let wa = ((pb.0 - px) * (pc.1 - py) - (pb.1 - py) * (pc.0 - px)) / area;
+                let wb = ((pc.0 - px) * (pa.1 - py) - (pc.1 - py) * (pa.0 - px)) / area;
+                let wc = 1.0 - wa - wb;
+                if wa < 0.0 || wb < 0.0 || wc < 0.0 {
+                    continue;
+                }
+                let z = wa * a.z + wb * b.z + wc * c.z;
+                let i = (y * w + x) as usize;
+                if z < depth[i] {
+                    depth[i] = z;
+                    img.put_pixel(x, y, image::Rgb(color));
                 }
             }
         }
@@ -476,7 +619,7 @@ mod tests {
             image::Rgb(BACKGROUND),
         );
         assert_eq!(legend_rows(img.height()), 3);
-        draw_legend(&mut img, 0, &entries, &labels);
+        draw_legend(&mut img, 0, "classes by voxels", &entries, &labels);
         assert_eq!(swatch(&img, 0, 0), labels.class(1).unwrap().color);
         assert_eq!(swatch(&img, 0, 1), labels.class(2).unwrap().color);
         assert_eq!(swatch(&img, 0, 2), BACKGROUND);

@@ -273,12 +273,39 @@ fn map_and_eval_commands() {
         "trajectory.png",
         "map.png",
         "confusion.png",
+        "labels.tsv",
+        "mesh.ply",
+        "mesh.png",
     ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["summary"]["frames"], 60);
+    // The mesh as the report says, read back; `pvmap mesh` remeshes it coarser.
+    let mesh = pvmap::core::read_ply(out.join("mesh.ply")).unwrap();
+    let vertices = report["map"]["mesh"]["vertices"].as_u64().unwrap();
+    assert!(vertices > 1000, "{vertices} vertices");
+    assert_eq!(mesh.len() as u64, vertices);
+    assert!(mesh.property("label").is_some() && mesh.property("nx").is_some());
+    let coarse = dir.path().join("coarse.ply");
+    let (ok, stdout, err) = pvmap(&[
+        "mesh",
+        out_s,
+        "--voxel-size",
+        "0.04",
+        "--out",
+        coarse.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("at 0.04 m voxels"), "{stdout}");
+    let coarse_vertices = pvmap::core::read_ply(&coarse).unwrap().len() as u64;
+    assert!(
+        coarse_vertices * 2 < vertices && coarse_vertices > 100,
+        "{coarse_vertices}"
+    );
+    let (ok, _, err) = pvmap(&["mesh", seq_s]);
+    assert!(!ok && err.contains("map.pvmap"), "{err}");
     assert!(report["summary"]["ate_rmse_m"].as_f64().unwrap() < 0.02);
 
     let (ok, stdout, err) = pvmap(&["eval", "--run", out_s, "--gt", seq_s]);

@@ -5,6 +5,7 @@ pub mod export;
 pub mod info;
 pub mod map;
 pub mod memory;
+pub mod mesh;
 pub mod segment;
 pub mod sequence_args;
 pub mod synth;

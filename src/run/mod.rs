@@ -50,8 +50,8 @@ use crate::pipeline::{
 };
 
 pub use report::{
-    class_fractions, ClassFraction, MapReport, MapScores, RunReport, Scores2d, SegmentationReport,
-    SkippedEntryReport, Summary, TrackingReport, TrajectoryScores,
+    class_fractions, ClassFraction, MapReport, MapScores, MeshReport, RunReport, Scores2d,
+    SegmentationReport, SkippedEntryReport, Summary, TrackingReport, TrajectoryScores,
 };
 
 /// Errors of a run.
@@ -569,7 +569,8 @@ pub struct RunOutcome {
 }
 
 impl RunOutcome {
-    /// Writes `trajectory.tum`, `keyframes.tum`, `map.pvmap`, `map.ply`, the pictures
+    /// Writes `trajectory.tum`, `keyframes.tum`, `map.pvmap`, `labels.tsv` (the label set),
+    /// `map.ply`, `mesh.ply` (the semantic mesh), the pictures
     /// (`trajectory.png`, `map.png`, `confusion.png`), `report.json` and `report.md` into
     /// `out` (created if needed), and returns the report.
     pub fn write(&self, out: impl AsRef<Path>) -> Result<RunReport> {

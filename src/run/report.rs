@@ -358,6 +358,28 @@ pub struct MapReport {
     pub class_fractions: Vec<ClassFraction>,
     /// Scores against `gt_cloud.ply`.
     pub scores_3d: MapScores,
+    /// `mesh.ply`, where it was written.
+    #[serde(default)]
+    pub mesh: Option<MeshReport>,
+}
+
+/// The semantic mesh written as `mesh.ply`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MeshReport {
+    /// Vertices.
+    pub vertices: usize,
+    /// Triangles.
+    pub triangles: usize,
+    /// Vertices with no labelled voxel within one voxel.
+    pub unlabelled_vertices: usize,
+    /// The signed distance field's voxel edge, metres.
+    pub voxel_size_m: f32,
+    /// Its truncation, voxels.
+    pub truncation_voxels: f32,
+    /// Seconds to integrate the field, extract and label the mesh.
+    pub build_s: f64,
+    /// Size of `mesh.ply`, bytes.
+    pub file_bytes: u64,
 }
 
 /// An entry the sequence left out when opened.
@@ -443,6 +465,7 @@ pub(super) fn build(outcome: &RunOutcome) -> (RunReport, Option<AlignedTrack>) {
                 .collect(),
             class_fractions: class_fractions(&output.map, &output.labels),
             scores_3d,
+            mesh: None,
         },
         timing: outcome.timing.clone(),
         skipped: outcome.skipped.clone(),
@@ -481,11 +504,33 @@ pub(super) fn write_outputs(out: &Path, outcome: &RunOutcome) -> Result<RunRepor
     )?;
     keyframes.write_tum(out.join("keyframes.tum"))?;
     output.map.save(out.join("map.pvmap"))?;
+    // The label set beside the map, so that `pvmap mesh RUN` colours as this run did.
+    pvmap_core::io::write_atomic(&out.join("labels.tsv"), output.labels.to_tsv().as_bytes())?;
     output
         .map
         .write_ply(out.join("map.ply"), &output.labels, PointColors::Label)?;
 
     let (mut report, aligned) = build(outcome);
+    // The semantic mesh (pictured below with map.png).
+    let started = std::time::Instant::now();
+    let tsdf_config = output.map.tsdf_config();
+    let mesh = output.map.semantic_mesh(&tsdf_config)?;
+    let build_s = started.elapsed().as_secs_f64();
+    let mesh_path = out.join("mesh.ply");
+    mesh.write_ply(&mesh_path, &output.labels, PointColors::Label)?;
+    report.map.mesh = Some(MeshReport {
+        vertices: mesh.mesh.vertex_count(),
+        triangles: mesh.mesh.triangle_count(),
+        unlabelled_vertices: mesh
+            .labels
+            .iter()
+            .filter(|&&l| l == pvmap_map::UNLABELLED)
+            .count(),
+        voxel_size_m: tsdf_config.voxel_size_m,
+        truncation_voxels: tsdf_config.truncation_voxels,
+        build_s,
+        file_bytes: std::fs::metadata(&mesh_path).map_or(0, |m| m.len()),
+    });
     // Pictures, seen with the first keyframe's up (image −y) and forward (z).
     let first = output
         .keyframes
@@ -515,6 +560,7 @@ pub(super) fn write_outputs(out: &Path, outcome: &RunOutcome) -> Result<RunRepor
         &forward,
         &out.join("map.png"),
     )?;
+    crate::pictures::render_mesh(&mesh, &output.labels, &up, &forward, &out.join("mesh.png"))?;
     if let Some(c) = &output.confusion_2d {
         report.segmentation.confusion_png_classes = Some(crate::pictures::confusion_picture(
             c,
@@ -558,11 +604,13 @@ impl RunReport {
              | ATE RMSE | {} |\n| RPE over 1 s (median) | {} |\n\
              | 2D mIoU (keyframes, classes present) | {} |\n| 3D mIoU (classes present) | {} |\n\
              | 3D mIoU over observed surfaces / completeness | {} / {} |\n\
-             | voxels | {} |\n| keyframes segmented / delayed | {} / {} |\n\
+             | voxels | {} |\n| mesh (`mesh.ply`): vertices / triangles | {} |\n\
+             | keyframes segmented / delayed | {} / {} |\n\
              | per frame: load / track; per keyframe: segment / fuse | {} / {:.1} ms; {:.0} / {:.0} ms |\n\n\
              Pictures: `trajectory.png` (from above: ground truth grey, estimate green → red with \
              its ATE error; the bar is 1 m), `map.png` (the map's voxels in label colours from a \
-             virtual camera, with a legend of the classes present by their share of the voxels), `confusion.png` (rows: truth, columns: prediction, over the classes \
+             virtual camera, with a legend of the classes present by their share of the voxels), \
+             `mesh.png` (`mesh.ply` from the same camera, lit from it, the legend by vertices), `confusion.png` (rows: truth, columns: prediction, over the classes \
              listed in report.json).\n\n",
             s.sequence,
             s.segmenter,
@@ -582,6 +630,10 @@ impl RunReport {
             fmt_pct(self.map.scores_3d.mean_iou_3d_observed),
             fmt_pct(self.map.scores_3d.completeness),
             self.map.voxels,
+            self.map.mesh.as_ref().map_or("not written".into(), |m| format!(
+                "{} / {} ({:.1} s)",
+                m.vertices, m.triangles, m.build_s
+            )),
             self.segmentation.segmented_keyframes,
             self.segmentation.delayed_keyframes,
             fmt_ms(t.load_ms_per_frame, 1),

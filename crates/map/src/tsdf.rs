@@ -227,79 +227,87 @@ impl TsdfVolume {
             .to_rotation_matrix()
             .matrix()
             .cast::<f32>();
+        for (p, &w) in points_in_camera.iter().zip(pixels) {
+            let ray = rotation * nalgebra::Vector3::new(p[0], p[1], p[2]);
+            // One ray a cell. Four more through points half a voxel to its sides were tried
+            // (`bench/compare_mesh.py`, the built-in room, 26 keyframes): F-score at 2 cm 0.912
+            // against 0.907, for 5× the time (62 against 16 ms a keyframe).
+            self.cast(&origin, &ray, w as f32);
+        }
+    }
+
+    /// Updates the voxels that the ray from `origin` to `origin + ray` (world frame) crosses
+    /// within the truncation band of its end, with `weight`.
+    fn cast(&mut self, origin: &nalgebra::Vector3<f32>, ray: &nalgebra::Vector3<f32>, weight: f32) {
         let voxel = self.config.voxel_size_m;
         let inv = 1.0 / voxel;
         let trunc = self.config.truncation_m();
-        for (p, &w) in points_in_camera.iter().zip(pixels) {
-            let p = nalgebra::Vector3::new(p[0], p[1], p[2]);
-            let ray = rotation * p;
-            let depth = ray.norm();
-            if !(depth.is_finite() && depth > 0.0) {
-                continue;
+        let depth = ray.norm();
+        if !(depth.is_finite() && depth > 0.0) {
+            return;
+        }
+        let dir = ray / depth;
+        let t0 = (depth - trunc).max(0.0);
+        let t1 = depth + trunc;
+        let start = origin + dir * t0;
+        // The DDA: the voxel holding `start`, then each voxel boundary crossed in turn.
+        let mut v = [0i32; 3];
+        let mut step = [0i32; 3];
+        let mut t_max = [f32::INFINITY; 3];
+        let mut t_delta = [f32::INFINITY; 3];
+        for k in 0..3 {
+            let s = start[k] * inv;
+            v[k] = crate::observation::floor_i32(s);
+            if dir[k] > 0.0 {
+                step[k] = 1;
+                t_max[k] = ((v[k] + 1) as f32 - s) * voxel / dir[k];
+                t_delta[k] = voxel / dir[k];
+            } else if dir[k] < 0.0 {
+                step[k] = -1;
+                t_max[k] = (v[k] as f32 - s) * voxel / dir[k];
+                t_delta[k] = -voxel / dir[k];
             }
-            let dir = ray / depth;
-            let t0 = (depth - trunc).max(0.0);
-            let t1 = depth + trunc;
-            let start = origin + dir * t0;
-            // The DDA: the voxel holding `start`, then each voxel boundary crossed in turn.
-            let mut v = [0i32; 3];
-            let mut step = [0i32; 3];
-            let mut t_max = [f32::INFINITY; 3];
-            let mut t_delta = [f32::INFINITY; 3];
-            for k in 0..3 {
-                let s = start[k] * inv;
-                v[k] = crate::observation::floor_i32(s);
-                if dir[k] > 0.0 {
-                    step[k] = 1;
-                    t_max[k] = ((v[k] + 1) as f32 - s) * voxel / dir[k];
-                    t_delta[k] = voxel / dir[k];
-                } else if dir[k] < 0.0 {
-                    step[k] = -1;
-                    t_max[k] = (v[k] as f32 - s) * voxel / dir[k];
-                    t_delta[k] = -voxel / dir[k];
+        }
+        let length = t1 - t0;
+        // A ray crosses at most this many voxels (one per boundary, plus the first).
+        let most = (length * inv * 3.0) as usize + 4;
+        for _ in 0..most {
+            let centre = nalgebra::Vector3::new(
+                (v[0] as f32 + 0.5) * voxel,
+                (v[1] as f32 + 0.5) * voxel,
+                (v[2] as f32 + 0.5) * voxel,
+            );
+            let sdf = depth - (centre - origin).dot(&dir);
+            if sdf > -trunc {
+                let sdf = sdf.min(trunc);
+                let mut w = weight;
+                if sdf < -voxel {
+                    w *= (trunc + sdf) / (trunc - voxel);
+                }
+                if w > 0.0 {
+                    let (key, local) = split_key(v.map(i64::from));
+                    let block = self.blocks.entry(key).or_default();
+                    let total = block.weight[local] + w;
+                    block.sdf[local] += (sdf - block.sdf[local]) * (w / total);
+                    block.weight[local] = total;
                 }
             }
-            let length = t1 - t0;
-            // A ray crosses at most this many voxels (one per boundary, plus the first).
-            let most = (length * inv * 3.0) as usize + 4;
-            for _ in 0..most {
-                let centre = nalgebra::Vector3::new(
-                    (v[0] as f32 + 0.5) * voxel,
-                    (v[1] as f32 + 0.5) * voxel,
-                    (v[2] as f32 + 0.5) * voxel,
-                );
-                let sdf = depth - (centre - origin).dot(&dir);
-                if sdf > -trunc {
-                    let sdf = sdf.min(trunc);
-                    let mut weight = w as f32;
-                    if sdf < -voxel {
-                        weight *= (trunc + sdf) / (trunc - voxel);
-                    }
-                    if weight > 0.0 {
-                        let (key, local) = split_key(v.map(i64::from));
-                        let block = self.blocks.entry(key).or_default();
-                        let total = block.weight[local] + weight;
-                        block.sdf[local] += (sdf - block.sdf[local]) * (weight / total);
-                        block.weight[local] = total;
-                    }
-                }
-                let k = if t_max[0] < t_max[1] {
-                    if t_max[0] < t_max[2] {
-                        0
-                    } else {
-                        2
-                    }
-                } else if t_max[1] < t_max[2] {
-                    1
+            let k = if t_max[0] < t_max[1] {
+                if t_max[0] < t_max[2] {
+                    0
                 } else {
                     2
-                };
-                if t_max[k] > length {
-                    break;
                 }
-                v[k] += step[k];
-                t_max[k] += t_delta[k];
+            } else if t_max[1] < t_max[2] {
+                1
+            } else {
+                2
+            };
+            if t_max[k] > length {
+                break;
             }
+            v[k] += step[k];
+            t_max[k] += t_delta[k];
         }
     }
 
