@@ -866,6 +866,37 @@ mod version_tests {
         assert_eq!(loaded, map);
     }
 
+    /// A map that froze keyframes keeps its frozen signed distance field through its file
+    /// (version 5); a field with a value that is not finite or a negative weight is refused,
+    /// naming the file, and a version-4 file of the same map loads without the field.
+    #[test]
+    fn the_frozen_distance_field_survives_the_file_and_forgeries_are_refused() {
+        let mut map = small_map(LabelStorage::TopK(3));
+        map.config.max_kept_keyframes = std::num::NonZeroUsize::new(1);
+        map.enforce_budget_for_tests();
+        assert!(map.frozen_tsdf.is_some() && map.frozen_ids.len() == 1);
+        let loaded = SemanticVoxelMap::from_bytes(&map.to_bytes(), Path::new("m.pvmap")).unwrap();
+        assert_eq!(loaded, map);
+        let old = SemanticVoxelMap::from_bytes(&map.encode(4), Path::new("old.pvmap")).unwrap();
+        assert!(old.frozen_tsdf.is_none());
+        let e = old.tsdf(&old.tsdf_config()).unwrap_err().to_string();
+        assert!(e.contains("version 4 or older"), "{e}");
+        for (value, weight) in [(f32::NAN, 1.0), (0.0, -1.0), (f32::INFINITY, 1.0)] {
+            let mut forged = map.clone();
+            let tsdf = forged.frozen_tsdf.as_mut().unwrap();
+            let (sdf, weights) = tsdf.first_block_mut().unwrap();
+            sdf[3] = value;
+            weights[3] = weight;
+            let e = SemanticVoxelMap::from_bytes(&forged.to_bytes(), Path::new("forged.pvmap"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("forged.pvmap: ") && e.contains("signed distance"),
+                "{e}"
+            );
+        }
+    }
+
     /// A version-3 or -4 payload whose claimed size is absurd, or whose deflate stream is cut, is
     /// refused with the file named (checksums fixed up so only the payload is wrong).
     #[test]

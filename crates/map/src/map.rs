@@ -487,6 +487,12 @@ impl SemanticVoxelMap {
         Ok(stats)
     }
 
+    /// [`SemanticVoxelMap::enforce_budget`], for tests that change the budget.
+    #[cfg(test)]
+    pub(crate) fn enforce_budget_for_tests(&mut self) {
+        self.enforce_budget();
+    }
+
     /// Freezes the oldest kept keyframes while more than the budget are kept.
     fn enforce_budget(&mut self) {
         let Some(max) = self.config.max_kept_keyframes.map(NonZeroUsize::get) else {

@@ -157,6 +157,15 @@ impl TsdfVolume {
         true
     }
 
+    /// The first allocated block's distances and weights (for tests that forge files).
+    #[cfg(test)]
+    pub(crate) fn first_block_mut(&mut self) -> Option<(&mut [f32], &mut [f32])> {
+        self.blocks
+            .values_mut()
+            .next()
+            .map(|b| (&mut b.sdf[..], &mut b.weight[..]))
+    }
+
     /// A copy that meshes at another [`TsdfConfig::min_weight`].
     pub fn with_min_weight(&self, min_weight: f32) -> Self {
         let mut copy = self.clone();
