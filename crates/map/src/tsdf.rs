@@ -81,6 +81,9 @@ impl TsdfConfig {
     }
 }
 
+/// One voxel's update along a ray: block key, voxel within the block, distance, weight.
+type RayUpdate = ([i32; 3], usize, f32, f32);
+
 /// One 8³ block: distances and weights, in the voxel order of [`crate::map`].
 #[derive(Debug, Clone, PartialEq)]
 struct TsdfBlock {
@@ -236,18 +239,25 @@ impl TsdfVolume {
             .to_rotation_matrix()
             .matrix()
             .cast::<f32>();
+        let mut updates = Vec::new();
         for (p, &w) in points_in_camera.iter().zip(pixels) {
             let ray = rotation * nalgebra::Vector3::new(p[0], p[1], p[2]);
             // One ray a cell. Four more through points half a voxel to its sides were tried
             // (`bench/compare_mesh.py`, the built-in room, 26 keyframes): F-score at 2 cm 0.912
             // against 0.907, for 5× the time (62 against 16 ms a keyframe).
-            self.cast(&origin, &ray, w as f32);
+            self.cast(&origin, &ray, w as f32, &mut updates);
         }
     }
 
     /// Updates the voxels that the ray from `origin` to `origin + ray` (world frame) crosses
     /// within the truncation band of its end, with `weight`.
-    fn cast(&mut self, origin: &nalgebra::Vector3<f32>, ray: &nalgebra::Vector3<f32>, weight: f32) {
+    fn cast(
+        &mut self,
+        origin: &nalgebra::Vector3<f32>,
+        ray: &nalgebra::Vector3<f32>,
+        weight: f32,
+        updates: &mut Vec<RayUpdate>,
+    ) {
         let voxel = self.config.voxel_size_m;
         let inv = 1.0 / voxel;
         let trunc = self.config.truncation_m();
@@ -280,6 +290,7 @@ impl TsdfVolume {
         let length = t1 - t0;
         // A ray crosses at most this many voxels (one per boundary, plus the first).
         let most = (length * inv * 3.0) as usize + 4;
+        updates.clear();
         for _ in 0..most {
             let centre = nalgebra::Vector3::new(
                 (v[0] as f32 + 0.5) * voxel,
@@ -294,11 +305,11 @@ impl TsdfVolume {
                     w *= (trunc + sdf) / (trunc - voxel);
                 }
                 if w > 0.0 {
-                    let (key, local) = split_key(v.map(i64::from));
-                    let block = self.blocks.entry(key).or_default();
-                    let total = block.weight[local] + w;
-                    block.sdf[local] += (sdf - block.sdf[local]) * (w / total);
-                    block.weight[local] = total;
+                    // 8³ blocks: the block is the voxel's coordinates shifted by 3 (flooring,
+                    // also below zero), the voxel within it their low 3 bits.
+                    let key = v.map(|x| x >> 3);
+                    let local = (v[0] & 7 | (v[1] & 7) << 3 | (v[2] & 7) << 6) as usize;
+                    updates.push((key, local, sdf, w));
                 }
             }
             let k = if t_max[0] < t_max[1] {
@@ -317,6 +328,18 @@ impl TsdfVolume {
             }
             v[k] += step[k];
             t_max[k] += t_delta[k];
+        }
+        // Consecutive voxels of a ray mostly share a block: one lookup a run of them.
+        let mut i = 0;
+        while i < updates.len() {
+            let key = updates[i].0;
+            let block = self.blocks.entry(key).or_default();
+            while let Some(&(_, local, sdf, w)) = updates.get(i).filter(|u| u.0 == key) {
+                let total = block.weight[local] + w;
+                block.sdf[local] += (sdf - block.sdf[local]) * (w / total);
+                block.weight[local] = total;
+                i += 1;
+            }
         }
     }
 
