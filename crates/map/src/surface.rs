@@ -23,6 +23,9 @@ use crate::tsdf::{TsdfConfig, TsdfVolume};
 /// The label of a mesh vertex with no labelled voxel within one voxel.
 pub const UNLABELLED: u16 = u16::MAX;
 
+/// Keyframes a group when a map's field is integrated in parallel.
+const KEYFRAMES_A_GROUP: usize = 4;
+
 /// Colour of an unlabelled vertex in a label-coloured mesh.
 const UNLABELLED_COLOR: [u8; 3] = [128, 128, 128];
 
@@ -150,8 +153,21 @@ impl SemanticVoxelMap {
                 }
             }
         };
-        for (pose, observation) in self.keyframes.values() {
-            tsdf.integrate(observation, pose);
+        // Fixed groups of keyframes, integrated in parallel and merged in keyframe order: the
+        // same field on any number of threads.
+        let kept: Vec<_> = self.keyframes.values().collect();
+        let parts: Vec<TsdfVolume> = kept
+            .par_chunks(KEYFRAMES_A_GROUP)
+            .map(|group| {
+                let mut part = TsdfVolume::unchecked(*tsdf.config());
+                for (pose, observation) in group {
+                    part.integrate(observation, pose);
+                }
+                part
+            })
+            .collect();
+        for part in &parts {
+            tsdf.merge(part);
         }
         Ok(tsdf)
     }

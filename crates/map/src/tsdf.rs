@@ -16,7 +16,9 @@
 //! meshes at its corrected poses, and a saved map can be meshed again at another resolution.
 //!
 //! Cells are integrated one after the other in the observation's order, so a field does not
-//! depend on the thread count.
+//! depend on the thread count. A map's field is built from fixed groups of keyframes in
+//! parallel, each group's field merged into the whole in keyframe order
+//! ([`TsdfVolume::merge`]): the same on any number of threads.
 
 use rustc_hash::FxHashMap as HashMap;
 
@@ -169,6 +171,23 @@ impl TsdfVolume {
             .map(|b| (&mut b.sdf[..], &mut b.weight[..]))
     }
 
+    /// Fuses `other` (a field of the same settings integrated from other observations) into
+    /// this one: each voxel's weighted mean of the two, as if `other`'s observations had been
+    /// integrated here after this field's (equal up to rounding).
+    pub fn merge(&mut self, other: &TsdfVolume) {
+        for (key, theirs) in &other.blocks {
+            let ours = self.blocks.entry(*key).or_default();
+            for local in 0..BLOCK_VOXELS {
+                let w = theirs.weight[local];
+                if w > 0.0 {
+                    let total = ours.weight[local] + w;
+                    ours.sdf[local] += (theirs.sdf[local] - ours.sdf[local]) * (w / total);
+                    ours.weight[local] = total;
+                }
+            }
+        }
+    }
+
     /// A copy that meshes at another [`TsdfConfig::min_weight`].
     pub fn with_min_weight(&self, min_weight: f32) -> Self {
         let mut copy = self.clone();
@@ -198,6 +217,30 @@ impl TsdfVolume {
     pub fn memory_bytes(&self) -> usize {
         self.blocks.capacity() * (12 + std::mem::size_of::<TsdfBlock>() + 1)
             + self.blocks.len() * 2 * 4 * BLOCK_VOXELS
+    }
+
+    /// Every voxel with a weight: its coordinates, fused distance and weight, in a
+    /// deterministic order (by block key, then voxel).
+    pub fn voxels(&self) -> Vec<([i32; 3], f32, f32)> {
+        let e = BLOCK_EDGE;
+        let mut keys: Vec<&[i32; 3]> = self.blocks.keys().collect();
+        keys.sort_unstable();
+        let mut out = Vec::new();
+        for key in keys {
+            let block = &self.blocks[key];
+            for local in 0..BLOCK_VOXELS {
+                if block.weight[local] > 0.0 {
+                    let l = local as i32;
+                    let v = [
+                        key[0] * e + l % e,
+                        key[1] * e + (l / e) % e,
+                        key[2] * e + l / (e * e),
+                    ];
+                    out.push((v, block.sdf[local], block.weight[local]));
+                }
+            }
+        }
+        out
     }
 
     /// The fused distance and weight at voxel `voxel`, if it has a weight.

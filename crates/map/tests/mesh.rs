@@ -66,7 +66,11 @@ fn view(camera: &PinholeCamera, world_from_camera: &Se3) -> (RgbdFrame, Probabil
 }
 
 fn poses() -> Vec<Se3> {
-    (0..4)
+    poses_n(4)
+}
+
+fn poses_n(n: u32) -> Vec<Se3> {
+    (0..n)
         .map(|k| {
             let k = f64::from(k);
             Se3::from_parts(
@@ -78,12 +82,16 @@ fn poses() -> Vec<Se3> {
 }
 
 fn build(config: MapConfig) -> SemanticVoxelMap {
+    build_from(config, &poses())
+}
+
+fn build_from(config: MapConfig, poses: &[Se3]) -> SemanticVoxelMap {
     let camera = CameraPreset::PrimeSense
         .camera()
         .scaled_to(320, 240)
         .unwrap();
     let mut map = SemanticVoxelMap::new(config, 3).unwrap();
-    for (k, pose) in poses().iter().enumerate() {
+    for (k, pose) in poses.iter().enumerate() {
         let (frame, probabilities) = view(&camera, pose);
         map.integrate(KeyframeId(k as u64), pose, &frame, &camera, &probabilities)
             .unwrap();
@@ -155,8 +163,10 @@ fn a_ball_before_a_wall_meshes_onto_its_surface_with_its_labels() {
     );
 }
 
-/// A map that froze keyframes meshes as the map that kept them all, also after a round trip
-/// through its file; other settings are refused for it, not meshed without the frozen part.
+/// A map that froze keyframes has the field of the map that kept them all (the same voxels,
+/// weights and distances to float rounding: the kept map merges groups of keyframes that the
+/// frozen one integrated one by one), and meshes alike; the frozen map's mesh survives its file
+/// exactly; other settings are refused for it, not meshed without the frozen part.
 #[test]
 fn frozen_keyframes_mesh_as_kept_ones_and_survive_the_file() {
     let kept = build(MapConfig::default());
@@ -166,8 +176,29 @@ fn frozen_keyframes_mesh_as_kept_ones_and_survive_the_file() {
     });
     assert_eq!(frozen.frozen_keyframes().len(), 3);
     let config = kept.tsdf_config();
-    let reference = kept.semantic_mesh(&config).unwrap();
-    assert_eq!(frozen.semantic_mesh(&config).unwrap(), reference);
+    let (a, b) = (
+        kept.tsdf(&config).unwrap().voxels(),
+        frozen.tsdf(&config).unwrap().voxels(),
+    );
+    assert_eq!(a.len(), b.len());
+    for ((va, da, wa), (vb, db, wb)) in a.iter().zip(&b) {
+        assert_eq!(va, vb);
+        assert!(
+            (wa - wb).abs() <= 1e-5 * wa,
+            "voxel {va:?}: weight {wa} vs {wb}"
+        );
+        assert!(
+            (da - db).abs() <= 1e-6,
+            "voxel {va:?}: distance {da} vs {db}"
+        );
+    }
+    let reference = frozen.semantic_mesh(&config).unwrap();
+    let kept_mesh = kept.semantic_mesh(&config).unwrap();
+    let (n, m) = (
+        reference.mesh.triangle_count(),
+        kept_mesh.mesh.triangle_count(),
+    );
+    assert!(n.abs_diff(m) * 1000 <= n, "{n} vs {m} triangles");
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("map.pvmap");
     frozen.save(&path).unwrap();
@@ -210,4 +241,19 @@ fn the_mesh_follows_reanchored_poses() {
             / m.mesh.vertex_count() as f64
     };
     assert!((mean_x(&after) - mean_x(&before) - 0.1).abs() < 1e-3);
+}
+
+/// The field, built from groups of keyframes in parallel (11 keyframes: three groups), is the
+/// same on one thread as on three.
+#[test]
+fn the_field_does_not_depend_on_the_thread_count() {
+    let map = build_from(MapConfig::default(), &poses_n(11));
+    let on = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| map.tsdf(&map.tsdf_config()).unwrap())
+    };
+    assert_eq!(on(1), on(3));
 }
