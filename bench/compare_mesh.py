@@ -4,7 +4,8 @@
 `gt_cloud.ply`, its visible surfaces sampled every 5 mm with their labels); `pvmap map` maps it
 (oracle labels) and writes `mesh.ply`; `pvmap mesh RUN` rebuilds the mesh and times its
 integration. Open3D integrates the frames of pvmap's keyframes (keyframes.tum: pvmap's own
-poses) at the same voxel size and truncation, and extracts its mesh. Both meshes are sampled
+poses) at the same voxel size and truncation, and extracts its mesh from every voxel seen at least
+once (its default wants three frames; pvmap meshes every observed voxel). Both meshes are sampled
 uniformly (the same number of points) and scored against the ground-truth points that pvmap's
 map observed (within 5 cm of a voxel of map.ply), as a reconstruction benchmark does:
 accuracy (mean distance mesh → truth), completeness (truth → mesh), Chamfer (their mean), and
@@ -124,7 +125,9 @@ def open3d_mesh(seq, stamps, poses, voxel_size, truncation_voxels, depth_max):
         vbg.integrate(blocks, d, c, intrinsic, extrinsic, 5000.0, depth_max, truncation_voxels)
         times.append(time.perf_counter() - start)
     start = time.perf_counter()
-    mesh = vbg.extract_triangle_mesh().to_legacy()
+    # Open3D's default keeps voxels seen by 3 frames or more; pvmap meshes every voxel observed
+    # (weight ≥ 1 pixel), so Open3D is asked for every voxel seen once.
+    mesh = vbg.extract_triangle_mesh(weight_threshold=1.0).to_legacy()
     extract_s = time.perf_counter() - start
     return mesh, 1e3 * statistics.median(times), 1e3 * sum(times), 1e3 * extract_s
 
