@@ -25,7 +25,7 @@ fn run(sequence: &Path, out: &Path, threads: usize) {
 }
 
 /// Four runs (1, 2, 2 and 4 threads) give byte-identical trajectory.tum, keyframes.tum,
-/// map.pvmap and map.ply.
+/// map.pvmap, map.ply and mesh.ply.
 #[test]
 fn runs_are_bit_identical_across_runs_and_thread_counts() {
     let dir = tempfile::tempdir().unwrap();
@@ -40,7 +40,13 @@ fn runs_are_bit_identical_across_runs_and_thread_counts() {
     for (k, threads) in runs.iter().enumerate() {
         run(&sequence, &dir.path().join(format!("out{k}")), *threads);
     }
-    for file in ["trajectory.tum", "keyframes.tum", "map.pvmap", "map.ply"] {
+    for file in [
+        "trajectory.tum",
+        "keyframes.tum",
+        "map.pvmap",
+        "map.ply",
+        "mesh.ply",
+    ] {
         let first = std::fs::read(dir.path().join("out0").join(file)).unwrap();
         assert!(!first.is_empty(), "{file} is empty");
         for (k, threads) in runs.iter().enumerate().skip(1) {

@@ -165,38 +165,85 @@ fn a_run_that_cannot_fit_its_memory_budget_is_refused_up_front() {
     );
 }
 
-/// A budget that leaves the backlog room for one frame behind a slow segmenter: tracking
-/// waits for the worker instead of holding more, and the run gives the same trajectory and
-/// map as one without the bound.
+/// A uniform segmenter over `labels` that, on every keyframe, waits until `gate` is open.
+fn gated(
+    labels: LabelSet,
+    gate: std::sync::Arc<(std::sync::Mutex<bool>, std::sync::Condvar)>,
+) -> Box<dyn pvmap::semantics::Segmenter> {
+    let classes = labels.len();
+    Box::new(pvmap::semantics::FnSegmenter::new(
+        "gated",
+        labels,
+        move |f: &pvmap::core::RgbdFrame, _: &_| {
+            let (open, opened) = &*gate;
+            let mut is_open = open.lock().unwrap();
+            while !*is_open {
+                is_open = opened.wait(is_open).unwrap();
+            }
+            pvmap::semantics::ProbabilityImage::uniform(f.width(), f.height(), classes)
+        },
+    ))
+}
+
+/// A budget that leaves the backlog room for one frame behind a segmenter that is held back:
+/// tracking waits for the worker instead of holding more, and the run gives the same
+/// trajectory and map as one without the bound. The segmenter is held until every frame is
+/// pushed (no bound: every keyframe after the first waits in the backlog) or, with the bound,
+/// until pushing has stalled for 2 s (tracking waiting for memory), so nothing depends on how
+/// fast the host tracks.
 #[test]
 fn the_memory_budget_bounds_the_backlog_and_loses_nothing() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::{Arc, Condvar, Mutex};
     let dir = tempfile::tempdir().unwrap();
     let sequence = synth(dir.path(), 60);
+    let total = sequence.len();
     let run = |limit_gb: Option<f64>| {
         let config = PipelineConfig {
             queue: 1,
             memory_limit_gb: limit_gb,
             ..PipelineConfig::default()
         };
+        let gate = Arc::new((Mutex::new(false), Condvar::new()));
+        let pushed = Arc::new(AtomicUsize::new(0));
+        let watcher = {
+            let (gate, pushed) = (gate.clone(), pushed.clone());
+            let open_on_stall = limit_gb.is_some();
+            std::thread::spawn(move || {
+                let (mut last, mut since) = (usize::MAX, std::time::Instant::now());
+                loop {
+                    let n = pushed.load(Ordering::SeqCst);
+                    if n == total {
+                        break;
+                    }
+                    if n != last {
+                        (last, since) = (n, std::time::Instant::now());
+                    } else if open_on_stall && since.elapsed().as_secs_f64() > 2.0 {
+                        break;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(20));
+                }
+                *gate.0.lock().unwrap() = true;
+                gate.1.notify_all();
+            })
+        };
         let mut pipeline = Pipeline::new(
             *sequence.camera(),
             config,
-            uniform(LabelSet::sun_rgbd_37(), 600),
+            gated(LabelSet::sun_rgbd_37(), gate),
         )
         .unwrap();
         let plan = *pipeline.memory();
         for frame in sequence.frames() {
             pipeline.push(frame.unwrap()).unwrap();
+            pushed.fetch_add(1, Ordering::SeqCst);
         }
+        watcher.join().unwrap();
         (plan, pipeline.finish().unwrap())
     };
     let (plan, free) = run(None);
     assert_eq!(free.stats.memory_waits, 0, "{:?}", free.stats);
-    assert!(
-        free.stats.delayed >= 2,
-        "the segmenter is not slow enough: {:?}",
-        free.stats
-    );
+    assert!(free.stats.delayed >= 2, "{:?}", free.stats);
     let tight = (plan.fixed_bytes + plan.frame_bytes * 3 / 2) as f64 / 1e9;
     let (tight_plan, bounded) = run(Some(tight));
     assert_eq!(tight_plan.backlog_frames(), 1);
