@@ -154,6 +154,39 @@ fn pvmap_segment_writes_labels_pictures_and_scores() {
     assert!(!ok && stderr.contains("nope.png"), "{stderr}");
 }
 
+/// `pvmap segment --input-size 8001` with the shipped model (8001 for 801: it used to grow to
+/// the machine's 24 GB and be killed) is refused before anything is allocated: exit status 1,
+/// an error with the model, the node, what it needs and how to raise the limit, no backtrace,
+/// and no labels written.
+#[test]
+fn an_input_size_that_cannot_fit_is_refused_by_the_cli() {
+    let out = tempfile::tempdir().unwrap();
+    let image = common::fixture("rgbd_dataset_freiburg2_desk_pair/rgb/1000.000000.png");
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_pvmap"))
+        .args([
+            "segment",
+            image.to_str().unwrap(),
+            "--input-size",
+            "8001",
+            "--memory-limit",
+            "4",
+            "--out",
+            out.path().to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(1), "{stderr}");
+    for part in ["8001", "GB", "--memory-limit"] {
+        assert!(stderr.contains(part), "{part:?} not in {stderr}");
+    }
+    assert!(
+        !stderr.contains("panicked") && !stderr.contains("backtrace"),
+        "{stderr}"
+    );
+    assert_eq!(std::fs::read_dir(out.path()).unwrap().count(), 0);
+}
+
 /// The map config these tests were written for: every pixel integrated.
 fn full_resolution() -> MapConfig {
     MapConfig {
