@@ -169,6 +169,10 @@ impl Block {
     }
 }
 
+/// An observed voxel as [`SemanticVoxelMap::find`] gives it: block key, voxel within the
+/// block, the block and the voxel's slot in it.
+pub(crate) type Found<'a> = ([i32; 3], usize, &'a Block, usize);
+
 /// What one integration did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct IntegrationStats {
@@ -582,16 +586,40 @@ impl SemanticVoxelMap {
     }
 
     /// The block key, voxel within the block, block and slot holding `p`, if observed.
-    fn locate(&self, p: &Point3<f32>) -> Option<([i32; 3], usize, &Block, usize)> {
+    fn locate(&self, p: &Point3<f32>) -> Option<Found<'_>> {
         let inv = 1.0 / self.config.voxel_size_m;
-        let voxel = [
+        self.find([
             (p.x * inv).floor() as i64,
             (p.y * inv).floor() as i64,
             (p.z * inv).floor() as i64,
-        ];
+        ])
+    }
+
+    /// The block key, voxel within the block, block and slot of voxel `voxel`, if observed.
+    pub(crate) fn find(&self, voxel: [i64; 3]) -> Option<Found<'_>> {
         let (key, local) = split_key(voxel);
         let block = self.blocks.get(&key)?;
         Some((key, local, block, block.slot(local)?))
+    }
+
+    /// The mean observed position of a voxel found by [`SemanticVoxelMap::find`] (its
+    /// geometry only: no label distribution is read).
+    pub(crate) fn position_at(
+        &self,
+        key: &[i32; 3],
+        local: usize,
+        block: &Block,
+        slot: usize,
+    ) -> Point3<f32> {
+        let g = block.geometry[slot];
+        let v = self.config.voxel_size_m;
+        let e = BLOCK_EDGE as usize;
+        let l = [local % e, (local / e) % e, local / (e * e)];
+        let coord = |k: usize| {
+            let voxel = i64::from(key[k]) * i64::from(BLOCK_EDGE) + l[k] as i64;
+            (voxel as f32 + f32::from(g.offset[k]) / 65535.0) * v
+        };
+        Point3::new(coord(0), coord(1), coord(2))
     }
 
     fn distribution_at(&self, block: &Block, slot: usize) -> Vec<f32> {
@@ -613,15 +641,14 @@ impl SemanticVoxelMap {
         }
     }
 
-    fn info_at(&self, key: &[i32; 3], local: usize, block: &Block, slot: usize) -> VoxelInfo {
+    pub(crate) fn info_at(
+        &self,
+        key: &[i32; 3],
+        local: usize,
+        block: &Block,
+        slot: usize,
+    ) -> VoxelInfo {
         let g = block.geometry[slot];
-        let v = self.config.voxel_size_m;
-        let e = BLOCK_EDGE as usize;
-        let l = [local % e, (local / e) % e, local / (e * e)];
-        let coord = |k: usize| {
-            let voxel = i64::from(key[k]) * i64::from(BLOCK_EDGE) + l[k] as i64;
-            (voxel as f32 + f32::from(g.offset[k]) / 65535.0) * v
-        };
         let dist = self.distribution_at(block, slot);
         let (mut label, mut confidence) = (0usize, f32::MIN);
         for (i, &p) in dist.iter().enumerate() {
@@ -636,7 +663,7 @@ impl SemanticVoxelMap {
             .map(|&p| p * p.ln())
             .sum::<f32>();
         VoxelInfo {
-            position: Point3::new(coord(0), coord(1), coord(2)),
+            position: self.position_at(key, local, block, slot),
             color: g.color,
             count: g.count,
             label: label as u16,

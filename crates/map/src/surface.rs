@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use crate::error::{MapError, Result};
 use crate::io::PointColors;
-use crate::map::{split_key, SemanticVoxelMap};
+use crate::map::{Found, SemanticVoxelMap};
 use crate::mesh::Mesh;
 use crate::tsdf::{TsdfConfig, TsdfVolume};
 
@@ -154,20 +154,24 @@ impl SemanticVoxelMap {
             }
         };
         // Fixed groups of keyframes, integrated in parallel and merged in keyframe order: the
-        // same field on any number of threads.
+        // same field on any number of threads. A thread's worth of groups at a time, so that
+        // no more partial fields are held than there are threads.
         let kept: Vec<_> = self.keyframes.values().collect();
-        let parts: Vec<TsdfVolume> = kept
-            .par_chunks(KEYFRAMES_A_GROUP)
-            .map(|group| {
-                let mut part = TsdfVolume::unchecked(*tsdf.config());
-                for (pose, observation) in group {
-                    part.integrate(observation, pose);
-                }
-                part
-            })
-            .collect();
-        for part in &parts {
-            tsdf.merge(part);
+        let batch = KEYFRAMES_A_GROUP * rayon::current_num_threads().max(1);
+        for keyframes in kept.chunks(batch) {
+            let parts: Vec<TsdfVolume> = keyframes
+                .par_chunks(KEYFRAMES_A_GROUP)
+                .map(|group| {
+                    let mut part = TsdfVolume::unchecked(*tsdf.config());
+                    for (pose, observation) in group {
+                        part.integrate(observation, pose);
+                    }
+                    part
+                })
+                .collect();
+            for part in &parts {
+                tsdf.merge(part);
+            }
         }
         Ok(tsdf)
     }
@@ -188,32 +192,34 @@ impl SemanticVoxelMap {
             .map(|p| {
                 let point = Point3::new(p[0], p[1], p[2]);
                 let base = p.map(|x| (x * inv).floor() as i64);
-                let mut best: Option<(f32, [i64; 3])> = None;
-                if self.holds(base) {
-                    best = Some((0.0, base));
-                } else {
+                // The voxel holding the vertex, else the neighbour whose mean point is nearest
+                // (positions only: one label distribution is read, the chosen voxel's).
+                let found = self.find(base).or_else(|| {
+                    let mut best: Option<(f32, Found<'_>)> = None;
                     for dz in -1..=1 {
                         for dy in -1..=1 {
                             for dx in -1..=1 {
                                 let v = [base[0] + dx, base[1] + dy, base[2] + dz];
-                                let Some(position) = self.mean_position(v) else {
+                                let Some(f @ (key, local, block, slot)) = self.find(v) else {
                                     continue;
                                 };
+                                let position = self.position_at(&key, local, block, slot);
                                 let d = (position - point).norm_squared();
                                 if best.is_none_or(|(b, _)| d < b) {
-                                    best = Some((d, v));
+                                    best = Some((d, f));
                                 }
                             }
                         }
                     }
-                }
-                let info = best.and_then(|(_, v)| {
-                    let centre = v.map(|x| (x as f32 + 0.5) * self.config.voxel_size_m);
-                    self.query(&Point3::new(centre[0], centre[1], centre[2]))
+                    best.map(|(_, f)| f)
                 });
-                info.map_or((UNLABELLED, 0.0, UNLABELLED_COLOR), |i| {
-                    (i.label, i.confidence, i.color)
-                })
+                found.map_or(
+                    (UNLABELLED, 0.0, UNLABELLED_COLOR),
+                    |(key, local, block, slot)| {
+                        let info = self.info_at(&key, local, block, slot);
+                        (info.label, info.confidence, info.color)
+                    },
+                )
             })
             .collect();
         SemanticMesh {
@@ -222,23 +228,5 @@ impl SemanticVoxelMap {
             colors: found.iter().map(|f| f.2).collect(),
             mesh,
         }
-    }
-
-    /// Whether voxel `v` is observed.
-    fn holds(&self, v: [i64; 3]) -> bool {
-        let (key, local) = split_key(v);
-        self.blocks
-            .get(&key)
-            .is_some_and(|b| b.mask[local / 64] >> (local % 64) & 1 == 1)
-    }
-
-    /// The mean observed position of voxel `v`, if observed.
-    fn mean_position(&self, v: [i64; 3]) -> Option<Point3<f32>> {
-        if !self.holds(v) {
-            return None;
-        }
-        let centre = v.map(|x| (x as f32 + 0.5) * self.config.voxel_size_m);
-        self.query(&Point3::new(centre[0], centre[1], centre[2]))
-            .map(|i| i.position)
     }
 }
