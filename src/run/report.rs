@@ -514,11 +514,21 @@ pub(super) fn write_outputs(out: &Path, outcome: &RunOutcome) -> Result<RunRepor
     // The semantic mesh (pictured below with map.png).
     let started = std::time::Instant::now();
     let tsdf_config = output.map.tsdf_config();
-    let mesh = output.map.semantic_mesh(&tsdf_config)?;
+    // A map that cannot be meshed (one resumed from a version-4 checkpoint that froze
+    // keyframes) still gets every other output; the report says why there is no mesh.
+    let mesh = match output.map.semantic_mesh(&tsdf_config) {
+        Ok(mesh) => Some(mesh),
+        Err(e) => {
+            report.notes.push(format!("no mesh.ply: {e}"));
+            None
+        }
+    };
     let build_s = started.elapsed().as_secs_f64();
     let mesh_path = out.join("mesh.ply");
-    mesh.write_ply(&mesh_path, &output.labels, PointColors::Label)?;
-    report.map.mesh = Some(MeshReport {
+    if let Some(mesh) = &mesh {
+        mesh.write_ply(&mesh_path, &output.labels, PointColors::Label)?;
+    }
+    report.map.mesh = mesh.as_ref().map(|mesh| MeshReport {
         vertices: mesh.mesh.vertex_count(),
         triangles: mesh.mesh.triangle_count(),
         unlabelled_vertices: mesh
@@ -560,7 +570,9 @@ pub(super) fn write_outputs(out: &Path, outcome: &RunOutcome) -> Result<RunRepor
         &forward,
         &out.join("map.png"),
     )?;
-    crate::pictures::render_mesh(&mesh, &output.labels, &up, &forward, &out.join("mesh.png"))?;
+    if let Some(mesh) = &mesh {
+        crate::pictures::render_mesh(mesh, &output.labels, &up, &forward, &out.join("mesh.png"))?;
+    }
     if let Some(c) = &output.confusion_2d {
         report.segmentation.confusion_png_classes = Some(crate::pictures::confusion_picture(
             c,
