@@ -26,23 +26,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 import cpuinfo  # noqa: E402  (bench/cpuinfo.py)
-
-
-def tum_lines(path):
-    return [l.split() for l in open(path) if l.strip() and not l.startswith("#")]
-
-
-def quat_to_matrix(t, q):
-    x, y, z, w = q
-    r = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-    m = np.eye(4)
-    m[:3, :3] = r
-    m[:3, 3] = t
-    return m
+from compare_map import quat_to_matrix, tum_lines  # noqa: E402  (bench/compare_map.py)
 
 
 def read_ply_vertices(path):
@@ -194,8 +178,8 @@ def main():
         for name, (s, tris, ms, total, extract) in rows.items():
             print(f"{name:<24}{tris:>10}" + "".join(f"{s[k]:>16.4f}" for k in keys)
                   + f"{ms:>13.2f}{total:>10.1f}{extract:>12.1f}")
-        print(f"integration per keyframe pvmap/open3d: {pv_ms / o3d_ms:.2f} (median over keyframes for Open3D; "
-              f"pvmap's total over its kept keyframes divided by their number)")
+        print(f"integration per keyframe pvmap/open3d: {pv_ms / (o3d_total_ms / len(keyframes)):.2f} (each one's total "
+              f"over the keyframes divided by their number)")
         v = read_ply_vertices(os.path.join(run, "mesh.ply"))
         labelled = v["label"] != 65535
         tree = o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(truth)))

@@ -108,14 +108,13 @@ fn a_slow_segmenter_delays_but_loses_nothing() {
     );
 }
 
-/// A uniform segmenter over `labels` that takes `sleep_ms` a keyframe.
-fn uniform(labels: LabelSet, sleep_ms: u64) -> Box<dyn pvmap::semantics::Segmenter> {
+/// A uniform segmenter over `labels`.
+fn uniform(labels: LabelSet) -> Box<dyn pvmap::semantics::Segmenter> {
     let classes = labels.len();
     Box::new(pvmap::semantics::FnSegmenter::new(
         "uniform",
         labels,
         move |f: &pvmap::core::RgbdFrame, _: &_| {
-            std::thread::sleep(std::time::Duration::from_millis(sleep_ms));
             pvmap::semantics::ProbabilityImage::uniform(f.width(), f.height(), classes)
         },
     ))
@@ -130,8 +129,7 @@ fn a_run_that_cannot_fit_its_memory_budget_is_refused_up_front() {
         memory_limit_gb: Some(0.5),
         ..PipelineConfig::default()
     };
-    let err =
-        Pipeline::new(camera, config.clone(), uniform(LabelSet::ade20k_150(), 0)).unwrap_err();
+    let err = Pipeline::new(camera, config.clone(), uniform(LabelSet::ade20k_150())).unwrap_err();
     let pvmap::pipeline::PipelineError::Memory {
         needed_bytes,
         limit_bytes,
@@ -157,7 +155,7 @@ fn a_run_that_cannot_fit_its_memory_budget_is_refused_up_front() {
     let mut fits = config;
     fits.mapping.max_kept_keyframes = std::num::NonZeroUsize::new(2);
     fits.memory_limit_gb = Some(0.6);
-    let pipeline = Pipeline::new(camera, fits, uniform(LabelSet::ade20k_150(), 0)).unwrap();
+    let pipeline = Pipeline::new(camera, fits, uniform(LabelSet::ade20k_150())).unwrap();
     assert!(
         pipeline.memory().fixed_bytes <= 600_000_000,
         "{:?}",

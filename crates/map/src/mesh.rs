@@ -23,24 +23,22 @@ fn corner(c: usize) -> [i32; 3] {
     [(c & 1) as i32, (c >> 1 & 1) as i32, (c >> 2 & 1) as i32]
 }
 
-/// The two corners of edge `e` (`e = 4 · axis + k`: the k-th corner with that axis bit clear,
-/// and that corner with the bit set).
-#[inline]
-fn edge_corners(e: usize) -> (usize, usize) {
-    let axis = e / 4;
-    let k = e % 4;
-    // The k-th (in increasing order) corner index with bit `axis` clear.
-    let mut found = 0;
-    for c in 0..8 {
-        if c >> axis & 1 == 0 {
-            if found == k {
-                return (c, c | 1 << axis);
-            }
-            found += 1;
-        }
-    }
-    (0, 1 << axis)
-}
+/// The two corners of each edge (`e = 4 · axis + k`: the k-th corner, in increasing order,
+/// with that axis bit clear, and that corner with the bit set).
+const EDGE_CORNERS: [(usize, usize); 12] = [
+    (0, 1),
+    (2, 3),
+    (4, 5),
+    (6, 7),
+    (0, 2),
+    (1, 3),
+    (4, 6),
+    (5, 7),
+    (0, 4),
+    (1, 5),
+    (2, 6),
+    (3, 7),
+];
 
 /// The edge joining corners `a` and `b` (which differ in one bit).
 fn edge_between(a: usize, b: usize) -> usize {
@@ -48,7 +46,7 @@ fn edge_between(a: usize, b: usize) -> usize {
     let axis = (hi ^ lo).trailing_zeros() as usize;
     (0..4)
         .map(|k| 4 * axis + k)
-        .find(|&e| edge_corners(e) == (lo, hi))
+        .find(|&e| EDGE_CORNERS[e] == (lo, hi))
         .unwrap_or(4 * axis)
 }
 
@@ -185,7 +183,7 @@ where
             for (slot, &e) in ids.iter_mut().zip(tri) {
                 let e = usize::from(e);
                 if edge_vertex[e] == u32::MAX {
-                    let (a, b) = edge_corners(e);
+                    let (a, b) = EDGE_CORNERS[e];
                     let from = add(base, corner(a));
                     let key = (from, (e / 4) as u8);
                     let next_id = mesh.positions.len() as u32;
@@ -249,6 +247,18 @@ fn vertex_normals(positions: &[[f32; 3]], triangles: &[[u32; 3]]) -> Vec<[f32; 3
 mod tests {
     use super::*;
 
+    /// The edge table lists, for each axis, the corners with that bit clear in increasing
+    /// order, each with the bit set.
+    #[test]
+    fn edge_table_follows_its_rule() {
+        for axis in 0..3 {
+            let lows: Vec<usize> = (0..8).filter(|c| c >> axis & 1 == 0).collect();
+            for (k, &c) in lows.iter().enumerate() {
+                assert_eq!(EDGE_CORNERS[4 * axis + k], (c, c | 1 << axis));
+            }
+        }
+    }
+
     /// Every case: each crossing edge is used by its polygons, and no other edge is.
     #[test]
     fn each_case_uses_exactly_its_crossing_edges() {
@@ -260,7 +270,7 @@ mod tests {
                 }
             }
             for (e, &u) in used.iter().enumerate() {
-                let (a, b) = edge_corners(e);
+                let (a, b) = EDGE_CORNERS[e];
                 let crossing = (case >> a & 1) != (case >> b & 1);
                 assert_eq!(u, crossing, "case {case:#010b} edge {e}");
             }
@@ -289,7 +299,7 @@ mod tests {
                 outside[2] - inside[2],
             ];
             let midpoint = |e: u8| {
-                let (a, b) = edge_corners(usize::from(e));
+                let (a, b) = EDGE_CORNERS[usize::from(e)];
                 let (a, b) = (corner(a), corner(b));
                 std::array::from_fn::<f32, 3, _>(|k| (a[k] + b[k]) as f32 / 2.0)
             };

@@ -25,7 +25,7 @@ use rustc_hash::FxHashMap as HashMap;
 use pvmap_core::Se3;
 
 use crate::error::{MapError, Result};
-use crate::map::{split_key, BLOCK_EDGE, BLOCK_VOXELS};
+use crate::map::{BLOCK_EDGE, BLOCK_VOXELS};
 use crate::mesh::{marching_cubes, Mesh};
 use crate::observation::Observation;
 
@@ -81,6 +81,16 @@ impl TsdfConfig {
     pub fn truncation_m(&self) -> f32 {
         self.truncation_voxels * self.voxel_size_m
     }
+}
+
+/// The block of voxel `v` and the voxel within it, in [`crate::map`]'s order: 8³ blocks, so
+/// the coordinates shifted by 3 (flooring, also below zero) and their low 3 bits.
+#[inline]
+fn block_of(v: [i32; 3]) -> ([i32; 3], usize) {
+    (
+        v.map(|x| x >> 3),
+        (v[0] & 7 | (v[1] & 7) << 3 | (v[2] & 7) << 6) as usize,
+    )
 }
 
 /// One voxel's update along a ray: block key, voxel within the block, distance, weight.
@@ -245,7 +255,7 @@ impl TsdfVolume {
 
     /// The fused distance and weight at voxel `voxel`, if it has a weight.
     pub fn voxel(&self, voxel: [i32; 3]) -> Option<(f32, f32)> {
-        let (key, local) = split_key(voxel.map(i64::from));
+        let (key, local) = block_of(voxel);
         let block = self.blocks.get(&key)?;
         let w = block.weight[local];
         (w > 0.0).then(|| (block.sdf[local], w))
@@ -348,10 +358,7 @@ impl TsdfVolume {
                     w *= (trunc + sdf) / (trunc - voxel);
                 }
                 if w > 0.0 {
-                    // 8³ blocks: the block is the voxel's coordinates shifted by 3 (flooring,
-                    // also below zero), the voxel within it their low 3 bits.
-                    let key = v.map(|x| x >> 3);
-                    let local = (v[0] & 7 | (v[1] & 7) << 3 | (v[2] & 7) << 6) as usize;
+                    let (key, local) = block_of(v);
                     updates.push((key, local, sdf, w));
                 }
             }
@@ -489,6 +496,21 @@ mod tests {
             checked += 1;
         }
         assert!(checked > 500);
+    }
+
+    /// The shifts give the map's block and voxel (`split_key`'s floor division), also below zero.
+    #[test]
+    fn blocks_by_shifts_are_the_maps() {
+        for x in -17..17 {
+            for (y, z) in [(-9, 5), (0, -1), (8, 15)] {
+                let v = [x, y, z];
+                assert_eq!(
+                    block_of(v),
+                    crate::map::split_key(v.map(i64::from)),
+                    "{v:?}"
+                );
+            }
+        }
     }
 
     #[test]
