@@ -257,3 +257,83 @@ fn the_field_does_not_depend_on_the_thread_count() {
     };
     assert_eq!(on(1), on(3));
 }
+
+/// At the real input size, on the real 7-Scenes kitchen (640×480, 9 frames a second apart at
+/// their ground-truth poses, uniform labels): the parallel field is the same on one thread as
+/// on three, the map that froze all but one keyframe has the same field to float rounding,
+/// and the mesh lies on the observed surface (the median vertex within a voxel of a voxel's
+/// mean point).
+#[test]
+fn the_field_on_real_kitchen_frames() {
+    use pvmap_core::{Sequence, SequenceOptions};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/rgbd/7scenes_redkitchen_300");
+    if !root.exists() {
+        eprintln!("skipping: {} is not present", root.display());
+        return;
+    }
+    let seq = Sequence::open(&root, &SequenceOptions::default()).unwrap();
+    let camera = *seq.camera();
+    let map_of = |config: MapConfig| {
+        let mut map = SemanticVoxelMap::new(config, 3).unwrap();
+        for k in 0..9 {
+            let i = 30 * k;
+            let frame = seq.load_frame(i).unwrap();
+            let pose = seq.ground_truth_pose(i, 0.02).unwrap();
+            let p = ProbabilityImage::uniform(frame.width(), frame.height(), 3).unwrap();
+            map.integrate(KeyframeId(k as u64), &pose, &frame, &camera, &p)
+                .unwrap();
+        }
+        map
+    };
+    let map = map_of(MapConfig::default());
+    let config = map.tsdf_config();
+    let on = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| map.tsdf(&config).unwrap())
+    };
+    let field = on(1);
+    assert_eq!(field, on(3));
+    let frozen = map_of(MapConfig {
+        max_kept_keyframes: NonZeroUsize::new(1),
+        ..MapConfig::default()
+    });
+    let (a, b) = (field.voxels(), frozen.tsdf(&config).unwrap().voxels());
+    assert_eq!(a.len(), b.len());
+    for ((va, da, wa), (vb, db, wb)) in a.iter().zip(&b) {
+        assert_eq!(va, vb);
+        assert!(
+            (wa - wb).abs() <= 1e-4 * wa,
+            "voxel {va:?}: weight {wa} vs {wb}"
+        );
+        assert!(
+            (da - db).abs() <= 1e-5,
+            "voxel {va:?}: distance {da} vs {db}"
+        );
+    }
+    let mesh = map.semantic_mesh(&config).unwrap();
+    assert!(
+        mesh.mesh.triangle_count() > 20_000,
+        "{}",
+        mesh.mesh.triangle_count()
+    );
+    let mut offsets: Vec<f32> = mesh
+        .mesh
+        .positions
+        .iter()
+        .filter_map(|p| {
+            let v = map.query(&Point3::new(p[0], p[1], p[2]))?;
+            Some((v.position - Point3::new(p[0], p[1], p[2])).norm())
+        })
+        .collect();
+    assert!(offsets.len() * 10 > mesh.mesh.vertex_count() * 8);
+    offsets.sort_by(f32::total_cmp);
+    assert!(
+        offsets[offsets.len() / 2] < config.voxel_size_m,
+        "{}",
+        offsets[offsets.len() / 2]
+    );
+}
