@@ -50,7 +50,7 @@ fn output_is_a_tum_sequence() {
     let labels_png = dir
         .path()
         .join("labels")
-        .join(seq.entries()[3].rgb_path.file_name().unwrap());
+        .join(seq.entries()[3].rgb.path().file_name().unwrap());
     assert!(labels_png.is_file());
     let frame = seq.load_frame(5).unwrap();
     let valid = frame.depth_m.valid_fraction();
@@ -113,7 +113,7 @@ fn gt_cloud_labels_agree_with_label_images() {
     let (mut agree, mut seen) = (0usize, 0usize);
     for i in [0, 11] {
         let frame = seq.load_frame(i).unwrap();
-        let name = seq.entries()[i].rgb_path.file_name().unwrap().to_owned();
+        let name = seq.entries()[i].rgb.path().file_name().unwrap().to_owned();
         let label_image =
             pvmap::core::io::images::read_labels(dir.path().join("labels").join(name)).unwrap();
         let camera_from_world = seq.ground_truth_pose(i, 0.01).unwrap().inverse();

@@ -21,8 +21,8 @@ use super::sequence_args::SequenceArgs;
 /// Arguments of `pvmap map`.
 #[derive(Debug, Args)]
 pub struct MapArgs {
-    /// The sequence folder; without it the built-in synthetic living room is rendered into
-    /// OUT/sequence and mapped.
+    /// The sequence folder, or a robot recording (ROS 1 `.bag`, `.mcap`); without it the
+    /// built-in synthetic living room is rendered into OUT/sequence and mapped.
     sequence: Option<PathBuf>,
     /// Segmenter: oracle (ground-truth labels with its default error model; needs labels/),
     /// none (geometry only), pvnet (the Pixel-Voxel network; the shipped small model, trained on
@@ -73,6 +73,13 @@ pub struct MapArgs {
     /// leaving it out and reporting it.
     #[arg(long)]
     strict: bool,
+    /// A recording's colour topic (default: the one colour image topic, found by type and
+    /// encoding).
+    #[arg(long)]
+    rgb_topic: Option<String>,
+    /// A recording's depth topic (default: the one depth image topic).
+    #[arg(long)]
+    depth_topic: Option<String>,
     /// Write a checkpoint (OUT/checkpoint/) every this many frames (0: never). A run killed
     /// at any moment can go on from its last checkpoint with --resume.
     #[arg(long, default_value_t = 1000)]
@@ -90,12 +97,25 @@ pub struct EvalArgs {
     #[arg(long)]
     run: PathBuf,
     /// Ground truth: a sequence folder (groundtruth.txt, labels/, gt_cloud.ply where present),
-    /// a folder holding only groundtruth.txt, or a bare TUM trajectory file.
+    /// a folder holding only groundtruth.txt, a bare TUM trajectory file, or a recording
+    /// (ROS 1 bag, MCAP) with /tf.
     #[arg(long)]
     gt: PathBuf,
 }
 
-fn open_sequence(path: &Path, camera: &Option<String>, strict: bool) -> Result<Sequence> {
+/// The topics a recording's frames are read from (`None`: found by type).
+#[derive(Debug, Clone, Default)]
+struct Topics {
+    rgb: Option<String>,
+    depth: Option<String>,
+}
+
+fn open_sequence(
+    path: &Path,
+    camera: &Option<String>,
+    strict: bool,
+    topics: Topics,
+) -> Result<Sequence> {
     SequenceArgs {
         sequence: path.to_path_buf(),
         camera: camera.clone(),
@@ -103,6 +123,8 @@ fn open_sequence(path: &Path, camera: &Option<String>, strict: bool) -> Result<S
         max_time_difference_s: 0.02,
         frame_rate_hz: 30.0,
         strict,
+        rgb_topic: topics.rgb,
+        depth_topic: topics.depth,
     }
     .open()
 }
@@ -242,7 +264,11 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         Some(p) => p.clone(),
         None => synthesize_default(&args.out.join("sequence"), args.frames)?,
     };
-    let sequence = open_sequence(&sequence_path, &args.camera, args.strict)?;
+    let topics = Topics {
+        rgb: args.rgb_topic.clone(),
+        depth: args.depth_topic.clone(),
+    };
+    let sequence = open_sequence(&sequence_path, &args.camera, args.strict, topics)?;
     if sequence.is_empty() {
         bail!("{}: the sequence has no frames", sequence_path.display());
     }
@@ -319,11 +345,22 @@ fn synthesize_default(out: &Path, frames: usize) -> Result<PathBuf> {
 /// Runs `pvmap eval`.
 pub fn run_eval(args: &EvalArgs) -> Result<ExitCode> {
     let estimate = Trajectory::read_tum(args.run.join("trajectory.tum"))?;
-    let (gt, root) = if args.gt.is_file() {
+    let recording = args.gt.is_file() && pvmap::core::io::recording::is_recording(&args.gt)?;
+    let (gt, root) = if recording {
+        let seq = open_sequence(&args.gt, &None, false, Topics::default())?;
+        let Some(gt) = seq.ground_truth().cloned() else {
+            bail!(
+                "--gt {}: the recording has no ground truth (no /tf chain to its colour \
+                 images' frame)",
+                args.gt.display()
+            );
+        };
+        (Some(gt), None)
+    } else if args.gt.is_file() {
         (Some(Trajectory::read_tum(&args.gt)?), None)
     } else if args.gt.is_dir() {
         // Any layout pvmap reads; a bare folder with only groundtruth.txt is a trajectory.
-        match open_sequence(&args.gt, &None, false) {
+        match open_sequence(&args.gt, &None, false, Topics::default()) {
             Ok(seq) => (seq.ground_truth().cloned(), Some(args.gt.clone())),
             Err(_) if args.gt.join("groundtruth.txt").is_file() => (
                 Some(Trajectory::read_tum(args.gt.join("groundtruth.txt"))?),

@@ -74,7 +74,7 @@ pub fn run(args: &MemoryArgs) -> Result<ExitCode> {
             sequence
                 .root()
                 .join("labels")
-                .join(e.rgb_path.file_name().unwrap_or_default())
+                .join(e.rgb.path().file_name().unwrap_or_default())
         })
         .collect();
     let truth = move |f: &RgbdFrame| {

@@ -119,6 +119,8 @@ fn items(args: &SegmentArgs) -> Result<Vec<Loader>> {
                 max_time_difference_s: 0.02,
                 frame_rate_hz: 30.0,
                 strict: false,
+                rgb_topic: None,
+                depth_topic: None,
             }
             .open()?;
             let n = args.frames.unwrap_or(usize::MAX).min(sequence.len());
@@ -131,10 +133,10 @@ fn items(args: &SegmentArgs) -> Result<Vec<Loader>> {
                     let sequence = std::sync::Arc::clone(&sequence);
                     Box::new(move || {
                         let frame = sequence.load_frame(i)?;
-                        let stem = sequence.entries()[i].rgb_path.file_stem().map_or_else(
-                            || format!("{i:06}"),
-                            |s| s.to_string_lossy().into_owned(),
-                        );
+                        let stem = match sequence.entries()[i].rgb.name() {
+                            name if name.is_empty() => format!("{i:06}"),
+                            name => name,
+                        };
                         Ok(Item {
                             stem,
                             rgb: frame.rgb,

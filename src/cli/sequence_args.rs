@@ -9,7 +9,8 @@ use pvmap::core::{CameraChoice, CameraPreset, Sequence, SequenceOptions};
 /// How to open a sequence.
 #[derive(Debug, Clone, Args)]
 pub struct SequenceArgs {
-    /// The sequence folder (TUM, Redwood/ICL-NUIM, or 3DMatch/7-Scenes layout).
+    /// The sequence: a folder (TUM, Redwood/ICL-NUIM, 3DMatch/7-Scenes or ScanNet layout), or
+    /// a robot recording (a ROS 1 `.bag` or an `.mcap` file).
     pub sequence: PathBuf,
     /// Intrinsics: a preset (freiburg1, freiburg2, freiburg3, primesense) or a camera.toml
     /// path. Default: camera.toml beside the sequence, the layout's own file, a preset named
@@ -29,6 +30,14 @@ pub struct SequenceArgs {
     /// leaving it out (what is left out is printed and reported).
     #[arg(long)]
     pub strict: bool,
+    /// A recording's colour topic (default: the one colour image topic, found by type and
+    /// encoding).
+    #[arg(long)]
+    pub rgb_topic: Option<String>,
+    /// A recording's depth topic (default: the one depth image topic, found by type and
+    /// encoding).
+    #[arg(long)]
+    pub depth_topic: Option<String>,
 }
 
 impl SequenceArgs {
@@ -56,6 +65,8 @@ impl SequenceArgs {
             max_time_difference_s: self.max_time_difference_s,
             frame_rate_hz: self.frame_rate_hz,
             skip_bad_entries: !self.strict,
+            rgb_topic: self.rgb_topic.clone(),
+            depth_topic: self.depth_topic.clone(),
         };
         let sequence = Sequence::open(&self.sequence, &options)
             .with_context(|| format!("cannot open sequence {}", self.sequence.display()))?;

@@ -41,6 +41,9 @@ pub struct SynthArgs {
     /// size; see pvmap_sim::CaptureEffects::kinect).
     #[arg(long, default_value = "")]
     effects: String,
+    /// Image size WIDTHxHEIGHT: the PrimeSense camera (640x480) scaled to it.
+    #[arg(long, default_value = "640x480")]
+    size: String,
     /// Ground-truth cloud spacing in metres (0: no cloud).
     #[arg(long, default_value_t = 0.01)]
     gt_spacing_m: f32,
@@ -69,8 +72,18 @@ pub fn config(args: &SynthArgs) -> Result<SynthConfig> {
             args.trajectory
         )
     })?;
+    let (width, height) = args
+        .size
+        .split_once(['x', 'X'])
+        .and_then(|(w, h)| Some((w.trim().parse().ok()?, h.trim().parse().ok()?)))
+        .ok_or_else(|| anyhow!("--size {}: expected WIDTHxHEIGHT, as 640x480", args.size))?;
+    let camera = pvmap::core::CameraPreset::PrimeSense
+        .camera()
+        .scaled_to(width, height)
+        .with_context(|| format!("--size {}", args.size))?;
     Ok(SynthConfig {
         scene,
+        camera,
         frames: args.frames,
         seed: args.seed,
         sensor,

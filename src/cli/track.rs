@@ -301,6 +301,8 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
             max_time_difference_s: 0.02,
             frame_rate_hz: 30.0,
             strict: false,
+            rgb_topic: None,
+            depth_topic: None,
         }
         .open()?;
         let mut frames = Vec::with_capacity(sequence.len());

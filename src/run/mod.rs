@@ -288,7 +288,7 @@ impl LabelFiles {
             .entries()
             .iter()
             .filter_map(|e| {
-                let p = dir.join(e.rgb_path.file_name()?);
+                let p = dir.join(e.rgb.path().file_name()?);
                 p.is_file().then(|| (e.timestamp_s.to_bits(), p))
             })
             .collect();

@@ -155,6 +155,28 @@ pub enum Error {
     /// An argument given by the caller is out of range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+
+    /// A robot recording (ROS 1 bag, MCAP) that cannot be read as an RGB-D sequence: the
+    /// container is damaged, a topic is missing or ambiguous, or a message cannot be decoded.
+    #[error("{path}: {}{message}", recording_place(.topic, .index))]
+    Recording {
+        /// The recording file.
+        path: PathBuf,
+        /// The topic concerned, where there is one.
+        topic: Option<String>,
+        /// The message's 0-based position in its topic, where one message is concerned.
+        index: Option<usize>,
+        /// What is wrong, and what to do about it where something can be done.
+        message: String,
+    },
+}
+
+fn recording_place(topic: &Option<String>, index: &Option<usize>) -> String {
+    match (topic, index) {
+        (Some(topic), Some(index)) => format!("topic {topic}, message {index}: "),
+        (Some(topic), None) => format!("topic {topic}: "),
+        (None, _) => String::new(),
+    }
 }
 
 fn referenced_by_suffix(referenced_by: &Option<(PathBuf, usize)>) -> String {

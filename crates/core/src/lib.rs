@@ -48,7 +48,8 @@ pub use error::{Error, Result};
 pub use frame::RgbdFrame;
 pub use image::{is_valid_depth, DepthImage, Image, LabelImage, RgbImage};
 pub use io::sequence::{
-    CameraChoice, CameraSource, FrameEntry, Sequence, SequenceLayout, SequenceOptions, SkippedEntry,
+    CameraChoice, CameraSource, FrameEntry, ImageSource, RecordedImage, Sequence, SequenceLayout,
+    SequenceOptions, SkippedEntry,
 };
 pub use io::tum::TumWriter;
 pub use ply::{read_ply, write_mesh_ply, write_ply, PlyEncoding};

@@ -16,6 +16,11 @@ use crate::io::text::write_atomic;
 
 fn decode(path: &Path) -> Result<DynamicImage> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_bytes(bytes, path)
+}
+
+/// Decodes a PNG or JPEG held in memory; `path` names it in errors.
+fn decode_bytes(bytes: Vec<u8>, path: &Path) -> Result<DynamicImage> {
     if bytes.is_empty() {
         return Err(Error::Decode {
             path: path.to_path_buf(),
@@ -50,10 +55,29 @@ pub fn read_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
     })
 }
 
+/// Decodes a PNG or JPEG held in memory as 8-bit RGB, as [`read_rgb`] does a file; `name`
+/// says in errors where the bytes came from.
+pub(crate) fn decode_rgb(bytes: Vec<u8>, name: &Path) -> Result<RgbImage> {
+    Ok(match decode_bytes(bytes, name)? {
+        DynamicImage::ImageRgb8(img) => img.into(),
+        other => other.to_rgb8().into(),
+    })
+}
+
 /// Reads a 16-bit depth PNG as raw sensor units.
 pub fn read_depth_raw(path: impl AsRef<Path>) -> Result<Image<u16>> {
     let path = path.as_ref();
-    match decode(path)? {
+    sixteen_bit(decode(path)?, path)
+}
+
+/// Decodes a 16-bit greyscale PNG held in memory as raw sensor units; `name` says in errors
+/// where the bytes came from.
+pub(crate) fn decode_depth_raw(bytes: Vec<u8>, name: &Path) -> Result<Image<u16>> {
+    sixteen_bit(decode_bytes(bytes, name)?, name)
+}
+
+fn sixteen_bit(image: DynamicImage, path: &Path) -> Result<Image<u16>> {
+    match image {
         DynamicImage::ImageLuma16(img) => {
             let (w, h) = img.dimensions();
             Image::from_vec(w, h, img.into_raw())

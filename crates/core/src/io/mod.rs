@@ -3,6 +3,7 @@
 pub mod camera_file;
 pub mod color_to_depth;
 pub mod images;
+pub mod recording;
 pub mod sequence;
 pub(crate) mod text;
 pub mod tum;

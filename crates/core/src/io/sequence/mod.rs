@@ -6,6 +6,11 @@
 //! | Redwood / ICL-NUIM | `color/` + `depth/` | synthesised at the frame rate | 1000 | `trajectory.log`, or `pose.txt` (`tx ty tz qx qy qz qw` a line) |
 //! | 3DMatch / 7-Scenes | `frame-NNNNNN.color.{png,jpg}`, flat or in `seq-NN/` | synthesised | 1000 | `frame-NNNNNN.pose.txt` |
 //! | ScanNet (exported) | `color/` + `depth/` + `intrinsic/` (or `pose/`) | synthesised | 1000 | `pose/N.txt` (`-inf`: none for that frame) |
+//! | ROS 1 bag | a file starting `#ROSBAG V2.0` | the images' header stamps | 1000 (16UC1), metres (32FC1) | `/tf` + `/tf_static` |
+//! | MCAP (ROS 2, or ROS 1 messages) | a file starting with the MCAP magic | the images' header stamps | 1000 (16UC1), metres (32FC1) | `/tf` + `/tf_static` |
+//!
+//! Recordings are read by [`crate::io::recording`], which says how topics are found and what
+//! message encodings are read.
 //!
 //! Colour may be PNG or JPEG in every layout. ScanNet's colour (1296×968) and depth (640×480)
 //! cameras differ: colour is resampled into the depth camera when a frame is loaded
@@ -40,9 +45,11 @@ use crate::camera::{CameraPreset, PinholeCamera};
 use crate::distortion::{BrownConrady, UndistortionMap};
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
+use crate::image::{DepthImage, RgbImage};
 use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
 use crate::io::color_to_depth::ColorToDepth;
 use crate::io::images::{read_depth, read_rgb};
+use crate::io::recording::{self, Location, Recording};
 use crate::io::text::Skips;
 use crate::io::tum::DEFAULT_MAX_TIME_DIFFERENCE_S;
 use crate::se3::Se3;
@@ -74,6 +81,10 @@ pub enum SequenceLayout {
     ThreeDMatch,
     /// ScanNet's exported frames (`color/`, `depth/`, `pose/`, `intrinsic/`).
     ScanNet,
+    /// A ROS 1 bag.
+    RosBag,
+    /// An MCAP file (ROS 2, or ROS 1 messages).
+    Mcap,
 }
 
 impl fmt::Display for SequenceLayout {
@@ -83,6 +94,8 @@ impl fmt::Display for SequenceLayout {
             SequenceLayout::Redwood => "Redwood / ICL-NUIM",
             SequenceLayout::ThreeDMatch => "3DMatch / 7-Scenes",
             SequenceLayout::ScanNet => "ScanNet",
+            SequenceLayout::RosBag => "ROS 1 bag",
+            SequenceLayout::Mcap => "MCAP",
         })
     }
 }
@@ -115,6 +128,13 @@ pub enum CameraSource {
     LayoutFile(PathBuf),
     /// A TUM preset implied by the sequence's name.
     PresetFromName(CameraPreset),
+    /// A recording's `sensor_msgs/CameraInfo` topic.
+    Recording {
+        /// The recording file.
+        path: PathBuf,
+        /// The `CameraInfo` topic.
+        topic: String,
+    },
     /// Nothing said otherwise: the PrimeSense default.
     Default,
 }
@@ -126,6 +146,9 @@ impl fmt::Display for CameraSource {
             CameraSource::ChosenPreset(p) => write!(f, "preset {} (chosen)", p.name()),
             CameraSource::CameraFile(p) => write!(f, "{}", p.display()),
             CameraSource::LayoutFile(p) => write!(f, "{}", p.display()),
+            CameraSource::Recording { path, topic } => {
+                write!(f, "{} topic {topic}", path.display())
+            }
             CameraSource::PresetFromName(p) => {
                 write!(f, "preset {} (from the sequence name)", p.name())
             }
@@ -151,6 +174,10 @@ pub struct SequenceOptions {
     /// Leave out bad list lines and missing images, recording each in
     /// [`Sequence::skipped_entries`], instead of failing on the first (default false).
     pub skip_bad_entries: bool,
+    /// A recording's colour topic; `None` finds it by message type and encoding.
+    pub rgb_topic: Option<String>,
+    /// A recording's depth topic; `None` finds it by message type and encoding.
+    pub depth_topic: Option<String>,
 }
 
 impl Default for SequenceOptions {
@@ -161,6 +188,8 @@ impl Default for SequenceOptions {
             max_time_difference_s: DEFAULT_MAX_TIME_DIFFERENCE_S,
             frame_rate_hz: DEFAULT_FRAME_RATE_HZ,
             skip_bad_entries: false,
+            rgb_topic: None,
+            depth_topic: None,
         }
     }
 }
@@ -187,7 +216,7 @@ impl SkippedEntry {
                 referenced_by: Some((list, line)),
                 ..
             } => (list.clone(), Some(*line)),
-            Error::MissingFile { path, .. } => (path.clone(), None),
+            Error::MissingFile { path, .. } | Error::Recording { path, .. } => (path.clone(), None),
             _ => (PathBuf::new(), None),
         };
         Self {
@@ -204,6 +233,69 @@ impl fmt::Display for SkippedEntry {
     }
 }
 
+/// Where one image of a frame is stored.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ImageSource {
+    /// An image file (absolute path).
+    File(PathBuf),
+    /// A message in the sequence's recording.
+    Message(RecordedImage),
+}
+
+impl ImageSource {
+    /// The image file, or the recording that holds the message.
+    pub fn path(&self) -> &Path {
+        match self {
+            ImageSource::File(path) => path,
+            ImageSource::Message(m) => &m.recording,
+        }
+    }
+
+    /// A short name for the image, unique within its sequence: the file's stem, or the topic
+    /// (slashes as `_`) and the message's number, as in `camera_rgb_image_color-000012`.
+    pub fn name(&self) -> String {
+        match self {
+            ImageSource::File(path) => path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            ImageSource::Message(m) => format!(
+                "{}-{:06}",
+                m.topic.trim_start_matches('/').replace('/', "_"),
+                m.index
+            ),
+        }
+    }
+}
+
+impl fmt::Display for ImageSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ImageSource::File(path) => write!(f, "{}", path.display()),
+            ImageSource::Message(m) => write!(
+                f,
+                "{} topic {} message {}",
+                m.recording.display(),
+                m.topic,
+                m.index
+            ),
+        }
+    }
+}
+
+/// An image message in a recording.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedImage {
+    /// The recording file.
+    pub recording: PathBuf,
+    /// The topic.
+    pub topic: String,
+    /// The message's 0-based position among the topic's image messages, in time order.
+    pub index: usize,
+    pub(crate) topic_id: usize,
+    pub(crate) location: Location,
+}
+
 /// One frame of a sequence, not yet loaded.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameEntry {
@@ -211,10 +303,10 @@ pub struct FrameEntry {
     pub timestamp_s: f64,
     /// Depth image timestamp, where the layout has one.
     pub depth_timestamp_s: Option<f64>,
-    /// Absolute path of the colour image.
-    pub rgb_path: PathBuf,
-    /// Absolute path of the depth image.
-    pub depth_path: PathBuf,
+    /// The colour image.
+    pub rgb: ImageSource,
+    /// The depth image.
+    pub depth: ImageSource,
 }
 
 /// An opened sequence: its frame list, camera, depth factor and ground truth. Frames are
@@ -235,6 +327,7 @@ pub struct Sequence {
     color_to_depth: Option<ColorToDepth>,
     distortion: Option<BrownConrady>,
     undistortion: Option<Arc<UndistortionMap>>,
+    recording: Option<Arc<Recording>>,
 }
 
 /// What a layout scanner finds before the camera is resolved.
@@ -244,6 +337,12 @@ pub(super) struct Scan {
     pub(super) entries: Vec<FrameEntry>,
     pub(super) ground_truth: Option<Trajectory>,
     pub(super) layout_camera: Option<(PathBuf, nalgebra::Matrix3<f64>)>,
+    /// The recording topic the layout camera came from.
+    pub(super) layout_camera_topic: Option<String>,
+    /// The lens distortion the layout's camera has (a recording's `CameraInfo`).
+    pub(super) layout_distortion: Option<BrownConrady>,
+    /// The frames' size where the layout knows it without an image file (recordings).
+    pub(super) frame_size: Option<(u32, u32)>,
     pub(super) default_depth_factor: f32,
     pub(super) timestamps_synthesised: bool,
     pub(super) unpaired: usize,
@@ -269,19 +368,30 @@ impl Sequence {
             )));
         }
         let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
-        if !meta.is_dir() {
-            return Err(Error::UnknownLayout {
-                path: path.to_path_buf(),
-                reason: "it is not a folder".into(),
-            });
-        }
+        let mut recording = None;
         let mut sink = Vec::new();
         let mut skips = Skips(options.skip_bad_entries.then_some(&mut sink));
-        let scan = detect(path).and_then(|(layout, dir)| scan(layout, &dir, options, &mut skips));
+        let scan = if meta.is_dir() {
+            detect(path).and_then(|(layout, dir)| scan(layout, &dir, options, &mut skips))
+        } else if recording::is_recording(path)? {
+            recording::scan(path, options, &mut skips).map(|(scan, opened)| {
+                recording = Some(Arc::new(opened));
+                scan
+            })
+        } else {
+            return Err(Error::UnknownLayout {
+                path: path.to_path_buf(),
+                reason: "it is a file, but neither a ROS 1 bag nor an MCAP file".into(),
+            });
+        };
         let skipped: Vec<SkippedEntry> = sink.iter().map(SkippedEntry::from_error).collect();
         let first_skipped = skipped.first().cloned();
         let count = skipped.len();
         scan.and_then(|scan| Self::from_scan(scan, options, skipped))
+            .map(|sequence| Self {
+                recording,
+                ..sequence
+            })
             .map_err(|e| match (e, first_skipped) {
                 // Nothing left after leaving bad entries out: say what was left out.
                 (Error::EmptySequence { path, reason }, Some(first)) => Error::EmptySequence {
@@ -329,14 +439,18 @@ impl Sequence {
             .and_then(|(f, path)| f.color.map(|c| (c, path.clone())));
         // The frames' size: the colour images', or the depth camera's where colour is resampled.
         let sized_by = if scan.color_to_depth.is_some() || file_color.is_some() {
-            &first.depth_path
+            first.depth.path()
         } else {
-            &first.rgb_path
+            first.rgb.path()
         };
-        let (width, height) = image::image_dimensions(sized_by).map_err(|e| Error::Decode {
-            path: sized_by.clone(),
-            message: e.to_string(),
-        })?;
+        let sized_by = sized_by.to_path_buf();
+        let (width, height) = match scan.frame_size {
+            Some(size) => size,
+            None => image::image_dimensions(&sized_by).map_err(|e| Error::Decode {
+                path: sized_by.clone(),
+                message: e.to_string(),
+            })?,
+        };
 
         let name = scan
             .root
@@ -371,6 +485,7 @@ impl Sequence {
                         false,
                     )
                 } else if let Some((path, k)) = &scan.layout_camera {
+                    distortion = scan.layout_distortion;
                     let camera = PinholeCamera::new(
                         k[(0, 0)],
                         k[(1, 1)],
@@ -380,7 +495,14 @@ impl Sequence {
                         height,
                     )
                     .map_err(|e| Error::format(path, e.to_string()))?;
-                    (camera, CameraSource::LayoutFile(path.clone()), false)
+                    let source = match &scan.layout_camera_topic {
+                        Some(topic) => CameraSource::Recording {
+                            path: path.clone(),
+                            topic: topic.clone(),
+                        },
+                        None => CameraSource::LayoutFile(path.clone()),
+                    };
+                    (camera, source, false)
                 } else if let Some(p) = CameraPreset::from_sequence_name(&name) {
                     distortion = p.distortion();
                     (p.camera(), CameraSource::PresetFromName(p), true)
@@ -401,7 +523,7 @@ impl Sequence {
             camera.scaled_to(width, height)?
         } else {
             return Err(Error::CameraSizeMismatch {
-                path: sized_by.clone(),
+                path: sized_by,
                 width,
                 height,
                 camera_width: camera.width,
@@ -440,6 +562,7 @@ impl Sequence {
             color_to_depth,
             distortion,
             undistortion,
+            recording: None,
         })
     }
 
@@ -555,27 +678,27 @@ impl Sequence {
             ))
         })?;
         let (rgb, depth_m) = rayon::join(
-            || read_rgb(&entry.rgb_path),
-            || read_depth(&entry.depth_path, self.depth_factor),
+            || self.load_rgb(&entry.rgb),
+            || self.load_depth(&entry.depth),
         );
         let (rgb, depth_m) = (rgb?, depth_m?);
         let rgb = match &self.color_to_depth {
-            Some(resample) => resample.resample(&rgb, &depth_m, &entry.rgb_path)?,
+            Some(resample) => resample.resample(&rgb, &depth_m, entry.rgb.path())?,
             None => rgb,
         };
         if rgb.dimensions() != depth_m.dimensions() {
             return Err(Error::SizeMismatch {
-                rgb_path: entry.rgb_path.clone(),
+                rgb_path: PathBuf::from(entry.rgb.to_string()),
                 rgb_width: rgb.width(),
                 rgb_height: rgb.height(),
-                depth_path: entry.depth_path.clone(),
+                depth_path: PathBuf::from(entry.depth.to_string()),
                 depth_width: depth_m.width(),
                 depth_height: depth_m.height(),
             });
         }
         if rgb.dimensions() != (self.camera.width, self.camera.height) {
             return Err(Error::CameraSizeMismatch {
-                path: entry.rgb_path.clone(),
+                path: PathBuf::from(entry.rgb.to_string()),
                 width: rgb.width(),
                 height: rgb.height(),
                 camera_width: self.camera.width,
@@ -589,6 +712,30 @@ impl Sequence {
                 RgbdFrame::new(entry.timestamp_s, rgb?, depth_m?)
             }
             None => RgbdFrame::new(entry.timestamp_s, rgb, depth_m),
+        }
+    }
+
+    fn load_rgb(&self, source: &ImageSource) -> Result<RgbImage> {
+        match (source, &self.recording) {
+            (ImageSource::File(path), _) => read_rgb(path),
+            (ImageSource::Message(m), Some(recording)) => recording.load_rgb(m),
+            (ImageSource::Message(m), None) => Err(Error::InvalidArgument(format!(
+                "{} is a recorded image but the sequence has no recording",
+                m.topic
+            ))),
+        }
+    }
+
+    fn load_depth(&self, source: &ImageSource) -> Result<DepthImage> {
+        match (source, &self.recording) {
+            (ImageSource::File(path), _) => read_depth(path, self.depth_factor),
+            (ImageSource::Message(m), Some(recording)) => {
+                recording.load_depth(m, self.depth_factor)
+            }
+            (ImageSource::Message(m), None) => Err(Error::InvalidArgument(format!(
+                "{} is a recorded image but the sequence has no recording",
+                m.topic
+            ))),
         }
     }
 
@@ -639,6 +786,10 @@ fn scan(
         SequenceLayout::Redwood => redwood::scan(dir, options, skips),
         SequenceLayout::ThreeDMatch => threedmatch::scan(dir, options),
         SequenceLayout::ScanNet => scannet::scan(dir, options),
+        SequenceLayout::RosBag | SequenceLayout::Mcap => Err(Error::UnknownLayout {
+            path: dir.to_path_buf(),
+            reason: format!("a {layout} is a file, not a folder"),
+        }),
     }
 }
 

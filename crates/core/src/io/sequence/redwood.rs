@@ -4,8 +4,8 @@
 use std::path::{Path, PathBuf};
 
 use super::{
-    check_exists, numbered_images, per_frame_trajectory, FrameEntry, Scan, SequenceLayout,
-    SequenceOptions, MILLIMETRE_DEPTH_FACTOR,
+    check_exists, numbered_images, per_frame_trajectory, FrameEntry, ImageSource, Scan,
+    SequenceLayout, SequenceOptions, MILLIMETRE_DEPTH_FACTOR,
 };
 use crate::error::{Error, Result};
 use crate::io::text::{data_lines, parse_numbers, read_text, Skips};
@@ -57,8 +57,8 @@ pub(super) fn scan(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>
         .map(|(i, (rgb_path, depth_path))| FrameEntry {
             timestamp_s: i as f64 / options.frame_rate_hz,
             depth_timestamp_s: None,
-            rgb_path,
-            depth_path,
+            rgb: ImageSource::File(rgb_path),
+            depth: ImageSource::File(depth_path),
         })
         .collect();
 
@@ -98,6 +98,9 @@ pub(super) fn scan(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>
         entries,
         ground_truth,
         layout_camera: None,
+        layout_camera_topic: None,
+        layout_distortion: None,
+        frame_size: None,
         default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
         timestamps_synthesised: true,
         unpaired: 0,

@@ -21,8 +21,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Matrix4};
 
 use super::{
-    frame_number, numbered_images, per_frame_trajectory, read_matrix, FrameEntry, Scan,
-    SequenceLayout, SequenceOptions, MILLIMETRE_DEPTH_FACTOR,
+    frame_number, numbered_images, per_frame_trajectory, read_matrix, FrameEntry, ImageSource,
+    Scan, SequenceLayout, SequenceOptions, MILLIMETRE_DEPTH_FACTOR,
 };
 use crate::error::{Error, Result};
 use crate::io::color_to_depth::ColorToDepth;
@@ -146,8 +146,8 @@ pub(super) fn scan(root: &Path, options: &SequenceOptions) -> Result<Scan> {
         entries.push(FrameEntry {
             timestamp_s: index as f64 / options.frame_rate_hz,
             depth_timestamp_s: None,
-            rgb_path,
-            depth_path,
+            rgb: ImageSource::File(rgb_path),
+            depth: ImageSource::File(depth_path),
         });
     }
     let depth_intrinsic = root.join("intrinsic").join("intrinsic_depth.txt");
@@ -159,8 +159,8 @@ pub(super) fn scan(root: &Path, options: &SequenceOptions) -> Result<Scan> {
     };
     let color_to_depth = match (entries.first(), &layout_camera) {
         (Some(first), Some((_, depth_k))) if color_intrinsic.is_file() => {
-            let color_size = image_size(&first.rgb_path)?;
-            let depth_size = image_size(&first.depth_path)?;
+            let color_size = image_size(first.rgb.path())?;
+            let depth_size = image_size(first.depth.path())?;
             let color_k = read_intrinsic(&color_intrinsic)?;
             if color_size == depth_size && color_k == *depth_k {
                 None
@@ -183,6 +183,9 @@ pub(super) fn scan(root: &Path, options: &SequenceOptions) -> Result<Scan> {
         entries,
         ground_truth,
         layout_camera,
+        layout_camera_topic: None,
+        layout_distortion: None,
+        frame_size: None,
         default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
         timestamps_synthesised: true,
         unpaired: 0,

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::Matrix4;
 
 use super::{
-    numbered_images, per_frame_trajectory, read_matrix, FrameEntry, Scan, SequenceLayout,
-    SequenceOptions, MILLIMETRE_DEPTH_FACTOR,
+    numbered_images, per_frame_trajectory, read_matrix, FrameEntry, ImageSource, Scan,
+    SequenceLayout, SequenceOptions, MILLIMETRE_DEPTH_FACTOR,
 };
 use crate::error::{Error, Result};
 use crate::io::color_to_depth;
@@ -68,8 +68,8 @@ fn first_depth_size(entries: &[FrameEntry]) -> Result<Option<(u32, u32)>> {
     let Some(first) = entries.first() else {
         return Ok(None);
     };
-    let size = image::image_dimensions(&first.depth_path).map_err(|e| Error::Decode {
-        path: first.depth_path.clone(),
+    let size = image::image_dimensions(first.depth.path()).map_err(|e| Error::Decode {
+        path: first.depth.path().to_path_buf(),
         message: e.to_string(),
     })?;
     Ok(Some(size))
@@ -93,10 +93,9 @@ pub(super) fn scan(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
         let stem = threedmatch_stem(&name).unwrap_or(&name);
-        if entries
-            .last()
-            .is_some_and(|e: &FrameEntry| e.depth_path == seq_dir.join(format!("{stem}.depth.png")))
-        {
+        if entries.last().is_some_and(|e: &FrameEntry| {
+            e.depth.path() == seq_dir.join(format!("{stem}.depth.png"))
+        }) {
             return Err(Error::format(
                 seq_dir,
                 format!("frame {stem} has colour images of two types; keep one"),
@@ -125,8 +124,8 @@ pub(super) fn scan(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
         entries.push(FrameEntry {
             timestamp_s: i as f64 / options.frame_rate_hz,
             depth_timestamp_s: None,
-            rgb_path,
-            depth_path,
+            rgb: ImageSource::File(rgb_path),
+            depth: ImageSource::File(depth_path),
         });
     }
     let intrinsics = [seq_dir.join("camera-intrinsics.txt")]
@@ -162,6 +161,9 @@ pub(super) fn scan(seq_dir: &Path, options: &SequenceOptions) -> Result<Scan> {
         ground_truth,
         color_to_depth,
         layout_camera,
+        layout_camera_topic: None,
+        layout_distortion: None,
+        frame_size: None,
         default_depth_factor: MILLIMETRE_DEPTH_FACTOR,
         timestamps_synthesised: true,
         unpaired: 0,

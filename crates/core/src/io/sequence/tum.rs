@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use super::{check_exists, FrameEntry, Scan, SequenceLayout, SequenceOptions};
+use super::{check_exists, FrameEntry, ImageSource, Scan, SequenceLayout, SequenceOptions};
 use crate::error::{Error, Result};
 use crate::io::text::{read_text, Skips};
 use crate::io::tum::{associate, parse_associations_with, parse_image_list_with, TUM_DEPTH_FACTOR};
@@ -27,8 +27,8 @@ pub(super) fn scan(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>
             entries.push(FrameEntry {
                 timestamp_s: a.rgb.timestamp_s,
                 depth_timestamp_s: Some(a.depth.timestamp_s),
-                rgb_path: rgb,
-                depth_path: depth,
+                rgb: ImageSource::File(rgb),
+                depth: ImageSource::File(depth),
             });
         }
     } else {
@@ -62,8 +62,8 @@ pub(super) fn scan(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>
             entries.push(FrameEntry {
                 timestamp_s: r.timestamp_s,
                 depth_timestamp_s: Some(d.timestamp_s),
-                rgb_path: rgb,
-                depth_path: depth,
+                rgb: ImageSource::File(rgb),
+                depth: ImageSource::File(depth),
             });
         }
     }
@@ -83,6 +83,9 @@ pub(super) fn scan(root: &Path, options: &SequenceOptions, skips: &mut Skips<'_>
         entries,
         ground_truth,
         layout_camera: None,
+        layout_camera_topic: None,
+        layout_distortion: None,
+        frame_size: None,
         default_depth_factor: TUM_DEPTH_FACTOR,
         timestamps_synthesised: false,
         unpaired,
