@@ -4,6 +4,10 @@
 use std::fs::File;
 use std::path::Path;
 
+use std::ops::ControlFlow;
+
+use mcap::records::Record;
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use memmap2::Mmap;
 
 use super::messages::{seconds, Encoding, MessageKind};
@@ -12,6 +16,11 @@ use crate::error::{Error, Result};
 
 /// MCAP's magic, at both ends of a complete file.
 const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+/// The largest chunk pvmap decompresses, in bytes. Recorders write chunks of 1–8 MB; the
+/// `mcap` crate allocates a chunk's stated size before decompressing it, so a damaged size
+/// must be refused before it is asked for.
+pub const MAX_CHUNK_BYTES: u64 = 1 << 30;
 
 /// An opened MCAP file: the mapped bytes and its summary.
 pub(super) struct McapFile {
@@ -74,6 +83,28 @@ impl McapFile {
             let end = chunk.chunk_start_offset.checked_add(chunk.chunk_length);
             let ok = end
                 .is_some_and(|end| end <= map.len() as u64 && chunk.chunk_start_offset + 9 <= end);
+            // The chunk record's own header: opcode, length, start and end time, then the
+            // uncompressed size, which must agree with the index.
+            let at = chunk.chunk_start_offset as usize + 1 + 8 + 16;
+            let stated = map
+                .get(at..at + 8)
+                .and_then(|b| b.try_into().ok())
+                .map(u64::from_le_bytes);
+            if ok
+                && (stated != Some(chunk.uncompressed_size)
+                    || chunk.uncompressed_size > MAX_CHUNK_BYTES)
+            {
+                return Err(bad(
+                    path,
+                    format!(
+                        "chunk {k} says it holds {} bytes and its index says {}: the file is \
+                         damaged (or the chunk is over pvmap's {} GiB limit)",
+                        stated.unwrap_or(0),
+                        chunk.uncompressed_size,
+                        MAX_CHUNK_BYTES >> 30
+                    ),
+                ));
+            }
             if !ok {
                 return Err(bad(
                     path,
@@ -128,71 +159,102 @@ impl McapFile {
             .map(|&(_, t)| t)
     }
 
-    /// Calls `f(topic, location, log time in s, bytes)` for every message, chunk by chunk.
-    pub(super) fn for_each(
+    /// Calls `f(ordinal, channel, log time in ns, bytes)` for the messages of chunk `k`, in
+    /// order, until `f` says to stop. The chunk is decompressed through the `mcap` crate's
+    /// sans-IO reader with records bounded by the chunk's (checked) uncompressed size, so a
+    /// damaged record length is an error, not an allocation of what it claims.
+    fn chunk_messages(
         &self,
         path: &Path,
-        f: &mut dyn FnMut(usize, Location, f64, &[u8]) -> Result<()>,
+        k: usize,
+        f: &mut dyn FnMut(u32, u16, u64, &[u8]) -> Result<ControlFlow<()>>,
     ) -> Result<()> {
-        for (chunk, index) in self.summary.chunk_indexes.iter().enumerate() {
-            let chunk = chunk as u32;
-            let messages = self
-                .summary
-                .stream_chunk(&self.map, index)
-                .map_err(|e| bad(path, format!("chunk {chunk} cannot be read: {e}")))?;
-            for (ordinal, message) in messages.enumerate() {
-                let message = message.map_err(|e| {
-                    bad(
-                        path,
-                        format!("a message in chunk {chunk} cannot be read: {e}"),
-                    )
-                })?;
-                if let Some(topic) = self.topic_of(message.channel.id) {
-                    let location = Location {
-                        chunk,
-                        ordinal: ordinal as u32,
-                    };
-                    f(
-                        topic,
-                        location,
-                        seconds(
-                            (message.log_time / 1_000_000_000) as i64,
-                            (message.log_time % 1_000_000_000) as u32,
-                        ),
-                        &message.data,
-                    )?;
+        let fail = |e: mcap::McapError| bad(path, format!("chunk {k} cannot be read: {e}"));
+        let index = self
+            .summary
+            .chunk_indexes
+            .get(k)
+            .ok_or_else(|| bad(path, format!("there is no chunk {k}")))?;
+        // Checked against the file's length when it was opened.
+        let start = index.chunk_start_offset as usize;
+        let end = start + index.chunk_length as usize;
+        let mut remaining = self.map.get(start..end).unwrap_or_default();
+        let limit = usize::try_from(index.uncompressed_size.max(1)).unwrap_or(usize::MAX);
+        let mut reader = LinearReader::new_with_options(
+            LinearReaderOptions::default()
+                .with_skip_start_magic(true)
+                .with_skip_end_magic(true)
+                .with_record_length_limit(limit),
+        );
+        let mut ordinal = 0u32;
+        while let Some(event) = reader.next_event() {
+            match event.map_err(fail)? {
+                LinearReadEvent::ReadRequest(n) => {
+                    let n = n.min(remaining.len());
+                    reader.insert(n).copy_from_slice(&remaining[..n]);
+                    reader.notify_read(n);
+                    remaining = &remaining[n..];
+                }
+                LinearReadEvent::Record { data, opcode } => {
+                    if let Record::Message { header, data } =
+                        mcap::read::parse_record(opcode, data).map_err(fail)?
+                    {
+                        let flow = f(ordinal, header.channel_id, header.log_time, &data)?;
+                        if flow.is_break() {
+                            return Ok(());
+                        }
+                        ordinal += 1;
+                    }
                 }
             }
         }
         Ok(())
     }
 
+    /// Calls `f(topic, location, log time in s, bytes)` for every message, chunk by chunk.
+    pub(super) fn for_each(
+        &self,
+        path: &Path,
+        f: &mut dyn FnMut(usize, Location, f64, &[u8]) -> Result<()>,
+    ) -> Result<()> {
+        for chunk in 0..self.summary.chunk_indexes.len() {
+            self.chunk_messages(path, chunk, &mut |ordinal, channel, log_time, data| {
+                if let Some(topic) = self.topic_of(channel) {
+                    let location = Location {
+                        chunk: chunk as u32,
+                        ordinal,
+                    };
+                    let time_s = seconds(
+                        (log_time / 1_000_000_000) as i64,
+                        (log_time % 1_000_000_000) as u32,
+                    );
+                    f(topic, location, time_s, data)?;
+                }
+                Ok(ControlFlow::Continue(()))
+            })?;
+        }
+        Ok(())
+    }
+
     /// The bytes of the message at `location`.
     pub(super) fn read(&self, path: &Path, location: Location) -> Result<Vec<u8>> {
-        let index = self
-            .summary
-            .chunk_indexes
-            .get(location.chunk as usize)
-            .ok_or_else(|| bad(path, format!("there is no chunk {}", location.chunk)))?;
-        let mut messages = self.summary.stream_chunk(&self.map, index).map_err(|e| {
-            bad(
-                path,
-                format!("chunk {} cannot be read: {e}", location.chunk),
-            )
+        let mut found = None;
+        self.chunk_messages(path, location.chunk as usize, &mut |ordinal, _, _, data| {
+            Ok(if ordinal == location.ordinal {
+                found = Some(data.to_vec());
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            })
         })?;
-        match messages.nth(location.ordinal as usize) {
-            Some(Ok(message)) => Ok(message.data.into_owned()),
-            Some(Err(e)) => Err(bad(
-                path,
-                format!("a message in chunk {} cannot be read: {e}", location.chunk),
-            )),
-            None => Err(bad(
+        found.ok_or_else(|| {
+            bad(
                 path,
                 format!(
                     "chunk {} has no message {}",
                     location.chunk, location.ordinal
                 ),
-            )),
-        }
+            )
+        })
     }
 }

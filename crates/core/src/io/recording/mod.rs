@@ -13,8 +13,8 @@
 //!   [`crate::SequenceOptions::max_time_difference_s`]).
 //! - **Intrinsics**: the `sensor_msgs/CameraInfo` beside the colour topic (same namespace),
 //!   else beside the depth topic, else the only one; `plumb_bob` (and `rational_polynomial`
-//!   without its denominator terms) distortion. An explicit camera choice or a `camera.toml`
-//!   beside the file overrides them.
+//!   without its denominator terms) distortion. An explicit camera choice
+//!   ([`crate::SequenceOptions::camera`], `--camera`) overrides them.
 //! - **Ground truth**: the pose of the colour images' `frame_id` in the root of its `/tf` /
 //!   `/tf_static` tree, at each frame's time ([`tf`]).
 //!
@@ -29,7 +29,7 @@ use std::path::{Path, PathBuf};
 use crate::distortion::BrownConrady;
 use crate::error::{Error, Result};
 use crate::image::{DepthImage, RgbImage};
-use crate::io::sequence::SequenceOptions;
+use crate::io::sequence::{CameraChoice, SequenceOptions};
 use crate::io::sequence::{FrameEntry, ImageSource, RecordedImage, Scan, SequenceLayout};
 use crate::io::text::Skips;
 use crate::io::tum::{associate, ListEntry};
@@ -39,6 +39,7 @@ mod mcap_file;
 mod messages;
 mod tf;
 
+pub use mcap_file::MAX_CHUNK_BYTES;
 use messages::{Encoding, MessageKind};
 
 /// Raw 16-bit depth units per metre in recordings (ROS's convention: millimetres).
@@ -533,6 +534,22 @@ pub(super) fn scan(
     if let Some(i) = info_topic {
         if let Some(info) = &infos[i] {
             if let Some((k, distortion)) = camera_of(path, &topics[i].name, info)? {
+                let info_size = (info.width, info.height);
+                let auto = matches!(options.camera, CameraChoice::Auto);
+                if auto && frame_size.is_some_and(|s| s != info_size && info_size != (0, 0)) {
+                    let (w, h) = frame_size.unwrap_or_default();
+                    return Err(error(
+                        path,
+                        Some(&topics[rgb.topic].name),
+                        None,
+                        format!(
+                            "the colour images are {w}x{h} but {} describes a {}x{} camera; \
+                             choose the colour topic that camera sees (`--rgb-topic`), or give \
+                             the camera in a camera.toml",
+                            topics[i].name, info.width, info.height
+                        ),
+                    ));
+                }
                 layout_camera = Some((path.to_path_buf(), k));
                 layout_camera_topic = Some(topics[i].name.clone());
                 layout_distortion = distortion;
