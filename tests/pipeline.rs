@@ -463,3 +463,85 @@ fn interrupted_map_writes_what_it_has() {
     );
     assert!(out.join("map.pvmap").is_file() && out.join("map.png").is_file());
 }
+
+/// The same 12 frames as a TUM folder, a ROS 1 bag and an MCAP (`tests/data/synth_recording/`,
+/// `bench/write_recordings.py`) give byte-identical trajectories, maps and meshes; `pvmap eval`
+/// takes the recording's /tf as ground truth; a topic that is not there is an error naming it.
+#[test]
+fn a_recording_maps_as_the_folder_of_its_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let inputs = [
+        ("tum", vec![]),
+        ("synth.bag", vec![]),
+        (
+            "synth.mcap",
+            vec!["--rgb-topic", "/camera/color/image_raw/compressed"],
+        ),
+    ];
+    let mut outputs = Vec::new();
+    for (name, extra) in &inputs {
+        let input = common::fixture(&format!("synth_recording/{name}"));
+        let out = dir.path().join(name.replace('.', "_"));
+        let mut args = vec![
+            "map",
+            input.to_str().unwrap(),
+            "--segmenter",
+            "pvnet",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(extra.iter().copied());
+        let (ok, _, err) = pvmap(&args);
+        assert!(ok, "{name}: {err}");
+        outputs.push(out);
+    }
+    for file in [
+        "trajectory.tum",
+        "keyframes.tum",
+        "map.pvmap",
+        "map.ply",
+        "mesh.ply",
+    ] {
+        let folder = std::fs::read(outputs[0].join(file)).unwrap();
+        for out in &outputs[1..] {
+            assert!(
+                std::fs::read(out.join(file)).unwrap() == folder,
+                "{} differs from the folder's",
+                out.join(file).display()
+            );
+        }
+    }
+    let ate = |gt: &str| {
+        let gt = common::fixture(&format!("synth_recording/{gt}"));
+        let (ok, stdout, err) = pvmap(&[
+            "eval",
+            "--run",
+            outputs[1].to_str().unwrap(),
+            "--gt",
+            gt.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+        let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        report["trajectory"]["ate_rmse_m"].as_f64().unwrap()
+    };
+    let folder_ate = ate("tum");
+    assert!(folder_ate < 0.05, "ATE {folder_ate} m");
+    assert_eq!(ate("synth.bag"), folder_ate);
+    let bag = common::fixture("synth_recording/synth.bag");
+    let out = dir.path().join("none");
+    let (ok, _, err) = pvmap(&[
+        "map",
+        bag.to_str().unwrap(),
+        "--depth-topic",
+        "/camera/depth/image",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(
+        err.contains("no topic /camera/depth/image")
+            && err.contains("/camera/depth_registered/image_raw (16UC1)")
+            && !err.contains("panicked"),
+        "{err}"
+    );
+}
