@@ -11,7 +11,7 @@ shift || true
 targets=("$@")
 if [ ${#targets[@]} -eq 0 ]; then
     targets=(tum_list tum_trajectory g2o ply camera_toml pipeline_config map_file weights
-        onnx_model model_card)
+        onnx_model model_card recording)
 fi
 data=../tests/data
 seed() {
@@ -48,6 +48,18 @@ printf '\x00' > corpus/map_file/reference
 printf '\x00\x10\x00\x00\x00\x01\x40\x00' > corpus/map_file/edit
 printf '\x01PVMAPVOX\x02\x00\x00\x00' > corpus/map_file/raw
 printf '\x00' > corpus/weights/reference
+# Two 16x12 frames as a bag and an MCAP (bench/write_recordings.py needs bench/.venv), each
+# behind the target's one option byte.
+if [ -x ../target/release/pvmap ] && [ -x ../bench/.venv/bin/python ]; then
+    tiny=$(mktemp -d)
+    ../target/release/pvmap synth --frames 2 --size 16x12 --noise none --gt-spacing-m 0 \
+        --out "$tiny/synth" > /dev/null
+    ../bench/.venv/bin/python ../bench/write_recordings.py "$tiny/synth" "$tiny/rec" > /dev/null
+    mkdir -p corpus/recording
+    { printf '\x00'; cat "$tiny/rec/synth.bag"; } > corpus/recording/bag
+    { printf '\x01'; cat "$tiny/rec/synth.mcap"; } > corpus/recording/mcap
+    rm -rf "$tiny"
+fi
 printf '\x00\x00\x01\x00\x00\xff' > corpus/weights/edit
 { printf '\x01'; cat ../models/pvnet-small-synthetic.toml; } > corpus/weights/card
 # ONNX (crates/onnx/fuzz): edits of the three test models, with and without a forward, and

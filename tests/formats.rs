@@ -167,7 +167,7 @@ fn tum_sequence_write_read_round_trip() {
     }
     // The colour written is the decoded JPEG, unchanged.
     assert_eq!(
-        read_rgb(&back.entries()[0].rgb.path()).unwrap(),
+        read_rgb(back.entries()[0].rgb.path()).unwrap(),
         frames[0].rgb
     );
 }

@@ -72,7 +72,7 @@ fn seven_scenes_flat_jpeg_folder_reads_as_it_is() {
         assert_eq!(frame.rgb.dimensions(), (640, 480));
         registered += edge_agreement(&frame.rgb, &frame.depth_m);
         raw += edge_agreement(
-            &read_rgb(&seq.entries()[i].rgb.path()).unwrap(),
+            &read_rgb(seq.entries()[i].rgb.path()).unwrap(),
             &frame.depth_m,
         );
     }
@@ -340,7 +340,7 @@ fn distorted_sequence_is_undistorted_when_loaded() {
     )
     .depth_m;
     let loaded = seq.load_frame(1).unwrap().depth_m;
-    let raw = pvmap::core::io::images::read_depth(&seq.entries()[1].depth.path(), 5000.0).unwrap();
+    let raw = pvmap::core::io::images::read_depth(seq.entries()[1].depth.path(), 5000.0).unwrap();
     let close = |a: &DepthImage| {
         a.as_slice()
             .iter()

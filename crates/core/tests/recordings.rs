@@ -4,6 +4,8 @@
 //! MCAP of ROS 2 CDR messages (PNG CompressedImage, 32FC1, zstd chunks, a /tf_static link),
 //! and what damaged or ambiguous recordings give.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::{Path, PathBuf};
 
 use pvmap_core::rng::Rng;

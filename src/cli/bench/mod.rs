@@ -241,7 +241,9 @@ pub fn run(command: &BenchCommand) -> Result<ExitCode> {
 
 fn run_io(args: &IoArgs) -> Result<ExitCode> {
     ensure!(args.repeats > 0, "--repeats must be at least 1");
+    let start = Instant::now();
     let sequence = args.sequence.open()?;
+    let open_s = start.elapsed().as_secs_f64();
     let options = BackProjectOptions::default();
     // Warm up caches and the thread pool.
     let frame = sequence.load_frame(0)?;
@@ -276,6 +278,13 @@ fn run_io(args: &IoArgs) -> Result<ExitCode> {
         camera.height,
         args.repeats,
         rayon::current_num_threads()
+    );
+    // Opening lists the frames (a folder) or scans every message (a recording).
+    println!(
+        "open_ms {:.1} ({} frames, {})",
+        open_s * 1e3,
+        sequence.len(),
+        sequence.layout()
     );
     println!("read_decode_ms_median {:.3}", median_ms(read));
     println!(

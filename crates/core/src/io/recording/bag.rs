@@ -7,7 +7,7 @@ use std::path::Path;
 use rosbag::{ChunkRecord, IndexRecord, MessageRecord, RosBag};
 
 use super::messages::{seconds, Encoding, MessageKind};
-use super::{Location, Topic};
+use super::{Location, Topic, Visit};
 use crate::error::{Error, Result};
 
 /// The bag header record is padded to this many bytes after the version line.
@@ -127,11 +127,7 @@ impl Bag {
     }
 
     /// Calls `f(topic, location, record time in s, bytes)` for every message, in file order.
-    pub(super) fn for_each(
-        &self,
-        path: &Path,
-        f: &mut dyn FnMut(usize, Location, f64, &[u8]) -> Result<()>,
-    ) -> Result<()> {
+    pub(super) fn for_each(&self, path: &Path, f: &mut Visit<'_>) -> Result<()> {
         let mut chunk = 0u32;
         for record in self.bag.chunk_records() {
             let record = record.map_err(|e| {

@@ -11,7 +11,7 @@ use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use memmap2::Mmap;
 
 use super::messages::{seconds, Encoding, MessageKind};
-use super::{Location, Topic};
+use super::{Location, Topic, Visit};
 use crate::error::{Error, Result};
 
 /// MCAP's magic, at both ends of a complete file.
@@ -21,6 +21,9 @@ const MAGIC: &[u8] = b"\x89MCAP0\r\n";
 /// `mcap` crate allocates a chunk's stated size before decompressing it, so a damaged size
 /// must be refused before it is asked for.
 pub const MAX_CHUNK_BYTES: u64 = 1 << 30;
+
+/// What a chunk's walk calls for each message: `(ordinal, channel, log time in ns, bytes)`.
+type ChunkVisit<'a> = dyn FnMut(u32, u16, u64, &[u8]) -> Result<ControlFlow<()>> + 'a;
 
 /// An opened MCAP file: the mapped bytes and its summary.
 pub(super) struct McapFile {
@@ -163,12 +166,7 @@ impl McapFile {
     /// order, until `f` says to stop. The chunk is decompressed through the `mcap` crate's
     /// sans-IO reader with records bounded by the chunk's (checked) uncompressed size, so a
     /// damaged record length is an error, not an allocation of what it claims.
-    fn chunk_messages(
-        &self,
-        path: &Path,
-        k: usize,
-        f: &mut dyn FnMut(u32, u16, u64, &[u8]) -> Result<ControlFlow<()>>,
-    ) -> Result<()> {
+    fn chunk_messages(&self, path: &Path, k: usize, f: &mut ChunkVisit<'_>) -> Result<()> {
         let fail = |e: mcap::McapError| bad(path, format!("chunk {k} cannot be read: {e}"));
         let index = self
             .summary
@@ -212,11 +210,7 @@ impl McapFile {
     }
 
     /// Calls `f(topic, location, log time in s, bytes)` for every message, chunk by chunk.
-    pub(super) fn for_each(
-        &self,
-        path: &Path,
-        f: &mut dyn FnMut(usize, Location, f64, &[u8]) -> Result<()>,
-    ) -> Result<()> {
+    pub(super) fn for_each(&self, path: &Path, f: &mut Visit<'_>) -> Result<()> {
         for chunk in 0..self.summary.chunk_indexes.len() {
             self.chunk_messages(path, chunk, &mut |ordinal, channel, log_time, data| {
                 if let Some(topic) = self.topic_of(channel) {

@@ -16,7 +16,7 @@
 //!   without its denominator terms) distortion. An explicit camera choice
 //!   ([`crate::SequenceOptions::camera`], `--camera`) overrides them.
 //! - **Ground truth**: the pose of the colour images' `frame_id` in the root of its `/tf` /
-//!   `/tf_static` tree, at each frame's time ([`tf`]).
+//!   `/tf_static` tree, at each frame's time.
 //!
 //! Colour and depth are taken to be registered (one camera), as for every folder layout.
 //! The file is scanned once when it is opened; each frame's messages are read back from their
@@ -51,6 +51,9 @@ pub(crate) struct Location {
     chunk: u32,
     ordinal: u32,
 }
+
+/// What a scan calls for each message: `(topic, location, record time in s, bytes)`.
+pub(crate) type Visit<'a> = dyn FnMut(usize, Location, f64, &[u8]) -> Result<()> + 'a;
 
 /// A topic (ROS 1: all connections of one topic; MCAP: its channel).
 #[derive(Debug, Clone)]
@@ -149,7 +152,7 @@ impl Recording {
         })
     }
 
-    fn for_each(&self, f: &mut dyn FnMut(usize, Location, f64, &[u8]) -> Result<()>) -> Result<()> {
+    fn for_each(&self, f: &mut Visit<'_>) -> Result<()> {
         match &self.backend {
             Backend::Bag(b) => b.for_each(&self.path, f),
             Backend::Mcap(m) => m.for_each(&self.path, f),
