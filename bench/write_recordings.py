@@ -22,6 +22,11 @@ motion capture as /tf at its own rate; no folder copy is written:
   bench/.venv/bin/python bench/write_recordings.py --real --camera 517.3 516.5 318.6 255.3 \
       --distortion 0.2624 -0.9531 -0.0054 0.0026 1.1633 --depth-factor 5000 \
       ../shared/data/rgbd/rgbd_dataset_freiburg1_rpy_300_549 /tmp/fr1_rpy
+The real 7-Scenes kitchen as pvmap loads it (colour registered into the depth camera by
+`pvmap export`; its depth is whole millimetres, so 16UC1 is exact):
+  pvmap export ../shared/data/rgbd/7scenes_redkitchen_300 --out /tmp/kitchen_tum
+  bench/.venv/bin/python bench/write_recordings.py --real --depth-encoding 16UC1 \
+      /tmp/kitchen_tum /tmp/kitchen
 """
 
 import argparse
@@ -209,6 +214,9 @@ def main():
     ap.add_argument("--distortion", type=float, nargs=5, metavar=("K1", "K2", "P1", "P2", "K3"))
     ap.add_argument("--depth-factor", type=float, help="raw depth units per metre (default: camera.toml's)")
     ap.add_argument("--frames", type=int, help="only the first N frames")
+    ap.add_argument("--depth-encoding", choices=("32FC1", "16UC1"), default="32FC1",
+                    help="--real: the bag's depth as metres, or as millimetres (exact only where "
+                         "the raw units are whole millimetres)")
     args = ap.parse_args()
     src, out = args.source, args.out
     frames = read_associations(src)[: args.frames]
@@ -228,7 +236,12 @@ def main():
         png = (src / rgb).read_bytes()
         colour = np.asarray(PilImage.open(io.BytesIO(png)).convert("RGB"))
         raw = np.asarray(PilImage.open(src / depth))
-        if args.real:
+        if args.real and args.depth_encoding == "16UC1":
+            mm = raw.astype(np.float64) * (1000.0 / factor)
+            if not np.array_equal(mm, np.round(mm)):
+                raise SystemExit(f"{src / depth}: depth is not in whole millimetres; use 32FC1")
+            depth_raw, units = mm.astype(np.uint16), 1000.0
+        elif args.real:
             depth_raw, units = raw.astype(np.uint16), factor
         else:
             depth_raw = np.round(raw.astype(np.float64) * (1000.0 / factor)).astype(np.uint16)
@@ -271,7 +284,7 @@ def main():
                   for t, p in tf_poses]
         for r in records:
             t_rgb, t_depth = r["t_rgb"], r["t_depth"]
-            if args.real:
+            if args.real and args.depth_encoding == "32FC1":
                 depth_msg = image(t1, t_depth, RGB_FRAME, True, w, h, "32FC1", 4 * w, r["metres"].tobytes())
             else:
                 depth_msg = image(t1, t_depth, RGB_FRAME, True, w, h, "16UC1", 2 * w,

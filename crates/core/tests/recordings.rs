@@ -180,3 +180,101 @@ fn damaged_recordings_never_panic() {
     // Damage to the structure is caught (damage inside pixels may still decode).
     assert!(outcomes[1] > 0, "{outcomes:?}");
 }
+
+/// `sensor_msgs/Image` in ROS 2 CDR, as a recorder writes it.
+#[derive(serde::Serialize)]
+struct Image<'a> {
+    sec: i32,
+    nanosec: u32,
+    frame_id: &'a str,
+    height: u32,
+    width: u32,
+    encoding: &'a str,
+    is_bigendian: u8,
+    step: u32,
+    #[serde(with = "serde_bytes")]
+    data: &'a [u8],
+}
+
+/// An MCAP (written here with the `mcap` crate) of two 4x3 frames: `/camera/image` in
+/// `colour`'s encoding (`colour_bytes` a pixel) and `/camera/depth` 16UC1, every byte 7.
+fn write_mcap(path: &Path, colour: &str, colour_bytes: usize) {
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut writer = mcap::Writer::new(file).unwrap();
+    let schema = writer
+        .add_schema("sensor_msgs/msg/Image", "ros2msg", b"")
+        .unwrap();
+    let meta = Default::default();
+    let rgb = writer
+        .add_channel(schema, "/camera/image", "cdr", &meta)
+        .unwrap();
+    let depth = writer
+        .add_channel(schema, "/camera/depth", "cdr", &meta)
+        .unwrap();
+    for k in 0..2u32 {
+        for (channel, encoding, bytes_per_pixel) in
+            [(rgb, colour, colour_bytes), (depth, "16UC1", 2)]
+        {
+            let pixels = vec![7u8; 4 * 3 * bytes_per_pixel];
+            let message = Image {
+                sec: 10,
+                nanosec: k * 33_000_000,
+                frame_id: "camera",
+                height: 3,
+                width: 4,
+                encoding,
+                is_bigendian: 0,
+                step: 4 * bytes_per_pixel as u32,
+                data: &pixels,
+            };
+            let data = cdr::serialize::<_, _, cdr::CdrLe>(&message, cdr::Infinite).unwrap();
+            let header = mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence: k,
+                log_time: 10_000_000_000 + u64::from(k) * 33_000_000,
+                publish_time: 0,
+            };
+            writer.write_to_known_channel(&header, &data).unwrap();
+        }
+    }
+    writer.finish().unwrap();
+}
+
+/// A colour topic in an encoding pvmap does not decode (yuv422) is no candidate: the error
+/// names the file, the topic and its encoding; named, it says what is read. The same file
+/// with mono8 colour opens and loads.
+#[test]
+fn unknown_encodings_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("yuv.mcap");
+    write_mcap(&path, "yuv422", 2);
+    let text = Sequence::open(&path, &SequenceOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        text.contains(&path.display().to_string())
+            && text.contains("no colour images")
+            && text.contains("/camera/image (yuv422)"),
+        "{text}"
+    );
+    let options = SequenceOptions {
+        rgb_topic: Some("/camera/image".into()),
+        camera: pvmap_core::CameraChoice::Preset(pvmap_core::CameraPreset::PrimeSense),
+        ..SequenceOptions::default()
+    };
+    let text = Sequence::open(&path, &options).unwrap_err().to_string();
+    assert!(
+        text.contains("topic /camera/image holds yuv422 images, not colour images pvmap reads"),
+        "{text}"
+    );
+    let path = dir.path().join("mono.mcap");
+    write_mcap(&path, "mono8", 1);
+    let sequence = Sequence::open(&path, &SequenceOptions::default()).unwrap();
+    assert_eq!(sequence.len(), 2);
+    let frame = sequence.load_frame(1).unwrap();
+    assert_eq!(frame.rgb.as_slice()[0], [7, 7, 7]);
+    assert_eq!(
+        frame.depth_m.as_slice()[0],
+        f32::from(0x0707u16) * (1.0 / 1000.0)
+    );
+}

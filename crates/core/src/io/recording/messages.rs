@@ -394,6 +394,33 @@ pub(crate) fn is_depth_encoding(encoding: &str) -> bool {
         || e.contains("compresseddepth")
 }
 
+/// Whether [`to_rgb`] reads an image of this encoding (`compressed`: a `CompressedImage`'s
+/// format string).
+pub(crate) fn reads_color(encoding: &str, compressed: bool) -> bool {
+    let e = encoding.trim().to_ascii_lowercase();
+    if is_depth_encoding(&e) {
+        return false;
+    }
+    if compressed {
+        e.contains("jpeg") || e.contains("jpg") || e.contains("png")
+    } else {
+        matches!(
+            e.as_str(),
+            "rgb8" | "bgr8" | "8uc3" | "rgba8" | "bgra8" | "mono8" | "8uc1"
+        )
+    }
+}
+
+/// Whether [`to_depth`] reads an image of this encoding.
+pub(crate) fn reads_depth(encoding: &str, compressed: bool) -> bool {
+    let e = encoding.trim().to_ascii_lowercase();
+    if compressed {
+        e.starts_with("16uc1") && e.contains("compresseddepth") && e.contains("png")
+    } else {
+        matches!(e.as_str(), "16uc1" | "mono16" | "32fc1")
+    }
+}
+
 /// The colour encodings [`to_rgb`] reads.
 pub(crate) const COLOR_ENCODINGS: &str = "rgb8, bgr8, rgba8, bgra8, mono8, 8UC3 (as bgr8), \
                                           8UC1; compressed JPEG or PNG";
@@ -724,6 +751,15 @@ mod tests {
             "1305031102.175304".parse::<f64>().unwrap()
         );
         assert_eq!(seconds(-1, 500_000_000), -0.5);
+    }
+
+    /// The encodings discovery takes as colour or depth are the ones the decoders read.
+    #[test]
+    fn readable_encodings() {
+        assert!(reads_color("bgr8", false) && reads_color("rgb8; jpeg compressed bgr8", true));
+        assert!(!reads_color("bayer_rggb8", false) && !reads_color("16UC1", false));
+        assert!(reads_depth("32FC1", false) && reads_depth("16UC1; compressedDepth png", true));
+        assert!(!reads_depth("32FC1; compressedDepth rvl", true) && !reads_depth("rgb8", false));
     }
 
     /// ROS 1 and ROS 2 type names name the same kinds; others are none.

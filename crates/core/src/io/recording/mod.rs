@@ -225,8 +225,14 @@ struct ImageTopic {
 }
 
 impl ImageTopic {
-    fn is_depth(&self) -> bool {
-        messages::is_depth_encoding(&self.encoding)
+    /// Whether pvmap decodes this topic's images as colour (or, `depth`, as depth).
+    fn readable(&self, depth: bool) -> bool {
+        let compressed = self.size.is_none();
+        if depth {
+            messages::reads_depth(&self.encoding, compressed)
+        } else {
+            messages::reads_color(&self.encoding, compressed)
+        }
     }
 }
 
@@ -263,12 +269,16 @@ fn choose<'a>(
                         list(&mut all.iter())
                     ),
                     Some(t) => format!(
-                        "topic {name} holds {} messages, not {what} images; the {what} topics \
-                         are: {}",
-                        if all.iter().any(|a| topics[a.topic].name == name) {
-                            "other images"
+                        "topic {name} holds {}, not {what} images pvmap reads ({}); the {what} \
+                         topics are: {}",
+                        match all.iter().find(|a| topics[a.topic].name == name) {
+                            Some(image) => format!("{} images", image.encoding),
+                            None => format!("{} messages", t.type_name),
+                        },
+                        if what == "depth" {
+                            messages::DEPTH_ENCODINGS
                         } else {
-                            t.type_name.as_str()
+                            messages::COLOR_ENCODINGS
                         },
                         list(&mut candidates.iter().copied())
                     ),
@@ -448,8 +458,9 @@ pub(super) fn scan(
         Ok(())
     })?;
     let images: Vec<ImageTopic> = images.into_iter().flatten().collect();
-    let depth_candidates: Vec<&ImageTopic> = images.iter().filter(|t| t.is_depth()).collect();
-    let color_candidates: Vec<&ImageTopic> = images.iter().filter(|t| !t.is_depth()).collect();
+    // Candidates are the topics whose images pvmap decodes; a named topic must be one.
+    let depth_candidates: Vec<&ImageTopic> = images.iter().filter(|t| t.readable(true)).collect();
+    let color_candidates: Vec<&ImageTopic> = images.iter().filter(|t| t.readable(false)).collect();
     let rgb = choose(
         path,
         "colour",
