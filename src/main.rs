@@ -44,7 +44,23 @@ enum Command {
     Bench(cli::bench::BenchCommand),
 }
 
+/// A closed pipe (`pvmap info SEQ | head`) ends the process quietly, as it does other
+/// command-line tools, instead of Rust's default (SIGPIPE ignored, so the next `println!`
+/// panics on the write error). Outputs are files written before anything is printed about
+/// them, so a reader that goes away loses nothing already written.
+#[cfg(unix)]
+fn restore_default_sigpipe() {
+    // SAFETY: called first thing in `main`, before any other thread exists; `SIG_DFL` is a
+    // valid disposition for SIGPIPE and no handler of ours is replaced.
+    #[allow(unsafe_code)]
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    #[cfg(unix)]
+    restore_default_sigpipe();
     let args = Args::parse();
     let filter = match args.verbose {
         0 => "warn",

@@ -142,3 +142,24 @@ fn bench_commands_print_figures() {
         assert!(row.ends_with("| Converged |"), "{out}");
     }
 }
+
+/// A reader that goes away (`pvmap info SEQ | head -0`) ends pvmap quietly, by SIGPIPE as
+/// other tools end, never with a panic about printing.
+#[test]
+fn a_closed_pipe_ends_pvmap_quietly() {
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_pvmap"))
+        .args([
+            "info",
+            common::fixture("synth_recording/tum").to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Close the read end before pvmap has printed anything.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(!out.status.success());
+}
