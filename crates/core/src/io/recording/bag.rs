@@ -6,7 +6,7 @@ use std::path::Path;
 
 use rosbag::{ChunkRecord, IndexRecord, MessageRecord, RosBag};
 
-use super::messages::{seconds, Encoding, MessageKind};
+use super::messages::{seconds, Encoding};
 use super::{Location, Topic, Visit};
 use crate::error::{Error, Result};
 
@@ -93,18 +93,7 @@ impl Bag {
                     if connection_topics.iter().any(|&(id, _)| id == c.id) {
                         continue;
                     }
-                    let index = match topics.iter().position(|t| t.name == c.topic) {
-                        Some(i) => i,
-                        None => {
-                            topics.push(Topic {
-                                name: c.topic.to_string(),
-                                type_name: c.tp.to_string(),
-                                kind: MessageKind::from_type_name(c.tp),
-                                encoding: Some(Encoding::Ros1),
-                            });
-                            topics.len() - 1
-                        }
-                    };
+                    let index = Topic::register(topics, c.topic, c.tp, Some(Encoding::Ros1));
                     connection_topics.push((c.id, index));
                 }
                 IndexRecord::ChunkInfo(info) => chunk_positions.push(info.chunk_pos),
@@ -120,10 +109,7 @@ impl Bag {
     }
 
     fn topic_of(&self, connection: u32) -> Option<usize> {
-        self.connection_topics
-            .iter()
-            .find(|&&(id, _)| id == connection)
-            .map(|&(_, t)| t)
+        Topic::of(&self.connection_topics, connection)
     }
 
     /// Calls `f(topic, location, record time in s, bytes)` for every message, in file order.

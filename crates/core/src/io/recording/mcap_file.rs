@@ -10,7 +10,7 @@ use mcap::records::Record;
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use memmap2::Mmap;
 
-use super::messages::{seconds, Encoding, MessageKind};
+use super::messages::{seconds, Encoding};
 use super::{Location, Topic, Visit};
 use crate::error::{Error, Result};
 
@@ -134,18 +134,7 @@ impl McapFile {
                 "cdr" => Some(Encoding::Cdr),
                 _ => None,
             };
-            let index = match topics.iter().position(|t| t.name == channel.topic) {
-                Some(i) => i,
-                None => {
-                    topics.push(Topic {
-                        name: channel.topic.clone(),
-                        kind: MessageKind::from_type_name(&type_name),
-                        type_name,
-                        encoding,
-                    });
-                    topics.len() - 1
-                }
-            };
+            let index = Topic::register(topics, &channel.topic, &type_name, encoding);
             channel_topics.push((channel.id, index));
         }
         Ok(Self {
@@ -156,10 +145,7 @@ impl McapFile {
     }
 
     fn topic_of(&self, channel: u16) -> Option<usize> {
-        self.channel_topics
-            .iter()
-            .find(|&&(id, _)| id == channel)
-            .map(|&(_, t)| t)
+        Topic::of(&self.channel_topics, channel)
     }
 
     /// Calls `f(ordinal, channel, log time in ns, bytes)` for the messages of chunk `k`, in

@@ -64,6 +64,33 @@ pub(crate) struct Topic {
     encoding: Option<Encoding>,
 }
 
+impl Topic {
+    /// The index of topic `name` in `topics`, added with its type and encoding if new (a bag
+    /// has a connection per publisher, several of one topic).
+    fn register(
+        topics: &mut Vec<Topic>,
+        name: &str,
+        type_name: &str,
+        encoding: Option<Encoding>,
+    ) -> usize {
+        if let Some(i) = topics.iter().position(|t| t.name == name) {
+            return i;
+        }
+        topics.push(Topic {
+            name: name.to_string(),
+            type_name: type_name.to_string(),
+            kind: MessageKind::from_type_name(type_name),
+            encoding,
+        });
+        topics.len() - 1
+    }
+
+    /// The topic a container's connection or channel id maps to.
+    fn of<K: PartialEq>(table: &[(K, usize)], key: K) -> Option<usize> {
+        table.iter().find(|(k, _)| *k == key).map(|&(_, t)| t)
+    }
+}
+
 enum Backend {
     Bag(bag::Bag),
     Mcap(mcap_file::McapFile),
