@@ -278,3 +278,21 @@ fn unknown_encodings_are_named() {
         f32::from(0x0707u16) * (1.0 / 1000.0)
     );
 }
+
+/// The input on which the `recording` fuzz target once aborted (an MCAP whose depth image
+/// claims more pixels than it holds: allocated before it was checked) is now an error.
+#[test]
+fn the_fuzzers_forged_image_size_is_an_error() {
+    let input = fixture("../fuzz/recording-forged-image-size.bin");
+    let bytes = std::fs::read(input).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("forged.mcap");
+    // The fuzz input's first byte chose the colour topic (odd: the compressed one).
+    std::fs::write(&path, &bytes[1..]).unwrap();
+    let options = SequenceOptions {
+        rgb_topic: (bytes[0] % 2 == 1).then(|| MCAP_COLOUR.to_string()),
+        ..SequenceOptions::default()
+    };
+    let outcome = read_all(&path, &options);
+    assert!(outcome.is_err(), "{outcome:?}");
+}

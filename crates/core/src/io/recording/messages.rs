@@ -431,18 +431,23 @@ pub(crate) const DEPTH_ENCODINGS: &str =
 /// The rows of a raw image, checked against its size: `bytes_per_pixel × width` bytes each.
 fn rows(image: &RawImage, bytes_per_pixel: usize) -> Result<Vec<&[u8]>, String> {
     let (w, h) = (image.width as usize, image.height as usize);
-    let row_bytes = w * bytes_per_pixel;
     let step = image.step as usize;
     if w == 0 || h == 0 {
         return Err(format!("the image is {w}x{h}"));
     }
+    // Sizes come from the message: checked, so that a forged one cannot overflow.
+    let too_big = || format!("a {w}x{h} {} image is too large", image.encoding);
+    let row_bytes = w.checked_mul(bytes_per_pixel).ok_or_else(too_big)?;
     if step < row_bytes {
         return Err(format!(
             "step {step} is shorter than a row of {w} {} pixels ({row_bytes} bytes)",
             image.encoding
         ));
     }
-    let needed = step * (h - 1) + row_bytes;
+    let needed = step
+        .checked_mul(h - 1)
+        .and_then(|n| n.checked_add(row_bytes))
+        .ok_or_else(too_big)?;
     if image.data.len() < needed {
         return Err(format!(
             "{} bytes of pixels where a {w}x{h} {} image needs {needed}",
@@ -483,8 +488,10 @@ pub(crate) fn to_rgb(pixels: Pixels, name: &Path) -> Result<RgbImage, String> {
             ))
         }
     };
+    // Allocated once the rows are known to be in the message.
+    let rows = rows(&image, bytes_per_pixel)?;
     let mut data = Vec::with_capacity(image.width as usize * image.height as usize);
-    for row in rows(&image, bytes_per_pixel)? {
+    for row in rows {
         data.extend(
             row.chunks_exact(bytes_per_pixel)
                 .map(|p| [p[order[0]], p[order[1]], p[order[2]]]),
@@ -533,11 +540,23 @@ pub(crate) fn to_depth(
         Pixels::Raw(image) => image,
     };
     let encoding = image.encoding.trim().to_ascii_lowercase();
+    let bytes_per_pixel = match encoding.as_str() {
+        "16uc1" | "mono16" => 2,
+        "32fc1" => 4,
+        _ => {
+            return Err(format!(
+                "depth encoding {:?} is not one pvmap reads ({DEPTH_ENCODINGS})",
+                image.encoding
+            ))
+        }
+    };
+    // Allocated once the rows are known to be in the message.
+    let rows = rows(&image, bytes_per_pixel)?;
     let mut data = Vec::with_capacity(image.width as usize * image.height as usize);
     match encoding.as_str() {
         "16uc1" | "mono16" => {
             let scale = 1.0 / units_per_metre_16bit;
-            for row in rows(&image, 2)? {
+            for row in rows {
                 data.extend(row.chunks_exact(2).map(|b| {
                     let raw = if image.big_endian {
                         u16::from_be_bytes([b[0], b[1]])
@@ -548,8 +567,8 @@ pub(crate) fn to_depth(
                 }));
             }
         }
-        "32fc1" => {
-            for row in rows(&image, 4)? {
+        _ => {
+            for row in rows {
                 data.extend(row.chunks_exact(4).map(|b| {
                     let bytes = [b[0], b[1], b[2], b[3]];
                     let d = if image.big_endian {
@@ -564,12 +583,6 @@ pub(crate) fn to_depth(
                     }
                 }));
             }
-        }
-        _ => {
-            return Err(format!(
-                "depth encoding {:?} is not one pvmap reads ({DEPTH_ENCODINGS})",
-                image.encoding
-            ))
         }
     }
     Image::from_vec(image.width, image.height, data).map_err(|e| e.to_string())
@@ -688,6 +701,21 @@ mod tests {
         assert!(to_depth(Pixels::Raw(depth), 1000.0, Path::new("x"))
             .unwrap_err()
             .contains("depth encoding \"rgb8\""));
+    }
+
+    /// A forged size (4e9 x 4e9 pixels in a few bytes) is an error, not an allocation: the
+    /// rows are checked against the message before anything is allocated (found by the
+    /// `recording` fuzz target).
+    #[test]
+    fn forged_sizes_are_refused_before_allocating() {
+        let huge = image("32FC1", u32::MAX, u32::MAX, u32::MAX, vec![0; 16]);
+        assert!(to_depth(Pixels::Raw(huge), 1000.0, Path::new("x")).is_err());
+        let wide = image("rgb8", u32::MAX, 2, 3, vec![0; 16]);
+        assert!(to_rgb(Pixels::Raw(wide), Path::new("x")).is_err());
+        let tall = image("16UC1", 1, u32::MAX, 2, vec![0; 16]);
+        assert!(to_depth(Pixels::Raw(tall), 1000.0, Path::new("x"))
+            .unwrap_err()
+            .contains("bytes of pixels"));
     }
 
     /// 32FC1 is metres as they are; NaN and negative readings become 0, big-endian is honoured.
