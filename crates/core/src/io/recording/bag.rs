@@ -7,7 +7,7 @@ use std::path::Path;
 use rosbag::{ChunkRecord, IndexRecord, MessageRecord, RosBag};
 
 use super::messages::{seconds, Encoding};
-use super::{Location, Topic, Visit};
+use super::{bad, Location, Topic, Visit};
 use crate::error::{Error, Result};
 
 /// The bag header record is padded to this many bytes after the version line.
@@ -21,15 +21,6 @@ pub(super) struct Bag {
     chunk_positions: Vec<u64>,
     /// Bag connection id → index into the topics.
     connection_topics: Vec<(u32, usize)>,
-}
-
-fn bad(path: &Path, message: impl Into<String>) -> Error {
-    Error::Recording {
-        path: path.to_path_buf(),
-        topic: None,
-        index: None,
-        message: message.into(),
-    }
 }
 
 /// The header's `index_pos`: where the index section starts (0 while a recorder has not

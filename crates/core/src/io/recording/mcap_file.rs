@@ -11,7 +11,7 @@ use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use memmap2::Mmap;
 
 use super::messages::{seconds, Encoding};
-use super::{Location, Topic, Visit};
+use super::{bad, Location, Topic, Visit};
 use crate::error::{Error, Result};
 
 /// MCAP's magic, at both ends of a complete file.
@@ -31,15 +31,6 @@ pub(super) struct McapFile {
     summary: mcap::Summary,
     /// Channel id → index into the topics.
     channel_topics: Vec<(u16, usize)>,
-}
-
-fn bad(path: &Path, message: impl Into<String>) -> Error {
-    Error::Recording {
-        path: path.to_path_buf(),
-        topic: None,
-        index: None,
-        message: message.into(),
-    }
 }
 
 impl McapFile {

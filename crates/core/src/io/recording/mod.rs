@@ -149,6 +149,11 @@ fn error(path: &Path, topic: Option<&str>, index: Option<usize>, message: String
     }
 }
 
+/// An error about the whole file (no topic or message in particular).
+fn bad(path: &Path, message: impl Into<String>) -> Error {
+    error(path, None, None, message.into())
+}
+
 impl Recording {
     /// Opens the recording at `path`: its topics and its index.
     pub(crate) fn open(path: &Path) -> Result<Self> {
