@@ -5,6 +5,8 @@
 #                the tests, the docs (cargo alone, no system libraries)
 #   make test-opencv - the `opencv` feature (OpenCV's ORB); needs Debian libopencv-dev, clang,
 #                libclang-dev (`make deps-opencv` installs them); CI runs it after `make test`
+#   make test-rerun - the `rerun` feature (a live 3D view of a run in rerun): clippy and its test;
+#                cargo alone (rerun 0.36 needs Rust 1.95); CI runs it before test-wgpu
 #   make test-wgpu - the `wgpu` feature: burn's wgpu backend gives the CPU backend's outputs;
 #                needs a Vulkan driver (`make deps-wgpu` installs Debian's mesa-vulkan-drivers,
 #                whose software driver will do); CI runs it last
@@ -14,7 +16,7 @@ export CARGO_BUILD_JOBS ?= 2
 export CARGO_TERM_COLOR ?= never
 CARGO ?= cargo
 
-.PHONY: run test fmt clippy unit doc bench compare test-opencv deps-opencv test-wgpu deps-wgpu fuzz deny
+.PHONY: run test fmt clippy unit doc bench compare test-opencv deps-opencv test-rerun test-wgpu deps-wgpu fuzz deny
 
 run:
 	$(CARGO) run --release -- map
@@ -40,6 +42,12 @@ deps-opencv:
 test-opencv: deps-opencv
 	$(CARGO) clippy -p pvmap-slam -p pvmap --all-targets --release --features pvmap/opencv -- -D warnings
 	$(CARGO) test -p pvmap-slam --release --features opencv
+
+# The `rerun` feature (src/viewer.rs): clippy over the umbrella crate with it, and its test
+# (tests/viewer.rs), which reads a saved .rrd back with rerun's decoder. Cargo alone.
+test-rerun:
+	$(CARGO) clippy -p pvmap --all-targets --release --features rerun -- -D warnings
+	$(CARGO) test -p pvmap --release --features rerun --test viewer
 
 deps-wgpu:
 	@ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1 || \

@@ -14,6 +14,7 @@
 //! | [`datasets`] | `pvmap` | the synthetic worlds as a labelled RGB-D dataset |
 //! | [`pipeline`] | `pvmap` | SLAM + any segmenter + the map, with a segmentation worker |
 //! | [`pictures`] | `pvmap` | PNG pictures of a run: trajectory, rendered map, confusion |
+//! | `viewer` | `pvmap` | a live 3D view of a run in rerun (the `rerun` feature) |
 //!
 //! ```no_run
 //! use pvmap::core::{Sequence, SequenceOptions};
@@ -33,6 +34,8 @@ pub mod models;
 pub mod pictures;
 pub mod pipeline;
 pub mod run;
+#[cfg(feature = "rerun")]
+pub mod viewer;
 
 pub use pvmap_core as core;
 pub use pvmap_map as map;

@@ -163,3 +163,29 @@ fn a_closed_pipe_ends_pvmap_quietly() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(!out.status.success());
 }
+
+#[cfg(not(feature = "rerun"))]
+#[test]
+fn rerun_flags_without_the_feature_say_how_to_build_it() {
+    // Expect a refusal naming the `rerun` feature before any frame is mapped, and no outputs.
+    let dir = tempfile::tempdir().unwrap();
+    let input = common::fixture("synth_recording/tum");
+    let out = dir.path().join("out");
+    for flags in [
+        vec!["--rerun", "run.rrd"],
+        vec!["--rerun-connect"],
+        vec!["--rerun-connect", "rerun+http://127.0.0.1:1/proxy"],
+    ] {
+        let mut args = vec![
+            "map",
+            input.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(flags.iter().copied());
+        let (ok, _, err) = pvmap(&args);
+        assert!(!ok, "{flags:?}");
+        assert!(err.contains("`rerun` feature"), "{flags:?}: {err}");
+        assert!(!out.join("map.pvmap").exists());
+    }
+}

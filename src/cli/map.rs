@@ -9,8 +9,12 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use pvmap::core::{RgbdFrame, Sequence, Trajectory};
 use pvmap::map::SemanticVoxelMap;
+use pvmap::pipeline::FrameIndex;
 use pvmap::pipeline::PipelineConfig;
-use pvmap::run::{CheckpointPolicy, LabelFiles, MapScores, RunOptions, Runner, TrajectoryScores};
+use pvmap::run::{
+    CheckpointPolicy, LabelFiles, MapScores, Progress, RunObserver, RunOptions, Runner,
+    TrajectoryScores,
+};
 use pvmap::semantics::{
     FnSegmenter, LabelSet, OracleConfig, OracleSegmenter, ProbabilityImage, Segmenter,
 };
@@ -88,6 +92,76 @@ pub struct MapArgs {
     /// starting over.
     #[arg(long)]
     resume: bool,
+    /// Save a rerun recording of the run to this .rrd file: frames, poses, keyframes, loop
+    /// closures, keyframe labels, the map and the mesh (`rerun FILE.rrd` shows it; needs the
+    /// `rerun` feature).
+    #[arg(long, value_name = "FILE.rrd")]
+    rerun: Option<PathBuf>,
+    /// Stream the run to a running rerun viewer (start it with `rerun`), at ADDR or on this
+    /// machine (needs the `rerun` feature).
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = RERUN_ADDRESS, conflicts_with = "rerun")]
+    rerun_connect: Option<String>,
+    /// With --rerun or --rerun-connect: log the colour and depth images of every N-th frame
+    /// only (poses and events of every frame).
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    rerun_every: usize,
+}
+
+/// Where `--rerun-connect` streams without an address: a viewer on this machine.
+#[cfg(feature = "rerun")]
+const RERUN_ADDRESS: &str = pvmap::viewer::DEFAULT_ADDRESS;
+#[cfg(not(feature = "rerun"))]
+const RERUN_ADDRESS: &str = "rerun+http://127.0.0.1:9876/proxy";
+
+/// What watches `pvmap map`: the progress bar and, with --rerun, the viewer.
+struct Watch<'a> {
+    bar: &'a indicatif::ProgressBar,
+    view: Option<&'a mut dyn RunObserver>,
+}
+
+impl RunObserver for Watch<'_> {
+    fn frame(&mut self, index: FrameIndex, frame: &RgbdFrame) {
+        if let Some(view) = self.view.as_mut() {
+            view.frame(index, frame);
+        }
+    }
+
+    fn progress(&mut self, p: &Progress<'_>) {
+        self.bar.set_position(p.frame.0 as u64 + 1);
+        self.bar.set_message(format!(
+            "{} keyframes {} loops {} lost",
+            p.stats.slam.keyframes, p.stats.slam.loop_closures, p.stats.slam.lost
+        ));
+        if let Some(view) = self.view.as_mut() {
+            view.progress(p);
+        }
+    }
+
+    fn finished(&mut self, events: &[pvmap::pipeline::Event]) {
+        if let Some(view) = self.view.as_mut() {
+            view.finished(events);
+        }
+    }
+}
+
+/// The rerun view `--rerun` / `--rerun-connect` ask for.
+#[cfg(feature = "rerun")]
+fn rerun_view(
+    args: &MapArgs,
+    sequence: &Sequence,
+    labels: &LabelSet,
+) -> Result<Option<pvmap::viewer::RerunView>> {
+    use pvmap::viewer::{RerunView, ViewOptions};
+    let options = ViewOptions {
+        image_every: std::num::NonZeroUsize::new(args.rerun_every)
+            .context("--rerun-every must be at least 1")?,
+        ..ViewOptions::default()
+    };
+    Ok(match (&args.rerun, &args.rerun_connect) {
+        (Some(path), _) => Some(RerunView::save(path, sequence, labels, options)?),
+        (None, Some(address)) => Some(RerunView::connect(address, sequence, labels, options)?),
+        (None, None) => None,
+    })
 }
 
 /// Arguments of `pvmap eval`.
@@ -279,12 +353,22 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
         (None, None) if label_files.is_some() => "oracle".into(),
         (None, None) => "ade20k".into(),
     };
+    let wants_view = args.rerun.is_some() || args.rerun_connect.is_some();
+    if wants_view && cfg!(not(feature = "rerun")) {
+        bail!(
+            "--rerun and --rerun-connect need pvmap built with the `rerun` feature \
+             (cargo install --path . --features rerun)"
+        );
+    }
     let segmenter = make_segmenter(&segmenter_name, args, label_files)?;
+    #[cfg(feature = "rerun")]
+    let mut view = rerun_view(args, &sequence, segmenter.label_set())?;
     let checkpoint_dir = args.out.join("checkpoint");
     let options = RunOptions {
         config,
         checkpoints: CheckpointPolicy::every(&checkpoint_dir, args.checkpoint_every),
         resume: args.resume,
+        keyframe_labels: wants_view,
         ..RunOptions::default()
     };
     let runner = Runner::new(sequence, segmenter, options)?;
@@ -304,13 +388,15 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     progress.set_position(runner.first_frame().0 as u64);
-    let mut outcome = runner.run(|p| {
-        progress.set_position(p.frame.0 as u64 + 1);
-        progress.set_message(format!(
-            "{} keyframes {} loops {} lost",
-            p.stats.slam.keyframes, p.stats.slam.loop_closures, p.stats.slam.lost
-        ));
-    })?;
+    let mut watch = Watch {
+        bar: &progress,
+        view: None,
+    };
+    #[cfg(feature = "rerun")]
+    if let Some(view) = view.as_mut() {
+        watch.view = Some(view);
+    }
+    let mut outcome = runner.run_observed(&mut watch)?;
     progress.finish_and_clear();
     for s in &outcome.skipped {
         eprintln!("skipped {s}");
@@ -319,6 +405,16 @@ pub fn run(args: &MapArgs) -> Result<ExitCode> {
     let report = outcome.write(&args.out)?;
     println!("{}", serde_json::to_string_pretty(&report.summary)?);
     println!("outputs in {}", args.out.display());
+    // After the outputs, which the view's failure must not cost.
+    #[cfg(feature = "rerun")]
+    if let Some(view) = view {
+        view.finish(&outcome)?;
+        match (&args.rerun, &args.rerun_connect) {
+            (Some(path), _) => println!("rerun recording in {}", path.display()),
+            (None, Some(address)) => println!("streamed to {address}"),
+            (None, None) => {}
+        }
+    }
     Ok(ExitCode::SUCCESS)
 }
 

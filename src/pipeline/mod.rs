@@ -43,6 +43,7 @@
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use pvmap_core::{LabelImage, PinholeCamera, RgbdFrame, Se3, Trajectory};
@@ -165,6 +166,11 @@ pub enum Event {
         /// Its id in the map ([`SemanticVoxelMap::keyframe_poses`]): map ids count every
         /// fused frame, so they run ahead of keyframe ids once keyframes are reused.
         keyframe: usize,
+        /// The frame it was made from.
+        frame: FrameIndex,
+        /// The segmenter's most probable class at each pixel of the frame, where
+        /// [`Pipeline::set_keyframe_labels`] asked for them (for viewers; `None` otherwise).
+        labels: Option<Arc<LabelImage>>,
     },
     /// A keyframe could not be segmented or fused; it is left out of the map.
     SegmentationFailed {
@@ -227,6 +233,9 @@ pub struct PipelineOutput {
     pub confusion_2d: Option<ConfusionMatrix>,
     /// Each keyframe the segmenter or the map could not take, with the reason.
     pub segmentation_failures: Vec<String>,
+    /// What happened while finishing: the keyframes the worker segmented (or failed) after
+    /// the last [`Pipeline::push`] returned.
+    pub finish_events: Vec<Event>,
 }
 
 /// Ground-truth labels of a frame, for scoring the segmenter in 2D (optional).
@@ -258,6 +267,8 @@ pub struct Pipeline {
     last_tracked: bool,
     /// The memory budget's plan (it bounds the backlog).
     memory: MemoryPlan,
+    /// Whether keyframe jobs ask the worker for their label images.
+    keyframe_labels: bool,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -329,12 +340,20 @@ impl Pipeline {
             anchors: Vec::new(),
             last_tracked: false,
             memory,
+            keyframe_labels: false,
         })
     }
 
     /// Sets the first keyframe's pose; false once a frame has been pushed.
     pub fn set_initial_pose(&mut self, world_from_camera: Se3) -> bool {
         self.slam.set_initial_pose(world_from_camera)
+    }
+
+    /// Whether each [`Event::Segmented`] from now on carries the keyframe's label image (its
+    /// most probable class at every pixel of the frame, as a viewer shows it). Off by default:
+    /// it costs the worker an argmax over the frame and the image's memory.
+    pub fn set_keyframe_labels(&mut self, on: bool) {
+        self.keyframe_labels = on;
     }
 
     /// The SLAM system (for its keyframes, graph and trajectory so far).
@@ -467,8 +486,10 @@ impl Pipeline {
             let pose = world_from_k * k_from_camera;
             self.backlog.push_back(Job::Keyframe {
                 id,
+                frame_index: FrameIndex(frame_offset + outcome.frame_index),
                 world_from_camera: pose,
                 frame: Box::new(frame),
+                labels: self.keyframe_labels,
             });
         }
         if self
@@ -573,6 +594,7 @@ impl Pipeline {
     fn drain(&mut self, events: &mut Vec<Event>) {
         while let Ok(WorkerResult {
             keyframe,
+            frame,
             result,
             segment_us,
             fuse_us,
@@ -581,9 +603,13 @@ impl Pipeline {
             self.stats.segment_us += segment_us;
             self.stats.fuse_us += fuse_us;
             match result {
-                Ok(()) => {
+                Ok(labels) => {
                     self.stats.segmented += 1;
-                    events.push(Event::Segmented { keyframe });
+                    events.push(Event::Segmented {
+                        keyframe,
+                        frame,
+                        labels: labels.map(Arc::new),
+                    });
                 }
                 Err(error) => {
                     let message = with_sources(&error);
@@ -613,8 +639,8 @@ impl Pipeline {
             Some(Ok(out)) => out,
             _ => return Err(PipelineError::Worker("it panicked".into())),
         };
-        let mut ignored = Vec::new();
-        self.drain(&mut ignored);
+        let mut finish_events = Vec::new();
+        self.drain(&mut finish_events);
         let keyframes = self.keyframes_so_far();
         let stats = self.stats();
         Ok(PipelineOutput {
@@ -625,6 +651,7 @@ impl Pipeline {
             labels: self.labels,
             confusion_2d: output.confusion,
             segmentation_failures: self.failures,
+            finish_events,
         })
     }
 }

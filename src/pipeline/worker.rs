@@ -5,18 +5,22 @@ use std::collections::BTreeMap;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::thread::JoinHandle;
 
-use pvmap_core::{PinholeCamera, RgbdFrame, Se3};
+use pvmap_core::{LabelImage, PinholeCamera, RgbdFrame, Se3};
 use pvmap_map::{KeyframeId as MapKeyframeId, SemanticVoxelMap};
 use pvmap_semantics::{ConfusionMatrix, Segmenter};
 
-use super::{LabelTruth, PipelineError, Result};
+use super::{FrameIndex, LabelTruth, PipelineError, Result};
 
 /// A job for the worker.
 pub(super) enum Job {
     Keyframe {
         id: usize,
+        /// The frame's index in the input.
+        frame_index: FrameIndex,
         world_from_camera: Se3,
         frame: Box<RgbdFrame>,
+        /// Send the keyframe's label image back with the result.
+        labels: bool,
     },
     Reanchor(BTreeMap<MapKeyframeId, Se3>),
     /// Save the map to this path and report.
@@ -29,8 +33,11 @@ pub(super) enum Job {
 /// What the worker says about a keyframe.
 pub(super) struct WorkerResult {
     pub(super) keyframe: usize,
-    /// What went wrong segmenting or fusing it, if anything.
-    pub(super) result: Result<()>,
+    /// The frame it was made from.
+    pub(super) frame: FrameIndex,
+    /// Its label image where the job asked for it, or what went wrong segmenting or fusing
+    /// it.
+    pub(super) result: Result<Option<LabelImage>>,
     /// Time in the segmenter and in fusion, microseconds.
     pub(super) segment_us: u64,
     pub(super) fuse_us: u64,
@@ -61,13 +68,15 @@ pub(super) fn spawn(
                 match job {
                     Job::Keyframe {
                         id,
+                        frame_index,
                         world_from_camera,
                         frame,
+                        labels,
                     } => {
                         // A keyframe the segmenter or the map cannot take is reported and
                         // skipped; the run and the map built so far go on.
                         let (mut segment_us, mut fuse_us) = (0u64, 0u64);
-                        let mut segment_and_fuse = || -> Result<()> {
+                        let mut segment_and_fuse = || -> Result<Option<LabelImage>> {
                             let started = std::time::Instant::now();
                             let probabilities =
                                 segmenter.segment(&frame, &camera).and_then(|p| {
@@ -75,13 +84,13 @@ pub(super) fn spawn(
                                     Ok(p)
                                 })?;
                             segment_us = started.elapsed().as_micros() as u64;
-                            if let Some(gt) = truth.as_mut().and_then(|t| t(&frame)) {
+                            let gt = truth.as_mut().and_then(|t| t(&frame));
+                            let predicted = (labels || gt.is_some())
+                                .then(|| probabilities.argmax_at(frame.width(), frame.height()));
+                            if let (Some(gt), Some(predicted)) = (gt, &predicted) {
                                 confusion
                                     .get_or_insert_with(|| ConfusionMatrix::new(classes, void))
-                                    .add_images(
-                                        &gt,
-                                        &probabilities.argmax_at(frame.width(), frame.height()),
-                                    )
+                                    .add_images(&gt, predicted)
                                     .map_err(PipelineError::Truth)?;
                             }
                             let started = std::time::Instant::now();
@@ -93,7 +102,7 @@ pub(super) fn spawn(
                                     &camera,
                                     &probabilities,
                                 )
-                                .map(|_| ())
+                                .map(|_| predicted.filter(|_| labels))
                                 .map_err(PipelineError::from);
                             fuse_us = started.elapsed().as_micros() as u64;
                             segmenter.recycle(probabilities);
@@ -102,6 +111,7 @@ pub(super) fn spawn(
                         let result = segment_and_fuse();
                         let sent = result_tx.send(WorkerResult {
                             keyframe: id,
+                            frame: frame_index,
                             result,
                             segment_us,
                             fuse_us,

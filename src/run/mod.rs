@@ -41,6 +41,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use pvmap_core::{LabelImage, RgbdFrame, Sequence};
+use pvmap_map::SemanticMesh;
 use pvmap_semantics::{LabelSet, Segmenter};
 use serde::{Deserialize, Serialize};
 
@@ -82,6 +83,12 @@ pub enum RunError {
         /// The checkpoint folder.
         path: PathBuf,
         /// What is wrong.
+        message: String,
+    },
+    /// The map could not be meshed.
+    #[error("no mesh: {message}")]
+    Mesh {
+        /// Why.
         message: String,
     },
     /// The report could not be encoded.
@@ -149,6 +156,9 @@ pub struct RunOptions {
     pub score_2d: bool,
     /// Frames the loader decodes ahead of tracking (at least 1).
     pub prefetch_frames: usize,
+    /// Each [`Event::Segmented`] carries the keyframe's label image (for a viewer, such as
+    /// `pvmap::viewer` with the `rerun` feature; see [`Pipeline::set_keyframe_labels`]).
+    pub keyframe_labels: bool,
 }
 
 impl Default for RunOptions {
@@ -160,6 +170,7 @@ impl Default for RunOptions {
             start_at_ground_truth: true,
             score_2d: true,
             prefetch_frames: 8,
+            keyframe_labels: false,
         }
     }
 }
@@ -248,6 +259,37 @@ pub struct Progress<'a> {
     pub stats: PipelineStats,
     /// What happened on it (empty when it could not be loaded or tracked).
     pub events: &'a [Event],
+}
+
+/// What watches a run as it goes (a viewer, a logger): it sees every frame as loaded, before
+/// the pipeline takes it, and what happened on it after. Both methods do nothing by default.
+/// [`Runner::run`] takes a closure for the second alone.
+pub trait RunObserver {
+    /// Frame `index`, loaded, before it is pushed (not called for a frame that could not be
+    /// loaded).
+    fn frame(&mut self, index: FrameIndex, frame: &RgbdFrame) {
+        let _ = (index, frame);
+    }
+
+    /// After frame `progress.frame` was pushed (or skipped).
+    fn progress(&mut self, progress: &Progress<'_>) {
+        let _ = progress;
+    }
+
+    /// After the pipeline finished: what happened while it did
+    /// ([`PipelineOutput::finish_events`]: the keyframes segmented after the last frame).
+    fn finished(&mut self, events: &[Event]) {
+        let _ = events;
+    }
+}
+
+/// A closure as the observer of [`Runner::run`].
+struct ProgressFn<F>(F);
+
+impl<F: FnMut(&Progress<'_>)> RunObserver for ProgressFn<F> {
+    fn progress(&mut self, progress: &Progress<'_>) {
+        (self.0)(progress)
+    }
 }
 
 /// A run: a sequence through a [`Pipeline`], with loader, checkpoints and a stop flag.
@@ -351,13 +393,14 @@ impl Runner {
                 path: checkpoint_dir.clone(),
                 message,
             };
-            let (pipeline, checkpoint) = Pipeline::resume(
+            let (mut pipeline, checkpoint) = Pipeline::resume(
                 *sequence.camera(),
                 options.config,
                 segmenter,
                 truth,
                 &checkpoint_dir,
             )?;
+            pipeline.set_keyframe_labels(options.keyframe_labels);
             let Some(state) = checkpoint.run else {
                 return Err(bad(
                     "the checkpoint does not say where in the sequence it was taken".into(),
@@ -379,6 +422,7 @@ impl Runner {
         } else {
             let mut pipeline =
                 Pipeline::with_truth(*sequence.camera(), options.config, segmenter, truth)?;
+            pipeline.set_keyframe_labels(options.keyframe_labels);
             if options.start_at_ground_truth {
                 if let Some(pose) = sequence.ground_truth_pose(0, 0.02) {
                     pipeline.set_initial_pose(pose);
@@ -431,7 +475,12 @@ impl Runner {
     /// Pushes every frame from [`Runner::first_frame`] on, calling `progress` after each, and
     /// finishes the pipeline. A frame that cannot be loaded or tracked is skipped and named in
     /// the outcome; a checkpoint that cannot be written is noted and the run goes on.
-    pub fn run(mut self, mut progress: impl FnMut(&Progress<'_>)) -> Result<RunOutcome> {
+    pub fn run(self, progress: impl FnMut(&Progress<'_>)) -> Result<RunOutcome> {
+        self.run_observed(&mut ProgressFn(progress))
+    }
+
+    /// [`Runner::run`] with an observer that also sees each frame before it is pushed.
+    pub fn run_observed(mut self, observer: &mut dyn RunObserver) -> Result<RunOutcome> {
         let (tx, rx) = std::sync::mpsc::sync_channel(self.prefetch_frames);
         let loader_sequence = self.sequence.clone();
         let first = self.state.sequence_index.0;
@@ -468,6 +517,7 @@ impl Runner {
             let mut events = Vec::new();
             match frame {
                 Ok(frame) => {
+                    observer.frame(index, &frame);
                     let started = Instant::now();
                     let pushed = self.pipeline.push(frame);
                     push_s += started.elapsed().as_secs_f64();
@@ -507,7 +557,7 @@ impl Runner {
                     since_checkpoint = 0;
                 }
             }
-            progress(&Progress {
+            observer.progress(&Progress {
                 frame: index,
                 frames,
                 stats: self.pipeline.stats(),
@@ -518,6 +568,7 @@ impl Runner {
         let finishing = Instant::now();
         let output = self.pipeline.finish()?;
         let finish_s = finishing.elapsed().as_secs_f64();
+        observer.finished(&output.finish_events);
         let wall_s = start.elapsed().as_secs_f64();
         let s = output.stats;
         let per_frame = 1e3 / s.slam.frames.max(1) as f64;
@@ -543,6 +594,7 @@ impl Runner {
             notes: self.notes,
             timing,
             interrupted,
+            mesh: std::sync::OnceLock::new(),
         })
     }
 }
@@ -566,6 +618,8 @@ pub struct RunOutcome {
     pub timing: Timing,
     /// Whether the stop flag ended the run early.
     pub interrupted: bool,
+    /// The map's semantic mesh, once extracted (or why it could not be).
+    mesh: std::sync::OnceLock<std::result::Result<SemanticMesh, String>>,
 }
 
 impl RunOutcome {
@@ -581,5 +635,22 @@ impl RunOutcome {
     /// `gt_cloud.ply` where the sequence has one).
     pub fn report(&self) -> RunReport {
         report::build(self).0
+    }
+
+    /// The map's semantic mesh at the map's own TSDF settings
+    /// ([`SemanticVoxelMap::semantic_mesh`](pvmap_map::SemanticVoxelMap::semantic_mesh)),
+    /// extracted by the first call (or by [`RunOutcome::write`]) and kept. A map that cannot be
+    /// meshed (one resumed from a version-4 checkpoint that froze keyframes) says why.
+    pub fn semantic_mesh(&self) -> Result<&SemanticMesh> {
+        let map = &self.output.map;
+        self.mesh
+            .get_or_init(|| {
+                map.semantic_mesh(&map.tsdf_config())
+                    .map_err(|e| e.to_string())
+            })
+            .as_ref()
+            .map_err(|message| RunError::Mesh {
+                message: message.clone(),
+            })
     }
 }

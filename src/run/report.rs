@@ -516,12 +516,13 @@ pub(super) fn write_outputs(out: &Path, outcome: &RunOutcome) -> Result<RunRepor
     let tsdf_config = output.map.tsdf_config();
     // A map that cannot be meshed (one resumed from a version-4 checkpoint that froze
     // keyframes) still gets every other output; the report says why there is no mesh.
-    let mesh = match output.map.semantic_mesh(&tsdf_config) {
+    let mesh = match outcome.semantic_mesh() {
         Ok(mesh) => Some(mesh),
-        Err(e) => {
-            report.notes.push(format!("no mesh.ply: {e}"));
+        Err(RunError::Mesh { message }) => {
+            report.notes.push(format!("no mesh.ply: {message}"));
             None
         }
+        Err(e) => return Err(e),
     };
     let build_s = started.elapsed().as_secs_f64();
     let mesh_path = out.join("mesh.ply");
