@@ -37,13 +37,18 @@ ENTITIES = [
 ]
 
 
-def instances(batch: pa.RecordBatch, suffix: str) -> int:
-    """Instances of the last row of the column whose name ends with `suffix` (a list column)."""
+def instances(batch: pa.RecordBatch, suffix: str, nested: bool = False) -> int:
+    """Instances of the last row of the column whose name ends with `suffix` (a list column);
+    `nested`: the length of the row's one instance, itself a list (an annotation context)."""
     for name in batch.schema.names:
         if name.endswith(suffix):
             column = batch.column(name)
             value = column[len(column) - 1].as_py()
-            return len(value) if value is not None else 0
+            if value is None:
+                return 0
+            if nested:
+                return len(value[0]) if len(value) == 1 else -1
+            return len(value)
     return -1
 
 
@@ -114,7 +119,7 @@ def main() -> int:
             vertices = instances(last["/world/map/mesh"], "Mesh3D:vertex_positions")
             if vertices != mesh["vertices"]:
                 failures.append(f"mesh vertices: {vertices}, report.json {mesh['vertices']}")
-        classes = instances(last["/world"], "AnnotationContext:context")
+        classes = instances(last["/world"], "AnnotationContext:context", nested=True)
         if classes != len(report["map"]["label_names"]):
             failures.append(f"annotation context: {classes} classes, map {len(report['map']['label_names'])}")
         print(

@@ -334,16 +334,18 @@ impl RerunView {
     fn log_images(&mut self, frame: &RgbdFrame) {
         let (width, height) = frame.rgb.dimensions();
         let mut jpeg = Vec::new();
-        let encoded = image::codecs::jpeg::JpegEncoder::new_with_quality(
-            &mut jpeg,
-            self.options.jpeg_quality,
-        )
-        .encode(
-            frame.rgb.as_slice().as_flattened(),
-            width,
-            height,
-            image::ExtendedColorType::Rgb8,
-        );
+        // JPEG holds at most 65535 × 65535 pixels.
+        let encoded = match (u16::try_from(width), u16::try_from(height)) {
+            (Ok(w), Ok(h)) => jpeg_encoder::Encoder::new(&mut jpeg, self.options.jpeg_quality)
+                .encode(
+                    frame.rgb.as_slice().as_flattened(),
+                    w,
+                    h,
+                    jpeg_encoder::ColorType::Rgb,
+                )
+                .map_err(|e| e.to_string()),
+            _ => Err(format!("{width}x{height} is too large for JPEG")),
+        };
         match encoded {
             Ok(()) => self.log(
                 "world/camera/image/rgb",
