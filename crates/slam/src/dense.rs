@@ -68,7 +68,7 @@ pub struct DenseConfig {
     /// only). It needs registered colour, which pvmap's readers provide. On the synthetic rooms
     /// 0.04 halves the drift, but real Kinect colour (rolling shutter, auto-exposure, a
     /// calibration that is only the sensor model's) is less consistent: 0.1 lowers the drift
-    /// on 7-Scenes by a fifth where 0.04 raises it (ARCHITECTURE.md, issue #17).
+    /// on 7-Scenes by a fifth where 0.04 raises it (BENCHMARKS.md, issue #17).
     #[serde(with = "pvmap_core::config::off")]
     pub photometric_sigma: Option<f64>,
 }

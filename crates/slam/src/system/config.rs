@@ -158,7 +158,7 @@ pub struct SlamConfig {
     /// tracking and not only after a loop closure. Default `None` (off): on the synthetic
     /// rooms a window of 10 halves the drift, but on real Kinect frames (7-Scenes) it doubles
     /// it, the covisibility registrations over longer baselines being the less accurate ones
-    /// there (ARCHITECTURE.md, issue #17).
+    /// there (BENCHMARKS.md, issue #17).
     #[serde(with = "pvmap_core::config::off")]
     pub local_window: Option<NonZeroUsize>,
     /// The colour camera's rolling-shutter readout, first row to last, seconds (`None`: a
