@@ -44,10 +44,12 @@ test-opencv: deps-opencv
 	$(CARGO) test -p pvmap-slam --release --features opencv
 
 # The `rerun` feature (src/viewer.rs): clippy over the umbrella crate with it, and its test
-# (tests/viewer.rs), which reads a saved .rrd back with rerun's decoder. Cargo alone.
+# (tests/viewer.rs, which reads a saved .rrd back with rerun's decoder) and its unit tests.
+# Cargo alone.
 test-rerun:
 	$(CARGO) clippy -p pvmap --all-targets --release --features rerun -- -D warnings
 	$(CARGO) test -p pvmap --release --features rerun --test viewer
+	$(CARGO) test -p pvmap --release --features rerun --lib viewer::
 
 deps-wgpu:
 	@ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1 || \

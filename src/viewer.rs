@@ -15,6 +15,7 @@
 //! | entity | archetype | when |
 //! |---|---|---|
 //! | `world` | `AnnotationContext`: the label set's ids, names and colours | static |
+//! | `world` | `ViewCoordinates`: the world axis nearest the first tracked camera's up (−y), right-handed, so the 3D view starts upright | static, at the first pose |
 //! | `world/camera` | `Transform3D`: `world_from_camera` | each tracked frame |
 //! | `world/camera/image` | `Pinhole`: the intrinsics and the image size | static |
 //! | `world/camera/image/rgb` | `EncodedImage` (JPEG) | every `image_every`-th frame |
@@ -54,9 +55,9 @@ use pvmap_semantics::LabelSet;
 use re_sdk::{RecordingStream, RecordingStreamBuilder};
 use re_sdk_types::archetypes::{
     AnnotationContext, DepthImage, EncodedImage, LineStrips3D, Mesh3D, Pinhole, Points3D,
-    SegmentationImage, TextLog, Transform3D,
+    SegmentationImage, TextLog, Transform3D, ViewCoordinates,
 };
-use re_sdk_types::components::{MediaType, TextLogLevel};
+use re_sdk_types::components::{MediaType, TextLogLevel, ViewCoordinates as Axes};
 use re_sdk_types::datatypes::{ChannelDatatype, ImageFormat, Quaternion, Rgba32};
 use re_sdk_types::AsComponents;
 
@@ -448,6 +449,10 @@ impl RunObserver for RerunView {
                         &Transform3D::from_translation(centre(world_from_camera))
                             .with_quaternion(quaternion(world_from_camera)),
                     );
+                    if self.centres.is_empty() {
+                        let axes = ViewCoordinates::new(upright(world_from_camera));
+                        self.log_static("world", &axes);
+                    }
                     self.centres.push(centre(world_from_camera));
                 }
                 Event::Keyframe { id, frame } => {
@@ -509,6 +514,21 @@ fn centre(world_from_camera: &Se3) -> [f32; 3] {
     [t.x as f32, t.y as f32, t.z as f32]
 }
 
+/// The right-handed world axes with the axis nearest the camera's up (its −y in the world) as
+/// up, the other two as rerun's conventions for that up axis.
+fn upright(world_from_camera: &Se3) -> Axes {
+    let up = world_from_camera.rotation * nalgebra::Vector3::new(0.0, -1.0, 0.0);
+    let axis = up.iamax();
+    match (axis, up[axis] >= 0.0) {
+        (0, true) => Axes::RIGHT_HAND_X_UP,
+        (0, false) => Axes::RIGHT_HAND_X_DOWN,
+        (1, true) => Axes::RIGHT_HAND_Y_UP,
+        (1, false) => Axes::RIGHT_HAND_Y_DOWN,
+        (_, true) => Axes::RIGHT_HAND_Z_UP,
+        (_, false) => Axes::RIGHT_HAND_Z_DOWN,
+    }
+}
+
 /// The rotation of a pose as rerun's `xyzw` quaternion.
 fn quaternion(world_from_camera: &Se3) -> Quaternion {
     let q = world_from_camera.rotation.coords;
@@ -541,4 +561,32 @@ fn keyframe_points(centres: &[[f32; 3]]) -> Points3D {
 fn loop_strips(lines: Vec<[[f32; 3]; 2]>) -> LineStrips3D {
     LineStrips3D::new(lines.into_iter().map(|l| l.to_vec()))
         .with_colors([Rgba32::from_rgb(255, 0, 200)])
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    use super::*;
+
+    #[test]
+    fn the_view_is_upright_along_the_axis_nearest_the_cameras_up() {
+        // Expect the identity camera (y down) to give Y-down axes, and a camera looking along
+        // +x in a z-up world (its y axis along world −z) to give Z-up axes.
+        let identity = Se3::identity();
+        assert_eq!(upright(&identity), Axes::RIGHT_HAND_Y_DOWN);
+        // Columns: camera x → world −y, camera y → world −z, camera z → world +x.
+        let rotation = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+            0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0,
+        ));
+        let level = Se3::from_parts(
+            Translation3::new(1.0, 2.0, 1.5),
+            UnitQuaternion::from_rotation_matrix(&rotation),
+        );
+        assert_eq!(upright(&level), Axes::RIGHT_HAND_Z_UP);
+        // Tilted 20° about the optical axis: still Z up.
+        let tilt = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 20f64.to_radians());
+        let tilted = Se3::from_parts(level.translation, level.rotation * tilt);
+        assert_eq!(upright(&tilted), Axes::RIGHT_HAND_Z_UP);
+    }
 }

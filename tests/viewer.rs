@@ -91,7 +91,8 @@ fn a_saved_run_holds_every_frame_pose_keyframe_label_image_and_the_map() {
     assert!(outcome.output.stats.segmented > 0);
     assert_eq!(rows("/world/map/points"), 1);
     assert_eq!(rows("/world/map/mesh"), 1);
-    assert_eq!(contents.static_rows.get("/world"), Some(&1));
+    // The annotation context and the upright view coordinates.
+    assert_eq!(contents.static_rows.get("/world"), Some(&2));
     assert_eq!(contents.static_rows.get("/world/camera/image"), Some(&1));
     // Keyframes, as tracked then final: at least once per keyframe event plus the end.
     assert!(rows("/world/keyframes") >= 2);

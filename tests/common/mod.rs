@@ -16,25 +16,9 @@ pub fn pvmap(args: &[&str]) -> (bool, String, String) {
     )
 }
 
-/// `tests/data/NAME`.
-pub fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data")
-        .join(name)
-}
-
-/// `../shared/data/NAME`, or `None` (with a printed reason) when the folder is absent.
-pub fn shared_data(name: &str) -> Option<PathBuf> {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data")
-        .join(name);
-    if path.exists() {
-        Some(path)
-    } else {
-        eprintln!("skipping: {} is not present", path.display());
-        None
-    }
-}
+mod data;
+#[allow(unused_imports)]
+pub use data::{fixture, shared_data};
 
 /// Copies a folder tree (files and folders only), making the copy writable.
 pub fn copy_dir(src: &Path, dst: &Path) {

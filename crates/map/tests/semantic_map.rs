@@ -4,10 +4,10 @@
 
 use std::collections::BTreeMap;
 
-use pvmap::core::{read_ply, CameraPreset, RgbdFrame, Se3};
-use pvmap::map::{evaluate, KeyframeId, LabelStorage, MapConfig, PointColors, SemanticVoxelMap};
-use pvmap::semantics::{LabelSet, ProbabilityImage};
-use pvmap::sim::{render_with_sensor, RenderedFrame, ScenePreset, SensorModel, SynthConfig};
+use pvmap_core::{read_ply, CameraPreset, RgbdFrame, Se3};
+use pvmap_map::{evaluate, KeyframeId, LabelStorage, MapConfig, PointColors, SemanticVoxelMap};
+use pvmap_semantics::{LabelSet, ProbabilityImage};
+use pvmap_sim::{render_with_sensor, RenderedFrame, ScenePreset, SensorModel, SynthConfig};
 
 const CLASSES: usize = 38;
 
@@ -30,7 +30,7 @@ fn frames(
         ..SynthConfig::default()
     };
     let scene = config.scene.build(config.seed);
-    let poses = pvmap::sim::generate_trajectory(
+    let poses = pvmap_sim::generate_trajectory(
         config.trajectory,
         &scene.free_space(),
         &scene.interior(),
@@ -38,7 +38,7 @@ fn frames(
         30.0,
         &config.motion,
         config.seed,
-        &pvmap::sim::interior_raycast(scene.interior()),
+        &pvmap_sim::interior_raycast(scene.interior()),
     );
     let out = (0..n)
         .map(|i| {
@@ -64,7 +64,7 @@ fn frames(
 fn build(
     storage: LabelStorage,
     data: &[(Se3, RenderedFrame, RgbdFrame, ProbabilityImage)],
-    camera: &pvmap::core::PinholeCamera,
+    camera: &pvmap_core::PinholeCamera,
     poses: &[Se3],
 ) -> SemanticVoxelMap {
     let mut map = SemanticVoxelMap::new(
@@ -135,7 +135,7 @@ fn reanchor_equals_integration_from_scratch() {
 
 /// The voxels of a map in a canonical order (by position bits), for comparing maps built
 /// along different histories.
-fn sorted_voxels(map: &SemanticVoxelMap) -> Vec<pvmap::map::VoxelInfo> {
+fn sorted_voxels(map: &SemanticVoxelMap) -> Vec<pvmap_map::VoxelInfo> {
     let mut v = map.voxels();
     v.sort_by_key(|x| {
         (
@@ -312,7 +312,7 @@ fn geometry_and_labels_against_ground_truth() {
     let poses: Vec<Se3> = data.iter().map(|d| d.0).collect();
     let map = build(LabelStorage::TopK(4), &data, &config.camera, &poses);
     let scene = config.scene.build(config.seed);
-    let gt = pvmap::sim::ground_truth_cloud(&scene, &LabelSet::sun_rgbd_37(), 0.02);
+    let gt = pvmap_sim::ground_truth_cloud(&scene, &LabelSet::sun_rgbd_37(), 0.02);
     let eval = evaluate(&map, &gt, Some(0)).unwrap();
     // Voxel means sit within a few millimetres of the surfaces they saw.
     assert!(eval.accuracy_m < 0.01, "accuracy {} m", eval.accuracy_m);

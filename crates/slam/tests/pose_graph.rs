@@ -2,10 +2,11 @@
 //! round trip, and bad input is named.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+#[path = "../../../tests/common/data.rs"]
 mod common;
 
-use pvmap::slam::g2o::{parse_g2o, read_g2o, InformationPolicy};
-use pvmap::slam::{SolverConfig, SolverStatus};
+use pvmap_slam::g2o::{parse_g2o, read_g2o, InformationPolicy};
+use pvmap_slam::{SolverConfig, SolverStatus};
 
 /// sphere2500 and parking-garage reach the optima SE-Sync reports (g2o χ² 727.149 and 1.2387).
 #[test]
@@ -158,8 +159,8 @@ fn file_variants_and_errors() {
 /// back as the same graph: same poses, edges and cost, to rounding of the text.
 #[test]
 fn synthetic_graphs_write_as_g2o() {
-    use pvmap::slam::g2o::G2oGraph;
-    use pvmap::slam::synthetic::{sphere_graph, SphereGraphConfig};
+    use pvmap_slam::g2o::G2oGraph;
+    use pvmap_slam::synthetic::{sphere_graph, SphereGraphConfig};
     let g = sphere_graph(&SphereGraphConfig {
         nodes: 300,
         nodes_per_ring: 30,

@@ -1,10 +1,11 @@
 //! Each layout pvmap reads, opened from real fixtures and checked against what the data says.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+#[path = "../../../tests/common/data.rs"]
 mod common;
 
 use nalgebra::Point2;
-use pvmap::core::{
+use pvmap_core::{
     back_project, BackProjectOptions, CameraPreset, CameraSource, Se3, Sequence, SequenceLayout,
     SequenceOptions,
 };
@@ -107,7 +108,7 @@ fn redwood_ground_truth_is_consistent_with_depth() {
 /// (measured: median 3.3 cm over a ~50° baseline), and flipping fy's sign breaks that (42 cm).
 #[test]
 fn icl_nuim_negative_fy_and_poses_agree() {
-    use pvmap::core::{CameraChoice, PinholeCamera};
+    use pvmap_core::{CameraChoice, PinholeCamera};
     let seq = Sequence::open(
         common::fixture("icl_nuim_livingroom_2"),
         &SequenceOptions::default(),
@@ -202,7 +203,7 @@ fn frames_iterate_lazily_in_order() {
 /// Intrinsics can be chosen explicitly, overriding camera.toml; presets scale to the image size.
 #[test]
 fn explicit_camera_choice() {
-    use pvmap::core::CameraChoice;
+    use pvmap_core::CameraChoice;
     let options = SequenceOptions {
         camera: CameraChoice::Preset(CameraPreset::Freiburg1),
         ..Default::default()
