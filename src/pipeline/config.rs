@@ -2,7 +2,8 @@
 
 use std::num::NonZeroUsize;
 
-use pvmap_map::{LabelStorage, MapConfig};
+use pvmap_core::config::InvalidSetting;
+use pvmap_map::MapConfig;
 use pvmap_slam::SlamConfig;
 use serde::{Deserialize, Serialize};
 
@@ -52,10 +53,12 @@ impl PipelineConfig {
     pub fn from_toml(text: &str, path: &std::path::Path) -> Result<Self> {
         let config: Self = toml::from_str(text)
             .map_err(|e| PipelineError::Config(format!("{}: {e}", path.display())))?;
-        config.validate().map_err(|e| match e {
-            PipelineError::Config(m) => PipelineError::Config(format!("{}: {m}", path.display())),
-            other => other,
-        })?;
+        config
+            .validate()
+            .map_err(|setting| PipelineError::Setting {
+                setting,
+                file: Some(path.to_path_buf()),
+            })?;
         Ok(config)
     }
 
@@ -79,70 +82,23 @@ impl PipelineConfig {
         }
     }
 
-    pub(super) fn validate(&self) -> Result<()> {
-        let (t, m) = (&self.tracking, &self.mapping);
-        let positive = [
-            ("mapping.voxel_size_m", f64::from(m.voxel_size_m)),
-            ("mapping.max_depth_m", f64::from(m.max_depth_m)),
-            ("tracking.depth.max_depth_m", f64::from(t.depth.max_depth_m)),
-            (
-                "tracking.keyframe.max_translation_m",
-                t.keyframe.max_translation_m,
-            ),
-            (
-                "tracking.keyframe.max_rotation_deg",
-                t.keyframe.max_rotation_deg,
-            ),
-            (
-                "tracking.loop_closure.search_radius_m",
-                t.loop_closure.search_radius_m,
-            ),
-        ];
-        if let Some((name, value)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
-            return Err(PipelineError::Config(format!(
-                "{name} = {value} must be positive"
-            )));
-        }
-        if let Some(r) = t.rolling_shutter_readout_s {
-            if !(r.is_finite() && (0.0..1.0).contains(&r)) {
-                return Err(PipelineError::Config(format!(
-                    "tracking.rolling_shutter_readout_s = {r} must be in [0, 1) seconds"
-                )));
-            }
-        }
-        let reuse = t.keyframe.reuse_fraction;
-        if !(reuse.is_finite() && (0.0..=1.0).contains(&reuse)) {
-            return Err(PipelineError::Config(format!(
-                "tracking.keyframe.reuse_fraction = {reuse} must be in [0, 1]"
-            )));
-        }
-        if t.orb.features == 0 {
-            return Err(PipelineError::Config(
-                "tracking.orb.features must be at least 1".into(),
-            ));
-        }
-        if let LabelStorage::TopK(k) = m.storage {
-            if !(1..=pvmap_map::fusion::MAX_TOPK).contains(&k) {
-                return Err(PipelineError::Config(format!(
-                    "mapping.storage = {{ top_k = {k} }}: k must be 1 to {} (storage = \"full\" keeps every class)",
-                    pvmap_map::fusion::MAX_TOPK
-                )));
-            }
-        }
-        if m.pixel_stride == 0 {
-            return Err(PipelineError::Config(
-                "mapping.pixel_stride must be at least 1".into(),
-            ));
-        }
+    /// Checks every setting, each by the component that owns it ([`SlamConfig::validate`],
+    /// [`MapConfig::validate`]) and then the pipeline's own; the first out of range is named by
+    /// its path in the file (`tracking.depth.max_depth_m`).
+    pub fn validate(&self) -> std::result::Result<(), InvalidSetting> {
+        self.tracking.validate().map_err(|e| e.within("tracking"))?;
+        self.mapping.validate().map_err(|e| e.within("mapping"))?;
         if let Some(gb) = self.memory_limit_gb {
             if !(gb.is_finite() && gb > 0.0) {
-                return Err(PipelineError::Config(format!(
-                    "memory_limit_gb = {gb} must be a positive number of GB"
-                )));
+                return Err(InvalidSetting::new(
+                    "memory_limit_gb",
+                    gb,
+                    "must be a positive number of GB",
+                ));
             }
         }
         if self.queue == 0 {
-            return Err(PipelineError::Config("queue must be at least 1".into()));
+            return Err(InvalidSetting::new("queue", 0, "must be at least 1"));
         }
         Ok(())
     }

@@ -70,6 +70,15 @@ pub enum PipelineError {
     /// The configuration is invalid.
     #[error("config: {0}")]
     Config(String),
+    /// A setting is out of range (named by its path in the config, and the file it came from
+    /// where there is one).
+    #[error("{}config: {setting}", .file.as_ref().map(|f| format!("{}: ", f.display())).unwrap_or_default())]
+    Setting {
+        /// Which setting and why (in the message, so not also a source).
+        setting: pvmap_core::config::InvalidSetting,
+        /// The config file.
+        file: Option<std::path::PathBuf>,
+    },
     /// SLAM failed.
     #[error(transparent)]
     Slam(#[from] pvmap_slam::SlamError),
@@ -306,7 +315,12 @@ impl Pipeline {
         truth: Option<LabelTruth>,
         initial_map: Option<SemanticVoxelMap>,
     ) -> Result<Self> {
-        config.validate()?;
+        config
+            .validate()
+            .map_err(|setting| PipelineError::Setting {
+                setting,
+                file: None,
+            })?;
         let memory = MemoryPlan::new(&config, camera.width, camera.height, segmenter.as_ref())?;
         let slam = Slam::new(camera, config.tracking.clone())?;
         let labels = segmenter.label_set().clone();

@@ -56,3 +56,54 @@ pub mod off {
         }
     }
 }
+
+/// A setting out of its range: the knob (its path as a TOML file names it, `depth.max_depth_m`),
+/// the value given, and what it must be. Each component checks its own config and names its
+/// own fields; a config that holds another as a table prefixes the table's name
+/// ([`InvalidSetting::within`]), so the message names the knob as the user's file does.
+///
+/// ```
+/// use pvmap_core::config::InvalidSetting;
+/// let e = InvalidSetting::new("depth.max_depth_m", -1.0, "must be positive").within("tracking");
+/// assert_eq!(e.to_string(), "tracking.depth.max_depth_m = -1 must be positive");
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field} = {value} {requirement}")]
+pub struct InvalidSetting {
+    /// The knob's path, `table.field`.
+    pub field: String,
+    /// The value given, as written.
+    pub value: String,
+    /// What it must be (`must be positive`).
+    pub requirement: String,
+}
+
+impl InvalidSetting {
+    /// `field = value` fails `requirement`.
+    pub fn new(
+        field: impl Into<String>,
+        value: impl std::fmt::Display,
+        requirement: impl Into<String>,
+    ) -> Self {
+        Self {
+            field: field.into(),
+            value: value.to_string(),
+            requirement: requirement.into(),
+        }
+    }
+
+    /// The same setting seen from the config that holds this one as `table`.
+    pub fn within(mut self, table: &str) -> Self {
+        self.field = format!("{table}.{}", self.field);
+        self
+    }
+}
+
+/// `Ok` where `value` is finite and positive, else the [`InvalidSetting`] naming `field`.
+pub fn positive(field: &str, value: f64) -> Result<(), InvalidSetting> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(InvalidSetting::new(field, value, "must be positive"))
+    }
+}

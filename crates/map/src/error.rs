@@ -9,6 +9,9 @@ pub type Result<T, E = MapError> = std::result::Result<T, E>;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum MapError {
+    /// A setting of [`crate::MapConfig`] is out of range.
+    #[error("invalid map configuration: {0}")]
+    Setting(#[from] pvmap_core::config::InvalidSetting),
     /// A configuration value is out of range.
     #[error("invalid map configuration: {0}")]
     Config(String),

@@ -30,6 +30,7 @@ use std::num::NonZeroUsize;
 use rustc_hash::FxHashMap as HashMap;
 
 use nalgebra::Point3;
+use pvmap_core::config::{positive, InvalidSetting};
 use pvmap_core::{PinholeCamera, RgbdFrame, Se3};
 use pvmap_semantics::ProbabilityImage;
 use rayon::prelude::*;
@@ -82,6 +83,52 @@ pub struct MapConfig {
     /// Truncation of the signed distance field the map is meshed from, in voxels (default 4;
     /// see [`crate::tsdf`]).
     pub truncation_voxels: f32,
+}
+
+impl MapConfig {
+    /// Checks every knob, naming the first out of range by its TOML field; a map is made only
+    /// from a config that passes ([`SemanticVoxelMap::new`]).
+    pub fn validate(&self) -> std::result::Result<(), InvalidSetting> {
+        positive("voxel_size_m", f64::from(self.voxel_size_m))?;
+        if let LabelStorage::TopK(k) = self.storage {
+            if !(1..=fusion::MAX_TOPK).contains(&k) {
+                return Err(InvalidSetting::new(
+                    "storage",
+                    format!("{{ top_k = {k} }}"),
+                    format!(
+                        "keeps 1 to {} classes (storage = \"full\" keeps every class)",
+                        fusion::MAX_TOPK
+                    ),
+                ));
+            }
+        }
+        let floor = self.likelihood_floor;
+        if !(floor > 0.0 && floor < 1.0) {
+            return Err(InvalidSetting::new(
+                "likelihood_floor",
+                floor,
+                "must be in (0, 1)",
+            ));
+        }
+        if self.min_depth_m.is_nan() || self.min_depth_m < 0.0 {
+            return Err(InvalidSetting::new(
+                "min_depth_m",
+                self.min_depth_m,
+                "must be at least 0",
+            ));
+        }
+        if self.max_depth_m.is_nan() || self.max_depth_m <= self.min_depth_m {
+            return Err(InvalidSetting::new(
+                "max_depth_m",
+                self.max_depth_m,
+                format!("must exceed min_depth_m = {}", self.min_depth_m),
+            ));
+        }
+        if self.pixel_stride == 0 {
+            return Err(InvalidSetting::new("pixel_stride", 0, "must be at least 1"));
+        }
+        Ok(())
+    }
 }
 
 impl Default for MapConfig {
@@ -284,12 +331,7 @@ pub(crate) fn split_key(voxel: [i64; 3]) -> ([i32; 3], usize) {
 impl SemanticVoxelMap {
     /// An empty map over `classes` labels.
     pub fn new(config: MapConfig, classes: usize) -> Result<Self> {
-        if !(config.voxel_size_m.is_finite() && config.voxel_size_m > 0.0) {
-            return Err(MapError::Config(format!(
-                "voxel size {} must be positive",
-                config.voxel_size_m
-            )));
-        }
+        config.validate()?;
         if classes == 0 || classes > usize::from(u16::MAX) {
             return Err(MapError::Config(format!(
                 "{classes} classes: need 1 to 65535"
@@ -297,32 +339,8 @@ impl SemanticVoxelMap {
         }
         let mut config = config;
         if let LabelStorage::TopK(k) = config.storage {
-            if k == 0 {
-                return Err(MapError::Config("TopK(0) keeps no class; use k ≥ 1".into()));
-            }
             // Tracking more classes than exist is tracking them all.
-            let k = k.min(classes);
-            if k > fusion::MAX_TOPK {
-                return Err(MapError::Config(format!(
-                    "TopK({k}) tracks more than {} classes; use LabelStorage::Full",
-                    fusion::MAX_TOPK
-                )));
-            }
-            config.storage = LabelStorage::TopK(k);
-        }
-        if !(config.likelihood_floor > 0.0 && config.likelihood_floor < 1.0) {
-            return Err(MapError::Config(format!(
-                "likelihood floor {} must be in (0, 1)",
-                config.likelihood_floor
-            )));
-        }
-        if !(config.min_depth_m >= 0.0 && config.max_depth_m > config.min_depth_m) {
-            return Err(MapError::Config(
-                "depth range must satisfy 0 ≤ min < max".into(),
-            ));
-        }
-        if config.pixel_stride == 0 {
-            return Err(MapError::Config("pixel stride must be at least 1".into()));
+            config.storage = LabelStorage::TopK(k.min(classes));
         }
         crate::tsdf::TsdfConfig {
             voxel_size_m: config.voxel_size_m,

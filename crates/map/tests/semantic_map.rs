@@ -341,3 +341,44 @@ fn geometry_and_labels_against_ground_truth() {
         eval.completeness
     );
 }
+
+#[test]
+fn an_out_of_range_map_setting_is_refused_by_name() {
+    // Expect the default config to pass and each broken knob to be named by its TOML field,
+    // by `MapConfig::validate` and by `SemanticVoxelMap::new` alike.
+    assert_eq!(MapConfig::default().validate(), Ok(()));
+    type Breaks = fn(&mut MapConfig);
+    let cases: [(Breaks, &str); 6] = [
+        (
+            |c| c.voxel_size_m = 0.0,
+            "voxel_size_m = 0 must be positive",
+        ),
+        (
+            |c| c.storage = LabelStorage::TopK(0),
+            "storage = { top_k = 0 } keeps 1 to 64",
+        ),
+        (
+            |c| c.storage = LabelStorage::TopK(65),
+            "storage = { top_k = 65 }",
+        ),
+        (
+            |c| c.likelihood_floor = 1.0,
+            "likelihood_floor = 1 must be in (0, 1)",
+        ),
+        (|c| c.max_depth_m = c.min_depth_m, "max_depth_m = "),
+        (
+            |c| c.pixel_stride = 0,
+            "pixel_stride = 0 must be at least 1",
+        ),
+    ];
+    for (breaks, named) in cases {
+        let mut config = MapConfig::default();
+        breaks(&mut config);
+        let e = config.validate().unwrap_err();
+        assert!(e.to_string().starts_with(named), "{e}");
+        match SemanticVoxelMap::new(config, 38) {
+            Err(pvmap_map::MapError::Setting(s)) => assert_eq!(s, e),
+            other => panic!("{named}: {:?}", other.err()),
+        }
+    }
+}

@@ -9,6 +9,9 @@ pub type Result<T, E = SlamError> = std::result::Result<T, E>;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum SlamError {
+    /// A setting of [`crate::SlamConfig`] is out of range.
+    #[error("config: {0}")]
+    Setting(#[from] pvmap_core::config::InvalidSetting),
     /// A pose graph is malformed.
     #[error("invalid pose graph: {0}")]
     Graph(String),

@@ -3,6 +3,8 @@
 
 use std::num::NonZeroUsize;
 
+use pvmap_core::config::{positive, InvalidSetting};
+
 use crate::dense::DenseConfig;
 use crate::features::{DepthRange, OrbConfig};
 use crate::lie::Se3;
@@ -179,6 +181,44 @@ pub struct SlamConfig {
     pub seed: u64,
 }
 
+impl SlamConfig {
+    /// Checks every knob whose range the system relies on, naming the first out of range by
+    /// its TOML path (`depth.max_depth_m`); [`super::Slam::new`] refuses a config that fails.
+    pub fn validate(&self) -> Result<(), InvalidSetting> {
+        positive("depth.max_depth_m", f64::from(self.depth.max_depth_m))?;
+        positive(
+            "keyframe.max_translation_m",
+            self.keyframe.max_translation_m,
+        )?;
+        positive("keyframe.max_rotation_deg", self.keyframe.max_rotation_deg)?;
+        positive(
+            "loop_closure.search_radius_m",
+            self.loop_closure.search_radius_m,
+        )?;
+        if let Some(r) = self.rolling_shutter_readout_s {
+            if !(r.is_finite() && (0.0..1.0).contains(&r)) {
+                return Err(InvalidSetting::new(
+                    "rolling_shutter_readout_s",
+                    r,
+                    "must be in [0, 1) seconds",
+                ));
+            }
+        }
+        let reuse = self.keyframe.reuse_fraction;
+        if !(reuse.is_finite() && (0.0..=1.0).contains(&reuse)) {
+            return Err(InvalidSetting::new(
+                "keyframe.reuse_fraction",
+                reuse,
+                "must be in [0, 1]",
+            ));
+        }
+        if self.orb.features == 0 {
+            return Err(InvalidSetting::new("orb.features", 0, "must be at least 1"));
+        }
+        Ok(())
+    }
+}
+
 impl Default for SlamConfig {
     fn default() -> Self {
         Self {
@@ -205,6 +245,53 @@ impl Default for SlamConfig {
             dense: DenseConfig::default(),
             initial_world_from_camera: Se3::identity(),
             seed: 0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::SlamError;
+
+    #[test]
+    fn an_out_of_range_knob_is_refused_by_name() {
+        // Expect the defaults to pass, and each broken knob to be named by its TOML path, by
+        // the config and by `Slam::new`.
+        assert_eq!(SlamConfig::default().validate(), Ok(()));
+        type Breaks = fn(&mut SlamConfig);
+        let cases: [(Breaks, &str); 5] = [
+            (
+                |c| c.depth.max_depth_m = -1.0,
+                "depth.max_depth_m = -1 must be positive",
+            ),
+            (
+                |c| c.keyframe.max_rotation_deg = f64::NAN,
+                "keyframe.max_rotation_deg",
+            ),
+            (
+                |c| c.keyframe.reuse_fraction = 1.5,
+                "keyframe.reuse_fraction = 1.5",
+            ),
+            (
+                |c| c.rolling_shutter_readout_s = Some(2.0),
+                "rolling_shutter_readout_s = 2",
+            ),
+            (
+                |c| c.orb.features = 0,
+                "orb.features = 0 must be at least 1",
+            ),
+        ];
+        for (breaks, named) in cases {
+            let mut config = SlamConfig::default();
+            breaks(&mut config);
+            let e = config.validate().unwrap_err();
+            assert!(e.to_string().starts_with(named), "{e}");
+            let camera = pvmap_core::CameraPreset::Freiburg1.camera();
+            match crate::Slam::new(camera, config) {
+                Err(SlamError::Setting(s)) => assert_eq!(s, e),
+                other => panic!("{named}: {:?}", other.err()),
+            }
         }
     }
 }

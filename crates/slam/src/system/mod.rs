@@ -142,6 +142,7 @@ impl Slam {
         extractor: Box<dyn FeatureExtractor>,
     ) -> Result<Self> {
         camera.validate()?;
+        config.validate()?;
         Ok(Self {
             camera,
             config,
