@@ -37,18 +37,20 @@ ENTITIES = [
 ]
 
 
-def instances(batch: pa.RecordBatch, suffix: str, nested: bool = False) -> int:
-    """Instances of the last row of the column whose name ends with `suffix` (a list column);
-    `nested`: the length of the row's one instance, itself a list (an annotation context)."""
-    for name in batch.schema.names:
-        if name.endswith(suffix):
-            column = batch.column(name)
-            value = column[len(column) - 1].as_py()
-            if value is None:
-                return 0
-            if nested:
-                return len(value[0]) if len(value) == 1 else -1
-            return len(value)
+def instances(batches: list[pa.RecordBatch], suffix: str, nested: bool = False) -> int:
+    """Instances of the last row holding the column whose name ends with `suffix` (a list
+    column), over an entity's chunks in order; `nested`: the length of that row's one instance,
+    itself a list (an annotation context). -1 where no chunk has the column."""
+    for batch in reversed(batches):
+        for name in batch.schema.names:
+            if name.endswith(suffix):
+                column = batch.column(name)
+                value = column[len(column) - 1].as_py()
+                if value is None:
+                    return 0
+                if nested:
+                    return len(value[0]) if len(value) == 1 else -1
+                return len(value)
     return -1
 
 
@@ -65,19 +67,18 @@ def main() -> int:
     static_rows = defaultdict(int)
     frames = {}
     archetypes = defaultdict(set)
-    last = {}
+    batches = defaultdict(list)
     for chunk in reader.stream():
         entity = chunk.entity_path
         batch = chunk.to_record_batch()
         for name in batch.schema.names:
             if ":" in name and not name.startswith("rerun."):
                 archetypes[entity].add(name.split(":")[0])
+        batches[entity].append(batch)
         if chunk.is_static:
             static_rows[entity] += chunk.num_rows
-            last[entity] = batch
             continue
         rows[entity] += chunk.num_rows
-        last[entity] = batch
         if "frame" in batch.schema.names:
             values = [v for v in batch.column("frame").to_pylist() if v is not None]
             if values:
@@ -111,15 +112,15 @@ def main() -> int:
         for entity, n in expect.items():
             if rows[entity] != n:
                 failures.append(f"{entity}: {rows[entity]} rows, expected {n}")
-        points = instances(last["/world/map/points"], "Points3D:positions")
+        points = instances(batches["/world/map/points"], "Points3D:positions")
         if points != report["map"]["voxels"]:
             failures.append(f"map points: {points}, report.json voxels {report['map']['voxels']}")
         mesh = report["map"].get("mesh")
         if mesh:
-            vertices = instances(last["/world/map/mesh"], "Mesh3D:vertex_positions")
+            vertices = instances(batches["/world/map/mesh"], "Mesh3D:vertex_positions")
             if vertices != mesh["vertices"]:
                 failures.append(f"mesh vertices: {vertices}, report.json {mesh['vertices']}")
-        classes = instances(last["/world"], "AnnotationContext:context", nested=True)
+        classes = instances(batches["/world"], "AnnotationContext:context", nested=True)
         if classes != len(report["map"]["label_names"]):
             failures.append(f"annotation context: {classes} classes, map {len(report['map']['label_names'])}")
         print(

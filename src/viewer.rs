@@ -28,6 +28,9 @@
 //! | `world/map/mesh` | `Mesh3D` with class ids: the semantic mesh | at the end |
 //! | `log` | `TextLog`: keyframes, loop closures, lost frames, segmentation failures | as they happen |
 //!
+//! The recording carries a layout (a rerun blueprint): the 3D world beside the camera's images
+//! above the log.
+//!
 //! Timelines: `frame` (the frame's index in the sequence, [`FrameIndex`]) and `time` (its
 //! timestamp, seconds). The finished map is logged at the last frame's time, so scrubbing back
 //! shows the run as it went.
@@ -52,6 +55,10 @@ use std::path::{Path, PathBuf};
 
 use pvmap_core::{PinholeCamera, RgbdFrame, Se3, Sequence};
 use pvmap_semantics::LabelSet;
+use re_sdk::blueprint::{
+    Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial2DView, Spatial3DView,
+    TextLogView, Vertical,
+};
 use re_sdk::{RecordingStream, RecordingStreamBuilder};
 use re_sdk_types::archetypes::{
     AnnotationContext, DepthImage, EncodedImage, LineStrips3D, Mesh3D, Pinhole, Points3D,
@@ -213,6 +220,9 @@ impl RerunView {
             })
             .collect();
         view.log_static("world", &AnnotationContext::new(classes));
+        if let Err(e) = layout().send(&view.stream, BlueprintActivation::default()) {
+            view.failed(format!("the layout: {e}"));
+        }
         if view.failures > 0 {
             return Err(view.log_error());
         }
@@ -506,6 +516,18 @@ impl RunObserver for RerunView {
             self.log("world/loop_closures", &loop_strips(lines));
         }
     }
+}
+
+/// The viewer's layout: the 3D world (map, mesh, trajectory, the camera with its images and
+/// depth as points) beside the camera's images (colour, labels over it, depth) above the log.
+fn layout() -> Blueprint {
+    let camera = Spatial2DView::new("camera").with_origin("world/camera/image");
+    let log = TextLogView::new("log").with_origin("log");
+    let side = Vertical::new([camera.into(), log.into()]).with_row_shares([3.0, 1.0]);
+    let world = Spatial3DView::new("world").with_origin("world");
+    Blueprint::new(
+        Horizontal::new([world.into(), ContainerLike::from(side)]).with_column_shares([2.0, 1.0]),
+    )
 }
 
 /// The camera centre of a pose, world frame.
