@@ -10,8 +10,8 @@ use nalgebra::{
     Isometry3, Matrix3, Matrix6, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6,
 };
 
-/// An element of SE(3).
-pub type Se3 = Isometry3<f64>;
+/// An element of SE(3): pvmap's one pose type, [`pvmap_core::Se3`] (`Isometry3<f64>`).
+pub use pvmap_core::Se3;
 
 /// The skew-symmetric matrix `v^` with `v^ · w = v × w`.
 pub fn hat(v: &Vector3<f64>) -> Matrix3<f64> {

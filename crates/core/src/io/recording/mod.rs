@@ -37,6 +37,7 @@ use crate::io::tum::{associate, ListEntry};
 mod bag;
 mod mcap_file;
 mod messages;
+mod pixels;
 mod tf;
 
 pub use mcap_file::MAX_CHUNK_BYTES;
@@ -224,7 +225,7 @@ impl Recording {
     /// The colour image of a message.
     pub(crate) fn load_rgb(&self, image: &RecordedImage) -> Result<RgbImage> {
         let pixels = self.pixels(image)?;
-        messages::to_rgb(pixels, &self.image_name(image))
+        pixels::to_rgb(pixels, &self.image_name(image))
             .map_err(|m| error(&self.path, Some(&image.topic), Some(image.index), m))
     }
 
@@ -235,7 +236,7 @@ impl Recording {
         depth_factor: f32,
     ) -> Result<DepthImage> {
         let pixels = self.pixels(image)?;
-        messages::to_depth(pixels, depth_factor, &self.image_name(image))
+        pixels::to_depth(pixels, depth_factor, &self.image_name(image))
             .map_err(|m| error(&self.path, Some(&image.topic), Some(image.index), m))
     }
 }
@@ -261,9 +262,9 @@ impl ImageTopic {
     fn readable(&self, depth: bool) -> bool {
         let compressed = self.size.is_none();
         if depth {
-            messages::reads_depth(&self.encoding, compressed)
+            pixels::reads_depth(&self.encoding, compressed)
         } else {
-            messages::reads_color(&self.encoding, compressed)
+            pixels::reads_color(&self.encoding, compressed)
         }
     }
 }
@@ -308,9 +309,9 @@ fn choose<'a>(
                             None => format!("{} messages", t.type_name),
                         },
                         if what == "depth" {
-                            messages::DEPTH_ENCODINGS
+                            pixels::DEPTH_ENCODINGS
                         } else {
-                            messages::COLOR_ENCODINGS
+                            pixels::COLOR_ENCODINGS
                         },
                         list(&mut candidates.iter().copied())
                     ),
@@ -339,9 +340,9 @@ fn choose<'a>(
                     "no {what} images among the image topics {} ({what} encodings read: {})",
                     list(&mut all.iter()),
                     if what == "depth" {
-                        messages::DEPTH_ENCODINGS
+                        pixels::DEPTH_ENCODINGS
                     } else {
-                        messages::COLOR_ENCODINGS
+                        pixels::COLOR_ENCODINGS
                     }
                 )
             },
