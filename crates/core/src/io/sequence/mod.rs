@@ -37,7 +37,6 @@
 //! not parse and an image a list names but that does not exist are left out instead, each
 //! recorded in [`Sequence::skipped_entries`]; the frames that remain are read as usual.
 
-use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -49,265 +48,29 @@ use crate::image::{DepthImage, RgbImage};
 use crate::io::camera_file::{CameraFile, CAMERA_FILE_NAME};
 use crate::io::color_to_depth::ColorToDepth;
 use crate::io::images::{read_depth, read_rgb};
-use crate::io::recording::{self, Location, Recording};
+use crate::io::recording::{self, Recording};
 use crate::io::text::Skips;
-use crate::io::tum::DEFAULT_MAX_TIME_DIFFERENCE_S;
 use crate::se3::Se3;
 use crate::trajectory::Trajectory;
 
+mod entries;
 mod files;
+mod options;
 mod redwood;
 mod scannet;
 mod threedmatch;
 mod tum;
 
+pub use entries::{FrameEntry, ImageSource, RecordedImage, SkippedEntry};
 pub(crate) use files::{
     check_exists, frame_number, numbered_images, per_frame_trajectory, read_matrix,
 };
+pub use options::{CameraChoice, CameraSource, SequenceLayout, SequenceOptions};
 
 /// Raw depth units per metre in the Redwood and 3DMatch layouts (millimetres).
 pub const MILLIMETRE_DEPTH_FACTOR: f32 = 1000.0;
 /// Frame rate assumed for layouts that store no timestamps, in Hz (Kinect-class sensors).
 pub const DEFAULT_FRAME_RATE_HZ: f64 = 30.0;
-
-/// The on-disk layout of a sequence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SequenceLayout {
-    /// TUM RGB-D benchmark.
-    Tum,
-    /// Redwood / Open3D (and the ICL-NUIM folders of the same shape).
-    Redwood,
-    /// 3DMatch / 7-Scenes.
-    ThreeDMatch,
-    /// ScanNet's exported frames (`color/`, `depth/`, `pose/`, `intrinsic/`).
-    ScanNet,
-    /// A ROS 1 bag.
-    RosBag,
-    /// An MCAP file (ROS 2, or ROS 1 messages).
-    Mcap,
-}
-
-impl fmt::Display for SequenceLayout {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            SequenceLayout::Tum => "TUM RGB-D",
-            SequenceLayout::Redwood => "Redwood / ICL-NUIM",
-            SequenceLayout::ThreeDMatch => "3DMatch / 7-Scenes",
-            SequenceLayout::ScanNet => "ScanNet",
-            SequenceLayout::RosBag => "ROS 1 bag",
-            SequenceLayout::Mcap => "MCAP",
-        })
-    }
-}
-
-/// How the caller wants the intrinsics chosen.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub enum CameraChoice {
-    /// camera.toml, then the layout's file, then a preset from the name, then PrimeSense.
-    #[default]
-    Auto,
-    /// This preset.
-    Preset(CameraPreset),
-    /// This camera file.
-    File(PathBuf),
-    /// These intrinsics.
-    Camera(PinholeCamera),
-}
-
-/// Where a sequence's intrinsics came from.
-#[derive(Debug, Clone, PartialEq)]
-pub enum CameraSource {
-    /// Given by the caller.
-    Explicit,
-    /// A preset the caller chose.
-    ChosenPreset(CameraPreset),
-    /// A camera file (`camera.toml` beside the sequence, or one the caller named).
-    CameraFile(PathBuf),
-    /// The layout's own intrinsics file (3DMatch `camera-intrinsics.txt`, ScanNet
-    /// `intrinsic/intrinsic_depth.txt`).
-    LayoutFile(PathBuf),
-    /// A TUM preset implied by the sequence's name.
-    PresetFromName(CameraPreset),
-    /// A recording's `sensor_msgs/CameraInfo` topic.
-    Recording {
-        /// The recording file.
-        path: PathBuf,
-        /// The `CameraInfo` topic.
-        topic: String,
-    },
-    /// Nothing said otherwise: the PrimeSense default.
-    Default,
-}
-
-impl fmt::Display for CameraSource {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            CameraSource::Explicit => write!(f, "given explicitly"),
-            CameraSource::ChosenPreset(p) => write!(f, "preset {} (chosen)", p.name()),
-            CameraSource::CameraFile(p) => write!(f, "{}", p.display()),
-            CameraSource::LayoutFile(p) => write!(f, "{}", p.display()),
-            CameraSource::Recording { path, topic } => {
-                write!(f, "{} topic {topic}", path.display())
-            }
-            CameraSource::PresetFromName(p) => {
-                write!(f, "preset {} (from the sequence name)", p.name())
-            }
-            CameraSource::Default => write!(
-                f,
-                "PrimeSense default (no camera.toml and no sensor in the name; pass --camera)"
-            ),
-        }
-    }
-}
-
-/// Options for [`Sequence::open`]; `Default` gives the documented defaults.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SequenceOptions {
-    /// How intrinsics are chosen (default: [`CameraChoice::Auto`]).
-    pub camera: CameraChoice,
-    /// Raw depth units per metre; `None` takes camera.toml's, else the layout's default.
-    pub depth_factor: Option<f32>,
-    /// Largest colour–depth time difference for TUM association (default 0.02 s).
-    pub max_time_difference_s: f64,
-    /// Frame rate for layouts without timestamps (default 30 Hz).
-    pub frame_rate_hz: f64,
-    /// Leave out bad list lines and missing images, recording each in
-    /// [`Sequence::skipped_entries`], instead of failing on the first (default false).
-    pub skip_bad_entries: bool,
-    /// A recording's colour topic; `None` finds it by message type and encoding.
-    pub rgb_topic: Option<String>,
-    /// A recording's depth topic; `None` finds it by message type and encoding.
-    pub depth_topic: Option<String>,
-}
-
-impl Default for SequenceOptions {
-    fn default() -> Self {
-        Self {
-            camera: CameraChoice::Auto,
-            depth_factor: None,
-            max_time_difference_s: DEFAULT_MAX_TIME_DIFFERENCE_S,
-            frame_rate_hz: DEFAULT_FRAME_RATE_HZ,
-            skip_bad_entries: false,
-            rgb_topic: None,
-            depth_topic: None,
-        }
-    }
-}
-
-/// An entry left out under [`SequenceOptions::skip_bad_entries`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct SkippedEntry {
-    /// The file that holds the entry (a list or ground-truth file), or the missing image when
-    /// no list names it.
-    pub path: PathBuf,
-    /// Its 1-based line, where it has one.
-    pub line: Option<usize>,
-    /// What was wrong, naming the file.
-    pub reason: String,
-}
-
-impl SkippedEntry {
-    fn from_error(error: &Error) -> Self {
-        let (path, line) = match error {
-            Error::Parse { path, line, .. } | Error::TimestampOrder { path, line, .. } => {
-                (path.clone(), Some(*line))
-            }
-            Error::MissingFile {
-                referenced_by: Some((list, line)),
-                ..
-            } => (list.clone(), Some(*line)),
-            Error::MissingFile { path, .. } | Error::Recording { path, .. } => (path.clone(), None),
-            _ => (PathBuf::new(), None),
-        };
-        Self {
-            path,
-            line,
-            reason: error.to_string(),
-        }
-    }
-}
-
-impl fmt::Display for SkippedEntry {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.reason)
-    }
-}
-
-/// Where one image of a frame is stored.
-#[derive(Debug, Clone, PartialEq)]
-pub enum ImageSource {
-    /// An image file (absolute path).
-    File(PathBuf),
-    /// A message in the sequence's recording.
-    Message(RecordedImage),
-}
-
-impl ImageSource {
-    /// The image file, or the recording that holds the message.
-    pub fn path(&self) -> &Path {
-        match self {
-            ImageSource::File(path) => path,
-            ImageSource::Message(m) => &m.recording,
-        }
-    }
-
-    /// A short name for the image, unique within its sequence: the file's stem, or the topic
-    /// (slashes as `_`) and the message's number, as in `camera_rgb_image_color-000012`.
-    pub fn name(&self) -> String {
-        match self {
-            ImageSource::File(path) => path
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default(),
-            ImageSource::Message(m) => format!(
-                "{}-{:06}",
-                m.topic.trim_start_matches('/').replace('/', "_"),
-                m.index
-            ),
-        }
-    }
-}
-
-impl fmt::Display for ImageSource {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            ImageSource::File(path) => write!(f, "{}", path.display()),
-            ImageSource::Message(m) => write!(
-                f,
-                "{} topic {} message {}",
-                m.recording.display(),
-                m.topic,
-                m.index
-            ),
-        }
-    }
-}
-
-/// An image message in a recording.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RecordedImage {
-    /// The recording file.
-    pub recording: PathBuf,
-    /// The topic.
-    pub topic: String,
-    /// The message's 0-based position among the topic's image messages, in time order.
-    pub index: usize,
-    pub(crate) topic_id: usize,
-    pub(crate) location: Location,
-}
-
-/// One frame of a sequence, not yet loaded.
-#[derive(Debug, Clone, PartialEq)]
-pub struct FrameEntry {
-    /// The frame's timestamp in seconds (the colour image's).
-    pub timestamp_s: f64,
-    /// Depth image timestamp, where the layout has one.
-    pub depth_timestamp_s: Option<f64>,
-    /// The colour image.
-    pub rgb: ImageSource,
-    /// The depth image.
-    pub depth: ImageSource,
-}
 
 /// An opened sequence: its frame list, camera, depth factor and ground truth. Frames are
 /// loaded on demand by [`Sequence::load_frame`] or [`Sequence::frames`].
