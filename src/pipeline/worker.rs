@@ -126,11 +126,21 @@ pub(super) fn spawn(
                         // Keyframes whose segmentation failed are not in the map.
                         let known = map.keyframe_poses();
                         poses.retain(|id, _| known.contains_key(id));
-                        // Every id is known, so this cannot fail.
-                        let _ = map.reanchor(&poses);
+                        // Every id is known, so this should not fail; if it does, the map keeps
+                        // the poses it had and the log says why.
+                        if let Err(e) = map.reanchor(&poses) {
+                            tracing::error!("re-anchoring the map failed: {e}");
+                        }
                     }
                     Job::Save(path, reply) => {
-                        let _ = reply.send(map.save(&path).map_err(|e| e.to_string()));
+                        let saved = map.save(&path).map_err(|e| e.to_string());
+                        if reply.send(saved).is_err() {
+                            // The checkpoint that asked stopped waiting: nothing to report to.
+                            tracing::debug!(
+                                "{}: saved for a checkpoint no longer waiting",
+                                path.display()
+                            );
+                        }
                     }
                 }
             }
