@@ -16,7 +16,7 @@ use anyhow::{bail, ensure, Context, Result};
 use pvmap::core::cpu::CpuInfo;
 use pvmap::pvnet::backbone::BackboneKind;
 use pvmap::pvnet::burn::tensor::{Device, Tensor, TensorData};
-use pvmap::pvnet::infer::{CpuPixelNet, CpuVoxelNet, Kernels};
+use pvmap::pvnet::infer::{CpuPixelNet, CpuVoxelNet, Isa};
 use pvmap::pvnet::pixelnet::PixelNetConfig;
 use pvmap::pvnet::voxelnet::VoxelNetConfig;
 use pvmap::pvnet::weights::{import_into, NameMap};
@@ -90,7 +90,7 @@ fn time<T>(repeats: usize, mut f: impl FnMut() -> Result<T>) -> Result<(f64, T)>
 }
 
 /// Runs the comparison in `dir` on `kernels`, timing burn's forward too where `with_burn`.
-pub fn run(dir: &Path, with_burn: bool, kernels: Kernels) -> Result<ExitCode> {
+pub fn run(dir: &Path, with_burn: bool, kernels: Isa) -> Result<ExitCode> {
     let meta_path = dir.join("meta.json");
     let meta: Meta = serde_json::from_str(
         &std::fs::read_to_string(&meta_path)
@@ -141,7 +141,7 @@ pub fn run(dir: &Path, with_burn: bool, kernels: Kernels) -> Result<ExitCode> {
             anyhow::Ok((s, max_abs_diff(&out, &expected).0))
         })
         .transpose()?;
-    let engine = CpuPixelNet::compile(&pixel)?.with_kernels(kernels)?;
+    let engine = CpuPixelNet::compile(&pixel)?.with_isa(kernels)?;
     let (pixel_s, out) = time(meta.repeats, || Ok(engine.forward(&input, [h, w])?))?;
     let (pixel_diff, pixel_scale) = max_abs_diff(&out, &expected);
     let pixel_held_mb = engine.held_bytes() as f64 / (1 << 20) as f64;
@@ -195,7 +195,7 @@ pub fn run(dir: &Path, with_burn: bool, kernels: Kernels) -> Result<ExitCode> {
          (faer GEMM {}): PixelNet-{} at {h}x{w} {:.1} ms, max |diff| {pixel_diff:.2e} (outputs \
          up to {pixel_scale:.2}, {pixel_held_mb:.0} MiB of buffers kept for reuse){}; VoxelNet at {n} points {:.1} ms, max |diff| \
          {voxel_diff:.2e} (outputs up to {voxel_scale:.2}){}",
-        Kernels::faer_gemm(),
+        Isa::faer_gemm(),
         p.trunk,
         pixel_s * 1e3,
         burn_text(pixel_burn),
@@ -205,7 +205,7 @@ pub fn run(dir: &Path, with_burn: bool, kernels: Kernels) -> Result<ExitCode> {
     let report = json!({
         "cpu": cpu,
         "kernels": kernels.name(),
-        "faer_gemm": Kernels::faer_gemm(),
+        "faer_gemm": Isa::faer_gemm(),
         "threads": threads,
         "pixel_ms": pixel_s * 1e3,
         "pixel_max_abs_diff": pixel_diff,

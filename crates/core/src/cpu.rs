@@ -277,39 +277,113 @@ impl Simd for Avx2 {
     }
 }
 
-/// The instruction sets [`multiversion!`](crate::multiversion) compiles loops for (the release
-/// build targets baseline x86-64, whose SSE2 the compiler would otherwise be limited to).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// An instruction set the hand-tuned loops of pvmap's engines are compiled for: the one
+/// [`isa`] detects runs, and tests and benchmarks may ask for any the CPU supports (the
+/// release build targets baseline x86-64, whose SSE2 the compiler would otherwise be limited
+/// to).
+///
+/// | choice | needs |
+/// |---|---|
+/// | [`Isa::Portable`] | nothing: plain Rust (SSE2 on x86-64) |
+/// | [`Isa::Avx2Fma`] | AVX2 and FMA (x86-64-v3) |
+/// | [`Isa::Avx512`] | AVX-512 F and VL, with AVX2 and FMA (x86-64-v4) |
+///
+/// ```
+/// use pvmap_core::cpu::{isa, Isa};
+/// assert!(isa().is_supported());
+/// assert_eq!(Isa::parse(Isa::Avx2Fma.name()), Some(Isa::Avx2Fma));
+/// assert!(Isa::supported().contains(&Isa::Portable));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum Isa {
     /// Plain Rust (SSE2 on x86-64).
+    #[default]
     Portable,
     /// AVX2 with fused multiply-add.
-    #[cfg(target_arch = "x86_64")]
     Avx2Fma,
     /// AVX-512 F + VL, with AVX2 and FMA.
-    #[cfg(target_arch = "x86_64")]
     Avx512,
+}
+
+impl Isa {
+    /// Every choice, from the most portable.
+    pub const ALL: [Isa; 3] = [Isa::Portable, Isa::Avx2Fma, Isa::Avx512];
+
+    /// The best choice this CPU supports (what [`isa`] returns).
+    pub fn detect() -> Self {
+        isa()
+    }
+
+    /// Whether this CPU runs code compiled for this choice.
+    pub fn is_supported(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => {
+                Isa::Avx2Fma.is_supported()
+                    && std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The choices this CPU supports, from the most portable.
+    pub fn supported() -> Vec<Self> {
+        Self::ALL.into_iter().filter(|k| k.is_supported()).collect()
+    }
+
+    /// A short name: `portable`, `avx2-fma`, `avx512`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Avx2Fma => "avx2-fma",
+            Isa::Avx512 => "avx512",
+        }
+    }
+
+    /// Parses [`Isa::name`].
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.name() == name)
+    }
+
+    /// The micro-kernels faer's f32 GEMM runs on this CPU (its own run-time choice, which
+    /// every GEMM of the engines inherits): `avx512`, `avx2-fma` or `portable`.
+    pub fn faer_gemm() -> &'static str {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return "avx512";
+            }
+            if Isa::Avx2Fma.is_supported() {
+                return "avx2-fma";
+            }
+        }
+        "portable"
+    }
+}
+
+impl std::fmt::Display for Isa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 /// The best [`Isa`] this CPU reports, detected once.
 pub fn isa() -> Isa {
     static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
     *ISA.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let avx2 = std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma");
-            if avx2
-                && std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512vl")
-            {
-                return Isa::Avx512;
-            }
-            if avx2 {
-                return Isa::Avx2Fma;
-            }
-        }
-        Isa::Portable
+        Isa::ALL
+            .into_iter()
+            .rev()
+            .find(|k| k.is_supported())
+            .unwrap_or(Isa::Portable)
     })
 }
 
@@ -341,7 +415,7 @@ macro_rules! multiversion {
                 $crate::cpu::Isa::Avx512 => unsafe { avx512($($arg),*) },
                 #[cfg(target_arch = "x86_64")]
                 $crate::cpu::Isa::Avx2Fma => unsafe { avx2($($arg),*) },
-                $crate::cpu::Isa::Portable => portable($($arg),*),
+                _ => portable($($arg),*),
             }
         }
     };

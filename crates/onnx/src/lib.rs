@@ -25,8 +25,6 @@
 pub mod card;
 pub mod error;
 pub mod graph;
-mod int8;
-mod kernels;
 pub mod proto;
 pub mod segmenter;
 mod tensor;

@@ -11,7 +11,8 @@ use rayon::prelude::*;
 use crate::card::{Arithmetic, ColorOrder, ModelCard, OutputKind, OutputResize, ResolvedCard};
 use crate::error::{OnnxError, Result};
 use crate::graph::{OnnxModel, Scores};
-use crate::kernels::{self, Coordinates, Interpolation};
+use pvmap_nn::resize::{self, Coordinates, Interpolation};
+use pvmap_nn::workspace::fit;
 
 /// An ONNX segmentation model behind the [`Segmenter`] trait.
 ///
@@ -251,7 +252,7 @@ impl OnnxSegmenter {
     /// probabilities already (renormalised here; [`ProbabilityImage::new`] checks them).
     fn normalise(&self, data: &mut [f32], c: usize) -> Option<bool> {
         match self.card.card.output.kind {
-            OutputKind::Logits => Some(kernels::softmax_pixels(data, c)),
+            OutputKind::Logits => Some(pvmap_semantics::softmax::softmax_pixels(data, c)),
             OutputKind::Probabilities => {
                 // Renormalise what the model rounded; negative values are the model's defect,
                 // reported by `ProbabilityImage::new`.
@@ -312,7 +313,7 @@ impl OnnxSegmenter {
                 let line = native.width() as usize * c;
                 // Every value is written below: a recycled buffer needs no clearing.
                 let spare = self.spare.lock().ok().and_then(|mut s| s.take());
-                let mut out = kernels::fit(spare.unwrap_or_default(), w as usize * h as usize * c);
+                let mut out = fit(spare.unwrap_or_default(), w as usize * h as usize * c);
                 let src = native.as_slice();
                 out.par_chunks_mut(w as usize * c)
                     .zip(ys.par_iter())
@@ -330,7 +331,7 @@ impl OnnxSegmenter {
                 let (w, h) = (w as usize, h as usize);
                 let c = s.channels;
                 let tap = |from: usize, to: usize| {
-                    kernels::axis_taps(
+                    resize::axis_taps(
                         from,
                         to,
                         to as f32 / from as f32,
@@ -338,7 +339,7 @@ impl OnnxSegmenter {
                         Interpolation::Linear,
                     )
                 };
-                let mut out = kernels::resize(
+                let mut out = resize::resize(
                     &s.data,
                     c,
                     [s.height, s.width],

@@ -27,6 +27,9 @@ pub enum PvNetError {
         /// What is wrong.
         message: String,
     },
+    /// The inference engine refused a layer or an input (shapes that do not fit).
+    #[error("inference engine: {0}")]
+    Engine(#[from] pvmap_nn::NnError),
     /// An error of the semantics crate (label sets, probability images).
     #[error(transparent)]
     Semantics(#[from] pvmap_semantics::SemanticsError),

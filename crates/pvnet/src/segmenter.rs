@@ -197,37 +197,19 @@ fn softmax_pixel_major(scores: &[f32], c: usize) -> Vec<f32> {
 }
 
 /// Bilinear resize (half-pixel centres) of pixel-major `h × w × c` values to pixel-major
-/// `rows × columns × c`, into `out` (a recycled buffer: every value is written).
+/// `rows × columns × c`, into `out` (a recycled buffer: every value is written): the engine's
+/// channel-last resize on [`bilinear_axis`](pvmap_nn::resize::bilinear_axis) taps.
 fn upsample_pixel_major(
     p: &[f32],
     c: usize,
     from: [usize; 2],
     to: [usize; 2],
-    mut out: Vec<f32>,
+    out: Vec<f32>,
 ) -> Vec<f32> {
     let ([h, w], [rows, columns]) = (from, to);
-    let (ys, xs) = (
-        crate::infer::bilinear_axis(rows, h),
-        crate::infer::bilinear_axis(columns, w),
-    );
-    out.resize(rows * columns * c, 0.0);
-    out.par_chunks_mut(columns * c)
-        .zip(&ys)
-        .for_each(|(row, &(y0, y1, ty))| {
-            for (pixel, &(x0, x1, tx)) in row.chunks_exact_mut(c).zip(&xs) {
-                let at = |y: usize, x: usize| &p[(y * w + x) * c..(y * w + x + 1) * c];
-                let taps = [
-                    (at(y0, x0), (1.0 - ty) * (1.0 - tx)),
-                    (at(y0, x1), (1.0 - ty) * tx),
-                    (at(y1, x0), ty * (1.0 - tx)),
-                    (at(y1, x1), ty * tx),
-                ];
-                for (k, value) in pixel.iter_mut().enumerate() {
-                    *value = taps.iter().map(|&(src, wt)| src[k] * wt).sum();
-                }
-            }
-        });
-    out
+    let ys = pvmap_nn::resize::bilinear_axis(rows, h);
+    let xs = pvmap_nn::resize::bilinear_axis(columns, w);
+    pvmap_nn::resize::resize(p, c, [h, w], &ys, &xs, out)
 }
 
 #[cfg(test)]

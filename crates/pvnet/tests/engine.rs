@@ -6,7 +6,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use pvmap_core::{PinholeCamera, RgbdFrame};
 use pvmap_pvnet::backbone::BackboneKind;
 use pvmap_pvnet::data::{batch, prepare, Prepared};
-use pvmap_pvnet::infer::{CpuCloud, CpuPixelNet, CpuPvNet, CpuVoxelNet, Kernels};
+use pvmap_pvnet::infer::{CpuCloud, CpuPixelNet, CpuPvNet, CpuVoxelNet, Isa};
 use pvmap_pvnet::pixelnet::PixelNetConfig;
 use pvmap_pvnet::voxelnet::VoxelNetConfig;
 use pvmap_pvnet::{Branch, PvNetConfig};
@@ -56,14 +56,14 @@ fn assert_pixelnet_matches_burn(config: &PixelNetConfig, device: &Device) {
         device: device.clone(),
     });
     let compiled = CpuPixelNet::compile(&net).unwrap();
-    assert_eq!(compiled.kernels(), Kernels::detect());
+    assert_eq!(compiled.isa(), Isa::detect());
     let [h, w] = [64, 96];
     let rgb = Tensor::<4>::random([1, 3, h, w], Distribution::Normal(0.0, 1.0), device);
     let input = rgb.clone().into_data().try_to_vec::<f32>().unwrap();
     let expected = vec4(net.forward(rgb));
     let trunk = config.backbone;
-    for kernels in Kernels::supported() {
-        let engine = compiled.clone().with_kernels(kernels).unwrap();
+    for kernels in Isa::supported() {
+        let engine = compiled.clone().with_isa(kernels).unwrap();
         for pass in 0..2 {
             let got = engine.forward(&input, [h, w]).unwrap();
             let (diff, scale) = max_abs_diff(&got, &expected);
@@ -78,14 +78,14 @@ fn assert_pixelnet_matches_burn(config: &PixelNetConfig, device: &Device) {
 
 #[test]
 fn kernels_the_cpu_lacks_are_refused() {
-    // Expect: with_kernels accepts exactly the choices this CPU supports.
+    // Expect: with_isa accepts exactly the choices this CPU supports.
     let device = Device::flex();
     let engine = CpuPixelNet::compile(&PixelNetConfig::small(4).init(&device)).unwrap();
-    for kernels in Kernels::ALL {
-        let result = engine.clone().with_kernels(kernels);
+    for kernels in Isa::ALL {
+        let result = engine.clone().with_isa(kernels);
         assert_eq!(result.is_ok(), kernels.is_supported(), "{kernels}");
         if let Ok(e) = result {
-            assert_eq!(e.kernels(), kernels);
+            assert_eq!(e.isa(), kernels);
         }
     }
 }

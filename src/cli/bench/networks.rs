@@ -15,13 +15,13 @@ fn parse_pair(text: &str, what: &str) -> Result<[usize; 2]> {
     Ok([a.trim().parse()?, b.trim().parse()?])
 }
 
-/// `--kernels NAME`: the named kernels, or the best this CPU has (`with_kernels` refuses
+/// `--kernels NAME`: the named kernels, or the best this CPU has (`with_isa` refuses
 /// ones the CPU lacks).
-fn kernels_arg(name: Option<&str>) -> Result<pvmap::pvnet::infer::Kernels> {
-    use pvmap::pvnet::infer::Kernels;
+fn kernels_arg(name: Option<&str>) -> Result<pvmap::pvnet::infer::Isa> {
+    use pvmap::pvnet::infer::Isa;
     match name {
-        None => Ok(Kernels::detect()),
-        Some(n) => Kernels::parse(n)
+        None => Ok(Isa::detect()),
+        Some(n) => Isa::parse(n)
             .ok_or_else(|| anyhow::anyhow!("--kernels {n}: choose portable, avx2-fma or avx512")),
     }
 }
@@ -94,11 +94,11 @@ pub(super) fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
         args.model,
         rayon::current_num_threads(),
         args.repeats.max(1),
-        pvmap::pvnet::infer::Kernels::faer_gemm()
+        pvmap::pvnet::infer::Isa::faer_gemm()
     );
     // A network the engine cannot compile is timed on burn alone.
     let engine = match CpuPvNet::compile(&net) {
-        Ok(e) => Some(e.with_kernels(kernels)?),
+        Ok(e) => Some(e.with_isa(kernels)?),
         Err(_) => None,
     };
     let clouds = prepared.clouds.each_ref().map(|g| CpuCloud {

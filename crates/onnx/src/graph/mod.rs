@@ -23,11 +23,16 @@ mod planner;
 use planner::Planner;
 
 use crate::error::{OnnxError, Result};
-use crate::kernels::{
-    self, Activation, Binary, DenseWeights, DepthwiseWeights, PoolKind, TransposedWeights, Window,
-};
 use crate::proto::{AttributeProto, ModelProto, NodeProto};
 use crate::tensor::{self, Constant};
+use pvmap_nn::conv::dense::DenseWeights;
+use pvmap_nn::conv::depthwise::DepthwiseWeights;
+use pvmap_nn::conv::transposed::TransposedWeights;
+use pvmap_nn::conv::{dense, depthwise, transposed};
+use pvmap_nn::elementwise::{self, Binary};
+use pvmap_nn::pooling::{self, PoolKind};
+use pvmap_nn::workspace::{fit, BufferPool, Sizes};
+use pvmap_nn::{resize, Activation, Window};
 
 /// The operators the engine runs on images (others only on constants at planning).
 pub const SUPPORTED_OPERATORS: &str =
@@ -111,7 +116,7 @@ impl Op {
         match self {
             Self::Dense { window, weights } => {
                 let depth = window.kernel[0] * window.kernel[1] * weights.cin;
-                kernels::BLOCK_PIXELS.saturating_mul(depth)
+                dense::BLOCK_PIXELS.saturating_mul(depth)
             }
             _ => 0,
         }
@@ -216,7 +221,7 @@ pub struct OnnxModel {
     /// [`OnnxModel::set_memory_limit`].
     memory_limit: std::sync::atomic::AtomicU64,
     /// Image buffers kept between forwards (see [`OnnxModel::recycle`]).
-    pool: Mutex<Vec<Vec<f32>>>,
+    pool: BufferPool,
 }
 
 /// Buffers the pool keeps between forwards.
@@ -355,7 +360,7 @@ impl OnnxModel {
             plans: Mutex::new(HashMap::new()),
             int8: false,
             memory_limit: std::sync::atomic::AtomicU64::new(default_memory_limit()),
-            pool: Mutex::new(Vec::new()),
+            pool: BufferPool::new(POOL_BUFFERS),
         })
     }
 
@@ -475,7 +480,7 @@ impl OnnxModel {
             )));
         }
         let mut slots: Vec<Option<Vec<f32>>> = vec![None; plan.slots];
-        let mut first = kernels::fit(self.take_buffer(image.len()), image.len());
+        let mut first = fit(self.take_buffer(image.len()), image.len());
         first.copy_from_slice(image);
         slots[0] = Some(first);
         for (i, step) in plan.steps.iter().enumerate() {
@@ -512,42 +517,21 @@ impl OnnxModel {
         })
     }
 
-    /// A buffer for `len` values: the pool's smallest that holds them, else a new one (the
-    /// kernels size it).
+    /// A buffer for `len` values by the pool's rule ([`pvmap_nn::workspace`]), else a new
+    /// one; its contents are unspecified.
     fn take_buffer(&self, len: usize) -> Vec<f32> {
-        if let Ok(mut pool) = self.pool.lock() {
-            let best = pool
-                .iter()
-                .enumerate()
-                .filter(|(_, b)| b.capacity() >= len)
-                .min_by_key(|(_, b)| b.capacity())
-                .map(|(i, _)| i);
-            if let Some(i) = best {
-                return pool.swap_remove(i);
-            }
-        }
-        Vec::with_capacity(len)
+        self.pool.take(len)
     }
 
     /// Gives a buffer back to the pool for later forwards (at most [`POOL_BUFFERS`], the
     /// largest kept).
     pub fn recycle(&self, buffer: Vec<f32>) {
-        if let Ok(mut pool) = self.pool.lock() {
-            pool.push(buffer);
-            if pool.len() > POOL_BUFFERS {
-                pool.sort_by_key(|b| std::cmp::Reverse(b.capacity()));
-                pool.truncate(POOL_BUFFERS);
-            }
-        }
+        self.pool.give(buffer);
     }
 
     /// Bytes held by the buffer pool between forwards.
     pub fn held_bytes(&self) -> usize {
-        self.pool.lock().map_or(0, |p| {
-            p.iter()
-                .map(|b| b.capacity() * std::mem::size_of::<f32>())
-                .sum()
-        })
+        self.pool.held_bytes()
     }
 
     fn execute(
@@ -569,7 +553,7 @@ impl OnnxModel {
                 return slots[s].take().ok_or_else(missing);
             }
             let src = slots[s].as_deref().ok_or_else(missing)?;
-            let mut v = kernels::fit(self.take_buffer(src.len()), src.len());
+            let mut v = fit(self.take_buffer(src.len()), src.len());
             v.copy_from_slice(src);
             Ok(v)
         };
@@ -578,21 +562,28 @@ impl OnnxModel {
         let borrow = |i: usize| slots[step.inputs[i]].as_deref().ok_or_else(missing);
         Ok(match &step.op {
             Op::Dense { window, weights } => {
-                kernels::conv_dense(borrow(0)?, window, weights, step.activation, out)
+                dense::conv_dense(borrow(0)?, window, weights, step.activation, out)
             }
             Op::Depthwise { window, weights } => {
-                kernels::conv_depthwise(borrow(0)?, window, weights, step.activation, out)
+                depthwise::conv_depthwise(borrow(0)?, window, weights, step.activation, out)
             }
             Op::Transposed { weights } => {
                 let [h, w, _] = step.input_shapes[0];
                 let [oh, ow, _] = step.output_shape;
-                kernels::conv_transpose(borrow(0)?, [h, w], [oh, ow], weights, step.activation, out)
+                transposed::conv_transpose(
+                    borrow(0)?,
+                    [h, w],
+                    [oh, ow],
+                    weights,
+                    step.activation,
+                    out,
+                )
             }
             Op::Softmax => {
                 self.recycle(out);
                 let mut a = owned(slots)?;
                 let c = step.output_shape[2];
-                if !kernels::softmax_pixels(&mut a, c) {
+                if !pvmap_semantics::softmax::softmax_pixels(&mut a, c) {
                     return Err(OnnxError::Graph {
                         path: self.path.clone(),
                         node: step.node.clone(),
@@ -603,20 +594,20 @@ impl OnnxModel {
                 a
             }
             Op::GlobalAverage => {
-                let mut v = kernels::global_average(borrow(0)?, step.input_shapes[0][2]);
+                let mut v = pooling::global_average(borrow(0)?, step.input_shapes[0][2]);
                 step.activation.apply_slice(&mut v);
                 self.recycle(out);
                 v
             }
             Op::Pool { window, kind } => {
                 let c = step.input_shapes[0][2];
-                let mut v = kernels::pool(borrow(0)?, c, window, *kind, out);
+                let mut v = pooling::pool(borrow(0)?, c, window, *kind, out);
                 step.activation.apply_slice(&mut v);
                 v
             }
             Op::Resize { ys, xs } => {
                 let [h, w, c] = step.input_shapes[0];
-                let mut v = kernels::resize(borrow(0)?, c, [h, w], ys, xs, out);
+                let mut v = resize::resize(borrow(0)?, c, [h, w], ys, xs, out);
                 step.activation.apply_slice(&mut v);
                 v
             }
@@ -626,7 +617,7 @@ impl OnnxModel {
                     parts.push((borrow(i)?, shape[2]));
                 }
                 let [h, w, _] = step.output_shape;
-                let mut v = kernels::concat_channels(&parts, h * w, out);
+                let mut v = elementwise::concat_channels(&parts, h * w, out);
                 step.activation.apply_slice(&mut v);
                 v
             }
@@ -637,14 +628,14 @@ impl OnnxModel {
             } => {
                 self.recycle(out);
                 let mut a = owned(slots)?;
-                kernels::binary(&mut a, constant, *op, *b_first, step.activation);
+                elementwise::binary(&mut a, constant, *op, *b_first, step.activation);
                 a
             }
             Op::BinaryImages { op, b_first } => {
                 self.recycle(out);
                 let mut a = owned(slots)?;
                 let b = slots[step.inputs[1]].as_deref().ok_or_else(missing)?;
-                kernels::binary(&mut a, b, *op, *b_first, step.activation);
+                elementwise::binary(&mut a, b, *op, *b_first, step.activation);
                 a
             }
             Op::Activation => {
@@ -727,45 +718,28 @@ struct Peak {
 }
 
 impl Plan {
-    /// Replays the allocations of two forwards in a row, buffer pool included (as
-    /// `take_buffer` and `recycle` do: the smallest pooled buffer that fits, else a new one;
-    /// the largest [`POOL_BUFFERS`] kept; the output handed back between the forwards), so the
-    /// figure is the steady state's: buffers held by steps and by the pool, the busiest step's
-    /// scratch, and the weights.
+    /// Replays the allocations of two forwards in a row, buffer pool included (the pool's own
+    /// rule on sizes alone, [`BufferPool::take_sizes`]; the largest [`POOL_BUFFERS`] kept; the
+    /// output handed back between the forwards), so the figure is the steady state's: buffers
+    /// held by steps and by the pool, the busiest step's scratch, and the weights.
     fn peak_memory(&self, input_values: usize) -> Peak {
         let bytes = |n: usize| (n as u64).saturating_mul(4);
         let threads = rayon::current_num_threads() as u64;
         let weights: u64 = self.steps.iter().map(|s| bytes(s.op.weight_values())).sum();
-        let mut pool: Vec<u64> = Vec::new();
-        let take = |pool: &mut Vec<u64>, need: u64| -> u64 {
-            let best = pool
-                .iter()
-                .enumerate()
-                .filter(|(_, &c)| c >= need)
-                .min_by_key(|(_, &c)| c)
-                .map(|(i, _)| i);
-            best.map_or(need, |i| pool.swap_remove(i))
-        };
-        let give = |pool: &mut Vec<u64>, capacity: u64| {
-            if capacity > 0 {
-                pool.push(capacity);
-                if pool.len() > POOL_BUFFERS {
-                    pool.sort_by_key(|&c| std::cmp::Reverse(c));
-                    pool.truncate(POOL_BUFFERS);
-                }
-            }
-        };
+        let pool = BufferPool::<Sizes>::new(POOL_BUFFERS);
         let mut peak = Peak::default();
         for _ in 0..2 {
-            let mut held_by = vec![0u64; self.slots];
-            held_by[0] = take(&mut pool, bytes(input_values));
+            let mut held_by = vec![Sizes::default(); self.slots];
+            held_by[0] = pool.take_sizes(input_values);
             for (i, step) in self.steps.iter().enumerate() {
                 let [h, w, c] = step.output_shape;
-                let out = take(&mut pool, bytes(h.saturating_mul(w).saturating_mul(c)));
+                let out = pool.take_sizes(h.saturating_mul(w).saturating_mul(c));
                 let scratch = bytes(step.op.scratch_values()).saturating_mul(threads);
-                let held: u64 = held_by.iter().chain(&pool).sum();
-                let now = held
-                    .saturating_add(out)
+                let held = held_by
+                    .iter()
+                    .fold(pool.held_values(), |sum, b| sum.saturating_add(b.capacity));
+                let now = bytes(held)
+                    .saturating_add(bytes(out.capacity))
                     .saturating_add(scratch)
                     .saturating_add(weights);
                 if now > peak.bytes {
@@ -774,14 +748,14 @@ impl Plan {
                         step: Some(i),
                     };
                 }
-                give(&mut pool, std::mem::replace(&mut held_by[step.output], out));
+                pool.give(std::mem::replace(&mut held_by[step.output], out));
                 for &s in &self.frees[i] {
-                    give(&mut pool, std::mem::take(&mut held_by[s]));
+                    pool.give(std::mem::take(&mut held_by[s]));
                 }
             }
             // The caller hands the output back (`recycle`) before the next forward.
-            for capacity in held_by {
-                give(&mut pool, capacity);
+            for sizes in held_by {
+                pool.give(sizes);
             }
         }
         peak

@@ -2,7 +2,10 @@
 
 use faer::{Accum, MatMut, MatRef, Par};
 
-use super::{add_into, gemm, param};
+use pvmap_nn::elementwise::add_into;
+use pvmap_nn::gemm;
+
+use super::param;
 use crate::fusion::Fusion;
 use crate::{PvNetError, Result};
 

@@ -2,7 +2,11 @@
 
 use std::sync::Arc;
 
-use super::{add_into, resize_planes, Conv, Image, Kernels, Workspace};
+use pvmap_nn::elementwise::add_into;
+use pvmap_nn::resize::resize_planes;
+use pvmap_nn::{Image, Isa, PaddedConv, Workspace};
+
+use super::conv::conv_from_burn;
 use crate::backbone::Backbone;
 use crate::pixelnet::{PixelNet, SkipStack};
 use crate::{PvNetError, Result};
@@ -10,15 +14,15 @@ use crate::{PvNetError, Result};
 /// A skip stack: Conv+BN+ReLU and a 1×1 score layer.
 #[derive(Debug, Clone)]
 pub(super) struct Skip {
-    pub(super) conv: Conv,
-    pub(super) score: Conv,
+    pub(super) conv: PaddedConv,
+    pub(super) score: PaddedConv,
 }
 
 impl Skip {
     pub(super) fn from_burn(s: &SkipStack) -> Result<Self> {
         Ok(Self {
-            conv: Conv::from_burn(&s.conv.conv, Some(&s.conv.norm), true)?,
-            score: Conv::from_burn(&s.score.conv, None, false)?,
+            conv: conv_from_burn(&s.conv.conv, Some(&s.conv.norm), true)?,
+            score: conv_from_burn(&s.score.conv, None, false)?,
         })
     }
 
@@ -56,8 +60,8 @@ impl CpuPixelScores {
 /// A residual block: its convolutions (ReLU after all but the last) and the shortcut.
 #[derive(Debug, Clone)]
 pub(super) struct CpuBlock {
-    pub(super) convs: Vec<Conv>,
-    pub(super) downsample: Option<Conv>,
+    pub(super) convs: Vec<PaddedConv>,
+    pub(super) downsample: Option<PaddedConv>,
 }
 
 impl CpuBlock {
@@ -67,10 +71,10 @@ impl CpuBlock {
             y = Some(c.forward(y.as_ref().unwrap_or(x))?);
         }
         let y = y.ok_or_else(|| PvNetError::Config("a residual block without layers".into()))?;
-        match &self.downsample {
-            Some(d) => y.add_relu(&d.forward(x)?),
-            None => y.add_relu(x),
-        }
+        Ok(match &self.downsample {
+            Some(d) => y.add_relu(&d.forward(x)?)?,
+            None => y.add_relu(x)?,
+        })
     }
 }
 
@@ -78,10 +82,10 @@ impl CpuBlock {
 #[derive(Debug, Clone)]
 pub(super) enum Trunk {
     /// Five stages of 3×3 convolutions, each ending in a 2×2 max pool.
-    Vgg(Vec<Vec<Conv>>),
+    Vgg(Vec<Vec<PaddedConv>>),
     /// The 7×7 stride-2 stem, a 3×3 stride-2 max pool, four layers of residual blocks.
     ResNet {
-        stem: Box<Conv>,
+        stem: Box<PaddedConv>,
         layers: Vec<Vec<CpuBlock>>,
     },
 }
@@ -90,8 +94,8 @@ pub(super) enum Trunk {
 #[derive(Debug, Clone)]
 pub struct CpuPixelNet {
     pub(super) trunk: Trunk,
-    pub(super) context: Vec<Conv>,
-    pub(super) context_scores: Vec<Conv>,
+    pub(super) context: Vec<PaddedConv>,
+    pub(super) context_scores: Vec<PaddedConv>,
     pub(super) skip2: Skip,
     pub(super) skip3: Skip,
     pub(super) skip4: Skip,
@@ -115,7 +119,7 @@ impl CpuPixelNet {
                         .iter()
                         .map(|s| {
                             s.iter()
-                                .map(|c| Conv::from_burn(&c.conv, c.norm.as_ref(), true))
+                                .map(|c| conv_from_burn(&c.conv, c.norm.as_ref(), true))
                                 .collect::<Result<Vec<_>>>()
                         })
                         .collect::<Result<Vec<_>>>()?,
@@ -135,17 +139,17 @@ impl CpuPixelNet {
                             .convs
                             .iter()
                             .enumerate()
-                            .map(|(i, c)| Conv::from_burn(&c.conv, Some(&c.norm), i < last))
+                            .map(|(i, c)| conv_from_burn(&c.conv, Some(&c.norm), i < last))
                             .collect::<Result<Vec<_>>>()?,
                         downsample: b
                             .downsample
                             .as_ref()
-                            .map(|d| Conv::from_burn(&d.conv, Some(&d.norm), false))
+                            .map(|d| conv_from_burn(&d.conv, Some(&d.norm), false))
                             .transpose()?,
                     })
                 };
                 Trunk::ResNet {
-                    stem: Box::new(Conv::from_burn(&r.stem.conv, Some(&r.stem.norm), true)?),
+                    stem: Box::new(conv_from_burn(&r.stem.conv, Some(&r.stem.norm), true)?),
                     layers: r
                         .layers
                         .iter()
@@ -157,12 +161,12 @@ impl CpuPixelNet {
         let context = net
             .context
             .iter()
-            .map(|l| Conv::from_burn(&l.conv, Some(&l.norm), true))
+            .map(|l| conv_from_burn(&l.conv, Some(&l.norm), true))
             .collect::<Result<Vec<_>>>()?;
         let context_scores = net
             .context_scores
             .iter()
-            .map(|s| Conv::from_burn(&s.conv, None, false))
+            .map(|s| conv_from_burn(&s.conv, None, false))
             .collect::<Result<Vec<_>>>()?;
         let classes = context_scores.first().map(|s| s.cout).unwrap_or(0);
         Ok(Self {
@@ -173,7 +177,7 @@ impl CpuPixelNet {
             skip3: Skip::from_burn(&net.skip3)?,
             skip4: Skip::from_burn(&net.skip4)?,
             classes,
-            ws: Workspace::new(Kernels::detect()),
+            ws: Workspace::new(Isa::detect()),
         })
     }
 
@@ -182,27 +186,27 @@ impl CpuPixelNet {
         self.classes
     }
 
-    /// The kernels the engine's own loops run on ([`Kernels::detect`] unless chosen with
-    /// [`CpuPixelNet::with_kernels`]).
-    pub fn kernels(&self) -> Kernels {
-        self.ws.kernels
+    /// The instruction set the engine's own loops run on ([`Isa::detect`] unless chosen with
+    /// [`CpuPixelNet::with_isa`]).
+    pub fn isa(&self) -> Isa {
+        self.ws.isa
     }
 
-    /// The same network on other kernels (to compare them, or to pin a choice); an error
-    /// where this CPU lacks them.
-    pub fn with_kernels(mut self, kernels: Kernels) -> Result<Self> {
-        if !kernels.is_supported() {
+    /// The same network on another instruction set (to compare them, or to pin a choice); an
+    /// error where this CPU lacks it.
+    pub fn with_isa(mut self, isa: Isa) -> Result<Self> {
+        if !isa.is_supported() {
             return Err(PvNetError::Config(format!(
-                "the CPU engine's {kernels} kernels need CPU features this machine lacks \
+                "the CPU engine's {isa} kernels need CPU features this machine lacks \
                  (supported here: {})",
-                Kernels::supported()
+                Isa::supported()
                     .iter()
                     .map(|k| k.name())
                     .collect::<Vec<_>>()
                     .join(", ")
             )));
         }
-        self.ws = Workspace::new(kernels);
+        self.ws = Workspace::new(isa);
         Ok(self)
     }
 

@@ -6,7 +6,9 @@ use burn::nn::{BatchNorm, PaddingConfig1d};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use super::{gemm, norm_affine, param, values};
+use pvmap_nn::gemm;
+
+use super::{norm_affine, param, values};
 use crate::voxelnet::VoxelNet;
 use crate::{PvNetError, Result};
 
@@ -39,19 +41,18 @@ impl Dense {
             Some(b) => param(b, "per-point bias")?,
             None => vec![0.0; cout],
         };
-        let (scale, shift) = match norm {
-            Some(n) => norm_affine(n, cout)?,
-            None => (vec![1.0; cout], vec![0.0; cout]),
-        };
         let mut weight = vec![0.0f32; cin * cout];
         for co in 0..cout {
             for ci in 0..cin {
-                weight[ci * cout + co] = (f64::from(w[co * cin + ci]) * scale[co]) as f32;
+                weight[ci * cout + co] = w[co * cin + ci];
             }
         }
-        let bias = (0..cout)
-            .map(|co| (f64::from(bias[co]) * scale[co] + shift[co]) as f32)
-            .collect();
+        let mut bias = bias;
+        if let Some(n) = norm {
+            norm_affine(n, cout)?
+                .fold(&mut weight, &mut bias)
+                .map_err(|e| PvNetError::Config(e.to_string()))?;
+        }
         Ok(Self {
             cin,
             cout,

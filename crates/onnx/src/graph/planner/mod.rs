@@ -7,9 +7,9 @@ use super::{
     attr_f, attr_i, attr_ints, node_name, OnnxModel, Op, Plan, Planned, Step, SUPPORTED_OPERATORS,
 };
 use crate::error::{OnnxError, Result};
-use crate::kernels::Activation;
 use crate::proto::NodeProto;
 use crate::tensor::{self, Constant, Values};
+use pvmap_nn::Activation;
 
 mod ops;
 

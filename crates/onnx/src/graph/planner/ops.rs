@@ -4,13 +4,16 @@
 use super::super::{attr, attr_f, attr_i, attr_ints, attr_s, Op, Planned};
 use super::Planner;
 use crate::error::Result;
-use crate::int8::{self, QuantisedDense};
-use crate::kernels::{
-    self, Binary, Coordinates, DenseWeights, DepthwiseWeights, Interpolation, NearestMode,
-    PoolKind, TransposedWeights, Window,
-};
 use crate::proto::NodeProto;
 use crate::tensor::{Constant, Values};
+use pvmap_nn::conv::dense::DenseWeights;
+use pvmap_nn::conv::depthwise::DepthwiseWeights;
+use pvmap_nn::conv::int8::{self, QuantisedDense};
+use pvmap_nn::conv::transposed::TransposedWeights;
+use pvmap_nn::elementwise::Binary;
+use pvmap_nn::pooling::PoolKind;
+use pvmap_nn::resize::{self, Coordinates, Interpolation, NearestMode};
+use pvmap_nn::Window;
 
 impl Planner<'_> {
     pub(super) fn concat(&mut self, node: &NodeProto) -> Result<()> {
@@ -691,8 +694,8 @@ impl Planner<'_> {
             ),
             other => return Err(self.unsupported(node, format!("mode {other}"))),
         };
-        let ys = kernels::axis_taps(h, out[0], scale[0], coords, interpolation);
-        let xs = kernels::axis_taps(w, out[1], scale[1], coords, interpolation);
+        let ys = resize::axis_taps(h, out[0], scale[0], coords, interpolation);
+        let xs = resize::axis_taps(w, out[1], scale[1], coords, interpolation);
         self.push(
             node,
             Op::Resize { ys, xs },

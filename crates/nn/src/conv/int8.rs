@@ -21,7 +21,9 @@
 use pvmap_core::cpu::Avx2;
 use rayon::prelude::*;
 
-use crate::kernels::{Activation, Window};
+use crate::conv::dense::{epilogue, im2col, BLOCK_PIXELS};
+use crate::workspace::fit;
+use crate::{Activation, Window};
 
 /// Columns per packed weight panel: two AVX2 vectors of eight `i32` sums.
 const PANEL: usize = 16;
@@ -32,16 +34,16 @@ const TILE_ROWS: usize = 6;
 /// padding cost more than the integer products save, and the float GEMM is as fast or faster
 /// (measured per layer on the ADE20K model at 513×513: depth 16–64 or 24–32 outputs were up to
 /// 1.7× slower in integers, depth ≥ 96 with ≥ 48 outputs 1.1–1.5× faster).
-pub(crate) const MIN_DEPTH: usize = 96;
+pub const MIN_DEPTH: usize = 96;
 /// See [`MIN_DEPTH`].
-pub(crate) const MIN_COLUMNS: usize = 48;
+pub const MIN_COLUMNS: usize = 48;
 /// GEMM rows per cache tile: a tile's codes (rows × depth × 2 bytes) stay in L2 while every
 /// panel of weights passes over them.
 const CACHE_ROWS: usize = 96;
 
 /// A dense convolution's int8 weights, packed for the integer GEMM.
 #[derive(Debug, Clone)]
-pub(crate) struct QuantisedDense {
+pub struct QuantisedDense {
     /// Rows of the weight matrix: `kh · kw · cin`.
     depth: usize,
     /// Output channels.
@@ -57,7 +59,7 @@ pub(crate) struct QuantisedDense {
 
 impl QuantisedDense {
     /// `matrix` is `depth × cout` row-major int8 codes; `scale` one per column, or one for all.
-    pub(crate) fn new(depth: usize, cout: usize, matrix: &[i8], scale: &[f32]) -> Option<Self> {
+    pub fn new(depth: usize, cout: usize, matrix: &[i8], scale: &[f32]) -> Option<Self> {
         if depth == 0 || cout == 0 || matrix.len() != depth * cout {
             return None;
         }
@@ -89,14 +91,14 @@ impl QuantisedDense {
     }
 
     /// Folds a per-output-channel factor (a batch norm after the convolution) into the scales.
-    pub(crate) fn scale_columns(&mut self, factor: impl Fn(usize) -> f64) {
+    pub fn scale_columns(&mut self, factor: impl Fn(usize) -> f64) {
         for (c, s) in self.scale.iter_mut().enumerate() {
             *s = (f64::from(*s) * factor(c)) as f32;
         }
     }
 
     /// `f32`-sized values it holds (for memory budgets).
-    pub(crate) fn values(&self) -> usize {
+    pub fn values(&self) -> usize {
         self.packed.len() / 2 + self.scale.len()
     }
 
@@ -360,8 +362,8 @@ unsafe fn tile_avx2<const R: usize>(
 }
 
 /// A dense convolution of an `h × w × cin` image with integer arithmetic: the same blocks,
-/// `im2col` rows and epilogue as the float path ([`crate::kernels::conv_dense`]).
-pub(crate) fn conv_dense(
+/// `im2col` rows and epilogue as the float path ([`crate::conv::dense::conv_dense`]).
+pub fn conv_dense(
     input: &[f32],
     window: &Window,
     q: &QuantisedDense,
@@ -379,25 +381,25 @@ pub(crate) fn conv_dense(
         && window.pad_begin == [0, 0]
         && window.input == window.output;
     let pairs = q.pairs();
-    let mut out = crate::kernels::fit(out, oh * ow * cout);
-    out.par_chunks_mut(crate::kernels::BLOCK_PIXELS * cout)
+    let mut out = fit(out, oh * ow * cout);
+    out.par_chunks_mut(BLOCK_PIXELS * cout)
         .enumerate()
         .for_each_init(
             || (Vec::new(), Vec::new()),
             |(cols, codes), (b, block)| {
-                let first = b * crate::kernels::BLOCK_PIXELS;
+                let first = b * BLOCK_PIXELS;
                 let rows = block.len() / cout;
                 let lhs: &[f32] = if pointwise {
                     &input[first * cin..(first + rows) * cin]
                 } else {
-                    crate::kernels::im2col(input, window, cin, first, rows, cols);
+                    im2col(input, window, cin, first, rows, cols);
                     cols
                 };
                 codes.clear();
                 codes.resize(rows * 2 * pairs, 0i16);
                 let row_scale = quantise_rows(lhs, depth, pairs, q.qmax, codes);
                 gemm(q, codes, &row_scale, block);
-                crate::kernels::epilogue(block, bias, activation);
+                epilogue(block, bias, activation);
             },
         );
     out

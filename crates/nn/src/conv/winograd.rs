@@ -4,14 +4,17 @@
 //! the points `0, 1, −1, 2, −2, …` and infinity.
 //!
 //! The input and output transforms run on `L` channels at a time (one vector), compiled for
-//! each [`Kernels`] choice: `L = 16` with FMA on AVX-512 where the channels come in 16s,
+//! each [`Isa`] choice: `L = 16` with FMA on AVX-512 where the channels come in 16s,
 //! `L = 8` with FMA on AVX2 (and on AVX-512 otherwise), `L = 8` in plain Rust elsewhere.
 
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use super::kernels::Kernels;
-use super::{Conv, Image};
+use pvmap_core::cpu::Isa;
+
+use super::padded::PaddedConv;
+use crate::gemm::gemm;
+use crate::Image;
 
 /// Channels a vector of the portable and AVX2 transforms; convolutions whose channels are
 /// not multiples of it take the direct path.
@@ -40,7 +43,7 @@ type Matrix = Vec<Vec<f64>>;
 
 /// A Winograd `F(m×m, r×r)` convolution's transforms and transformed weights.
 #[derive(Debug, Clone)]
-pub(super) struct Winograd {
+pub(crate) struct Winograd {
     pub(super) m: usize,
     pub(super) n: usize,
     /// `Bᵀ` (n × n) as the non-zero `(column, value)` entries of each row.
@@ -287,7 +290,7 @@ impl Tiles<'_> {
 }
 
 /// The transforms compiled for x86-64's vector extensions. Each function is safe to call
-/// only where the CPU has its features, which [`Kernels::is_supported`] checks at run time.
+/// only where the CPU has its features, which [`Isa::is_supported`] checks at run time.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{Products, Tiles, LANES, WIDE_LANES};
@@ -340,16 +343,14 @@ enum Path {
 }
 
 impl Path {
-    fn choose(kernels: Kernels, cin: usize, cout: usize) -> Self {
+    fn choose(kernels: Isa, cin: usize, cout: usize) -> Self {
         #[cfg(target_arch = "x86_64")]
         {
             let wide = cin % WIDE_LANES == 0 && cout % WIDE_LANES == 0;
-            if kernels == Kernels::Avx512 && wide && Kernels::Avx512.is_supported() {
+            if kernels == Isa::Avx512 && wide && Isa::Avx512.is_supported() {
                 return Path::Avx512;
             }
-            if matches!(kernels, Kernels::Avx512 | Kernels::Avx2Fma)
-                && Kernels::Avx2Fma.is_supported()
-            {
+            if matches!(kernels, Isa::Avx512 | Isa::Avx2Fma) && Isa::Avx2Fma.is_supported() {
                 return Path::Avx2;
             }
         }
@@ -393,7 +394,7 @@ impl Tiles<'_> {
     }
 }
 
-impl Conv {
+impl PaddedConv {
     /// The convolution by Winograd's algorithm (`h`, `w` multiples of `m`, channels of
     /// [`LANES`]); the same layout and result as the direct forward, on the image's kernels.
     pub(super) fn forward_winograd(&self, wg: &Winograd, x: &Image) -> Image {
@@ -414,13 +415,13 @@ impl Conv {
             bias: &self.bias,
             relu: self.relu,
         };
-        let path = Path::choose(x.kernels(), cin, cout);
+        let path = Path::choose(x.isa(), cin, cout);
         // Position xi's GEMM over `count` tiles whose transformed inputs are rows of `v` from
         // `start` on, `stride` values apart: `mm (count × cout) = V_xi (count × cin) · U_xi`.
         let gemm =
             |xi: usize, count: usize, v: &[f32], start: usize, stride: usize, mm: &mut [f32]| {
                 let len = (count - 1) * stride + cin;
-                super::gemm(
+                gemm(
                     MatMut::from_row_major_slice_mut(mm, count, cout),
                     Accum::Replace,
                     MatRef::from_row_major_slice_with_stride(
@@ -543,23 +544,23 @@ mod tests {
     #[test]
     fn each_path_runs_only_where_the_cpu_has_it() {
         // Asking for kernels the CPU lacks falls back to ones it has.
-        for k in Kernels::ALL {
+        for k in Isa::ALL {
             let p = Path::choose(k, 64, 64);
             #[cfg(target_arch = "x86_64")]
             {
                 if p == Path::Avx512 {
-                    assert!(Kernels::Avx512.is_supported());
+                    assert!(Isa::Avx512.is_supported());
                 }
                 if p == Path::Avx2 {
-                    assert!(Kernels::Avx2Fma.is_supported());
+                    assert!(Isa::Avx2Fma.is_supported());
                 }
             }
-            if k == Kernels::Portable {
+            if k == Isa::Portable {
                 assert_eq!(p, Path::Portable);
             }
         }
         // 8 channels are not a wide vector: never the 16-lane transforms.
         #[cfg(target_arch = "x86_64")]
-        assert_ne!(Path::choose(Kernels::Avx512, 8, 64), Path::Avx512);
+        assert_ne!(Path::choose(Isa::Avx512, 8, 64), Path::Avx512);
     }
 }

@@ -1,21 +1,44 @@
-//! Channel-last images in pooled buffers, and channel-major resizes.
+//! Padded channel-last images in pooled buffers: the layout of the row-GEMM and Winograd
+//! convolutions ([`crate::PaddedConv`]).
+//!
+//! An image is `(h + 2·pad + 1) × (w + 2·pad) × c` values with zero borders and one spare row:
+//! a `k×k` convolution then reads each kernel row's `k` taps as one contiguous run of `k·c`
+//! values (module [`crate::conv`]), and its output lands in the next layer's padded layout.
 
 use rayon::prelude::*;
 use std::sync::Arc;
 
-use super::{Kernels, Workspace};
-use crate::{PvNetError, Result};
+use pvmap_core::cpu::Isa;
+
+use crate::workspace::Workspace;
+use crate::NnError;
 
 /// A channel-last image with zero borders: `(h + 2·pad + 1) × (w + 2·pad) × c`, its buffer
 /// from (and, when dropped, back to) its network's [`Workspace`].
+///
+/// ```
+/// use pvmap_nn::{Image, Workspace};
+/// let ws = Workspace::new(pvmap_core::cpu::isa());
+/// // One channel, 2×3, padded by 1: planes in, planes out.
+/// let planes = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+/// let image = Image::from_planes(&ws, &planes, 1, 2, 3, 1);
+/// assert_eq!(image.data.len(), (2 + 2 + 1) * (3 + 2));
+/// assert_eq!(image.to_planes(), planes);
+/// ```
 #[derive(Debug)]
-pub(super) struct Image {
-    pub(super) h: usize,
-    pub(super) w: usize,
-    pub(super) c: usize,
-    pub(super) pad: usize,
-    pub(super) data: Vec<f32>,
-    pub(super) ws: Arc<Workspace>,
+pub struct Image {
+    /// Rows.
+    pub h: usize,
+    /// Columns.
+    pub w: usize,
+    /// Channels.
+    pub c: usize,
+    /// Zero rows and columns on each side.
+    pub pad: usize,
+    /// `(h + 2·pad + 1) · (w + 2·pad) · c` values.
+    pub data: Vec<f32>,
+    /// Where the buffer came from and goes back to.
+    pub ws: Arc<Workspace>,
 }
 
 impl Drop for Image {
@@ -38,7 +61,7 @@ impl Clone for Image {
 
 impl Image {
     /// A zero image in `ws`.
-    pub(super) fn zeros_in(ws: &Arc<Workspace>, h: usize, w: usize, c: usize, pad: usize) -> Self {
+    pub fn zeros_in(ws: &Arc<Workspace>, h: usize, w: usize, c: usize, pad: usize) -> Self {
         Self {
             h,
             w,
@@ -50,20 +73,14 @@ impl Image {
     }
 
     /// A zero image in this image's workspace.
-    pub(super) fn blank(&self, h: usize, w: usize, c: usize, pad: usize) -> Self {
+    pub fn blank(&self, h: usize, w: usize, c: usize, pad: usize) -> Self {
         Self::zeros_in(&self.ws, h, w, c, pad)
     }
 
     /// An image in `ws` whose border is zero and whose interior is unspecified (stale
     /// values of a reused buffer): for producers that write every interior value, which
     /// saves clearing tens of megabytes a layer.
-    pub(super) fn bordered_in(
-        ws: &Arc<Workspace>,
-        h: usize,
-        w: usize,
-        c: usize,
-        pad: usize,
-    ) -> Self {
+    pub fn bordered_in(ws: &Arc<Workspace>, h: usize, w: usize, c: usize, pad: usize) -> Self {
         let wp = w + 2 * pad;
         let mut data = ws.pool.take((h + 2 * pad + 1) * wp * c);
         let (top, rest) = data.split_at_mut(pad * wp * c);
@@ -85,36 +102,37 @@ impl Image {
     }
 
     /// [`Image::bordered_in`] this image's workspace.
-    pub(super) fn bordered(&self, h: usize, w: usize, c: usize, pad: usize) -> Self {
+    pub fn bordered(&self, h: usize, w: usize, c: usize, pad: usize) -> Self {
         Self::bordered_in(&self.ws, h, w, c, pad)
     }
 
     /// A scratch buffer of `len` values from the workspace (contents unspecified).
-    pub(super) fn take(&self, len: usize) -> Vec<f32> {
+    pub fn take(&self, len: usize) -> Vec<f32> {
         self.ws.pool.take(len)
     }
 
     /// Gives a scratch buffer back to the workspace.
-    pub(super) fn give(&self, buf: Vec<f32>) {
+    pub fn give(&self, buf: Vec<f32>) {
         self.ws.pool.give(buf);
     }
 
-    /// The kernels this image's layers run on.
-    pub(super) fn kernels(&self) -> Kernels {
-        self.ws.kernels
+    /// The instruction set this image's layers run on.
+    pub fn isa(&self) -> Isa {
+        self.ws.isa
     }
 
-    pub(super) fn padded_width(&self) -> usize {
+    /// Columns with the padding.
+    pub fn padded_width(&self) -> usize {
         self.w + 2 * self.pad
     }
 
     /// Pixel `(y, x)` of the unpadded image.
-    pub(super) fn at(&self, y: usize, x: usize) -> usize {
+    pub fn at(&self, y: usize, x: usize) -> usize {
         ((y + self.pad) * self.padded_width() + x + self.pad) * self.c
     }
 
     /// From channel-major `c × h × w` values.
-    pub(super) fn from_planes(
+    pub fn from_planes(
         ws: &Arc<Workspace>,
         planes: &[f32],
         c: usize,
@@ -135,7 +153,7 @@ impl Image {
     }
 
     /// Channel-major `c × h × w` values.
-    pub(super) fn to_planes(&self) -> Vec<f32> {
+    pub fn to_planes(&self) -> Vec<f32> {
         let (h, w, c) = (self.h, self.w, self.c);
         let mut out = vec![0.0; c * h * w];
         for y in 0..h {
@@ -150,7 +168,7 @@ impl Image {
     }
 
     /// A 2×2 max pool with stride 2 (`h`, `w` even), padded by `pad`.
-    pub(super) fn max_pool(&self, pad: usize) -> Self {
+    pub fn max_pool(&self, pad: usize) -> Self {
         let (h, w, c) = (self.h / 2, self.w / 2, self.c);
         let mut out = self.bordered(h, w, c, pad);
         let wp = out.padded_width();
@@ -177,7 +195,7 @@ impl Image {
 
     /// A 3×3 max pool with stride 2 and padding 1 (`h`, `w` even; values ≥ 0, as after a
     /// ReLU, so the zero border never wins over a real pixel), padded by 1.
-    pub(super) fn max_pool3(&self) -> Self {
+    pub fn max_pool3(&self) -> Self {
         let (h, w, c) = (self.h / 2, self.w / 2, self.c);
         let mut out = self.blank(h, w, c, 1);
         let wp = out.padded_width();
@@ -203,9 +221,9 @@ impl Image {
     }
 
     /// `relu(self + other)` for images of the same shape and padding (borders stay zero).
-    pub(super) fn add_relu(mut self, other: &Image) -> Result<Self> {
+    pub fn add_relu(mut self, other: &Image) -> Result<Self, NnError> {
         if (self.h, self.w, self.c, self.pad) != (other.h, other.w, other.c, other.pad) {
-            return Err(PvNetError::Input(format!(
+            return Err(NnError::Shape(format!(
                 "a residual sum of a {}x{}x{} and a {}x{}x{} image",
                 self.h, self.w, self.c, other.h, other.w, other.c
             )));
@@ -217,7 +235,7 @@ impl Image {
     }
 
     /// The same image with another padding.
-    pub(super) fn repad(&self, pad: usize) -> Self {
+    pub fn repad(&self, pad: usize) -> Self {
         if pad == self.pad {
             return self.clone();
         }
@@ -228,51 +246,5 @@ impl Image {
             out.data[o..o + n].copy_from_slice(&self.data[i..i + n]);
         }
         out
-    }
-}
-
-/// For each of `out` output positions over `n` inputs, half-pixel centres (PyTorch's and
-/// burn's `align_corners = false`): the two inputs and the weight of the second.
-pub(crate) fn bilinear_axis(out: usize, n: usize) -> Vec<(usize, usize, f32)> {
-    (0..out)
-        .map(|i| {
-            let f = ((i as f64 + 0.5) * n as f64 / out as f64 - 0.5).clamp(0.0, (n - 1) as f64);
-            let i0 = f.floor() as usize;
-            (i0, (i0 + 1).min(n - 1), (f - f.floor()) as f32)
-        })
-        .collect()
-}
-
-/// Bilinear resize of channel-major `c × h × w` maps, half-pixel centres (PyTorch's and
-/// burn's `align_corners = false`).
-pub(super) fn resize_planes(p: &[f32], c: usize, from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
-    if from == to {
-        return p.to_vec();
-    }
-    let ([h, w], [rows, columns]) = (from, to);
-    let (ys, xs) = (bilinear_axis(rows, h), bilinear_axis(columns, w));
-    let mut out = vec![0.0f32; c * rows * columns];
-    // Separable: each output row blends its two input rows (contiguous, vectorised), then
-    // samples the blend along the row.
-    out.par_chunks_mut(rows * columns)
-        .zip(p.par_chunks(h * w))
-        .for_each(|(o, src)| {
-            let mut blend = vec![0.0f32; w];
-            for (row, &(y0, y1, ty)) in o.chunks_exact_mut(columns).zip(&ys) {
-                let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
-                for ((b, &a), &c) in blend.iter_mut().zip(r0).zip(r1) {
-                    *b = a + (c - a) * ty;
-                }
-                for (v, &(x0, x1, tx)) in row.iter_mut().zip(&xs) {
-                    *v = blend[x0] + (blend[x1] - blend[x0]) * tx;
-                }
-            }
-        });
-    out
-}
-
-pub(super) fn add_into(a: &mut [f32], b: &[f32]) {
-    for (x, y) in a.iter_mut().zip(b) {
-        *x += y;
     }
 }
