@@ -277,6 +277,42 @@ impl Simd for Avx2 {
     }
 }
 
+/// Proof that this CPU runs AVX-512 F and BW with VNNI (`vpdpwssd`, the fused 16-bit dot
+/// product the int8 engine's GEMM uses), and AVX2: only [`Avx512Vnni::detect`] makes one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Avx512Vnni {
+    _detected: (),
+}
+
+impl Avx512Vnni {
+    /// The token, where this CPU has AVX-512 F, BW, VNNI and AVX2 (detected once per process).
+    pub fn detect() -> Option<Self> {
+        static VNNI: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        let has = *VNNI.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                Avx2::detect().is_some()
+                    && std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512vnni")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                false
+            }
+        });
+        has.then_some(Self { _detected: () })
+    }
+}
+
+impl Simd for Avx512Vnni {
+    #[inline(always)]
+    fn avx2(self) -> Option<Avx2> {
+        // Detection required AVX2 too.
+        Some(Avx2 { _detected: () })
+    }
+}
+
 /// An instruction set the hand-tuned loops of pvmap's engines are compiled for: the one
 /// [`isa`] detects runs, and tests and benchmarks may ask for any the CPU supports (the
 /// release build targets baseline x86-64, whose SSE2 the compiler would otherwise be limited

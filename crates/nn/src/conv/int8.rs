@@ -18,7 +18,7 @@
 //! multiplications run in the same order (no fused multiply-add) on the AVX2 and portable paths,
 //! which are compared bit for bit in the tests.
 
-use pvmap_core::cpu::Avx2;
+use pvmap_core::cpu::{Avx2, Avx512Vnni};
 use rayon::prelude::*;
 
 use crate::conv::dense::{epilogue, im2col, BLOCK_PIXELS};
@@ -27,15 +27,26 @@ use crate::{Activation, Window};
 
 /// Columns per packed weight panel: two AVX2 vectors of eight `i32` sums.
 const PANEL: usize = 16;
-/// GEMM rows per register tile.
+/// GEMM rows per register tile of the AVX2 path (two vectors of sums a row).
 const TILE_ROWS: usize = 6;
-/// The shallowest weight matrix (rows, `kh · kw · cin`) and the narrowest (output channels)
-/// that run in integer arithmetic: below either, the per-row quantisation and the panel's
-/// padding cost more than the integer products save, and the float GEMM is as fast or faster
-/// (measured per layer on the ADE20K model at 513×513: depth 16–64 or 24–32 outputs were up to
-/// 1.7× slower in integers, depth ≥ 96 with ≥ 48 outputs 1.1–1.5× faster).
+/// GEMM rows per register tile of the AVX-512 VNNI path (one vector of sums a row: twelve
+/// accumulators, the panel's weights and the broadcast codes in 14 of 32 registers).
+const VNNI_TILE_ROWS: usize = 12;
+/// Whether a dense convolution of weight matrix `depth × cout` (`depth = kh · kw · cin`) runs
+/// in integer arithmetic: below a depth or a width the per-row quantisation, the tile set-up and
+/// the panel's padding cost more than the integer products save. Measured per layer on the
+/// ADE20K model at 513×513: on AVX2 (AMD Zen 3) depth 16–64 or 24–32 outputs were up to 1.7×
+/// slower in integers, depth ≥ 96 with ≥ 48 outputs 1.1–1.5× faster; on AVX-512 VNNI (Zen 5)
+/// depth 16–64 with wide outputs 1.9–2.5× slower, depth ≥ 384 0.66–0.98× the float time, and
+/// moving the bounds to depth ≥ 128 with any width changed the whole forward by less than the
+/// noise (81–90 ms either way), so one rule serves both.
+pub fn pays(depth: usize, cout: usize) -> bool {
+    depth >= MIN_DEPTH && cout >= MIN_COLUMNS
+}
+
+/// The shallowest weight matrix that runs in integers ([`pays`]).
 pub const MIN_DEPTH: usize = 96;
-/// See [`MIN_DEPTH`].
+/// The narrowest (output channels) that runs in integers ([`pays`]).
 pub const MIN_COLUMNS: usize = 48;
 /// GEMM rows per cache tile: a tile's codes (rows × depth × 2 bytes) stay in L2 while every
 /// panel of weights passes over them.
@@ -236,10 +247,18 @@ unsafe fn quantise_rows_avx2(
         .collect()
 }
 
-/// `out[r][c] = (Σ_k code[r][k] · w[k][c]) · (row_scale[r] · scale[c])` for the rows of a block.
-// Unsafe: calls the AVX2 tiles only where an `Avx2` token proves the CPU has it.
+/// `out[r][c] = (Σ_k code[r][k] · w[k][c]) · (row_scale[r] · scale[c])` for the rows of a block:
+/// on AVX-512 VNNI where the CPU has it, else AVX2, else the portable loop (the same sums and
+/// products on each, bit for bit).
+// Unsafe: calls the vector tiles only where a token proves the CPU has their instructions.
 #[allow(unsafe_code)]
 fn gemm(q: &QuantisedDense, codes: &[i16], row_scale: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if Avx512Vnni::detect().is_some() {
+        // SAFETY: an `Avx512Vnni` token exists only where detection found AVX-512 F, BW, VNNI.
+        unsafe { gemm_vnni(q, codes, row_scale, out) };
+        return;
+    }
     #[cfg(target_arch = "x86_64")]
     if Avx2::detect().is_some() {
         // SAFETY: an `Avx2` token exists only where detection found AVX2.
@@ -361,6 +380,92 @@ unsafe fn tile_avx2<const R: usize>(
     }
 }
 
+// Unsafe: AVX-512 intrinsics; callers check the CPU has AVX-512 F, BW and VNNI. Every read and
+// write is within the slices' bounds (panels are padded to 16 columns, codes to an even depth).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2")]
+#[allow(unsafe_code)]
+unsafe fn gemm_vnni(q: &QuantisedDense, codes: &[i16], row_scale: &[f32], out: &mut [f32]) {
+    let pairs = q.pairs();
+    let rows = row_scale.len();
+    let line = 2 * pairs;
+    for start in (0..rows).step_by(CACHE_ROWS) {
+        let end = (start + CACHE_ROWS).min(rows);
+        for panel in 0..q.cout.div_ceil(PANEL) {
+            let weights = &q.packed[panel * pairs * 2 * PANEL..][..pairs * 2 * PANEL];
+            let mut r = start;
+            while r < end {
+                let n = (end - r).min(VNNI_TILE_ROWS);
+                let codes = &codes[r * line..(r + n) * line];
+                let scales = &row_scale[r..r + n];
+                let out = &mut out[r * q.cout..(r + n) * q.cout];
+                macro_rules! tile {
+                    ($($rows:literal)*) => {
+                        match n {
+                            // SAFETY: AVX-512 VNNI is enabled for this function; the slices
+                            // hold `n` rows.
+                            $($rows => unsafe { tile_vnni::<$rows>(q, panel, weights, codes, scales, out) },)*
+                            _ => unsafe { tile_vnni::<1>(q, panel, weights, codes, scales, out) },
+                        }
+                    };
+                }
+                tile!(12 11 10 9 8 7 6 5 4 3 2);
+                r += n;
+            }
+        }
+    }
+}
+
+/// `R` rows × one panel of 16 columns: `R` vectors of sixteen `i32` sums, one `vpdpwssd` (a
+/// 16-bit dot product of pairs added to the sums, no saturation: the module doc's bound keeps
+/// the sums exact) per vector and pair of rows of the weights.
+// Unsafe: AVX-512 intrinsics and raw pointer reads within the panel and the tile's rows (see
+// the SAFETY notes).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2")]
+#[allow(unsafe_code)]
+unsafe fn tile_vnni<const R: usize>(
+    q: &QuantisedDense,
+    panel: usize,
+    weights: &[i16],
+    codes: &[i16],
+    row_scale: &[f32],
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let pairs = q.pairs();
+    let line = 2 * pairs;
+    let mut acc = [_mm512_setzero_si512(); R];
+    for p in 0..pairs {
+        // SAFETY: each panel holds `pairs · 32` values (padded), 32 read here.
+        let w = _mm512_loadu_si512(weights.as_ptr().add(p * 2 * PANEL).cast());
+        for (r, a) in acc.iter_mut().enumerate() {
+            // SAFETY: row `r` of the tile holds `line` codes; `2p + 1 < line`.
+            let pair = codes
+                .as_ptr()
+                .add(r * line + 2 * p)
+                .cast::<i32>()
+                .read_unaligned();
+            *a = _mm512_dpwssd_epi32(*a, _mm512_set1_epi32(pair), w);
+        }
+    }
+    let first = panel * PANEL;
+    let width = (q.cout - first).min(PANEL);
+    let mut ws = [0.0f32; PANEL];
+    ws[..width].copy_from_slice(&q.scale[first..first + width]);
+    let ws = _mm512_loadu_ps(ws.as_ptr());
+    for (r, a) in acc.iter().enumerate() {
+        // The AVX2 path's products in the same order: sum · (row scale · column scale).
+        let v = _mm512_mul_ps(
+            _mm512_cvtepi32_ps(*a),
+            _mm512_mul_ps(_mm512_set1_ps(row_scale[r]), ws),
+        );
+        let mut vals = [0.0f32; PANEL];
+        _mm512_storeu_ps(vals.as_mut_ptr(), v);
+        out[r * q.cout + first..][..width].copy_from_slice(&vals[..width]);
+    }
+}
+
 /// A dense convolution of an `h × w × cin` image with integer arithmetic: the same blocks,
 /// `im2col` rows and epilogue as the float path ([`crate::conv::dense::conv_dense`]).
 pub fn conv_dense(
@@ -442,7 +547,7 @@ mod tests {
         )
     }
 
-    /// The AVX2 tiles give the portable loop's results bit for bit (exact integer sums, the
+    /// The AVX2 and AVX-512 VNNI tiles give the portable loop's results bit for bit (exact integer sums, the
     /// same final products), for odd depths, partial panels and partial tiles.
     #[test]
     #[allow(unsafe_code)]
@@ -456,6 +561,8 @@ mod tests {
             (7, 27, 32, 2),
             (101, 96, 24, 3),
             (13, 961, 37, 4),
+            // Whole 12-row tiles, a partial one, and a cache tile boundary (96 rows).
+            (203, 130, 48, 5),
         ] {
             let (q, lhs, _, _) = case(rows, depth, cout, seed);
             let mut codes = vec![0i16; rows * 2 * q.pairs()];
@@ -465,6 +572,14 @@ mod tests {
             // SAFETY: AVX2 checked above.
             unsafe { gemm_avx2(&q, &codes, &rs, &mut b) };
             assert_eq!(a, b, "{rows}x{depth}x{cout}");
+            if Avx512Vnni::detect().is_some() {
+                let mut v = vec![2.0f32; rows * cout];
+                // SAFETY: AVX-512 VNNI detected.
+                unsafe { gemm_vnni(&q, &codes, &rs, &mut v) };
+                assert_eq!(a, v, "VNNI {rows}x{depth}x{cout}");
+            } else {
+                eprintln!("VNNI path not tested: this CPU has no AVX-512 VNNI");
+            }
         }
     }
 

@@ -352,7 +352,7 @@ impl Planner<'_> {
                 .model
                 .int8_arithmetic()
                 .then_some(())
-                .filter(|_| taps * cin >= int8::MIN_DEPTH && cout >= int8::MIN_COLUMNS)
+                .filter(|_| int8::pays(taps * cin, cout))
                 .and_then(|_| node.input.get(1).and_then(|n| self.quantised.get(n)))
                 .and_then(|(codes, scale)| {
                     let mut q = vec![0i8; taps * cin * cout];
