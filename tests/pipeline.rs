@@ -265,7 +265,7 @@ fn a_failing_segmenter_loses_only_its_keyframes() {
         labels,
         move |f: &pvmap::core::RgbdFrame, _: &_| {
             calls += 1;
-            if calls % 2 == 0 {
+            if calls.is_multiple_of(2) {
                 return Err(pvmap::semantics::SemanticsError::Segmenter {
                     name: "flaky".into(),
                     message: format!("call {calls} failed"),

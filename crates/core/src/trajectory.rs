@@ -187,7 +187,7 @@ pub struct LogEntry {
 /// Parses Redwood/Open3D `.log` text; `path` names the source in errors.
 pub fn parse_log(text: &str, path: &Path) -> Result<Vec<LogEntry>> {
     let lines: Vec<(usize, &str)> = data_lines(text).collect();
-    if lines.len() % 5 != 0 {
+    if !lines.len().is_multiple_of(5) {
         let last = lines.last().map(|l| l.0).unwrap_or(0);
         return Err(Error::parse(
             path,

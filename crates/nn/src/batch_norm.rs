@@ -59,7 +59,7 @@ impl BatchNorm {
     /// index (`weights.len()` a multiple of the channels), `bias` one per channel.
     pub fn fold(&self, weights: &mut [f32], bias: &mut [f32]) -> Result<(), NnError> {
         let c = self.channels();
-        if c == 0 || bias.len() != c || weights.len() % c != 0 {
+        if c == 0 || bias.len() != c || !weights.len().is_multiple_of(c) {
             return Err(NnError::Shape(format!(
                 "a batch norm of {c} channels after a layer of {} outputs and {} weights",
                 bias.len(),

@@ -109,7 +109,7 @@ fn posterior_and_counts(c: usize, seed: u64) -> (Vec<f32>, Vec<u8>) {
         log_likelihood(&p, 0.05, &mut lq);
         update_full(&mut post, &lq);
     }
-    let counts = if seed % 5 == 0 {
+    let counts = if seed.is_multiple_of(5) {
         vec![0; c]
     } else {
         (0..c).map(|_| (rng.uniform() * 256.0) as u8).collect()

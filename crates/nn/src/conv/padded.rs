@@ -67,7 +67,7 @@ impl PaddedConv {
         norm: Option<&BatchNorm>,
     ) -> Result<Self, NnError> {
         let k = kernel;
-        if k % 2 == 0 || !(stride == 1 || stride == 2) {
+        if k.is_multiple_of(2) || !(stride == 1 || stride == 2) {
             return Err(NnError::Unsupported(format!(
                 "padded convolutions take odd kernels and stride 1 or 2, not {k}x{k} at stride {stride}"
             )));
@@ -122,12 +122,16 @@ impl PaddedConv {
     /// else `F(2×2, k×k)` where 2 does; none for 1×1 kernels or channels not in lanes.
     pub(crate) fn winograd_for(&self, h: usize, w: usize) -> Option<&Winograd> {
         let k = self.kernel;
-        if k == 1 || self.stride != 1 || self.cin % LANES != 0 || self.cout % LANES != 0 {
+        if k == 1
+            || self.stride != 1
+            || !self.cin.is_multiple_of(LANES)
+            || !self.cout.is_multiple_of(LANES)
+        {
             return None;
         }
-        let slot = if k == 3 && h % 4 == 0 && w % 4 == 0 {
+        let slot = if k == 3 && h.is_multiple_of(4) && w.is_multiple_of(4) {
             (0, 4)
-        } else if h % 2 == 0 && w % 2 == 0 {
+        } else if h.is_multiple_of(2) && w.is_multiple_of(2) {
             (1, 2)
         } else {
             return None;
@@ -162,7 +166,7 @@ impl PaddedConv {
     /// a row stride of `2·cin` (the `k` taps of a kernel row are again `k·cin` contiguous
     /// values).
     pub fn forward_strided(&self, x: &Image) -> Result<Image, NnError> {
-        if x.h % 2 != 0 || x.w % 2 != 0 {
+        if !x.h.is_multiple_of(2) || !x.w.is_multiple_of(2) {
             return Err(NnError::Shape(format!(
                 "a stride-2 convolution takes even sizes, not {}x{}",
                 x.h, x.w

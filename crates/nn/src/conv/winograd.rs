@@ -346,7 +346,7 @@ impl Path {
     fn choose(kernels: Isa, cin: usize, cout: usize) -> Self {
         #[cfg(target_arch = "x86_64")]
         {
-            let wide = cin % WIDE_LANES == 0 && cout % WIDE_LANES == 0;
+            let wide = cin.is_multiple_of(WIDE_LANES) && cout.is_multiple_of(WIDE_LANES);
             if kernels == Isa::Avx512 && wide && Isa::Avx512.is_supported() {
                 return Path::Avx512;
             }
