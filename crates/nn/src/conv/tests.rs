@@ -206,3 +206,75 @@ fn tall_depthwise_kernels_use_every_row() {
         assert_eq!(v, expected, "output {i}");
     }
 }
+
+/// Depthwise convolutions equal their definition to the bit (the bias, then the taps inside
+/// the image by rows and columns, in `f32`), on the register-blocked interior and the
+/// per-pixel border alike: strides, dilations, asymmetric padding, channels with and without
+/// a partial block, rows narrower than a block.
+#[test]
+fn depthwise_convolutions_equal_the_definition_bit_for_bit() {
+    use crate::conv::depthwise::{conv_depthwise, DepthwiseWeights};
+    use crate::{Activation, Window};
+    // (h, w, c, kernel, stride, dilation, pad_begin, output)
+    let cases = [
+        (13, 17, 16, [3, 3], [1, 1], [1, 1], [1, 1], [13, 17]),
+        (13, 17, 40, [3, 3], [2, 2], [1, 1], [1, 1], [7, 9]),
+        (20, 23, 32, [3, 3], [1, 1], [2, 2], [2, 2], [20, 23]),
+        (9, 30, 48, [5, 5], [1, 1], [1, 1], [2, 2], [9, 30]),
+        (6, 3, 16, [3, 3], [1, 1], [1, 1], [1, 1], [6, 3]),
+        (8, 11, 24, [3, 1], [1, 1], [4, 1], [4, 0], [8, 11]),
+        (10, 12, 7, [3, 3], [1, 1], [1, 1], [0, 0], [8, 10]),
+    ];
+    for (i, &(h, w, c, kernel, stride, dilation, pad_begin, output)) in cases.iter().enumerate() {
+        let window = Window {
+            kernel,
+            stride,
+            dilation,
+            pad_begin,
+            input: [h, w],
+            output,
+        };
+        let taps: Vec<f32> = (0..kernel[0] * kernel[1] * c)
+            .map(|j| noise(j, 300 + i))
+            .collect();
+        let bias: Vec<f32> = (0..c).map(|j| noise(j, 400 + i)).collect();
+        let input: Vec<f32> = (0..h * w * c).map(|j| noise(j, 500 + i)).collect();
+        let weights = DepthwiseWeights {
+            channels: c,
+            taps: taps.clone(),
+            bias: bias.clone(),
+        };
+        let act = if i % 2 == 0 {
+            Activation::Relu
+        } else {
+            Activation::Clip(-0.5, 0.5)
+        };
+        let got = conv_depthwise(&input, &window, &weights, act, vec![7.0; 3]);
+        let mut expected = vec![0.0f32; output[0] * output[1] * c];
+        for oy in 0..output[0] {
+            for ox in 0..output[1] {
+                for k in 0..c {
+                    let mut v = bias[k];
+                    for dy in 0..kernel[0] {
+                        let iy =
+                            (oy * stride[0] + dy * dilation[0]) as isize - pad_begin[0] as isize;
+                        if iy < 0 || iy >= h as isize {
+                            continue;
+                        }
+                        for dx in 0..kernel[1] {
+                            let ix = (ox * stride[1] + dx * dilation[1]) as isize
+                                - pad_begin[1] as isize;
+                            if ix < 0 || ix >= w as isize {
+                                continue;
+                            }
+                            let s = input[((iy as usize) * w + ix as usize) * c + k];
+                            v += s * taps[(dy * kernel[1] + dx) * c + k];
+                        }
+                    }
+                    expected[(oy * output[1] + ox) * c + k] = act.apply(v);
+                }
+            }
+        }
+        assert_eq!(got, expected, "case {i}");
+    }
+}
