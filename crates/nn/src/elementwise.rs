@@ -84,3 +84,12 @@ pub fn add_into(a: &mut [f32], b: &[f32]) {
         *x += y;
     }
 }
+
+/// `activation` on every value, in parallel blocks.
+pub fn activate(values: &mut [f32], activation: Activation) {
+    if activation != Activation::Identity {
+        values
+            .par_chunks_mut(4096)
+            .for_each(|block| activation.apply_slice(block));
+    }
+}

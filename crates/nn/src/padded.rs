@@ -131,6 +131,45 @@ impl Image {
         ((y + self.pad) * self.padded_width() + x + self.pad) * self.c
     }
 
+    /// From unpadded channel-last `h × w × c` values (the layout of the engine's other
+    /// operators).
+    pub fn from_pixels(
+        ws: &Arc<Workspace>,
+        pixels: &[f32],
+        [h, w, c]: [usize; 3],
+        pad: usize,
+    ) -> Result<Self, NnError> {
+        if pixels.len() != h * w * c {
+            return Err(NnError::Shape(format!(
+                "{} values for a {h}x{w} image of {c} channels",
+                pixels.len()
+            )));
+        }
+        let mut img = Self::bordered_in(ws, h, w, c, pad);
+        let line = w * c;
+        if line > 0 {
+            for (y, src) in pixels.chunks_exact(line).enumerate() {
+                let at = img.at(y, 0);
+                img.data[at..at + line].copy_from_slice(src);
+            }
+        }
+        Ok(img)
+    }
+
+    /// The unpadded channel-last `h × w × c` values, into `out` (resized to fit; every value
+    /// written).
+    pub fn to_pixels(&self, out: Vec<f32>) -> Vec<f32> {
+        let line = self.w * self.c;
+        let mut out = crate::workspace::fit(out, self.h * line);
+        if line > 0 {
+            for (y, dst) in out.chunks_exact_mut(line).enumerate() {
+                let at = self.at(y, 0);
+                dst.copy_from_slice(&self.data[at..at + line]);
+            }
+        }
+        out
+    }
+
     /// From channel-major `c × h × w` values.
     pub fn from_planes(
         ws: &Arc<Workspace>,

@@ -470,3 +470,216 @@ fn transposed_convolutions_and_softmax_match_onnxruntime() {
     let worst = largest_difference(&got.data, &expected);
     assert!(worst < 1e-5, "largest difference from onnxruntime {worst}");
 }
+
+/// A model's bytes and the weights it holds: the 3×3 weights and bias, the 5×5 weights, and
+/// the batch norm's gamma, beta, mean and variance (one value for every channel).
+struct SameConvolutions {
+    bytes: Vec<u8>,
+    w1: Vec<f32>,
+    b1: Vec<f32>,
+    w2: Vec<f32>,
+    bn: [f32; 4],
+}
+
+/// A hand-made ONNX graph of dense "same" convolutions: 3×3 (`c0 → c1` channels) + batch norm
+/// + ReLU, then 5×5 (`c1 → c2`). Weights are deterministic noise.
+fn same_convolutions_model_of([c0, c1, c2]: [usize; 3]) -> SameConvolutions {
+    use prost::Message;
+    use pvmap_onnx::proto::*;
+    let noise = |n: usize, seed: u64| -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect()
+    };
+    let (w1, w2) = (noise(c1 * c0 * 9, 1), noise(c2 * c1 * 25, 2));
+    let b1 = noise(c1, 3);
+    let (i0, i1, i2) = (c0 as i64, c1 as i64, c2 as i64);
+    // gamma, beta, mean, variance of the batch norm (variance positive).
+    let bn = [1.5f32, -0.25, 0.125, 0.5];
+    let tensor = |name: &str, dims: &[i64], v: &[f32]| TensorProto {
+        dims: dims.to_vec(),
+        data_type: 1,
+        float_data: v.to_vec(),
+        name: name.into(),
+        ..Default::default()
+    };
+    let ints = |name: &str, v: &[i64]| AttributeProto {
+        name: name.into(),
+        ints: v.to_vec(),
+        r#type: 7,
+        ..Default::default()
+    };
+    let node =
+        |op: &str, inputs: &[&str], output: &str, attribute: Vec<AttributeProto>| NodeProto {
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: vec![output.into()],
+            name: output.into(),
+            op_type: op.into(),
+            attribute,
+            ..Default::default()
+        };
+    // [1, C, H, W] with H and W left free (0).
+    let value = |name: &str, channels: i64| ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            tensor_type: Some(TensorTypeProto {
+                elem_type: 1,
+                shape: Some(TensorShapeProto {
+                    dim: [1, channels, 0, 0]
+                        .iter()
+                        .map(|&v| DimensionProto {
+                            dim_value: v,
+                            ..Default::default()
+                        })
+                        .collect(),
+                }),
+            }),
+        }),
+    };
+    let model = ModelProto {
+        ir_version: 8,
+        opset_import: vec![OperatorSetIdProto {
+            domain: String::new(),
+            version: 13,
+        }],
+        graph: Some(GraphProto {
+            node: vec![
+                node(
+                    "Conv",
+                    &["image", "w1", "b1"],
+                    "c1",
+                    vec![ints("pads", &[1, 1, 1, 1])],
+                ),
+                node(
+                    "BatchNormalization",
+                    &["c1", "gamma", "beta", "mean", "var"],
+                    "n1",
+                    vec![],
+                ),
+                node("Relu", &["n1"], "r1", vec![]),
+                node(
+                    "Conv",
+                    &["r1", "w2"],
+                    "scores",
+                    vec![ints("pads", &[2, 2, 2, 2])],
+                ),
+            ],
+            initializer: vec![
+                tensor("w1", &[i1, i0, 3, 3], &w1),
+                tensor("b1", &[i1], &b1),
+                tensor("gamma", &[i1], &vec![bn[0]; c1]),
+                tensor("beta", &[i1], &vec![bn[1]; c1]),
+                tensor("mean", &[i1], &vec![bn[2]; c1]),
+                tensor("var", &[i1], &vec![bn[3]; c1]),
+                tensor("w2", &[i2, i1, 5, 5], &w2),
+            ],
+            input: vec![value("image", i0)],
+            output: vec![value("scores", i2)],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    SameConvolutions {
+        bytes: model.encode_to_vec(),
+        w1,
+        b1,
+        w2,
+        bn,
+    }
+}
+
+/// The textbook "same" convolution of an `h × w × cin` channel-last image, in `f64`.
+fn same_convolution(
+    x: &[f64],
+    [h, w, cin]: [usize; 3],
+    wt: &[f32],
+    cout: usize,
+    k: usize,
+) -> Vec<f64> {
+    let half = (k / 2) as isize;
+    let mut out = vec![0.0; h * w * cout];
+    for y in 0..h as isize {
+        for xx in 0..w as isize {
+            for co in 0..cout {
+                let mut acc = 0.0;
+                for ci in 0..cin {
+                    for dy in 0..k as isize {
+                        for dx in 0..k as isize {
+                            let (sy, sx) = (y + dy - half, xx + dx - half);
+                            if sy < 0 || sx < 0 || sy >= h as isize || sx >= w as isize {
+                                continue;
+                            }
+                            let v = x[((sy as usize) * w + sx as usize) * cin + ci];
+                            acc += v * f64::from(
+                                wt[((co * cin + ci) * k + dy as usize) * k + dx as usize],
+                            );
+                        }
+                    }
+                }
+                out[((y as usize) * w + xx as usize) * cout + co] = acc;
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn dense_same_convolutions_run_by_winograd_and_equal_the_definition() {
+    // Expect: with 64 channels, at 20x24 both convolutions run on the engine's Winograd path
+    // (F(4x4, 3x3) and F(2x2, 5x5), profiled as "conv winograd"), at 21x25 on the im2col path,
+    // and with 32 channels on the im2col path at either size; all equal the textbook
+    // convolutions (batch norm and ReLU between) to 1e-5 of the largest output.
+    for (channels, sizes) in [
+        (64, [([20, 24], 2), ([21, 25], 0)]),
+        (32, [([20, 24], 0), ([21, 25], 0)]),
+    ] {
+        same_convolutions_match_the_definition(channels, sizes);
+    }
+}
+
+fn same_convolutions_match_the_definition(c: usize, sizes: [([usize; 2], usize); 2]) {
+    let SameConvolutions {
+        bytes,
+        w1,
+        b1,
+        w2,
+        bn,
+    } = same_convolutions_model_of([c, c, c]);
+    let model = OnnxModel::from_bytes(&bytes, Path::new("same_convs.onnx")).unwrap();
+    for (size, winograd) in sizes {
+        let [h, w] = size;
+        let image: Vec<f32> = (0..h * w * c)
+            .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
+            .collect();
+        let (scores, steps) = model.run_profiled(&image, size).unwrap();
+        assert_eq!([scores.height, scores.width, scores.channels], [h, w, c]);
+        let on_winograd = steps.iter().filter(|s| s.kind == "conv winograd").count();
+        assert_eq!(on_winograd, winograd, "{h}x{w}: {steps:?}");
+        let x: Vec<f64> = image.iter().map(|&v| f64::from(v)).collect();
+        let mut y = same_convolution(&x, [h, w, c], &w1, c, 3);
+        let scale = f64::from(bn[0]) / (f64::from(bn[3]) + 1e-5).sqrt();
+        for (i, v) in y.iter_mut().enumerate() {
+            let z = (*v + f64::from(b1[i % c]) - f64::from(bn[2])) * scale + f64::from(bn[1]);
+            *v = z.max(0.0);
+        }
+        let expected = same_convolution(&y, [h, w, c], &w2, c, 5);
+        let worst = scores
+            .data
+            .iter()
+            .zip(&expected)
+            .map(|(&a, &b)| (f64::from(a) - b).abs())
+            .fold(0.0, f64::max);
+        let largest = expected.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!(largest > 1.0, "a test of something: largest {largest}");
+        assert!(
+            worst < 1e-5 * largest,
+            "{c} channels, {h}x{w}: worst difference {worst} (largest {largest})"
+        );
+    }
+}

@@ -79,7 +79,7 @@ impl PaddedConv {
                 bias.len()
             )));
         }
-        let mut rows: Vec<Vec<f32>> = (0..k)
+        let rows: Vec<Vec<f32>> = (0..k)
             .map(|dy| {
                 let mut m = vec![0.0f32; k * cin * cout];
                 for dx in 0..k {
@@ -93,34 +93,68 @@ impl PaddedConv {
                 m
             })
             .collect();
-        let mut bias = bias.to_vec();
-        if let Some(norm) = norm {
-            if norm.channels() != cout {
-                return Err(NnError::Shape(format!(
-                    "batch norm of {} channels after a layer of {cout}",
-                    norm.channels()
-                )));
-            }
-            for row in &mut rows {
-                norm.scale_columns(row);
-            }
-            norm.fold(&mut [], &mut bias)?;
-        }
-        Ok(Self {
+        let mut conv = Self {
             kernel: k,
             cin,
             cout,
             rows,
-            bias,
+            bias: bias.to_vec(),
             relu,
             stride,
             winograd: Default::default(),
-        })
+        };
+        if let Some(norm) = norm {
+            conv.fold(norm)?;
+        }
+        Ok(conv)
+    }
+
+    /// Folds a batch norm after the convolution into it ([`BatchNorm::fold`]; the Winograd
+    /// weights are made afresh on next use).
+    pub fn fold(&mut self, norm: &BatchNorm) -> Result<(), NnError> {
+        if norm.channels() != self.cout {
+            return Err(NnError::Shape(format!(
+                "batch norm of {} channels after a layer of {}",
+                norm.channels(),
+                self.cout
+            )));
+        }
+        for row in &mut self.rows {
+            norm.scale_columns(row);
+        }
+        norm.fold(&mut [], &mut self.bias)?;
+        self.winograd = Default::default();
+        Ok(())
+    }
+
+    /// Whether an `h × w` input runs by Winograd's transforms (else by the `k` row GEMMs).
+    pub fn runs_winograd(&self, h: usize, w: usize) -> bool {
+        self.winograd_slot(h, w).is_some()
+    }
+
+    /// Values its weights hold, the Winograd weights of an `h × w` input included.
+    pub fn weight_values(&self, h: usize, w: usize) -> usize {
+        let direct: usize = self.rows.iter().map(Vec::len).sum::<usize>() + self.bias.len();
+        // F(4×4, 3×3) and F(2×2, k×k) keep n² = (m + k − 1)² matrices of cin × cout.
+        let winograd = if self.winograd_slot(h, w).is_some() {
+            let m = self.winograd_slot(h, w).map_or(2, |(_, m)| m);
+            (m + self.kernel - 1).pow(2) * self.cin * self.cout
+        } else {
+            0
+        };
+        direct + winograd
     }
 
     /// The Winograd variant for an `h × w` image: `F(4×4, 3×3)` where 4 divides both,
     /// else `F(2×2, k×k)` where 2 does; none for 1×1 kernels or channels not in lanes.
     pub(crate) fn winograd_for(&self, h: usize, w: usize) -> Option<&Winograd> {
+        let (i, m) = self.winograd_slot(h, w)?;
+        let (k, cin, cout) = (self.kernel, self.cin, self.cout);
+        Some(self.winograd[i].get_or_init(|| Winograd::new(m, k, cin, cout, &self.rows)))
+    }
+
+    /// The cache slot and tile size `m` of the Winograd variant for an `h × w` image.
+    fn winograd_slot(&self, h: usize, w: usize) -> Option<(usize, usize)> {
         let k = self.kernel;
         if k == 1
             || self.stride != 1
@@ -129,15 +163,13 @@ impl PaddedConv {
         {
             return None;
         }
-        let slot = if k == 3 && h.is_multiple_of(4) && w.is_multiple_of(4) {
-            (0, 4)
+        if k == 3 && h.is_multiple_of(4) && w.is_multiple_of(4) {
+            Some((0, 4))
         } else if h.is_multiple_of(2) && w.is_multiple_of(2) {
-            (1, 2)
+            Some((1, 2))
         } else {
-            return None;
-        };
-        let (i, m) = slot;
-        Some(self.winograd[i].get_or_init(|| Winograd::new(m, k, self.cin, self.cout, &self.rows)))
+            None
+        }
     }
 
     /// Runs on a padded image (its padding at least `k/2`); the output has the same padding.

@@ -32,7 +32,7 @@ use pvmap_nn::conv::{dense, depthwise, transposed};
 use pvmap_nn::elementwise::{self, Binary};
 use pvmap_nn::pooling::{self, PoolKind};
 use pvmap_nn::workspace::{fit, BufferPool, Sizes};
-use pvmap_nn::{resize, Activation, Window};
+use pvmap_nn::{resize, Activation, Image, PaddedConv, Window, Workspace};
 
 /// The operators the engine runs on images (others only on constants at planning).
 pub const SUPPORTED_OPERATORS: &str =
@@ -64,6 +64,13 @@ enum Op {
     Depthwise {
         window: Window,
         weights: DepthwiseWeights,
+    },
+    /// A dense `k×k` "same" convolution (stride 1, no dilation) whose channels come in 8s, on
+    /// the engine's padded images: Winograd's transforms where the size allows
+    /// ([`PaddedConv`]), for an `[h, w]` input.
+    Padded {
+        conv: PaddedConv,
+        size: [usize; 2],
     },
     Transposed {
         weights: TransposedWeights,
@@ -105,6 +112,7 @@ impl Op {
                     + weights.quantised.as_ref().map_or(0, |q| q.values())
             }
             Self::Depthwise { weights, .. } => weights.taps.len() + weights.bias.len(),
+            Self::Padded { conv, size } => conv.weight_values(size[0], size[1]),
             Self::Transposed { weights } => weights.matrix.len() + weights.bias.len(),
             Self::BinaryConstant { constant, .. } => constant.len(),
             _ => 0,
@@ -118,6 +126,18 @@ impl Op {
                 let depth = window.kernel[0] * window.kernel[1] * weights.cin;
                 dense::BLOCK_PIXELS.saturating_mul(depth)
             }
+            // The padded input and output, and the Winograd tiles of both (at most (m + k −
+            // 1)² / m² = 2.25 times an image for F(4×4, 3×3), 4 for F(2×2, 3×3)); counted once
+            // a thread, which over-counts.
+            Self::Padded { conv, size } => {
+                let p = conv.kernel / 2;
+                let padded = (size[0] + 2 * p + 1).saturating_mul(size[1] + 2 * p);
+                let channels = conv.cin + conv.cout;
+                padded
+                    .saturating_mul(channels)
+                    .saturating_mul(5)
+                    .div_ceil(rayon::current_num_threads().max(1))
+            }
             _ => 0,
         }
     }
@@ -127,6 +147,8 @@ impl Op {
             Self::Dense { window, .. } if window.kernel == [1, 1] => "conv 1x1",
             Self::Dense { .. } => "conv",
             Self::Depthwise { .. } => "depthwise",
+            Self::Padded { conv, size } if conv.runs_winograd(size[0], size[1]) => "conv winograd",
+            Self::Padded { .. } => "conv",
             Self::Transposed { .. } => "conv transpose",
             Self::Softmax => "softmax",
             Self::BinaryConstant { .. } | Self::BinaryImages { .. } => "elementwise",
@@ -222,6 +244,8 @@ pub struct OnnxModel {
     memory_limit: std::sync::atomic::AtomicU64,
     /// Image buffers kept between forwards (see [`OnnxModel::recycle`]).
     pool: BufferPool,
+    /// The padded images of [`PaddedConv`] steps (their own pool and the instruction set).
+    workspace: Arc<Workspace>,
 }
 
 /// Buffers the pool keeps between forwards.
@@ -361,6 +385,7 @@ impl OnnxModel {
             int8: false,
             memory_limit: std::sync::atomic::AtomicU64::new(default_memory_limit()),
             pool: BufferPool::new(POOL_BUFFERS),
+            workspace: Workspace::new(pvmap_core::cpu::isa()),
         })
     }
 
@@ -566,6 +591,23 @@ impl OnnxModel {
             }
             Op::Depthwise { window, weights } => {
                 depthwise::conv_depthwise(borrow(0)?, window, weights, step.activation, out)
+            }
+            Op::Padded { conv, .. } => {
+                let engine = |e: pvmap_nn::NnError| OnnxError::Graph {
+                    path: self.path.clone(),
+                    node: step.node.clone(),
+                    message: e.to_string(),
+                };
+                let x = Image::from_pixels(
+                    &self.workspace,
+                    borrow(0)?,
+                    step.input_shapes[0],
+                    conv.kernel / 2,
+                )
+                .map_err(engine)?;
+                let mut v = conv.forward(&x).map_err(engine)?.to_pixels(out);
+                elementwise::activate(&mut v, step.activation);
+                v
             }
             Op::Transposed { weights } => {
                 let [h, w, _] = step.input_shapes[0];

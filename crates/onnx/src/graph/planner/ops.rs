@@ -13,7 +13,14 @@ use pvmap_nn::conv::transposed::TransposedWeights;
 use pvmap_nn::elementwise::Binary;
 use pvmap_nn::pooling::PoolKind;
 use pvmap_nn::resize::{self, Coordinates, Interpolation, NearestMode};
-use pvmap_nn::Window;
+use pvmap_nn::{BatchNorm, PaddedConv, Window};
+
+/// The fewest input and output channels for which a dense "same" convolution runs on the
+/// engine's padded images by Winograd's transforms instead of by `im2col`: with fewer the
+/// transforms and the copies into and out of the padded layout cost more than they save.
+/// Measured on a 3×3 + 5×5 pair at 128×128 (AMD Zen 5, 2 threads, Winograd at 128² against
+/// `im2col` at 127²): 8–32 channels 1.2–1.4× slower, 64 channels 0.85×, 128 channels 0.72×.
+const WINOGRAD_MIN_CHANNELS: usize = 64;
 
 impl Planner<'_> {
     pub(super) fn concat(&mut self, node: &NodeProto) -> Result<()> {
@@ -365,14 +372,29 @@ impl Planner<'_> {
                     }
                     QuantisedDense::new(taps * cin, cout, &q, scale).map(Box::new)
                 });
-            Op::Dense {
-                window,
-                weights: DenseWeights {
-                    cin,
-                    cout,
-                    matrix,
-                    bias,
-                    quantised,
+            let k = kh;
+            let same = kh == kw
+                && k % 2 == 1
+                && k > 1
+                && window.stride == [1, 1]
+                && window.dilation == [1, 1]
+                && window.pad_begin == [k / 2; 2]
+                && window.output == [h, w];
+            let padded = (quantised.is_none() && same && cin.min(cout) >= WINOGRAD_MIN_CHANNELS)
+                .then(|| PaddedConv::new(k, cin, cout, 1, false, &wv, &bias, None).ok())
+                .flatten()
+                .filter(|conv| conv.runs_winograd(h, w));
+            match padded {
+                Some(conv) => Op::Padded { conv, size: [h, w] },
+                None => Op::Dense {
+                    window,
+                    weights: DenseWeights {
+                        cin,
+                        cout,
+                        matrix,
+                        bias,
+                        quantised,
+                    },
                 },
             }
         } else if group == cin && cout == cin {
@@ -519,47 +541,32 @@ impl Planner<'_> {
             ));
         }
         let eps = f64::from(attr_f(node, "epsilon", 1e-5));
-        let scale: Vec<f64> = gamma
-            .iter()
-            .zip(&var)
-            .map(|(&g, &v)| f64::from(g) / (f64::from(v) + eps).sqrt())
-            .collect();
-        let shift: Vec<f64> = (0..c)
-            .map(|k| f64::from(beta[k]) - f64::from(mean[k]) * scale[k])
-            .collect();
+        let norm = BatchNorm::new(&gamma, &beta, &mean, &var, eps)
+            .map_err(|e| self.err(node, e.to_string()))?;
         if let Some(s) = self.foldable(node, slot) {
             let folded = match &mut self.steps[s].op {
                 Op::Dense { weights, .. } => {
-                    for (i, v) in weights.matrix.iter_mut().enumerate() {
-                        *v = (f64::from(*v) * scale[i % c]) as f32;
-                    }
                     if let Some(q) = &mut weights.quantised {
-                        q.scale_columns(|k| scale[k]);
+                        q.scale_columns(|k| norm.scale[k]);
                     }
-                    Some(&mut weights.bias)
+                    Some(norm.fold(&mut weights.matrix, &mut weights.bias))
                 }
                 Op::Depthwise { weights, .. } => {
-                    for (i, v) in weights.taps.iter_mut().enumerate() {
-                        *v = (f64::from(*v) * scale[i % c]) as f32;
-                    }
-                    Some(&mut weights.bias)
+                    Some(norm.fold(&mut weights.taps, &mut weights.bias))
                 }
+                // Columns are (ky, kx, co): the output channel is the column mod c.
                 Op::Transposed { weights } => {
-                    // Columns are (ky, kx, co): the output channel is the column mod c.
-                    for (i, v) in weights.matrix.iter_mut().enumerate() {
-                        *v = (f64::from(*v) * scale[i % c]) as f32;
-                    }
-                    Some(&mut weights.bias)
+                    Some(norm.fold(&mut weights.matrix, &mut weights.bias))
                 }
+                Op::Padded { conv, .. } => Some(conv.fold(&norm)),
                 _ => None,
             };
-            if let Some(bias) = folded {
-                for (k, b) in bias.iter_mut().enumerate() {
-                    *b = (f64::from(*b) * scale[k] + shift[k]) as f32;
-                }
+            if let Some(done) = folded {
+                done.map_err(|e| self.err(node, e.to_string()))?;
                 return self.alias(node, slot, shape);
             }
         }
+        let (scale, shift) = (&norm.scale, &norm.shift);
         // Not after a convolution: a per-channel multiply-add, as two steps.
         let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
         let shift32: Vec<f32> = shift.iter().map(|&v| v as f32).collect();
