@@ -29,26 +29,14 @@ pub fn pool(input: &[f32], c: usize, window: &Window, kind: PoolKind, out: Vec<f
                 };
                 px.iter_mut().for_each(|v| *v = init);
                 let mut count = 0usize;
-                for dy in 0..window.kernel[0] {
-                    let Some(iy) = window.source(0, oy, dy) else {
-                        continue;
-                    };
-                    for dx in 0..window.kernel[1] {
-                        let Some(ix) = window.source(1, ox, dx) else {
-                            continue;
-                        };
-                        count += 1;
-                        let src = &input[(iy * window.input[1] + ix) * c..][..c];
-                        match kind {
-                            PoolKind::Max => {
-                                px.iter_mut().zip(src).for_each(|(o, &s)| *o = o.max(s))
-                            }
-                            PoolKind::Average(_) => {
-                                px.iter_mut().zip(src).for_each(|(o, &s)| *o += s)
-                            }
-                        }
+                window.for_each_tap(oy, ox, |_, pixel| {
+                    count += 1;
+                    let src = &input[pixel * c..][..c];
+                    match kind {
+                        PoolKind::Max => px.iter_mut().zip(src).for_each(|(o, &s)| *o = o.max(s)),
+                        PoolKind::Average(_) => px.iter_mut().zip(src).for_each(|(o, &s)| *o += s),
                     }
-                }
+                });
                 if let PoolKind::Average(with_pad) = kind {
                     let n = if with_pad {
                         window.kernel[0] * window.kernel[1]

@@ -25,4 +25,21 @@ impl Window {
             - self.pad_begin[axis] as isize;
         (i >= 0 && (i as usize) < self.input[axis]).then_some(i as usize)
     }
+
+    /// Calls `f(tap, pixel)` for each tap of output `(oy, ox)` that falls inside the input, in
+    /// row-major tap order: `tap = dy · kw + dx`, `pixel = iy · w + ix` (the input pixel it
+    /// reads).
+    #[inline(always)]
+    pub fn for_each_tap(&self, oy: usize, ox: usize, mut f: impl FnMut(usize, usize)) {
+        for dy in 0..self.kernel[0] {
+            let Some(iy) = self.source(0, oy, dy) else {
+                continue;
+            };
+            for dx in 0..self.kernel[1] {
+                if let Some(ix) = self.source(1, ox, dx) {
+                    f(dy * self.kernel[1] + dx, iy * self.input[1] + ix);
+                }
+            }
+        }
+    }
 }

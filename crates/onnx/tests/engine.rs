@@ -315,55 +315,66 @@ fn a_forward_over_the_memory_limit_is_refused_before_it_allocates() {
 
 /// A tiny model whose `Resize` asks for 3 × 100000 × 100000 values (120 GB) is refused when
 /// it is planned, naming the node and the bytes, instead of aborting on the allocation.
-#[test]
-fn a_resize_to_an_enormous_size_is_refused_when_planned() {
-    use prost::Message;
+/// A model of the default operator set, version 13, around `graph`.
+fn opset_13(graph: pvmap_onnx::proto::GraphProto) -> pvmap_onnx::proto::ModelProto {
     use pvmap_onnx::proto::*;
-    let dims = |d: &[i64]| TensorShapeProto {
-        dim: d
-            .iter()
-            .map(|&v| DimensionProto {
-                dim_value: v,
-                ..Default::default()
-            })
-            .collect(),
-    };
-    let value = |name: &str, d: &[i64]| ValueInfoProto {
-        name: name.into(),
-        r#type: Some(TypeProto {
-            tensor_type: Some(TensorTypeProto {
-                elem_type: 1,
-                shape: Some(dims(d)),
-            }),
-        }),
-    };
-    let model = ModelProto {
+    ModelProto {
         ir_version: 8,
         opset_import: vec![OperatorSetIdProto {
             domain: String::new(),
             version: 13,
         }],
-        graph: Some(GraphProto {
-            node: vec![NodeProto {
-                input: vec!["image".into(), String::new(), "scales".into()],
-                output: vec!["logits".into()],
-                name: "huge_resize".into(),
-                op_type: "Resize".into(),
-                ..Default::default()
-            }],
-            initializer: vec![TensorProto {
-                dims: vec![4],
-                data_type: 1,
-                float_data: vec![1.0, 1.0, 12_500.0, 12_500.0],
-                name: "scales".into(),
-                ..Default::default()
-            }],
-            input: vec![value("image", &[1, 3, 8, 8])],
-            output: vec![value("logits", &[1, 3, 100_000, 100_000])],
-            ..Default::default()
-        }),
+        graph: Some(graph),
         ..Default::default()
-    };
+    }
+}
+
+/// A graph input or output of `f32` values and dimensions `dims` (0: left free).
+fn float_value(name: &str, dims: &[i64]) -> pvmap_onnx::proto::ValueInfoProto {
+    use pvmap_onnx::proto::*;
+    ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            tensor_type: Some(TensorTypeProto {
+                elem_type: 1,
+                shape: Some(TensorShapeProto {
+                    dim: dims
+                        .iter()
+                        .map(|&v| DimensionProto {
+                            dim_value: v,
+                            ..Default::default()
+                        })
+                        .collect(),
+                }),
+            }),
+        }),
+    }
+}
+
+#[test]
+fn a_resize_to_an_enormous_size_is_refused_when_planned() {
+    use prost::Message;
+    use pvmap_onnx::proto::*;
+    let value = float_value;
+    let model = opset_13(GraphProto {
+        node: vec![NodeProto {
+            input: vec!["image".into(), String::new(), "scales".into()],
+            output: vec!["logits".into()],
+            name: "huge_resize".into(),
+            op_type: "Resize".into(),
+            ..Default::default()
+        }],
+        initializer: vec![TensorProto {
+            dims: vec![4],
+            data_type: 1,
+            float_data: vec![1.0, 1.0, 12_500.0, 12_500.0],
+            name: "scales".into(),
+            ..Default::default()
+        }],
+        input: vec![value("image", &[1, 3, 8, 8])],
+        output: vec![value("logits", &[1, 3, 100_000, 100_000])],
+        ..Default::default()
+    });
     let bytes = model.encode_to_vec();
     assert!(bytes.len() < 2048, "{} bytes", bytes.len());
     let model = OnnxModel::from_bytes(&bytes, Path::new("huge_resize.onnx")).unwrap();
@@ -525,66 +536,42 @@ fn same_convolutions_model_of([c0, c1, c2]: [usize; 3]) -> SameConvolutions {
             ..Default::default()
         };
     // [1, C, H, W] with H and W left free (0).
-    let value = |name: &str, channels: i64| ValueInfoProto {
-        name: name.into(),
-        r#type: Some(TypeProto {
-            tensor_type: Some(TensorTypeProto {
-                elem_type: 1,
-                shape: Some(TensorShapeProto {
-                    dim: [1, channels, 0, 0]
-                        .iter()
-                        .map(|&v| DimensionProto {
-                            dim_value: v,
-                            ..Default::default()
-                        })
-                        .collect(),
-                }),
-            }),
-        }),
-    };
-    let model = ModelProto {
-        ir_version: 8,
-        opset_import: vec![OperatorSetIdProto {
-            domain: String::new(),
-            version: 13,
-        }],
-        graph: Some(GraphProto {
-            node: vec![
-                node(
-                    "Conv",
-                    &["image", "w1", "b1"],
-                    "c1",
-                    vec![ints("pads", &[1, 1, 1, 1])],
-                ),
-                node(
-                    "BatchNormalization",
-                    &["c1", "gamma", "beta", "mean", "var"],
-                    "n1",
-                    vec![],
-                ),
-                node("Relu", &["n1"], "r1", vec![]),
-                node(
-                    "Conv",
-                    &["r1", "w2"],
-                    "scores",
-                    vec![ints("pads", &[2, 2, 2, 2])],
-                ),
-            ],
-            initializer: vec![
-                tensor("w1", &[i1, i0, 3, 3], &w1),
-                tensor("b1", &[i1], &b1),
-                tensor("gamma", &[i1], &vec![bn[0]; c1]),
-                tensor("beta", &[i1], &vec![bn[1]; c1]),
-                tensor("mean", &[i1], &vec![bn[2]; c1]),
-                tensor("var", &[i1], &vec![bn[3]; c1]),
-                tensor("w2", &[i2, i1, 5, 5], &w2),
-            ],
-            input: vec![value("image", i0)],
-            output: vec![value("scores", i2)],
-            ..Default::default()
-        }),
+    let value = |name: &str, channels: i64| float_value(name, &[1, channels, 0, 0]);
+    let model = opset_13(GraphProto {
+        node: vec![
+            node(
+                "Conv",
+                &["image", "w1", "b1"],
+                "c1",
+                vec![ints("pads", &[1, 1, 1, 1])],
+            ),
+            node(
+                "BatchNormalization",
+                &["c1", "gamma", "beta", "mean", "var"],
+                "n1",
+                vec![],
+            ),
+            node("Relu", &["n1"], "r1", vec![]),
+            node(
+                "Conv",
+                &["r1", "w2"],
+                "scores",
+                vec![ints("pads", &[2, 2, 2, 2])],
+            ),
+        ],
+        initializer: vec![
+            tensor("w1", &[i1, i0, 3, 3], &w1),
+            tensor("b1", &[i1], &b1),
+            tensor("gamma", &[i1], &vec![bn[0]; c1]),
+            tensor("beta", &[i1], &vec![bn[1]; c1]),
+            tensor("mean", &[i1], &vec![bn[2]; c1]),
+            tensor("var", &[i1], &vec![bn[3]; c1]),
+            tensor("w2", &[i2, i1, 5, 5], &w2),
+        ],
+        input: vec![value("image", i0)],
+        output: vec![value("scores", i2)],
         ..Default::default()
-    };
+    });
     SameConvolutions {
         bytes: model.encode_to_vec(),
         w1,

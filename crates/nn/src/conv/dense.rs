@@ -95,19 +95,9 @@ pub fn im2col(
     cols.resize(rows * depth, 0.0);
     for (r, col) in cols.chunks_exact_mut(depth).enumerate() {
         let (oy, ox) = ((first + r) / ow, (first + r) % ow);
-        for dy in 0..window.kernel[0] {
-            let Some(iy) = window.source(0, oy, dy) else {
-                continue;
-            };
-            for dx in 0..window.kernel[1] {
-                let Some(ix) = window.source(1, ox, dx) else {
-                    continue;
-                };
-                let at = (dy * window.kernel[1] + dx) * cin;
-                let src = (iy * window.input[1] + ix) * cin;
-                col[at..at + cin].copy_from_slice(&input[src..src + cin]);
-            }
-        }
+        window.for_each_tap(oy, ox, |tap, pixel| {
+            col[tap * cin..(tap + 1) * cin].copy_from_slice(&input[pixel * cin..(pixel + 1) * cin]);
+        });
     }
 }
 

@@ -51,21 +51,13 @@ multiversion! {
         let c = weights.channels;
         for (ox, px) in row.chunks_exact_mut(c).enumerate() {
             px.copy_from_slice(&weights.bias);
-            for dy in 0..window.kernel[0] {
-                let Some(iy) = window.source(0, oy, dy) else {
-                    continue;
-                };
-                for dx in 0..window.kernel[1] {
-                    let Some(ix) = window.source(1, ox, dx) else {
-                        continue;
-                    };
-                    let tap = &weights.taps[(dy * window.kernel[1] + dx) * c..][..c];
-                    let src = &input[(iy * window.input[1] + ix) * c..][..c];
-                    for ((o, &s), &w) in px.iter_mut().zip(src).zip(tap) {
-                        *o += s * w;
-                    }
+            window.for_each_tap(oy, ox, |tap, pixel| {
+                let tap = &weights.taps[tap * c..][..c];
+                let src = &input[pixel * c..][..c];
+                for ((o, &s), &w) in px.iter_mut().zip(src).zip(tap) {
+                    *o += s * w;
                 }
-            }
+            });
             activation.apply_slice(px);
         }
     }

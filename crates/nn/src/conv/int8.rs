@@ -289,41 +289,48 @@ fn gemm_portable(q: &QuantisedDense, codes: &[i16], row_scale: &[f32], out: &mut
     }
 }
 
-// Unsafe: AVX2 intrinsics; callers check the CPU has AVX2. Every read and write is within the
-// slices' bounds (panels are padded to 16 columns, codes to an even depth).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[allow(unsafe_code)]
-unsafe fn gemm_avx2(q: &QuantisedDense, codes: &[i16], row_scale: &[f32], out: &mut [f32]) {
-    let pairs = q.pairs();
-    let rows = row_scale.len();
-    let line = 2 * pairs;
-    for start in (0..rows).step_by(CACHE_ROWS) {
-        let end = (start + CACHE_ROWS).min(rows);
-        for panel in 0..q.cout.div_ceil(PANEL) {
-            let weights = &q.packed[panel * pairs * 2 * PANEL..][..pairs * 2 * PANEL];
-            let mut r = start;
-            while r < end {
-                let n = (end - r).min(TILE_ROWS);
-                let codes = &codes[r * line..(r + n) * line];
-                let scales = &row_scale[r..r + n];
-                let out = &mut out[r * q.cout..(r + n) * q.cout];
-                // SAFETY: AVX2 is enabled for this function; the slices hold `n` rows.
-                unsafe {
-                    match n {
-                        6 => tile_avx2::<6>(q, panel, weights, codes, scales, out),
-                        5 => tile_avx2::<5>(q, panel, weights, codes, scales, out),
-                        4 => tile_avx2::<4>(q, panel, weights, codes, scales, out),
-                        3 => tile_avx2::<3>(q, panel, weights, codes, scales, out),
-                        2 => tile_avx2::<2>(q, panel, weights, codes, scales, out),
-                        _ => tile_avx2::<1>(q, panel, weights, codes, scales, out),
+/// The GEMM over a block's rows for one instruction set: cache tiles of [`CACHE_ROWS`] rows, in
+/// each every panel of 16 columns, in each register tiles of up to `$max` rows by `$tile`.
+macro_rules! driver {
+    ($(#[$meta:meta])* $name:ident, $features:literal, $tile:ident, $max:expr, [$($rows:literal)*]) => {
+        $(#[$meta])*
+        // Unsafe: vector intrinsics; callers check the CPU has the features. Every read and
+        // write is within the slices' bounds (panels are padded to 16 columns, codes to an
+        // even depth).
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        #[allow(unsafe_code)]
+        unsafe fn $name(q: &QuantisedDense, codes: &[i16], row_scale: &[f32], out: &mut [f32]) {
+            let pairs = q.pairs();
+            let rows = row_scale.len();
+            let line = 2 * pairs;
+            for start in (0..rows).step_by(CACHE_ROWS) {
+                let end = (start + CACHE_ROWS).min(rows);
+                for panel in 0..q.cout.div_ceil(PANEL) {
+                    let weights = &q.packed[panel * pairs * 2 * PANEL..][..pairs * 2 * PANEL];
+                    let mut r = start;
+                    while r < end {
+                        let n = (end - r).min($max);
+                        let codes = &codes[r * line..(r + n) * line];
+                        let scales = &row_scale[r..r + n];
+                        let out = &mut out[r * q.cout..(r + n) * q.cout];
+                        // SAFETY: the features are enabled for this function; the slices hold
+                        // `n` rows.
+                        unsafe {
+                            match n {
+                                $($rows => $tile::<$rows>(q, panel, weights, codes, scales, out),)*
+                                _ => $tile::<1>(q, panel, weights, codes, scales, out),
+                            }
+                        }
+                        r += n;
                     }
                 }
-                r += n;
             }
         }
-    }
+    };
 }
+
+driver!(gemm_avx2, "avx2", tile_avx2, TILE_ROWS, [6 5 4 3 2]);
 
 /// `R` rows × one panel of 16 columns: `2R` vectors of eight `i32` sums, one `vpmaddwd` per
 /// vector and pair of rows of the weights.
@@ -380,41 +387,13 @@ unsafe fn tile_avx2<const R: usize>(
     }
 }
 
-// Unsafe: AVX-512 intrinsics; callers check the CPU has AVX-512 F, BW and VNNI. Every read and
-// write is within the slices' bounds (panels are padded to 16 columns, codes to an even depth).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2")]
-#[allow(unsafe_code)]
-unsafe fn gemm_vnni(q: &QuantisedDense, codes: &[i16], row_scale: &[f32], out: &mut [f32]) {
-    let pairs = q.pairs();
-    let rows = row_scale.len();
-    let line = 2 * pairs;
-    for start in (0..rows).step_by(CACHE_ROWS) {
-        let end = (start + CACHE_ROWS).min(rows);
-        for panel in 0..q.cout.div_ceil(PANEL) {
-            let weights = &q.packed[panel * pairs * 2 * PANEL..][..pairs * 2 * PANEL];
-            let mut r = start;
-            while r < end {
-                let n = (end - r).min(VNNI_TILE_ROWS);
-                let codes = &codes[r * line..(r + n) * line];
-                let scales = &row_scale[r..r + n];
-                let out = &mut out[r * q.cout..(r + n) * q.cout];
-                macro_rules! tile {
-                    ($($rows:literal)*) => {
-                        match n {
-                            // SAFETY: AVX-512 VNNI is enabled for this function; the slices
-                            // hold `n` rows.
-                            $($rows => unsafe { tile_vnni::<$rows>(q, panel, weights, codes, scales, out) },)*
-                            _ => unsafe { tile_vnni::<1>(q, panel, weights, codes, scales, out) },
-                        }
-                    };
-                }
-                tile!(12 11 10 9 8 7 6 5 4 3 2);
-                r += n;
-            }
-        }
-    }
-}
+driver!(
+    gemm_vnni,
+    "avx512f,avx512bw,avx512vnni,avx2",
+    tile_vnni,
+    VNNI_TILE_ROWS,
+    [12 11 10 9 8 7 6 5 4 3 2]
+);
 
 /// `R` rows × one panel of 16 columns: `R` vectors of sixteen `i32` sums, one `vpdpwssd` (a
 /// 16-bit dot product of pairs added to the sums, no saturation: the module doc's bound keeps
