@@ -19,6 +19,7 @@
 //! [`BrownConrady::undistort_pixel`] is there for keypoints detected on raw images (as
 //! ORB-SLAM2 undistorts its keypoints) and for checking the map.
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::PinholeCamera;
@@ -174,35 +175,14 @@ impl UndistortionMap {
     /// source point; black where the source falls outside the image.
     pub fn undistort_rgb(&self, rgb: &RgbImage) -> Result<RgbImage> {
         self.check(rgb.dimensions())?;
-        let (w, h) = (self.width as usize, self.height as usize);
+        let w = self.width as usize;
         let pixels = rgb.as_slice();
-        let out = self
-            .source
-            .iter()
-            .map(|&[su, sv]| {
-                let (fu, fv) = (su.floor(), sv.floor());
-                if !(fu >= 0.0 && fv >= 0.0 && (fu as usize) + 1 < w && (fv as usize) + 1 < h) {
-                    // On the last row or column, or outside: the nearest pixel if inside.
-                    let (nu, nv) = (su.round(), sv.round());
-                    return if nu >= 0.0 && nv >= 0.0 && (nu as usize) < w && (nv as usize) < h {
-                        pixels[nv as usize * w + nu as usize]
-                    } else {
-                        [0, 0, 0]
-                    };
-                }
-                let (au, av) = (su - fu, sv - fv);
-                let i = fv as usize * w + fu as usize;
-                let (p00, p01, p10, p11) =
-                    (pixels[i], pixels[i + 1], pixels[i + w], pixels[i + w + 1]);
-                let mut c = [0u8; 3];
-                for k in 0..3 {
-                    let top = f32::from(p00[k]) * (1.0 - au) + f32::from(p01[k]) * au;
-                    let bottom = f32::from(p10[k]) * (1.0 - au) + f32::from(p11[k]) * au;
-                    c[k] = (top * (1.0 - av) + bottom * av).round().clamp(0.0, 255.0) as u8;
-                }
-                c
-            })
-            .collect();
+        let mut out = vec![[0u8; 3]; self.source.len()];
+        out.par_chunks_mut(w.max(1))
+            .zip(self.source.par_chunks(w.max(1)))
+            .for_each(|(row, source)| {
+                undistort_rgb_row(pixels, self.width, self.height, source, row)
+            });
         RgbImage::from_vec(self.width, self.height, out)
     }
 
@@ -210,26 +190,65 @@ impl UndistortionMap {
     /// (interpolating depth would invent surfaces across edges); no measurement outside.
     pub fn undistort_depth(&self, depth_m: &DepthImage) -> Result<DepthImage> {
         self.check(depth_m.dimensions())?;
-        let (w, h) = (self.width as usize, self.height as usize);
+        let w = self.width as usize;
         let depths = depth_m.as_slice();
-        let out = self
-            .source
-            .iter()
-            .map(|&[su, sv]| {
+        let mut out = vec![0.0f32; self.source.len()];
+        out.par_chunks_mut(w.max(1))
+            .zip(self.source.par_chunks(w.max(1)))
+            .for_each(|(row, source)| {
+                undistort_depth_row(depths, self.width, self.height, source, row)
+            });
+        DepthImage::from_vec(self.width, self.height, out)
+    }
+}
+
+// Rows of the undistortion, compiled for AVX2 too (`multiversion!`): there `floor` and `round`
+// are instructions (SSE4.1's `roundss` and LLVM's exact expansion of round-half-away), where the
+// baseline x86-64 build calls libm for each; the same IEEE operations either way, so the frames
+// are the same to the bit (and rows in parallel change nothing: each is its own).
+crate::multiversion! {
+    fn undistort_rgb_row(pixels: &[[u8; 3]], width: u32, height: u32, source: &[[f32; 2]], row: &mut [[u8; 3]]) {
+        let (w, h) = (width as usize, height as usize);
+        for (px, &[su, sv]) in row.iter_mut().zip(source) {
+            let (fu, fv) = (su.floor(), sv.floor());
+            if !(fu >= 0.0 && fv >= 0.0 && (fu as usize) + 1 < w && (fv as usize) + 1 < h) {
+                // On the last row or column, or outside: the nearest pixel if inside.
                 let (nu, nv) = (su.round(), sv.round());
-                if nu >= 0.0 && nv >= 0.0 && (nu as usize) < w && (nv as usize) < h {
-                    let d = depths[nv as usize * w + nu as usize];
-                    if is_valid_depth(d) {
-                        d
-                    } else {
-                        0.0
-                    }
+                *px = if nu >= 0.0 && nv >= 0.0 && (nu as usize) < w && (nv as usize) < h {
+                    pixels[nv as usize * w + nu as usize]
+                } else {
+                    [0, 0, 0]
+                };
+                continue;
+            }
+            let (au, av) = (su - fu, sv - fv);
+            let i = fv as usize * w + fu as usize;
+            let (p00, p01, p10, p11) = (pixels[i], pixels[i + 1], pixels[i + w], pixels[i + w + 1]);
+            for k in 0..3 {
+                let top = f32::from(p00[k]) * (1.0 - au) + f32::from(p01[k]) * au;
+                let bottom = f32::from(p10[k]) * (1.0 - au) + f32::from(p11[k]) * au;
+                px[k] = (top * (1.0 - av) + bottom * av).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+}
+
+crate::multiversion! {
+    fn undistort_depth_row(depths: &[f32], width: u32, height: u32, source: &[[f32; 2]], row: &mut [f32]) {
+        let (w, h) = (width as usize, height as usize);
+        for (d, &[su, sv]) in row.iter_mut().zip(source) {
+            let (nu, nv) = (su.round(), sv.round());
+            *d = if nu >= 0.0 && nv >= 0.0 && (nu as usize) < w && (nv as usize) < h {
+                let z = depths[nv as usize * w + nu as usize];
+                if is_valid_depth(z) {
+                    z
                 } else {
                     0.0
                 }
-            })
-            .collect();
-        DepthImage::from_vec(self.width, self.height, out)
+            } else {
+                0.0
+            };
+        }
     }
 }
 

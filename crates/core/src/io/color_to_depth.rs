@@ -224,28 +224,17 @@ impl ColorToDepth {
         // pixel), so the image is the same as a sequential pass.
         use rayon::prelude::*;
         let mut out = vec![[0u8; 3]; depths.len()];
+        let camera = ColorCamera {
+            rotation,
+            translation,
+            k: [fxc, fyc, cxc, cyc],
+        };
         out.par_chunks_mut(dw)
             .zip(depths.par_chunks(dw))
             .enumerate()
             .for_each(|(v, (row, zs))| {
                 let ray_y = (v as f64 - cyd) / fyd;
-                for ((px, &z), &ray_x) in row.iter_mut().zip(zs).zip(&ray_x) {
-                    let ray = nalgebra::Vector3::new(ray_x, ray_y, 1.0);
-                    let q = if is_valid_depth(z) {
-                        rotation * (ray * f64::from(z)) + translation
-                    } else {
-                        rotation * ray
-                    };
-                    if q.z > 0.0 {
-                        *px = bilinear(
-                            pixels,
-                            w,
-                            h,
-                            (fxc * q.x / q.z + cxc) as f32,
-                            (fyc * q.y / q.z + cyc) as f32,
-                        );
-                    }
-                }
+                parallax_row((pixels, w, h), &camera, &ray_x, ray_y, zs, row);
             });
         RgbImage::from_vec(self.depth_size.0, self.depth_size.1, out)
     }
@@ -283,6 +272,47 @@ impl ColorToDepth {
             })
             .collect();
         RgbImage::from_vec(self.depth_size.0, self.depth_size.1, out)
+    }
+}
+
+/// The colour camera as seen from the depth camera: `color_from_depth` and `K_color`
+/// (`[fx, fy, cx, cy]`).
+struct ColorCamera {
+    rotation: nalgebra::Matrix3<f64>,
+    translation: nalgebra::Vector3<f64>,
+    k: [f64; 4],
+}
+
+// One row of the parallax resampling (`image`: the colour pixels, width and height), compiled for AVX2 too (`multiversion!`; the same IEEE
+// operations, no fused multiply-add, so the same image to the bit).
+crate::multiversion! {
+    fn parallax_row(
+        image: (&[[u8; 3]], usize, usize),
+        camera: &ColorCamera,
+        ray_x: &[f64],
+        ray_y: f64,
+        zs: &[f32],
+        row: &mut [[u8; 3]],
+    ) {
+        let [fxc, fyc, cxc, cyc] = camera.k;
+        let (pixels, w, h) = image;
+        for ((px, &z), &ray_x) in row.iter_mut().zip(zs).zip(ray_x) {
+            let ray = nalgebra::Vector3::new(ray_x, ray_y, 1.0);
+            let q = if is_valid_depth(z) {
+                camera.rotation * (ray * f64::from(z)) + camera.translation
+            } else {
+                camera.rotation * ray
+            };
+            if q.z > 0.0 {
+                *px = bilinear(
+                    pixels,
+                    w,
+                    h,
+                    (fxc * q.x / q.z + cxc) as f32,
+                    (fyc * q.y / q.z + cyc) as f32,
+                );
+            }
+        }
     }
 }
 
