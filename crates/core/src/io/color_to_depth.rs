@@ -337,8 +337,10 @@ fn bilinear(pixels: &[[u8; 3]], w: usize, h: usize, su: f32, sv: f32) -> [u8; 3]
     for k in 0..3 {
         let top = f32::from(p00[k]) * (1.0 - au) + f32::from(p01[k]) * au;
         let bottom = f32::from(p10[k]) * (1.0 - au) + f32::from(p11[k]) * au;
-        // A mean of values in 0–255, so ≥ 0: adding ½ and truncating rounds as `f32::round`
-        // does (half away from zero), and `as u8` saturates at 255.
+        // A mean of values in 0–255, so ≥ 0: adding ½ and truncating rounds half away from
+        // zero as `f32::round` does, except that the largest float below each half (k + ½ −
+        // 2⁻²⁵·…, where the sum rounds up to k + 1) also goes up; `as u8` saturates at 255.
+        // Kept as it is: the frames it made are the registered frames of every run so far.
         px[k] = (top * (1.0 - av) + bottom * av + 0.5) as u8;
     }
     px
