@@ -435,7 +435,7 @@ impl RunObserver for RerunView {
             self.log_static("world/camera/image", &pinhole);
         }
         self.set_time(index, frame.timestamp_s);
-        if index.0 % self.options.image_every.get() == 0 {
+        if index.0.is_multiple_of(self.options.image_every.get()) {
             self.log_images(frame);
         }
     }

@@ -554,9 +554,10 @@ impl OnnxModel {
         self.pool.give(buffer);
     }
 
-    /// Bytes held by the buffer pool between forwards.
+    /// Bytes held by the buffer pools between forwards (the images' and the padded images'
+    /// of Winograd steps).
     pub fn held_bytes(&self) -> usize {
-        self.pool.held_bytes()
+        self.pool.held_bytes() + self.workspace.pool.held_bytes()
     }
 
     fn execute(
