@@ -39,6 +39,7 @@ pub mod viewer;
 
 pub use pvmap_core as core;
 pub use pvmap_map as map;
+pub use pvmap_nn as nn;
 pub use pvmap_onnx as onnx;
 pub use pvmap_pvnet as pvnet;
 pub use pvmap_semantics as semantics;
