@@ -684,9 +684,7 @@ impl OnnxModel {
             Op::Activation => {
                 self.recycle(out);
                 let mut a = owned(slots)?;
-                let act = step.activation;
-                use rayon::prelude::*;
-                a.par_chunks_mut(4096).for_each(|c| act.apply_slice(c));
+                elementwise::activate(&mut a, step.activation);
                 a
             }
         })
