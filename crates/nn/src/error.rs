@@ -10,4 +10,12 @@ pub enum NnError {
     /// Weights the engine cannot lay out (a kernel, stride or padding it does not run).
     #[error("{0}")]
     Unsupported(String),
+    /// A step of a plan ([`crate::plan`]) failed: the node (or layer) it runs, and why.
+    #[error("{node}: {message}")]
+    Step {
+        /// The node or layer.
+        node: String,
+        /// What went wrong.
+        message: String,
+    },
 }

@@ -12,6 +12,7 @@
 //! | [`activation`] | activations fused into operators |
 //! | [`pooling`], [`resize`], [`elementwise`] | pools, resizes (ONNX's modes, half-pixel bilinear of score maps), concat and binary operators |
 //! | [`window`] | where a convolution or pool reads |
+//! | [`plan`] | a network as steps over slots, planned once per input size, and the one executor (`run`, profiled or not) |
 //!
 //! **Conventions.** Images are one batch, channel-last: `h × w × c` values, the channels of a
 //! pixel together (ONNX's NCHW is converted at planning); score maps handed between stages of
@@ -43,6 +44,7 @@ pub mod elementwise;
 mod error;
 mod gemm;
 pub mod padded;
+pub mod plan;
 pub mod pooling;
 pub mod resize;
 pub mod window;

@@ -1,7 +1,10 @@
 //! [`PvNetSegmenter`]: the Pixel-Voxel network as a [`Segmenter`].
 //!
-//! Preprocessing as [`crate::data`] says; the scores are resized bilinearly back to the frame's
-//! size and turned into probabilities by a softmax over classes.
+//! Preprocessing as [`crate::data`] says; the scores are turned into probabilities by a softmax
+//! over classes, then resized bilinearly back to the frame's size, or (with
+//! [`PvNetSegmenter::with_native_resolution`]) handed over at the network's input size, which
+//! the map reads by scaled coordinates (each frame pixel its nearest network pixel) with no
+//! frame-size copy made.
 //!
 //! On the CPU device (`Device::flex()`) the segmenter runs the network on the CPU inference
 //! engine ([`crate::infer::CpuPvNet`]: the same scores, 2 to 5 times faster than burn's
@@ -28,9 +31,11 @@ pub struct PvNetSegmenter {
     branch: Branch,
     name: String,
     engine: Option<CpuPvNet>,
-    /// A frame-size output handed back by [`Segmenter::recycle`], refilled by the next
-    /// keyframe (its pages are mapped already).
+    /// An output handed back by [`Segmenter::recycle`], refilled by the next keyframe (its
+    /// pages are mapped already).
     spare: Option<Vec<f32>>,
+    /// Whether probabilities stay at the network's input size.
+    native: bool,
 }
 
 impl PvNetSegmenter {
@@ -58,6 +63,7 @@ impl PvNetSegmenter {
             name: "pvnet".into(),
             engine,
             spare: None,
+            native: false,
         })
     }
 
@@ -110,6 +116,20 @@ impl PvNetSegmenter {
         self
     }
 
+    /// Answers at the network's input size (`true`: e.g. 160×128 for a 640×480 frame, which the
+    /// map reads by scaled coordinates) or at the frame's, the probabilities resized
+    /// bilinearly (`false`, the default: the paper's upsampling to the image).
+    pub fn with_native_resolution(mut self, native: bool) -> Self {
+        self.native = native;
+        self
+    }
+
+    /// Whether probabilities stay at the network's input size
+    /// ([`PvNetSegmenter::with_native_resolution`]).
+    pub fn native_resolution(&self) -> bool {
+        self.native
+    }
+
     /// The network's input for one frame.
     pub fn prepare(&self, frame: &RgbdFrame, camera: &PinholeCamera) -> Result<PvInput> {
         let prepared = prepare(frame, camera, None, None, &self.config)?;
@@ -129,6 +149,15 @@ impl Segmenter for PvNetSegmenter {
 
     fn label_set(&self) -> &LabelSet {
         &self.labels
+    }
+
+    fn output_size(&self, width: u32, height: u32) -> (u32, u32) {
+        if self.native {
+            let [h, w] = self.config.input_size;
+            (w as u32, h as u32)
+        } else {
+            (width, height)
+        }
     }
 
     fn recycle(&mut self, probabilities: ProbabilityImage) {
@@ -171,17 +200,22 @@ impl Segmenter for PvNetSegmenter {
             }
         };
         let spare = self.spare.take().unwrap_or_default();
-        let data = upsample_pixel_major(&softmax_pixel_major(&p, c), c, [h, w], [h0, w0], spare);
+        if self.native {
+            let data = softmax_pixel_major(&p, c, spare);
+            return ProbabilityImage::new(w as u32, h as u32, self.labels.len(), data);
+        }
+        let probabilities = softmax_pixel_major(&p, c, Vec::new());
+        let data = upsample_pixel_major(&probabilities, c, [h, w], [h0, w0], spare);
         ProbabilityImage::new(frame.width(), frame.height(), self.labels.len(), data)
     }
 }
 
 /// Channel-major `c × pixels` scores to pixel-major probabilities (`pixels × c`, a softmax
 /// over the classes of each pixel: the one every segmenter shares,
-/// [`pvmap_semantics::softmax`]).
-fn softmax_pixel_major(scores: &[f32], c: usize) -> Vec<f32> {
+/// [`pvmap_semantics::softmax`]), into `out` (a recycled buffer: every value is written).
+fn softmax_pixel_major(scores: &[f32], c: usize, out: Vec<f32>) -> Vec<f32> {
     let pixels = scores.len() / c.max(1);
-    let mut out = vec![0.0f32; pixels * c];
+    let mut out = pvmap_nn::workspace::fit(out, pixels * c);
     out.par_chunks_mut(c.max(1) * 256)
         .enumerate()
         .for_each(|(block, chunk)| {
@@ -220,7 +254,7 @@ mod tests {
     fn probabilities_are_a_softmax_then_a_half_pixel_bilinear_resize() {
         // Expect: scores (0, ln 3) give (1/4, 3/4), (0, 0) gives (1/2, 1/2); a 1x2 -> 1x4 resize of two
         // pixel-major distributions blends them by 1, 3/4, 1/4, 0 as PyTorch's bilinear does.
-        let p = softmax_pixel_major(&[0.0, 0.0, 3f32.ln(), 0.0], 2);
+        let p = softmax_pixel_major(&[0.0, 0.0, 3f32.ln(), 0.0], 2, vec![7.0; 9]);
         let expected = [0.25, 0.75, 0.5, 0.5];
         assert!(
             p.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-6),

@@ -250,3 +250,68 @@ fn segmenter_on_the_engine_gives_burns_probabilities() {
     let (diff, _) = max_abs_diff(a.as_slice(), b.as_slice());
     assert!(diff <= 1e-5, "max probability difference {diff}");
 }
+
+#[test]
+fn segmenter_at_native_resolution_gives_the_frame_output_before_its_resize() {
+    // Expect: with_native_resolution answers at the network's 96x64 with a distribution per
+    // pixel, and the default frame-size answer (192x128) is that image resized bilinearly with
+    // half-pixel centres (an independent scalar resize here), to 1e-6.
+    use pvmap_pvnet::PvNetSegmenter;
+    use pvmap_semantics::Segmenter;
+    let device = Device::flex();
+    device.seed(15);
+    let labels = LabelSet::sun_rgbd_37();
+    let mut config = PvNetConfig::small(labels.len());
+    config.input_size = [64, 96];
+    let net = config.init(&device).unwrap().map(&mut Perturb {
+        device: device.clone(),
+    });
+    let scene = ScenePreset::Office.build(2);
+    let camera = PinholeCamera::new(160.0, 160.0, 95.5, 63.5, 192, 128).unwrap();
+    let pose = look_pose(scene.free_space().centre().cast::<f64>(), 2.0, -0.1);
+    let r = render(&scene, &camera, &pose);
+    let frame = RgbdFrame::new(0.0, r.rgb(), r.depth_m.clone()).unwrap();
+    let mut frame_size =
+        PvNetSegmenter::new(net.clone(), config.clone(), labels.clone(), device.clone()).unwrap();
+    let mut native = PvNetSegmenter::new(net, config, labels, device)
+        .unwrap()
+        .with_native_resolution(true);
+    assert_eq!(frame_size.output_size(192, 128), (192, 128));
+    assert_eq!(native.output_size(192, 128), (96, 64));
+    let small = native.segment(&frame, &camera).unwrap();
+    let big = frame_size.segment(&frame, &camera).unwrap();
+    assert_eq!((small.width(), small.height()), (96, 64));
+    assert_eq!((big.width(), big.height()), (192, 128));
+    let c = small.classes();
+    let p = small.as_slice();
+    for pixel in p.chunks_exact(c) {
+        let sum: f32 = pixel.iter().sum();
+        assert!((sum - 1.0).abs() < 1e-5, "a native pixel sums to {sum}");
+    }
+    // Half-pixel source coordinate of output index `o` (clamped below at 0), its two taps.
+    let taps = |o: usize, from: usize, to: usize| {
+        let s = ((o as f64 + 0.5) * from as f64 / to as f64 - 0.5).max(0.0);
+        let lo = (s.floor() as usize).min(from - 1);
+        let hi = (lo + 1).min(from - 1);
+        (lo, hi, (s - lo as f64) as f32)
+    };
+    let mut worst = 0.0f32;
+    for y in 0..128 {
+        let (y0, y1, ty) = taps(y, 64, 128);
+        for x in 0..192 {
+            let (x0, x1, tx) = taps(x, 96, 192);
+            let at = |yy: usize, xx: usize, k: usize| p[(yy * 96 + xx) * c + k];
+            let got = big.pixel(x as u32, y as u32).unwrap();
+            for (k, &g) in got.iter().enumerate() {
+                let top = at(y0, x0, k) * (1.0 - tx) + at(y0, x1, k) * tx;
+                let bottom = at(y1, x0, k) * (1.0 - tx) + at(y1, x1, k) * tx;
+                let want = top * (1.0 - ty) + bottom * ty;
+                worst = worst.max((g - want).abs());
+            }
+        }
+    }
+    assert!(
+        worst <= 1e-6,
+        "largest difference from the bilinear resize {worst}"
+    );
+}

@@ -25,14 +25,10 @@ use planner::Planner;
 use crate::error::{OnnxError, Result};
 use crate::proto::{AttributeProto, ModelProto, NodeProto};
 use crate::tensor::{self, Constant};
-use pvmap_nn::conv::dense::DenseWeights;
-use pvmap_nn::conv::depthwise::DepthwiseWeights;
-use pvmap_nn::conv::transposed::TransposedWeights;
-use pvmap_nn::conv::{dense, depthwise, transposed};
-use pvmap_nn::elementwise::{self, Binary};
-use pvmap_nn::pooling::{self, PoolKind};
-use pvmap_nn::workspace::{fit, BufferPool, Sizes};
-use pvmap_nn::{resize, Activation, Image, PaddedConv, Window, Workspace};
+pub use pvmap_nn::plan::StepTime;
+use pvmap_nn::plan::{Peak, Plan, Value};
+use pvmap_nn::workspace::{fit, BufferPool};
+use pvmap_nn::{NnError, Workspace};
 
 /// The operators the engine runs on images (others only on constants at planning).
 pub const SUPPORTED_OPERATORS: &str =
@@ -54,150 +50,11 @@ enum Planned {
     },
 }
 
-/// One operator on images.
+/// One input size's plan and the memory a forward of it holds at its peak.
 #[derive(Debug)]
-enum Op {
-    Dense {
-        window: Window,
-        weights: DenseWeights,
-    },
-    Depthwise {
-        window: Window,
-        weights: DepthwiseWeights,
-    },
-    /// A dense `k×k` "same" convolution (stride 1, no dilation) whose channels come in 8s, on
-    /// the engine's padded images: Winograd's transforms where the size allows
-    /// ([`PaddedConv`]), for an `[h, w]` input.
-    Padded {
-        conv: PaddedConv,
-        size: [usize; 2],
-    },
-    Transposed {
-        weights: TransposedWeights,
-    },
-    /// Softmax over each pixel's channels.
-    Softmax,
-    /// `image ∘ constant` (`b_first`: `constant ∘ image`); the constant is as large as the
-    /// image, one per channel, or one value.
-    BinaryConstant {
-        op: Binary,
-        constant: Vec<f32>,
-        b_first: bool,
-    },
-    /// `a ∘ b` of two images; `b` as large as `a` or one value per channel.
-    BinaryImages {
-        op: Binary,
-        b_first: bool,
-    },
-    Activation,
-    GlobalAverage,
-    Pool {
-        window: Window,
-        kind: PoolKind,
-    },
-    Resize {
-        ys: Vec<(usize, usize, f32)>,
-        xs: Vec<(usize, usize, f32)>,
-    },
-    Concat,
-}
-
-impl Op {
-    /// Values its weights hold.
-    fn weight_values(&self) -> usize {
-        match self {
-            Self::Dense { weights, .. } => {
-                weights.matrix.len()
-                    + weights.bias.len()
-                    + weights.quantised.as_ref().map_or(0, |q| q.values())
-            }
-            Self::Depthwise { weights, .. } => weights.taps.len() + weights.bias.len(),
-            Self::Padded { conv, size } => conv.weight_values(size[0], size[1]),
-            Self::Transposed { weights } => weights.matrix.len() + weights.bias.len(),
-            Self::BinaryConstant { constant, .. } => constant.len(),
-            _ => 0,
-        }
-    }
-
-    /// Scratch values one thread holds while it runs (a convolution block's `im2col` rows).
-    fn scratch_values(&self) -> usize {
-        match self {
-            Self::Dense { window, weights } => {
-                let depth = window.kernel[0] * window.kernel[1] * weights.cin;
-                dense::BLOCK_PIXELS.saturating_mul(depth)
-            }
-            // The padded input and output, and the Winograd tiles of both (at most (m + k −
-            // 1)² / m² = 2.25 times an image for F(4×4, 3×3), 4 for F(2×2, 3×3)); counted once
-            // a thread, which over-counts.
-            Self::Padded { conv, size } => {
-                let p = conv.kernel / 2;
-                let padded = (size[0] + 2 * p + 1).saturating_mul(size[1] + 2 * p);
-                let channels = conv.cin + conv.cout;
-                padded
-                    .saturating_mul(channels)
-                    .saturating_mul(5)
-                    .div_ceil(rayon::current_num_threads().max(1))
-            }
-            _ => 0,
-        }
-    }
-
-    fn kind(&self) -> &'static str {
-        match self {
-            Self::Dense { window, .. } if window.kernel == [1, 1] => "conv 1x1",
-            Self::Dense { .. } => "conv",
-            Self::Depthwise { .. } => "depthwise",
-            Self::Padded { conv, size } if conv.runs_winograd(size[0], size[1]) => "conv winograd",
-            Self::Padded { .. } => "conv",
-            Self::Transposed { .. } => "conv transpose",
-            Self::Softmax => "softmax",
-            Self::BinaryConstant { .. } | Self::BinaryImages { .. } => "elementwise",
-            Self::Activation => "activation",
-            Self::GlobalAverage => "global pool",
-            Self::Pool { .. } => "pool",
-            Self::Resize { .. } => "resize",
-            Self::Concat => "concat",
-        }
-    }
-}
-
-#[derive(Debug)]
-struct Step {
-    op: Op,
-    activation: Activation,
-    inputs: Vec<usize>,
-    output: usize,
-    /// Input shapes `[h, w, c]`.
-    input_shapes: Vec<[usize; 3]>,
-    output_shape: [usize; 3],
-    /// The node, for errors.
-    node: String,
-}
-
-/// The steps for one input size, with each slot's last reader.
-#[derive(Debug)]
-struct Plan {
-    /// The memory a forward holds at its peak (see `Plan::peak_memory`).
+struct Compiled {
+    plan: Plan,
     peak: Peak,
-    steps: Vec<Step>,
-    slots: usize,
-    /// Slots to free after step `i`.
-    frees: Vec<Vec<usize>>,
-    output_slot: usize,
-    output_shape: [usize; 3],
-}
-
-/// One step of a profiled forward ([`OnnxModel::run_profiled`]).
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepTime {
-    /// The node (or the first of the nodes folded into the step).
-    pub node: String,
-    /// The operator kind (`conv 1x1`, `depthwise`, `resize`, …).
-    pub kind: &'static str,
-    /// The output's `[h, w, c]`.
-    pub output_shape: [usize; 3],
-    /// Milliseconds.
-    pub ms: f64,
 }
 
 /// A model's output for one image: `h × w × c`, channel-last.
@@ -236,7 +93,7 @@ pub struct OnnxModel {
     nhwc: bool,
     /// The default domain's operator-set version.
     opset: i64,
-    plans: Mutex<HashMap<[usize; 2], Arc<Plan>>>,
+    plans: Mutex<HashMap<[usize; 2], Arc<Compiled>>>,
     /// Whether dense convolutions with int8 weights run integer arithmetic (`crate::int8`).
     int8: bool,
     /// The most bytes a forward may hold (`u64::MAX`: no limit); see
@@ -471,7 +328,13 @@ impl OnnxModel {
     /// Checks that the model runs at `size` (plans it) and returns its output's
     /// `[height, width, channels]` there.
     pub fn output_shape(&self, size: [usize; 2]) -> Result<[usize; 3]> {
-        Ok(self.plan(size)?.output_shape)
+        let compiled = self.plan(size)?;
+        compiled
+            .plan
+            .outputs
+            .first()
+            .map(|o| o.1)
+            .ok_or_else(|| self.no_output())
     }
 
     /// Runs the model on an `h × w × c` channel-last image (`size = [h, w]`).
@@ -490,7 +353,7 @@ impl OnnxModel {
         &self,
         image: &[f32],
         size: [usize; 2],
-        mut times: Option<&mut Vec<StepTime>>,
+        times: Option<&mut Vec<StepTime>>,
     ) -> Result<Scores> {
         let plan = self.plan(size)?;
         let channels = self.input_channels.unwrap_or(3);
@@ -504,42 +367,43 @@ impl OnnxModel {
                 image.len()
             )));
         }
-        let mut slots: Vec<Option<Vec<f32>>> = vec![None; plan.slots];
         let mut first = fit(self.take_buffer(image.len()), image.len());
         first.copy_from_slice(image);
-        slots[0] = Some(first);
-        for (i, step) in plan.steps.iter().enumerate() {
-            let started = std::time::Instant::now();
-            let out = self.execute(step, &mut slots, &plan.frees[i])?;
-            if let Some(t) = times.as_deref_mut() {
-                t.push(StepTime {
-                    node: step.node.clone(),
-                    kind: step.op.kind(),
-                    output_shape: step.output_shape,
-                    ms: started.elapsed().as_secs_f64() * 1e3,
-                });
-            }
-            slots[step.output] = Some(out);
-            for &s in &plan.frees[i] {
-                if let Some(b) = slots[s].take() {
-                    self.recycle(b);
-                }
-            }
-        }
-        let data = slots[plan.output_slot]
-            .take()
-            .ok_or_else(|| OnnxError::Graph {
-                path: self.path.clone(),
-                node: self.output.clone(),
-                message: "the output was never computed".into(),
-            })?;
-        let [height, width, channels] = plan.output_shape;
+        let outputs = plan
+            .plan
+            .run(Value::Pixels(first), &self.pool, &self.workspace, times)
+            .map_err(|e| self.engine_error(e))?;
+        let (data, [height, width, channels]) =
+            match (outputs.into_iter().next(), plan.plan.outputs.first()) {
+                (Some(v), Some(&(_, shape))) => (v.into_pixels(&self.pool), shape),
+                _ => return Err(self.no_output()),
+            };
         Ok(Scores {
             height,
             width,
             channels,
             data,
         })
+    }
+
+    fn no_output(&self) -> OnnxError {
+        OnnxError::Graph {
+            path: self.path.clone(),
+            node: self.output.clone(),
+            message: "the output was never computed".into(),
+        }
+    }
+
+    /// The engine's error as the model's, naming the node.
+    fn engine_error(&self, e: NnError) -> OnnxError {
+        match e {
+            NnError::Step { node, message } => OnnxError::Graph {
+                path: self.path.clone(),
+                node,
+                message,
+            },
+            other => OnnxError::Input(format!("{}: {other}", self.path.display())),
+        }
     }
 
     /// A buffer for `len` values by the pool's rule ([`pvmap_nn::workspace`]), else a new
@@ -560,137 +424,7 @@ impl OnnxModel {
         self.pool.held_bytes() + self.workspace.pool.held_bytes()
     }
 
-    fn execute(
-        &self,
-        step: &Step,
-        slots: &mut [Option<Vec<f32>>],
-        frees: &[usize],
-    ) -> Result<Vec<f32>> {
-        let missing = || OnnxError::Graph {
-            path: self.path.clone(),
-            node: step.node.clone(),
-            message: "an input was freed before it was read (engine defect)".into(),
-        };
-        // The first input, owned: moved out of its slot where this step is its last reader
-        // (and reads it once), else copied into a pooled buffer.
-        let owned = |slots: &mut [Option<Vec<f32>>]| -> Result<Vec<f32>> {
-            let s = step.inputs[0];
-            if frees.contains(&s) && step.inputs.iter().filter(|&&i| i == s).count() == 1 {
-                return slots[s].take().ok_or_else(missing);
-            }
-            let src = slots[s].as_deref().ok_or_else(missing)?;
-            let mut v = fit(self.take_buffer(src.len()), src.len());
-            v.copy_from_slice(src);
-            Ok(v)
-        };
-        let [oh, ow, oc] = step.output_shape;
-        let out = self.take_buffer(oh * ow * oc);
-        let borrow = |i: usize| slots[step.inputs[i]].as_deref().ok_or_else(missing);
-        Ok(match &step.op {
-            Op::Dense { window, weights } => {
-                dense::conv_dense(borrow(0)?, window, weights, step.activation, out)
-            }
-            Op::Depthwise { window, weights } => {
-                depthwise::conv_depthwise(borrow(0)?, window, weights, step.activation, out)
-            }
-            Op::Padded { conv, .. } => {
-                let engine = |e: pvmap_nn::NnError| OnnxError::Graph {
-                    path: self.path.clone(),
-                    node: step.node.clone(),
-                    message: e.to_string(),
-                };
-                let x = Image::from_pixels(
-                    &self.workspace,
-                    borrow(0)?,
-                    step.input_shapes[0],
-                    conv.kernel / 2,
-                )
-                .map_err(engine)?;
-                let mut v = conv.forward(&x).map_err(engine)?.to_pixels(out);
-                elementwise::activate(&mut v, step.activation);
-                v
-            }
-            Op::Transposed { weights } => {
-                let [h, w, _] = step.input_shapes[0];
-                let [oh, ow, _] = step.output_shape;
-                transposed::conv_transpose(
-                    borrow(0)?,
-                    [h, w],
-                    [oh, ow],
-                    weights,
-                    step.activation,
-                    out,
-                )
-            }
-            Op::Softmax => {
-                self.recycle(out);
-                let mut a = owned(slots)?;
-                let c = step.output_shape[2];
-                if !pvmap_semantics::softmax::softmax_pixels(&mut a, c) {
-                    return Err(OnnxError::Graph {
-                        path: self.path.clone(),
-                        node: step.node.clone(),
-                        message: "Softmax of non-finite scores (NaN or infinite)".into(),
-                    });
-                }
-                step.activation.apply_slice(&mut a);
-                a
-            }
-            Op::GlobalAverage => {
-                let mut v = pooling::global_average(borrow(0)?, step.input_shapes[0][2]);
-                step.activation.apply_slice(&mut v);
-                self.recycle(out);
-                v
-            }
-            Op::Pool { window, kind } => {
-                let c = step.input_shapes[0][2];
-                let mut v = pooling::pool(borrow(0)?, c, window, *kind, out);
-                step.activation.apply_slice(&mut v);
-                v
-            }
-            Op::Resize { ys, xs } => {
-                let [h, w, c] = step.input_shapes[0];
-                let mut v = resize::resize(borrow(0)?, c, [h, w], ys, xs, out);
-                step.activation.apply_slice(&mut v);
-                v
-            }
-            Op::Concat => {
-                let mut parts = Vec::with_capacity(step.inputs.len());
-                for (i, shape) in step.input_shapes.iter().enumerate() {
-                    parts.push((borrow(i)?, shape[2]));
-                }
-                let [h, w, _] = step.output_shape;
-                let mut v = elementwise::concat_channels(&parts, h * w, out);
-                step.activation.apply_slice(&mut v);
-                v
-            }
-            Op::BinaryConstant {
-                op,
-                constant,
-                b_first,
-            } => {
-                self.recycle(out);
-                let mut a = owned(slots)?;
-                elementwise::binary(&mut a, constant, *op, *b_first, step.activation);
-                a
-            }
-            Op::BinaryImages { op, b_first } => {
-                self.recycle(out);
-                let mut a = owned(slots)?;
-                let b = slots[step.inputs[1]].as_deref().ok_or_else(missing)?;
-                elementwise::binary(&mut a, b, *op, *b_first, step.activation);
-                a
-            }
-            Op::Activation => {
-                self.recycle(out);
-                let mut a = owned(slots)?;
-                elementwise::activate(&mut a, step.activation);
-                a
-            }
-        })
-    }
-
-    fn plan(&self, size: [usize; 2]) -> Result<Arc<Plan>> {
+    fn plan(&self, size: [usize; 2]) -> Result<Arc<Compiled>> {
         if let Ok(plans) = self.plans.lock() {
             if let Some(p) = plans.get(&size) {
                 let p = Arc::clone(p);
@@ -714,9 +448,9 @@ impl OnnxModel {
         if size.contains(&0) {
             return Err(OnnxError::Input("an image of zero size".into()));
         }
-        let mut plan = Planner::new(self, size).run()?;
-        plan.peak = plan.peak_memory(size[0] * size[1] * self.input_channels.unwrap_or(3));
-        let plan = Arc::new(plan);
+        let plan = Planner::new(self, size).run()?;
+        let peak = plan.peak_memory(POOL_BUFFERS);
+        let plan = Arc::new(Compiled { plan, peak });
         self.check_memory(&plan, size)?;
         if let Ok(mut plans) = self.plans.lock() {
             plans.insert(size, Arc::clone(&plan));
@@ -725,14 +459,14 @@ impl OnnxModel {
     }
 
     /// Refuses a plan whose peak exceeds the limit, naming the node at the peak.
-    fn check_memory(&self, plan: &Plan, size: [usize; 2]) -> Result<()> {
+    fn check_memory(&self, plan: &Compiled, size: [usize; 2]) -> Result<()> {
         let Some(limit) = self.memory_limit() else {
             return Ok(());
         };
         if plan.peak.bytes <= limit {
             return Ok(());
         }
-        let step = plan.peak.step.and_then(|i| plan.steps.get(i));
+        let step = plan.peak.step.and_then(|i| plan.plan.steps.get(i));
         Err(OnnxError::Memory {
             path: self.path.clone(),
             width: size[1],
@@ -748,57 +482,4 @@ impl OnnxModel {
 /// Half this machine's memory, or no limit where it cannot be read.
 fn default_memory_limit() -> u64 {
     pvmap_core::cpu::total_memory_bytes().map_or(u64::MAX, |b| b / 2)
-}
-
-/// Where a forward holds the most memory.
-#[derive(Debug, Clone, Copy, Default)]
-struct Peak {
-    bytes: u64,
-    /// The step whose output is allocated at the peak (`None`: the input alone).
-    step: Option<usize>,
-}
-
-impl Plan {
-    /// Replays the allocations of two forwards in a row, buffer pool included (the pool's own
-    /// rule on sizes alone, [`BufferPool::take_sizes`]; the largest [`POOL_BUFFERS`] kept; the
-    /// output handed back between the forwards), so the figure is the steady state's: buffers
-    /// held by steps and by the pool, the busiest step's scratch, and the weights.
-    fn peak_memory(&self, input_values: usize) -> Peak {
-        let bytes = |n: usize| (n as u64).saturating_mul(4);
-        let threads = rayon::current_num_threads() as u64;
-        let weights: u64 = self.steps.iter().map(|s| bytes(s.op.weight_values())).sum();
-        let pool = BufferPool::<Sizes>::new(POOL_BUFFERS);
-        let mut peak = Peak::default();
-        for _ in 0..2 {
-            let mut held_by = vec![Sizes::default(); self.slots];
-            held_by[0] = pool.take_sizes(input_values);
-            for (i, step) in self.steps.iter().enumerate() {
-                let [h, w, c] = step.output_shape;
-                let out = pool.take_sizes(h.saturating_mul(w).saturating_mul(c));
-                let scratch = bytes(step.op.scratch_values()).saturating_mul(threads);
-                let held = held_by
-                    .iter()
-                    .fold(pool.held_values(), |sum, b| sum.saturating_add(b.capacity));
-                let now = bytes(held)
-                    .saturating_add(bytes(out.capacity))
-                    .saturating_add(scratch)
-                    .saturating_add(weights);
-                if now > peak.bytes {
-                    peak = Peak {
-                        bytes: now,
-                        step: Some(i),
-                    };
-                }
-                pool.give(std::mem::replace(&mut held_by[step.output], out));
-                for &s in &self.frees[i] {
-                    pool.give(std::mem::take(&mut held_by[s]));
-                }
-            }
-            // The caller hands the output back (`recycle`) before the next forward.
-            for sizes in held_by {
-                pool.give(sizes);
-            }
-        }
-        peak
-    }
 }

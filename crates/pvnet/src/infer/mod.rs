@@ -20,6 +20,10 @@
 //!   the engine's transforms run on the best the CPU reports unless a test or benchmark pins
 //!   another ([`CpuPixelNet::with_isa`]); faer's GEMMs make their own choice
 //!   ([`Isa::faer_gemm`]).
+//! - **One plan per input size** ([`pvmap_nn::plan`]): PixelNet's trunk, context stack and
+//!   skip stacks are laid out as the engine's steps (the layers shared, not copied, between
+//!   sizes) and run by the executor the ONNX models use, padded from the input to the scores;
+//!   [`CpuPixelNet::scores_profiled`] times each step.
 //! - **Buffers reused** ([`pvmap_nn::workspace`]): every image of a forward comes from its
 //!   network's pool and goes back to it when dropped, with only its border cleared.
 //!

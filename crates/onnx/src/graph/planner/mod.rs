@@ -3,12 +3,11 @@
 
 use std::collections::HashMap;
 
-use super::{
-    attr_f, attr_i, attr_ints, node_name, OnnxModel, Op, Plan, Planned, Step, SUPPORTED_OPERATORS,
-};
+use super::{attr_f, attr_i, attr_ints, node_name, OnnxModel, Planned, SUPPORTED_OPERATORS};
 use crate::error::{OnnxError, Result};
 use crate::proto::NodeProto;
 use crate::tensor::{self, Constant, Values};
+use pvmap_nn::plan::{Op, Plan, Step};
 use pvmap_nn::Activation;
 
 mod ops;
@@ -26,6 +25,8 @@ pub(super) struct Planner<'a> {
     /// Values that `DequantizeLinear` made from int8 codes with zero point 0: the codes and
     /// their scale (one, or one per index of the first axis), for integer arithmetic.
     quantised: HashMap<String, (Vec<i8>, Vec<f32>)>,
+    /// The input's `[h, w]`.
+    size: [usize; 2],
 }
 
 impl<'a> Planner<'a> {
@@ -58,6 +59,7 @@ impl<'a> Planner<'a> {
             readers,
             producer: HashMap::new(),
             quantised: HashMap::new(),
+            size,
         }
     }
 
@@ -176,8 +178,8 @@ impl<'a> Planner<'a> {
         for node in &model.nodes {
             self.node(node)?;
         }
-        let (output_slot, output_shape) = match self.values.get(&model.output) {
-            Some(Planned::Image { slot, shape }) => (*slot, *shape),
+        let output_slot = match self.values.get(&model.output) {
+            Some(Planned::Image { slot, .. }) => *slot,
             _ => {
                 return Err(OnnxError::Graph {
                     path: model.path.clone(),
@@ -186,27 +188,14 @@ impl<'a> Planner<'a> {
                 })
             }
         };
-        // Drop steps whose results nobody reads (folded activations left their producers
-        // writing straight to the reader's slot, see `alias`).
-        let mut last_use: HashMap<usize, usize> = HashMap::new();
-        for (i, s) in self.steps.iter().enumerate() {
-            for &slot in &s.inputs {
-                last_use.insert(slot, i);
+        let channels = model.input_channels.unwrap_or(3);
+        let [h, w] = self.size;
+        Plan::new([h, w, channels], self.steps, self.slots, &[output_slot]).map_err(|e| {
+            OnnxError::Graph {
+                path: model.path.clone(),
+                node: model.output.clone(),
+                message: e.to_string(),
             }
-        }
-        let mut frees = vec![Vec::new(); self.steps.len()];
-        for (slot, i) in last_use {
-            if slot != output_slot {
-                frees[i].push(slot);
-            }
-        }
-        Ok(Plan {
-            peak: super::Peak::default(),
-            steps: self.steps,
-            slots: self.slots,
-            frees,
-            output_slot,
-            output_shape,
         })
     }
 

@@ -1,7 +1,7 @@
 //! The planner's operators that lay out weights or windows: concat, elementwise, convolution,
 //! transposed convolution, batch norm, pools, resize.
 
-use super::super::{attr, attr_f, attr_i, attr_ints, attr_s, Op, Planned};
+use super::super::{attr, attr_f, attr_i, attr_ints, attr_s, Planned};
 use super::Planner;
 use crate::error::Result;
 use crate::proto::NodeProto;
@@ -11,6 +11,7 @@ use pvmap_nn::conv::depthwise::DepthwiseWeights;
 use pvmap_nn::conv::int8::{self, QuantisedDense};
 use pvmap_nn::conv::transposed::TransposedWeights;
 use pvmap_nn::elementwise::Binary;
+use pvmap_nn::plan::Op;
 use pvmap_nn::pooling::PoolKind;
 use pvmap_nn::resize::{self, Coordinates, Interpolation, NearestMode};
 use pvmap_nn::{BatchNorm, PaddedConv, Window};
@@ -385,7 +386,10 @@ impl Planner<'_> {
                 .flatten()
                 .filter(|conv| conv.runs_winograd(h, w));
             match padded {
-                Some(conv) => Op::Padded { conv, size: [h, w] },
+                Some(conv) => Op::Padded {
+                    conv: std::sync::Arc::new(conv),
+                    size: [h, w],
+                },
                 None => Op::Dense {
                     window,
                     weights: DenseWeights {
@@ -558,7 +562,7 @@ impl Planner<'_> {
                 Op::Transposed { weights } => {
                     Some(norm.fold(&mut weights.matrix, &mut weights.bias))
                 }
-                Op::Padded { conv, .. } => Some(conv.fold(&norm)),
+                Op::Padded { conv, .. } => Some(std::sync::Arc::make_mut(conv).fold(&norm)),
                 _ => None,
             };
             if let Some(done) = folded {
