@@ -154,6 +154,90 @@ fn pvmap_segment_writes_labels_pictures_and_scores() {
     assert!(!ok && stderr.contains("nope.png"), "{stderr}");
 }
 
+/// `pvmap segment --gt` on real labelled frames as their datasets store them: NYUv2 test frame
+/// 433 (0-based NYU-40, a palette-free 8-bit PNG) and SUN RGB-D test 1 (1-based SUN-37), each
+/// with its own encoding and label set, scored in SUN-37 (`--remap sunrgbd37`): each image's
+/// pixel accuracy equals the one counted here from the written labels and the truth decoded by
+/// hand (NYU-40 classes 1..37 are SUN-37's ids, 38..40 and 255 void); a truth file of another
+/// size is an error naming it.
+#[test]
+fn pvmap_segment_scores_real_frames_in_their_own_encodings() {
+    let Some(dir) = common::shared_data("labels") else {
+        return;
+    };
+    let out = tempfile::tempdir().unwrap();
+    let nyu = dir.join("nyuv2_test_3/000433");
+    let sun = dir.join("sunrgbd_2");
+    let path = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let (ok, stdout, stderr) = common::pvmap(&[
+        "segment",
+        &path(&nyu.join("rgb.png")),
+        &path(&sun.join("rgb.jpg")),
+        "--remap",
+        "sunrgbd37",
+        "--gt",
+        &path(&nyu.join("label40_0based.png")),
+        &path(&sun.join("label37_1based.png")),
+        "--gt-encoding",
+        "0based",
+        "ids",
+        "--gt-labels",
+        "nyuv2_40",
+        "sunrgbd37",
+        "--out",
+        &path(out.path()),
+    ]);
+    assert!(ok, "{stdout}\n{stderr}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("segment.json")).unwrap()).unwrap();
+    let decode_nyu = |v: u16| if (0..37).contains(&v) { v + 1 } else { 0 };
+    for (i, (stem, truth, decode)) in [
+        (
+            "000433_rgb",
+            nyu.join("label40_0based.png"),
+            &decode_nyu as &dyn Fn(u16) -> u16,
+        ),
+        ("sunrgbd_2_rgb", sun.join("label37_1based.png"), &|v: u16| v),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let predicted = read_labels(out.path().join(format!("{stem}.labels.png"))).unwrap();
+        let truth = read_labels(&truth).unwrap();
+        let (mut right, mut scored) = (0usize, 0usize);
+        for (&p, &t) in predicted.as_slice().iter().zip(truth.as_slice()) {
+            let t = decode(t);
+            if t != 0 {
+                scored += 1;
+                right += usize::from(p == t);
+            }
+        }
+        let counted = right as f64 / scored as f64;
+        let reported = json["per_image"][i]["scores"]["pixel_accuracy"]
+            .as_f64()
+            .unwrap();
+        assert_eq!(json["per_image"][i]["image"], stem);
+        assert!(
+            (counted - reported).abs() < 1e-9,
+            "{stem}: {counted} counted, {reported} reported"
+        );
+    }
+    let (ok, _, stderr) = common::pvmap(&[
+        "segment",
+        &path(&nyu.join("rgb.png")),
+        "--gt",
+        &path(&sun.join("label37_1based.png")),
+        "--remap",
+        "sunrgbd37",
+        "--out",
+        &path(out.path()),
+    ]);
+    assert!(
+        !ok && stderr.contains("label37_1based.png") && stderr.contains("730x530"),
+        "{stderr}"
+    );
+}
+
 /// `pvmap segment --input-size 8001` with the shipped model (8001 for 801: it used to grow to
 /// the machine's 24 GB and be killed) is refused before anything is allocated: exit status 1,
 /// an error with the model, the node, what it needs and how to raise the limit, no backtrace,

@@ -58,6 +58,12 @@ pub struct MapArgs {
     /// writes them).
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// With --segmenter pvnet: hand the map probabilities at the network's input size
+    /// (`native`, the default: 160x128 for the shipped model, each frame pixel read from its
+    /// nearest network pixel, no frame-size copy) or resized bilinearly to the frame's size
+    /// (`frame`). ONNX segmenters follow their card's output resize.
+    #[arg(long, value_name = "native|frame")]
+    pvnet_output: Option<String>,
     /// A TOML config (see --print-config for every field and its default).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -259,6 +265,14 @@ fn make_segmenter(
     if (args.input_size.is_some() || args.remap.is_some()) && !matches!(name, "ade20k" | "onnx") {
         bail!("--input-size and --remap are for ONNX segmenters (ade20k or --model), not {name}");
     }
+    let native = match args.pvnet_output.as_deref() {
+        _ if name != "pvnet" && args.pvnet_output.is_some() => {
+            bail!("--pvnet-output is for --segmenter pvnet, not {name}")
+        }
+        Some("frame") => false,
+        None | Some("native") => true,
+        Some(other) => bail!("--pvnet-output {other}: choose native or frame"),
+    };
     match name {
         "ade20k" => {
             let default = pvmap::models::ADE20K_MAPPING_INPUT_SIZE.to_string();
@@ -297,14 +311,15 @@ fn make_segmenter(
             )))
         }
         "pvnet" => {
-            let Some(path) = weights else {
-                return Ok(Box::new(pvmap::models::shipped_pvnet()?));
+            let segmenter = match weights {
+                None => pvmap::models::shipped_pvnet()?,
+                Some(path) => pvmap::pvnet::PvNetSegmenter::from_weights(
+                    path,
+                    labels,
+                    pvmap::pvnet::Backend::Cpu,
+                )?,
             };
-            Ok(Box::new(pvmap::pvnet::PvNetSegmenter::from_weights(
-                path,
-                labels,
-                pvmap::pvnet::Backend::Cpu,
-            )?))
+            Ok(Box::new(segmenter.with_native_resolution(native)))
         }
         other => {
             bail!("--segmenter {other}: choose oracle, none, pvnet or ade20k (or --model CARD)")

@@ -9,6 +9,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use pvmap::core::{CameraPreset, DepthImage, LabelImage, RgbImage, RgbdFrame};
+use pvmap::semantics::truth::{read_ground_truth, TruthEncoding};
 use pvmap::semantics::{ConfusionMatrix, LabelSet, ProbabilityImage, Segmenter};
 use serde_json::json;
 
@@ -40,10 +41,22 @@ pub struct SegmentArgs {
     /// image's size), STEM.color.png (label colours), STEM.overlay.png, segment.json.
     #[arg(long, default_value = "pvmap_segment")]
     out: PathBuf,
-    /// Ground-truth label images (STEM.png, ids of the segmenter's label set, 0 = void): pixel
-    /// accuracy, mean accuracy and mIoU per image and over all.
-    #[arg(long)]
-    gt: Option<PathBuf>,
+    /// Ground-truth label images: a folder of STEM.png, or one label file per input image in
+    /// order. Pixel accuracy, mean accuracy and mIoU (classes present) per image and over all,
+    /// in the segmenter's label set (after --remap).
+    #[arg(long, num_args = 1..)]
+    gt: Vec<PathBuf>,
+    /// How the label files store classes: ids (0 void, classes from 1: pvmap's own, SUN RGB-D
+    /// test's label37_1based) or 0based (class k as k-1, 255 void: NYUv2's label40_0based, SUN
+    /// RGB-D train's semseg-label37). One for all files, or one per --gt file.
+    #[arg(long, num_args = 1.., default_value = "ids", value_name = "ids|0based")]
+    gt_encoding: Vec<String>,
+    /// The label files' own label set (nyuv2_40, nyuv2_13, sunrgbd37, ade20k), where it is not
+    /// the segmenter's: classes go to the segmenter's class of the same name, those without one
+    /// (NYU-40's other* in SUN-37) become void and are counted. One for all files, or one per
+    /// --gt file.
+    #[arg(long, num_args = 1.., value_name = "SET")]
+    gt_labels: Vec<String>,
     /// Also write STEM.probabilities.npy (float32, rows × columns × classes).
     #[arg(long)]
     save_probabilities: bool,
@@ -147,17 +160,15 @@ fn items(args: &SegmentArgs) -> Result<Vec<Loader>> {
                 .collect());
         }
     }
+    let stems = unique_stems(&args.inputs);
     Ok(args
         .inputs
         .iter()
-        .map(|path| {
+        .zip(stems)
+        .map(|(path, stem)| {
             let path = path.clone();
             Box::new(move || {
                 let rgb = pvmap::core::io::images::read_rgb(&path)?;
-                let stem = path
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().into_owned())
-                    .unwrap_or_else(|| "image".into());
                 Ok(Item {
                     stem,
                     rgb,
@@ -166,6 +177,40 @@ fn items(args: &SegmentArgs) -> Result<Vec<Loader>> {
             }) as Loader
         })
         .collect())
+}
+
+/// Each image's output name: its file stem, or `PARENT_STEM` where two images share a stem
+/// (NYUv2's and SUN RGB-D's frames are all `rgb.png` in their own folders).
+fn unique_stems(paths: &[PathBuf]) -> Vec<String> {
+    let stem = |p: &Path| {
+        p.file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "image".into())
+    };
+    let stems: Vec<String> = paths.iter().map(|p| stem(p)).collect();
+    paths
+        .iter()
+        .zip(&stems)
+        .map(|(p, s)| {
+            if stems.iter().filter(|t| *t == s).count() < 2 {
+                return s.clone();
+            }
+            match p.parent().and_then(|d| d.file_name()) {
+                Some(dir) => format!("{}_{s}", dir.to_string_lossy()),
+                None => s.clone(),
+            }
+        })
+        .collect()
+}
+
+/// The ground truth of the `index`-th image: `DIR/STEM.png` for a folder, else the
+/// `index`-th file (`None` without `--gt`).
+fn truth_path(gt: &[PathBuf], index: usize, stem: &str) -> Option<PathBuf> {
+    match gt {
+        [] => None,
+        [dir] if dir.is_dir() => Some(dir.join(format!("{stem}.png"))),
+        files => files.get(index).cloned(),
+    }
 }
 
 /// `NAME.npy`: NumPy's format (version 1.0), float32 little-endian, C order.
@@ -226,7 +271,50 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
     let mut total = ConfusionMatrix::new(labels.len(), labels.void());
     let mut results = Vec::new();
     let mut times_ms = Vec::new();
-    for load in items(args)? {
+    let encodings = args
+        .gt_encoding
+        .iter()
+        .map(|e| {
+            TruthEncoding::parse(e)
+                .with_context(|| format!("--gt-encoding {e}: choose ids or 0based"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let truth_sets = args
+        .gt_labels
+        .iter()
+        .map(|name| {
+            LabelSet::builtin_named(name).with_context(|| {
+                format!("--gt-labels {name}: choose nyuv2_40, nyuv2_13, sunrgbd37 or ade20k")
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let loaders = items(args)?;
+    for (flag, n) in [
+        ("--gt-encoding", encodings.len()),
+        ("--gt-labels", truth_sets.len()),
+    ] {
+        if n > 1 && n != args.gt.len() {
+            bail!(
+                "{flag}: {n} values for {} --gt files (give one, or one per file)",
+                args.gt.len()
+            );
+        }
+    }
+    match args.gt.as_slice() {
+        [] => {}
+        [dir] if dir.is_dir() => {}
+        files if files.len() == loaders.len() => {
+            if let Some(missing) = files.iter().find(|f| !f.is_file()) {
+                bail!("--gt {}: no such label file", missing.display());
+            }
+        }
+        files => bail!(
+            "--gt: {} label files for {} images (give a folder of STEM.png, or one file per image)",
+            files.len(),
+            loaders.len()
+        ),
+    }
+    for (index, load) in loaders.into_iter().enumerate() {
         let item = load()?;
         let started = Instant::now();
         let (predicted, probabilities) =
@@ -250,10 +338,13 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
             }
         }
         let mut entry = json!({"image": item.stem, "segment_ms": ms});
-        if let Some(dir) = &args.gt {
-            let path = dir.join(format!("{}.png", item.stem));
-            let truth = pvmap::core::io::images::read_labels(&path)
+        if let Some(path) = truth_path(&args.gt, index, &item.stem) {
+            let pick = |n: usize| if n > 1 { index } else { 0 };
+            let encoding = encodings[pick(encodings.len())];
+            let truth_set = truth_sets.get(pick(truth_sets.len())).unwrap_or(&labels);
+            let decoded = read_ground_truth(&path, encoding, truth_set, &labels)
                 .with_context(|| format!("ground truth for {}", item.stem))?;
+            let truth = decoded.labels;
             if truth.dimensions() != predicted.dimensions() {
                 bail!(
                     "{}: {}x{} labels for a {}x{} image",
@@ -280,6 +371,17 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
             c.add_images(&truth, &predicted)?;
             total.merge(&c)?;
             entry["scores"] = scores(&c);
+            entry["ground_truth"] = json!(path.display().to_string());
+            entry["unmatched_truth_pixels"] = json!(decoded.unmatched_pixels);
+            if decoded.unmatched_pixels > 0 {
+                eprintln!(
+                    "{}: {} truth pixels of {} classes without a {} counterpart left out",
+                    item.stem,
+                    decoded.unmatched_pixels,
+                    truth_set.name(),
+                    labels.name()
+                );
+            }
             eprintln!(
                 "{}: pixel accuracy {:.3}, mean accuracy {:.3}, mIoU (classes present) {:.3}, {ms:.0} ms",
                 item.stem,
@@ -301,12 +403,12 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
         "images": results.len(),
         "median_segment_ms": sorted.get(sorted.len() / 2),
         "threads": rayon::current_num_threads(),
-        "overall": args.gt.as_ref().map(|_| scores(&total)),
+        "overall": (!args.gt.is_empty()).then(|| scores(&total)),
         "per_image": results,
     });
     let text = serde_json::to_string_pretty(&summary)?;
     pvmap::core::io::write_atomic(&args.out.join("segment.json"), text.as_bytes())?;
-    if args.gt.is_some() {
+    if !args.gt.is_empty() {
         println!("{}", serde_json::to_string_pretty(&summary["overall"])?);
     }
     println!("outputs in {}", args.out.display());

@@ -1,10 +1,12 @@
 //! [`PvNetSegmenter`]: the Pixel-Voxel network as a [`Segmenter`].
 //!
 //! Preprocessing as [`crate::data`] says; the scores are turned into probabilities by a softmax
-//! over classes, then resized bilinearly back to the frame's size, or (with
-//! [`PvNetSegmenter::with_native_resolution`]) handed over at the network's input size, which
-//! the map reads by scaled coordinates (each frame pixel its nearest network pixel) with no
-//! frame-size copy made.
+//! over classes and handed over at the network's input size, which the map reads by scaled
+//! coordinates (each frame pixel its nearest network pixel) with no frame-size copy made; or,
+//! with [`PvNetSegmenter::with_native_resolution`]`(false)`, resized bilinearly to the frame's
+//! size. On the synthetic living room (300 frames, the shipped model at 160×128 for 640×480
+//! frames) the two give the same map (3D mIoU 0.286 either way, 2D pixel accuracy 0.942 against
+//! 0.943) and the native one segments a keyframe in 29 ms instead of 73.
 //!
 //! On the CPU device (`Device::flex()`) the segmenter runs the network on the CPU inference
 //! engine ([`crate::infer::CpuPvNet`]: the same scores, 2 to 5 times faster than burn's
@@ -63,7 +65,7 @@ impl PvNetSegmenter {
             name: "pvnet".into(),
             engine,
             spare: None,
-            native: false,
+            native: true,
         })
     }
 
@@ -116,9 +118,10 @@ impl PvNetSegmenter {
         self
     }
 
-    /// Answers at the network's input size (`true`: e.g. 160×128 for a 640×480 frame, which the
-    /// map reads by scaled coordinates) or at the frame's, the probabilities resized
-    /// bilinearly (`false`, the default: the paper's upsampling to the image).
+    /// Answers at the network's input size (`true`, the default: e.g. 160×128 for a 640×480
+    /// frame, which the map reads by scaled coordinates) or at the frame's, the probabilities
+    /// resized bilinearly (`false`: the paper's upsampling to the image; see the module doc
+    /// for both measured).
     pub fn with_native_resolution(mut self, native: bool) -> Self {
         self.native = native;
         self

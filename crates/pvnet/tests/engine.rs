@@ -253,8 +253,8 @@ fn segmenter_on_the_engine_gives_burns_probabilities() {
 
 #[test]
 fn segmenter_at_native_resolution_gives_the_frame_output_before_its_resize() {
-    // Expect: with_native_resolution answers at the network's 96x64 with a distribution per
-    // pixel, and the default frame-size answer (192x128) is that image resized bilinearly with
+    // Expect: by default the segmenter answers at the network's 96x64 with a distribution per
+    // pixel, and with_native_resolution(false)'s answer (192x128) is that image resized bilinearly with
     // half-pixel centres (an independent scalar resize here), to 1e-6.
     use pvmap_pvnet::PvNetSegmenter;
     use pvmap_semantics::Segmenter;
@@ -272,10 +272,11 @@ fn segmenter_at_native_resolution_gives_the_frame_output_before_its_resize() {
     let r = render(&scene, &camera, &pose);
     let frame = RgbdFrame::new(0.0, r.rgb(), r.depth_m.clone()).unwrap();
     let mut frame_size =
-        PvNetSegmenter::new(net.clone(), config.clone(), labels.clone(), device.clone()).unwrap();
-    let mut native = PvNetSegmenter::new(net, config, labels, device)
-        .unwrap()
-        .with_native_resolution(true);
+        PvNetSegmenter::new(net.clone(), config.clone(), labels.clone(), device.clone())
+            .unwrap()
+            .with_native_resolution(false);
+    let mut native = PvNetSegmenter::new(net, config, labels, device).unwrap();
+    assert!(native.native_resolution());
     assert_eq!(frame_size.output_size(192, 128), (192, 128));
     assert_eq!(native.output_size(192, 128), (96, 64));
     let small = native.segment(&frame, &camera).unwrap();

@@ -28,6 +28,14 @@ pub enum SemanticsError {
     /// Sizes or class counts do not agree.
     #[error("shape mismatch: {0}")]
     Shape(String),
+    /// A ground-truth label file holds what its encoding cannot mean.
+    #[error("{path}: {message}")]
+    GroundTruth {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
     /// A segmenter failed.
     #[error("segmenter {name} failed: {message}")]
     Segmenter {

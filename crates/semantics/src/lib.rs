@@ -28,6 +28,7 @@ pub mod probability;
 pub mod remap;
 pub mod segmenter;
 pub mod softmax;
+pub mod truth;
 
 pub use error::{Result, SemanticsError};
 pub use labels::{LabelClass, LabelSet, BUILTIN_LABEL_SETS};

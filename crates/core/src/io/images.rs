@@ -95,10 +95,16 @@ pub fn read_depth(path: impl AsRef<Path>, depth_factor: f32) -> Result<DepthImag
     DepthImage::from_raw_u16(raw.width(), raw.height(), raw.as_slice(), depth_factor)
 }
 
-/// Reads a label image: 16-bit or 8-bit greyscale PNG of ids.
+/// Reads a label image: a 16-bit or 8-bit greyscale PNG of ids, or an 8-bit palette PNG whose
+/// palette indices are the ids (as NYUv2's and PASCAL VOC's label files are stored; the colours
+/// are ignored).
 pub fn read_labels(path: impl AsRef<Path>) -> Result<LabelImage> {
     let path = path.as_ref();
-    match decode(path)? {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    if let Some(labels) = palette_indices(&bytes, path)? {
+        return Ok(labels);
+    }
+    match decode_bytes(bytes, path)? {
         DynamicImage::ImageLuma16(img) => Ok(img.into()),
         DynamicImage::ImageLuma8(img) => {
             let (w, h) = img.dimensions();
@@ -112,6 +118,50 @@ pub fn read_labels(path: impl AsRef<Path>) -> Result<LabelImage> {
             ),
         }),
     }
+}
+
+/// A palette PNG's indices, undecoded by its palette; `None` for any other file (which the
+/// general decoder then reads, or names what is wrong with).
+fn palette_indices(bytes: &[u8], path: &Path) -> Result<Option<LabelImage>> {
+    if !bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+        return Ok(None);
+    }
+    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    decoder.set_transformations(png::Transformations::IDENTITY);
+    let Ok(mut reader) = decoder.read_info() else {
+        return Ok(None);
+    };
+    let info = reader.info();
+    if info.color_type != png::ColorType::Indexed {
+        return Ok(None);
+    }
+    let (w, h, depth) = (info.width, info.height, info.bit_depth);
+    if depth != png::BitDepth::Eight {
+        return Err(Error::Format {
+            path: path.to_path_buf(),
+            message: format!(
+                "a palette label image of {} bits a pixel; pvmap reads 8-bit palettes",
+                depth as u8
+            ),
+        });
+    }
+    let failed = |message: String| Error::Decode {
+        path: path.to_path_buf(),
+        message,
+    };
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| failed(format!("a {w}x{h} image is too large")))?;
+    let mut buf = vec![0u8; size];
+    let frame = reader
+        .next_frame(&mut buf)
+        .map_err(|e| failed(e.to_string()))?;
+    let line = frame.line_size;
+    let mut ids = Vec::with_capacity(w as usize * h as usize);
+    for row in buf[..frame.buffer_size()].chunks_exact(line.max(1)) {
+        ids.extend(row[..w as usize].iter().map(|&v| u16::from(v)));
+    }
+    Image::from_vec(w, h, ids).map(Some)
 }
 
 /// Encodes PNGs with fast compression and adaptive filtering: about 3× faster to write than
@@ -146,4 +196,44 @@ pub fn write_depth_png(
 /// Writes a 16-bit label PNG.
 pub fn write_labels_png(path: impl AsRef<Path>, labels: &LabelImage) -> Result<()> {
     encode_png(path.as_ref(), DynamicImage::ImageLuma16(labels.into()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A palette PNG of `indices` (`bits` a pixel; packed rows) with a palette whose colours
+    /// are not the indices.
+    fn palette_png(w: u32, h: u32, bits: png::BitDepth, rows: &[u8]) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut encoder = png::Encoder::new(&mut out, w, h);
+        encoder.set_color(png::ColorType::Indexed);
+        encoder.set_depth(bits);
+        encoder.set_palette(
+            (0..=255u8)
+                .flat_map(|i| [255 - i, i / 2, 7])
+                .collect::<Vec<_>>(),
+        );
+        let mut writer = encoder.write_header().unwrap();
+        writer.write_image_data(rows).unwrap();
+        writer.finish().unwrap();
+        out
+    }
+
+    #[test]
+    fn palette_label_images_read_as_their_indices() {
+        // Expect: an 8-bit palette PNG gives its indices (255 included), not its colours; a
+        // 4-bit one is an error naming the file.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("label.png");
+        let indices = [0u8, 1, 39, 255, 12, 3];
+        std::fs::write(&path, palette_png(3, 2, png::BitDepth::Eight, &indices)).unwrap();
+        let labels = read_labels(&path).unwrap();
+        assert_eq!(labels.dimensions(), (3, 2));
+        assert_eq!(labels.as_slice(), &[0, 1, 39, 255, 12, 3]);
+        let four = dir.path().join("four.png");
+        std::fs::write(&four, palette_png(2, 1, png::BitDepth::Four, &[0x12])).unwrap();
+        let err = read_labels(&four).unwrap_err().to_string();
+        assert!(err.contains("four.png") && err.contains("4 bits"), "{err}");
+    }
 }
