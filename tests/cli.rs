@@ -189,3 +189,55 @@ fn rerun_flags_without_the_feature_say_how_to_build_it() {
         assert!(!out.join("map.pvmap").exists());
     }
 }
+
+/// `pvmap segment --segmenter pvnet` on NYUv2 test frame 433: with its raw Kinect depth
+/// (`--depth`, 5000 a metre) and the NYU intrinsics the network sees geometry and its labels
+/// differ from the colour-only run, which says it runs on colour alone; a depth image of
+/// another size is an error naming both files.
+#[test]
+fn pvmap_segment_gives_pvnet_the_depth_it_is_given() {
+    let Some(dir) = common::shared_data("labels") else {
+        return;
+    };
+    let frame = dir.join("nyuv2_test_3/000433");
+    let path = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let rgb = path(&frame.join("rgb.png"));
+    let run = |extra: &[&str], out: &std::path::Path| {
+        let mut args = vec![
+            "segment",
+            "--segmenter",
+            "pvnet",
+            rgb.as_str(),
+            "--camera",
+            "518.857901,519.469611,325.582449,253.736166",
+        ];
+        let out = path(out);
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--out", out.as_str()]);
+        let owned: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        pvmap(&owned.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let (with, without) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let depth = path(&frame.join("depth_5000.png"));
+    let (ok, stdout, stderr) = run(&["--depth", &depth, "--depth-scale", "5000"], with.path());
+    assert!(ok && !stderr.contains("colour alone"), "{stdout}\n{stderr}");
+    let (ok, stdout, stderr) = run(&[], without.path());
+    assert!(ok && stderr.contains("colour alone"), "{stdout}\n{stderr}");
+    let labels = |d: &std::path::Path| {
+        pvmap::core::io::images::read_labels(d.join("rgb.labels.png")).unwrap()
+    };
+    let (a, b) = (labels(with.path()), labels(without.path()));
+    let differ = a
+        .as_slice()
+        .iter()
+        .zip(b.as_slice())
+        .filter(|(x, y)| x != y)
+        .count();
+    assert!(differ > 1000, "only {differ} pixels differ with depth");
+    let other = dir.join("sunrgbd_2/depth_mm.png");
+    let (ok, _, stderr) = run(&["--depth", &path(&other)], with.path());
+    assert!(
+        !ok && stderr.contains("depth_mm.png") && stderr.contains("730x530"),
+        "{stderr}"
+    );
+}

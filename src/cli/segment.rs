@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use pvmap::core::{CameraPreset, DepthImage, LabelImage, RgbImage, RgbdFrame};
+use pvmap::core::{CameraPreset, DepthImage, LabelImage, PinholeCamera, RgbImage, RgbdFrame};
 use pvmap::semantics::truth::{read_ground_truth, TruthEncoding};
 use pvmap::semantics::{ConfusionMatrix, LabelSet, ProbabilityImage, Segmenter};
 use serde_json::json;
@@ -57,6 +57,21 @@ pub struct SegmentArgs {
     /// --gt file.
     #[arg(long, num_args = 1.., value_name = "SET")]
     gt_labels: Vec<String>,
+    /// Depth images (16-bit PNG), one per input image, for segmenters that use geometry
+    /// (pvnet back-projects them into points); without them pvnet sees colour alone and says
+    /// so. A sequence folder brings its own.
+    #[arg(long, num_args = 1..)]
+    depth: Vec<PathBuf>,
+    /// Depth values per metre of the --depth files (NYUv2's depth_5000: 5000; SUN RGB-D's
+    /// depth_mm: 1000). One for all files, or one per file.
+    #[arg(long, num_args = 1.., default_value = "1000")]
+    depth_scale: Vec<f32>,
+    /// The images' intrinsics: fx,fy,cx,cy in pixels, a preset (freiburg1, freiburg2,
+    /// freiburg3, primesense) scaled to each image, or a camera.toml; one for all images, or
+    /// one per image. Default: primesense scaled to the image (a sequence folder brings its
+    /// own).
+    #[arg(long, num_args = 1..)]
+    camera: Vec<String>,
     /// Also write STEM.probabilities.npy (float32, rows × columns × classes).
     #[arg(long)]
     save_probabilities: bool,
@@ -90,6 +105,7 @@ impl Model {
         &mut self,
         rgb: &RgbImage,
         depth: Option<DepthImage>,
+        camera: &PinholeCamera,
         want_probabilities: bool,
     ) -> Result<(LabelImage, Option<ProbabilityImage>)> {
         if let (Self::Onnx(s), false) = (&*self, want_probabilities) {
@@ -98,10 +114,9 @@ impl Model {
         let (w, h) = rgb.dimensions();
         let depth = depth.unwrap_or_else(|| DepthImage::filled(w, h, 0.0));
         let frame = RgbdFrame::new(0.0, rgb.clone(), depth)?;
-        let camera = CameraPreset::PrimeSense.camera().scaled_to(w, h)?;
         let p = match self {
             Self::Onnx(s) => s.probabilities(rgb)?,
-            Self::Other(s) => s.segment(&frame, &camera)?,
+            Self::Other(s) => s.segment(&frame, camera)?,
         };
         // A segmenter may answer at its own resolution; the files are at the image's.
         let p = if p.width() != w || p.height() != h {
@@ -117,6 +132,8 @@ struct Item {
     stem: String,
     rgb: RgbImage,
     depth: Option<DepthImage>,
+    /// The sequence's camera (images get `--camera`'s).
+    camera: Option<PinholeCamera>,
 }
 
 /// Reads one input when called (images are read one at a time, not all up front).
@@ -154,6 +171,7 @@ fn items(args: &SegmentArgs) -> Result<Vec<Loader>> {
                             stem,
                             rgb: frame.rgb,
                             depth: Some(frame.depth_m),
+                            camera: Some(sequence.camera().clone()),
                         })
                     }) as Loader
                 })
@@ -161,22 +179,94 @@ fn items(args: &SegmentArgs) -> Result<Vec<Loader>> {
         }
     }
     let stems = unique_stems(&args.inputs);
+    if !args.depth.is_empty() && args.depth.len() != args.inputs.len() {
+        bail!(
+            "--depth: {} depth images for {} colour images (give one per image)",
+            args.depth.len(),
+            args.inputs.len()
+        );
+    }
+    let scales = &args.depth_scale;
+    if scales.len() > 1 && scales.len() != args.depth.len() {
+        bail!(
+            "--depth-scale: {} values for {} --depth files (give one, or one per file)",
+            scales.len(),
+            args.depth.len()
+        );
+    }
     Ok(args
         .inputs
         .iter()
         .zip(stems)
-        .map(|(path, stem)| {
+        .enumerate()
+        .map(|(i, (path, stem))| {
             let path = path.clone();
+            let depth_path = args.depth.get(i).cloned();
+            let scale = scales[if scales.len() > 1 { i } else { 0 }];
             Box::new(move || {
                 let rgb = pvmap::core::io::images::read_rgb(&path)?;
+                let depth = match depth_path {
+                    None => None,
+                    Some(d) => {
+                        let depth = pvmap::core::io::images::read_depth(&d, scale)?;
+                        if depth.dimensions() != rgb.dimensions() {
+                            bail!(
+                                "{}: a {}x{} depth image for the {}x{} colour image {}",
+                                d.display(),
+                                depth.width(),
+                                depth.height(),
+                                rgb.width(),
+                                rgb.height(),
+                                path.display()
+                            );
+                        }
+                        Some(depth)
+                    }
+                };
                 Ok(Item {
                     stem,
                     rgb,
-                    depth: None,
+                    depth,
+                    camera: None,
                 })
             }) as Loader
         })
         .collect())
+}
+
+/// The intrinsics of an image of its own (not from a sequence): `--camera` as fx,fy,cx,cy, a
+/// preset scaled to the image, or a camera.toml; by default the PrimeSense preset scaled.
+fn image_camera(choice: Option<&str>, rgb: &RgbImage) -> Result<PinholeCamera> {
+    let (w, h) = rgb.dimensions();
+    let Some(text) = choice else {
+        return Ok(CameraPreset::PrimeSense.camera().scaled_to(w, h)?);
+    };
+    if let Some(preset) = CameraPreset::from_name(text) {
+        return Ok(preset.camera().scaled_to(w, h)?);
+    }
+    let numbers: Vec<&str> = text.split(',').map(str::trim).collect();
+    if numbers.len() == 4 {
+        let v = numbers
+            .iter()
+            .map(|n| n.parse::<f64>())
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .with_context(|| format!("--camera {text}: fx,fy,cx,cy must be numbers"))?;
+        return PinholeCamera::new(v[0], v[1], v[2], v[3], w, h)
+            .with_context(|| format!("--camera {text}"));
+    }
+    let path = Path::new(text);
+    if !path.is_file() {
+        bail!("--camera {text}: neither fx,fy,cx,cy, a preset (freiburg1, freiburg2, freiburg3, primesense) nor a camera file");
+    }
+    let camera = pvmap::core::io::camera_file::CameraFile::read(path)?.camera()?;
+    if (camera.width, camera.height) != (w, h) {
+        bail!(
+            "--camera {text}: a {}x{} camera for a {w}x{h} image",
+            camera.width,
+            camera.height
+        );
+    }
+    Ok(camera)
 }
 
 /// Each image's output name: its file stem, or `PARENT_STEM` where two images share a stem
@@ -289,6 +379,13 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
         })
         .collect::<Result<Vec<_>>>()?;
     let loaders = items(args)?;
+    if args.camera.len() > 1 && args.camera.len() != loaders.len() {
+        bail!(
+            "--camera: {} cameras for {} images (give one, or one per image)",
+            args.camera.len(),
+            loaders.len()
+        );
+    }
     for (flag, n) in [
         ("--gt-encoding", encodings.len()),
         ("--gt-labels", truth_sets.len()),
@@ -314,11 +411,29 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
             loaders.len()
         ),
     }
+    // Segmenters that read the geometry (the Pixel-Voxel network); ONNX models see colour.
+    let uses_depth = matches!(model, Model::Other(_));
     for (index, load) in loaders.into_iter().enumerate() {
         let item = load()?;
         let started = Instant::now();
+        let camera = match item.camera {
+            Some(c) => c,
+            None => image_camera(
+                args.camera
+                    .get(if args.camera.len() > 1 { index } else { 0 })
+                    .map(String::as_str),
+                &item.rgb,
+            )?,
+        };
+        if uses_depth && item.depth.is_none() {
+            eprintln!(
+                "{}: {} runs on colour alone (no depth: give --depth, or a sequence folder)",
+                item.stem,
+                model.name()
+            );
+        }
         let (predicted, probabilities) =
-            model.run(&item.rgb, item.depth, args.save_probabilities)?;
+            model.run(&item.rgb, item.depth, &camera, args.save_probabilities)?;
         let ms = started.elapsed().as_secs_f64() * 1e3;
         times_ms.push(ms);
         // Not `with_extension`: TUM stems are timestamps with a dot in them.
