@@ -171,7 +171,7 @@ fn items(args: &SegmentArgs) -> Result<Vec<Loader>> {
                             stem,
                             rgb: frame.rgb,
                             depth: Some(frame.depth_m),
-                            camera: Some(sequence.camera().clone()),
+                            camera: Some(*sequence.camera()),
                         })
                     }) as Loader
                 })
