@@ -670,3 +670,63 @@ fn same_convolutions_match_the_definition(c: usize, sizes: [([usize; 2], usize);
         );
     }
 }
+
+#[test]
+fn values_asked_for_are_the_nodes_own_outputs() {
+    // Expect: asking for `c1` (a convolution whose batch norm and ReLU are otherwise folded
+    // into it) gives the textbook convolution plus its bias, `r1` the batch norm and ReLU of
+    // that, and the output is unchanged (1e-5 of the largest value); a name no node writes and
+    // a weight are errors naming them.
+    let c = 8;
+    let SameConvolutions {
+        bytes, w1, b1, bn, ..
+    } = same_convolutions_model_of([c, c, c]);
+    let model = OnnxModel::from_bytes(&bytes, Path::new("same_convs.onnx")).unwrap();
+    let [h, w] = [9, 11];
+    let image: Vec<f32> = (0..h * w * c)
+        .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
+        .collect();
+    let plain = model.run(&image, [h, w]).unwrap();
+    let (scores, values) = model
+        .run_with_values(&image, [h, w], &["c1", "r1"])
+        .unwrap();
+    let x: Vec<f64> = image.iter().map(|&v| f64::from(v)).collect();
+    let conv: Vec<f64> = same_convolution(&x, [h, w, c], &w1, c, 3)
+        .iter()
+        .enumerate()
+        .map(|(i, v)| v + f64::from(b1[i % c]))
+        .collect();
+    let scale = f64::from(bn[0]) / (f64::from(bn[3]) + 1e-5).sqrt();
+    let relu: Vec<f64> = conv
+        .iter()
+        .map(|v| ((v - f64::from(bn[2])) * scale + f64::from(bn[1])).max(0.0))
+        .collect();
+    let close = |got: &[f32], want: &[f64], what: &str| {
+        let largest = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let worst = got
+            .iter()
+            .zip(want)
+            .map(|(&a, &b)| (f64::from(a) - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            largest > 0.5 && worst < 1e-5 * largest,
+            "{what}: {worst} of {largest}"
+        );
+    };
+    assert_eq!(values.len(), 2);
+    assert_eq!(
+        [values[0].height, values[0].width, values[0].channels],
+        [h, w, c]
+    );
+    close(&values[0].data, &conv, "c1");
+    close(&values[1].data, &relu, "r1");
+    let plain64: Vec<f64> = plain.data.iter().map(|&v| f64::from(v)).collect();
+    close(&scores.data, &plain64, "scores");
+    for (name, says) in [("nope", "no value"), ("w1", "a constant")] {
+        let err = model
+            .run_with_values(&image, [h, w], &[name])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(name) && err.contains(says), "{err}");
+    }
+}

@@ -93,7 +93,8 @@ pub struct OnnxModel {
     nhwc: bool,
     /// The default domain's operator-set version.
     opset: i64,
-    plans: Mutex<HashMap<[usize; 2], Arc<Compiled>>>,
+    /// Plans by input size and the values asked for besides the output.
+    plans: Mutex<HashMap<([usize; 2], Vec<String>), Arc<Compiled>>>,
     /// Whether dense convolutions with int8 weights run integer arithmetic (`crate::int8`).
     int8: bool,
     /// The most bytes a forward may hold (`u64::MAX`: no limit); see
@@ -342,6 +343,22 @@ impl OnnxModel {
         self.run_timed(image, size, None)
     }
 
+    /// [`OnnxModel::run`], also returning the image values named `names` (node outputs, e.g.
+    /// a decoder's features for a head of one's own), each `h × w × c` channel-last, in order.
+    /// A value asked for is never fused with its reader, so it is the node's own output. A name
+    /// that is no value of the graph, or a constant, is an error naming it.
+    pub fn run_with_values(
+        &self,
+        image: &[f32],
+        size: [usize; 2],
+        names: &[&str],
+    ) -> Result<(Scores, Vec<Scores>)> {
+        let names: Vec<String> = names.iter().map(|n| n.to_string()).collect();
+        let mut all = self.run_planned(image, size, &names, None)?.into_iter();
+        let scores = all.next().ok_or_else(|| self.no_output())?;
+        Ok((scores, all.collect()))
+    }
+
     /// [`OnnxModel::run`], with the time of each step in order.
     pub fn run_profiled(&self, image: &[f32], size: [usize; 2]) -> Result<(Scores, Vec<StepTime>)> {
         let mut times = Vec::new();
@@ -355,7 +372,21 @@ impl OnnxModel {
         size: [usize; 2],
         times: Option<&mut Vec<StepTime>>,
     ) -> Result<Scores> {
-        let plan = self.plan(size)?;
+        self.run_planned(image, size, &[], times)?
+            .into_iter()
+            .next()
+            .ok_or_else(|| self.no_output())
+    }
+
+    /// The output and then the `extra` values of one forward.
+    fn run_planned(
+        &self,
+        image: &[f32],
+        size: [usize; 2],
+        extra: &[String],
+        times: Option<&mut Vec<StepTime>>,
+    ) -> Result<Vec<Scores>> {
+        let plan = self.plan_with(size, extra)?;
         let channels = self.input_channels.unwrap_or(3);
         if image.len() != size[0] * size[1] * channels {
             return Err(OnnxError::Input(format!(
@@ -373,17 +404,19 @@ impl OnnxModel {
             .plan
             .run(Value::Pixels(first), &self.pool, &self.workspace, times)
             .map_err(|e| self.engine_error(e))?;
-        let (data, [height, width, channels]) =
-            match (outputs.into_iter().next(), plan.plan.outputs.first()) {
-                (Some(v), Some(&(_, shape))) => (v.into_pixels(&self.pool), shape),
-                _ => return Err(self.no_output()),
-            };
-        Ok(Scores {
-            height,
-            width,
-            channels,
-            data,
-        })
+        if outputs.len() != plan.plan.outputs.len() {
+            return Err(self.no_output());
+        }
+        Ok(outputs
+            .into_iter()
+            .zip(&plan.plan.outputs)
+            .map(|(v, &(_, [height, width, channels]))| Scores {
+                height,
+                width,
+                channels,
+                data: v.into_pixels(&self.pool),
+            })
+            .collect())
     }
 
     fn no_output(&self) -> OnnxError {
@@ -425,8 +458,13 @@ impl OnnxModel {
     }
 
     fn plan(&self, size: [usize; 2]) -> Result<Arc<Compiled>> {
+        self.plan_with(size, &[])
+    }
+
+    fn plan_with(&self, size: [usize; 2], extra: &[String]) -> Result<Arc<Compiled>> {
+        let key = (size, extra.to_vec());
         if let Ok(plans) = self.plans.lock() {
-            if let Some(p) = plans.get(&size) {
+            if let Some(p) = plans.get(&key) {
                 let p = Arc::clone(p);
                 drop(plans);
                 self.check_memory(&p, size)?;
@@ -448,12 +486,12 @@ impl OnnxModel {
         if size.contains(&0) {
             return Err(OnnxError::Input("an image of zero size".into()));
         }
-        let plan = Planner::new(self, size).run()?;
+        let plan = Planner::new(self, size, extra).run()?;
         let peak = plan.peak_memory(POOL_BUFFERS);
         let plan = Arc::new(Compiled { plan, peak });
         self.check_memory(&plan, size)?;
         if let Ok(mut plans) = self.plans.lock() {
-            plans.insert(size, Arc::clone(&plan));
+            plans.insert(key, Arc::clone(&plan));
         }
         Ok(plan)
     }

@@ -27,10 +27,12 @@ pub(super) struct Planner<'a> {
     quantised: HashMap<String, (Vec<i8>, Vec<f32>)>,
     /// The input's `[h, w]`.
     size: [usize; 2],
+    /// Values asked for besides the graph's output ([`OnnxModel::run_with_values`]).
+    extra: &'a [String],
 }
 
 impl<'a> Planner<'a> {
-    pub(super) fn new(model: &'a OnnxModel, size: [usize; 2]) -> Self {
+    pub(super) fn new(model: &'a OnnxModel, size: [usize; 2], extra: &'a [String]) -> Self {
         let mut values: HashMap<String, Planned> = model
             .initializers
             .iter()
@@ -50,7 +52,11 @@ impl<'a> Planner<'a> {
                 *readers.entry(i.clone()).or_default() += 1;
             }
         }
-        *readers.entry(model.output.clone()).or_default() += 1;
+        // The graph's output and each value asked for count as a reader, so nothing is folded
+        // into them (a folded activation would overwrite the value asked for).
+        for name in std::iter::once(&model.output).chain(extra) {
+            *readers.entry(name.clone()).or_default() += 1;
+        }
         Self {
             model,
             values,
@@ -60,6 +66,7 @@ impl<'a> Planner<'a> {
             producer: HashMap::new(),
             quantised: HashMap::new(),
             size,
+            extra,
         }
     }
 
@@ -178,19 +185,25 @@ impl<'a> Planner<'a> {
         for node in &model.nodes {
             self.node(node)?;
         }
-        let output_slot = match self.values.get(&model.output) {
-            Some(Planned::Image { slot, .. }) => *slot,
-            _ => {
-                return Err(OnnxError::Graph {
-                    path: model.path.clone(),
-                    node: model.output.clone(),
-                    message: "the output is not an image computed from the input".into(),
-                })
+        let mut outputs = Vec::with_capacity(1 + self.extra.len());
+        for name in std::iter::once(&model.output).chain(self.extra) {
+            match self.values.get(name) {
+                Some(Planned::Image { slot, .. }) => outputs.push(*slot),
+                found => {
+                    return Err(OnnxError::Graph {
+                        path: model.path.clone(),
+                        node: name.clone(),
+                        message: match found {
+                            Some(_) => "a constant, not an image computed from the input".into(),
+                            None => "no value of the graph has this name".into(),
+                        },
+                    })
+                }
             }
-        };
+        }
         let channels = model.input_channels.unwrap_or(3);
         let [h, w] = self.size;
-        Plan::new([h, w, channels], self.steps, self.slots, &[output_slot]).map_err(|e| {
+        Plan::new([h, w, channels], self.steps, self.slots, &outputs).map_err(|e| {
             OnnxError::Graph {
                 path: model.path.clone(),
                 node: model.output.clone(),
