@@ -50,6 +50,9 @@ enum Planned {
     },
 }
 
+/// What a plan is made for: the input's `[h, w]` and the values asked for besides the output.
+type PlanKey = ([usize; 2], Vec<String>);
+
 /// One input size's plan and the memory a forward of it holds at its peak.
 #[derive(Debug)]
 struct Compiled {
@@ -94,7 +97,7 @@ pub struct OnnxModel {
     /// The default domain's operator-set version.
     opset: i64,
     /// Plans by input size and the values asked for besides the output.
-    plans: Mutex<HashMap<([usize; 2], Vec<String>), Arc<Compiled>>>,
+    plans: Mutex<HashMap<PlanKey, Arc<Compiled>>>,
     /// Whether dense convolutions with int8 weights run integer arithmetic (`crate::int8`).
     int8: bool,
     /// The most bytes a forward may hold (`u64::MAX`: no limit); see
