@@ -36,6 +36,7 @@ mod rounding;
 mod simd;
 pub mod surface;
 mod table;
+pub mod targets;
 pub mod tsdf;
 
 pub use error::{MapError, Result};
