@@ -27,6 +27,9 @@ enum Command {
     Eval(cli::map::EvalArgs),
     /// Mesh a finished run's map again (`mesh.ply`), e.g. at another voxel size.
     Mesh(cli::mesh::MeshArgs),
+    /// Project a finished run's fused labels into its keyframes as training targets, and
+    /// compare them with the teacher's own labels.
+    Targets(cli::targets::TargetsArgs),
     /// Describe an RGB-D sequence: frames, timing, resolution, intrinsics, depth, ground truth.
     Info(cli::info::InfoArgs),
     /// Render a synthetic RGB-D sequence with exact poses, labels and a labelled 3D reference.
@@ -78,6 +81,7 @@ fn main() -> std::process::ExitCode {
         Command::Map(a) => cli::map::run(&a),
         Command::Eval(a) => cli::map::run_eval(&a),
         Command::Mesh(a) => cli::mesh::run(&a),
+        Command::Targets(a) => cli::targets::run(&a),
         Command::Segment(a) => cli::segment::run(&a),
         Command::Info(a) => cli::info::run(&a),
         Command::Synth(a) => cli::synth::run(&a),

@@ -241,3 +241,79 @@ fn pvmap_segment_gives_pvnet_the_depth_it_is_given() {
         "{stderr}"
     );
 }
+
+/// `pvmap targets` on a mapped synthetic sequence (oracle labels with their error model): each
+/// keyframe gets a target image whose kept pixels agree with the renderer's ground-truth labels
+/// more often than the oracle's own keyframe labels do (the run's 2D pixel accuracy: the map's
+/// consensus beats a single view) and on ≥ 90 %, most pixels with depth are kept, and a run
+/// folder without a map is an error naming the file.
+#[test]
+fn pvmap_targets_projects_the_maps_labels_into_its_keyframes() {
+    use pvmap::sim::{synthesize, SynthConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let sequence = dir.path().join("seq");
+    let config = SynthConfig {
+        frames: 60,
+        gt_cloud_spacing_m: None,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
+    let run = dir.path().join("run");
+    let (s, r) = (sequence.to_str().unwrap(), run.to_str().unwrap());
+    let (ok, _, stderr) = pvmap(&["map", s, "--out", r]);
+    assert!(ok, "{stderr}");
+    let (ok, stdout, stderr) = pvmap(&["targets", r, "--no-teacher"]);
+    assert!(ok, "{stdout}\n{stderr}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("targets/targets.json")).unwrap()).unwrap();
+    let keyframes = json["per_keyframe"].as_array().unwrap();
+    assert!(keyframes.len() >= 2, "{json}");
+    assert!(
+        json["kept_share_of_depth_pixels"].as_f64().unwrap() > 0.5,
+        "{json}"
+    );
+    // The frame's label image, by its colour image's name in rgb.txt.
+    let names: Vec<String> = std::fs::read_to_string(sequence.join("rgb.txt"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            l.split_whitespace()
+                .nth(1)
+                .unwrap()
+                .trim_start_matches("rgb/")
+                .to_string()
+        })
+        .collect();
+    let (mut agree, mut kept) = (0usize, 0usize);
+    for k in keyframes {
+        let frame = k["frame"].as_u64().unwrap() as usize;
+        let targets = pvmap::core::io::images::read_labels(
+            run.join(format!("targets/{frame:06}.targets.png")),
+        )
+        .unwrap();
+        let truth =
+            pvmap::core::io::images::read_labels(sequence.join("labels").join(&names[frame]))
+                .unwrap();
+        for (&t, &g) in targets.as_slice().iter().zip(truth.as_slice()) {
+            if t != 0 && g != 0 {
+                kept += 1;
+                agree += usize::from(t == g);
+            }
+        }
+    }
+    let share = agree as f64 / kept as f64;
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+    let single = report["segmentation"]["scores_2d"]["pixel_accuracy"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        share >= 0.9 && share > single,
+        "targets agree with the ground truth on {share}, the keyframes' own labels on {single}"
+    );
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let (ok, _, stderr) = pvmap(&["targets", empty.to_str().unwrap(), "--no-teacher"]);
+    assert!(!ok && stderr.contains("map.pvmap"), "{stderr}");
+}

@@ -9,6 +9,7 @@ pub mod mesh;
 pub mod segment;
 pub mod sequence_args;
 pub mod synth;
+pub mod targets;
 pub mod torch_compare;
 pub mod track;
 pub mod train;

@@ -1,0 +1,219 @@
+//! `pvmap targets RUN`: a finished run's fused labels projected into each of its keyframes as
+//! training targets (`pvmap_map::targets`), how many pixels they keep, and how often they differ
+//! from the teacher's own single-frame labels.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use pvmap::core::Trajectory;
+use pvmap::map::targets::{project_labels, TargetRule};
+use pvmap::map::SemanticVoxelMap;
+use pvmap::semantics::{LabelSet, Segmenter};
+use serde_json::json;
+
+/// Arguments of `pvmap targets`.
+#[derive(Debug, Args)]
+pub struct TargetsArgs {
+    /// A run folder written by `pvmap map` (its map.pvmap, labels.tsv, keyframes.tum and
+    /// report.json).
+    run: PathBuf,
+    /// The sequence the run mapped (default: the one its report names).
+    #[arg(long)]
+    sequence: Option<PathBuf>,
+    /// The least fused probability of a voxel's label for it to be a target.
+    #[arg(long, default_value_t = TargetRule::default().min_confidence)]
+    min_confidence: f32,
+    /// The fewest observations fused into a voxel for it to be a target.
+    #[arg(long, default_value_t = TargetRule::default().min_observations)]
+    min_observations: u16,
+    /// Compare with the shipped ADE20K teacher's own labels of each keyframe (in the run's
+    /// label set), at this input size (default: the size `pvmap map` uses).
+    #[arg(long)]
+    teacher_input_size: Option<String>,
+    /// Do not run the teacher (no disagreement figure).
+    #[arg(long)]
+    no_teacher: bool,
+    /// Output folder for STEM.targets.png (16-bit ids, 0 = no target) and targets.json
+    /// (default RUN/targets).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// Runs `pvmap targets`.
+pub fn run(args: &TargetsArgs) -> Result<ExitCode> {
+    let map_path = args.run.join("map.pvmap");
+    let map = SemanticVoxelMap::load(&map_path)?;
+    let labels_path = args.run.join("labels.tsv");
+    let labels = LabelSet::read_tsv(&labels_path)
+        .with_context(|| format!("{}: the run's label set", labels_path.display()))?;
+    if labels.len() != map.classes() {
+        bail!(
+            "{} holds {} classes but {} has {}",
+            labels_path.display(),
+            labels.len(),
+            map_path.display(),
+            map.classes()
+        );
+    }
+    let keyframes_path = args.run.join("keyframes.tum");
+    let keyframes = Trajectory::read_tum(&keyframes_path)
+        .with_context(|| format!("{}: the run's keyframe poses", keyframes_path.display()))?;
+    let sequence_path = match &args.sequence {
+        Some(s) => s.clone(),
+        None => {
+            let report_path = args.run.join("report.json");
+            let text = std::fs::read_to_string(&report_path).with_context(|| {
+                format!(
+                    "{}: the run's report (or give --sequence)",
+                    report_path.display()
+                )
+            })?;
+            let report: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not JSON", report_path.display()))?;
+            match report["summary"]["sequence"].as_str() {
+                Some(s) if !s.is_empty() => PathBuf::from(s),
+                _ => bail!(
+                    "{}: names no sequence (a synthetic run's is OUT/sequence); give --sequence",
+                    report_path.display()
+                ),
+            }
+        }
+    };
+    let sequence = super::sequence_args::SequenceArgs {
+        sequence: sequence_path.clone(),
+        camera: None,
+        depth_factor: None,
+        max_time_difference_s: 0.02,
+        frame_rate_hz: 30.0,
+        strict: false,
+        rgb_topic: None,
+        depth_topic: None,
+    }
+    .open()?;
+    if sequence.is_empty() {
+        bail!("{}: the sequence has no frames", sequence_path.display());
+    }
+    let mut teacher = if args.no_teacher {
+        None
+    } else {
+        let default = pvmap::models::ADE20K_MAPPING_INPUT_SIZE.to_string();
+        let size = args.teacher_input_size.as_deref().unwrap_or(&default);
+        // labels.tsv carries the classes, not the set's name: find the built-in set it is.
+        let names = |set: &LabelSet| -> Vec<String> {
+            set.classes().iter().map(|c| c.name.clone()).collect()
+        };
+        let builtin = pvmap::semantics::BUILTIN_LABEL_SETS
+            .iter()
+            .filter_map(|name| LabelSet::builtin_named(name))
+            .find(|set| names(set) == names(&labels))
+            .with_context(|| {
+                format!(
+                    "{}: not the classes of a built-in label set, so the shipped teacher cannot \
+                     answer in them; use --no-teacher",
+                    labels_path.display()
+                )
+            })?;
+        let remap = (builtin.name() != LabelSet::ade20k_150().name()).then(|| builtin.name());
+        let teacher = super::map::onnx_segmenter(None, Some(size), remap, None)?;
+        if teacher.label_set().len() != labels.len() {
+            bail!(
+                "the teacher answers in {} ({} classes), the run's map in {} ({}): use --no-teacher",
+                teacher.label_set().name(),
+                teacher.label_set().len(),
+                labels.name(),
+                labels.len()
+            );
+        }
+        Some(teacher)
+    };
+    let out = args.out.clone().unwrap_or_else(|| args.run.join("targets"));
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let rule = TargetRule {
+        min_confidence: args.min_confidence,
+        min_observations: args.min_observations,
+        void: labels.void(),
+    };
+    let camera = *sequence.camera();
+    let (mut kept, mut depth, mut differ) = (0usize, 0usize, 0usize);
+    let mut per_keyframe = Vec::new();
+    for pose in keyframes.poses() {
+        // The frame of the keyframe: the entry nearest its timestamp.
+        let Some((index, entry)) = sequence.entries().iter().enumerate().min_by(|a, b| {
+            (a.1.timestamp_s - pose.timestamp_s)
+                .abs()
+                .total_cmp(&(b.1.timestamp_s - pose.timestamp_s).abs())
+        }) else {
+            continue;
+        };
+        if (entry.timestamp_s - pose.timestamp_s).abs() > 0.02 {
+            bail!(
+                "{}: keyframe at {} s has no frame in {} (nearest {} s): another sequence?",
+                keyframes_path.display(),
+                pose.timestamp_s,
+                sequence_path.display(),
+                entry.timestamp_s
+            );
+        }
+        let frame = sequence.load_frame(index)?;
+        let targets = project_labels(
+            &map,
+            &frame.depth_m,
+            &camera,
+            &pose.world_from_camera,
+            &rule,
+        )?;
+        let stem = format!("{index:06}");
+        pvmap::core::io::images::write_labels_png(
+            out.join(format!("{stem}.targets.png")),
+            &targets.labels,
+        )?;
+        let disagreement = match teacher.as_mut() {
+            Some(t) => {
+                let p = t.segment(&frame, &camera)?;
+                let own = p.argmax_at(frame.width(), frame.height());
+                let d = targets.disagreement(&own);
+                if let Some(d) = d {
+                    differ += (d * targets.kept_pixels as f64).round() as usize;
+                }
+                t.recycle(p);
+                d
+            }
+            None => None,
+        };
+        kept += targets.kept_pixels;
+        depth += targets.depth_pixels;
+        per_keyframe.push(json!({
+            "frame": index,
+            "timestamp_s": pose.timestamp_s,
+            "depth_pixels": targets.depth_pixels,
+            "kept_pixels": targets.kept_pixels,
+            "unobserved_pixels": targets.unobserved_pixels,
+            "rejected_pixels": targets.rejected_pixels,
+            "teacher_disagreement": disagreement,
+        }));
+    }
+    let summary = json!({
+        "run": args.run.display().to_string(),
+        "sequence": sequence_path.display().to_string(),
+        "label_set": labels.name(),
+        "rule": {"min_confidence": rule.min_confidence, "min_observations": rule.min_observations},
+        "keyframes": per_keyframe.len(),
+        "kept_share_of_depth_pixels": (depth > 0).then(|| kept as f64 / depth as f64),
+        "teacher_disagreement": (teacher.is_some() && kept > 0).then(|| differ as f64 / kept as f64),
+        "per_keyframe": per_keyframe,
+    });
+    let text = serde_json::to_string_pretty(&summary)?;
+    pvmap::core::io::write_atomic(&out.join("targets.json"), text.as_bytes())?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&json!({
+            "keyframes": summary["keyframes"],
+            "kept_share_of_depth_pixels": summary["kept_share_of_depth_pixels"],
+            "teacher_disagreement": summary["teacher_disagreement"],
+        }))?
+    );
+    println!("outputs in {}", out.display());
+    Ok(ExitCode::SUCCESS)
+}
