@@ -142,17 +142,8 @@ type Loader = Box<dyn FnOnce() -> Result<Item>>;
 fn items(args: &SegmentArgs) -> Result<Vec<Loader>> {
     if let [dir] = args.inputs.as_slice() {
         if dir.is_dir() {
-            let sequence = super::sequence_args::SequenceArgs {
-                sequence: dir.clone(),
-                camera: None,
-                depth_factor: None,
-                max_time_difference_s: 0.02,
-                frame_rate_hz: 30.0,
-                strict: false,
-                rgb_topic: None,
-                depth_topic: None,
-            }
-            .open()?;
+            let sequence =
+                super::sequence_args::SequenceArgs::defaults(dir.clone(), None).open()?;
             let n = args.frames.unwrap_or(usize::MAX).min(sequence.len());
             if n == 0 {
                 bail!("{}: the sequence has no frames", dir.display());

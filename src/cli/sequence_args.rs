@@ -41,6 +41,21 @@ pub struct SequenceArgs {
 }
 
 impl SequenceArgs {
+    /// The defaults of the flags for the sequence at `path` with intrinsics `camera` (for
+    /// commands that open a sequence they did not take these flags for).
+    pub fn defaults(path: PathBuf, camera: Option<String>) -> Self {
+        Self {
+            sequence: path,
+            camera,
+            depth_factor: None,
+            max_time_difference_s: 0.02,
+            frame_rate_hz: 30.0,
+            strict: false,
+            rgb_topic: None,
+            depth_topic: None,
+        }
+    }
+
     /// Opens the sequence these arguments describe.
     pub fn open(&self) -> Result<Sequence> {
         let camera = match &self.camera {

@@ -81,17 +81,8 @@ pub fn run(args: &TargetsArgs) -> Result<ExitCode> {
             }
         }
     };
-    let sequence = super::sequence_args::SequenceArgs {
-        sequence: sequence_path.clone(),
-        camera: None,
-        depth_factor: None,
-        max_time_difference_s: 0.02,
-        frame_rate_hz: 30.0,
-        strict: false,
-        rgb_topic: None,
-        depth_topic: None,
-    }
-    .open()?;
+    let sequence =
+        super::sequence_args::SequenceArgs::defaults(sequence_path.clone(), None).open()?;
     if sequence.is_empty() {
         bail!("{}: the sequence has no frames", sequence_path.display());
     }
@@ -173,12 +164,9 @@ pub fn run(args: &TargetsArgs) -> Result<ExitCode> {
             Some(t) => {
                 let p = t.segment(&frame, &camera)?;
                 let own = p.argmax_at(frame.width(), frame.height());
-                let d = targets.disagreement(&own);
-                if let Some(d) = d {
-                    differ += (d * targets.kept_pixels as f64).round() as usize;
-                }
+                differ += targets.differing_pixels(&own).unwrap_or(0);
                 t.recycle(p);
-                d
+                targets.disagreement(&own)
             }
             None => None,
         };

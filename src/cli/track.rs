@@ -294,17 +294,7 @@ pub fn run(args: &TrackArgs) -> Result<ExitCode> {
     let blank = parse_blank(&args.blank)?;
     let mut runs: Vec<Run> = Vec::new();
     if let Some(path) = &args.sequence {
-        let sequence = SequenceArgs {
-            sequence: path.clone(),
-            camera: args.camera.clone(),
-            depth_factor: None,
-            max_time_difference_s: 0.02,
-            frame_rate_hz: 30.0,
-            strict: false,
-            rgb_topic: None,
-            depth_topic: None,
-        }
-        .open()?;
+        let sequence = SequenceArgs::defaults(path.clone(), args.camera.clone()).open()?;
         let mut frames = Vec::with_capacity(sequence.len());
         for (i, f) in sequence
             .frames()

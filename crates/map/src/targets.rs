@@ -74,17 +74,20 @@ impl LabelTargets {
     /// prediction, at the frame's size) gives another class; `None` where none was kept or the
     /// sizes differ.
     pub fn disagreement(&self, labels: &LabelImage) -> Option<f64> {
-        if labels.dimensions() != self.labels.dimensions() || self.kept_pixels == 0 {
-            return None;
-        }
-        let differ = self
-            .labels
-            .as_slice()
-            .iter()
-            .zip(labels.as_slice())
-            .filter(|(&t, &l)| t != 0 && t != l)
-            .count();
-        Some(differ as f64 / self.kept_pixels as f64)
+        let differ = self.differing_pixels(labels)?;
+        (self.kept_pixels > 0).then(|| differ as f64 / self.kept_pixels as f64)
+    }
+
+    /// Pixels with a target that `labels` gives another class; `None` where the sizes differ.
+    pub fn differing_pixels(&self, labels: &LabelImage) -> Option<usize> {
+        (labels.dimensions() == self.labels.dimensions()).then(|| {
+            self.labels
+                .as_slice()
+                .iter()
+                .zip(labels.as_slice())
+                .filter(|(&t, &l)| t != 0 && t != l)
+                .count()
+        })
     }
 }
 

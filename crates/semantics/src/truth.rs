@@ -98,7 +98,9 @@ pub fn decode_ground_truth(
             let (x, y) = (i % width, i / width);
             let range = match encoding {
                 TruthEncoding::Ids => format!("0 (void) to {classes}"),
-                TruthEncoding::ZeroBased => format!("0 to {} or 255 (void)", classes - 1),
+                TruthEncoding::ZeroBased => {
+                    format!("0 to {} or 255 (void)", classes.saturating_sub(1))
+                }
             };
             return Err(SemanticsError::GroundTruth {
                 path: path.to_path_buf(),
