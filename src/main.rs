@@ -30,6 +30,9 @@ enum Command {
     /// Project a finished run's fused labels into its keyframes as training targets, and
     /// compare them with the teacher's own labels.
     Targets(cli::targets::TargetsArgs),
+    /// Train the Pixel-Voxel network on the shipped real trunk from finished runs' fused maps
+    /// (their labels projected into the keyframes as targets) and write its weights.
+    Adapt(cli::adapt::AdaptArgs),
     /// Describe an RGB-D sequence: frames, timing, resolution, intrinsics, depth, ground truth.
     Info(cli::info::InfoArgs),
     /// Render a synthetic RGB-D sequence with exact poses, labels and a labelled 3D reference.
@@ -82,6 +85,7 @@ fn main() -> std::process::ExitCode {
         Command::Eval(a) => cli::map::run_eval(&a),
         Command::Mesh(a) => cli::mesh::run(&a),
         Command::Targets(a) => cli::targets::run(&a),
+        Command::Adapt(a) => cli::adapt::run(&a),
         Command::Segment(a) => cli::segment::run(&a),
         Command::Info(a) => cli::info::run(&a),
         Command::Synth(a) => cli::synth::run(&a),

@@ -56,3 +56,60 @@ pub fn shipped_ade20k() -> pvmap_onnx::Result<pvmap_onnx::OnnxSegmenter> {
     )?;
     pvmap_onnx::OnnxSegmenter::new(card, model)
 }
+
+/// The real Pixel-Voxel network's model card (TOML): the shipped ADE20K trunk, frozen, with
+/// the pixel branch's correction, VoxelNet and the fusion stack trained by `pvmap adapt` from
+/// real sequences' fused maps (see `models/README.md`).
+pub const PVNET_REAL_CARD: &str = include_str!("../models/pvnet-real-sun37.toml");
+/// The real Pixel-Voxel network's trainable part (a burnpack record).
+pub const PVNET_REAL_RECORD: &[u8] = include_bytes!("../models/pvnet-real-sun37.bpk");
+
+/// The real Pixel-Voxel network for real frames (SUN RGB-D's 37 classes + void): the shipped
+/// ADE20K trunk at the card's input size, and the trainable part the card describes.
+///
+/// ```
+/// use pvmap::semantics::Segmenter;
+/// let segmenter = pvmap::models::shipped_real_pvnet()?;
+/// assert_eq!(segmenter.label_set().len(), 38);
+/// # Ok::<(), pvmap::pvnet::PvNetError>(())
+/// ```
+pub fn shipped_real_pvnet() -> Result<pvmap_pvnet::adapted::AdaptedSegmenter> {
+    adapted_pvnet(
+        PVNET_REAL_CARD,
+        PVNET_REAL_RECORD,
+        "models/pvnet-real-sun37.bpk".as_ref(),
+    )
+}
+
+/// An adapted Pixel-Voxel network from a card's text and a record's bytes (`origin` names
+/// them in errors), on the shipped ADE20K trunk.
+pub fn adapted_pvnet(
+    card_text: &str,
+    record: &[u8],
+    origin: &std::path::Path,
+) -> Result<pvmap_pvnet::adapted::AdaptedSegmenter> {
+    use pvmap_pvnet::adapted::{weights, AdaptedSegmenter, Trunk};
+    let (net, card) = weights::load_from_bytes(
+        card_text,
+        record,
+        origin,
+        &pvmap_pvnet::burn::tensor::Device::flex(),
+    )?;
+    let labels = LabelSet::builtin_named(&card.label_set).ok_or_else(|| {
+        pvmap_pvnet::PvNetError::Weights {
+            path: origin.to_path_buf(),
+            message: format!("label_set {:?} is not a built-in label set", card.label_set),
+        }
+    })?;
+    let trunk_error =
+        |e: pvmap_onnx::OnnxError| pvmap_pvnet::PvNetError::Config(format!("trunk: {e}"));
+    let trunk = Trunk::ade20k(shipped_ade20k().map_err(trunk_error)?, &labels)?
+        .with_input_size(card.input_size)?;
+    AdaptedSegmenter::new(trunk, net, labels)
+}
+
+/// Whether a Pixel-Voxel model card's text is an adapted network's (it names a trunk) rather
+/// than a network trained whole by `pvmap train`.
+pub fn is_adapted_card(card_text: &str) -> bool {
+    toml::from_str::<toml::Table>(card_text).is_ok_and(|t| t.contains_key("trunk"))
+}

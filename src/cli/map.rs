@@ -11,6 +11,7 @@ use pvmap::core::{RgbdFrame, Sequence, Trajectory};
 use pvmap::map::SemanticVoxelMap;
 use pvmap::pipeline::FrameIndex;
 use pvmap::pipeline::PipelineConfig;
+use pvmap::pvnet::Branch;
 use pvmap::run::{
     CheckpointPolicy, LabelFiles, MapScores, Progress, RunObserver, RunOptions, Runner,
     TrajectoryScores,
@@ -311,20 +312,62 @@ fn make_segmenter(
             )))
         }
         "pvnet" => {
-            let segmenter = match weights {
-                None => pvmap::models::shipped_pvnet()?,
-                Some(path) => pvmap::pvnet::PvNetSegmenter::from_weights(
-                    path,
-                    labels,
-                    pvmap::pvnet::Backend::Cpu,
-                )?,
-            };
-            Ok(Box::new(segmenter.with_native_resolution(native)))
+            // The synthetic world's own network for synthetic sequences (their labels/ folder),
+            // the real one for real frames.
+            let real = label_files.is_none();
+            pvnet_segmenter(real, weights.as_deref(), Branch::Fused, native)
         }
         other => {
             bail!("--segmenter {other}: choose oracle, none, pvnet or ade20k (or --model CARD)")
         }
     }
+}
+
+/// Parses `--branch` (fused when absent).
+pub fn parse_branch(name: Option<&str>) -> Result<Branch> {
+    Ok(match name {
+        None | Some("fused") => Branch::Fused,
+        Some("pixel") => Branch::Pixel,
+        Some("voxel") => Branch::Voxel,
+        Some(other) => bail!("--branch {other}: choose fused, pixel or voxel"),
+    })
+}
+
+/// A Pixel-Voxel network: `weights` (an adapted network's or a whole network's, as its card
+/// says) or the shipped real (`real`) or synthetic one; `native`: a whole network answers at its
+/// input size.
+pub fn pvnet_segmenter(
+    real: bool,
+    weights: Option<&Path>,
+    branch: Branch,
+    native: bool,
+) -> Result<Box<dyn Segmenter>> {
+    let adapted = |s: pvmap::pvnet::adapted::AdaptedSegmenter| -> Box<dyn Segmenter> {
+        Box::new(s.with_branch(branch))
+    };
+    let whole = |s: pvmap::pvnet::PvNetSegmenter| -> Box<dyn Segmenter> {
+        Box::new(s.with_native_resolution(native).with_branch(branch))
+    };
+    Ok(match weights {
+        None if real => adapted(pvmap::models::shipped_real_pvnet()?),
+        None => whole(pvmap::models::shipped_pvnet()?),
+        Some(path) => {
+            let card_path = pvmap::pvnet::weights::card_path(path);
+            let card = std::fs::read_to_string(&card_path)
+                .with_context(|| format!("{}: the weights' model card", card_path.display()))?;
+            if pvmap::models::is_adapted_card(&card) {
+                let record = std::fs::read(path)
+                    .with_context(|| format!("{}: the weights' record", path.display()))?;
+                adapted(pvmap::models::adapted_pvnet(&card, &record, path)?)
+            } else {
+                whole(pvmap::pvnet::PvNetSegmenter::from_weights(
+                    path,
+                    LabelSet::sun_rgbd_37(),
+                    pvmap::pvnet::Backend::Cpu,
+                )?)
+            }
+        }
+    })
 }
 
 /// The pipeline config in `path` (the defaults without one).

@@ -1,5 +1,6 @@
 //! Subcommands of the `pvmap` tool.
 
+pub mod adapt;
 pub mod bench;
 pub mod export;
 pub mod info;

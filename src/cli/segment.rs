@@ -19,10 +19,19 @@ pub struct SegmentArgs {
     /// Images (PNG or JPEG), or one sequence folder (its colour frames are segmented).
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
-    /// ade20k (the shipped DeepLabv3-MobileNetV2, ADE20K's 150 classes) or pvnet (the shipped
-    /// small Pixel-Voxel network, SUN RGB-D's 37; on images without depth it sees no geometry).
+    /// ade20k (the shipped DeepLabv3-MobileNetV2, ADE20K's 150 classes), pvnet (the shipped
+    /// real Pixel-Voxel network, SUN RGB-D's 37, on the ADE20K trunk; on images without depth
+    /// it runs its pixel branch alone) or pvnet-synthetic (the small network trained on
+    /// pvmap's synthetic rooms).
     #[arg(long, default_value = "ade20k", conflicts_with = "model")]
     segmenter: String,
+    /// Weights for --segmenter pvnet instead of the shipped ones (FILE.bpk with its FILE.toml
+    /// card, from `pvmap adapt` or `pvmap train`).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// The Pixel-Voxel network's branch: fused (default), pixel or voxel.
+    #[arg(long)]
+    branch: Option<String>,
     /// An ONNX model's card instead (see README "Bring your own model").
     #[arg(long)]
     model: Option<PathBuf>,
@@ -325,6 +334,11 @@ fn scores(c: &ConfusionMatrix) -> serde_json::Value {
 
 /// Runs `pvmap segment`.
 pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
+    if (args.weights.is_some() || args.branch.is_some())
+        && !(args.model.is_none() && args.segmenter.starts_with("pvnet"))
+    {
+        bail!("--weights and --branch are for --segmenter pvnet");
+    }
     let mut model = match (&args.model, args.segmenter.as_str()) {
         (Some(card), _) => Model::Onnx(Box::new(super::map::onnx_segmenter(
             Some(card),
@@ -338,13 +352,21 @@ pub fn run(args: &SegmentArgs) -> Result<ExitCode> {
             args.remap.as_deref(),
             args.memory_limit,
         )?)),
-        (None, "pvnet") => {
+        (None, name @ ("pvnet" | "pvnet-synthetic")) => {
             if args.input_size.is_some() || args.remap.is_some() {
                 bail!("--input-size and --remap are for ONNX segmenters");
             }
-            Model::Other(Box::new(pvmap::models::shipped_pvnet()?))
+            let branch = super::map::parse_branch(args.branch.as_deref())?;
+            Model::Other(super::map::pvnet_segmenter(
+                name == "pvnet",
+                args.weights.as_deref(),
+                branch,
+                true,
+            )?)
         }
-        (None, other) => bail!("--segmenter {other}: choose ade20k or pvnet (or --model CARD)"),
+        (None, other) => {
+            bail!("--segmenter {other}: choose ade20k, pvnet or pvnet-synthetic (or --model CARD)")
+        }
     };
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;

@@ -361,7 +361,14 @@ pub struct MapReport {
     /// `mesh.ply`, where it was written.
     #[serde(default)]
     pub mesh: Option<MeshReport>,
+    /// Multi-view consistency: the mean share of each voxel's keyframe votes (at least
+    /// [`CONSISTENCY_MIN_VOTES`]) naming its fused label (`pvmap_map::consistency`).
+    #[serde(default)]
+    pub multiview_consistency: Option<f64>,
 }
+
+/// The fewest keyframe votes a voxel needs to count in [`MapReport::multiview_consistency`].
+pub const CONSISTENCY_MIN_VOTES: usize = 3;
 
 /// The semantic mesh written as `mesh.ply`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -466,6 +473,11 @@ pub(super) fn build(outcome: &RunOutcome) -> (RunReport, Option<AlignedTrack>) {
             class_fractions: class_fractions(&output.map, &output.labels),
             scores_3d,
             mesh: None,
+            multiview_consistency: pvmap_map::consistency::consistency(
+                &output.map,
+                CONSISTENCY_MIN_VOTES,
+            )
+            .map(|c| c.mean_voxel_agreement),
         },
         timing: outcome.timing.clone(),
         skipped: outcome.skipped.clone(),

@@ -17,6 +17,8 @@
 //! - [`train`]: the three training stages, learning-rate policies, evaluation.
 //! - [`weights`]: weight files (burn records with a model card).
 //! - [`segmenter`]: [`PvNetSegmenter`], the network behind pvmap's `Segmenter` trait.
+//! - [`adapted`]: the network on a frozen real pretrained trunk (the ADE20K DeepLabv3-MobileNetV2),
+//!   adapted to a label set from a map's consensus; [`adapted::AdaptedSegmenter`].
 //!
 //! Tensors live on a burn [`burn::tensor::Device`]: `Device::flex()` (CPU, the default build),
 //! `Device::flex().autodiff()` for training, and the wgpu device behind the `wgpu` feature.
@@ -33,6 +35,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod adapted;
 pub mod backbone;
 pub mod backend;
 pub mod data;

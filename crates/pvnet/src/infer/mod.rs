@@ -39,11 +39,13 @@ pub use pvmap_nn::Isa;
 use crate::net::{FusionStage, PvNet, SkipLevel, POINT_STRIDES, WIRING};
 use crate::{PvNetError, Result};
 
+mod adapted;
 mod conv;
 mod fusion;
 mod pixelnet;
 mod voxelnet;
 
+pub use adapted::CpuAdapted;
 use conv::norm_affine;
 use fusion::CpuFusion;
 pub use pixelnet::{CpuPixelNet, CpuPixelScores};

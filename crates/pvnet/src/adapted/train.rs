@@ -1,0 +1,602 @@
+//! Training the adapted network from targets (e.g. a map's labels projected into keyframes,
+//! `pvmap_map::targets`), in the paper's stages, each with the rest frozen:
+//!
+//! 1. [`AdaptStage::Pixel`]: the pixel branch's correction `W f + b`, on the targeted cells of
+//!    every training sample in shuffled mini-batches (the trunk's features are cached: the trunk
+//!    stays frozen).
+//! 2. [`AdaptStage::Voxel`]: VoxelNet, eight samples' clouds a step (their points with depth
+//!    only), each mirrored (x negated) with probability ½.
+//! 3. [`AdaptStage::Fusion`]: the fusion stack on the two branches' scores (computed once by the
+//!    CPU engine with the trained branches).
+//!
+//! Adam, with L2 weight decay; the loss is the paper's class-weighted NLL
+//! ([`crate::loss::class_weights`] of the targets' class counts). After every epoch
+//! [`Adapter::save`] can write the network, the optimiser's state and the progress, and
+//! [`Adapter::resume`] carries on from them, so an interrupted run ends where an uninterrupted
+//! one would. Held-out samples give each epoch's agreement with their targets.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::activation::log_softmax;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use pvmap_core::rng::Rng;
+use pvmap_core::LabelImage;
+use serde::{Deserialize, Serialize};
+
+use super::{AdaptedPvNet, TrunkOutput};
+use crate::data::CpuGrid;
+use crate::infer::CpuAdapted;
+use crate::{Branch, PvNetError, Result};
+
+/// One training stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AdaptStage {
+    /// The pixel branch's correction.
+    Pixel,
+    /// VoxelNet.
+    Voxel,
+    /// The fusion stack.
+    Fusion,
+}
+
+impl AdaptStage {
+    /// The stages in training order.
+    pub const ALL: [AdaptStage; 3] = [Self::Pixel, Self::Voxel, Self::Fusion];
+
+    /// The stage's name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Pixel => "pixel",
+            Self::Voxel => "voxel",
+            Self::Fusion => "fusion",
+        }
+    }
+
+    /// The branch whose output the stage trains.
+    pub fn branch(&self) -> Branch {
+        match self {
+            Self::Pixel => Branch::Pixel,
+            Self::Voxel => Branch::Voxel,
+            Self::Fusion => Branch::Fused,
+        }
+    }
+
+    fn index(&self) -> usize {
+        match self {
+            Self::Pixel => 0,
+            Self::Voxel => 1,
+            Self::Fusion => 2,
+        }
+    }
+}
+
+/// One keyframe: the trunk's output, its cells' points and a target per cell (0 = none).
+#[derive(Debug, Clone)]
+pub struct AdaptSample {
+    /// The trunk's output.
+    pub trunk: TrunkOutput,
+    /// The cells' points.
+    pub cloud: CpuGrid,
+    /// A class per cell, 0 where there is no target.
+    pub targets: Vec<u16>,
+    /// Where it came from (for reports).
+    pub name: String,
+}
+
+/// The target at each cell's frame pixel (`pixels` from [`super::trunk::cell_pixels`]).
+pub fn cell_targets(targets: &LabelImage, pixels: &[(u32, u32)]) -> Result<Vec<u16>> {
+    let (w, h) = targets.dimensions();
+    pixels
+        .iter()
+        .map(|&(u, v)| {
+            if u < w && v < h {
+                Ok(targets.as_slice()[v as usize * w as usize + u as usize])
+            } else {
+                Err(PvNetError::Input(format!(
+                    "cell pixel ({u}, {v}) outside a {w}x{h} target image"
+                )))
+            }
+        })
+        .collect()
+}
+
+/// Epochs, rates and batch of each stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdaptOptions {
+    /// Epochs of the pixel, voxel and fusion stages.
+    pub epochs: [usize; 3],
+    /// Adam's learning rate of each stage.
+    pub learning_rate: [f64; 3],
+    /// L2 weight decay.
+    pub weight_decay: f32,
+    /// Cells a pixel-stage step.
+    pub batch_cells: usize,
+    /// Seed of the sample order and mirrors.
+    pub seed: u64,
+}
+
+impl Default for AdaptOptions {
+    /// The shipped model's settings.
+    fn default() -> Self {
+        Self {
+            epochs: [8, 24, 6],
+            learning_rate: [1e-3, 1e-3, 1e-3],
+            weight_decay: 1e-4,
+            batch_cells: 4096,
+            seed: 7,
+        }
+    }
+}
+
+/// One finished epoch.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdaptEpoch {
+    /// The stage.
+    pub stage: AdaptStage,
+    /// The epoch within the stage (0-based).
+    pub epoch: usize,
+    /// Mean training loss.
+    pub mean_loss: f64,
+    /// Share of the held-out samples' targeted cells the stage's branch gives the target's
+    /// class (`None` without held-out samples).
+    pub held_out_agreement: Option<f64>,
+    /// Seconds the epoch took.
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AdaptState {
+    stage: AdaptStage,
+    epochs_done: usize,
+    rng_state: u64,
+}
+
+const STATE_FILE: &str = "adapt-state.toml";
+/// Frames a VoxelNet step.
+const VOXEL_BATCH: usize = 8;
+const OPTIMIZER_FILE: &str = "adapt-optimizer.bpk";
+
+/// The adapted network in training (module doc).
+pub struct Adapter {
+    net: Option<AdaptedPvNet>,
+    optimizer: ModuleOptimizer,
+    options: AdaptOptions,
+    class_weights: Vec<f32>,
+    stage: AdaptStage,
+    epochs_done: usize,
+    rng: Rng,
+    device: Device,
+}
+
+impl std::fmt::Debug for Adapter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Adapter")
+            .field("stage", &self.stage)
+            .field("epochs_done", &self.epochs_done)
+            .finish_non_exhaustive()
+    }
+}
+
+fn optimizer(options: &AdaptOptions) -> ModuleOptimizer {
+    AdamConfig::new()
+        .with_weight_decay(Some(WeightDecayConfig::new(options.weight_decay)))
+        .init()
+}
+
+/// The class-weighted loss's weights from the targets' class counts (void = 0 gets none).
+pub fn target_class_weights(samples: &[AdaptSample], classes: usize) -> Vec<f32> {
+    let mut counts = vec![0u64; classes];
+    for s in samples {
+        for &t in &s.targets {
+            if let Some(c) = counts.get_mut(usize::from(t)) {
+                *c += 1;
+            }
+        }
+    }
+    crate::loss::class_weights(&counts, Some(0), crate::loss::CLASS_WEIGHT_DELTA)
+        .into_iter()
+        .map(|w| w as f32)
+        .collect()
+}
+
+impl Adapter {
+    /// Starts training `net` (e.g. [`super::AdaptedConfig::init`]) at the first stage, on the
+    /// autodiff CPU device.
+    pub fn new(net: AdaptedPvNet, options: AdaptOptions, class_weights: Vec<f32>) -> Result<Self> {
+        if options.batch_cells == 0 {
+            return Err(PvNetError::Config("batch_cells must be at least 1".into()));
+        }
+        let device = Device::flex().autodiff();
+        let stage = AdaptStage::ALL
+            .into_iter()
+            .find(|s| options.epochs[s.index()] > 0)
+            .unwrap_or(AdaptStage::Fusion);
+        Ok(Self {
+            net: Some(net.fork(&device).train()),
+            optimizer: optimizer(&options),
+            rng: Rng::new(options.seed),
+            options,
+            class_weights,
+            stage,
+            epochs_done: 0,
+            device,
+        })
+    }
+
+    /// The stage in progress and its epochs done.
+    pub fn progress(&self) -> (AdaptStage, usize) {
+        (self.stage, self.epochs_done)
+    }
+
+    /// Whether every stage's epochs are done.
+    pub fn finished(&self) -> bool {
+        // A finished stage hands over to the next one with epochs, or stays finished.
+        self.epochs_done >= self.options.epochs[self.stage.index()]
+    }
+
+    /// The network as trained so far, for inference on the CPU.
+    pub fn net(&self) -> Result<AdaptedPvNet> {
+        self.net
+            .as_ref()
+            .map(|n| n.valid().fork(&Device::flex()))
+            .ok_or_else(|| PvNetError::Config("the adapter lost its network".into()))
+    }
+
+    /// Runs one epoch of the stage in progress over `train`, scoring `held_out`, and moves to
+    /// the next stage when this one's epochs are done. `on_step(done, total)` follows the
+    /// steps.
+    pub fn epoch(
+        &mut self,
+        train: &[AdaptSample],
+        held_out: &[AdaptSample],
+        on_step: &mut dyn FnMut(usize, usize),
+    ) -> Result<AdaptEpoch> {
+        if self.finished() {
+            return Err(PvNetError::Config("every stage is done".into()));
+        }
+        if train.is_empty() {
+            return Err(PvNetError::Input(
+                "training needs at least one sample".into(),
+            ));
+        }
+        let start = Instant::now();
+        let lr = self.options.learning_rate[self.stage.index()];
+        let mean_loss = match self.stage {
+            AdaptStage::Pixel => self.pixel_epoch(train, lr, on_step)?,
+            AdaptStage::Voxel => self.voxel_epoch(train, lr, on_step)?,
+            AdaptStage::Fusion => self.fusion_epoch(train, lr, on_step)?,
+        };
+        let stage = self.stage;
+        let epoch = self.epochs_done;
+        let engine = CpuAdapted::compile(&self.net()?)?;
+        let held_out_agreement = agreement(&engine, held_out, stage.branch())?;
+        self.epochs_done += 1;
+        if self.epochs_done >= self.options.epochs[stage.index()] {
+            if let Some(next) = AdaptStage::ALL
+                .into_iter()
+                .skip(stage.index() + 1)
+                .find(|s| self.options.epochs[s.index()] > 0)
+            {
+                self.stage = next;
+                self.epochs_done = 0;
+                self.optimizer = optimizer(&self.options);
+            }
+        }
+        Ok(AdaptEpoch {
+            stage,
+            epoch,
+            mean_loss,
+            held_out_agreement,
+            seconds: start.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Steps `loss` through the optimiser.
+    fn step(&mut self, net: AdaptedPvNet, loss: Tensor<1>, lr: f64) -> AdaptedPvNet {
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        self.optimizer.step(lr, net, grads)
+    }
+
+    fn take(&mut self) -> Result<AdaptedPvNet> {
+        self.net
+            .take()
+            .ok_or_else(|| PvNetError::Config("the adapter lost its network".into()))
+    }
+
+    fn weighted_nll(&self, scores: Tensor<2>, labels: Vec<i64>) -> Tensor<1> {
+        let [b, _] = scores.dims();
+        let weights: Vec<f32> = labels
+            .iter()
+            .map(|&l| self.class_weights.get(l as usize).copied().unwrap_or(0.0))
+            .collect();
+        let count = weights.iter().filter(|&&w| w > 0.0).count().max(1);
+        let labels = Tensor::<2, Int>::from_data(TensorData::new(labels, [b, 1]), &self.device);
+        let weights = Tensor::<2>::from_data(TensorData::new(weights, [b, 1]), &self.device);
+        let picked = log_softmax(scores, 1).gather(1, labels);
+        (-(picked * weights)).sum() / count as f32
+    }
+
+    fn pixel_epoch(
+        &mut self,
+        train: &[AdaptSample],
+        lr: f64,
+        on_step: &mut dyn FnMut(usize, usize),
+    ) -> Result<f64> {
+        // Every targeted cell once, shuffled.
+        let mut cells: Vec<(u32, u32)> = train
+            .iter()
+            .enumerate()
+            .flat_map(|(s, sample)| {
+                sample
+                    .targets
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &t)| t != 0)
+                    .map(move |(i, _)| (s as u32, i as u32))
+            })
+            .collect();
+        if cells.is_empty() {
+            return Err(PvNetError::Input("no sample has a targeted cell".into()));
+        }
+        for i in (1..cells.len()).rev() {
+            cells.swap(i, self.rng.below(i + 1));
+        }
+        let (f, c) = (train[0].trunk.feature_channels, train[0].trunk.classes);
+        let steps = cells.len().div_ceil(self.options.batch_cells);
+        let mut total = 0.0;
+        for (step, batch) in cells.chunks(self.options.batch_cells).enumerate() {
+            let b = batch.len();
+            let (mut features, mut remap, mut labels) = (
+                Vec::with_capacity(b * f),
+                Vec::with_capacity(b * c),
+                Vec::with_capacity(b),
+            );
+            for &(s, i) in batch {
+                let (t, i) = (&train[s as usize].trunk, i as usize);
+                if t.feature_channels != f || t.classes != c {
+                    return Err(PvNetError::Input(format!(
+                        "{}: {} feature channels and {} classes, the first sample {f} and {c}",
+                        train[s as usize].name, t.feature_channels, t.classes
+                    )));
+                }
+                features.extend_from_slice(&t.features[i * f..(i + 1) * f]);
+                remap.extend_from_slice(&t.remap_log[i * c..(i + 1) * c]);
+                labels.push(i64::from(train[s as usize].targets[i]));
+            }
+            let features = Tensor::<2>::from_data(TensorData::new(features, [b, f]), &self.device);
+            let remap = Tensor::<2>::from_data(TensorData::new(remap, [b, c]), &self.device);
+            let net = self.take()?;
+            let loss = self.weighted_nll(net.pixel_scores(features, remap), labels);
+            total += f64::from(loss.clone().into_scalar::<f32>());
+            let net = self.step(net, loss, lr);
+            self.net = Some(net);
+            on_step(step + 1, steps);
+        }
+        Ok(total / steps as f64)
+    }
+
+    fn voxel_epoch(
+        &mut self,
+        train: &[AdaptSample],
+        lr: f64,
+        on_step: &mut dyn FnMut(usize, usize),
+    ) -> Result<f64> {
+        let mut order: Vec<usize> = (0..train.len()).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, self.rng.below(i + 1));
+        }
+        let (mut total, mut steps) = (0.0, 0usize);
+        let batches = order.len().div_ceil(VOXEL_BATCH);
+        for (k, chunk) in order.chunks(VOXEL_BATCH).enumerate() {
+            // Only the cells with a point: empty cells would enter batch norm's statistics as
+            // points at the origin (their share differs from frame to frame); the engine leaves
+            // them out of the max pool alike. Several frames a step, so that batch norm's
+            // statistics are not one frame's own (which the running statistics then fit no
+            // frame of); each cloud padded to the longest by repeating its own points (which
+            // leaves its max pool unchanged; the repeats carry no loss).
+            let mut clouds = Vec::with_capacity(chunk.len());
+            for &s in chunk {
+                let sample = &train[s];
+                let n = sample.targets.len();
+                if sample.cloud.points.len() != 6 * n || sample.cloud.valid.len() != n {
+                    return Err(PvNetError::Input(format!(
+                        "{}: {} point values and {} flags for {n} targets",
+                        sample.name,
+                        sample.cloud.points.len(),
+                        sample.cloud.valid.len()
+                    )));
+                }
+                let kept: Vec<usize> = (0..n).filter(|&i| sample.cloud.valid[i] > 0.0).collect();
+                let mirror = self.rng.uniform() < 0.5;
+                if kept.iter().any(|&i| sample.targets[i] != 0) {
+                    clouds.push((sample, kept, mirror));
+                }
+            }
+            let Some(m) = clouds.iter().map(|c| c.1.len()).max() else {
+                on_step(k + 1, batches);
+                continue;
+            };
+            let b = clouds.len();
+            let mut compact = vec![0.0f32; b * 6 * m];
+            let mut labels = vec![0i64; b * m];
+            for (j, (sample, kept, mirror)) in clouds.iter().enumerate() {
+                let n = sample.targets.len();
+                for ch in 0..6 {
+                    let row = &mut compact[(j * 6 + ch) * m..(j * 6 + ch + 1) * m];
+                    for (slot, value) in row.iter_mut().enumerate() {
+                        let v = sample.cloud.points[ch * n + kept[slot % kept.len()]];
+                        *value = if ch == 0 && *mirror { -v } else { v };
+                    }
+                }
+                for (slot, &i) in kept.iter().enumerate() {
+                    labels[j * m + slot] = i64::from(sample.targets[i]);
+                }
+            }
+            let points = Tensor::<3>::from_data(TensorData::new(compact, [b, 6, m]), &self.device);
+            let valid = Tensor::<3>::ones([b, 1, m], &self.device);
+            let net = self.take()?;
+            let scores = net.voxel.point_scores(points, valid);
+            let [_, c, _] = scores.dims();
+            // [b, c, m] → [b·m, c]
+            let scores = scores.swap_dims(1, 2).reshape([b * m, c]);
+            let loss = self.weighted_nll(scores, labels);
+            total += f64::from(loss.clone().into_scalar::<f32>());
+            steps += 1;
+            let net = self.step(net, loss, lr);
+            self.net = Some(net);
+            on_step(k + 1, batches);
+        }
+        Ok(total / steps.max(1) as f64)
+    }
+
+    fn fusion_epoch(
+        &mut self,
+        train: &[AdaptSample],
+        lr: f64,
+        on_step: &mut dyn FnMut(usize, usize),
+    ) -> Result<f64> {
+        // The branches are frozen: their scores once, by the engine.
+        let engine = CpuAdapted::compile(&self.net()?)?;
+        let mut order: Vec<usize> = (0..train.len()).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, self.rng.below(i + 1));
+        }
+        let (mut total, mut steps) = (0.0, 0usize);
+        for (k, &s) in order.iter().enumerate() {
+            let sample = &train[s];
+            let n = sample.targets.len();
+            if sample.targets.iter().all(|&t| t == 0) {
+                on_step(k + 1, order.len());
+                continue;
+            }
+            let [gh, gw] = sample.trunk.grid;
+            let c = engine.classes();
+            let p = engine.forward(&sample.trunk, &sample.cloud, Branch::Pixel)?;
+            let v = engine.forward(&sample.trunk, &sample.cloud, Branch::Voxel)?;
+            let device = self.device.clone();
+            let map =
+                |x: Vec<f32>| Tensor::<4>::from_data(TensorData::new(x, [1, c, gh, gw]), &device);
+            let net = self.take()?;
+            let fused = net.fusion.forward(vec![map(p), map(v)]);
+            let scores = fused.reshape([c, n]).swap_dims(0, 1);
+            let labels = sample.targets.iter().map(|&t| i64::from(t)).collect();
+            let loss = self.weighted_nll(scores, labels);
+            total += f64::from(loss.clone().into_scalar::<f32>());
+            steps += 1;
+            let net = self.step(net, loss, lr);
+            self.net = Some(net);
+            on_step(k + 1, order.len());
+        }
+        Ok(total / steps.max(1) as f64)
+    }
+
+    /// Writes the optimiser's state and the progress into `dir` (the network is saved by the
+    /// caller with [`super::weights::save`] from [`Adapter::net`]).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let error = |path: PathBuf, message: String| PvNetError::Weights { path, message };
+        std::fs::create_dir_all(dir).map_err(|e| error(dir.to_path_buf(), e.to_string()))?;
+        let path = dir.join(OPTIMIZER_FILE);
+        self.optimizer
+            .save(&path)
+            .map_err(|e| error(path.clone(), format!("writing the optimiser state: {e}")))?;
+        let state = AdaptState {
+            stage: self.stage,
+            epochs_done: self.epochs_done,
+            rng_state: self.rng.state(),
+        };
+        let path = dir.join(STATE_FILE);
+        let text =
+            toml::to_string_pretty(&state).map_err(|e| error(path.clone(), e.to_string()))?;
+        pvmap_core::io::write_atomic(&path, text.as_bytes())
+            .map_err(|e| error(path.clone(), e.to_string()))
+    }
+
+    /// Whether `dir` holds a saved state.
+    pub fn has_saved_state(dir: &Path) -> bool {
+        dir.join(STATE_FILE).is_file()
+    }
+
+    /// Carries on from [`Adapter::save`]'s `dir`, `net` being the network saved with it.
+    pub fn resume(
+        net: AdaptedPvNet,
+        options: AdaptOptions,
+        class_weights: Vec<f32>,
+        dir: &Path,
+    ) -> Result<Self> {
+        let path = dir.join(STATE_FILE);
+        let error = |message: String| PvNetError::Weights {
+            path: path.clone(),
+            message,
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| error(e.to_string()))?;
+        let state: AdaptState = toml::from_str(&text).map_err(|e| error(e.to_string()))?;
+        if state.epochs_done > options.epochs[state.stage.index()] {
+            return Err(error(format!(
+                "{} epochs of stage {} are done but the run has {}",
+                state.epochs_done,
+                state.stage.name(),
+                options.epochs[state.stage.index()]
+            )));
+        }
+        let mut adapter = Self::new(net, options, class_weights)?;
+        adapter.stage = state.stage;
+        adapter.epochs_done = state.epochs_done;
+        adapter.rng = Rng::from_state(state.rng_state);
+        if state.epochs_done > 0 {
+            let path = dir.join(OPTIMIZER_FILE);
+            let fresh = optimizer(&adapter.options);
+            let current = std::mem::replace(&mut adapter.optimizer, fresh);
+            // burn's loader `expect`s parameter ids: a corrupt file must be an error.
+            let loaded =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| current.load(&path)));
+            adapter.optimizer = match loaded {
+                Ok(Ok(o)) => o,
+                Ok(Err(e)) => {
+                    return Err(PvNetError::Weights {
+                        path,
+                        message: format!("reading the optimiser state: {e}"),
+                    })
+                }
+                Err(_) => {
+                    return Err(PvNetError::Weights {
+                        path,
+                        message: "the optimiser state is corrupt".into(),
+                    })
+                }
+            };
+        }
+        Ok(adapter)
+    }
+}
+
+/// The share of `samples`' targeted cells `branch` of `engine` labels as their target (`None`
+/// without targeted cells).
+pub fn agreement(
+    engine: &CpuAdapted,
+    samples: &[AdaptSample],
+    branch: Branch,
+) -> Result<Option<f64>> {
+    let (mut agree, mut total) = (0usize, 0usize);
+    for s in samples {
+        let scores = engine.forward(&s.trunk, &s.cloud, branch)?;
+        let n = s.targets.len();
+        for (i, &t) in s.targets.iter().enumerate() {
+            if t == 0 {
+                continue;
+            }
+            let best = (0..engine.classes())
+                .max_by(|&a, &b| scores[a * n + i].total_cmp(&scores[b * n + i]))
+                .unwrap_or(0);
+            total += 1;
+            agree += usize::from(best == usize::from(t));
+        }
+    }
+    Ok((total > 0).then(|| agree as f64 / total as f64))
+}

@@ -1,0 +1,346 @@
+//! The adapted Pixel-Voxel network on the shipped real trunk: its step-0 equality with the
+//! remapped trunk, burn against the CPU engine, the grid geometry, weight files and resuming.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::PathBuf;
+
+use burn::module::{Module, Param};
+use burn::tensor::{Device, Tensor, TensorData};
+use pvmap_core::io::images::read_rgb;
+use pvmap_core::rng::Rng;
+use pvmap_core::{CameraPreset, DepthImage, RgbdFrame};
+use pvmap_pvnet::adapted::train::{AdaptOptions, AdaptSample, Adapter};
+use pvmap_pvnet::adapted::trunk::{cell_pixels, cell_points, ADE20K_LOGITS};
+use pvmap_pvnet::adapted::{
+    weights, AdaptedConfig, AdaptedInput, AdaptedSegmenter, Trunk, TrunkOutput,
+};
+use pvmap_pvnet::data::CpuGrid;
+use pvmap_pvnet::infer::CpuAdapted;
+use pvmap_pvnet::Branch;
+use pvmap_semantics::{LabelMap, LabelSet, ProbabilityImage};
+
+fn repo(path: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(path)
+}
+
+fn trunk(size: usize) -> Trunk {
+    let segmenter = pvmap_onnx::OnnxSegmenter::from_card(repo("models/ade20k/card.toml")).unwrap();
+    Trunk::ade20k(segmenter, &LabelSet::sun_rgbd_37())
+        .unwrap()
+        .with_input_size([size, size])
+        .unwrap()
+}
+
+fn kitchen() -> Option<pvmap_core::RgbImage> {
+    let path = repo("../shared/data/rgbd/7scenes_redkitchen_300/frame-000100.color.jpg");
+    if !path.exists() {
+        eprintln!("skipped: {} is absent", path.display());
+        return None;
+    }
+    Some(read_rgb(path).unwrap())
+}
+
+/// Every parameter of `net` replaced by seeded noise (so that no branch is trivially zero).
+fn randomised(
+    net: pvmap_pvnet::adapted::AdaptedPvNet,
+    seed: u64,
+) -> pvmap_pvnet::adapted::AdaptedPvNet {
+    let mut rng = Rng::new(seed);
+    let device = Device::flex();
+    let w = net.pixel.weight.val();
+    let dims = w.dims();
+    let values: Vec<f32> = (0..dims[0] * dims[1])
+        .map(|_| (rng.uniform() as f32 - 0.5) * 0.05)
+        .collect();
+    let mut net = net;
+    net.pixel.weight = Param::from_tensor(Tensor::<2>::from_data(
+        TensorData::new(values, dims),
+        &device,
+    ));
+    net
+}
+
+#[test]
+fn the_untrained_pixel_branch_is_exactly_the_remapped_trunk_on_a_real_frame() {
+    // Expect: at step 0 the pixel branch's softmax on the trunk's grid equals the trunk's own
+    // logits made probabilities and summed by LabelMap (an independent path) to 1e-5, so its
+    // labels are the remap's.
+    let Some(rgb) = kitchen() else { return };
+    let trunk = trunk(321);
+    let out = trunk.run(&rgb).unwrap();
+    let segmenter = trunk.segmenter();
+    let input = segmenter.input_for(&rgb).unwrap();
+    let (_, values) = segmenter
+        .model()
+        .run_with_values(&input, segmenter.input_size(), &[ADE20K_LOGITS])
+        .unwrap();
+    let logits = &values[0];
+    let mut p = logits.data.clone();
+    assert!(pvmap_semantics::softmax::softmax_pixels(
+        &mut p,
+        logits.channels
+    ));
+    let native = ProbabilityImage::new(
+        logits.width as u32,
+        logits.height as u32,
+        logits.channels,
+        p,
+    )
+    .unwrap();
+    let remapped = LabelMap::ade20k_to(&LabelSet::sun_rgbd_37())
+        .unwrap()
+        .map_probabilities(&native)
+        .unwrap();
+    let config = AdaptedConfig::new(38, out.feature_channels);
+    let engine = CpuAdapted::compile(&config.init(&Device::flex()).unwrap()).unwrap();
+    let cloud = CpuGrid {
+        points: vec![0.0; 6 * out.cells()],
+        valid: vec![0.0; out.cells()],
+        grid: out.grid,
+    };
+    let scores = engine.forward(&out, &cloud, Branch::Pixel).unwrap();
+    let n = out.cells();
+    let (mut worst, mut same) = (0.0f32, 0usize);
+    for (i, expected) in remapped.as_slice().chunks_exact(38).enumerate() {
+        let row: Vec<f32> = (0..38).map(|k| scores[k * n + i]).collect();
+        let max = row.iter().copied().fold(f32::MIN, f32::max);
+        let sum: f32 = row.iter().map(|v| (v - max).exp()).sum();
+        for (v, e) in row.iter().zip(expected) {
+            worst = worst.max(((v - max).exp() / sum - e).abs());
+        }
+        let arg = |r: &[f32]| (0..38).max_by(|&a, &b| r[a].total_cmp(&r[b])).unwrap();
+        same += usize::from(arg(&row) == arg(expected));
+    }
+    assert!(worst < 1e-5, "largest probability difference {worst}");
+    assert_eq!(same, n, "{same} of {n} cells share the remap's label");
+}
+
+#[test]
+fn the_cpu_engine_gives_burns_scores_on_a_real_frame() {
+    // Expect: every branch of a randomised network scores a real frame's trunk output and a
+    // synthetic cloud the same in the CPU engine as in burn's forward (to 1e-3 on scores of
+    // order 10).
+    let Some(rgb) = kitchen() else { return };
+    let out = trunk(257).run(&rgb).unwrap();
+    let device = Device::flex();
+    let net = randomised(
+        AdaptedConfig::new(38, out.feature_channels)
+            .init(&device)
+            .unwrap(),
+        3,
+    );
+    let n = out.cells();
+    let mut rng = Rng::new(5);
+    let cloud = CpuGrid {
+        points: (0..6 * n).map(|_| rng.uniform() as f32 - 0.5).collect(),
+        valid: (0..n).map(|i| f32::from(u8::from(i % 7 != 0))).collect(),
+        grid: out.grid,
+    };
+    let engine = CpuAdapted::compile(&net).unwrap();
+    for branch in [Branch::Pixel, Branch::Voxel, Branch::Fused] {
+        let ours = engine.forward(&out, &cloud, branch).unwrap();
+        let input = AdaptedInput {
+            features: Tensor::from_data(
+                TensorData::new(out.features.clone(), [n, out.feature_channels]),
+                &device,
+            ),
+            remap_log: Tensor::from_data(TensorData::new(out.remap_log.clone(), [n, 38]), &device),
+            points: Tensor::from_data(TensorData::new(cloud.points.clone(), [1, 6, n]), &device),
+            valid: Tensor::from_data(TensorData::new(cloud.valid.clone(), [1, 1, n]), &device),
+            grid: out.grid,
+        };
+        let theirs: Vec<f32> = net
+            .valid()
+            .forward(input, branch)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let worst = ours
+            .iter()
+            .zip(&theirs)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-3, "{branch:?}: largest difference {worst}");
+    }
+}
+
+#[test]
+fn cells_stand_on_the_frame_pixels_of_the_align_corners_grid() {
+    // Expect: a 3x3 grid over a 9x9 input (stride 4) on an 18x18 frame stands on input pixels
+    // 0, 4, 8, i.e. frame pixels (x + ½)·2 − ½ rounded = 1 (0.5 rounds away), 8.5 → 9, 16.5 → 17;
+    // a grid the input's size on a frame of that size is the identity.
+    let cells = cell_pixels([3, 3], [9, 9], 18, 18);
+    let xs: Vec<u32> = cells.iter().take(3).map(|c| c.0).collect();
+    assert_eq!(xs, vec![1, 9, 17]);
+    let identity = cell_pixels([4, 5], [4, 5], 5, 4);
+    for (k, &(u, v)) in identity.iter().enumerate() {
+        assert_eq!((u as usize, v as usize), (k % 5, k / 5));
+    }
+    // A cell's point back-projects its pixel's depth; cells without depth are flagged 0.
+    let camera = CameraPreset::PrimeSense.camera().scaled_to(5, 4).unwrap();
+    let mut depth = DepthImage::filled(5, 4, 2.0);
+    depth.as_mut_slice()[7] = 0.0;
+    let frame =
+        RgbdFrame::new(0.0, pvmap_core::RgbImage::filled(5, 4, [255, 0, 0]), depth).unwrap();
+    let cloud = cell_points(&frame, &camera, [4, 5], &identity).unwrap();
+    let n = 20;
+    assert_eq!(cloud.valid.iter().filter(|&&v| v == 0.0).count(), 1);
+    assert_eq!(cloud.valid[7], 0.0);
+    assert!((cloud.points[2 * n] - 2.0).abs() < 1e-6, "z of cell 0");
+    assert!((cloud.points[3 * n] - 0.5).abs() < 1e-6, "R of cell 0");
+    assert!(cell_points(&frame, &camera, [4, 5], &identity[..19]).is_err());
+}
+
+fn toy_samples(count: usize, seed: u64) -> Vec<AdaptSample> {
+    let mut rng = Rng::new(seed);
+    let (grid, f, c) = ([4, 6], 8, 5);
+    let n = grid[0] * grid[1];
+    (0..count)
+        .map(|s| {
+            let targets: Vec<u16> = (0..n).map(|_| rng.below(c) as u16).collect();
+            let features = targets
+                .iter()
+                .flat_map(|&t| (0..f).map(move |j| if j == usize::from(t) { 1.0 } else { 0.0 }))
+                .map(|v: f32| v + 0.1 * (rng.uniform() as f32 - 0.5))
+                .collect();
+            let trunk = TrunkOutput {
+                grid,
+                input_size: [13, 21],
+                features,
+                feature_channels: f,
+                remap_log: vec![-(c as f32).ln(); n * c],
+                classes: c,
+            };
+            let cloud = CpuGrid {
+                points: (0..6 * n).map(|_| rng.uniform() as f32).collect(),
+                valid: vec![1.0; n],
+                grid,
+            };
+            AdaptSample {
+                trunk,
+                cloud,
+                targets,
+                name: format!("toy {s}"),
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn training_learns_the_targets_and_a_resumed_run_ends_where_an_uninterrupted_one_does() {
+    // Expect: on toy samples whose features name their class, the pixel stage lifts the
+    // held-out agreement from chance (all scores equal) to above 90 %; stopping after every
+    // epoch, saving and resuming gives the same weights (to 1e-6) as running straight through.
+    let samples = toy_samples(6, 11);
+    let (train, held_out) = samples.split_at(5);
+    let config = AdaptedConfig::new(5, 8);
+    let options = AdaptOptions {
+        epochs: [3, 1, 1],
+        batch_cells: 16,
+        ..AdaptOptions::default()
+    };
+    let weights_of = |net: &pvmap_pvnet::adapted::AdaptedPvNet| -> Vec<f32> {
+        net.pixel
+            .weight
+            .val()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    };
+    let class_weights = vec![0.0, 1.0, 1.0, 1.0, 1.0];
+    let mut straight = Adapter::new(
+        config.init(&Device::flex()).unwrap(),
+        options.clone(),
+        class_weights.clone(),
+    )
+    .unwrap();
+    let mut last = None;
+    while !straight.finished() {
+        last = Some(straight.epoch(train, held_out, &mut |_, _| {}).unwrap());
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let record = dir.path().join("adapted.bpk");
+    let card = weights::AdaptedCard {
+        trunk: "ade20k".into(),
+        label_set: "toy".into(),
+        input_size: [13, 21],
+        network: config.clone(),
+        trained_on: "toy".into(),
+    };
+    let mut net = config.init(&Device::flex()).unwrap();
+    let mut first = true;
+    loop {
+        let mut a = if first {
+            Adapter::new(net, options.clone(), class_weights.clone()).unwrap()
+        } else {
+            Adapter::resume(net, options.clone(), class_weights.clone(), dir.path()).unwrap()
+        };
+        first = false;
+        if a.finished() {
+            net = a.net().unwrap();
+            break;
+        }
+        let report = a.epoch(train, held_out, &mut |_, _| {}).unwrap();
+        if report.stage == pvmap_pvnet::adapted::train::AdaptStage::Pixel && report.epoch == 2 {
+            assert!(report.held_out_agreement.unwrap() > 0.9, "{report:?}");
+        }
+        weights::save(&a.net().unwrap(), &card, &record).unwrap();
+        a.save(dir.path()).unwrap();
+        net = weights::load(&record, &Device::flex()).unwrap().0;
+    }
+    assert!(last.is_some());
+    let (a, b) = (weights_of(&straight.net().unwrap()), weights_of(&net));
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-6, "resumed weights differ by {worst}");
+}
+
+#[test]
+fn bad_weight_files_are_errors_naming_the_file() {
+    // Expect: a record of another shape, a card of an unknown trunk and a missing record are
+    // errors naming the file, never a panic.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("w.bpk");
+    let device = Device::flex();
+    let card = weights::AdaptedCard {
+        trunk: "ade20k".into(),
+        label_set: "sunrgbd37".into(),
+        input_size: [513, 513],
+        network: AdaptedConfig::new(38, 256),
+        trained_on: "test".into(),
+    };
+    weights::save(
+        &AdaptedConfig::new(38, 128).init(&device).unwrap(),
+        &card,
+        &path,
+    )
+    .unwrap();
+    let e = weights::load(&path, &device).unwrap_err().to_string();
+    assert!(e.contains("w.bpk"), "{e}");
+    let text = std::fs::read_to_string(dir.path().join("w.toml"))
+        .unwrap()
+        .replace("\"ade20k\"", "\"other\"");
+    let e = weights::load_from_bytes(&text, &[], &path, &device)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("trunk"), "{e}");
+    let e = weights::load(&dir.path().join("none.bpk"), &device)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("none.toml"), "{e}");
+}
+
+#[test]
+fn a_segmenter_of_the_wrong_class_count_is_refused() {
+    // Expect: a 13-class network for a 38-class label set is an error, not a panic.
+    let Some(_) = kitchen() else { return };
+    let t = trunk(129);
+    let net = AdaptedConfig::new(13, 256).init(&Device::flex()).unwrap();
+    assert!(AdaptedSegmenter::new(t, net, LabelSet::sun_rgbd_37()).is_err());
+}
