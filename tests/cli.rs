@@ -248,6 +248,87 @@ fn pvmap_segment_gives_pvnet_the_depth_it_is_given() {
 /// consensus beats a single view) and on ≥ 90 %, most pixels with depth are kept, and a run
 /// folder without a map is an error naming the file.
 #[test]
+fn pvmap_adapt_trains_from_a_runs_map_resumes_and_refuses_a_folder_without_one() {
+    // Expect: a synthetic run (labelled in SUN-37) trains the adapted network for one epoch a
+    // stage at a small trunk size, writing weights, a card naming the run, a report with every
+    // branch's held-out agreement and a checkpoint; --resume with one more fusion epoch carries
+    // on from it (one epoch run, not four); a folder without map.pvmap is an error naming it;
+    // and the weights segment an image through `pvmap segment --weights`.
+    use pvmap::sim::{synthesize, SynthConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let sequence = dir.path().join("seq");
+    let config = SynthConfig {
+        frames: 40,
+        gt_cloud_spacing_m: None,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
+    let run = dir.path().join("run");
+    let (s, r) = (sequence.to_str().unwrap(), run.to_str().unwrap());
+    let (ok, _, stderr) = pvmap(&["map", s, "--out", r]);
+    assert!(ok, "{stderr}");
+    let out = dir.path().join("w/adapted.bpk");
+    let o = out.to_str().unwrap();
+    let common = ["--input-size", "129", "--held-out-every", "2", "--out", o];
+    let mut args = vec!["adapt", r, "--epochs", "1,1,1"];
+    args.extend_from_slice(&common);
+    let (ok, stdout, stderr) = pvmap(&args);
+    assert!(ok, "{stdout}\n{stderr}");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("w/adapted.report.json")).unwrap())
+            .unwrap();
+    for branch in ["teacher", "pixel", "voxel", "fused"] {
+        let a = report["held_out_target_agreement"][branch].as_f64();
+        assert!(
+            a.is_some_and(|a| (0.0..=1.0).contains(&a)),
+            "{branch}: {report}"
+        );
+    }
+    assert_eq!(report["epochs"].as_array().unwrap().len(), 3, "{report}");
+    let card = std::fs::read_to_string(dir.path().join("w/adapted.toml")).unwrap();
+    assert!(
+        card.contains("trunk = \"ade20k\"") && card.contains("run"),
+        "{card}"
+    );
+    let mut args = vec!["adapt", r, "--epochs", "1,1,2", "--resume"];
+    args.extend_from_slice(&common);
+    let (ok, stdout, stderr) = pvmap(&args);
+    assert!(ok, "{stdout}\n{stderr}");
+    assert!(
+        stdout.contains("fusion epoch 2") && !stdout.contains("pixel epoch 1"),
+        "{stdout}"
+    );
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let (ok, _, stderr) = pvmap(&["adapt", empty.to_str().unwrap(), "--out", o]);
+    assert!(
+        !ok && stderr.contains("no map.pvmap") && stderr.contains("empty"),
+        "{stderr}"
+    );
+    let image = std::fs::read_dir(sequence.join("rgb"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let seg = dir.path().join("seg");
+    let (ok, stdout, stderr) = pvmap(&[
+        "segment",
+        "--segmenter",
+        "pvnet",
+        "--weights",
+        o,
+        image.to_str().unwrap(),
+        "--out",
+        seg.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stdout}\n{stderr}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(seg.join("segment.json")).unwrap()).unwrap();
+    assert_eq!(json["segmenter"], "pvnet-real", "{json}");
+}
+
+#[test]
 fn pvmap_targets_projects_the_maps_labels_into_its_keyframes() {
     use pvmap::sim::{synthesize, SynthConfig};
     let dir = tempfile::tempdir().unwrap();

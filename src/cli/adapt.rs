@@ -41,7 +41,7 @@ pub struct AdaptArgs {
     #[arg(long)]
     resume: bool,
     /// Epochs of the pixel, voxel and fusion stages.
-    #[arg(long, default_value = "8,24,6")]
+    #[arg(long, default_value = "8,12,6")]
     epochs: String,
     /// The trunk's input size (the runs' teacher size).
     #[arg(long, default_value_t = 513)]
@@ -90,7 +90,7 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
         .split(',')
         .map(|e| e.trim().parse::<usize>())
         .collect::<std::result::Result<_, _>>()
-        .with_context(|| format!("--epochs {}: three counts, e.g. 8,24,6", args.epochs))?;
+        .with_context(|| format!("--epochs {}: three counts, e.g. 8,12,6", args.epochs))?;
     let Ok(epochs) = <[usize; 3]>::try_from(epochs) else {
         bail!(
             "--epochs {}: three counts (pixel, voxel, fusion)",

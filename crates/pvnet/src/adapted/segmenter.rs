@@ -48,7 +48,7 @@ impl AdaptedSegmenter {
             engine,
             labels,
             branch: Branch::Fused,
-            name: "pvnet".into(),
+            name: "pvnet-real".into(),
             spare: None,
         })
     }
@@ -122,7 +122,7 @@ impl Segmenter for AdaptedSegmenter {
         frame: &RgbdFrame,
         camera: &PinholeCamera,
     ) -> pvmap_semantics::Result<ProbabilityImage> {
-        let fail = |e: PvNetError| SemanticsError::model("pvnet", e);
+        let fail = |e: PvNetError| SemanticsError::model("pvnet-real", e);
         let (trunk, cloud) = self.prepare(frame, camera).map_err(fail)?;
         let scores = self.grid_scores(&trunk, &cloud).map_err(fail)?;
         let c = self.labels.len();
@@ -150,7 +150,7 @@ impl Segmenter for AdaptedSegmenter {
         let mut data = resize(&cells, c, [gh, gw], &ys, &xs, spare);
         if !pvmap_semantics::softmax::softmax_pixels(&mut data, c) {
             return Err(SemanticsError::model(
-                "pvnet",
+                "pvnet-real",
                 PvNetError::Input("the network gave non-finite scores for this frame".into()),
             ));
         }

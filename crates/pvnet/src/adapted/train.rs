@@ -4,8 +4,8 @@
 //! 1. [`AdaptStage::Pixel`]: the pixel branch's correction `W f + b`, on the targeted cells of
 //!    every training sample in shuffled mini-batches (the trunk's features are cached: the trunk
 //!    stays frozen).
-//! 2. [`AdaptStage::Voxel`]: VoxelNet, eight samples' clouds a step (their points with depth
-//!    only), each mirrored (x negated) with probability ½.
+//! 2. [`AdaptStage::Voxel`]: VoxelNet, one sample's cloud a step (its points with depth only),
+//!    mirrored (x negated) with probability ½.
 //! 3. [`AdaptStage::Fusion`]: the fusion stack on the two branches' scores (computed once by the
 //!    CPU engine with the trained branches).
 //!
@@ -125,7 +125,7 @@ impl Default for AdaptOptions {
     /// The shipped model's settings.
     fn default() -> Self {
         Self {
-            epochs: [8, 24, 6],
+            epochs: [8, 12, 6],
             learning_rate: [1e-3, 1e-3, 1e-3],
             weight_decay: 1e-4,
             batch_cells: 4096,
@@ -159,8 +159,10 @@ struct AdaptState {
 }
 
 const STATE_FILE: &str = "adapt-state.toml";
-/// Frames a VoxelNet step.
-const VOXEL_BATCH: usize = 8;
+/// Frames a VoxelNet step (measured on the real kitchen and office: one frame a step of its
+/// points with depth reached 58 % held-out agreement in 12 epochs; eight frames a step, padded,
+/// took three times as long an epoch and had not after 4).
+const VOXEL_BATCH: usize = 1;
 const OPTIMIZER_FILE: &str = "adapt-optimizer.bpk";
 
 /// The adapted network in training (module doc).
@@ -397,10 +399,9 @@ impl Adapter {
         for (k, chunk) in order.chunks(VOXEL_BATCH).enumerate() {
             // Only the cells with a point: empty cells would enter batch norm's statistics as
             // points at the origin (their share differs from frame to frame); the engine leaves
-            // them out of the max pool alike. Several frames a step, so that batch norm's
-            // statistics are not one frame's own (which the running statistics then fit no
-            // frame of); each cloud padded to the longest by repeating its own points (which
-            // leaves its max pool unchanged; the repeats carry no loss).
+            // them out of the max pool alike. With several frames a step, each cloud is padded
+            // to the longest by repeating its own points (which leaves its max pool unchanged;
+            // the repeats carry no loss).
             let mut clouds = Vec::with_capacity(chunk.len());
             for &s in chunk {
                 let sample = &train[s];
