@@ -242,11 +242,31 @@ fn pvmap_segment_gives_pvnet_the_depth_it_is_given() {
     );
 }
 
-/// `pvmap targets` on a mapped synthetic sequence (oracle labels with their error model): each
-/// keyframe gets a target image whose kept pixels agree with the renderer's ground-truth labels
-/// more often than the oracle's own keyframe labels do (the run's 2D pixel accuracy: the map's
-/// consensus beats a single view) and on ≥ 90 %, most pixels with depth are kept, and a run
-/// folder without a map is an error naming the file.
+/// A synthetic living room of `frames` frames in `dir/seq`, mapped by `pvmap map` into
+/// `dir/run` (its default segmenter: the oracle, in SUN-37).
+fn mapped_synthetic_run(
+    dir: &std::path::Path,
+    frames: usize,
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    use pvmap::sim::{synthesize, SynthConfig};
+    let sequence = dir.join("seq");
+    let config = SynthConfig {
+        frames,
+        gt_cloud_spacing_m: None,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
+    let run = dir.join("run");
+    let (ok, _, stderr) = pvmap(&[
+        "map",
+        sequence.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    (sequence, run)
+}
+
 #[test]
 fn pvmap_adapt_trains_from_a_runs_map_resumes_and_refuses_a_folder_without_one() {
     // Expect: a synthetic run (labelled in SUN-37) trains the adapted network for one epoch a
@@ -254,19 +274,9 @@ fn pvmap_adapt_trains_from_a_runs_map_resumes_and_refuses_a_folder_without_one()
     // branch's held-out agreement and a checkpoint; --resume with one more fusion epoch carries
     // on from it (one epoch run, not four); a folder without map.pvmap is an error naming it;
     // and the weights segment an image through `pvmap segment --weights`.
-    use pvmap::sim::{synthesize, SynthConfig};
     let dir = tempfile::tempdir().unwrap();
-    let sequence = dir.path().join("seq");
-    let config = SynthConfig {
-        frames: 40,
-        gt_cloud_spacing_m: None,
-        ..SynthConfig::default()
-    };
-    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
-    let run = dir.path().join("run");
-    let (s, r) = (sequence.to_str().unwrap(), run.to_str().unwrap());
-    let (ok, _, stderr) = pvmap(&["map", s, "--out", r]);
-    assert!(ok, "{stderr}");
+    let (sequence, run) = mapped_synthetic_run(dir.path(), 40);
+    let r = run.to_str().unwrap();
     let out = dir.path().join("w/adapted.bpk");
     let o = out.to_str().unwrap();
     let common = ["--input-size", "129", "--held-out-every", "2", "--out", o];
@@ -328,21 +338,16 @@ fn pvmap_adapt_trains_from_a_runs_map_resumes_and_refuses_a_folder_without_one()
     assert_eq!(json["segmenter"], "pvnet-real", "{json}");
 }
 
+/// `pvmap targets` on a mapped synthetic sequence (oracle labels with their error model): each
+/// keyframe gets a target image whose kept pixels agree with the renderer's ground-truth labels
+/// more often than the oracle's own keyframe labels do (the run's 2D pixel accuracy: the map's
+/// consensus beats a single view) and on ≥ 90 %, most pixels with depth are kept, and a run
+/// folder without a map is an error naming the file.
 #[test]
 fn pvmap_targets_projects_the_maps_labels_into_its_keyframes() {
-    use pvmap::sim::{synthesize, SynthConfig};
     let dir = tempfile::tempdir().unwrap();
-    let sequence = dir.path().join("seq");
-    let config = SynthConfig {
-        frames: 60,
-        gt_cloud_spacing_m: None,
-        ..SynthConfig::default()
-    };
-    synthesize(&config, &sequence, &mut |_, _| {}).unwrap();
-    let run = dir.path().join("run");
-    let (s, r) = (sequence.to_str().unwrap(), run.to_str().unwrap());
-    let (ok, _, stderr) = pvmap(&["map", s, "--out", r]);
-    assert!(ok, "{stderr}");
+    let (sequence, run) = mapped_synthetic_run(dir.path(), 60);
+    let r = run.to_str().unwrap();
     let (ok, stdout, stderr) = pvmap(&["targets", r, "--no-teacher"]);
     assert!(ok, "{stdout}\n{stderr}");
     let json: serde_json::Value =

@@ -115,6 +115,25 @@ pub fn resize_rgb(
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
+/// VoxelNet's six inputs for a pixel `(u, v)` with depth `depth_m` and colour `rgb`: its
+/// back-projected point (x, y, z in metres, camera frame) and its colour centred on 0.
+pub fn point_features(
+    camera: &PinholeCamera,
+    (u, v): (f64, f64),
+    depth_m: f32,
+    rgb: [u8; 3],
+) -> [f32; 6] {
+    let p = camera.back_project(&nalgebra::Point2::new(u, v), f64::from(depth_m));
+    [
+        p.x as f32,
+        p.y as f32,
+        p.z as f32,
+        f32::from(rgb[0]) / 255.0 - 0.5,
+        f32::from(rgb[1]) / 255.0 - 0.5,
+        f32::from(rgb[2]) / 255.0 - 0.5,
+    ]
+}
+
 /// One point sampling on the CPU.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CpuGrid {
@@ -196,16 +215,7 @@ pub fn prepare(
                 if !is_valid_depth(d) {
                     continue;
                 }
-                let p = camera.back_project(&nalgebra::Point2::new(u, v), f64::from(d));
-                let c = rgb[idx];
-                let f = [
-                    p.x as f32,
-                    p.y as f32,
-                    p.z as f32,
-                    f32::from(c[0]) / 255.0 - 0.5,
-                    f32::from(c[1]) / 255.0 - 0.5,
-                    f32::from(c[2]) / 255.0 - 0.5,
-                ];
+                let f = point_features(camera, (u, v), d, rgb[idx]);
                 for (ch, value) in f.iter().enumerate() {
                     points[ch * n + k] = *value;
                 }

@@ -8,7 +8,7 @@ use pvmap_semantics::{LabelMap, LabelSet};
 use rayon::prelude::*;
 
 use super::PROBABILITY_FLOOR;
-use crate::data::CpuGrid;
+use crate::data::{point_features, CpuGrid};
 use crate::{PvNetError, Result};
 
 /// The shipped ADE20K model's decoder features (256 channels, before its last 1×1
@@ -224,19 +224,7 @@ pub fn cell_points(
         if !is_valid_depth(d) {
             continue;
         }
-        let p = camera.back_project(
-            &nalgebra::Point2::new(f64::from(u), f64::from(v)),
-            f64::from(d),
-        );
-        let c = rgb[i];
-        let f = [
-            p.x as f32,
-            p.y as f32,
-            p.z as f32,
-            f32::from(c[0]) / 255.0 - 0.5,
-            f32::from(c[1]) / 255.0 - 0.5,
-            f32::from(c[2]) / 255.0 - 0.5,
-        ];
+        let f = point_features(camera, (f64::from(u), f64::from(v)), d, rgb[i]);
         for (ch, value) in f.iter().enumerate() {
             points[ch * n + k] = *value;
         }

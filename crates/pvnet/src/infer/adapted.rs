@@ -91,19 +91,17 @@ impl CpuAdapted {
         if self.corrected.iter().any(|&b| !b) {
             // Restricted correction (crate::adapted's module doc): per cell, the corrected
             // classes are renormalised to the trunk's total on them, the rest keep r.
-            let lse = |values: &mut dyn Iterator<Item = f32>| -> f32 {
-                let v: Vec<f32> = values.collect();
-                let m = v.iter().copied().fold(f32::MIN, f32::max);
-                m + v.iter().map(|x| (x - m).exp()).sum::<f32>().ln()
+            let seen: Vec<usize> = (0..c).filter(|&k| self.corrected[k]).collect();
+            let lse = |value: &dyn Fn(usize) -> f32| -> f32 {
+                let m = seen.iter().map(|&k| value(k)).fold(f32::MIN, f32::max);
+                m + seen.iter().map(|&k| (value(k) - m).exp()).sum::<f32>().ln()
             };
             for p in 0..n {
                 let r = &trunk.remap_log[p * c..(p + 1) * c];
-                let seen = |k: &usize| self.corrected[*k];
-                let lse_r = lse(&mut (0..c).filter(seen).map(|k| r[k]));
-                let lse_z = lse(&mut (0..c).filter(seen).map(|k| out[k * n + p]));
+                let shift = lse(&|k| r[k]) - lse(&|k| out[k * n + p]);
                 for k in 0..c {
                     out[k * n + p] = if self.corrected[k] {
-                        out[k * n + p] - lse_z + lse_r
+                        out[k * n + p] + shift
                     } else {
                         r[k]
                     };
