@@ -273,7 +273,8 @@ fn pvmap_adapt_trains_from_a_runs_map_resumes_and_refuses_a_folder_without_one()
     // stage at a small trunk size, writing weights, a card naming the run, a report with every
     // branch's held-out agreement and a checkpoint; --resume with one more fusion epoch carries
     // on from it (one epoch run, not four); a folder without map.pvmap is an error naming it;
-    // and the weights segment an image through `pvmap segment --weights`.
+    // the same seed trains the same network again; and the weights segment an image through
+    // `pvmap segment --weights`.
     let dir = tempfile::tempdir().unwrap();
     let (sequence, run) = mapped_synthetic_run(dir.path(), 40);
     let r = run.to_str().unwrap();
@@ -295,6 +296,31 @@ fn pvmap_adapt_trains_from_a_runs_map_resumes_and_refuses_a_folder_without_one()
         );
     }
     assert_eq!(report["epochs"].as_array().unwrap().len(), 3, "{report}");
+    // The same seed makes the same network: a second run reports the same losses and agreements.
+    let again = dir.path().join("again/adapted.bpk");
+    let mut args = vec!["adapt", r, "--epochs", "1,1,1"];
+    args.extend_from_slice(&common[..4]);
+    args.extend_from_slice(&["--out", again.to_str().unwrap()]);
+    let (ok, stdout, stderr) = pvmap(&args);
+    assert!(ok, "{stdout}\n{stderr}");
+    let second: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("again/adapted.report.json")).unwrap(),
+    )
+    .unwrap();
+    let figures = |r: &serde_json::Value| -> Vec<(f64, Option<f64>)> {
+        r["epochs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| {
+                (
+                    e["mean_loss"].as_f64().unwrap(),
+                    e["held_out_agreement"].as_f64(),
+                )
+            })
+            .collect()
+    };
+    assert_eq!(figures(&report), figures(&second));
     let card = std::fs::read_to_string(dir.path().join("w/adapted.toml")).unwrap();
     assert!(
         card.contains("trunk = \"ade20k\"") && card.contains("run"),

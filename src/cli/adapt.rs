@@ -262,6 +262,9 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
         trained_on,
     };
     let record = checkpoint.join("adapted.bpk");
+    // VoxelNet's and the fusion stack's initial weights come from burn's generator: seeded, so
+    // that a rerun makes the same weights.
+    burn_cpu().seed(args.seed);
     let mut adapter = if args.resume {
         let (net, saved) = weights::load(&record, &burn_cpu())?;
         if saved.network != config {
