@@ -728,5 +728,15 @@ fn values_asked_for_are_the_nodes_own_outputs() {
             .unwrap_err()
             .to_string();
         assert!(err.contains(name) && err.contains(says), "{err}");
+        let err = model
+            .run_values(&image, [h, w], &[name])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(name) && err.contains(says), "{err}");
     }
+    // The values alone: the same numbers, bit for bit, from a plan without the later steps.
+    let only = model.run_values(&image, [h, w], &["c1", "r1"]).unwrap();
+    assert_eq!(only.len(), 2);
+    assert_eq!(only[0].data, values[0].data);
+    assert_eq!(only[1].data, values[1].data);
 }

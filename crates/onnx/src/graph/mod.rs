@@ -51,7 +51,9 @@ enum Planned {
 }
 
 /// What a plan is made for: the input's `[h, w]` and the values asked for besides the output.
-type PlanKey = ([usize; 2], Vec<String>);
+/// A plan's input size, the values asked for besides the output, and whether the output itself
+/// is left out ([`OnnxModel::run_values`]).
+type PlanKey = ([usize; 2], Vec<String>, bool);
 
 /// One input size's plan and the memory a forward of it holds at its peak.
 #[derive(Debug)]
@@ -389,7 +391,30 @@ impl OnnxModel {
         extra: &[String],
         times: Option<&mut Vec<StepTime>>,
     ) -> Result<Vec<Scores>> {
-        let plan = self.plan_with(size, extra)?;
+        self.run_plan(self.plan_with(size, extra, false)?, image, size, times)
+    }
+
+    /// Only the image values named `names` (node outputs, e.g. a decoder's features and
+    /// logits for a head of one's own), each `h × w × c` channel-last, in order: the steps that
+    /// lead only to the model's output (a final resize to the input size, say) are not run. A
+    /// name that is no value of the graph, or a constant, is an error naming it.
+    pub fn run_values(
+        &self,
+        image: &[f32],
+        size: [usize; 2],
+        names: &[&str],
+    ) -> Result<Vec<Scores>> {
+        let names: Vec<String> = names.iter().map(|n| n.to_string()).collect();
+        self.run_plan(self.plan_with(size, &names, true)?, image, size, None)
+    }
+
+    fn run_plan(
+        &self,
+        plan: Arc<Compiled>,
+        image: &[f32],
+        size: [usize; 2],
+        times: Option<&mut Vec<StepTime>>,
+    ) -> Result<Vec<Scores>> {
         let channels = self.input_channels.unwrap_or(3);
         if image.len() != size[0] * size[1] * channels {
             return Err(OnnxError::Input(format!(
@@ -461,11 +486,16 @@ impl OnnxModel {
     }
 
     fn plan(&self, size: [usize; 2]) -> Result<Arc<Compiled>> {
-        self.plan_with(size, &[])
+        self.plan_with(size, &[], false)
     }
 
-    fn plan_with(&self, size: [usize; 2], extra: &[String]) -> Result<Arc<Compiled>> {
-        let key = (size, extra.to_vec());
+    fn plan_with(
+        &self,
+        size: [usize; 2],
+        extra: &[String],
+        values_only: bool,
+    ) -> Result<Arc<Compiled>> {
+        let key = (size, extra.to_vec(), values_only);
         if let Ok(plans) = self.plans.lock() {
             if let Some(p) = plans.get(&key) {
                 let p = Arc::clone(p);
@@ -489,7 +519,7 @@ impl OnnxModel {
         if size.contains(&0) {
             return Err(OnnxError::Input("an image of zero size".into()));
         }
-        let plan = Planner::new(self, size, extra).run()?;
+        let plan = Planner::new(self, size, extra).run(values_only)?;
         let peak = plan.peak_memory(POOL_BUFFERS);
         let plan = Arc::new(Compiled { plan, peak });
         self.check_memory(&plan, size)?;

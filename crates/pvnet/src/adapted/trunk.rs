@@ -103,10 +103,10 @@ impl Trunk {
         let input = self.segmenter.input_for(rgb).map_err(fail)?;
         let size = self.segmenter.input_size();
         let model = self.segmenter.model();
-        let (output, values) = model
-            .run_with_values(&input, size, &[&self.features, &self.logits])
+        // The trunk's own output (its logits resized to the input) is not computed.
+        let values = model
+            .run_values(&input, size, &[&self.features, &self.logits])
             .map_err(fail)?;
-        model.recycle(output.data);
         let [features, logits] = <[_; 2]>::try_from(values)
             .map_err(|_| PvNetError::Input("trunk: the values asked for did not come".into()))?;
         if [features.height, features.width] != [logits.height, logits.width]

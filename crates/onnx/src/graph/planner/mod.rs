@@ -180,13 +180,18 @@ impl<'a> Planner<'a> {
         (self.steps[s].activation == Activation::Identity).then_some(s)
     }
 
-    pub(super) fn run(mut self) -> Result<Plan> {
+    /// The plan of the whole graph: its output, then the values asked for; with `values_only`
+    /// the values alone, and only the steps they need.
+    pub(super) fn run(mut self, values_only: bool) -> Result<Plan> {
         let model = self.model;
         for node in &model.nodes {
             self.node(node)?;
         }
         let mut outputs = Vec::with_capacity(1 + self.extra.len());
-        for name in std::iter::once(&model.output).chain(self.extra) {
+        let wanted = std::iter::once(&model.output)
+            .filter(|_| !values_only)
+            .chain(self.extra);
+        for name in wanted {
             match self.values.get(name) {
                 Some(Planned::Image { slot, .. }) => outputs.push(*slot),
                 found => {
@@ -200,6 +205,20 @@ impl<'a> Planner<'a> {
                     })
                 }
             }
+        }
+        if values_only {
+            // Backwards from the values: a step stays if it writes a slot something kept
+            // reads (every writer of such a slot, to be safe), and then its inputs are needed.
+            let mut needed: std::collections::HashSet<usize> = outputs.iter().copied().collect();
+            let mut keep = vec![false; self.steps.len()];
+            for (i, step) in self.steps.iter().enumerate().rev() {
+                if needed.contains(&step.output) {
+                    keep[i] = true;
+                    needed.extend(step.inputs.iter().copied());
+                }
+            }
+            let mut kept = keep.iter();
+            self.steps.retain(|_| kept.next().copied().unwrap_or(true));
         }
         let channels = model.input_channels.unwrap_or(3);
         let [h, w] = self.size;
