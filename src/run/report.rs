@@ -361,8 +361,8 @@ pub struct MapReport {
     /// `mesh.ply`, where it was written.
     #[serde(default)]
     pub mesh: Option<MeshReport>,
-    /// Multi-view consistency: the mean share of each voxel's keyframe votes (at least
-    /// [`CONSISTENCY_MIN_VOTES`]) naming its fused label (`pvmap_map::consistency`).
+    /// Multi-view consistency: the mean share of each voxel's keyframe votes (voxels with at
+    /// least 3) naming its fused label (`pvmap_map::consistency`).
     #[serde(default)]
     pub multiview_consistency: Option<f64>,
 }
