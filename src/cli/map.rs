@@ -56,13 +56,15 @@ pub struct MapArgs {
     #[arg(long)]
     remap: Option<String>,
     /// Weights for --segmenter pvnet (FILE.bpk with its FILE.toml model card, as `pvmap train`
-    /// writes them).
+    /// or `pvmap adapt` writes them; the card says which). Without it: the real network on real
+    /// sequences, the synthetic-room one on sequences with a labels/ folder.
     #[arg(long)]
     weights: Option<PathBuf>,
     /// With --segmenter pvnet: hand the map probabilities at the network's input size
     /// (`native`, the default: 160x128 for the shipped model, each frame pixel read from its
     /// nearest network pixel, no frame-size copy) or resized bilinearly to the frame's size
-    /// (`frame`). ONNX segmenters follow their card's output resize.
+    /// (`frame`). ONNX segmenters follow their card's output resize; the real network (on the
+    /// ADE20K trunk) answers at its trunk's input size, as the trunk does.
     #[arg(long, value_name = "native|frame")]
     pvnet_output: Option<String>,
     /// A TOML config (see --print-config for every field and its default).
