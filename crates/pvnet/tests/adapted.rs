@@ -120,18 +120,13 @@ fn the_untrained_pixel_branch_is_exactly_the_remapped_trunk_on_a_real_frame() {
 
 #[test]
 fn the_cpu_engine_gives_burns_scores_on_a_real_frame() {
-    // Expect: every branch of a randomised network scores a real frame's trunk output and a
-    // synthetic cloud the same in the CPU engine as in burn's forward (to 1e-3 on scores of
-    // order 10).
+    // Expect: every branch of a randomised network scores a real frame's trunk output (at the
+    // shipped 513x513) and a synthetic cloud the same in the CPU engine as in burn's forward (to
+    // 1e-3 on scores of order 10), with the correction on every class and restricted to the
+    // shipped model's 14 classes (the engine's own renormalisation path).
     let Some(rgb) = kitchen() else { return };
-    let out = trunk(257).run(&rgb).unwrap();
+    let out = trunk(513).run(&rgb).unwrap();
     let device = Device::flex();
-    let net = randomised(
-        AdaptedConfig::new(38, out.feature_channels)
-            .init(&device)
-            .unwrap(),
-        3,
-    );
     let n = out.cells();
     let mut rng = Rng::new(5);
     let cloud = CpuGrid {
@@ -139,31 +134,46 @@ fn the_cpu_engine_gives_burns_scores_on_a_real_frame() {
         valid: (0..n).map(|i| f32::from(u8::from(i % 7 != 0))).collect(),
         grid: out.grid,
     };
-    let engine = CpuAdapted::compile(&net).unwrap();
-    for branch in [Branch::Pixel, Branch::Voxel, Branch::Fused] {
-        let ours = engine.forward(&out, &cloud, branch).unwrap();
-        let input = AdaptedInput {
-            features: Tensor::from_data(
-                TensorData::new(out.features.clone(), [n, out.feature_channels]),
-                &device,
-            ),
-            remap_log: Tensor::from_data(TensorData::new(out.remap_log.clone(), [n, 38]), &device),
-            points: Tensor::from_data(TensorData::new(cloud.points.clone(), [1, 6, n]), &device),
-            valid: Tensor::from_data(TensorData::new(cloud.valid.clone(), [1, 1, n]), &device),
-            grid: out.grid,
-        };
-        let theirs: Vec<f32> = net
-            .valid()
-            .forward(input, branch)
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap();
-        let worst = ours
-            .iter()
-            .zip(&theirs)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        assert!(worst < 1e-3, "{branch:?}: largest difference {worst}");
+    let shipped = vec![1, 2, 3, 5, 7, 9, 11, 12, 16, 25, 29, 30, 31, 36];
+    for corrected in [Vec::new(), shipped] {
+        let mut config = AdaptedConfig::new(38, out.feature_channels);
+        config.corrected_classes = corrected.clone();
+        let net = randomised(config.init(&device).unwrap(), 3);
+        let engine = CpuAdapted::compile(&net).unwrap();
+        for branch in [Branch::Pixel, Branch::Voxel, Branch::Fused] {
+            let ours = engine.forward(&out, &cloud, branch).unwrap();
+            let input = AdaptedInput {
+                features: Tensor::from_data(
+                    TensorData::new(out.features.clone(), [n, out.feature_channels]),
+                    &device,
+                ),
+                remap_log: Tensor::from_data(
+                    TensorData::new(out.remap_log.clone(), [n, 38]),
+                    &device,
+                ),
+                points: Tensor::from_data(
+                    TensorData::new(cloud.points.clone(), [1, 6, n]),
+                    &device,
+                ),
+                valid: Tensor::from_data(TensorData::new(cloud.valid.clone(), [1, 1, n]), &device),
+                grid: out.grid,
+            };
+            let theirs: Vec<f32> = net
+                .valid()
+                .forward(input, branch)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            let worst = ours
+                .iter()
+                .zip(&theirs)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                worst < 1e-3,
+                "{branch:?}, corrected {corrected:?}: largest difference {worst}"
+            );
+        }
     }
 }
 
