@@ -12,7 +12,8 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use pvmap::map::targets::{project_labels, TargetRule};
 use pvmap::pvnet::adapted::train::{
-    agreement, cell_targets, target_class_weights, AdaptOptions, AdaptSample, AdaptStage, Adapter,
+    agreement, cell_targets, target_class_weights, target_counts, AdaptOptions, AdaptSample,
+    AdaptStage, Adapter,
 };
 use pvmap::pvnet::adapted::trunk::{cell_pixels, cell_points};
 use pvmap::pvnet::adapted::weights::{self, AdaptedCard};
@@ -225,14 +226,7 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
         bail!("no keyframe to train on");
     }
     let classes = labels.len();
-    let mut counts = vec![0u64; classes];
-    for s in &train {
-        for &t in &s.targets {
-            if let Some(c) = counts.get_mut(usize::from(t)) {
-                *c += 1;
-            }
-        }
-    }
+    let counts = target_counts(&train, classes);
     let targeted: u64 = counts.iter().skip(1).sum();
     let mut config = AdaptedConfig::new(classes, train[0].trunk.feature_channels);
     if args.corrected_share > 0.0 {

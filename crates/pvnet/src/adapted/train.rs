@@ -192,8 +192,8 @@ fn optimizer(options: &AdaptOptions) -> ModuleOptimizer {
         .init()
 }
 
-/// The class-weighted loss's weights from the targets' class counts (void = 0 gets none).
-pub fn target_class_weights(samples: &[AdaptSample], classes: usize) -> Vec<f32> {
+/// The targeted cells of each class over `samples` (index 0: cells without a target).
+pub fn target_counts(samples: &[AdaptSample], classes: usize) -> Vec<u64> {
     let mut counts = vec![0u64; classes];
     for s in samples {
         for &t in &s.targets {
@@ -202,6 +202,12 @@ pub fn target_class_weights(samples: &[AdaptSample], classes: usize) -> Vec<f32>
             }
         }
     }
+    counts
+}
+
+/// The class-weighted loss's weights from the targets' class counts (void = 0 gets none).
+pub fn target_class_weights(samples: &[AdaptSample], classes: usize) -> Vec<f32> {
+    let counts = target_counts(samples, classes);
     crate::loss::class_weights(&counts, Some(0), crate::loss::CLASS_WEIGHT_DELTA)
         .into_iter()
         .map(|w| w as f32)
