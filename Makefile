@@ -9,8 +9,9 @@
 #                cargo alone (rerun 0.36 needs Rust 1.95); CI runs it before test-wgpu
 #   make test-wgpu - the `wgpu` feature: burn's wgpu backend gives the CPU backend's outputs;
 #                needs a Vulkan driver (`make deps-wgpu` installs Debian's mesa-vulkan-drivers,
-#                whose software driver will do); CI runs it last
-# One cargo profile (release) builds the tests and the benchmarks.
+#                whose software driver will do); CI runs it last, in the lighter `features`
+#                profile (Cargo.toml: the GPU stack's features rebuild the graph anyway)
+# One cargo profile (release) builds the tests and the benchmarks (test-wgpu: see above).
 
 export CARGO_BUILD_JOBS ?= 2
 export CARGO_TERM_COLOR ?= never
@@ -56,7 +57,7 @@ deps-wgpu:
 		(apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q mesa-vulkan-drivers)
 
 test-wgpu: deps-wgpu
-	$(CARGO) test -p pvmap-pvnet --release --features wgpu --test wgpu -- --nocapture
+	$(CARGO) test -p pvmap-pvnet --profile features --features wgpu --test wgpu -- --nocapture
 
 bench:
 	$(CARGO) bench --bench io

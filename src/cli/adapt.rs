@@ -17,7 +17,7 @@ use pvmap::pvnet::adapted::train::{
 };
 use pvmap::pvnet::adapted::trunk::{cell_pixels, cell_points};
 use pvmap::pvnet::adapted::weights::{self, AdaptedCard};
-use pvmap::pvnet::adapted::{AdaptedConfig, Trunk};
+use pvmap::pvnet::adapted::{AdaptedConfig, PointFrame, Trunk};
 use pvmap::pvnet::infer::CpuAdapted;
 use pvmap::pvnet::Branch;
 use serde_json::json;
@@ -63,6 +63,13 @@ pub struct AdaptArgs {
     /// L2 weight decay.
     #[arg(long, default_value_t = AdaptOptions::default().weight_decay)]
     weight_decay: f32,
+    /// Weight of the pixel stage's distillation term (the cross-entropy from the trunk's own
+    /// remapped probabilities, on every cell; 0: none).
+    #[arg(long, default_value_t = AdaptOptions::default().distill)]
+    distill: f32,
+    /// Whether the pixel stage weighs its targets by class (`true` or `false`).
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = AdaptOptions::default().pixel_class_weighted)]
+    pixel_class_weighted: bool,
     /// The least fused probability of a voxel's label for it to be a target.
     #[arg(long, default_value_t = TargetRule::default().min_confidence)]
     min_confidence: f32,
@@ -72,9 +79,21 @@ pub struct AdaptArgs {
     /// Seed of the sample order and mirrors.
     #[arg(long, default_value_t = 7)]
     seed: u64,
+    /// The frame of VoxelNet's points: `gravity` (aligned from each frame's own geometry) or
+    /// `camera`.
+    #[arg(long, default_value = "gravity", value_parser = parse_point_frame)]
+    points: PointFrame,
     /// Where the report goes (default: OUT without extension + `.report.json`).
     #[arg(long)]
     report: Option<PathBuf>,
+}
+
+fn parse_point_frame(text: &str) -> Result<PointFrame, String> {
+    match text {
+        "gravity" => Ok(PointFrame::Gravity),
+        "camera" => Ok(PointFrame::Camera),
+        other => Err(format!("{other:?}: choose gravity or camera")),
+    }
 }
 
 fn with_suffix(path: &Path, suffix: &str) -> PathBuf {
@@ -112,6 +131,8 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
         epochs,
         seed: args.seed,
         weight_decay: args.weight_decay,
+        distill: args.distill,
+        pixel_class_weighted: args.pixel_class_weighted,
         ..AdaptOptions::default()
     };
     let size = [args.input_size, args.input_size];
@@ -173,7 +194,8 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
             kept_pixels += targets.kept_pixels;
             let out = trunk.run(&frame.rgb)?;
             let pixels = cell_pixels(out.grid, out.input_size, frame.width(), frame.height());
-            let cloud = cell_points(&frame, &camera, out.grid, &pixels)?;
+            let mut cloud = cell_points(&frame, &camera, out.grid, &pixels)?;
+            args.points.apply(&mut cloud);
             let cell_labels = cell_targets(&targets.labels, &pixels)?;
             // The teacher's own label of a cell: the argmax of the remapped trunk.
             let c = out.classes;
@@ -229,6 +251,7 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     let counts = target_counts(&train, classes);
     let targeted: u64 = counts.iter().skip(1).sum();
     let mut config = AdaptedConfig::new(classes, train[0].trunk.feature_channels);
+    config.points = args.points;
     if args.corrected_share > 0.0 {
         config.corrected_classes = (1..classes)
             .filter(|&c| counts[c] as f64 >= args.corrected_share * targeted as f64)
@@ -338,12 +361,15 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     let runs: Vec<String> = args.runs.iter().map(|r| r.display().to_string()).collect();
     let trained_on = format!(
         "targets from the fused maps of {} (pvmap map SEQ --remap {} --input-size {} with the shipped ade20k teacher); \
-         pvmap adapt RUN... --epochs {} --seed {} ({} training keyframes, every {}th held out); trunk frozen",
+         pvmap adapt RUN... --epochs {} --seed {} --distill {} --pixel-class-weighted {} --points {} ({} training keyframes, every {}th held out); trunk frozen",
         runs.join(", "),
         labels.name(),
         args.input_size,
         args.epochs,
         args.seed,
+        args.distill,
+        args.pixel_class_weighted,
+        args.points.name(),
         train.len(),
         args.held_out_every
     );

@@ -312,6 +312,66 @@ fn training_learns_the_targets_and_a_resumed_run_ends_where_an_uninterrupted_one
 }
 
 #[test]
+fn distillation_holds_the_pixel_branch_to_its_teacher() {
+    // Expect: with a teacher that names the class after each cell's target (0.4 against 0.15),
+    // the pixel stage without distillation follows the targets on the held-out cells and with
+    // a distillation weight of 10 follows the teacher on more of them and the targets on fewer.
+    let c = 5;
+    let mut samples = toy_samples(6, 13);
+    for s in &mut samples {
+        let n = s.targets.len();
+        for i in 0..n {
+            let teacher = (usize::from(s.targets[i]) + 1) % c;
+            for k in 0..c {
+                s.trunk.remap_log[i * c + k] = if k == teacher { 0.4f32 } else { 0.15 }.ln();
+            }
+        }
+    }
+    let teacher_labelled: Vec<AdaptSample> = samples
+        .iter()
+        .map(|s| {
+            let mut t = s.clone();
+            for (i, label) in t.targets.iter_mut().enumerate() {
+                // Void targets stay void, so both agreements count the same cells.
+                if *label != 0 {
+                    *label = ((usize::from(s.targets[i]) + 1) % c) as u16;
+                }
+            }
+            t
+        })
+        .collect();
+    let (train, held_out) = samples.split_at(5);
+    let trained = |distill: f32| {
+        let options = AdaptOptions {
+            epochs: [6, 0, 0],
+            learning_rate: [0.05, 1e-3, 1e-3],
+            batch_cells: 16,
+            distill,
+            ..AdaptOptions::default()
+        };
+        let net = AdaptedConfig::new(c, 8).init(&Device::flex()).unwrap();
+        let mut a = Adapter::new(net, options, vec![0.0, 1.0, 1.0, 1.0, 1.0]).unwrap();
+        while !a.finished() {
+            a.epoch(train, held_out, &mut |_, _| {}).unwrap();
+        }
+        let engine = CpuAdapted::compile(&a.net().unwrap()).unwrap();
+        let agree = |samples: &[AdaptSample]| {
+            pvmap_pvnet::adapted::train::agreement(&engine, samples, Branch::Pixel)
+                .unwrap()
+                .unwrap()
+        };
+        (agree(held_out), agree(&teacher_labelled[5..]))
+    };
+    let (free_targets, free_teacher) = trained(0.0);
+    let (held_targets, held_teacher) = trained(10.0);
+    assert!(free_targets > 0.9, "without distillation {free_targets}");
+    assert!(
+        held_teacher > free_teacher && held_targets < free_targets,
+        "teacher {held_teacher} vs {free_teacher}, targets {held_targets} vs {free_targets}"
+    );
+}
+
+#[test]
 fn bad_weight_files_are_errors_naming_the_file() {
     // Expect: a record of another shape, a card of an unknown trunk and a missing record are
     // errors naming the file, never a panic.

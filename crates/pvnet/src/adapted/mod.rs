@@ -46,10 +46,12 @@ use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::data::CpuGrid;
 use crate::fusion::{Fusion, FusionKind};
 use crate::voxelnet::{VoxelNet, VoxelNetConfig};
 use crate::{Branch, PvNetError, Result};
 
+pub mod gravity;
 pub mod segmenter;
 pub mod train;
 pub mod trunk;
@@ -82,6 +84,39 @@ pub struct AdaptedConfig {
     /// empty: every class.
     #[serde(default)]
     pub corrected_classes: Vec<usize>,
+    /// The frame of VoxelNet's points (cards without it: the camera frame).
+    #[serde(default)]
+    pub points: PointFrame,
+}
+
+/// The frame VoxelNet's points are given in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PointFrame {
+    /// The camera frame (x right, y down, z forward).
+    #[default]
+    Camera,
+    /// Gravity-aligned from the frame's own geometry, heights from its lowest points
+    /// ([`gravity`]).
+    Gravity,
+}
+
+impl PointFrame {
+    /// The frame's name in cards and on the command line.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Camera => "camera",
+            Self::Gravity => "gravity",
+        }
+    }
+
+    /// Puts a grid's camera-frame points (from [`trunk::cell_points`]) into this frame.
+    pub fn apply(&self, cloud: &mut CpuGrid) {
+        match self {
+            Self::Camera => {}
+            Self::Gravity => gravity::gravity_align(cloud),
+        }
+    }
 }
 
 impl AdaptedConfig {
@@ -97,6 +132,7 @@ impl AdaptedConfig {
             voxel_head: voxel.head,
             fusion: "softmax".into(),
             corrected_classes: Vec::new(),
+            points: PointFrame::Gravity,
         }
     }
 
@@ -166,6 +202,7 @@ impl AdaptedConfig {
             voxel: self.voxel().init(device),
             fusion: Fusion::new(self.fusion_kind()?, 2, self.classes, device),
             corrected: self.corrected(),
+            points: self.points,
         })
     }
 }
@@ -182,6 +219,9 @@ pub struct AdaptedPvNet {
     /// Whether the correction acts on each class ([`AdaptedConfig::corrected_classes`]).
     #[module(skip)]
     pub corrected: Vec<bool>,
+    /// The frame of VoxelNet's points ([`AdaptedConfig::points`]).
+    #[module(skip)]
+    pub points: PointFrame,
 }
 
 /// One frame's input on a device: the trunk's output and the grid's points.

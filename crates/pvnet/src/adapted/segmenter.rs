@@ -83,7 +83,8 @@ impl AdaptedSegmenter {
     ) -> Result<(TrunkOutput, CpuGrid)> {
         let trunk = self.trunk.run(&frame.rgb)?;
         let pixels = cell_pixels(trunk.grid, trunk.input_size, frame.width(), frame.height());
-        let cloud = cell_points(frame, camera, trunk.grid, &pixels)?;
+        let mut cloud = cell_points(frame, camera, trunk.grid, &pixels)?;
+        self.net.points.apply(&mut cloud);
         Ok((trunk, cloud))
     }
 

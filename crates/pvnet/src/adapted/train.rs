@@ -119,6 +119,19 @@ pub struct AdaptOptions {
     pub batch_cells: usize,
     /// Seed of the sample order and mirrors.
     pub seed: u64,
+    /// Weight of the pixel stage's distillation term: the cross-entropy from the trunk's own
+    /// remapped probabilities to the pixel branch's, on every cell (targeted or not), so the
+    /// correction moves the teacher only where the targets pay for it (0: none).
+    #[serde(default)]
+    pub distill: f32,
+    /// Whether the pixel stage weighs its targets by class (the paper's weighting; the voxel and
+    /// fusion stages always do).
+    #[serde(default = "yes")]
+    pub pixel_class_weighted: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Default for AdaptOptions {
@@ -130,6 +143,8 @@ impl Default for AdaptOptions {
             weight_decay: 1e-4,
             batch_cells: 4096,
             seed: 7,
+            distill: 1.0,
+            pixel_class_weighted: true,
         }
     }
 }
@@ -319,11 +334,19 @@ impl Adapter {
     }
 
     fn weighted_nll(&self, scores: Tensor<2>, labels: Vec<i64>) -> Tensor<1> {
+        let weights = |l: i64| {
+            usize::try_from(l)
+                .ok()
+                .and_then(|l| self.class_weights.get(l).copied())
+                .unwrap_or(0.0)
+        };
+        self.nll(scores, labels, weights)
+    }
+
+    /// The NLL of `labels`, each weighted by `weight(label)`, over the cells of non-zero weight.
+    fn nll(&self, scores: Tensor<2>, labels: Vec<i64>, weight: impl Fn(i64) -> f32) -> Tensor<1> {
         let [b, _] = scores.dims();
-        let weights: Vec<f32> = labels
-            .iter()
-            .map(|&l| self.class_weights.get(l as usize).copied().unwrap_or(0.0))
-            .collect();
+        let weights: Vec<f32> = labels.iter().map(|&l| weight(l)).collect();
         let count = weights.iter().filter(|&&w| w > 0.0).count().max(1);
         let labels = Tensor::<2, Int>::from_data(TensorData::new(labels, [b, 1]), &self.device);
         let weights = Tensor::<2>::from_data(TensorData::new(weights, [b, 1]), &self.device);
@@ -337,7 +360,8 @@ impl Adapter {
         lr: f64,
         on_step: &mut dyn FnMut(usize, usize),
     ) -> Result<f64> {
-        // Every targeted cell once, shuffled.
+        // Every targeted cell once, shuffled (every cell with the distillation term).
+        let distill = self.options.distill;
         let mut cells: Vec<(u32, u32)> = train
             .iter()
             .enumerate()
@@ -346,11 +370,11 @@ impl Adapter {
                     .targets
                     .iter()
                     .enumerate()
-                    .filter(|(_, &t)| t != 0)
+                    .filter(move |(_, &t)| t != 0 || distill > 0.0)
                     .map(move |(i, _)| (s as u32, i as u32))
             })
             .collect();
-        if cells.is_empty() {
+        if !train.iter().any(|s| s.targets.iter().any(|&t| t != 0)) {
             return Err(PvNetError::Input("no sample has a targeted cell".into()));
         }
         for i in (1..cells.len()).rev() {
@@ -381,7 +405,18 @@ impl Adapter {
             let features = Tensor::<2>::from_data(TensorData::new(features, [b, f]), &self.device);
             let remap = Tensor::<2>::from_data(TensorData::new(remap, [b, c]), &self.device);
             let net = self.take()?;
-            let loss = self.weighted_nll(net.pixel_scores(features, remap), labels);
+            let scores = net.pixel_scores(features, remap.clone());
+            let mut loss = if self.options.pixel_class_weighted {
+                self.weighted_nll(scores.clone(), labels)
+            } else {
+                self.nll(scores.clone(), labels, |l| f32::from(u8::from(l != 0)))
+            };
+            if distill > 0.0 {
+                // −Σ_c p_teacher(c) ln p_pixel(c), the mean over the batch's cells.
+                let teacher = burn::tensor::activation::softmax(remap, 1);
+                let ce = -(teacher * log_softmax(scores, 1)).sum() / b as f32;
+                loss = loss + ce * distill;
+            }
             total += f64::from(loss.clone().into_scalar::<f32>());
             let net = self.step(net, loss, lr);
             self.net = Some(net);
