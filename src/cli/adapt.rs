@@ -44,6 +44,9 @@ pub struct AdaptArgs {
     /// Epochs of the pixel, voxel and fusion stages.
     #[arg(long, default_value = "8,12,6")]
     epochs: String,
+    /// Adam's learning rates of the pixel, voxel and fusion stages.
+    #[arg(long, default_value = "0.001,0.001,0.0001")]
+    learning_rates: String,
     /// The trunk's input size (the runs' teacher size).
     #[arg(long, default_value_t = 513)]
     input_size: usize,
@@ -83,6 +86,11 @@ pub struct AdaptArgs {
     /// `camera`.
     #[arg(long, default_value = "gravity", value_parser = parse_point_frame)]
     points: PointFrame,
+    /// The voxel scores the fusion stack learns from: `out-of-scene` (each run's from a
+    /// VoxelNet trained on the other runs, as on a new scene; one more VoxelNet training a run)
+    /// or `in-scene` (the trained VoxelNet's own).
+    #[arg(long, default_value = "out-of-scene", value_parser = ["out-of-scene", "in-scene"])]
+    fusion_voxel: String,
     /// Where the report goes (default: OUT without extension + `.report.json`).
     #[arg(long)]
     report: Option<PathBuf>,
@@ -127,8 +135,27 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     if args.resume && !Adapter::has_saved_state(&checkpoint) {
         bail!("--resume: {} holds no saved state", checkpoint.display());
     }
+    let rates: Vec<f64> = args
+        .learning_rates
+        .split(',')
+        .map(|r| r.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--learning-rates {}: three rates", args.learning_rates))?;
+    let Ok(learning_rate) = <[f64; 3]>::try_from(rates) else {
+        bail!(
+            "--learning-rates {}: three rates (pixel, voxel, fusion)",
+            args.learning_rates
+        );
+    };
+    if learning_rate.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
+        bail!(
+            "--learning-rates {}: each rate positive",
+            args.learning_rates
+        );
+    }
     let options = AdaptOptions {
         epochs,
+        learning_rate,
         seed: args.seed,
         weight_decay: args.weight_decay,
         distill: args.distill,
@@ -142,7 +169,10 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     let mut trunk: Option<Trunk> = None;
     let mut per_run = Vec::new();
     let all_runs = args.runs.iter().map(|r| (r, false));
-    for (run, validation) in all_runs.chain(args.validate.iter().map(|r| (r, true))) {
+    for (scene, (run, validation)) in all_runs
+        .chain(args.validate.iter().map(|r| (r, true)))
+        .enumerate()
+    {
         let folder = RunFolder::open(run, None)?;
         let labels = folder.builtin_labels()?;
         match &label_set {
@@ -217,6 +247,7 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
                 cloud,
                 targets: cell_labels,
                 name: format!("{}#{index:06}", run.display()),
+                scene,
             };
             if validation
                 || (args.held_out_every > 1 && k % args.held_out_every == args.held_out_every - 1)
@@ -295,6 +326,11 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     } else {
         Adapter::new(config.init(&burn_cpu())?, options.clone(), class_weights)?
     };
+    if args.fusion_voxel == "out-of-scene" {
+        // The out-of-scene VoxelNets start from their own seeded weights, on either path.
+        burn_cpu().seed(args.seed.wrapping_add(1));
+        adapter = adapter.with_out_of_scene_fusion(config.init(&burn_cpu())?);
+    }
     let teacher = CpuAdapted::compile(&config.init(&burn_cpu())?)?;
     let teacher_agreement = agreement(&teacher, &held_out, Branch::Pixel)?;
     println!(
@@ -361,15 +397,17 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     let runs: Vec<String> = args.runs.iter().map(|r| r.display().to_string()).collect();
     let trained_on = format!(
         "targets from the fused maps of {} (pvmap map SEQ --remap {} --input-size {} with the shipped ade20k teacher); \
-         pvmap adapt RUN... --epochs {} --seed {} --distill {} --pixel-class-weighted {} --points {} ({} training keyframes, every {}th held out); trunk frozen",
+         pvmap adapt RUN... --epochs {} --learning-rates {} --seed {} --distill {} --pixel-class-weighted {} --points {} --fusion-voxel {} ({} training keyframes, every {}th held out); trunk frozen",
         runs.join(", "),
         labels.name(),
         args.input_size,
         args.epochs,
+        args.learning_rates,
         args.seed,
         args.distill,
         args.pixel_class_weighted,
         args.points.name(),
+        args.fusion_voxel,
         train.len(),
         args.held_out_every
     );

@@ -234,6 +234,7 @@ fn toy_samples(count: usize, seed: u64) -> Vec<AdaptSample> {
                 cloud,
                 targets,
                 name: format!("toy {s}"),
+                scene: s % 2,
             }
         })
         .collect()
@@ -368,6 +369,50 @@ fn distillation_holds_the_pixel_branch_to_its_teacher() {
     assert!(
         held_teacher > free_teacher && held_targets < free_targets,
         "teacher {held_teacher} vs {free_teacher}, targets {held_targets} vs {free_targets}"
+    );
+}
+
+#[test]
+fn out_of_scene_fusion_trains_on_the_other_scenes_voxel_scores() {
+    // Expect: with every sample in one scene the out-of-scene fusion is the plain one (the
+    // same fused scores, bit for bit); with two scenes it trains the stack on other voxel
+    // scores (different fused scores), and both runs finish every stage.
+    let fusion_weights = |samples: &[AdaptSample], out_of_scene: bool| -> Vec<f32> {
+        let options = AdaptOptions {
+            epochs: [1, 2, 2],
+            batch_cells: 16,
+            ..AdaptOptions::default()
+        };
+        let config = AdaptedConfig::new(5, 8);
+        let device = Device::flex();
+        device.seed(3);
+        let net = config.init(&device).unwrap();
+        device.seed(4);
+        let fresh = config.init(&device).unwrap();
+        let mut a = Adapter::new(net, options, vec![0.0, 1.0, 1.0, 1.0, 1.0]).unwrap();
+        if out_of_scene {
+            a = a.with_out_of_scene_fusion(fresh);
+        }
+        while !a.finished() {
+            a.epoch(samples, &[], &mut |_, _| {}).unwrap();
+        }
+        let engine = CpuAdapted::compile(&a.net().unwrap()).unwrap();
+        engine
+            .forward(&samples[0].trunk, &samples[0].cloud, Branch::Fused)
+            .unwrap()
+    };
+    let mut one_scene = toy_samples(4, 17);
+    for s in &mut one_scene {
+        s.scene = 0;
+    }
+    assert_eq!(
+        fusion_weights(&one_scene, false),
+        fusion_weights(&one_scene, true)
+    );
+    let two_scenes = toy_samples(4, 17);
+    assert_ne!(
+        fusion_weights(&two_scenes, false),
+        fusion_weights(&two_scenes, true)
     );
 }
 

@@ -86,6 +86,9 @@ pub struct AdaptSample {
     pub targets: Vec<u16>,
     /// Where it came from (for reports).
     pub name: String,
+    /// The scene (run) it belongs to: the fusion stage's out-of-scene VoxelNets leave one
+    /// scene out at a time ([`Adapter::with_out_of_scene_fusion`]).
+    pub scene: usize,
 }
 
 /// The target at each cell's frame pixel (`pixels` from [`super::trunk::cell_pixels`]).
@@ -139,7 +142,7 @@ impl Default for AdaptOptions {
     fn default() -> Self {
         Self {
             epochs: [8, 12, 6],
-            learning_rate: [1e-3, 1e-3, 1e-3],
+            learning_rate: [1e-3, 1e-3, 1e-4],
             weight_decay: 1e-4,
             batch_cells: 4096,
             seed: 7,
@@ -190,6 +193,11 @@ pub struct Adapter {
     epochs_done: usize,
     rng: Rng,
     device: Device,
+    /// A freshly initialised network whose VoxelNet starts the out-of-scene VoxelNets.
+    fresh: Option<AdaptedPvNet>,
+    /// Each training sample's voxel scores from the VoxelNet that did not see its scene
+    /// (computed when the fusion stage starts).
+    out_of_scene: Option<Vec<Vec<f32>>>,
 }
 
 impl std::fmt::Debug for Adapter {
@@ -250,7 +258,19 @@ impl Adapter {
             stage,
             epochs_done: 0,
             device,
+            fresh: None,
+            out_of_scene: None,
         })
+    }
+
+    /// Trains the fusion stack on out-of-scene voxel scores: when the fusion stage starts, one
+    /// VoxelNet per training scene is trained (from `fresh`'s VoxelNet, the voxel stage's epochs)
+    /// on the other scenes and scores that scene's samples, so that the stack learns how far to
+    /// trust VoxelNet in a scene it has not seen, as it will be used. With one scene it changes
+    /// nothing.
+    pub fn with_out_of_scene_fusion(mut self, fresh: AdaptedPvNet) -> Self {
+        self.fresh = Some(fresh);
+        self
     }
 
     /// The stage in progress and its epochs done.
@@ -506,6 +526,9 @@ impl Adapter {
     ) -> Result<f64> {
         // The branches are frozen: their scores once, by the engine.
         let engine = CpuAdapted::compile(&self.net()?)?;
+        if self.fresh.is_some() && self.out_of_scene.is_none() {
+            self.out_of_scene = Some(self.out_of_scene_scores(train, on_step)?);
+        }
         let mut order: Vec<usize> = (0..train.len()).collect();
         for i in (1..order.len()).rev() {
             order.swap(i, self.rng.below(i + 1));
@@ -521,7 +544,10 @@ impl Adapter {
             let [gh, gw] = sample.trunk.grid;
             let c = engine.classes();
             let p = engine.forward(&sample.trunk, &sample.cloud, Branch::Pixel)?;
-            let v = engine.forward(&sample.trunk, &sample.cloud, Branch::Voxel)?;
+            let v = match self.out_of_scene.as_ref().and_then(|o| o.get(s)) {
+                Some(v) if !v.is_empty() => v.clone(),
+                _ => engine.forward(&sample.trunk, &sample.cloud, Branch::Voxel)?,
+            };
             let device = self.device.clone();
             let map =
                 |x: Vec<f32>| Tensor::<4>::from_data(TensorData::new(x, [1, c, gh, gw]), &device);
@@ -537,6 +563,46 @@ impl Adapter {
             on_step(k + 1, order.len());
         }
         Ok(total / steps.max(1) as f64)
+    }
+
+    /// Each sample's voxel scores from a VoxelNet trained on the other scenes (empty where
+    /// there is no other scene).
+    fn out_of_scene_scores(
+        &mut self,
+        train: &[AdaptSample],
+        on_step: &mut dyn FnMut(usize, usize),
+    ) -> Result<Vec<Vec<f32>>> {
+        let mut scores = vec![Vec::new(); train.len()];
+        let mut scenes: Vec<usize> = train.iter().map(|s| s.scene).collect();
+        scenes.sort_unstable();
+        scenes.dedup();
+        let Some(fresh) = self.fresh.clone() else {
+            return Ok(scores);
+        };
+        if scenes.len() < 2 {
+            return Ok(scores);
+        }
+        let voxel_epochs = self.options.epochs[AdaptStage::Voxel.index()];
+        for &scene in &scenes {
+            let others: Vec<AdaptSample> =
+                train.iter().filter(|s| s.scene != scene).cloned().collect();
+            let options = AdaptOptions {
+                epochs: [0, voxel_epochs, 0],
+                seed: self.options.seed ^ (scene as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+                ..self.options.clone()
+            };
+            let mut sub = Adapter::new(fresh.clone(), options, self.class_weights.clone())?;
+            while !sub.finished() {
+                sub.epoch(&others, &[], on_step)?;
+            }
+            let engine = CpuAdapted::compile(&sub.net()?)?;
+            for (i, sample) in train.iter().enumerate() {
+                if sample.scene == scene {
+                    scores[i] = engine.forward(&sample.trunk, &sample.cloud, Branch::Voxel)?;
+                }
+            }
+        }
+        Ok(scores)
     }
 
     /// Writes the optimiser's state and the progress into `dir` (the network is saved by the
