@@ -342,6 +342,11 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     let mut history = Vec::new();
     while !adapter.finished() {
         let (stage, epoch) = adapter.progress();
+        if stage == AdaptStage::Fusion && epoch == 0 && args.fusion_voxel == "out-of-scene" {
+            println!(
+                "fusion: one VoxelNet per run trained on the other runs first (its voxel scores)"
+            );
+        }
         let bar = indicatif::ProgressBar::new(1);
         bar.set_style(
             indicatif::ProgressStyle::with_template(
