@@ -9,7 +9,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use pvmap::map::targets::{project_labels, TargetRule};
 use pvmap::pvnet::adapted::train::{
     agreement, cell_targets, target_class_weights, target_counts, AdaptOptions, AdaptSample,
@@ -42,11 +42,11 @@ pub struct AdaptArgs {
     #[arg(long)]
     resume: bool,
     /// Epochs of the pixel, voxel and fusion stages.
-    #[arg(long, default_value = "8,12,6")]
-    epochs: String,
+    #[arg(long, default_value_t = PerStage(AdaptOptions::default().epochs))]
+    epochs: PerStage<usize>,
     /// Adam's learning rates of the pixel, voxel and fusion stages.
-    #[arg(long, default_value = "0.001,0.001,0.0001")]
-    learning_rates: String,
+    #[arg(long, default_value_t = PerStage(AdaptOptions::default().learning_rate))]
+    learning_rates: PerStage<f64>,
     /// The trunk's input size (the runs' teacher size).
     #[arg(long, default_value_t = 513)]
     input_size: usize,
@@ -84,23 +84,59 @@ pub struct AdaptArgs {
     seed: u64,
     /// The frame of VoxelNet's points: `gravity` (aligned from each frame's own geometry) or
     /// `camera`.
-    #[arg(long, default_value = "gravity", value_parser = parse_point_frame)]
+    #[arg(long, default_value_t = PointFrame::Gravity)]
     points: PointFrame,
     /// The voxel scores the fusion stack learns from: `out-of-scene` (each run's from a
     /// VoxelNet trained on the other runs, as on a new scene; one more VoxelNet training a run)
     /// or `in-scene` (the trained VoxelNet's own).
-    #[arg(long, default_value = "out-of-scene", value_parser = ["out-of-scene", "in-scene"])]
-    fusion_voxel: String,
+    #[arg(long, value_enum, default_value_t = FusionVoxel::OutOfScene)]
+    fusion_voxel: FusionVoxel,
     /// Where the report goes (default: OUT without extension + `.report.json`).
     #[arg(long)]
     report: Option<PathBuf>,
 }
 
-fn parse_point_frame(text: &str) -> Result<PointFrame, String> {
-    match text {
-        "gravity" => Ok(PointFrame::Gravity),
-        "camera" => Ok(PointFrame::Camera),
-        other => Err(format!("{other:?}: choose gravity or camera")),
+/// The voxel scores the fusion stage learns from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum FusionVoxel {
+    /// Each run's from a VoxelNet trained on the other runs.
+    OutOfScene,
+    /// The trained VoxelNet's own.
+    InScene,
+}
+
+impl FusionVoxel {
+    fn name(self) -> &'static str {
+        match self {
+            Self::OutOfScene => "out-of-scene",
+            Self::InScene => "in-scene",
+        }
+    }
+}
+
+/// One value per stage (pixel, voxel, fusion), written `a,b,c`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PerStage<T>([T; 3]);
+
+impl<T: std::fmt::Display> std::fmt::Display for PerStage<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let [a, b, c] = &self.0;
+        write!(f, "{a},{b},{c}")
+    }
+}
+
+impl<T: std::str::FromStr> std::str::FromStr for PerStage<T> {
+    type Err = String;
+
+    fn from_str(text: &str) -> std::result::Result<Self, String> {
+        let values: Vec<T> = text
+            .split(',')
+            .map(|v| v.trim().parse::<T>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| format!("{text:?}: a number per stage (pixel, voxel, fusion)"))?;
+        <[T; 3]>::try_from(values)
+            .map(Self)
+            .map_err(|_| format!("{text:?}: three values (pixel, voxel, fusion)"))
     }
 }
 
@@ -113,18 +149,7 @@ fn with_suffix(path: &Path, suffix: &str) -> PathBuf {
 /// Runs `pvmap adapt`.
 pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     let started = Instant::now();
-    let epochs: Vec<usize> = args
-        .epochs
-        .split(',')
-        .map(|e| e.trim().parse::<usize>())
-        .collect::<std::result::Result<_, _>>()
-        .with_context(|| format!("--epochs {}: three counts, e.g. 8,12,6", args.epochs))?;
-    let Ok(epochs) = <[usize; 3]>::try_from(epochs) else {
-        bail!(
-            "--epochs {}: three counts (pixel, voxel, fusion)",
-            args.epochs
-        );
-    };
+    let epochs = args.epochs.0;
     if args.held_out_every == 1 {
         bail!("--held-out-every 1 would hold out everything (0: none)");
     }
@@ -135,18 +160,7 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     if args.resume && !Adapter::has_saved_state(&checkpoint) {
         bail!("--resume: {} holds no saved state", checkpoint.display());
     }
-    let rates: Vec<f64> = args
-        .learning_rates
-        .split(',')
-        .map(|r| r.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("--learning-rates {}: three rates", args.learning_rates))?;
-    let Ok(learning_rate) = <[f64; 3]>::try_from(rates) else {
-        bail!(
-            "--learning-rates {}: three rates (pixel, voxel, fusion)",
-            args.learning_rates
-        );
-    };
+    let learning_rate = args.learning_rates.0;
     if learning_rate.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
         bail!(
             "--learning-rates {}: each rate positive",
@@ -326,7 +340,7 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     } else {
         Adapter::new(config.init(&burn_cpu())?, options.clone(), class_weights)?
     };
-    if args.fusion_voxel == "out-of-scene" {
+    if args.fusion_voxel == FusionVoxel::OutOfScene {
         // The out-of-scene VoxelNets start from their own seeded weights, on either path.
         burn_cpu().seed(args.seed.wrapping_add(1));
         adapter = adapter.with_out_of_scene_fusion(config.init(&burn_cpu())?);
@@ -342,7 +356,8 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     let mut history = Vec::new();
     while !adapter.finished() {
         let (stage, epoch) = adapter.progress();
-        if stage == AdaptStage::Fusion && epoch == 0 && args.fusion_voxel == "out-of-scene" {
+        if stage == AdaptStage::Fusion && epoch == 0 && args.fusion_voxel == FusionVoxel::OutOfScene
+        {
             println!(
                 "fusion: one VoxelNet per run trained on the other runs first (its voxel scores)"
             );
@@ -411,8 +426,8 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
         args.seed,
         args.distill,
         args.pixel_class_weighted,
-        args.points.name(),
-        args.fusion_voxel,
+        args.points,
+        args.fusion_voxel.name(),
         train.len(),
         args.held_out_every
     );

@@ -110,12 +110,35 @@ impl PointFrame {
         }
     }
 
+    /// Every frame.
+    pub const ALL: [PointFrame; 2] = [Self::Camera, Self::Gravity];
+
     /// Puts a grid's camera-frame points (from [`trunk::cell_points`]) into this frame.
     pub fn apply(&self, cloud: &mut CpuGrid) {
         match self {
             Self::Camera => {}
             Self::Gravity => gravity::gravity_align(cloud),
         }
+    }
+}
+
+impl std::fmt::Display for PointFrame {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for PointFrame {
+    type Err = PvNetError;
+
+    /// A frame by its [`PointFrame::name`].
+    fn from_str(text: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|f| f.name() == text)
+            .ok_or_else(|| {
+                PvNetError::Config(format!("point frame {text:?}: choose camera or gravity"))
+            })
     }
 }
 
