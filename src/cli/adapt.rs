@@ -82,9 +82,10 @@ pub struct AdaptArgs {
     /// Seed of the sample order and mirrors.
     #[arg(long, default_value_t = 7)]
     seed: u64,
-    /// The frame of VoxelNet's points: `gravity` (aligned from each frame's own geometry) or
-    /// `camera`.
-    #[arg(long, default_value_t = PointFrame::Gravity)]
+    /// The frame of VoxelNet's points: `gravity` (aligned from each frame's own geometry),
+    /// `surface` (the normal along up, the height and the horizontal distance: what carries
+    /// between rooms) or `camera`.
+    #[arg(long, default_value_t = PointFrame::Surface)]
     points: PointFrame,
     /// The voxel scores the fusion stack learns from: `out-of-scene` (each run's from a
     /// VoxelNet trained on the other runs, as on a new scene; one more VoxelNet training a run)

@@ -1,5 +1,6 @@
 //! The adapted Pixel-Voxel network on the shipped real trunk: its step-0 equality with the
-//! remapped trunk, burn against the CPU engine, the grid geometry, weight files and resuming.
+//! remapped trunk, burn against the CPU engine, the grid geometry, weight files, resuming and
+//! the voxel stage's mirror.
 
 #![allow(clippy::unwrap_used)]
 
@@ -10,10 +11,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use pvmap_core::io::images::read_rgb;
 use pvmap_core::rng::Rng;
 use pvmap_core::{CameraPreset, DepthImage, RgbdFrame};
-use pvmap_pvnet::adapted::train::{AdaptOptions, AdaptSample, Adapter};
+use pvmap_pvnet::adapted::train::{agreement, AdaptOptions, AdaptSample, Adapter};
 use pvmap_pvnet::adapted::trunk::{cell_pixels, cell_points, ADE20K_LOGITS};
 use pvmap_pvnet::adapted::{
-    weights, AdaptedConfig, AdaptedInput, AdaptedSegmenter, Trunk, TrunkOutput,
+    weights, AdaptedConfig, AdaptedInput, AdaptedSegmenter, PointFrame, Trunk, TrunkOutput,
 };
 use pvmap_pvnet::data::CpuGrid;
 use pvmap_pvnet::infer::CpuAdapted;
@@ -414,6 +415,48 @@ fn out_of_scene_fusion_trains_on_the_other_scenes_voxel_scores() {
         fusion_weights(&two_scenes, false),
         fusion_weights(&two_scenes, true)
     );
+}
+
+#[test]
+fn the_voxel_stage_mirrors_only_point_frames_with_an_x() {
+    // Expect: when a cell's class is the sign of its first point channel (a surface's normal
+    // along up: floor or ceiling), VoxelNet learns it (> 90 % held-out) in the surface frame,
+    // which the mirror leaves alone; read as the camera frame's x, which the mirror negates on
+    // half the steps, the sign says nothing and the branch stays near chance (< 75 %).
+    let mut samples = toy_samples(16, 23);
+    for s in &mut samples {
+        let n = s.targets.len();
+        for i in 0..n {
+            let up = if s.targets[i] % 2 == 0 { 1.0 } else { -1.0 };
+            s.cloud.points[i] = up;
+            s.targets[i] = if up > 0.0 { 1 } else { 2 };
+        }
+    }
+    let (train, held_out) = samples.split_at(12);
+    let held_out_agreement = |points: PointFrame| -> f64 {
+        let mut config = AdaptedConfig::new(5, 8);
+        config.points = points;
+        let device = Device::flex();
+        device.seed(5);
+        let options = AdaptOptions {
+            epochs: [0, 30, 0],
+            ..AdaptOptions::default()
+        };
+        let net = config.init(&device).unwrap();
+        let mut a = Adapter::new(net, options, vec![0.0, 1.0, 1.0, 1.0, 1.0]).unwrap();
+        while !a.finished() {
+            a.epoch(train, &[], &mut |_, _| {}).unwrap();
+        }
+        let engine = CpuAdapted::compile(&a.net().unwrap()).unwrap();
+        agreement(&engine, held_out, Branch::Voxel)
+            .unwrap()
+            .unwrap()
+    };
+    let surface = held_out_agreement(PointFrame::Surface);
+    let camera = held_out_agreement(PointFrame::Camera);
+    eprintln!("held-out agreement: surface frame {surface:.3}, camera frame {camera:.3}");
+    assert!(surface > 0.9, "surface frame: {surface}");
+    assert!(camera < 0.75, "camera frame: {camera}");
 }
 
 #[test]

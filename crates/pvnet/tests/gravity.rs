@@ -1,5 +1,6 @@
 //! VoxelNet's gravity-aligned points: the up direction estimated from a frame's own normals
-//! against an analytic room and against SUN RGB-D's measured tilt of a real frame.
+//! against an analytic room and against SUN RGB-D's measured tilt of a real frame, and the
+//! surface features (normal along up, height, horizontal distance) against the analytic room.
 
 #![allow(clippy::unwrap_used)]
 
@@ -8,7 +9,7 @@ use std::path::PathBuf;
 use nalgebra::{Rotation3, Vector3};
 use pvmap_core::io::images::{read_depth, read_rgb};
 use pvmap_core::{PinholeCamera, RgbdFrame};
-use pvmap_pvnet::adapted::gravity::{estimate_up, gravity_align};
+use pvmap_pvnet::adapted::gravity::{estimate_up, gravity_align, surface_features};
 use pvmap_pvnet::adapted::trunk::{cell_pixels, cell_points};
 use pvmap_pvnet::data::CpuGrid;
 
@@ -20,15 +21,20 @@ fn degrees_between(a: Vector3<f32>, b: Vector3<f32>) -> f32 {
         .to_degrees()
 }
 
-/// A room in the camera's convention (y down): floor 1.4 m below the camera, walls at z = 3 m
-/// and x = 2.5 m, seen by a camera rolled 20° and pitched 15° down, on a 60 × 80 grid.
-fn tilted_room() -> (CpuGrid, Vector3<f32>, Rotation3<f32>) {
+/// The analytic room's planes, in the world frame: `(offset, axis)` for `axis · p = offset`.
+const PLANES: [(f32, usize); 4] = [(1.4, 1), (-0.8, 1), (3.0, 2), (2.5, 0)];
+
+/// A room in the camera's convention (y down): floor 1.4 m below the camera, ceiling 0.8 m
+/// above, walls at z = 3 m and x = 2.5 m, seen by a camera rolled 20° and pitched 15° down, on
+/// a 120 × 160 grid; with each cell's plane (an index into [`PLANES`]; `usize::MAX` for none).
+fn tilted_room() -> (CpuGrid, Vector3<f32>, Rotation3<f32>, Vec<usize>) {
     let world_from_camera = Rotation3::from_axis_angle(&Vector3::z_axis(), 20f32.to_radians())
         * Rotation3::from_axis_angle(&Vector3::x_axis(), -15f32.to_radians());
-    let (rows, cols, f) = (60usize, 80usize, 60.0f32);
+    let (rows, cols, f) = (120usize, 160usize, 80.0f32);
     let n = rows * cols;
     let mut points = vec![0.0f32; 6 * n];
     let mut valid = vec![0.0f32; n];
+    let mut plane = vec![usize::MAX; n];
     for i in 0..rows {
         for j in 0..cols {
             let ray = Vector3::new(
@@ -37,15 +43,19 @@ fn tilted_room() -> (CpuGrid, Vector3<f32>, Rotation3<f32>) {
                 1.0,
             );
             let d = world_from_camera * ray;
-            // Nearest positive hit of y = 1.4, z = 3, x = 2.5.
-            let hits = [(1.4, d.y), (3.0, d.z), (2.5, d.x)];
-            let t = hits
+            // Nearest positive hit of the planes.
+            let (t, hit) = PLANES
                 .iter()
-                .filter(|(_, c)| *c > 1e-6)
-                .map(|(p, c)| p / c)
-                .fold(f32::INFINITY, f32::min);
+                .enumerate()
+                .filter(|(_, (o, axis))| d[*axis].abs() > 1e-6 && o / d[*axis] > 0.0)
+                .map(|(q, (o, axis))| (o / d[*axis], q))
+                .fold(
+                    (f32::INFINITY, usize::MAX),
+                    |a, b| if b.0 < a.0 { b } else { a },
+                );
             if t.is_finite() {
                 let k = i * cols + j;
+                plane[k] = hit;
                 for (ch, v) in (ray * t).iter().enumerate() {
                     points[ch * n + k] = *v;
                 }
@@ -59,7 +69,7 @@ fn tilted_room() -> (CpuGrid, Vector3<f32>, Rotation3<f32>) {
         valid,
         grid: [rows, cols],
     };
-    (grid, up_in_camera, world_from_camera)
+    (grid, up_in_camera, world_from_camera, plane)
 }
 
 #[test]
@@ -68,7 +78,7 @@ fn up_of_a_tilted_analytic_room_is_found_and_its_floor_is_at_height_zero() {
     // creases between planes mix two normals; the rest are exact); after alignment every
     // point's height its analytic height above the floor (the frame's lowest surface), up to
     // what that angle allows.
-    let (grid, up, world_from_camera) = tilted_room();
+    let (grid, up, world_from_camera, _) = tilted_room();
     let found = estimate_up(&grid).unwrap();
     assert!(degrees_between(found, up) < 0.5, "{found:?} vs {up:?}");
     let mut aligned = grid.clone();
@@ -102,6 +112,65 @@ fn up_of_a_tilted_analytic_room_is_found_and_its_floor_is_at_height_zero() {
     assert!(
         floor > 100 && wall > 100,
         "{floor} floor and {wall} wall cells"
+    );
+}
+
+#[test]
+fn surface_features_of_the_analytic_room_are_its_normals_heights_and_distances() {
+    // Expect: on every cell whose four neighbours lie on its own plane, channel 0 (the normal
+    // along up, facing the camera) is +1 on the floor, −1 on the ceiling and 0 on the walls
+    // within the up estimate's 0.5° (or 0 where the plane is seen so obliquely that the depth
+    // steps between cells exceed the surface test: under a tenth of the floor and ceiling
+    // cells); channel 1 the analytic height above the floor and channel 2 the horizontal
+    // distance from the camera, as in the gravity-aligned frame.
+    let (grid, _, world_from_camera, plane) = tilted_room();
+    let mut features = grid.clone();
+    surface_features(&mut features);
+    let [rows, cols] = grid.grid;
+    let n = grid.valid.len();
+    let tolerance = 0.5f32.to_radians().sin() + 1e-3;
+    let mut checked = [0usize; 4];
+    let mut oblique = 0usize;
+    for i in 1..rows - 1 {
+        for j in 1..cols - 1 {
+            let k = i * cols + j;
+            let q = plane[k];
+            if q == usize::MAX
+                || [k - 1, k + 1, k - cols, k + cols]
+                    .iter()
+                    .any(|&m| plane[m] != q)
+            {
+                continue;
+            }
+            let expected_up = match q {
+                0 => 1.0,
+                1 => -1.0,
+                _ => 0.0,
+            };
+            if features.points[k] == 0.0 && expected_up != 0.0 {
+                oblique += 1;
+            } else {
+                assert!(
+                    (features.points[k] - expected_up).abs() < tolerance,
+                    "cell {k} on plane {q}: normal along up {}",
+                    features.points[k]
+                );
+            }
+            let p = Vector3::new(grid.points[k], grid.points[n + k], grid.points[2 * n + k]);
+            let world = world_from_camera * p;
+            let slack = p.norm() * tolerance;
+            assert!((features.points[n + k] - (1.4 - world.y)).abs() < slack);
+            assert!((features.points[2 * n + k] - world.x.hypot(world.z)).abs() < slack);
+            checked[q] += 1;
+        }
+    }
+    assert!(
+        checked.iter().all(|&c| c > 50),
+        "cells checked per plane {checked:?}"
+    );
+    assert!(
+        oblique * 10 < checked[0] + checked[1],
+        "{oblique} floor and ceiling cells without a normal of {checked:?}"
     );
 }
 

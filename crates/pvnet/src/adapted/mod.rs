@@ -99,6 +99,9 @@ pub enum PointFrame {
     /// Gravity-aligned from the frame's own geometry, heights from its lowest points
     /// ([`gravity`]).
     Gravity,
+    /// What carries between rooms: the normal's up component, the height above the lowest
+    /// points and the horizontal distance from the camera ([`gravity::surface_features`]).
+    Surface,
 }
 
 impl PointFrame {
@@ -107,17 +110,28 @@ impl PointFrame {
         match self {
             Self::Camera => "camera",
             Self::Gravity => "gravity",
+            Self::Surface => "surface",
         }
     }
 
     /// Every frame.
-    pub const ALL: [PointFrame; 2] = [Self::Camera, Self::Gravity];
+    pub const ALL: [PointFrame; 3] = [Self::Camera, Self::Gravity, Self::Surface];
+
+    /// The channel a left-right mirror of the frame negates (`x` of the camera and gravity
+    /// frames); `None` for [`PointFrame::Surface`], whose features a mirror leaves as they are.
+    pub fn mirror_channel(&self) -> Option<usize> {
+        match self {
+            Self::Camera | Self::Gravity => Some(0),
+            Self::Surface => None,
+        }
+    }
 
     /// Puts a grid's camera-frame points (from [`trunk::cell_points`]) into this frame.
     pub fn apply(&self, cloud: &mut CpuGrid) {
         match self {
             Self::Camera => {}
             Self::Gravity => gravity::gravity_align(cloud),
+            Self::Surface => gravity::surface_features(cloud),
         }
     }
 }
@@ -137,7 +151,9 @@ impl std::str::FromStr for PointFrame {
             .into_iter()
             .find(|f| f.name() == text)
             .ok_or_else(|| {
-                PvNetError::Config(format!("point frame {text:?}: choose camera or gravity"))
+                PvNetError::Config(format!(
+                    "point frame {text:?}: choose camera, gravity or surface"
+                ))
             })
     }
 }
@@ -155,7 +171,7 @@ impl AdaptedConfig {
             voxel_head: voxel.head,
             fusion: "softmax".into(),
             corrected_classes: Vec::new(),
-            points: PointFrame::Gravity,
+            points: PointFrame::Surface,
         }
     }
 

@@ -5,7 +5,8 @@
 //!    every training sample in shuffled mini-batches (the trunk's features are cached: the trunk
 //!    stays frozen).
 //! 2. [`AdaptStage::Voxel`]: VoxelNet, one sample's cloud a step (its points with depth only),
-//!    mirrored (x negated) with probability ½.
+//!    mirrored (x negated, where the point frame has an x: [`super::PointFrame::mirror_channel`]) with
+//!    probability ½.
 //! 3. [`AdaptStage::Fusion`]: the fusion stack on the two branches' scores (computed once by the
 //!    CPU engine with the trained branches).
 //!
@@ -456,6 +457,7 @@ impl Adapter {
             order.swap(i, self.rng.below(i + 1));
         }
         let (mut total, mut steps) = (0.0, 0usize);
+        let mirror_channel = self.net.as_ref().and_then(|n| n.points.mirror_channel());
         let batches = order.len().div_ceil(VOXEL_BATCH);
         for (k, chunk) in order.chunks(VOXEL_BATCH).enumerate() {
             // Only the cells with a point: empty cells would enter batch norm's statistics as
@@ -494,7 +496,11 @@ impl Adapter {
                     let row = &mut compact[(j * 6 + ch) * m..(j * 6 + ch + 1) * m];
                     for (slot, value) in row.iter_mut().enumerate() {
                         let v = sample.cloud.points[ch * n + kept[slot % kept.len()]];
-                        *value = if ch == 0 && *mirror { -v } else { v };
+                        *value = if *mirror && mirror_channel == Some(ch) {
+                            -v
+                        } else {
+                            v
+                        };
                     }
                 }
                 for (slot, &i) in kept.iter().enumerate() {
