@@ -23,6 +23,7 @@
 #![deny(missing_docs)]
 
 pub mod align;
+pub mod certificate;
 pub mod chordal;
 pub mod dense;
 pub mod error;

@@ -145,6 +145,9 @@ pub struct PosegraphArgs {
     /// Seed of the synthetic noise.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Skip the global-optimality certificate after the solve (`pvmap_slam::certificate`).
+    #[arg(long)]
+    no_certificate: bool,
 }
 
 /// Arguments of `pvmap bench map`.

@@ -54,12 +54,13 @@ pub(super) fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
             g.g2o_chi2()
         );
     }
-    let report = g.graph.optimize(&SolverConfig {
+    let solver = SolverConfig {
         max_iterations: args.max_iterations,
         parallel_factorisation: args.parallel_factorisation,
         chord_steps: args.chord_steps,
         ..SolverConfig::default()
-    })?;
+    };
+    let report = g.graph.optimize(&solver)?;
     let solve_s = start.elapsed().as_secs_f64();
     println!(
         "{}: {} poses, {} edges ({} repaired), read in {:.3} s",
@@ -85,7 +86,78 @@ pub(super) fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
     if let Some(out) = &args.out {
         g.write(out)?;
     }
+    if !args.no_certificate {
+        print_certificate(&g.graph, &solver)?;
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Certifies the solution (`pvmap_slam::certificate`) on a copy and prints the outcome (the
+/// solution's gap in SE-Sync's cost to the certified bound); where it is not certified, solves
+/// again from the chordal initialisation and certifies that (`optimize_certified`'s escalation).
+fn print_certificate(
+    graph: &pvmap::slam::PoseGraph,
+    solver: &pvmap::slam::SolverConfig,
+) -> Result<()> {
+    use pvmap::slam::certificate::{certify, chordal_restart, CertifyConfig};
+    let config = CertifyConfig::default();
+    let start = Instant::now();
+    let c = certify(&mut graph.clone(), &config)?;
+    print_one("solution", &c, &config, start.elapsed().as_secs_f64());
+    if c.certified {
+        return Ok(());
+    }
+    // The escalation `optimize_certified` makes: once more from the chordal start.
+    let start = Instant::now();
+    let (restarted, _, r) = chordal_restart(graph, solver, &config)?;
+    print_one(
+        "chordal restart",
+        &r,
+        &config,
+        start.elapsed().as_secs_f64(),
+    );
+    println!(
+        "pvmap_cost of the solution {:.6}, of the chordal restart {:.6}: {}",
+        graph.cost(),
+        restarted.cost(),
+        match (r.certified, r.lower_bound) {
+            (true, Some(lower)) => format!(
+                "the solution is a local minimum, {:.2}% above the certified optimum in SE-Sync's cost",
+                100.0 * (c.cost_refined - lower) / lower.abs().max(f64::MIN_POSITIVE)
+            ),
+            _ => "neither certified".to_string(),
+        }
+    );
+    Ok(())
+}
+
+fn print_one(
+    what: &str,
+    c: &pvmap::slam::certificate::Certificate,
+    config: &pvmap::slam::certificate::CertifyConfig,
+    seconds: f64,
+) {
+    println!(
+        "{what}: chordal cost (SE-Sync's) {:.6} -> {:.6} after {} refinement steps, stationarity {:.2e}, dual {:.6}",
+        c.cost_given, c.cost_refined, c.refine_iterations, c.stationarity, c.dual
+    );
+    match (c.lower_bound, c.lambda_min_upper) {
+        (Some(lower), _) => println!(
+            "{what}: certificate CERTIFIED, every pose set costs >= {lower:.6} (shift {:.3e}, at most {:.0e} x {:.3e}); \
+             refined point within {:.2e} of the optimum, the solution's chordal gap {:.3e} ({seconds:.3} s)",
+            -c.lambda_min_lower,
+            config.tolerance,
+            c.scale,
+            (c.cost_refined - lower) / lower.abs().max(f64::MIN_POSITIVE),
+            (c.cost_given - lower) / lower.abs().max(f64::MIN_POSITIVE),
+        ),
+        (None, upper) => println!(
+            "{what}: certificate NOT certified, the rotation shift S needs to be PSD in ({}, {:.3e}] (scale {:.3e}) ({seconds:.3} s)",
+            upper.map_or("?".into(), |u| format!("{:.3e}", -u)),
+            -c.lambda_min_lower,
+            c.scale
+        ),
+    }
 }
 
 /// Time per iteration against graph size on synthetic sphere graphs.
