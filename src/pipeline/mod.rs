@@ -393,6 +393,8 @@ impl Pipeline {
                 relocalisations: before.slam.relocalisations + now.relocalisations,
                 keyframes: before.slam.keyframes + now.keyframes,
                 loop_closures: before.slam.loop_closures + now.loop_closures,
+                certified_solves: before.slam.certified_solves + now.certified_solves,
+                uncertified_solves: before.slam.uncertified_solves + now.uncertified_solves,
                 dense_refined: before.slam.dense_refined + now.dense_refined,
                 keyframes_reused: before.slam.keyframes_reused + now.keyframes_reused,
             },

@@ -58,6 +58,10 @@ pub struct Summary {
     pub keyframes: usize,
     /// Loop closures.
     pub loop_closures: usize,
+    /// Pose-graph solves after loop closures certified globally optimal.
+    pub certified_solves: usize,
+    /// Pose-graph solves after loop closures not certified.
+    pub uncertified_solves: usize,
     /// Wall time, seconds.
     pub wall_s: f64,
     /// Frames per second of wall time.
@@ -439,6 +443,8 @@ pub(super) fn build(outcome: &RunOutcome) -> (RunReport, Option<AlignedTrack>) {
             skipped_entries: sequence.skipped_entries().len(),
             keyframes: s.slam.keyframes,
             loop_closures: s.slam.loop_closures,
+            certified_solves: s.slam.certified_solves,
+            uncertified_solves: s.slam.uncertified_solves,
             wall_s,
             frames_per_s: s.slam.frames as f64 / wall_s.max(1e-9),
             ate_rmse_m: trajectory.ate_rmse_m,
@@ -625,6 +631,7 @@ impl RunReport {
              | | |\n|---|---|\n\
              | frames / tracked / lost / skipped | {} / {} / {} / {} |\n\
              | keyframes / loop closures / relocalisations | {} / {} / {} |\n\
+             | pose-graph solves after loop closures certified globally optimal | {} of {} |\n\
              | wall time | {:.1} s ({:.1} frames/s) |\n\
              | ATE RMSE | {} |\n| RPE over 1 s (median) | {} |\n\
              | 2D mIoU (keyframes, classes present) | {} |\n| 3D mIoU (classes present) | {} |\n\
@@ -646,6 +653,8 @@ impl RunReport {
             s.keyframes,
             s.loop_closures,
             self.tracking.relocalisations,
+            s.certified_solves,
+            s.certified_solves + s.uncertified_solves,
             s.wall_s,
             s.frames_per_s,
             fmt_m(self.tracking.trajectory.ate_rmse_m),

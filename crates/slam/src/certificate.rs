@@ -13,8 +13,10 @@
 //! which is pvmap's geodesic cost ([`crate::PoseGraph::cost`]) to second order near a good
 //! solution but not the same function: an optimum of one is refined onto the other first
 //! ([`refine_chordal`], Levenberg–Marquardt on `f` with right perturbations
-//! `R ⊕ ω = R · Exp(ω)`, `t ⊕ δ = t + δ`, tangent order `[δ; ω]`). Robust kernels are not part of
-//! it (the certificate speaks of the least-squares problem).
+//! `R ⊕ ω = R · Exp(ω)`, `t ⊕ δ = t + δ`, tangent order `[δ; ω]`). An edge with a robust kernel
+//! enters [`certify`] with its information scaled by the kernel's weight at the given poses:
+//! the certificate then speaks of the weighted least-squares problem whose fixed point
+//! iteratively reweighted least squares reached.
 //!
 //! **The certificate.** With `X = [t_1 … t_n | R_1 … R_n]` (3 × 4n), `f = tr(X M Xᵀ)` for a
 //! sparse symmetric `M`. At a critical point the Lagrange multipliers of `R_iᵀ R_i = I` are
@@ -354,6 +356,19 @@ pub fn refine_chordal(graph: &mut PoseGraph, iterations: usize) -> Result<usize>
     Ok(steps)
 }
 
+/// The graph with each robust edge's information scaled by its kernel's weight at the poses
+/// (module doc), kernels gone.
+fn reweighted(graph: &PoseGraph) -> PoseGraph {
+    let mut out = graph.clone();
+    for e in &mut out.edges {
+        let r = graph.residual(e);
+        let squared = (r.transpose() * e.information * r)[0];
+        e.information *= e.kernel.weight(squared);
+        e.kernel = crate::RobustKernel::None;
+    }
+    out
+}
+
 /// One entry of a sparse matrix.
 type Entry = Triplet<usize, usize, f64>;
 
@@ -465,6 +480,16 @@ fn symmetric_product(upper: &[Triplet<usize, usize, f64>], x: &[f64]) -> Vec<f64
 /// refined point's global optimality (module doc). The graph is left at the refined point.
 pub fn certify(graph: &mut PoseGraph, config: &CertifyConfig) -> Result<Certificate> {
     check(graph)?;
+    if graph
+        .edges
+        .iter()
+        .any(|e| e.kernel != crate::RobustKernel::None)
+    {
+        let mut weighted = reweighted(graph);
+        let certificate = certify(&mut weighted, config)?;
+        graph.poses = weighted.poses;
+        return Ok(certificate);
+    }
     let cost_given = chordal_cost(graph)?;
     let refine_iterations = refine_chordal(graph, config.refine_iterations)?;
     let cost_refined = chordal_cost(graph)?;

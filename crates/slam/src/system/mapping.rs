@@ -9,6 +9,7 @@ use std::time::Instant;
 use super::config::{COVISIBILITY_HUBER, LOCAL_WINDOW_ITERATIONS};
 use super::loops::{self, GraphTransaction};
 use super::{edge_information, Keyframe, KeyframeId, LoopClosure, Registration, Slam};
+use crate::certificate::{optimize_certified, CertifyConfig, Route};
 use crate::dense::{DenseCloud, DepthGrid};
 use crate::features::FrameFeatures;
 use crate::lie::Se3;
@@ -182,12 +183,18 @@ impl Slam {
             // Indices are valid and the information is positive definite by construction.
             let _ = transaction.graph().add_edge(edge);
         }
-        if transaction
-            .graph()
-            .optimize(&SolverConfig::default())
-            .is_err()
-        {
-            return Vec::new();
+        // Solved and certified (`certificate::optimize_certified`: a chordal restart where the
+        // solution is not the global optimum); a graph the certificate does not apply to is
+        // solved as it is.
+        let graph = transaction.graph();
+        match optimize_certified(graph, &SolverConfig::default(), &CertifyConfig::default()) {
+            Ok(solve) if solve.route == Route::Uncertified => self.stats.uncertified_solves += 1,
+            Ok(_) => self.stats.certified_solves += 1,
+            Err(_) => {
+                if graph.optimize(&SolverConfig::default()).is_err() {
+                    return Vec::new();
+                }
+            }
         }
         transaction.commit();
         self.store.reindex(&self.graph.poses);

@@ -181,6 +181,11 @@ pub struct SlamStats {
     pub keyframes: usize,
     /// Loop closures accepted.
     pub loop_closures: usize,
+    /// Pose-graph solves after loop closures certified globally optimal
+    /// ([`crate::certificate`]), from their own start or a chordal restart.
+    pub certified_solves: usize,
+    /// Pose-graph solves after loop closures that neither start certified.
+    pub uncertified_solves: usize,
     /// Registrations (frames and graph edges) whose pose the dense refinement replaced.
     pub dense_refined: usize,
     /// Times a due keyframe was not made because tracking switched to an existing one
