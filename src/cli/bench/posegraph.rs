@@ -102,9 +102,20 @@ fn print_certificate(
     use pvmap::slam::certificate::{certify, chordal_restart, CertifyConfig};
     let config = CertifyConfig::default();
     let start = Instant::now();
-    let c = certify(&mut graph.clone(), &config)?;
+    let mut refined = graph.clone();
+    let c = certify(&mut refined, &config)?;
     print_one("solution", &c, &config, start.elapsed().as_secs_f64());
     if c.certified {
+        // pvmap's own cost is not SE-Sync's: LM from the certified point tells whether the
+        // solution is the optimum of pvmap's cost in the certified optimum's basin.
+        let mut from_certified = refined;
+        from_certified.optimize(solver)?;
+        let (own, there) = (graph.cost(), from_certified.cost());
+        println!(
+            "pvmap_cost of the solution {own:.6}, of LM from the certified point {there:.6} (relative difference {:.2e}{})",
+            (own - there) / there.abs().max(f64::MIN_POSITIVE),
+            if own <= there * (1.0 + 1e-6) { ": the certified basin" } else { ": another basin" }
+        );
         return Ok(());
     }
     // The escalation `optimize_certified` makes: once more from the chordal start.
