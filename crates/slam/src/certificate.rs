@@ -171,13 +171,6 @@ fn check(graph: &PoseGraph) -> Result<()> {
     Ok(())
 }
 
-fn cholesky(m: &SparseColMat<usize, f64>, what: &str) -> Result<Llt<usize, f64>> {
-    let symbolic = SymbolicLlt::try_new(m.symbolic(), Side::Upper)
-        .map_err(|e| SlamError::Solver(format!("{what}: symbolic Cholesky: {e:?}")))?;
-    Llt::try_new_with_symbolic(symbolic, m.as_ref(), Side::Upper)
-        .map_err(|e| SlamError::Solver(format!("{what}: Cholesky: {e:?}")))
-}
-
 /// Levenberg–Marquardt on the chordal cost `f` (module doc) from the graph's poses, at most
 /// `iterations` steps, the fixed node (node 0 if none) held; returns the steps taken.
 pub fn refine_chordal(graph: &mut PoseGraph, iterations: usize) -> Result<usize> {
@@ -204,6 +197,9 @@ pub fn refine_chordal(graph: &mut PoseGraph, iterations: usize) -> Result<usize>
     let mut lambda = 1e-6;
     let mut steps = 0;
     let basis = [Vector3::x(), Vector3::y(), Vector3::z()];
+    // Every system has the same pattern (every block is written whatever its values): one
+    // symbolic factorisation serves them all.
+    let mut symbolic: Option<SymbolicLlt<usize>> = None;
     while steps < iterations {
         // Per edge: 12 residuals (9 rotation, 3 translation), 12 unknowns ([δ_i; ω_i; δ_j; ω_j]).
         let mut diag = vec![Matrix6::<f64>::zeros(); n - 1];
@@ -310,8 +306,18 @@ pub fn refine_chordal(graph: &mut PoseGraph, iterations: usize) -> Result<usize>
             let system =
                 SparseColMat::<usize, f64>::try_new_from_triplets(unknowns, unknowns, &triplets)
                     .map_err(|e| SlamError::Solver(format!("chordal refinement: {e:?}")))?;
+            let pattern = match &symbolic {
+                Some(p) => p.clone(),
+                None => {
+                    let p = SymbolicLlt::try_new(system.symbolic(), Side::Upper).map_err(|e| {
+                        SlamError::Solver(format!("chordal refinement: symbolic Cholesky: {e:?}"))
+                    })?;
+                    symbolic = Some(p.clone());
+                    p
+                }
+            };
             // Away from a minimum Newton's matrix may be indefinite: damp more.
-            let Ok(llt) = cholesky(&system, "chordal refinement") else {
+            let Ok(llt) = Llt::try_new_with_symbolic(pattern, system.as_ref(), Side::Upper) else {
                 pvmap_core::cpu::clear_upper_vector_state_everywhere();
                 lambda *= 8.0;
                 continue;
