@@ -91,12 +91,12 @@ pub struct Certificate {
     /// Where certified: a lower bound on every feasible cost, `Σ tr Λ_i − 3nη` (module doc), so
     /// `cost_refined − lower_bound` bounds how far the refined point is from the optimum.
     pub lower_bound: Option<f64>,
-    /// `−η` of the least rotation shift that factorised (`S + η·diag(0, I) ⪰ 0`; the last
+    /// `η` of the least rotation shift that factorised (`S + η·diag(0, I) ⪰ 0`; the last
     /// tried, `1e3` of the scale, where none did).
-    pub lambda_min_lower: f64,
-    /// Where not certified, `−η` of the largest shift that did not factorise: the least shift
-    /// that would lies between the two.
-    pub lambda_min_upper: Option<f64>,
+    pub shift: f64,
+    /// Where not certified, `η` of the largest shift that did not factorise: the least shift
+    /// that would lies between it and [`Certificate::shift`].
+    pub failed_shift: Option<f64>,
     /// `S`'s largest diagonal entry, the scale of the tolerances.
     pub scale: f64,
     /// Whether `S + η·diag(0, I) ⪰ 0` at the tolerance: the refined point is within
@@ -379,16 +379,15 @@ fn reweighted(graph: &PoseGraph) -> PoseGraph {
 type Entry = Triplet<usize, usize, f64>;
 
 /// The certificate matrix's pieces: `M` as upper-triangle triplets (4n × 4n, translations
-/// first, then each rotation's three columns) and `X` as its three rows.
+/// first, then each rotation's three columns; duplicates add up) and `X` as its three rows.
 fn data_matrix(graph: &PoseGraph) -> Result<(Vec<Entry>, [Vec<f64>; 3])> {
     let n = graph.poses.len();
     let rot = |i: usize, k: usize| n + 3 * i + k;
-    let mut entries: std::collections::BTreeMap<(usize, usize), f64> = Default::default();
+    let mut triplets: Vec<Entry> = Vec::new();
+    // The upper triangle only: an off-diagonal entry arrives as (r, c) and as (c, r).
     let mut add = |r: usize, c: usize, v: f64| {
-        let key = if r <= c { (r, c) } else { (c, r) };
-        // Off-diagonal entries arrive once for (r, c) and once for (c, r); keep one.
         if r <= c {
-            *entries.entry(key).or_insert(0.0) += v;
+            triplets.push(Triplet::new(r, c, v));
         }
     };
     for e in &graph.edges {
@@ -414,10 +413,6 @@ fn data_matrix(graph: &PoseGraph) -> Result<(Vec<Entry>, [Vec<f64>; 3])> {
             }
         }
     }
-    let triplets = entries
-        .into_iter()
-        .map(|((r, c), v)| Triplet::new(r, c, v))
-        .collect();
     let mut x = [vec![0.0; 4 * n], vec![0.0; 4 * n], vec![0.0; 4 * n]];
     for (i, pose) in graph.poses.iter().enumerate() {
         let r = rotation(pose);
@@ -434,7 +429,7 @@ fn data_matrix(graph: &PoseGraph) -> Result<(Vec<Entry>, [Vec<f64>; 3])> {
 /// `S = M − Λ` at the graph's poses (module doc).
 struct CertificateMatrix {
     /// `S`'s upper triangle (4n × 4n; duplicates add up).
-    upper: Vec<Triplet<usize, usize, f64>>,
+    upper: Vec<Entry>,
     /// The rows of `X`.
     x: [Vec<f64>; 3],
     /// `Σ tr Λ_i`.
@@ -471,7 +466,7 @@ fn certificate_matrix(graph: &PoseGraph) -> Result<CertificateMatrix> {
 }
 
 /// `y = A x` for a symmetric matrix given by its upper-triangle triplets.
-fn symmetric_product(upper: &[Triplet<usize, usize, f64>], x: &[f64]) -> Vec<f64> {
+fn symmetric_product(upper: &[Entry], x: &[f64]) -> Vec<f64> {
     let mut y = vec![0.0; x.len()];
     for t in upper {
         y[t.row] += t.val * x[t.col];
@@ -526,7 +521,7 @@ pub fn certify(graph: &mut PoseGraph, config: &CertifyConfig) -> Result<Certific
             std::cmp::Ordering::Greater => Some(k - 1),
         }
     };
-    let reduced: Vec<Triplet<usize, usize, f64>> = upper
+    let reduced: Vec<Entry> = upper
         .iter()
         .filter_map(|t| Some(Triplet::new(index(t.row)?, index(t.col)?, t.val)))
         .collect();
@@ -582,8 +577,8 @@ pub fn certify(graph: &mut PoseGraph, config: &CertifyConfig) -> Result<Certific
         stationarity,
         dual,
         lower_bound,
-        lambda_min_lower: -eta,
-        lambda_min_upper: failed_at.map(|e| -e),
+        shift: eta,
+        failed_shift: failed_at,
         scale,
         certified,
     })
@@ -639,7 +634,6 @@ pub fn optimize_certified(
     config: &CertifyConfig,
 ) -> Result<CertifiedSolve> {
     check(graph)?;
-    let start = graph.clone();
     let report = graph.optimize(solver)?;
     let own = certify(&mut graph.clone(), config)?;
     if own.certified {
@@ -650,7 +644,9 @@ pub fn optimize_certified(
             restart: None,
         });
     }
-    let (restarted, restart_report, restart) = chordal_restart(&start, solver, config)?;
+    // The chordal initialisation replaces every free pose: the solved graph is as good a
+    // start for it as the given one.
+    let (restarted, restart_report, restart) = chordal_restart(graph, solver, config)?;
     let (route, report) = if restart.certified {
         *graph = restarted;
         (Route::ChordalRestart, restart_report)

@@ -188,3 +188,41 @@ fn synthetic_graphs_write_as_g2o() {
         back.graph.cost()
     );
 }
+
+/// At full size on the benchmark graphs: sphere2500 from pvmap's solution is certified with a
+/// bound equal to the refined chordal cost (SE-Sync's cost in pvmap's ω-tangent weighting:
+/// 827.651792) to 1e-8; sphere_bignoise_vertex3 solved from the file's poses is a local
+/// minimum the certificate refuses, and `optimize_certified`'s chordal restart is certified
+/// at 746598.975 and kept (its pvmap cost below the local minimum's).
+#[test]
+fn benchmark_graphs_are_certified_and_a_local_minimum_is_not() {
+    use pvmap_slam::certificate::{certify, optimize_certified, CertifyConfig, Route};
+    let config = CertifyConfig::default();
+    let Some(path) = common::shared_data("posegraphs/sphere2500.g2o") else {
+        return;
+    };
+    let mut g = read_g2o(&path, InformationPolicy::Reject).unwrap();
+    g.graph.optimize(&SolverConfig::default()).unwrap();
+    let c = certify(&mut g.graph.clone(), &config).unwrap();
+    let lower = c.lower_bound.expect("sphere2500 certified");
+    assert!((lower - 827.651792).abs() < 1e-4, "bound {lower}");
+    assert!(c.cost_refined - lower <= 1e-8 * c.cost_refined, "{c:?}");
+
+    let Some(path) = common::shared_data("posegraphs/sphere_bignoise_vertex3.g2o") else {
+        return;
+    };
+    let mut g = read_g2o(&path, InformationPolicy::Reject).unwrap();
+    let mut local = g.graph.clone();
+    local.optimize(&SolverConfig::default()).unwrap();
+    let solve = optimize_certified(&mut g.graph, &SolverConfig::default(), &config).unwrap();
+    assert!(!solve.own.certified);
+    assert_eq!(solve.route, Route::ChordalRestart);
+    let lower = solve.restart.unwrap().lower_bound.unwrap();
+    assert!((lower - 746598.975).abs() < 1e-2, "bound {lower}");
+    assert!(
+        g.graph.cost() < 0.5 * local.cost(),
+        "{} vs {}",
+        g.graph.cost(),
+        local.cost()
+    );
+}

@@ -152,20 +152,20 @@ fn print_one(
         "{what}: chordal cost (SE-Sync's) {:.6} -> {:.6} after {} refinement steps, stationarity {:.2e}, dual {:.6}",
         c.cost_given, c.cost_refined, c.refine_iterations, c.stationarity, c.dual
     );
-    match (c.lower_bound, c.lambda_min_upper) {
+    match (c.lower_bound, c.failed_shift) {
         (Some(lower), _) => println!(
             "{what}: certificate CERTIFIED, every pose set costs >= {lower:.6} (shift {:.3e}, at most {:.0e} x {:.3e}); \
              refined point within {:.2e} of the optimum, the solution's chordal gap {:.3e} ({seconds:.3} s)",
-            -c.lambda_min_lower,
+            c.shift,
             config.tolerance,
             c.scale,
             (c.cost_refined - lower) / lower.abs().max(f64::MIN_POSITIVE),
             (c.cost_given - lower) / lower.abs().max(f64::MIN_POSITIVE),
         ),
-        (None, upper) => println!(
+        (None, failed) => println!(
             "{what}: certificate NOT certified, the rotation shift S needs to be PSD in ({}, {:.3e}] (scale {:.3e}) ({seconds:.3} s)",
-            upper.map_or("?".into(), |u| format!("{:.3e}", -u)),
-            -c.lambda_min_lower,
+            failed.map_or("?".into(), |u| format!("{u:.3e}")),
+            c.shift,
             c.scale
         ),
     }
