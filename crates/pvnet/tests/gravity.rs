@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use nalgebra::{Rotation3, Vector3};
-use pvmap_core::io::images::{read_depth, read_rgb};
+use pvmap_core::io::images::{read_depth, read_labels, read_rgb};
 use pvmap_core::{PinholeCamera, RgbdFrame};
 use pvmap_pvnet::adapted::gravity::{estimate_up, gravity_align, surface_features};
 use pvmap_pvnet::adapted::trunk::{cell_pixels, cell_points};
@@ -207,4 +207,74 @@ fn up_of_a_real_sun_rgbd_frame_matches_its_measured_tilt() {
         "up {found:?}, measured {measured:?}: {error:.2}° (camera's up {camera_up_error:.2}°)"
     );
     assert!(error < 3.0, "{error}° from the measured tilt");
+}
+
+#[test]
+fn surface_features_of_a_real_sun_rgbd_frame_match_its_labelled_floor_walls_and_ceiling() {
+    // Expect: on SUN RGB-D test frame 1 (labels used for scoring only), the cells labelled
+    // floor have their normal along up near +1 (median > 0.9) and heights near 0 (median
+    // < 0.15 m), the walls' near 0 (median |·| < 0.2), the ceiling's heights above 2 m. The
+    // ceiling's normals are only printed: of its 97 cells with depth, seen at a grazing angle,
+    // 68 fail the surface test (depth steps between cells over 5 %) and read 0 like a wall, and
+    // the 29 with a normal do not face down (median up −0.05): on this frame the normal
+    // channel does not tell the ceiling from a wall.
+    let dir =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/labels/sunrgbd_2");
+    if !dir.exists() {
+        eprintln!("skipped: {} is absent", dir.display());
+        return;
+    }
+    let rgb = read_rgb(dir.join("rgb.jpg")).unwrap();
+    let depth = read_depth(dir.join("depth_mm.png"), 1000.0).unwrap();
+    let labels = read_labels(dir.join("label37_1based.png")).unwrap();
+    let (w, h) = rgb.dimensions();
+    let frame = RgbdFrame::new(0.0, rgb, depth).unwrap();
+    let camera = PinholeCamera::new(529.5, 529.5, 365.0, 265.0, w, h).unwrap();
+    let grid = [129, 129];
+    let pixels = cell_pixels(grid, [513, 513], w, h);
+    let mut cloud = cell_points(&frame, &camera, grid, &pixels).unwrap();
+    surface_features(&mut cloud);
+    let n = cloud.valid.len();
+    // SUN-37, 1-based: 1 wall, 2 floor, 22 ceiling.
+    let class_cells = |class: u16| -> (Vec<f32>, Vec<f32>) {
+        let cells: Vec<usize> = (0..n)
+            .filter(|&k| {
+                let (u, v) = pixels[k];
+                cloud.valid[k] > 0.0 && labels.get(u, v) == Some(&class)
+            })
+            .collect();
+        (
+            cells.iter().map(|&k| cloud.points[k]).collect(),
+            cells.iter().map(|&k| cloud.points[n + k]).collect(),
+        )
+    };
+    let median = |mut v: Vec<f32>| -> f32 {
+        assert!(v.len() > 50, "{} cells", v.len());
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    let (floor_up, floor_height) = class_cells(2);
+    let (ceiling_up, ceiling_height) = class_cells(22);
+    let (wall_up, _) = class_cells(1);
+    let (fu, fh, cu, ch) = (
+        median(floor_up),
+        median(floor_height),
+        median(ceiling_up),
+        median(ceiling_height),
+    );
+    let wu = median(wall_up.iter().map(|v| v.abs()).collect());
+    eprintln!(
+        "floor up {fu:.3} height {fh:.3} m; ceiling up {cu:.3} height {ch:.3} m; wall |up| {wu:.3}"
+    );
+    assert!(fu > 0.9 && fh < 0.15, "floor: up {fu}, height {fh}");
+    assert!(ch > 2.0, "ceiling: height {ch}");
+    let (ceiling_up, _) = class_cells(22);
+    let total = ceiling_up.len();
+    let with_normal: Vec<f32> = ceiling_up.into_iter().filter(|&v| v != 0.0).collect();
+    eprintln!(
+        "ceiling cells with a normal: {} of {total} (median up {cu:.3} over all; {:?})",
+        with_normal.len(),
+        with_normal
+    );
+    assert!(wu < 0.2, "walls: |up| {wu}");
 }
