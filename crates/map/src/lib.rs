@@ -24,6 +24,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod config;
 pub mod consistency;
 pub mod error;
 pub mod eval;

@@ -10,6 +10,7 @@ use crate::tensor::{self, Constant, Values};
 use pvmap_nn::plan::{Op, Plan, Step};
 use pvmap_nn::Activation;
 
+mod convolution;
 mod ops;
 
 /// Works out one input size's plan.
