@@ -538,7 +538,7 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
     use pvmap_core::{CameraPreset, DepthImage, RgbdFrame, Se3};
-    use pvmap_map::{KeyframeId, MapConfig};
+    use pvmap_map::{MapConfig, ObservationId};
     use pvmap_semantics::ProbabilityImage;
 
     const BACKGROUND: [u8; 3] = [245, 245, 245];
@@ -578,7 +578,7 @@ mod tests {
         }
         let p = ProbabilityImage::new(64, 48, classes, p).unwrap();
         let mut map = SemanticVoxelMap::new(MapConfig::default(), classes).unwrap();
-        map.integrate(KeyframeId(0), &Se3::identity(), &frame, &camera, &p)
+        map.integrate(ObservationId(0), &Se3::identity(), &frame, &camera, &p)
             .unwrap();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("map.png");

@@ -407,10 +407,13 @@ impl RerunView {
                     ),
                 );
             }
-            Event::SegmentationFailed { keyframe, message } => {
+            Event::SegmentationFailed {
+                observation,
+                message,
+            } => {
                 self.text(
                     TextLogLevel::WARN,
-                    format!("keyframe {keyframe} not segmented: {message}"),
+                    format!("keyframe {observation} not segmented: {message}"),
                 );
             }
             _ => {}

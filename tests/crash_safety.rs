@@ -53,7 +53,7 @@ fn map(shift: f64) -> SemanticVoxelMap {
     .unwrap();
     let pose = Se3::translation(shift, 0.0, 0.0);
     map.integrate(
-        pvmap::map::KeyframeId(0),
+        pvmap::map::ObservationId(0),
         &pose,
         &frame,
         &camera,

@@ -56,7 +56,7 @@ fn a_real_frame_maps_over_ade20k_classes() {
     let small = SemanticVoxelMap::new(full_resolution(), 38).unwrap();
     assert_eq!(map.label_bytes_per_voxel(), small.label_bytes_per_voxel());
     map.integrate(
-        pvmap::map::KeyframeId(0),
+        pvmap::map::ObservationId(0),
         &pvmap::core::Se3::identity(),
         &frame,
         sequence.camera(),

@@ -294,7 +294,7 @@ fn a_failing_segmenter_loses_only_its_keyframes() {
         "{:?}",
         out.segmentation_failures
     );
-    assert_eq!(out.map.keyframe_poses().len(), k - k / 2);
+    assert_eq!(out.map.observation_poses().len(), k - k / 2);
 }
 
 /// `pvmap map SEQ` writes every output; `pvmap eval` scores it; a config with an unknown field

@@ -231,7 +231,7 @@ proptest! {
             },
             classes,
         ).unwrap();
-        map.integrate(pvmap::map::KeyframeId(keyframe), &at, &frame, &camera, &probabilities).unwrap();
+        map.integrate(pvmap::map::ObservationId(keyframe), &at, &frame, &camera, &probabilities).unwrap();
         let bytes = map.to_bytes();
         let again = SemanticVoxelMap::from_bytes(&bytes, Path::new("m.pvmap")).unwrap();
         prop_assert_eq!(again.voxel_count(), map.voxel_count());

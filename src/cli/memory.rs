@@ -136,9 +136,9 @@ pub fn run(args: &MemoryArgs) -> Result<ExitCode> {
         output.map.voxel_count(),
         output.map.voxel_memory_bytes() as f64 / 1048576.0,
         output.map.frozen_memory_bytes() as f64 / 1048576.0,
-        output.map.frozen_keyframes().len(),
+        output.map.frozen_observations().len(),
         output.map.observation_bytes() as f64 / 1048576.0,
-        output.map.keyframe_poses().len(),
+        output.map.observation_poses().len(),
     );
     Ok(ExitCode::SUCCESS)
 }

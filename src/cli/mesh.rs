@@ -84,7 +84,7 @@ pub fn run(args: &MeshArgs) -> Result<ExitCode> {
     };
     mesh.write_ply(&out, &labels, colors)?;
     let unlabelled = mesh.labels.iter().filter(|&&l| l == UNLABELLED).count();
-    let keyframes = map.keyframe_poses().len();
+    let keyframes = map.observation_poses().len();
     println!(
         "{}: {} vertices ({unlabelled} unlabelled), {} triangles at {} m voxels, truncation {} \
          voxels, in {seconds:.2} s: integrating {keyframes} kept keyframes {:.1} ms ({:.2} ms a \

@@ -47,8 +47,8 @@ pub(super) struct Prefix {
     pub(super) trajectory: Vec<pvmap_core::StampedPose>,
     pub(super) keyframes: Vec<KeyframeRecord>,
     pub(super) stats: PipelineStats,
-    /// Map id of this run's keyframe 0.
-    pub(super) keyframe_offset: u64,
+    /// Map id of this run's first observation.
+    pub(super) observation_offset: u64,
     /// Sequence index of this run's frame 0.
     pub(super) frame_offset: usize,
 }
@@ -101,7 +101,7 @@ impl Pipeline {
                 })
                 .collect(),
             stats: checkpoint.stats,
-            keyframe_offset: checkpoint.next_keyframe_id,
+            observation_offset: checkpoint.next_keyframe_id,
             frame_offset: checkpoint.frames_pushed - 1,
         };
         pipeline.set_initial_pose(last.world_from_camera);
@@ -134,7 +134,7 @@ impl Pipeline {
             map_file: format!("map-{frames_pushed}.pvmap"),
             trajectory_file: format!("trajectory-{frames_pushed}.tum"),
             keyframes_file: format!("keyframes-{frames_pushed}.tum"),
-            next_keyframe_id: self.prefix.keyframe_offset + self.anchors.len() as u64,
+            next_keyframe_id: self.prefix.observation_offset + self.observations,
             stats: self.stats(),
             run,
         };

@@ -41,13 +41,13 @@
 //! # Ok::<(), anyhow::Error>(())
 //! ```
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use pvmap_core::{LabelImage, PinholeCamera, RgbdFrame, Se3, Trajectory};
-use pvmap_map::SemanticVoxelMap;
+use pvmap_map::{ObservationId, SemanticVoxelMap};
 use pvmap_semantics::{ConfusionMatrix, LabelSet, Segmenter};
 use pvmap_slam::{KeyframeId, LostReason, Slam, SlamStats, TrackingState};
 use serde::{Deserialize, Serialize};
@@ -172,9 +172,9 @@ pub enum Event {
     /// due and tracking reused an existing one instead: the map takes the same frames either
     /// way).
     Segmented {
-        /// Its id in the map ([`SemanticVoxelMap::keyframe_poses`]): map ids count every
+        /// Its id in the map ([`SemanticVoxelMap::observation_poses`]): map ids count every
         /// fused frame, so they run ahead of keyframe ids once keyframes are reused.
-        keyframe: usize,
+        observation: ObservationId,
         /// The frame it was made from.
         frame: FrameIndex,
         /// The segmenter's most probable class at each pixel of the frame, where
@@ -184,7 +184,7 @@ pub enum Event {
     /// A keyframe could not be segmented or fused; it is left out of the map.
     SegmentationFailed {
         /// Its map id.
-        keyframe: usize,
+        observation: ObservationId,
         /// What went wrong.
         message: String,
     },
@@ -264,14 +264,13 @@ pub struct Pipeline {
     loops_since_reanchor: usize,
     /// Keyframes already counted as delayed (a waiting keyframe meets a full queue on every
     /// frame until it goes; it is one delayed keyframe).
-    counted_delayed: std::collections::BTreeSet<usize>,
+    counted_delayed: std::collections::BTreeSet<ObservationId>,
     /// What a resumed run carries over (empty for a fresh one).
     prefix: Prefix,
-    /// Where each map observation of this run hangs in the SLAM graph: observation (map id
-    /// `prefix.keyframe_offset + index`) → (SLAM keyframe, pose of the frame in it). A SLAM
-    /// keyframe is its own anchor; a frame where tracking reused an old keyframe instead of
-    /// making one is anchored to it, so it moves with that keyframe on loop closures.
-    anchors: Vec<(KeyframeId, Se3)>,
+    /// Observations this run has handed to the map: the next one's map id is
+    /// `prefix.observation_offset` plus this. Where each hangs in the SLAM graph travels with
+    /// its job and stays with the map ([`SemanticVoxelMap::anchors`]).
+    observations: u64,
     /// Whether the last frame pushed was tracked (checkpoints are taken only then).
     last_tracked: bool,
     /// The memory budget's plan (it bounds the backlog).
@@ -351,7 +350,7 @@ impl Pipeline {
             loops_since_reanchor: 0,
             counted_delayed: std::collections::BTreeSet::new(),
             prefix: Prefix::default(),
-            anchors: Vec::new(),
+            observations: 0,
             last_tracked: false,
             memory,
             keyframe_labels: false,
@@ -489,21 +488,22 @@ impl Pipeline {
         let anchor = outcome
             .anchor
             .filter(|_| outcome.keyframe.is_some() || outcome.reused_keyframe.is_some());
-        if let Some((k, k_from_camera)) = anchor {
-            let id = self.prefix.keyframe_offset as usize + self.anchors.len();
-            self.anchors.push((k, k_from_camera));
-            let world_from_k = self.slam.keyframe_pose(k).ok_or_else(|| {
-                PipelineError::Worker(format!(
-                    "the tracker anchored frame {} to keyframe {} that its graph does not hold",
-                    frame_offset + outcome.frame_index,
-                    k.0
-                ))
-            })?;
-            let pose = world_from_k * k_from_camera;
+        if let Some(anchor) = anchor {
+            let world_from_keyframe =
+                self.slam.keyframe_pose(anchor.keyframe).ok_or_else(|| {
+                    PipelineError::Worker(format!(
+                        "the tracker anchored frame {} to keyframe {} that its graph does not hold",
+                        frame_offset + outcome.frame_index,
+                        anchor.keyframe
+                    ))
+                })?;
+            let id = ObservationId(self.prefix.observation_offset + self.observations);
+            self.observations += 1;
             self.backlog.push_back(Job::Keyframe {
                 id,
                 frame_index: FrameIndex(frame_offset + outcome.frame_index),
-                world_from_camera: pose,
+                anchor,
+                world_from_keyframe,
                 frame: Box::new(frame),
                 labels: self.keyframe_labels,
             });
@@ -534,46 +534,29 @@ impl Pipeline {
         Ok(events)
     }
 
-    /// Queues a re-anchor of the keyframes the worker already has, ahead of those still in the
-    /// backlog (which take their corrected pose now, before they are integrated).
+    /// Queues a re-anchor of the observations the worker already has, ahead of those still in
+    /// the backlog (which take their keyframe's corrected pose now, before they are integrated).
     fn queue_reanchor(&mut self) {
         // A re-anchor still waiting carries older poses: this one supersedes it.
         let before = self.backlog.len();
         self.backlog.retain(|j| matches!(j, Job::Keyframe { .. }));
         self.stats.reanchors -= before - self.backlog.len();
-        // The backlog holds the newest observations, in order; the worker has all before.
-        let sent = self.anchors.len() - self.backlog.len();
-        let poses = self.anchor_poses(0..sent);
-        let offset = self.prefix.keyframe_offset as usize;
         for job in self.backlog.iter_mut() {
             if let Job::Keyframe {
-                id,
-                world_from_camera,
+                anchor,
+                world_from_keyframe,
                 ..
             } = job
             {
-                if let Some(&(k, k_from_camera)) = self.anchors.get(*id - offset) {
-                    if let Some(p) = self.slam.keyframe_pose(k) {
-                        *world_from_camera = p * k_from_camera;
-                    }
+                if let Some(pose) = self.slam.keyframe_pose(anchor.keyframe) {
+                    *world_from_keyframe = pose;
                 }
             }
         }
-        self.backlog.push_front(Job::Reanchor(poses));
+        self.backlog
+            .push_front(Job::Reanchor(self.slam.keyframe_poses()));
         self.loops_since_reanchor = 0;
         self.stats.reanchors += 1;
-    }
-
-    /// Current poses of this run's observations `range` (indices into the anchors), by map id.
-    fn anchor_poses(&self, range: std::ops::Range<usize>) -> BTreeMap<pvmap_map::KeyframeId, Se3> {
-        let offset = self.prefix.keyframe_offset;
-        range
-            .filter_map(|i| {
-                let (k, k_from_camera) = self.anchors.get(i)?;
-                let pose = self.slam.keyframe_pose(*k)? * k_from_camera;
-                Some((pvmap_map::KeyframeId(offset + i as u64), pose))
-            })
-            .collect()
     }
 
     /// Hands backlog jobs to the worker, waiting for room while more than `keep` remain.
@@ -609,7 +592,7 @@ impl Pipeline {
 
     fn drain(&mut self, events: &mut Vec<Event>) {
         while let Ok(WorkerResult {
-            keyframe,
+            observation,
             frame,
             result,
             segment_us,
@@ -622,7 +605,7 @@ impl Pipeline {
                 Ok(labels) => {
                     self.stats.segmented += 1;
                     events.push(Event::Segmented {
-                        keyframe,
+                        observation,
                         frame,
                         labels: labels.map(Arc::new),
                     });
@@ -631,8 +614,11 @@ impl Pipeline {
                     let message = with_sources(&error);
                     self.stats.segmentation_failures += 1;
                     self.failures
-                        .push(format!("keyframe {keyframe}: {message}"));
-                    events.push(Event::SegmentationFailed { keyframe, message });
+                        .push(format!("keyframe {observation}: {message}"));
+                    events.push(Event::SegmentationFailed {
+                        observation,
+                        message,
+                    });
                 }
             }
         }
@@ -642,11 +628,10 @@ impl Pipeline {
     /// and returns the result.
     pub fn finish(mut self) -> Result<PipelineOutput> {
         self.feed(0)?;
-        // Everything is queued: the final re-anchor covers every keyframe of this run (those
-        // before a resumed checkpoint stay where it left them).
-        let poses = self.anchor_poses(0..self.anchors.len());
+        // Everything is queued: the final re-anchor covers every observation of this run (those
+        // before a resumed checkpoint stay where it left them: the map file holds no anchors).
         if let Some(jobs) = &self.jobs {
-            jobs.send(Job::Reanchor(poses))
+            jobs.send(Job::Reanchor(self.slam.keyframe_poses()))
                 .map_err(|_| PipelineError::Worker("it stopped".into()))?;
         }
         self.stats.reanchors += 1;

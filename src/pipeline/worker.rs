@@ -5,8 +5,8 @@ use std::collections::BTreeMap;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::thread::JoinHandle;
 
-use pvmap_core::{LabelImage, PinholeCamera, RgbdFrame, Se3};
-use pvmap_map::{KeyframeId as MapKeyframeId, SemanticVoxelMap};
+use pvmap_core::{Anchor, KeyframeId, LabelImage, PinholeCamera, RgbdFrame, Se3};
+use pvmap_map::{ObservationId, SemanticVoxelMap};
 use pvmap_semantics::{ConfusionMatrix, Segmenter};
 
 use super::{FrameIndex, LabelTruth, PipelineError, Result};
@@ -14,15 +14,20 @@ use super::{FrameIndex, LabelTruth, PipelineError, Result};
 /// A job for the worker.
 pub(super) enum Job {
     Keyframe {
-        id: usize,
+        /// Its id in the map.
+        id: ObservationId,
         /// The frame's index in the input.
         frame_index: FrameIndex,
-        world_from_camera: Se3,
+        /// Where it hangs in the SLAM graph, and that keyframe's pose when the job was made
+        /// (or last corrected).
+        anchor: Anchor,
+        world_from_keyframe: Se3,
         frame: Box<RgbdFrame>,
         /// Send the keyframe's label image back with the result.
         labels: bool,
     },
-    Reanchor(BTreeMap<MapKeyframeId, Se3>),
+    /// Move the map's observations to these keyframe poses.
+    Reanchor(BTreeMap<KeyframeId, Se3>),
     /// Save the map to this path and report.
     Save(
         std::path::PathBuf,
@@ -32,7 +37,7 @@ pub(super) enum Job {
 
 /// What the worker says about a keyframe.
 pub(super) struct WorkerResult {
-    pub(super) keyframe: usize,
+    pub(super) observation: ObservationId,
     /// The frame it was made from.
     pub(super) frame: FrameIndex,
     /// Its label image where the job asked for it, or what went wrong segmenting or fusing
@@ -69,7 +74,8 @@ pub(super) fn spawn(
                     Job::Keyframe {
                         id,
                         frame_index,
-                        world_from_camera,
+                        anchor,
+                        world_from_keyframe,
                         frame,
                         labels,
                     } => {
@@ -95,9 +101,10 @@ pub(super) fn spawn(
                             }
                             let started = std::time::Instant::now();
                             let fused = map
-                                .integrate(
-                                    MapKeyframeId(id as u64),
-                                    &world_from_camera,
+                                .integrate_anchored(
+                                    id,
+                                    anchor,
+                                    &world_from_keyframe,
                                     &frame,
                                     &camera,
                                     &probabilities,
@@ -110,7 +117,7 @@ pub(super) fn spawn(
                         };
                         let result = segment_and_fuse();
                         let sent = result_tx.send(WorkerResult {
-                            keyframe: id,
+                            observation: id,
                             frame: frame_index,
                             result,
                             segment_us,
@@ -122,15 +129,9 @@ pub(super) fn spawn(
                             break;
                         }
                     }
-                    Job::Reanchor(mut poses) => {
-                        // Keyframes whose segmentation failed are not in the map.
-                        let known = map.keyframe_poses();
-                        poses.retain(|id, _| known.contains_key(id));
-                        // Every id is known, so this should not fail; if it does, the map keeps
-                        // the poses it had and the log says why.
-                        if let Err(e) = map.reanchor(&poses) {
-                            tracing::error!("re-anchoring the map failed: {e}");
-                        }
+                    Job::Reanchor(world_from_keyframe) => {
+                        let moved = map.reanchor(&world_from_keyframe);
+                        tracing::debug!("re-anchored {moved} observations");
                     }
                     Job::Save(path, reply) => {
                         let saved = map.save(&path).map_err(|e| e.to_string());

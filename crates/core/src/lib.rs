@@ -26,6 +26,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod anchor;
 pub mod camera;
 pub mod cloud;
 pub mod config;
@@ -41,6 +42,7 @@ pub mod rng;
 pub mod se3;
 pub mod trajectory;
 
+pub use anchor::{Anchor, KeyframeId};
 pub use camera::{CameraPreset, PinholeCamera};
 pub use cloud::{back_project, BackProjectOptions, PointCloud, PointProperty, ScalarKind};
 pub use distortion::{BrownConrady, UndistortionMap};

@@ -46,7 +46,7 @@ fn bench(c: &mut Criterion) {
                 },
                 |mut map| {
                     map.integrate(
-                        pvmap_map::KeyframeId(0),
+                        pvmap_map::ObservationId(0),
                         &pose,
                         &frame,
                         &config.camera,

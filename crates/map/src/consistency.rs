@@ -37,7 +37,8 @@ pub fn consistency(map: &SemanticVoxelMap, min_votes: usize) -> Option<Consisten
     // Voxel → (votes, agreeing votes, fused label).
     let mut tally: HashMap<[i64; 3], (usize, usize)> = HashMap::new();
     let mut distribution = vec![0.0f32; map.classes()];
-    for (pose, observation) in map.keyframes.values() {
+    for kept in map.observations.values() {
+        let (pose, observation) = (&kept.world_from_camera, &kept.observation);
         for (cell, p) in observation.points_in_camera.iter().enumerate() {
             let q = pose * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
             let point = Point3::new(q.x as f32, q.y as f32, q.z as f32);
@@ -96,7 +97,7 @@ mod tests {
         let mut map = SemanticVoxelMap::new(crate::MapConfig::default(), 2).unwrap();
         for k in 0..3 {
             map.integrate(
-                crate::KeyframeId(k),
+                crate::ObservationId(k),
                 &Se3::identity(),
                 &frame,
                 &camera,
@@ -107,7 +108,7 @@ mod tests {
         let c = consistency(&map, 1).unwrap();
         assert!((c.mean_voxel_agreement - 1.0).abs() < 1e-12, "{c:?}");
         map.integrate(
-            crate::KeyframeId(3),
+            crate::ObservationId(3),
             &Se3::identity(),
             &frame,
             &camera,

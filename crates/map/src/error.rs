@@ -18,9 +18,9 @@ pub enum MapError {
     /// Sizes or class counts disagree.
     #[error("shape mismatch: {0}")]
     Shape(String),
-    /// A keyframe id the map does not hold.
-    #[error("keyframe {0} is not in the map")]
-    UnknownKeyframe(crate::KeyframeId),
+    /// An observation id the map does not hold.
+    #[error("observation {0} is not in the map")]
+    UnknownObservation(crate::ObservationId),
     /// A native map file is corrupt, truncated or of another version.
     #[error("{path}: {message}")]
     File {

@@ -528,7 +528,7 @@ mod tests {
         }
     }
 
-    use crate::{KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap};
+    use crate::{LabelStorage, MapConfig, ObservationId, SemanticVoxelMap};
     use pvmap_core::{CameraPreset, DepthImage, RgbImage, RgbdFrame, Se3};
     use pvmap_semantics::ProbabilityImage;
 
@@ -567,7 +567,7 @@ mod tests {
             };
             let integrate = |map: &mut SemanticVoxelMap, k: usize| {
                 let (frame, probabilities, pose) = &frames[k];
-                map.integrate(KeyframeId(k as u64), pose, frame, &camera, probabilities)
+                map.integrate(ObservationId(k as u64), pose, frame, &camera, probabilities)
                     .unwrap();
             };
             let mut kept = SemanticVoxelMap::new(config, 4).unwrap();

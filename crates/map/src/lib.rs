@@ -8,7 +8,7 @@
 //!
 //! ```
 //! use pvmap_core::{CameraPreset, DepthImage, RgbImage, RgbdFrame, Se3};
-//! use pvmap_map::{KeyframeId, MapConfig, SemanticVoxelMap};
+//! use pvmap_map::{ObservationId, MapConfig, SemanticVoxelMap};
 //! use pvmap_semantics::ProbabilityImage;
 //!
 //! let camera = CameraPreset::PrimeSense.camera().scaled_to(64, 48)?;
@@ -17,7 +17,7 @@
 //! probabilities.iter_mut().skip(1).step_by(3).for_each(|p| *p = 0.8); // class 1 everywhere
 //! let probabilities = ProbabilityImage::new(64, 48, 3, probabilities)?;
 //! let mut map = SemanticVoxelMap::new(MapConfig::default(), 3)?;
-//! map.integrate(KeyframeId(0), &Se3::identity(), &frame, &camera, &probabilities)?;
+//! map.integrate(ObservationId(0), &Se3::identity(), &frame, &camera, &probabilities)?;
 //! let voxel = map.query(&nalgebra::Point3::new(0.0, 0.0, 1.5)).ok_or("not observed")?;
 //! assert_eq!(voxel.label, 1);
 //! # Ok::<(), Box<dyn std::error::Error>>(())
@@ -45,7 +45,7 @@ pub use error::{MapError, Result};
 pub use eval::{evaluate, Evaluation3d};
 pub use io::{PointColors, FORMAT_VERSION};
 pub use map::{
-    FrameMemoryBound, IntegrationStats, KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap,
+    FrameMemoryBound, IntegrationStats, LabelStorage, MapConfig, ObservationId, SemanticVoxelMap,
     VoxelInfo,
 };
 pub use mesh::Mesh;

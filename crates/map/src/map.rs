@@ -12,13 +12,16 @@
 //! f32 log-probabilities; `TopK(k)`, k × (u16 class, i16 log-probability) and an i16 residual.
 //! `TopK(4)`: 12 + 16 + 2 = 30 bytes a voxel, plus the block's mask and table entry.
 //!
-//! Keyframe observations are kept so that the map can be rebuilt at corrected poses
-//! ([`SemanticVoxelMap::reanchor`]). They are most of a long run's memory (about 2 MB a
-//! keyframe at 640×480), so [`MapConfig::max_kept_keyframes`] bounds them: past the budget the
-//! oldest keyframe is *frozen* — its contribution stays in the map, folded into a frozen base
-//! that rebuilds start from, and its observation is dropped, so it no longer moves when poses
-//! are corrected. Rebuilding fuses the base, then the kept keyframes in id order: the same
-//! order as integration, so a map that never froze a keyframe is unchanged by the budget.
+//! Observations (the frames fused, by [`ObservationId`]) are kept so that the map can be rebuilt
+//! at corrected poses. An observation integrated with its [`Anchor`] (the keyframe it hangs
+//! from and its pose there, as SLAM hands it over) moves with that keyframe:
+//! [`SemanticVoxelMap::reanchor`] takes the keyframes' new poses and nothing else, so no caller
+//! keeps a second copy of which observation hangs where. Observations are most of a long run's
+//! memory (about 2 MB a frame at 640×480), so [`MapConfig::max_kept_keyframes`] bounds them:
+//! past the budget the oldest is *frozen* — its contribution stays in the map, folded into a
+//! frozen base that rebuilds start from, and its cells are dropped, so it no longer moves when
+//! poses are corrected. Rebuilding fuses the base, then the kept observations in id order: the
+//! same order as integration, so a map that never froze one is unchanged by the budget.
 //!
 //! Frames are integrated in parallel without locks: the observation's cells are grouped by the
 //! world block they land in, each group updates only its block, and groups run on the rayon pool.
@@ -30,7 +33,7 @@ use std::num::NonZeroUsize;
 use rustc_hash::FxHashMap as HashMap;
 
 use nalgebra::Point3;
-use pvmap_core::{PinholeCamera, RgbdFrame, Se3};
+use pvmap_core::{Anchor, KeyframeId, PinholeCamera, RgbdFrame, Se3};
 use pvmap_semantics::ProbabilityImage;
 use rayon::prelude::*;
 
@@ -55,15 +58,28 @@ pub struct FrameMemoryBound {
 }
 
 /// The id of an observation in the map: a frame fused with [`SemanticVoxelMap::integrate`]
-/// (a keyframe, or in `pvmap`'s pipeline also a frame anchored to a reused keyframe), by which
-/// it is re-anchored, removed or frozen. The caller chooses the ids; the map orders them.
+/// or [`SemanticVoxelMap::integrate_anchored`] (in `pvmap`'s pipeline a keyframe, or a frame
+/// anchored to a keyframe that tracking reused), by which it is moved, removed or frozen. The
+/// caller chooses the ids; the map orders them (rebuilds fuse observations in id order).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]
-pub struct KeyframeId(pub u64);
+pub struct ObservationId(pub u64);
 
-impl std::fmt::Display for KeyframeId {
+impl std::fmt::Display for ObservationId {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         self.0.fmt(f)
     }
+}
+
+/// An observation kept for rebuilding: where it is fused, where it hangs, and its cells.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Kept {
+    /// The pose it is fused at.
+    pub world_from_camera: Se3,
+    /// The keyframe it hangs from, where it was integrated anchored (not stored in map files:
+    /// a loaded map's observations keep their poses).
+    pub anchor: Option<Anchor>,
+    /// Its aggregated cells.
+    pub observation: Observation,
 }
 
 /// Geometry of one voxel: 12 bytes.
@@ -153,14 +169,15 @@ pub struct SemanticVoxelMap {
     pub(crate) config: MapConfig,
     pub(crate) classes: usize,
     pub(crate) blocks: HashMap<[i32; 3], Block>,
-    pub(crate) keyframes: BTreeMap<KeyframeId, (Se3, Observation)>,
-    /// The fused state of the frozen keyframes: where rebuilds start.
+    /// The observations kept for rebuilding, in the order they are fused.
+    pub(crate) observations: BTreeMap<ObservationId, Kept>,
+    /// The fused state of the frozen observations: where rebuilds start.
     pub(crate) frozen: HashMap<[i32; 3], Block>,
     /// The signed distance field of the frozen keyframes, at [`SemanticVoxelMap::tsdf_config`]
     /// (`None` until one freezes, and in a map loaded from a file).
     pub(crate) frozen_tsdf: Option<crate::tsdf::TsdfVolume>,
-    /// Keyframes frozen (their observations dropped).
-    pub(crate) frozen_ids: std::collections::BTreeSet<KeyframeId>,
+    /// Observations frozen (fused into the frozen base, their cells dropped).
+    pub(crate) frozen_ids: std::collections::BTreeSet<ObservationId>,
     /// Buffers reused from frame to frame (not part of the map's value).
     scratch: Scratch,
 }
@@ -251,7 +268,7 @@ impl SemanticVoxelMap {
             config,
             classes,
             blocks: HashMap::default(),
-            keyframes: BTreeMap::new(),
+            observations: BTreeMap::new(),
             frozen: HashMap::default(),
             frozen_tsdf: None,
             frozen_ids: std::collections::BTreeSet::new(),
@@ -279,16 +296,24 @@ impl SemanticVoxelMap {
         self.blocks.len()
     }
 
-    /// Keyframes frozen under [`MapConfig::max_kept_keyframes`]: fused, observations dropped.
-    pub fn frozen_keyframes(&self) -> &std::collections::BTreeSet<KeyframeId> {
+    /// Observations frozen under [`MapConfig::max_kept_keyframes`]: fused, cells dropped.
+    pub fn frozen_observations(&self) -> &std::collections::BTreeSet<ObservationId> {
         &self.frozen_ids
     }
 
-    /// The keyframes integrated and kept (not frozen), with their current poses.
-    pub fn keyframe_poses(&self) -> BTreeMap<KeyframeId, Se3> {
-        self.keyframes
+    /// The observations integrated and kept (not frozen), with their current poses.
+    pub fn observation_poses(&self) -> BTreeMap<ObservationId, Se3> {
+        self.observations
             .iter()
-            .map(|(id, (pose, _))| (*id, *pose))
+            .map(|(id, kept)| (*id, kept.world_from_camera))
+            .collect()
+    }
+
+    /// The kept observations that hang from a keyframe, with their anchors.
+    pub fn anchors(&self) -> BTreeMap<ObservationId, Anchor> {
+        self.observations
+            .iter()
+            .filter_map(|(id, kept)| Some((*id, kept.anchor?)))
             .collect()
     }
 
@@ -317,7 +342,10 @@ impl SemanticVoxelMap {
 
     /// Bytes held by the keyframe observations kept for re-anchoring.
     pub fn observation_bytes(&self) -> usize {
-        self.keyframes.values().map(|(_, o)| o.memory_bytes()).sum()
+        self.observations
+            .values()
+            .map(|kept| kept.observation.memory_bytes())
+            .sum()
     }
 
     /// Bytes of the per-frame buffers the map keeps between integrations, so that a frame
@@ -362,14 +390,50 @@ impl SemanticVoxelMap {
         self.scratch = Scratch::default();
     }
 
-    /// Integrates a keyframe: aggregates its labelled pixels, keeps them for re-anchoring, and
-    /// fuses them at `world_from_camera`. A keyframe id seen before is replaced (its old
-    /// contribution removed by rebuilding). The probabilities may be at the segmenter's own
-    /// resolution, read by Pillow's nearest neighbour ([`crate::observe`]).
+    /// Integrates a frame at `world_from_camera`: aggregates its labelled pixels, keeps them for
+    /// rebuilding, and fuses them. An id seen before is replaced (its old contribution removed
+    /// by rebuilding). The probabilities may be at the segmenter's own resolution, read by
+    /// Pillow's nearest neighbour ([`crate::observe`]). The observation moves only when it is
+    /// moved by id ([`SemanticVoxelMap::move_observations`]).
     pub fn integrate(
         &mut self,
-        keyframe: KeyframeId,
+        id: ObservationId,
         world_from_camera: &Se3,
+        frame: &RgbdFrame,
+        camera: &PinholeCamera,
+        probabilities: &ProbabilityImage,
+    ) -> Result<IntegrationStats> {
+        self.insert(id, *world_from_camera, None, frame, camera, probabilities)
+    }
+
+    /// [`SemanticVoxelMap::integrate`] for a frame that hangs from a keyframe: fused at
+    /// `anchor.world_from_camera(world_from_keyframe)`, and moved with the keyframe whenever
+    /// [`SemanticVoxelMap::reanchor`] is given its new pose.
+    pub fn integrate_anchored(
+        &mut self,
+        id: ObservationId,
+        anchor: Anchor,
+        world_from_keyframe: &Se3,
+        frame: &RgbdFrame,
+        camera: &PinholeCamera,
+        probabilities: &ProbabilityImage,
+    ) -> Result<IntegrationStats> {
+        let world_from_camera = anchor.world_from_camera(world_from_keyframe);
+        self.insert(
+            id,
+            world_from_camera,
+            Some(anchor),
+            frame,
+            camera,
+            probabilities,
+        )
+    }
+
+    fn insert(
+        &mut self,
+        id: ObservationId,
+        world_from_camera: Se3,
+        anchor: Option<Anchor>,
         frame: &RgbdFrame,
         camera: &PinholeCamera,
         probabilities: &ProbabilityImage,
@@ -391,19 +455,30 @@ impl SemanticVoxelMap {
             self.config.max_depth_m,
             self.config.pixel_stride,
         )?;
-        if let Some(entry) = self.keyframes.get_mut(&keyframe) {
-            // A keyframe integrated again replaces its old contribution.
+        if let Some(entry) = self.observations.get_mut(&id) {
+            // An observation integrated again replaces its old contribution.
             let stats = IntegrationStats {
                 cells: obs.len(),
                 pixels: obs.pixels.iter().map(|&p| p as usize).sum(),
                 new_voxels: 0,
             };
-            *entry = (*world_from_camera, obs);
+            *entry = Kept {
+                world_from_camera,
+                anchor,
+                observation: obs,
+            };
             self.rebuild();
             return Ok(stats);
         }
-        let stats = self.fuse(&obs, world_from_camera);
-        self.keyframes.insert(keyframe, (*world_from_camera, obs));
+        let stats = self.fuse(&obs, &world_from_camera);
+        self.observations.insert(
+            id,
+            Kept {
+                world_from_camera,
+                anchor,
+                observation: obs,
+            },
+        );
         self.enforce_budget();
         Ok(stats)
     }
@@ -414,15 +489,16 @@ impl SemanticVoxelMap {
         self.enforce_budget();
     }
 
-    /// Freezes the oldest kept keyframes while more than the budget are kept.
+    /// Freezes the oldest kept observations while more than the budget are kept.
     fn enforce_budget(&mut self) {
         let Some(max) = self.config.max_kept_keyframes.map(NonZeroUsize::get) else {
             return;
         };
-        while self.keyframes.len() > max {
-            let Some((id, (pose, obs))) = self.keyframes.pop_first() else {
+        while self.observations.len() > max {
+            let Some((id, kept)) = self.observations.pop_first() else {
                 break;
             };
+            let (pose, obs) = (kept.world_from_camera, kept.observation);
             fuse_into(
                 &mut self.scratch.fuse,
                 &mut self.frozen,
@@ -439,23 +515,50 @@ impl SemanticVoxelMap {
         }
     }
 
-    /// Moves keyframes to new poses (e.g. after pose-graph optimisation) and rebuilds the map
-    /// from the kept observations, in keyframe order: the result equals integrating the same
-    /// frames from scratch at the new poses. Keyframes not in `poses` keep theirs. Returns how
-    /// many keyframes moved.
-    pub fn reanchor(&mut self, poses: &BTreeMap<KeyframeId, Se3>) -> Result<usize> {
-        // Frozen keyframes stay where they were fused.
+    /// Moves every kept observation that hangs from a keyframe in `world_from_keyframe` to that
+    /// keyframe's new pose (e.g. after pose-graph optimisation) and rebuilds the map from the
+    /// kept observations, in id order: the result equals integrating the same frames from
+    /// scratch at the new poses. Observations of keyframes not in `world_from_keyframe`,
+    /// unanchored ones and frozen ones keep their poses; keyframes no observation hangs from
+    /// are passed over (a graph holds keyframes whose frames the map never took). Returns how
+    /// many observations moved.
+    pub fn reanchor(&mut self, world_from_keyframe: &BTreeMap<KeyframeId, Se3>) -> usize {
+        let mut moved = 0;
+        for kept in self.observations.values_mut() {
+            let Some(anchor) = kept.anchor else {
+                continue;
+            };
+            if let Some(world_from_k) = world_from_keyframe.get(&anchor.keyframe) {
+                let pose = anchor.world_from_camera(world_from_k);
+                if kept.world_from_camera != pose {
+                    kept.world_from_camera = pose;
+                    moved += 1;
+                }
+            }
+        }
+        if moved > 0 {
+            self.rebuild();
+        }
+        moved
+    }
+
+    /// Moves observations by id to new poses and rebuilds the map as
+    /// [`SemanticVoxelMap::reanchor`] does; an anchored observation moved this way keeps its
+    /// anchor's keyframe and takes the pose given. Observations not in `poses` keep theirs;
+    /// frozen ones stay where they were fused. Returns how many moved; an id the map never
+    /// held is an error (and nothing moves).
+    pub fn move_observations(&mut self, poses: &BTreeMap<ObservationId, Se3>) -> Result<usize> {
         if let Some(bad) = poses
             .keys()
-            .find(|id| !self.keyframes.contains_key(id) && !self.frozen_ids.contains(id))
+            .find(|id| !self.observations.contains_key(id) && !self.frozen_ids.contains(id))
         {
-            return Err(MapError::UnknownKeyframe(*bad));
+            return Err(MapError::UnknownObservation(*bad));
         }
         let mut moved = 0;
         for (id, pose) in poses {
-            if let Some(entry) = self.keyframes.get_mut(id) {
-                if entry.0 != *pose {
-                    entry.0 = *pose;
+            if let Some(kept) = self.observations.get_mut(id) {
+                if kept.world_from_camera != *pose {
+                    kept.world_from_camera = *pose;
                     moved += 1;
                 }
             }
@@ -466,22 +569,22 @@ impl SemanticVoxelMap {
         Ok(moved)
     }
 
-    /// Removes a keyframe's contribution.
-    pub fn remove_keyframe(&mut self, keyframe: KeyframeId) -> Result<()> {
-        self.keyframes
-            .remove(&keyframe)
-            .ok_or(MapError::UnknownKeyframe(keyframe))?;
+    /// Removes an observation's contribution.
+    pub fn remove_observation(&mut self, id: ObservationId) -> Result<()> {
+        self.observations
+            .remove(&id)
+            .ok_or(MapError::UnknownObservation(id))?;
         self.rebuild();
         Ok(())
     }
 
     fn rebuild(&mut self) {
         self.blocks = self.frozen.clone();
-        let keyframes = std::mem::take(&mut self.keyframes);
-        for (pose, obs) in keyframes.values() {
-            self.fuse(obs, pose);
+        let observations = std::mem::take(&mut self.observations);
+        for kept in observations.values() {
+            self.fuse(&kept.observation, &kept.world_from_camera);
         }
-        self.keyframes = keyframes;
+        self.observations = observations;
     }
 
     /// Fuses an observation at a pose.

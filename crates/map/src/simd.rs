@@ -98,7 +98,7 @@ pub(crate) fn avx2_to_compare() -> Option<Avx2> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{observe, KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap};
+    use crate::{observe, LabelStorage, MapConfig, ObservationId, SemanticVoxelMap};
     use pvmap_semantics::ProbabilityImage;
     use pvmap_sim::{look_pose, render_with_sensor, ScenePreset, SynthConfig};
 
@@ -151,7 +151,7 @@ mod tests {
                     observe(frame, &config.camera, probabilities, 0.02, 0.1, 4.0, stride).unwrap(),
                 );
                 map.integrate(
-                    KeyframeId(i as u64),
+                    ObservationId(i as u64),
                     pose,
                     frame,
                     &config.camera,

@@ -156,15 +156,15 @@ impl SemanticVoxelMap {
         // Fixed groups of keyframes, integrated in parallel and merged in keyframe order: the
         // same field on any number of threads. A thread's worth of groups at a time, so that
         // no more partial fields are held than there are threads.
-        let kept: Vec<_> = self.keyframes.values().collect();
+        let kept: Vec<_> = self.observations.values().collect();
         let batch = KEYFRAMES_A_GROUP * rayon::current_num_threads().max(1);
         for keyframes in kept.chunks(batch) {
             let parts: Vec<TsdfVolume> = keyframes
                 .par_chunks(KEYFRAMES_A_GROUP)
                 .map(|group| {
                     let mut part = TsdfVolume::unchecked(*tsdf.config());
-                    for (pose, observation) in group {
-                        part.integrate(observation, pose);
+                    for kept in group {
+                        part.integrate(&kept.observation, &kept.world_from_camera);
                     }
                     part
                 })

@@ -18,7 +18,7 @@
 //! let probabilities = ProbabilityImage::new(32, 24, 2, [0.1, 0.9].repeat(32 * 24))?;
 //! let mut map = SemanticVoxelMap::new(MapConfig::default(), 2)?;
 //! for k in 0..3 {
-//!     map.integrate(pvmap_map::KeyframeId(k), &Se3::identity(), &frame, &camera, &probabilities)?;
+//!     map.integrate(pvmap_map::ObservationId(k), &Se3::identity(), &frame, &camera, &probabilities)?;
 //! }
 //! let targets = project_labels(&map, &frame.depth_m, &camera, &Se3::identity(), &TargetRule::default())?;
 //! assert!(targets.kept_pixels > 0);
@@ -182,7 +182,7 @@ pub fn project_labels(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{KeyframeId, MapConfig};
+    use crate::{MapConfig, ObservationId};
     use pvmap_core::{CameraPreset, RgbImage, RgbdFrame};
     use pvmap_semantics::ProbabilityImage;
 
@@ -228,7 +228,7 @@ mod tests {
         .unwrap();
         for k in 0..times {
             map.integrate(
-                KeyframeId(k),
+                ObservationId(k),
                 &Se3::identity(),
                 &frame,
                 &camera,

@@ -3,7 +3,7 @@
 
 use pvmap_core::rng::Rng;
 use pvmap_core::{CameraPreset, DepthImage, RgbImage, RgbdFrame, Se3};
-use pvmap_map::{KeyframeId, MapConfig, SemanticVoxelMap};
+use pvmap_map::{MapConfig, ObservationId, SemanticVoxelMap};
 use pvmap_semantics::ProbabilityImage;
 
 /// A frame whose every pixel lies at its own random depth (the worst case: about one cell a
@@ -49,7 +49,7 @@ fn the_frame_memory_bound_holds_and_is_tight() {
                 nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.2 * k as f64, 0.0),
             );
             let before = map.observation_bytes();
-            map.integrate(KeyframeId(k), &pose, &frame, &camera, &probabilities)
+            map.integrate(ObservationId(k), &pose, &frame, &camera, &probabilities)
                 .unwrap();
             buffers = buffers.max(map.buffer_bytes() as u64);
             observation = observation.max((map.observation_bytes() - before) as u64);

@@ -6,7 +6,7 @@ use std::num::NonZeroUsize;
 
 use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 use pvmap_core::{CameraPreset, DepthImage, PinholeCamera, RgbImage, RgbdFrame, Se3};
-use pvmap_map::{KeyframeId, MapConfig, SemanticVoxelMap, TsdfConfig, UNLABELLED};
+use pvmap_map::{MapConfig, ObservationId, SemanticVoxelMap, TsdfConfig, UNLABELLED};
 use pvmap_semantics::ProbabilityImage;
 
 /// The scene: a ball of radius 0.4 m centred 2 m ahead of the origin, before a wall at z = 3 m.
@@ -93,8 +93,14 @@ fn build_from(config: MapConfig, poses: &[Se3]) -> SemanticVoxelMap {
     let mut map = SemanticVoxelMap::new(config, 3).unwrap();
     for (k, pose) in poses.iter().enumerate() {
         let (frame, probabilities) = view(&camera, pose);
-        map.integrate(KeyframeId(k as u64), pose, &frame, &camera, &probabilities)
-            .unwrap();
+        map.integrate(
+            ObservationId(k as u64),
+            pose,
+            &frame,
+            &camera,
+            &probabilities,
+        )
+        .unwrap();
     }
     map
 }
@@ -174,7 +180,7 @@ fn frozen_keyframes_mesh_as_kept_ones_and_survive_the_file() {
         max_kept_keyframes: NonZeroUsize::new(1),
         ..MapConfig::default()
     });
-    assert_eq!(frozen.frozen_keyframes().len(), 3);
+    assert_eq!(frozen.frozen_observations().len(), 3);
     let config = kept.tsdf_config();
     let (a, b) = (
         kept.tsdf(&config).unwrap().voxels(),
@@ -225,11 +231,11 @@ fn the_mesh_follows_reanchored_poses() {
     // 5 voxels along x: the grid samples the moved scene exactly as before.
     let shift = Se3::translation(0.1, 0.0, 0.0);
     let poses = map
-        .keyframe_poses()
+        .observation_poses()
         .into_iter()
         .map(|(id, pose)| (id, shift * pose))
         .collect();
-    map.reanchor(&poses).unwrap();
+    map.move_observations(&poses).unwrap();
     let after = map.semantic_mesh(&map.tsdf_config()).unwrap();
     assert_eq!(after.mesh.triangle_count(), before.mesh.triangle_count());
     let mean_x = |m: &pvmap_map::SemanticMesh| {
@@ -281,7 +287,7 @@ fn the_field_on_real_kitchen_frames() {
             let frame = seq.load_frame(i).unwrap();
             let pose = seq.ground_truth_pose(i, 0.02).unwrap();
             let p = ProbabilityImage::uniform(frame.width(), frame.height(), 3).unwrap();
-            map.integrate(KeyframeId(k as u64), &pose, &frame, &camera, &p)
+            map.integrate(ObservationId(k as u64), &pose, &frame, &camera, &p)
                 .unwrap();
         }
         map

@@ -1,11 +1,11 @@
-//! The semantic voxel map on synthetic frames: re-anchoring equals re-integration, files round
+//! The semantic voxel map on synthetic frames: re-anchoring and moving equal re-integration, files round
 //! trip and reject corruption, exports are readable, and fusion beats single frames.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::collections::BTreeMap;
 
-use pvmap_core::{read_ply, CameraPreset, RgbdFrame, Se3};
-use pvmap_map::{evaluate, KeyframeId, LabelStorage, MapConfig, PointColors, SemanticVoxelMap};
+use pvmap_core::{read_ply, Anchor, CameraPreset, KeyframeId, RgbdFrame, Se3};
+use pvmap_map::{evaluate, LabelStorage, MapConfig, ObservationId, PointColors, SemanticVoxelMap};
 use pvmap_semantics::{LabelSet, ProbabilityImage};
 use pvmap_sim::{render_with_sensor, RenderedFrame, ScenePreset, SensorModel, SynthConfig};
 
@@ -77,15 +77,91 @@ fn build(
     )
     .unwrap();
     for (i, ((_, _, frame, probs), pose)) in data.iter().zip(poses).enumerate() {
-        map.integrate(KeyframeId(i as u64), pose, frame, camera, probs)
+        map.integrate(ObservationId(i as u64), pose, frame, camera, probs)
             .unwrap();
     }
     map
 }
 
-/// Re-anchoring keyframes to new poses gives the same map as integrating from scratch at them.
+/// Observations fused with their anchors move with their keyframes' new poses and nothing else:
+/// the map then equals one integrated from scratch at each anchor's pose under the new keyframe
+/// poses; an unanchored observation and keyframes no observation hangs from are passed over.
 #[test]
-fn reanchor_equals_integration_from_scratch() {
+fn reanchor_by_keyframe_poses_moves_the_frames_hanging_from_them() {
+    let (config, data) = frames(4);
+    let poses: Vec<Se3> = data.iter().map(|d| d.0).collect();
+    // Frames 0 and 1 hang from keyframe 0 (frame 0), frame 2 is keyframe 1, frame 3 is fused
+    // without an anchor.
+    let keyframe_of = [0usize, 0, 1];
+    let keyframe_frame = [0usize, 2];
+    let anchors: Vec<Anchor> = (0..3)
+        .map(|i| Anchor {
+            keyframe: KeyframeId(keyframe_of[i]),
+            keyframe_from_camera: poses[keyframe_frame[keyframe_of[i]]].inverse() * poses[i],
+        })
+        .collect();
+    let new_keyframe_poses = BTreeMap::from([
+        (
+            KeyframeId(0),
+            Se3::new(
+                nalgebra::Vector3::new(0.02, 0.0, -0.01),
+                nalgebra::Vector3::new(0.0, 0.015, 0.0),
+            ) * poses[0],
+        ),
+        (
+            KeyframeId(1),
+            Se3::new(
+                nalgebra::Vector3::new(-0.01, 0.01, 0.0),
+                nalgebra::Vector3::new(0.01, 0.0, 0.0),
+            ) * poses[2],
+        ),
+        // No observation hangs from keyframe 7.
+        (KeyframeId(7), Se3::identity()),
+    ]);
+    let camera = &config.camera;
+    let mut map = SemanticVoxelMap::new(MapConfig::default(), CLASSES).unwrap();
+    for (i, anchor) in anchors.iter().enumerate() {
+        let (_, _, frame, probs) = &data[i];
+        let world_from_keyframe = poses[keyframe_frame[anchor.keyframe.0]];
+        map.integrate_anchored(
+            ObservationId(i as u64),
+            *anchor,
+            &world_from_keyframe,
+            frame,
+            camera,
+            probs,
+        )
+        .unwrap();
+    }
+    let (_, _, frame, probs) = &data[3];
+    map.integrate(ObservationId(3), &poses[3], frame, camera, probs)
+        .unwrap();
+    assert_eq!(map.anchors().len(), 3);
+    assert_eq!(map.reanchor(&new_keyframe_poses), 3);
+    // Again at the same poses: nothing moves.
+    assert_eq!(map.reanchor(&new_keyframe_poses), 0);
+
+    let expected: Vec<Se3> = (0..4)
+        .map(|i| match anchors.get(i) {
+            Some(a) => a.world_from_camera(&new_keyframe_poses[&a.keyframe]),
+            None => poses[3],
+        })
+        .collect();
+    let mut scratch = SemanticVoxelMap::new(MapConfig::default(), CLASSES).unwrap();
+    for (i, pose) in expected.iter().enumerate() {
+        let (_, _, frame, probs) = &data[i];
+        scratch
+            .integrate(ObservationId(i as u64), pose, frame, camera, probs)
+            .unwrap();
+    }
+    assert_eq!(map.observation_poses(), scratch.observation_poses());
+    assert_eq!(map.voxels(), scratch.voxels());
+    assert!(map.voxel_count() > 0);
+}
+
+/// Moving observations by id to new poses gives the same map as integrating from scratch at them.
+#[test]
+fn moving_observations_equals_integration_from_scratch() {
     let (config, data) = frames(4);
     let poses: Vec<Se3> = data.iter().map(|d| d.0).collect();
     let shifted: Vec<Se3> = poses
@@ -104,11 +180,11 @@ fn reanchor_equals_integration_from_scratch() {
         let mut map = build(storage, &data, &config.camera, &poses);
         let before = map.voxel_count();
         let moved = map
-            .reanchor(
+            .move_observations(
                 &shifted
                     .iter()
                     .enumerate()
-                    .map(|(i, p)| (KeyframeId(i as u64), *p))
+                    .map(|(i, p)| (ObservationId(i as u64), *p))
                     .collect::<BTreeMap<_, _>>(),
             )
             .unwrap();
@@ -119,9 +195,9 @@ fn reanchor_equals_integration_from_scratch() {
     }
     let mut map = build(LabelStorage::TopK(4), &data, &config.camera, &poses);
     assert!(map
-        .reanchor(&BTreeMap::from([(KeyframeId(99), Se3::identity())]))
+        .move_observations(&BTreeMap::from([(ObservationId(99), Se3::identity())]))
         .is_err());
-    map.remove_keyframe(KeyframeId(3)).unwrap();
+    map.remove_observation(ObservationId(3)).unwrap();
     assert_eq!(
         map,
         build(
@@ -166,7 +242,7 @@ fn keyframe_budget_freezes_the_oldest() {
         )
         .unwrap();
         for (i, (_, _, frame, probs)) in data.iter().enumerate() {
-            map.integrate(KeyframeId(i as u64), &poses[i], frame, camera, probs)
+            map.integrate(ObservationId(i as u64), &poses[i], frame, camera, probs)
                 .unwrap();
         }
         map
@@ -176,26 +252,26 @@ fn keyframe_budget_freezes_the_oldest() {
     assert_eq!(sorted_voxels(&bounded), sorted_voxels(&unbounded));
     assert_eq!(
         bounded
-            .frozen_keyframes()
+            .frozen_observations()
             .iter()
             .map(|k| k.0)
             .collect::<Vec<_>>(),
         vec![0, 1, 2]
     );
-    assert_eq!(bounded.keyframe_poses().len(), 3);
+    assert_eq!(bounded.observation_poses().len(), 3);
     assert!(bounded.observation_bytes() * 3 < unbounded.observation_bytes() * 2);
     let shift = Se3::new(
         nalgebra::Vector3::new(0.02, 0.0, 0.01),
         nalgebra::Vector3::new(0.0, 0.01, 0.0),
     );
-    let all: BTreeMap<KeyframeId, Se3> = (0..6)
-        .map(|i| (KeyframeId(i), shift * poses[i as usize]))
+    let all: BTreeMap<ObservationId, Se3> = (0..6)
+        .map(|i| (ObservationId(i), shift * poses[i as usize]))
         .collect();
-    bounded.reanchor(&all).unwrap();
-    let kept: BTreeMap<KeyframeId, Se3> = (3..6)
-        .map(|i| (KeyframeId(i), shift * poses[i as usize]))
+    bounded.move_observations(&all).unwrap();
+    let kept: BTreeMap<ObservationId, Se3> = (3..6)
+        .map(|i| (ObservationId(i), shift * poses[i as usize]))
         .collect();
-    unbounded.reanchor(&kept).unwrap();
+    unbounded.move_observations(&kept).unwrap();
     assert_eq!(sorted_voxels(&bounded), sorted_voxels(&unbounded));
     let bytes = bounded.to_bytes();
     let loaded = SemanticVoxelMap::from_bytes(&bytes, std::path::Path::new("b.pvmap")).unwrap();

@@ -45,6 +45,6 @@ pub use chordal::chordal_initialize;
 pub use error::{Result, SlamError};
 pub use pose_graph::{Edge, PoseGraph, RobustKernel, SolverConfig, SolverReport, SolverStatus};
 pub use system::{
-    Keyframe, KeyframeId, KeyframePolicy, LoopClosure, LoopConfig, LostReason, Slam, SlamConfig,
-    SlamStats, TrackOutcome, TrackingState,
+    Anchor, Keyframe, KeyframeId, KeyframePolicy, LoopClosure, LoopConfig, LostReason, Slam,
+    SlamConfig, SlamStats, TrackOutcome, TrackingState,
 };

@@ -139,7 +139,7 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
         for (m, map) in maps.iter_mut().enumerate() {
             let start = Instant::now();
             map.integrate(
-                pvmap::map::KeyframeId(k as u64),
+                pvmap::map::ObservationId(k as u64),
                 &pose,
                 &frame,
                 &config.camera,
@@ -247,7 +247,7 @@ pub(super) fn run_map(args: &MapArgs) -> Result<ExitCode> {
 /// `bench map --sequence`: integration time on real frames at their ground-truth poses.
 fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
     use pvmap::core::{Sequence, SequenceOptions};
-    use pvmap::map::KeyframeId;
+    use pvmap::map::ObservationId;
     use pvmap::semantics::ProbabilityImage;
     ensure!(args.keyframes > 0, "--keyframes must be at least 1");
     let sequence = Sequence::open(path, &SequenceOptions::default())?;
@@ -288,7 +288,7 @@ fn run_map_real(args: &MapArgs, path: &std::path::Path) -> Result<ExitCode> {
         for (m, map) in maps.iter_mut().enumerate() {
             let start = Instant::now();
             map.integrate(
-                KeyframeId(index as u64),
+                ObservationId(index as u64),
                 &pose,
                 &frame,
                 sequence.camera(),

@@ -11,7 +11,7 @@ use super::codec::{
 };
 use super::FORMAT_VERSION;
 use crate::error::{MapError, Result};
-use crate::map::{KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap};
+use crate::map::{Kept, LabelStorage, MapConfig, ObservationId, SemanticVoxelMap};
 use crate::observation::{grid_point, Observation};
 
 const MAGIC: &[u8; 8] = b"PVMAPVOX";
@@ -50,8 +50,9 @@ impl SemanticVoxelMap {
         // stream of their own (deflate's window then sees like beside like).
         let mut streams: [Vec<u8>; 4] = Default::default();
         write_blocks(&mut w, &self.blocks);
-        w.extend_from_slice(&(self.keyframes.len() as u64).to_le_bytes());
-        for (id, (pose, obs)) in &self.keyframes {
+        w.extend_from_slice(&(self.observations.len() as u64).to_le_bytes());
+        for (id, kept) in &self.observations {
+            let (pose, obs) = (&kept.world_from_camera, &kept.observation);
             w.extend_from_slice(&id.0.to_le_bytes());
             for v in tum_from_pose(pose) {
                 w.extend_from_slice(&v.to_le_bytes());
@@ -246,7 +247,7 @@ impl SemanticVoxelMap {
         map.blocks = read_blocks(&mut r, storage, classes)?;
         let keyframes = r.count(8 + 56 + 8)?;
         for _ in 0..keyframes {
-            let id = KeyframeId(r.u64()?);
+            let id = ObservationId(r.u64()?);
             let mut v = [0.0f64; 7];
             for x in &mut v {
                 *x = r.f64()?;
@@ -292,7 +293,12 @@ impl SemanticVoxelMap {
                     *p = p.map(grid_point);
                 }
             }
-            if map.keyframes.insert(id, (pose, obs)).is_some() {
+            let kept = Kept {
+                world_from_camera: pose,
+                anchor: None,
+                observation: obs,
+            };
+            if map.observations.insert(id, kept).is_some() {
                 return Err(err(format!("keyframe {id} appears twice")));
             }
         }
@@ -300,8 +306,8 @@ impl SemanticVoxelMap {
             map.config.max_kept_keyframes = std::num::NonZeroUsize::new(r.u32()? as usize);
             let frozen = r.count(8)?;
             for _ in 0..frozen {
-                let id = KeyframeId(r.u64()?);
-                if map.keyframes.contains_key(&id) || !map.frozen_ids.insert(id) {
+                let id = ObservationId(r.u64()?);
+                if map.observations.contains_key(&id) || !map.frozen_ids.insert(id) {
                     return Err(err(format!("frozen keyframe {id} appears twice")));
                 }
             }

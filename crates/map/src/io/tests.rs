@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use crate::map::{KeyframeId, LabelStorage, MapConfig, SemanticVoxelMap};
+use crate::map::{LabelStorage, MapConfig, ObservationId, SemanticVoxelMap};
 use crate::observation::{grid_point, POINT_STEPS_PER_M};
 use pvmap_core::{CameraPreset, DepthImage, RgbImage, RgbdFrame, Se3};
 use pvmap_semantics::ProbabilityImage;
@@ -29,9 +29,9 @@ fn small_map(storage: LabelStorage) -> SemanticVoxelMap {
         .collect();
     let p = ProbabilityImage::new(64, 48, 5, data).unwrap();
     let moved = Se3::translation(0.05, 0.0, 0.0);
-    map.integrate(KeyframeId(0), &Se3::identity(), &frame, &camera, &p)
+    map.integrate(ObservationId(0), &Se3::identity(), &frame, &camera, &p)
         .unwrap();
-    map.integrate(KeyframeId(1), &moved, &frame, &camera, &p)
+    map.integrate(ObservationId(1), &moved, &frame, &camera, &p)
         .unwrap();
     map
 }
@@ -61,13 +61,13 @@ fn older_versions_still_load() {
         }
         // Re-anchoring the loaded maps gives what re-anchoring the map in memory gives.
         let poses = std::collections::BTreeMap::from([
-            (KeyframeId(0), Se3::translation(0.0, 0.01, 0.0)),
-            (KeyframeId(1), Se3::translation(0.04, 0.0, 0.02)),
+            (ObservationId(0), Se3::translation(0.0, 0.01, 0.0)),
+            (ObservationId(1), Se3::translation(0.04, 0.0, 0.02)),
         ]);
         let mut mem = map.clone();
-        mem.reanchor(&poses).unwrap();
+        mem.move_observations(&poses).unwrap();
         for mut m in loaded {
-            m.reanchor(&poses).unwrap();
+            m.move_observations(&poses).unwrap();
             assert_eq!(m, mem);
         }
         assert_ne!(mem, map, "the poses moved the map");
@@ -79,7 +79,7 @@ fn older_versions_still_load() {
 #[test]
 fn points_are_on_the_grid() {
     let map = small_map(LabelStorage::TopK(3));
-    for (_, obs) in map.keyframes.values() {
+    for obs in map.observations.values().map(|k| &k.observation) {
         for p in &obs.points_in_camera {
             for v in p {
                 assert_eq!(grid_point(*v), *v);
@@ -87,7 +87,11 @@ fn points_are_on_the_grid() {
         }
     }
     let mut off_grid = map.clone();
-    for (_, obs) in off_grid.keyframes.values_mut() {
+    for obs in off_grid
+        .observations
+        .values_mut()
+        .map(|k| &mut k.observation)
+    {
         for p in &mut obs.points_in_camera {
             p[0] += 0.3 / POINT_STEPS_PER_M;
         }

@@ -11,6 +11,7 @@ use super::loops::{self, GraphTransaction};
 use super::{edge_information, Keyframe, KeyframeId, LoopClosure, Registration, Slam};
 use crate::certificate::{optimize_certified, CertifyConfig, Route};
 use crate::dense::{DenseCloud, DepthGrid};
+use crate::error::Result;
 use crate::features::FrameFeatures;
 use crate::lie::Se3;
 use crate::pose_graph::{Edge, PoseGraph, RobustKernel, SolverConfig};
@@ -24,7 +25,7 @@ impl Slam {
         dense: DenseCloud,
         world_from_camera: Se3,
         from: Option<(usize, &Registration)>,
-    ) -> usize {
+    ) -> Result<usize> {
         let id = self.store.next_id();
         let fixed = id == 0;
         self.graph.add_node(world_from_camera, fixed);
@@ -37,8 +38,12 @@ impl Slam {
                 information: edge_information(),
                 kernel: RobustKernel::None,
             };
-            // Indices are valid and the information is positive definite by construction.
-            let _ = self.graph.add_edge(edge);
+            if let Err(e) = self.graph.add_edge(edge) {
+                // The graph is left as it was: no node without its keyframe.
+                self.graph.poses.pop();
+                self.graph.fixed.pop();
+                return Err(e);
+            }
         }
         self.store.insert(
             Keyframe {
@@ -51,7 +56,7 @@ impl Slam {
             &world_from_camera,
         );
         self.stats.keyframes += 1;
-        id
+        Ok(id)
     }
 
     /// Registers the new keyframe against the few keyframes before its reference and adds an
@@ -62,7 +67,7 @@ impl Slam {
         reference: usize,
         frame_index: usize,
         grid: Option<&DepthGrid>,
-    ) {
+    ) -> Result<()> {
         let world_from_new = self.graph.poses[id];
         let count = self.config.covisibility_edges;
         let earlier: Vec<usize> = (reference.saturating_sub(count)..reference).rev().collect();
@@ -78,14 +83,15 @@ impl Slam {
                 continue;
             };
             self.densify(k, &mut reg, grid);
-            let _ = self.graph.add_edge(Edge {
+            self.graph.add_edge(Edge {
                 from: k,
                 to: id,
                 measurement: reg.current_from_keyframe.inverse(),
                 information: edge_information(),
                 kernel: RobustKernel::Huber(COVISIBILITY_HUBER),
-            });
+            })?;
         }
+        Ok(())
     }
 
     /// The sliding-window optimisation of [`SlamConfig::local_window`] ending at keyframe
@@ -118,8 +124,10 @@ impl Slam {
                 node(&mut local, e.from, &self.graph.poses),
                 node(&mut local, e.to, &self.graph.poses),
             );
-            // Copied from a valid graph: indices distinct, information positive definite.
-            let _ = local.add_edge(Edge { from, to, ..*e });
+            // Copied from a valid graph; a window that cannot hold it is not solved.
+            if local.add_edge(Edge { from, to, ..*e }).is_err() {
+                return false;
+            }
         }
         if !local.fixed.iter().any(|&f| f) {
             return false;
@@ -180,8 +188,11 @@ impl Slam {
                 information: edge_information(),
                 kernel: RobustKernel::Dcs(cfg.dcs_phi),
             };
-            // Indices are valid and the information is positive definite by construction.
-            let _ = transaction.graph().add_edge(edge);
+            // A closure the graph refuses is dropped with the others: the transaction rolls
+            // the graph back.
+            if transaction.graph().add_edge(edge).is_err() {
+                return Vec::new();
+            }
         }
         // Solved and certified (`certificate::optimize_certified`: a chordal restart where the
         // solution is not the global optimum); a graph the certificate does not apply to is

@@ -68,7 +68,7 @@ pub use config::{
     WIDE_SEARCH_RADIUS_FACTOR,
 };
 pub use outcome::{
-    Keyframe, KeyframeId, LoopClosure, LostReason, SlamStats, TrackOutcome, TrackTimings,
+    Anchor, Keyframe, KeyframeId, LoopClosure, LostReason, SlamStats, TrackOutcome, TrackTimings,
     TrackingState,
 };
 use registration::Registration;
@@ -190,6 +190,16 @@ impl Slam {
     /// A keyframe's current `world_from_camera`.
     pub fn keyframe_pose(&self, id: KeyframeId) -> Option<Se3> {
         self.graph.poses.get(id.0).copied()
+    }
+
+    /// Every keyframe's current `world_from_camera`, by id: what a map re-anchors from
+    /// (`pvmap_map::SemanticVoxelMap::reanchor`).
+    pub fn keyframe_poses(&self) -> std::collections::BTreeMap<KeyframeId, Se3> {
+        self.store
+            .all()
+            .iter()
+            .filter_map(|k| Some((k.id, self.keyframe_pose(k.id)?)))
+            .collect()
     }
 
     /// Why tracking is lost now (the reason of the last frame lost since the map started);
@@ -320,7 +330,7 @@ impl Slam {
         }
         let (reference, motion) = match &self.state {
             TrackerState::Uninitialised => {
-                return Ok(self.initialise(frame, features, grid, outcome));
+                return self.initialise(frame, features, grid, outcome);
             }
             TrackerState::Tracking(m) => (m.reference, Some(*m)),
             TrackerState::Lost { reference, .. } => (*reference, None),
@@ -434,10 +444,10 @@ impl Slam {
                 dense,
                 world_from_camera,
                 Some((reference, &registration)),
-            );
+            )?;
             outcome.keyframe = Some(KeyframeId(id));
             self.record(frame.timestamp_s, id, Se3::identity(), &mut outcome);
-            self.add_covisibility_edges(id, reference, frame_index, grid.as_ref());
+            self.add_covisibility_edges(id, reference, frame_index, grid.as_ref())?;
             if self.optimize_window(id) {
                 world_from_camera = self.graph.poses[id];
             }
@@ -485,7 +495,10 @@ impl Slam {
             keyframe,
             keyframe_from_camera,
         });
-        outcome.anchor = Some((KeyframeId(keyframe), keyframe_from_camera));
+        outcome.anchor = Some(Anchor {
+            keyframe: KeyframeId(keyframe),
+            keyframe_from_camera,
+        });
     }
 
     /// The first keyframe, from the first frame with enough features.
@@ -495,7 +508,7 @@ impl Slam {
         features: FrameFeatures,
         grid: Option<DepthGrid>,
         mut outcome: TrackOutcome,
-    ) -> TrackOutcome {
+    ) -> Result<TrackOutcome> {
         let pose = self.config.initial_world_from_camera;
         let dense = self.keyframe_cloud(grid.as_ref());
         let id = self.add_keyframe(
@@ -505,7 +518,7 @@ impl Slam {
             dense,
             pose,
             None,
-        );
+        )?;
         self.record(frame.timestamp_s, id, Se3::identity(), &mut outcome);
         self.state = TrackerState::Tracking(Motion {
             reference: id,
@@ -520,7 +533,7 @@ impl Slam {
         if let Some(grid) = grid {
             self.grid_buffer = grid;
         }
-        outcome
+        Ok(outcome)
     }
 
     /// An existing keyframe to track against instead of making a new one, with the frame's

@@ -4,29 +4,7 @@ use crate::dense::DenseCloud;
 use crate::features::FrameFeatures;
 use crate::lie::Se3;
 
-/// A keyframe's id: its index among [`super::Slam::keyframes`] and its node in the pose graph
-/// (counted from 0 in each [`super::Slam`]).
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    PartialOrd,
-    Ord,
-    Hash,
-    Default,
-    serde::Serialize,
-    serde::Deserialize,
-)]
-#[serde(transparent)]
-pub struct KeyframeId(pub usize);
-
-impl std::fmt::Display for KeyframeId {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        self.0.fmt(f)
-    }
-}
+pub use pvmap_core::{Anchor, KeyframeId};
 
 /// Why a frame was not tracked.
 #[derive(Debug, Clone, PartialEq)]
@@ -141,9 +119,9 @@ pub struct TrackOutcome {
     /// Inliers after refinement.
     pub inliers: usize,
     /// Where the frame hangs in the graph: its keyframe and `keyframe_from_camera` (`None`
-    /// when lost). Its pose is [`super::Slam::keyframe_pose`] of the keyframe times this, now
-    /// and after any later optimisation.
-    pub anchor: Option<(KeyframeId, Se3)>,
+    /// when lost). Its pose is [`Anchor::world_from_camera`] of the keyframe's
+    /// ([`super::Slam::keyframe_pose`]), now and after any later optimisation.
+    pub anchor: Option<Anchor>,
     /// Loop closures accepted on this frame.
     pub loop_closures: Vec<LoopClosure>,
     /// Stage times.
