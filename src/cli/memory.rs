@@ -123,7 +123,9 @@ pub fn run(args: &MemoryArgs) -> Result<ExitCode> {
             );
         }
     }
-    let _ = loader.join();
+    loader
+        .join()
+        .map_err(|_| anyhow::anyhow!("the frame loader thread panicked"))?;
     let output = pipeline.finish()?;
     let (rss, peak) = rss_mib();
     println!(

@@ -31,11 +31,45 @@ pub struct Checkpoint {
     pub next_keyframe_id: u64,
     /// Counters so far.
     pub stats: PipelineStats,
-    /// Where the [`crate::run::Runner`] that took it was in its sequence, and what it skipped
-    /// and lost before (`None` for a checkpoint taken through [`Pipeline::checkpoint`] alone).
-    /// Checkpoints of pvmap 0.1 called it `extra`.
+    /// The caller's own state, stored as given and never read by the pipeline (`pvmap map`'s
+    /// runner keeps where it was in its sequence and what it skipped and lost; `None` for a
+    /// checkpoint taken through [`Pipeline::checkpoint`] alone). Checkpoints of pvmap 0.1
+    /// called it `extra`.
     #[serde(default, alias = "extra")]
-    pub run: Option<crate::run::ResumeState>,
+    pub run: Option<serde_json::Value>,
+}
+
+/// What went wrong with a checkpoint ([`PipelineError::Checkpoint`] names its path).
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointFault {
+    /// Reading, writing or listing the folder failed.
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    /// `checkpoint.json` is not valid.
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
+    /// A trajectory file could not be read or written.
+    #[error(transparent)]
+    Trajectory(#[from] pvmap_core::Error),
+    /// The worker could not save the map.
+    #[error(transparent)]
+    Map(#[from] pvmap_map::MapError),
+    /// A version or content this pvmap does not resume.
+    #[error(
+        "version {version} with {frames_pushed} frames: not a checkpoint this pvmap can resume"
+    )]
+    Unsupported {
+        /// The file's format version.
+        version: u32,
+        /// Frames it says were pushed.
+        frames_pushed: usize,
+    },
+    /// The trajectory file holds no pose.
+    #[error("the trajectory is empty")]
+    EmptyTrajectory,
+    /// The last frame pushed was not tracked.
+    #[error("the last frame was not tracked; checkpoint after one that is")]
+    NotTracked,
 }
 
 /// The name of a checkpoint's index file.
@@ -66,25 +100,25 @@ impl Pipeline {
         dir: &std::path::Path,
     ) -> Result<(Self, Checkpoint)> {
         let index = dir.join(CHECKPOINT_FILE);
-        let bad = |message: String| PipelineError::Checkpoint {
+        let bad = |fault: CheckpointFault| PipelineError::Checkpoint {
             path: index.clone(),
-            message,
+            source: fault,
         };
-        let text = std::fs::read_to_string(&index).map_err(|e| bad(e.to_string()))?;
-        let checkpoint: Checkpoint = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let text = std::fs::read_to_string(&index).map_err(|e| bad(e.into()))?;
+        let checkpoint: Checkpoint = serde_json::from_str(&text).map_err(|e| bad(e.into()))?;
         if checkpoint.version != 1 || checkpoint.frames_pushed == 0 {
-            return Err(bad(format!(
-                "version {} with {} frames: not a checkpoint this pvmap can resume",
-                checkpoint.version, checkpoint.frames_pushed
-            )));
+            return Err(bad(CheckpointFault::Unsupported {
+                version: checkpoint.version,
+                frames_pushed: checkpoint.frames_pushed,
+            }));
         }
         let map = SemanticVoxelMap::load(dir.join(&checkpoint.map_file))?;
         let trajectory = Trajectory::read_tum(dir.join(&checkpoint.trajectory_file))
-            .map_err(|e| bad(e.to_string()))?;
+            .map_err(|e| bad(e.into()))?;
         let keyframes = Trajectory::read_tum(dir.join(&checkpoint.keyframes_file))
-            .map_err(|e| bad(e.to_string()))?;
+            .map_err(|e| bad(e.into()))?;
         let Some(last) = trajectory.poses().last().copied() else {
-            return Err(bad("the trajectory is empty".into()));
+            return Err(bad(CheckpointFault::EmptyTrajectory));
         };
         let mut pipeline = Self::build(camera, config, segmenter, truth, Some(map))?;
         pipeline.prefix = Prefix {
@@ -115,18 +149,16 @@ impl Pipeline {
     pub fn checkpoint(
         &mut self,
         dir: &std::path::Path,
-        run: Option<crate::run::ResumeState>,
+        run: Option<serde_json::Value>,
     ) -> Result<Checkpoint> {
-        let bad = |message: String| PipelineError::Checkpoint {
+        let bad = |fault: CheckpointFault| PipelineError::Checkpoint {
             path: dir.to_path_buf(),
-            message,
+            source: fault,
         };
         if !self.last_tracked {
-            return Err(bad(
-                "the last frame was not tracked; checkpoint after one that is".into(),
-            ));
+            return Err(bad(CheckpointFault::NotTracked));
         }
-        std::fs::create_dir_all(dir).map_err(|e| bad(e.to_string()))?;
+        std::fs::create_dir_all(dir).map_err(|e| bad(e.into()))?;
         let frames_pushed = self.prefix.frame_offset + self.slam.stats().frames;
         let checkpoint = Checkpoint {
             version: 1,
@@ -141,20 +173,17 @@ impl Pipeline {
         self.queue_reanchor();
         self.feed(0)?;
         let (reply, answer) = mpsc::channel();
-        let jobs = self
-            .jobs
-            .clone()
-            .ok_or_else(|| PipelineError::Worker("it stopped".into()))?;
+        let jobs = self.jobs.clone().ok_or(PipelineError::WorkerStopped)?;
         jobs.send(Job::Save(dir.join(&checkpoint.map_file), reply))
             .map_err(|_| self.worker_failure())?;
         match answer.recv() {
             Ok(Ok(())) => {}
-            Ok(Err(message)) => return Err(bad(message)),
+            Ok(Err(e)) => return Err(bad(e.into())),
             Err(_) => return Err(self.worker_failure()),
         }
         self.trajectory_so_far()
             .write_tum(dir.join(&checkpoint.trajectory_file))
-            .map_err(|e| bad(e.to_string()))?;
+            .map_err(|e| bad(e.into()))?;
         let keyframes = Trajectory::new(
             self.keyframes_so_far()
                 .iter()
@@ -164,13 +193,13 @@ impl Pipeline {
                 })
                 .collect(),
         )
-        .map_err(|e| bad(e.to_string()))?;
+        .map_err(|e| bad(e.into()))?;
         keyframes
             .write_tum(dir.join(&checkpoint.keyframes_file))
-            .map_err(|e| bad(e.to_string()))?;
-        let json = serde_json::to_string_pretty(&checkpoint).map_err(|e| bad(e.to_string()))?;
+            .map_err(|e| bad(e.into()))?;
+        let json = serde_json::to_string_pretty(&checkpoint).map_err(|e| bad(e.into()))?;
         pvmap_core::io::write_atomic(&dir.join(CHECKPOINT_FILE), json.as_bytes())
-            .map_err(|e| bad(e.to_string()))?;
+            .map_err(|e| bad(e.into()))?;
         // Older checkpoints' files are unreferenced now.
         let current = [
             checkpoint.map_file.as_str(),

@@ -51,8 +51,10 @@ impl Default for PipelineConfig {
 impl PipelineConfig {
     /// Parses a TOML config; `path` names the file in errors.
     pub fn from_toml(text: &str, path: &std::path::Path) -> Result<Self> {
-        let config: Self = toml::from_str(text)
-            .map_err(|e| PipelineError::Config(format!("{}: {e}", path.display())))?;
+        let config: Self = toml::from_str(text).map_err(|source| PipelineError::ConfigFile {
+            file: path.to_path_buf(),
+            source,
+        })?;
         config
             .validate()
             .map_err(|setting| PipelineError::Setting {

@@ -58,7 +58,7 @@ mod memory;
 mod worker;
 
 use checkpoint::Prefix;
-pub use checkpoint::{Checkpoint, CHECKPOINT_FILE};
+pub use checkpoint::{Checkpoint, CheckpointFault, CHECKPOINT_FILE};
 pub use config::PipelineConfig;
 pub use memory::MemoryPlan;
 use worker::{Job, WorkerOutput, WorkerResult};
@@ -67,9 +67,25 @@ use worker::{Job, WorkerOutput, WorkerResult};
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum PipelineError {
-    /// The configuration is invalid.
-    #[error("config: {0}")]
-    Config(String),
+    /// A config file is not valid TOML for [`PipelineConfig`].
+    #[error("{}: {source}", .file.display())]
+    ConfigFile {
+        /// The config file.
+        file: std::path::PathBuf,
+        /// The parser's error (line, column and what it expected).
+        #[source]
+        source: toml::de::Error,
+    },
+    /// The map a run resumes does not have the segmenter's classes.
+    #[error(
+        "the checkpoint's map has {map_classes} classes but the segmenter {segmenter_classes}"
+    )]
+    ClassMismatch {
+        /// Classes of the resumed map.
+        map_classes: usize,
+        /// Classes of the segmenter.
+        segmenter_classes: usize,
+    },
     /// A setting is out of range (named by its path in the config, and the file it came from
     /// where there is one).
     #[error("{}config: {setting}", .file.as_ref().map(|f| format!("{}: ", f.display())).unwrap_or_default())]
@@ -91,16 +107,39 @@ pub enum PipelineError {
     /// A keyframe's ground-truth labels (for the 2D scores) do not fit its prediction.
     #[error("ground-truth labels: {0}")]
     Truth(#[source] pvmap_semantics::SemanticsError),
-    /// The worker thread stopped unexpectedly.
-    #[error("the segmentation worker stopped: {0}")]
-    Worker(String),
+    /// The segmentation worker thread panicked.
+    #[error("the segmentation worker panicked")]
+    WorkerPanicked,
+    /// The segmentation worker thread stopped before the pipeline did.
+    #[error("the segmentation worker stopped")]
+    WorkerStopped,
+    /// A thread of the run could not be started.
+    #[error("cannot start the {what} thread: {source}")]
+    Spawn {
+        /// Which thread.
+        what: &'static str,
+        /// The operating system's error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The tracker anchored a frame to a keyframe its graph does not hold (a tracker fault).
+    #[error(
+        "the tracker anchored frame {frame} to keyframe {keyframe} that its graph does not hold"
+    )]
+    UnknownKeyframe {
+        /// The frame.
+        frame: FrameIndex,
+        /// The keyframe it named.
+        keyframe: pvmap_slam::KeyframeId,
+    },
     /// A checkpoint could not be written or read.
-    #[error("checkpoint {path}: {message}")]
+    #[error("checkpoint {}: {source}", .path.display())]
     Checkpoint {
         /// The checkpoint folder or file.
         path: std::path::PathBuf,
         /// What went wrong.
-        message: String,
+        #[source]
+        source: CheckpointFault,
     },
     /// The run's per-keyframe buffers cannot fit the memory budget
     /// ([`PipelineConfig::memory_limit_gb`]).
@@ -214,6 +253,23 @@ pub struct PipelineStats {
     pub fuse_us: u64,
 }
 
+impl PipelineStats {
+    /// The counters of a run that resumed after `before` (the counters in its checkpoint):
+    /// sums, the tracker's as [`SlamStats::resumed_after`] counts them.
+    pub fn resumed_after(&self, before: &PipelineStats) -> PipelineStats {
+        PipelineStats {
+            slam: self.slam.resumed_after(&before.slam),
+            segmented: before.segmented + self.segmented,
+            segmentation_failures: before.segmentation_failures + self.segmentation_failures,
+            delayed: before.delayed + self.delayed,
+            memory_waits: before.memory_waits + self.memory_waits,
+            reanchors: before.reanchors + self.reanchors,
+            segment_us: before.segment_us + self.segment_us,
+            fuse_us: before.fuse_us + self.fuse_us,
+        }
+    }
+}
+
 /// A keyframe of the result.
 #[derive(Debug, Clone, PartialEq)]
 pub struct KeyframeRecord {
@@ -325,11 +381,10 @@ impl Pipeline {
         let labels = segmenter.label_set().clone();
         let map = match initial_map {
             Some(map) if map.classes() != labels.len() => {
-                return Err(PipelineError::Config(format!(
-                    "the checkpoint's map has {} classes but the segmenter {}",
-                    map.classes(),
-                    labels.len()
-                )))
+                return Err(PipelineError::ClassMismatch {
+                    map_classes: map.classes(),
+                    segmenter_classes: labels.len(),
+                })
             }
             Some(map) => map,
             None => SemanticVoxelMap::new(config.mapping, labels.len())?,
@@ -379,32 +434,13 @@ impl Pipeline {
         &self.memory
     }
 
-    /// Counters so far.
+    /// Counters so far, over every resumed run.
     pub fn stats(&self) -> PipelineStats {
-        let (now, before) = (self.slam.stats(), &self.prefix.stats);
-        // A resumed run tracks the checkpoint's last frame again: it counts once.
-        let overlap = usize::from(before.slam.frames > 0 && now.frames > 0);
         PipelineStats {
-            slam: SlamStats {
-                frames: before.slam.frames + now.frames - overlap,
-                tracked: before.slam.tracked + now.tracked - overlap.min(now.tracked),
-                lost: before.slam.lost + now.lost,
-                relocalisations: before.slam.relocalisations + now.relocalisations,
-                keyframes: before.slam.keyframes + now.keyframes,
-                loop_closures: before.slam.loop_closures + now.loop_closures,
-                certified_solves: before.slam.certified_solves + now.certified_solves,
-                uncertified_solves: before.slam.uncertified_solves + now.uncertified_solves,
-                dense_refined: before.slam.dense_refined + now.dense_refined,
-                keyframes_reused: before.slam.keyframes_reused + now.keyframes_reused,
-            },
-            segmented: before.segmented + self.stats.segmented,
-            segmentation_failures: before.segmentation_failures + self.stats.segmentation_failures,
-            segment_us: before.segment_us + self.stats.segment_us,
-            fuse_us: before.fuse_us + self.stats.fuse_us,
-            delayed: before.delayed + self.stats.delayed,
-            memory_waits: before.memory_waits + self.stats.memory_waits,
-            reanchors: before.reanchors + self.stats.reanchors,
+            slam: self.slam.stats(),
+            ..self.stats
         }
+        .resumed_after(&self.prefix.stats)
     }
 
     /// The trajectory so far, over every resumed run.
@@ -490,13 +526,12 @@ impl Pipeline {
             .filter(|_| outcome.keyframe.is_some() || outcome.reused_keyframe.is_some());
         if let Some(anchor) = anchor {
             let world_from_keyframe =
-                self.slam.keyframe_pose(anchor.keyframe).ok_or_else(|| {
-                    PipelineError::Worker(format!(
-                        "the tracker anchored frame {} to keyframe {} that its graph does not hold",
-                        frame_offset + outcome.frame_index,
-                        anchor.keyframe
-                    ))
-                })?;
+                self.slam
+                    .keyframe_pose(anchor.keyframe)
+                    .ok_or(PipelineError::UnknownKeyframe {
+                        frame: FrameIndex(frame_offset + outcome.frame_index),
+                        keyframe: anchor.keyframe,
+                    })?;
             let id = ObservationId(self.prefix.observation_offset + self.observations);
             self.observations += 1;
             self.backlog.push_back(Job::Keyframe {
@@ -585,8 +620,8 @@ impl Pipeline {
 
     fn worker_failure(&mut self) -> PipelineError {
         match self.worker.take().map(|h| h.join()) {
-            Some(Err(_)) => PipelineError::Worker("it panicked".into()),
-            _ => PipelineError::Worker("it stopped".into()),
+            Some(Err(_)) => PipelineError::WorkerPanicked,
+            _ => PipelineError::WorkerStopped,
         }
     }
 
@@ -632,13 +667,14 @@ impl Pipeline {
         // before a resumed checkpoint stay where it left them: the map file holds no anchors).
         if let Some(jobs) = &self.jobs {
             jobs.send(Job::Reanchor(self.slam.keyframe_poses()))
-                .map_err(|_| PipelineError::Worker("it stopped".into()))?;
+                .map_err(|_| PipelineError::WorkerStopped)?;
         }
         self.stats.reanchors += 1;
         self.jobs = None;
         let output = match self.worker.take().map(|h| h.join()) {
             Some(Ok(out)) => out,
-            _ => return Err(PipelineError::Worker("it panicked".into())),
+            Some(Err(_)) => return Err(PipelineError::WorkerPanicked),
+            None => return Err(PipelineError::WorkerStopped),
         };
         let mut finish_events = Vec::new();
         self.drain(&mut finish_events);

@@ -31,7 +31,7 @@ pub(super) enum Job {
     /// Save the map to this path and report.
     Save(
         std::path::PathBuf,
-        mpsc::Sender<std::result::Result<(), String>>,
+        mpsc::Sender<std::result::Result<(), pvmap_map::MapError>>,
     ),
 }
 
@@ -134,7 +134,7 @@ pub(super) fn spawn(
                         tracing::debug!("re-anchored {moved} observations");
                     }
                     Job::Save(path, reply) => {
-                        let saved = map.save(&path).map_err(|e| e.to_string());
+                        let saved = map.save(&path);
                         if reply.send(saved).is_err() {
                             // The checkpoint that asked stopped waiting: nothing to report to.
                             tracing::debug!(
@@ -147,5 +147,8 @@ pub(super) fn spawn(
             }
             WorkerOutput { map, confusion }
         })
-        .map_err(|e| PipelineError::Worker(e.to_string()))
+        .map_err(|source| PipelineError::Spawn {
+            what: "segmentation worker",
+            source,
+        })
 }

@@ -78,18 +78,27 @@ pub enum RunError {
         path: PathBuf,
     },
     /// A checkpoint cannot be resumed with this sequence.
-    #[error("cannot resume from {path}: {message}")]
+    #[error("cannot resume from {}: {source}", .path.display())]
     Resume {
         /// The checkpoint folder.
         path: PathBuf,
         /// What is wrong.
-        message: String,
+        #[source]
+        source: ResumeFault,
     },
     /// The map could not be meshed.
-    #[error("no mesh: {message}")]
+    #[error("no mesh: {source}")]
     Mesh {
-        /// Why.
-        message: String,
+        /// Why (kept by the outcome, which meshes once).
+        #[source]
+        source: Arc<pvmap_map::MapError>,
+    },
+    /// The frame loader thread could not be started.
+    #[error("cannot start the frame loader: {source}")]
+    Loader {
+        /// The operating system's error.
+        #[source]
+        source: std::io::Error,
     },
     /// The report could not be encoded.
     #[error("{path}: {source}")]
@@ -99,6 +108,27 @@ pub enum RunError {
         /// The encoder's error.
         #[source]
         source: serde_json::Error,
+    },
+}
+
+/// Why a checkpoint cannot be resumed by a [`Runner`].
+#[derive(Debug, thiserror::Error)]
+pub enum ResumeFault {
+    /// The checkpoint was not taken by a runner (no [`ResumeState`] in it).
+    #[error("the checkpoint does not say where in the sequence it was taken")]
+    NoRunState,
+    /// Its run state is not a [`ResumeState`].
+    #[error("its run state: {0}")]
+    RunState(#[source] serde_json::Error),
+    /// It was taken past the end of this sequence.
+    #[error("taken at frame {frame} but {} has {frames} frames: another sequence?", .sequence.display())]
+    PastTheEnd {
+        /// The frame it was taken at.
+        frame: FrameIndex,
+        /// This sequence's folder.
+        sequence: PathBuf,
+        /// This sequence's frames.
+        frames: usize,
     },
 }
 
@@ -389,9 +419,9 @@ impl Runner {
         };
         let checkpoint_dir = options.checkpoints.dir.clone();
         let (pipeline, state) = if options.resume {
-            let bad = |message: String| RunError::Resume {
+            let bad = |source: ResumeFault| RunError::Resume {
                 path: checkpoint_dir.clone(),
-                message,
+                source,
             };
             let (mut pipeline, checkpoint) = Pipeline::resume(
                 *sequence.camera(),
@@ -402,17 +432,17 @@ impl Runner {
             )?;
             pipeline.set_keyframe_labels(options.keyframe_labels);
             let Some(state) = checkpoint.run else {
-                return Err(bad(
-                    "the checkpoint does not say where in the sequence it was taken".into(),
-                ));
+                return Err(bad(ResumeFault::NoRunState));
             };
+            let state: ResumeState =
+                serde_json::from_value(state).map_err(|e| bad(ResumeFault::RunState(e)))?;
             let index = state.sequence_index;
             if index.0 >= sequence.len() {
-                return Err(bad(format!(
-                    "taken at frame {index} but {} has {} frames: another sequence?",
-                    sequence.root().display(),
-                    sequence.len()
-                )));
+                return Err(bad(ResumeFault::PastTheEnd {
+                    frame: index,
+                    sequence: sequence.root().to_path_buf(),
+                    frames: sequence.len(),
+                }));
             }
             notes.push(format!(
                 "resumed from the checkpoint at frame {index} ({} frames pushed before)",
@@ -499,7 +529,7 @@ impl Runner {
                 }
                 load_s
             })
-            .map_err(|e| PipelineError::Worker(format!("cannot start the frame loader: {e}")))?;
+            .map_err(|source| RunError::Loader { source })?;
         let start = Instant::now();
         let mut since_checkpoint = 0usize;
         let mut push_s = 0.0;
@@ -548,10 +578,15 @@ impl Runner {
             if let Some(every) = self.checkpoints.every_frames {
                 if since_checkpoint >= every.get() && tracked {
                     self.state.sequence_index = index;
-                    if let Err(e) = self
-                        .pipeline
-                        .checkpoint(&self.checkpoints.dir, Some(self.state.clone()))
-                    {
+                    // The pipeline stores the run's state unread.
+                    let taken = serde_json::to_value(&self.state)
+                        .map_err(|e| e.to_string())
+                        .and_then(|state| {
+                            self.pipeline
+                                .checkpoint(&self.checkpoints.dir, Some(state))
+                                .map_err(|e| e.to_string())
+                        });
+                    if let Err(e) = taken {
                         tracing::warn!("no checkpoint this time: {e}");
                     }
                     since_checkpoint = 0;
@@ -619,7 +654,7 @@ pub struct RunOutcome {
     /// Whether the stop flag ended the run early.
     pub interrupted: bool,
     /// The map's semantic mesh, once extracted (or why it could not be).
-    mesh: std::sync::OnceLock<std::result::Result<SemanticMesh, String>>,
+    mesh: std::sync::OnceLock<std::result::Result<SemanticMesh, Arc<pvmap_map::MapError>>>,
 }
 
 impl RunOutcome {
@@ -644,13 +679,10 @@ impl RunOutcome {
     pub fn semantic_mesh(&self) -> Result<&SemanticMesh> {
         let map = &self.output.map;
         self.mesh
-            .get_or_init(|| {
-                map.semantic_mesh(&map.tsdf_config())
-                    .map_err(|e| e.to_string())
-            })
+            .get_or_init(|| map.semantic_mesh(&map.tsdf_config()).map_err(Arc::new))
             .as_ref()
-            .map_err(|message| RunError::Mesh {
-                message: message.clone(),
+            .map_err(|source| RunError::Mesh {
+                source: Arc::clone(source),
             })
     }
 }

@@ -331,7 +331,7 @@ fn run_render(args: &RenderArgs) -> Result<ExitCode> {
         let frame = render(&scene, &camera, pose);
         render_s.push(start.elapsed().as_secs_f64());
         let start = Instant::now();
-        let _ = sensor.apply(&frame, args.seed, i as u64);
+        std::hint::black_box(sensor.apply(&frame, args.seed, i as u64));
         sensor_s.push(start.elapsed().as_secs_f64());
     }
     println!(

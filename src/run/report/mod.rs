@@ -538,8 +538,8 @@ pub(super) fn write_outputs(out: &Path, outcome: &RunOutcome) -> Result<RunRepor
     // keyframes) still gets every other output; the report says why there is no mesh.
     let mesh = match outcome.semantic_mesh() {
         Ok(mesh) => Some(mesh),
-        Err(RunError::Mesh { message }) => {
-            report.notes.push(format!("no mesh.ply: {message}"));
+        Err(RunError::Mesh { source }) => {
+            report.notes.push(format!("no mesh.ply: {source}"));
             None
         }
         Err(e) => return Err(e),

@@ -170,3 +170,24 @@ pub struct SlamStats {
     /// ([`super::KeyframePolicy::reuse_fraction`]).
     pub keyframes_reused: usize,
 }
+
+impl SlamStats {
+    /// The counters of a run that resumed after `before` (the counters up to its checkpoint):
+    /// the sums, with the checkpoint's last frame, which the resumed tracker takes again,
+    /// counted once.
+    pub fn resumed_after(&self, before: &SlamStats) -> SlamStats {
+        let overlap = usize::from(before.frames > 0 && self.frames > 0);
+        SlamStats {
+            frames: before.frames + self.frames - overlap,
+            tracked: before.tracked + self.tracked - overlap.min(self.tracked),
+            lost: before.lost + self.lost,
+            relocalisations: before.relocalisations + self.relocalisations,
+            keyframes: before.keyframes + self.keyframes,
+            loop_closures: before.loop_closures + self.loop_closures,
+            certified_solves: before.certified_solves + self.certified_solves,
+            uncertified_solves: before.uncertified_solves + self.uncertified_solves,
+            dense_refined: before.dense_refined + self.dense_refined,
+            keyframes_reused: before.keyframes_reused + self.keyframes_reused,
+        }
+    }
+}
