@@ -14,8 +14,8 @@ fn main() -> Result<()> {
     let report = file.graph.optimize(&SolverConfig::default())?;
     println!(
         "{} nodes, {} edges: cost {before:.4} → {:.4} in {} iterations ({:?})",
-        file.graph.poses.len(),
-        file.graph.edges.len(),
+        file.graph.poses().len(),
+        file.graph.edges().len(),
         file.graph.cost(),
         report.iterations,
         report.status

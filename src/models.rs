@@ -89,12 +89,7 @@ pub fn adapted_pvnet(
     origin: &std::path::Path,
 ) -> Result<pvmap_pvnet::adapted::AdaptedSegmenter> {
     use pvmap_pvnet::adapted::{weights, AdaptedSegmenter, Trunk};
-    let (net, card) = weights::load_from_bytes(
-        card_text,
-        record,
-        origin,
-        &pvmap_pvnet::burn::tensor::Device::flex(),
-    )?;
+    let (net, card) = weights::load_from_bytes(card_text, record, origin, &Backend::Cpu.device())?;
     let labels = LabelSet::builtin_named(&card.label_set).ok_or_else(|| {
         pvmap_pvnet::PvNetError::Weights {
             path: origin.to_path_buf(),

@@ -152,9 +152,9 @@ proptest! {
         let first = parse_g2o(&text, Path::new("g.g2o"), InformationPolicy::Reject).unwrap();
         let second = parse_g2o(&first.to_g2o_string(), Path::new("again.g2o"), InformationPolicy::Reject).unwrap();
         prop_assert_eq!(&second.ids, &first.ids);
-        prop_assert_eq!(&second.graph.fixed, &first.graph.fixed);
-        prop_assert_eq!(second.graph.edges.len(), first.graph.edges.len());
-        for (a, b) in second.graph.poses.iter().zip(&first.graph.poses) {
+        prop_assert_eq!(&second.graph.fixed(), &first.graph.fixed());
+        prop_assert_eq!(second.graph.edges().len(), first.graph.edges().len());
+        for (a, b) in second.graph.poses().iter().zip(first.graph.poses()) {
             prop_assert!(close(a, b));
         }
         for (a, b) in second.g2o_information.iter().zip(&first.g2o_information) {

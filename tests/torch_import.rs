@@ -4,9 +4,9 @@
 
 use std::path::{Path, PathBuf};
 
-use pvmap::pvnet::burn::store::{bridge, ModuleStore, PytorchStore};
-use pvmap::pvnet::burn::tensor::{Device, Tensor, TensorData};
-use pvmap::pvnet::voxelnet::{VoxelNet, VoxelNetConfig};
+use burn::store::{bridge, ModuleStore, PytorchStore};
+use burn::tensor::{Device, Tensor, TensorData};
+use pvmap::pvnet::net::{VoxelNet, VoxelNetConfig};
 use pvmap::pvnet::weights::{export_safetensors, import_into, NameMap};
 use pvmap::pvnet::PvNetError;
 

@@ -468,6 +468,6 @@ pub fn run(args: &AdaptArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn burn_cpu() -> pvmap::pvnet::burn::tensor::Device {
-    pvmap::pvnet::burn::tensor::Device::flex()
+fn burn_cpu() -> burn::tensor::Device {
+    burn::tensor::Device::flex()
 }

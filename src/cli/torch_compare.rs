@@ -13,12 +13,12 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, ensure, Context, Result};
+use burn::tensor::{Device, Tensor, TensorData};
 use pvmap::core::cpu::CpuInfo;
-use pvmap::pvnet::backbone::BackboneKind;
-use pvmap::pvnet::burn::tensor::{Device, Tensor, TensorData};
 use pvmap::pvnet::infer::{CpuPixelNet, CpuVoxelNet, Isa};
-use pvmap::pvnet::pixelnet::PixelNetConfig;
-use pvmap::pvnet::voxelnet::VoxelNetConfig;
+use pvmap::pvnet::net::BackboneKind;
+use pvmap::pvnet::net::PixelNetConfig;
+use pvmap::pvnet::net::VoxelNetConfig;
 use pvmap::pvnet::weights::{import_into, NameMap};
 use serde::Deserialize;
 use serde_json::json;

@@ -233,7 +233,7 @@ fn run_slam(
             let truth = a.world_from_camera.inverse() * b.world_from_camera;
             let edge = slam
                 .graph()
-                .edges
+                .edges()
                 .iter()
                 .find(|e| e.from == closure.matched.0 && e.to == closure.keyframe.0);
             if let Some(e) = edge {

@@ -6,12 +6,12 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, ensure, Context, Result};
+use burn::tensor::Device;
 use clap::Args;
 use pvmap::datasets::SyntheticRooms;
-use pvmap::pvnet::burn::tensor::Device;
 use pvmap::pvnet::data::{prepare, Prepared, ResizeKind};
 use pvmap::pvnet::dataset::{load_frames_with, LabelledRgbdDataset, LoadOptions, NyuV2, SunRgbd};
-use pvmap::pvnet::fusion::FusionKind;
+use pvmap::pvnet::net::FusionKind;
 use pvmap::pvnet::train::{evaluate, Stage, TrainConfig, Trainer};
 use pvmap::pvnet::weights::{self, ModelCard};
 use pvmap::pvnet::{Branch, PvNetConfig};
@@ -176,7 +176,7 @@ pub fn run(args: &TrainArgs) -> Result<ExitCode> {
         (None, Some(path)) => {
             let (mut net, mut config, _) = weights::load(path, &device)?;
             if let Some(kind) = fusion.filter(|&k| k != config.fusion) {
-                use pvmap::pvnet::fusion::Fusion;
+                use pvmap::pvnet::net::Fusion;
                 let c = config.classes();
                 config.fusion = kind;
                 net.fuse16 = Fusion::new(kind, 3, c, &device);

@@ -1,4 +1,4 @@
-//! Image buffers: colour (RGB u8), depth (metres, f32) and labels (u16).
+//! Image buffers: colour (RGB u8), depth (metres, f32), labels (u16) and grey (u8).
 //!
 //! Pixels are stored row-major, `(x, y)` with `x` the column (right) and `y` the row (down),
 //! matching the camera convention of [`crate::camera`]. A depth of `0.0` or NaN means
@@ -20,6 +20,27 @@ pub type RgbImage = Image<[u8; 3]>;
 pub type DepthImage = Image<f32>;
 /// A per-pixel label image (class or instance ids).
 pub type LabelImage = Image<u16>;
+/// An 8-bit greyscale (luma) image.
+pub type GreyImage = Image<u8>;
+
+impl GreyImage {
+    /// Luma (ITU-R BT.601 weights, 8-bit fixed point) of a colour image.
+    pub fn from_rgb(rgb: &RgbImage) -> Self {
+        let data = rgb
+            .data
+            .iter()
+            .map(|p| {
+                ((77 * u32::from(p[0]) + 150 * u32::from(p[1]) + 29 * u32::from(p[2]) + 128) >> 8)
+                    as u8
+            })
+            .collect();
+        Self {
+            width: rgb.width,
+            height: rgb.height,
+            data,
+        }
+    }
+}
 
 impl<T: Clone> Image<T> {
     /// The image resized to `width × height` by nearest neighbour with Pillow's indices

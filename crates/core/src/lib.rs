@@ -48,7 +48,7 @@ pub use cloud::{back_project, BackProjectOptions, PointCloud, PointProperty, Sca
 pub use distortion::{BrownConrady, UndistortionMap};
 pub use error::{Error, Result};
 pub use frame::RgbdFrame;
-pub use image::{is_valid_depth, DepthImage, Image, LabelImage, RgbImage};
+pub use image::{is_valid_depth, DepthImage, GreyImage, Image, LabelImage, RgbImage};
 pub use io::sequence::{
     CameraChoice, CameraSource, FrameEntry, ImageSource, RecordedImage, Sequence, SequenceLayout,
     SequenceOptions, SkippedEntry,

@@ -21,11 +21,12 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
-use crate::fusion::{Fusion, FusionKind};
+pub use crate::backbone::{Backbone, BackboneKind};
+pub use crate::fusion::{Fusion, FusionKind};
 pub use crate::input::{PointGrid, PvInput, ResizeKind, POINT_STRIDES};
 use crate::layers::resize;
-use crate::pixelnet::{PixelNet, PixelNetConfig};
-use crate::voxelnet::{VoxelNet, VoxelNetConfig};
+pub use crate::pixelnet::{PixelNet, PixelNetConfig, PixelScores};
+pub use crate::voxelnet::{VoxelNet, VoxelNetConfig};
 
 /// A PixelNet skip score map a fusion stack takes (see the module documentation).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

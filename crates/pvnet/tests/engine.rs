@@ -4,12 +4,9 @@
 use burn::module::{Module, ModuleMapper, Param};
 use burn::tensor::{Device, Distribution, Tensor};
 use pvmap_core::{PinholeCamera, RgbdFrame};
-use pvmap_pvnet::backbone::BackboneKind;
 use pvmap_pvnet::data::{batch, prepare, Prepared};
 use pvmap_pvnet::infer::{CpuCloud, CpuPixelNet, CpuPvNet, CpuVoxelNet, Isa};
-use pvmap_pvnet::pixelnet::PixelNetConfig;
-use pvmap_pvnet::voxelnet::VoxelNetConfig;
-use pvmap_pvnet::{Branch, PvNetConfig};
+use pvmap_pvnet::{BackboneKind, Branch, PixelNetConfig, PvNetConfig, VoxelNetConfig};
 use pvmap_semantics::LabelSet;
 use pvmap_sim::{look_pose, render, ScenePreset};
 

@@ -56,8 +56,11 @@ impl OpencvOrb {
         &mut self,
         image: &GreyImage,
     ) -> opencv::Result<(Vec<Keypoint>, Vec<Descriptor>)> {
-        let mat =
-            Mat::new_rows_cols_with_data(image.height as i32, image.width as i32, &image.data)?;
+        let mat = Mat::new_rows_cols_with_data(
+            image.height() as i32,
+            image.width() as i32,
+            image.as_slice(),
+        )?;
         let mut keypoints: Vector<KeyPoint> = Vector::new();
         let mut descriptors = Mat::default();
         self.orb.detect_and_compute(
@@ -134,11 +137,7 @@ mod tests {
                 values[(y / block) * bw + x / block]
             })
             .collect();
-        GreyImage {
-            width: w,
-            height: h,
-            data,
-        }
+        GreyImage::from_vec(w as u32, h as u32, data).unwrap()
     }
 
     /// OpenCV's ORB finds most of the requested 1000 on a rich texture, and its descriptors

@@ -71,7 +71,7 @@ fn chord_steps_reach_plain_lm_optima_on_benchmarks() {
 #[test]
 fn tiny_grid_round_trip() {
     let mut g = read_g2o(common::fixture("tinyGrid3D.g2o"), InformationPolicy::Reject).unwrap();
-    assert_eq!((g.graph.poses.len(), g.graph.edges.len()), (9, 11));
+    assert_eq!((g.graph.poses().len(), g.graph.edges().len()), (9, 11));
     let before = g.g2o_chi2();
     g.graph.optimize(&SolverConfig::default()).unwrap();
     assert!(g.g2o_chi2() < 0.1 * before);
@@ -80,7 +80,7 @@ fn tiny_grid_round_trip() {
     g.write(&path).unwrap();
     let back = read_g2o(&path, InformationPolicy::Reject).unwrap();
     assert_eq!(back.ids, g.ids);
-    for (a, b) in back.graph.poses.iter().zip(&g.graph.poses) {
+    for (a, b) in back.graph.poses().iter().zip(g.graph.poses()) {
         assert!((a.to_homogeneous() - b.to_homogeneous()).abs().max() < 1e-12);
     }
     assert_eq!(back.g2o_information, g.g2o_information);
@@ -105,7 +105,7 @@ fn non_positive_definite_information() {
     );
     let g = parse_g2o(&text, "bad.g2o".as_ref(), InformationPolicy::Repair).unwrap();
     assert_eq!(g.repaired, 1);
-    assert!(g.graph.edges[0].information.cholesky().is_some());
+    assert!(g.graph.edges()[0].information.cholesky().is_some());
 }
 
 /// Edges before vertices, missing vertices composed from odometry, FIX, and bad lines.
@@ -115,12 +115,12 @@ fn file_variants_and_errors() {
         "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 {IDENTITY_INFO}\nEDGE_SE3:QUAT 1 2 1 0 0 0 0 0 1 {IDENTITY_INFO}\nVERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nFIX 0\n"
     );
     let g = parse_g2o(&text, "v.g2o".as_ref(), InformationPolicy::Reject).unwrap();
-    assert_eq!(g.graph.poses.len(), 3);
+    assert_eq!(g.graph.poses().len(), 3);
     assert!(
-        (g.graph.poses[2].translation.x - 2.0).abs() < 1e-12,
+        (g.graph.poses()[2].translation.x - 2.0).abs() < 1e-12,
         "vertex 2 composed from odometry"
     );
-    assert!(g.graph.fixed[0]);
+    assert!(g.graph.fixed()[0]);
     let e = parse_g2o(
         "VERTEX_SE3:QUAT 0 0 0 x 0 0 0 1\n",
         "b.g2o".as_ref(),
@@ -169,7 +169,7 @@ fn synthetic_graphs_write_as_g2o() {
     })
     .graph;
     let cost = g.cost();
-    let (poses, edges) = (g.poses.len(), g.edges.len());
+    let (poses, edges) = (g.poses().len(), g.edges().len());
     let text = G2oGraph::from_pose_graph(g).to_g2o_string();
     let back = parse_g2o(
         &text,
@@ -178,7 +178,7 @@ fn synthetic_graphs_write_as_g2o() {
     )
     .unwrap();
     assert_eq!(
-        (back.graph.poses.len(), back.graph.edges.len()),
+        (back.graph.poses().len(), back.graph.edges().len()),
         (poses, edges)
     );
     let relative = (back.graph.cost() - cost).abs() / cost;

@@ -36,7 +36,7 @@ pub(super) fn run_pvnet(args: &PvnetArgs) -> Result<ExitCode> {
         );
     }
     use pvmap::core::{DepthImage, PinholeCamera, RgbImage, RgbdFrame};
-    use pvmap::pvnet::backbone::BackboneKind;
+    use pvmap::pvnet::net::BackboneKind;
 
     use pvmap::pvnet::data::{batch, prepare};
     use pvmap::pvnet::infer::{CpuCloud, CpuPvNet};

@@ -65,8 +65,8 @@ pub(super) fn run_posegraph(args: &PosegraphArgs) -> Result<ExitCode> {
     println!(
         "{}: {} poses, {} edges ({} repaired), read in {:.3} s",
         file.display(),
-        g.graph.poses.len(),
-        g.graph.edges.len(),
+        g.graph.poses().len(),
+        g.graph.edges().len(),
         g.repaired,
         read_s
     );
@@ -209,10 +209,10 @@ pub(super) fn run_posegraph_scaling(args: &PosegraphArgs) -> Result<ExitCode> {
         let total_s = start.elapsed().as_secs_f64();
         // Per factorisation, its chord steps included.
         let per_iteration_s = (total_s - report.setup_seconds) / report.iterations.max(1) as f64;
-        let dof = 6.0 * (g.edges.len() as f64 - (nodes as f64 - 1.0));
+        let dof = 6.0 * (g.edges().len() as f64 - (nodes as f64 - 1.0));
         println!(
             "| {nodes} | {} | {} | {} | {:.3} | {:.2} | {:.2} | {} | {:.3} | {:?} |",
-            g.edges.len(),
+            g.edges().len(),
             report.iterations,
             report.chord_steps,
             report.setup_seconds,

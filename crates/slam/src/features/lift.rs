@@ -113,7 +113,7 @@ impl FrameFeatures {
             .iter()
             .map(|k| lift(k, depth_m, camera, range))
             .collect();
-        let grid = FeatureGrid::new(&keypoints, grey.width, grey.height);
+        let grid = FeatureGrid::new(&keypoints, grey.width() as usize, grey.height() as usize);
         Self {
             keypoints,
             descriptors,

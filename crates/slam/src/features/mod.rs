@@ -16,8 +16,6 @@
 //! BRIEF's G II) instead of OpenCV's learned table, so descriptors are not interchangeable with
 //! OpenCV's; orientation is binned to 12° (30 pre-rotated patterns, as in the ORB paper).
 
-use pvmap_core::image::RgbImage;
-
 /// A 256-bit binary descriptor.
 pub type Descriptor = [u64; 4];
 
@@ -45,120 +43,89 @@ pub struct Keypoint {
     pub response: f32,
 }
 
-/// An 8-bit greyscale image.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct GreyImage {
-    /// Width, pixels.
-    pub width: usize,
-    /// Height, pixels.
-    pub height: usize,
-    /// Row-major intensities.
-    pub data: Vec<u8>,
+pub use pvmap_core::GreyImage;
+
+/// Bilinear resize of `image` to `width × height` (pixel centres aligned, as OpenCV's
+/// INTER_LINEAR).
+pub fn resized(image: &GreyImage, width: usize, height: usize) -> GreyImage {
+    let (src_w, src_h) = (image.width() as usize, image.height() as usize);
+    let src = image.as_slice();
+    let mut out = GreyImage::filled(width as u32, height as u32, 0);
+    if src_w == 0 || src_h == 0 || width == 0 || height == 0 {
+        return out;
+    }
+    let data = out.as_mut_slice();
+    let sx = src_w as f32 / width as f32;
+    let sy = src_h as f32 / height as f32;
+    // Per-column source index and 8-bit weight.
+    let cols: Vec<(usize, u32)> = (0..width)
+        .map(|x| {
+            let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
+            let x0 = (fx as usize).min(src_w - 1);
+            let w = ((fx - x0 as f32) * 256.0) as u32;
+            (x0, w.min(256))
+        })
+        .collect();
+    for y in 0..height {
+        let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
+        let y0 = (fy as usize).min(src_h - 1);
+        let y1 = (y0 + 1).min(src_h - 1);
+        let wy = ((fy - y0 as f32) * 256.0) as u32;
+        let r0 = &src[y0 * src_w..(y0 + 1) * src_w];
+        let r1 = &src[y1 * src_w..(y1 + 1) * src_w];
+        let out = &mut data[y * width..(y + 1) * width];
+        for (o, &(x0, wx)) in out.iter_mut().zip(&cols) {
+            let x1 = (x0 + 1).min(src_w - 1);
+            let top = u32::from(r0[x0]) * (256 - wx) + u32::from(r0[x1]) * wx;
+            let bottom = u32::from(r1[x0]) * (256 - wx) + u32::from(r1[x1]) * wx;
+            *o = ((top * (256 - wy) + bottom * wy + (1 << 15)) >> 16) as u8;
+        }
+    }
+    out
 }
 
-impl GreyImage {
-    /// Luma (ITU-R BT.601 weights, 8-bit fixed point) of a colour image.
-    pub fn from_rgb(rgb: &RgbImage) -> Self {
-        let data = rgb
-            .as_slice()
-            .iter()
-            .map(|p| {
-                ((77 * u32::from(p[0]) + 150 * u32::from(p[1]) + 29 * u32::from(p[2]) + 128) >> 8)
-                    as u8
-            })
-            .collect();
-        Self {
-            width: rgb.width() as usize,
-            height: rgb.height() as usize,
-            data,
+/// Gaussian blur, 7×7 separable, σ = 2 (8-bit fixed-point weights summing to 256, so
+/// every sum fits a u16 and the passes vectorise), borders clamped.
+fn blurred_into(image: &GreyImage, tmp: &mut Vec<u8>, out: &mut Vec<u8>) {
+    const K: [u16; 7] = [18, 34, 49, 54, 49, 34, 18];
+    let (w, h) = (image.width() as usize, image.height() as usize);
+    let src = image.as_slice();
+    tmp.clear();
+    tmp.resize(w * h, 0);
+    out.clear();
+    out.resize(w * h, 0);
+    if w == 0 || h == 0 {
+        return;
+    }
+    let mut padded = vec![0u8; w + 6];
+    let mut acc = vec![0u16; w];
+    for y in 0..h {
+        let row = &src[y * w..(y + 1) * w];
+        padded[3..3 + w].copy_from_slice(row);
+        for k in 0..3 {
+            padded[k] = row[0];
+            padded[w + 3 + k] = row[w - 1];
+        }
+        acc.iter_mut().for_each(|a| *a = 128);
+        for (k, &kw) in K.iter().enumerate() {
+            for (a, &v) in acc.iter_mut().zip(&padded[k..k + w]) {
+                *a += kw * u16::from(v);
+            }
+        }
+        for (t, &a) in tmp[y * w..(y + 1) * w].iter_mut().zip(&acc) {
+            *t = (a >> 8) as u8;
         }
     }
-
-    /// Bilinear resize to `width × height` (pixel centres aligned, as OpenCV's INTER_LINEAR).
-    pub fn resized(&self, width: usize, height: usize) -> Self {
-        let mut data = vec![0u8; width * height];
-        if self.width == 0 || self.height == 0 || width == 0 || height == 0 {
-            return Self {
-                width,
-                height,
-                data,
-            };
-        }
-        let sx = self.width as f32 / width as f32;
-        let sy = self.height as f32 / height as f32;
-        // Per-column source index and 8-bit weight.
-        let cols: Vec<(usize, u32)> = (0..width)
-            .map(|x| {
-                let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
-                let x0 = (fx as usize).min(self.width - 1);
-                let w = ((fx - x0 as f32) * 256.0) as u32;
-                (x0, w.min(256))
-            })
-            .collect();
-        for y in 0..height {
-            let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
-            let y0 = (fy as usize).min(self.height - 1);
-            let y1 = (y0 + 1).min(self.height - 1);
-            let wy = ((fy - y0 as f32) * 256.0) as u32;
-            let r0 = &self.data[y0 * self.width..(y0 + 1) * self.width];
-            let r1 = &self.data[y1 * self.width..(y1 + 1) * self.width];
-            let out = &mut data[y * width..(y + 1) * width];
-            for (o, &(x0, wx)) in out.iter_mut().zip(&cols) {
-                let x1 = (x0 + 1).min(self.width - 1);
-                let top = u32::from(r0[x0]) * (256 - wx) + u32::from(r0[x1]) * wx;
-                let bottom = u32::from(r1[x0]) * (256 - wx) + u32::from(r1[x1]) * wx;
-                *o = ((top * (256 - wy) + bottom * wy + (1 << 15)) >> 16) as u8;
+    for y in 0..h {
+        acc.iter_mut().for_each(|a| *a = 128);
+        for (k, &kw) in K.iter().enumerate() {
+            let yy = (y + k).saturating_sub(3).min(h - 1);
+            for (a, &v) in acc.iter_mut().zip(&tmp[yy * w..(yy + 1) * w]) {
+                *a += kw * u16::from(v);
             }
         }
-        Self {
-            width,
-            height,
-            data,
-        }
-    }
-
-    /// Gaussian blur, 7×7 separable, σ = 2 (8-bit fixed-point weights summing to 256, so
-    /// every sum fits a u16 and the passes vectorise), borders clamped.
-    fn blurred_into(&self, tmp: &mut Vec<u8>, out: &mut Vec<u8>) {
-        const K: [u16; 7] = [18, 34, 49, 54, 49, 34, 18];
-        let (w, h) = (self.width, self.height);
-        tmp.clear();
-        tmp.resize(w * h, 0);
-        out.clear();
-        out.resize(w * h, 0);
-        if w == 0 || h == 0 {
-            return;
-        }
-        let mut padded = vec![0u8; w + 6];
-        let mut acc = vec![0u16; w];
-        for y in 0..h {
-            let row = &self.data[y * w..(y + 1) * w];
-            padded[3..3 + w].copy_from_slice(row);
-            for k in 0..3 {
-                padded[k] = row[0];
-                padded[w + 3 + k] = row[w - 1];
-            }
-            acc.iter_mut().for_each(|a| *a = 128);
-            for (k, &kw) in K.iter().enumerate() {
-                for (a, &v) in acc.iter_mut().zip(&padded[k..k + w]) {
-                    *a += kw * u16::from(v);
-                }
-            }
-            for (t, &a) in tmp[y * w..(y + 1) * w].iter_mut().zip(&acc) {
-                *t = (a >> 8) as u8;
-            }
-        }
-        for y in 0..h {
-            acc.iter_mut().for_each(|a| *a = 128);
-            for (k, &kw) in K.iter().enumerate() {
-                let yy = (y + k).saturating_sub(3).min(h - 1);
-                for (a, &v) in acc.iter_mut().zip(&tmp[yy * w..(yy + 1) * w]) {
-                    *a += kw * u16::from(v);
-                }
-            }
-            for (o, &a) in out[y * w..(y + 1) * w].iter_mut().zip(&acc) {
-                *o = (a >> 8) as u8;
-            }
+        for (o, &a) in out[y * w..(y + 1) * w].iter_mut().zip(&acc) {
+            *o = (a >> 8) as u8;
         }
     }
 }
@@ -226,11 +193,7 @@ mod tests {
         let data = (0..width * height)
             .map(|i| values[(i / width / block) * bw + (i % width) / block])
             .collect();
-        GreyImage {
-            width,
-            height,
-            data,
-        }
+        GreyImage::from_vec(width as u32, height as u32, data).unwrap()
     }
 
     /// A single bright square on black: FAST fires at its four corners (within the 2 px a
@@ -244,11 +207,7 @@ mod tests {
                 data[y * w + x] = 200;
             }
         }
-        let img = GreyImage {
-            width: w,
-            height: h,
-            data,
-        };
+        let img = GreyImage::from_vec(w as u32, h as u32, data).unwrap();
         let mut orb = OrbExtractor::new(OrbConfig {
             levels: 1,
             features: 50,
@@ -321,19 +280,15 @@ mod tests {
     #[test]
     fn descriptors_are_rotation_invariant() {
         let img = texture(320, 320, 9);
-        let n = img.width;
+        let n = img.width() as usize;
         // Rotate 90° clockwise: (x, y) → (n − 1 − y, x).
         let mut rot = vec![0u8; n * n];
         for y in 0..n {
             for x in 0..n {
-                rot[x * n + (n - 1 - y)] = img.data[y * n + x];
+                rot[x * n + (n - 1 - y)] = img.as_slice()[y * n + x];
             }
         }
-        let rotated = GreyImage {
-            width: n,
-            height: n,
-            data: rot,
-        };
+        let rotated = GreyImage::from_vec(n as u32, n as u32, rot).unwrap();
         let mut orb = OrbExtractor::new(OrbConfig {
             levels: 1,
             features: 3000,

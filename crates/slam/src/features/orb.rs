@@ -4,7 +4,7 @@
 use pvmap_core::rng::Rng;
 
 use super::fast::fast_region;
-use super::{Descriptor, FeatureExtractor, GreyImage, Keypoint};
+use super::{blurred_into, resized, Descriptor, FeatureExtractor, GreyImage, Keypoint};
 
 /// ORB settings.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -153,7 +153,7 @@ impl OrbExtractor {
         image: &GreyImage,
         target: usize,
     ) -> Vec<(usize, usize, u8)> {
-        let (w, h) = (image.width, image.height);
+        let (w, h) = (image.width() as usize, image.height() as usize);
         if w <= 2 * BORDER || h <= 2 * BORDER || target == 0 {
             return Vec::new();
         }
@@ -167,7 +167,7 @@ impl OrbExtractor {
         // The whole level at the main threshold (long rows vectorise), then cells where that
         // found nothing again at the low threshold.
         fast_region(
-            &image.data,
+            image.as_slice(),
             w,
             &offsets,
             (x_lo, y_lo, x_hi, y_hi),
@@ -192,7 +192,7 @@ impl OrbExtractor {
                 }
                 if any {
                     fast_region(
-                        &image.data,
+                        image.as_slice(),
                         w,
                         &offsets,
                         (x_lo, y0, x_hi, y1),
@@ -262,8 +262,8 @@ impl OrbExtractor {
         for (row, &half) in self.disc_half_width.iter().enumerate() {
             let dy = row as i32 - HALF_PATCH;
             let yy = (y as i32 + dy) as usize;
-            let start = yy * image.width + x - half as usize;
-            let span = &image.data[start..start + 2 * half as usize + 1];
+            let start = yy * image.width() as usize + x - half as usize;
+            let span = &image.as_slice()[start..start + 2 * half as usize + 1];
             let mut sum_row = 0i32;
             for (dx, &v) in (-half..=half).zip(span) {
                 m10 += dx * i32::from(v);
@@ -317,18 +317,18 @@ impl FeatureExtractor for OrbExtractor {
                 std::borrow::Cow::Borrowed(image)
             } else {
                 scale *= self.config.scale_factor;
-                let w = (image.width as f32 / scale).round() as usize;
-                let h = (image.height as f32 / scale).round() as usize;
-                std::borrow::Cow::Owned(image.resized(w, h))
+                let w = (image.width() as f32 / scale).round() as usize;
+                let h = (image.height() as f32 / scale).round() as usize;
+                std::borrow::Cow::Owned(resized(image, w, h))
             };
             let corners = self.detect_level(&level_image, target);
             if corners.is_empty() {
                 continue;
             }
-            level_image.blurred_into(&mut self.blur_tmp, &mut self.blurred);
+            blurred_into(&level_image, &mut self.blur_tmp, &mut self.blurred);
             for (x, y, score) in corners {
                 let angle_rad = self.orientation(&level_image, x, y);
-                descriptors.push(self.describe(level_image.width, x, y, angle_rad));
+                descriptors.push(self.describe(level_image.width() as usize, x, y, angle_rad));
                 // Level pixel centres map to full-resolution pixel centres.
                 keypoints.push(Keypoint {
                     x: (x as f32 + 0.5) * scale - 0.5,

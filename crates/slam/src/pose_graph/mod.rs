@@ -112,15 +112,19 @@ pub struct Edge {
     pub kernel: RobustKernel,
 }
 
-/// A pose graph.
+/// A pose graph: nodes (a pose each, and whether it is held fixed) and edges between them.
+/// Its parts are read through [`PoseGraph::poses`], [`PoseGraph::fixed`] and
+/// [`PoseGraph::edges`] and changed only through methods that keep them consistent: one
+/// `fixed` flag a node, every edge joining two distinct nodes with a positive-definite
+/// information.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct PoseGraph {
     /// `world_from_node` of every node.
-    pub poses: Vec<Se3>,
+    pub(crate) poses: Vec<Se3>,
     /// Whether each node is held fixed.
-    pub fixed: Vec<bool>,
+    pub(crate) fixed: Vec<bool>,
     /// Measurements.
-    pub edges: Vec<Edge>,
+    pub(crate) edges: Vec<Edge>,
 }
 
 /// Solver settings.
@@ -195,6 +199,67 @@ pub struct SolverReport {
 }
 
 impl PoseGraph {
+    /// `world_from_node` of every node, by index.
+    pub fn poses(&self) -> &[Se3] {
+        &self.poses
+    }
+
+    /// The nodes' poses to change in place (an initial guess, a perturbation).
+    pub fn poses_mut(&mut self) -> &mut [Se3] {
+        &mut self.poses
+    }
+
+    /// Replaces every node's pose.
+    ///
+    /// # Errors
+    /// [`SlamError::Graph`] where `poses` does not hold one pose a node.
+    pub fn set_poses(&mut self, poses: Vec<Se3>) -> Result<()> {
+        if poses.len() != self.poses.len() {
+            return Err(SlamError::Graph(format!(
+                "{} poses given for a graph of {} nodes",
+                poses.len(),
+                self.poses.len()
+            )));
+        }
+        self.poses = poses;
+        Ok(())
+    }
+
+    /// Whether each node is held fixed, by index.
+    pub fn fixed(&self) -> &[bool] {
+        &self.fixed
+    }
+
+    /// Holds node `node` fixed or frees it.
+    ///
+    /// # Errors
+    /// [`SlamError::Graph`] where the graph has no such node.
+    pub fn set_fixed(&mut self, node: usize, fixed: bool) -> Result<()> {
+        let nodes = self.poses.len();
+        let flag = self.fixed.get_mut(node).ok_or_else(|| {
+            SlamError::Graph(format!("node {node} is not in a graph of {nodes} nodes"))
+        })?;
+        *flag = fixed;
+        Ok(())
+    }
+
+    /// The measurements, in the order they were added.
+    pub fn edges(&self) -> &[Edge] {
+        &self.edges
+    }
+
+    /// Nodes.
+    pub fn node_count(&self) -> usize {
+        self.poses.len()
+    }
+
+    /// Keeps the first `nodes` nodes and the edges between them.
+    pub fn truncate_nodes(&mut self, nodes: usize) {
+        self.poses.truncate(nodes);
+        self.fixed.truncate(nodes);
+        self.edges.retain(|e| e.from < nodes && e.to < nodes);
+    }
+
     /// Adds a node; returns its index.
     pub fn add_node(&mut self, world_from_node: Se3, fixed: bool) -> usize {
         self.poses.push(world_from_node);

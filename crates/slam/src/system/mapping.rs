@@ -40,8 +40,7 @@ impl Slam {
             };
             if let Err(e) = self.graph.add_edge(edge) {
                 // The graph is left as it was: no node without its keyframe.
-                self.graph.poses.pop();
-                self.graph.fixed.pop();
+                self.graph.truncate_nodes(id);
                 return Err(e);
             }
         }

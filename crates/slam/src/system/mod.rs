@@ -61,12 +61,10 @@ use crate::features::{FeatureExtractor, FrameFeatures, OrbExtractor, RollingShut
 use crate::lie::Se3;
 use crate::pose_graph::{PoseGraph, SolverConfig};
 
-pub use config::{
-    KeyframePolicy, LoopConfig, SlamConfig, BRUTE_FORCE_BELOW_INLIER_MULTIPLE, COVISIBILITY_HUBER,
-    DEPTHLESS_MATCH_GATE_SIGMA, EDGE_SIGMA_DEG, EDGE_SIGMA_M, LOCAL_WINDOW_ITERATIONS,
-    REFINE_ITERATIONS, REFINE_ROUNDS, REUSE_CANDIDATES, WIDE_SEARCH_BELOW_INLIER_MULTIPLE,
-    WIDE_SEARCH_RADIUS_FACTOR,
-};
+pub use config::{KeyframePolicy, LoopConfig, SlamConfig};
+// The tracker's fixed tuning (config.rs: each constant says where its value comes from) is
+// the crate's own, not settings: not exported.
+use config::{EDGE_SIGMA_DEG, EDGE_SIGMA_M};
 pub use outcome::{
     Anchor, Keyframe, KeyframeId, LoopClosure, LostReason, SlamStats, TrackOutcome, TrackTimings,
     TrackingState,
