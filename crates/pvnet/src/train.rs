@@ -27,7 +27,7 @@ use pvmap_semantics::ConfusionMatrix;
 use serde::{Deserialize, Serialize};
 
 use crate::data::{batch, Prepared};
-use crate::loss::weighted_nll;
+pub use crate::loss::{class_weights, weighted_nll, CLASS_WEIGHT_DELTA};
 use crate::net::{Branch, PvNet};
 use crate::{PvNetError, Result};
 

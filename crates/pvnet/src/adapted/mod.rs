@@ -32,7 +32,7 @@
 //! `s = (input − 1)/(grid − 1)` (the align-corners geometry of the trunk's odd sizes), which
 //! is frame pixel `((s·j + ½)·W/input − ½, …)` rounded. That pixel gives the cell's point for
 //! VoxelNet (the paper's input: the frame's back-projected points with their colour, in the
-//! camera frame as [`crate::voxelnet`] says, then put in the card's [`PointFrame`]) and its
+//! camera frame as [`crate::net::VoxelNet`] says, then put in the card's [`PointFrame`]) and its
 //! training target.
 //!
 //! **Training** ([`train`]) follows the paper's stages on targets from the map: the pixel

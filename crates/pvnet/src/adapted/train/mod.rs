@@ -11,7 +11,7 @@
 //!    CPU engine with the trained branches).
 //!
 //! Adam, with L2 weight decay; the loss is the paper's class-weighted NLL
-//! ([`crate::loss::class_weights`] of the targets' class counts). After every epoch
+//! ([`crate::train::class_weights`] of the targets' class counts). After every epoch
 //! [`Adapter::save`] can write the network, the optimiser's state and the progress, and
 //! [`Adapter::resume`] carries on from them, so an interrupted run ends where an uninterrupted
 //! one would. Held-out samples give each epoch's agreement with their targets.
