@@ -7,9 +7,9 @@
 //! pictures and the [`RunReport`] (`report.json`, `report.md`) into a folder.
 //!
 //! Resuming: with [`RunOptions::resume`] the runner goes on from the checkpoint in the policy's
-//! folder. The checkpoint carries a typed [`ResumeState`] (where in the sequence it was taken,
-//! what was skipped and lost before), so the resumed run's report covers the whole sequence,
-//! each frame once.
+//! folder. The checkpoint carries the runner's [`ResumeState`] (where in the sequence it was
+//! taken, what was skipped and lost before) in its `run` field, which the pipeline stores
+//! unread, so the resumed run's report covers the whole sequence, each frame once.
 //!
 //! Frame indices ([`FrameIndex`]) are positions in the sequence, counted from 0 over every
 //! resumed run.

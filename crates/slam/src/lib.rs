@@ -17,7 +17,7 @@
 //!             EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1\n";
 //! let mut g = parse_g2o(text, "inline.g2o".as_ref(), InformationPolicy::Reject)?;
 //! g.graph.optimize(&SolverConfig::default())?;
-//! assert!((g.graph.poses[1].translation.x - 1.0).abs() < 1e-9);
+//! assert!((g.graph.poses()[1].translation.x - 1.0).abs() < 1e-9);
 //! # Ok::<(), pvmap_slam::error::SlamError>(())
 //! ```
 #![deny(missing_docs)]

@@ -59,8 +59,8 @@ pub struct SyntheticGraph {
 /// ```
 /// use pvmap_slam::synthetic::{sphere_graph, SphereGraphConfig};
 /// let g = sphere_graph(&SphereGraphConfig { nodes: 200, nodes_per_ring: 20, ..Default::default() });
-/// assert_eq!(g.graph.poses.len(), 200);
-/// assert_eq!(g.graph.edges.len(), 199 + 180); // odometry, then one loop edge per node past ring 1
+/// assert_eq!(g.graph.poses().len(), 200);
+/// assert_eq!(g.graph.edges().len(), 199 + 180); // odometry, then one loop edge per node past ring 1
 /// ```
 pub fn sphere_graph(config: &SphereGraphConfig) -> SyntheticGraph {
     let n = config.nodes.max(2);
