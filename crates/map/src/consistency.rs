@@ -9,7 +9,7 @@
 //! the map fuses them. Frozen keyframes ([`crate::MapConfig::max_kept_keyframes`]) have no
 //! stored observations and cast no votes.
 
-use std::collections::HashMap;
+use rustc_hash::FxHashMap as HashMap;
 
 use nalgebra::Point3;
 
@@ -35,7 +35,8 @@ pub struct Consistency {
 pub fn consistency(map: &SemanticVoxelMap, min_votes: usize) -> Option<Consistency> {
     let size = map.config().voxel_size_m;
     // Voxel → (votes, agreeing votes, fused label).
-    let mut tally: HashMap<[i64; 3], (usize, usize)> = HashMap::new();
+    // Fx hashing: the tally's order, so the mean's rounding, is the same on every run.
+    let mut tally: HashMap<[i64; 3], (usize, usize)> = HashMap::default();
     let mut distribution = vec![0.0f32; map.classes()];
     for kept in map.observations.values() {
         let (pose, observation) = (&kept.world_from_camera, &kept.observation);
@@ -119,5 +120,49 @@ mod tests {
         assert!((c.mean_voxel_agreement - 0.75).abs() < 1e-9, "{c:?}");
         assert!((c.vote_agreement - 0.75).abs() < 1e-9, "{c:?}");
         assert!(consistency(&map, 5).is_none());
+    }
+
+    #[test]
+    fn the_scores_are_the_same_to_the_bit_on_every_call() {
+        // Expect: voxels with different shares of agreeing votes (per-pixel labels that vary
+        // by view) give one mean, bit for bit, however often it is computed (the tally's
+        // order does not depend on a per-process hash seed).
+        let camera = CameraPreset::PrimeSense.camera().scaled_to(64, 48).unwrap();
+        let frame = RgbdFrame::new(
+            0.0,
+            RgbImage::filled(64, 48, [9; 3]),
+            DepthImage::filled(64, 48, 1.0),
+        )
+        .unwrap();
+        let mut map = SemanticVoxelMap::new(crate::MapConfig::default(), 3).unwrap();
+        for k in 0..5u64 {
+            let p: Vec<f32> = (0..64 * 48)
+                .flat_map(|i| {
+                    let label = (i as u64 * (k + 1) / 7 + k) % 3;
+                    (0..3u64).map(move |c| if c == label { 0.8 } else { 0.1 })
+                })
+                .collect();
+            let probabilities = ProbabilityImage::new(64, 48, 3, p).unwrap();
+            map.integrate(
+                crate::ObservationId(k),
+                &Se3::identity(),
+                &frame,
+                &camera,
+                &probabilities,
+            )
+            .unwrap();
+        }
+        let first = consistency(&map, 1).unwrap();
+        assert!(
+            first.mean_voxel_agreement < 0.99 && first.voxels > 100,
+            "{first:?}"
+        );
+        for _ in 0..8 {
+            let again = consistency(&map, 1).unwrap();
+            assert_eq!(
+                again.mean_voxel_agreement.to_bits(),
+                first.mean_voxel_agreement.to_bits()
+            );
+        }
     }
 }
