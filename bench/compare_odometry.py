@@ -1,7 +1,7 @@
-"""RGB-D odometry: pvmap's front end against Open3D's on the same frames.
+"""RGB-D odometry: pvmap's front end against Open3D's on the same frames, and pvmap's full SLAM.
 
-For each sequence (any folder pvmap reads: TUM, Redwood, 3DMatch / 7-Scenes, ScanNet), three runs,
-all frame-to-frame odometry without loop closure. A folder that is not a TUM folder with
+For each sequence (any folder pvmap reads: TUM, Redwood, 3DMatch / 7-Scenes, ScanNet), three
+odometry runs without loop closure, then pvmap's full SLAM on the same frames. A folder that is not a TUM folder with
 camera.toml is first written as one by `pvmap export` (the frames as pvmap loads them: colour
 registered into the depth camera, distortion removed), which Open3D then reads, so both see the
 same frames:
@@ -9,7 +9,10 @@ same frames:
 - pvmap: `pvmap bench track --sequence DIR` (features + RANSAC + refinement + dense ICP, one
   thread), its own ATE/RPE and median tracking time per frame;
 - Open3D legacy: `compute_rgbd_odometry` with the hybrid (photometric + geometric) term;
-- Open3D tensor: `t.pipelines.odometry.rgbd_odometry_multi_scale`, hybrid, 3 scales.
+- Open3D tensor: `t.pipelines.odometry.rgbd_odometry_multi_scale`, hybrid, 3 scales;
+- pvmap SLAM: `pvmap map DIR --segmenter none` (keyframes, loop closures, the certified pose
+  graph, the map on the worker), as a user runs it; its time column is `push` (tracking and
+  queueing keyframes) per frame, and the row also gives the whole run's frames/s.
 
 Open3D's poses are chained frame to frame and written as TUM files, then scored by
 `pvmap eval` against the same ground truth, so all three use one ATE/RPE implementation (which
@@ -135,6 +138,17 @@ def evaluate(pvmap, stamps, poses, gt):
     return json.loads(out)["trajectory"]
 
 
+def run_slam(pvmap, seq, gt):
+    """`pvmap map SEQ --segmenter none`, scored by `pvmap eval`: (score, report)."""
+    with tempfile.TemporaryDirectory() as d:
+        subprocess.run([pvmap, "map", str(seq), "--segmenter", "none", "--out", d], check=True,
+                       capture_output=True, text=True)
+        report = json.loads((Path(d) / "report.json").read_text())
+        out = subprocess.run([pvmap, "eval", "--run", d, "--gt", str(gt)], check=True,
+                             capture_output=True, text=True).stdout
+    return json.loads(out)["trajectory"], report
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--pvmap", required=True)
@@ -153,7 +167,15 @@ def main():
                             str(args.frames)], check=True, capture_output=True, text=True)
         cam = camera(seq)
         depth_scale = float(cam.get("depth_factor", cam.get("depth_scale", 5000.0)))
-        frames = associate(read_list(seq / "rgb.txt"), read_list(seq / "depth.txt"))[: args.frames]
+        associated = associate(read_list(seq / "rgb.txt"), read_list(seq / "depth.txt"))
+        frames = associated[: args.frames]
+        # The SLAM run reads a folder: the first --frames frames only, where there are more.
+        slam_seq = original
+        if len(associated) > len(frames):
+            slam_seq = Path(scratch.name) / (original.name + "-first")
+            subprocess.run([args.pvmap, "export", str(original), "--out", str(slam_seq),
+                            "--frames", str(len(frames))], check=True, capture_output=True,
+                           text=True)
         stamps = [t for t, _, _ in frames]
         gt = seq / "groundtruth.txt"
         # pvmap on exactly these frames.
@@ -174,6 +196,14 @@ def main():
             rpe_s = f"{rpe_o * 100:.2f}" if rpe_o is not None else "n/a"
             print(f"{name + ' / open3d ' + variant:<34}{score['ate_rmse_m'] * 100:>8.2f}{rpe_s:>8}"
                   f"{ms:>10.2f}{failures:>6}{ms / pv_ms:>15.2f}")
+        score, report = run_slam(args.pvmap, slam_seq, gt)
+        rpe_o = score.get("rpe_median_m")
+        rpe_s = f"{rpe_o * 100:.2f}" if rpe_o is not None else "n/a"
+        summary, push_ms = report["summary"], report["timing"]["push_ms_per_frame"]
+        print(f"{name + ' / pvmap SLAM':<34}{score['ate_rmse_m'] * 100:>8.2f}{rpe_s:>8}"
+              f"{push_ms:>10.2f}{summary['lost']:>6}{push_ms / pv_ms:>15.2f}"
+              f"   ({summary['frames']} frames, {summary['keyframes']} keyframes, "
+              f"{summary['loop_closures']} loop closures, {summary['frames_per_s']:.1f} frames/s)")
         sys.stdout.flush()
 
 
