@@ -71,6 +71,12 @@ pub struct DenseConfig {
     /// on 7-Scenes by a fifth where 0.04 raises it (BENCHMARKS.md, issue #17).
     #[serde(with = "pvmap_core::config::off")]
     pub photometric_sigma: Option<f64>,
+    /// Frame-to-model tracking: the keyframes before the reference whose points join its own
+    /// (moved into the reference's frame at the graph's poses, [`DenseCloud::merged`]) as the
+    /// source each frame is aligned to (default 0: the reference's points alone). One more
+    /// view lowers the drift on 7-Scenes, TUM fr1/rpy and the synthetic loops but raises it on
+    /// two of the three synthetic fast-rotation rooms (BENCHMARKS.md, issue #34).
+    pub model_keyframes: usize,
 }
 
 impl Default for DenseConfig {
@@ -87,6 +93,7 @@ impl Default for DenseConfig {
             min_inlier_fraction: 0.3,
             min_conditioning: 1e-3,
             photometric_sigma: Some(0.1),
+            model_keyframes: 0,
         }
     }
 }
@@ -314,6 +321,37 @@ pub struct DenseCloud {
     pub points: Vec<Point3<f32>>,
     /// Each point's intensity (0–1), or empty where the keyframe had no colour.
     pub intensities: Vec<f32>,
+}
+
+impl DenseCloud {
+    /// A model of several views in this cloud's frame: its own points, then each other's moved
+    /// by its `this_from_other` (frame-to-model tracking, [`DenseConfig::model_keyframes`]).
+    /// Intensities are kept only if every cloud has them (a brightness offset is estimated
+    /// for the whole model, not per view).
+    pub fn merged(&self, others: &[(&DenseCloud, Se3)]) -> DenseCloud {
+        let total = self.points.len() + others.iter().map(|(c, _)| c.points.len()).sum::<usize>();
+        let mut points = Vec::with_capacity(total);
+        points.extend_from_slice(&self.points);
+        for (other, this_from_other) in others {
+            let moved = this_from_other.cast::<f32>();
+            points.extend(other.points.iter().map(|p| moved * p));
+        }
+        let coloured =
+            !self.intensities.is_empty() && others.iter().all(|(c, _)| !c.intensities.is_empty());
+        let intensities = if coloured {
+            let mut all = self.intensities.clone();
+            for (other, _) in others {
+                all.extend_from_slice(&other.intensities);
+            }
+            all
+        } else {
+            Vec::new()
+        };
+        DenseCloud {
+            points,
+            intensities,
+        }
+    }
 }
 
 /// The result of [`align_point_to_plane`].

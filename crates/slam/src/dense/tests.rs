@@ -189,3 +189,79 @@ fn grids_skip_invalid_depth_and_discontinuities() {
     let per_row = grid.valid() / (grid.height as usize - 4);
     assert!((45..=47).contains(&per_row), "{per_row}");
 }
+
+#[test]
+fn a_model_of_two_views_lies_on_the_surfaces_the_reference_sees() {
+    // Expect: merged into view a's frame (the room's), view b's points lie on the room's
+    // planes (within 1 mm: f32 points, a grid cell's mean), and a third view aligns to the
+    // two-view model to 0.1 mm / 0.005° from 2 cm / 1° off.
+    let cam = camera();
+    let a_from_room = Se3::identity();
+    let a_from_b = lie::exp(&Vector6::new(0.06, -0.02, 0.05, 0.02, 0.04, -0.01));
+    let b_from_room = a_from_b.inverse() * a_from_room;
+    let a = DepthGrid::new(&room_depth(&cam, &a_from_room), &cam, 2, 10.0).sample(3);
+    let b = DepthGrid::new(&room_depth(&cam, &b_from_room), &cam, 2, 10.0).sample(3);
+    let model = a.merged(&[(&b, a_from_b)]);
+    assert_eq!(model.points.len(), a.points.len() + b.points.len());
+    assert!(model.intensities.is_empty());
+    // The room's planes (n · p = d, room frame = a's frame), as `room_depth` lays them.
+    let planes = [
+        (Vector3::new(1.0, 0.0, 0.0), 1.0),
+        (Vector3::new(-1.0, 0.0, 0.0), 1.0),
+        (Vector3::new(0.0, 1.0, 0.0), 0.7),
+        (Vector3::new(0.0, -1.0, 0.0), 0.7),
+        (Vector3::new(0.0, 0.0, 1.0), 2.5),
+        (Vector3::new(0.0, 0.0, -1.0), 1.0),
+        (Vector3::new(0.6, 0.0, 0.8), 2.2),
+    ];
+    for p in &model.points[a.points.len()..] {
+        let p = Vector3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z));
+        let off = planes
+            .iter()
+            .map(|(n, d)| (n.dot(&p) - d).abs())
+            .fold(f64::INFINITY, f64::min);
+        assert!(off < 1e-3, "a point of view b is {off} m off every surface");
+    }
+    let truth_c_from_a = lie::exp(&Vector6::new(0.03, -0.02, 0.04, 0.01, -0.02, 0.015));
+    let target = DepthGrid::new(
+        &room_depth(&cam, &(truth_c_from_a * a_from_room)),
+        &cam,
+        1,
+        10.0,
+    );
+    let start = lie::exp(&Vector6::new(0.012, 0.01, -0.012, 0.01, 0.008, -0.01)) * truth_c_from_a;
+    let config = DenseConfig::default();
+    let result = align_point_to_plane(&model, &target, &cam, &start, &config).unwrap();
+    let err = truth_c_from_a.inverse() * result.b_from_a;
+    assert!(
+        err.translation.vector.norm() < 1e-4,
+        "{:?}",
+        err.translation
+    );
+    assert!(
+        err.rotation.angle().to_degrees() < 5e-3,
+        "{}",
+        err.rotation.angle()
+    );
+}
+
+#[test]
+fn a_model_keeps_intensities_only_where_every_view_has_them() {
+    // Expect: two coloured clouds give their intensities in order; one without colour drops
+    // them all (one brightness offset is fitted for the whole model).
+    let coloured = |z: f32, i: f32| DenseCloud {
+        points: vec![Point3::new(0.0, 0.0, z)],
+        intensities: vec![i],
+    };
+    let plain = DenseCloud {
+        points: vec![Point3::new(0.0, 0.0, 3.0)],
+        intensities: Vec::new(),
+    };
+    let shift = Se3::translation(0.0, 0.0, 1.0);
+    let both = coloured(1.0, 0.25).merged(&[(&coloured(2.0, 0.75), shift)]);
+    assert_eq!(both.intensities, vec![0.25, 0.75]);
+    assert_eq!(both.points[1], Point3::new(0.0, 0.0, 3.0));
+    let mixed = coloured(1.0, 0.25).merged(&[(&plain, shift)]);
+    assert!(mixed.intensities.is_empty());
+    assert_eq!(mixed.points.len(), 2);
+}

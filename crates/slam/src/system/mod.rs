@@ -376,7 +376,7 @@ impl Slam {
         };
         let relocalised = matches!(state, TrackingState::Relocalised { .. });
         if self.config.dense.mode == DenseMode::EveryFrame && !relocalised {
-            self.densify(reference, &mut registration, grid.as_ref());
+            self.densify_against_model(reference, &mut registration, grid.as_ref());
         }
         outcome.timings.tracking_ms = track_start.elapsed().as_secs_f64() * 1e3;
         let map_start = Instant::now();
@@ -607,6 +607,50 @@ impl Slam {
     fn densify(&mut self, kf: usize, reg: &mut Registration, grid: Option<&DepthGrid>) {
         if let Some(pose) = self.dense_pose(kf, reg, grid) {
             reg.current_from_keyframe = pose;
+            self.stats.dense_refined += 1;
+        }
+    }
+
+    /// [`Self::densify`] against the model of `kf` and the
+    /// [`DenseConfig::model_keyframes`](crate::dense::DenseConfig::model_keyframes) before it.
+    fn densify_against_model(
+        &mut self,
+        kf: usize,
+        reg: &mut Registration,
+        grid: Option<&DepthGrid>,
+    ) {
+        let count = self.config.dense.model_keyframes.min(kf);
+        if count == 0 {
+            return self.densify(kf, reg, grid);
+        }
+        let Some(grid) = grid else {
+            return;
+        };
+        let kf_from_world = self.graph.poses[kf].inverse();
+        let others: Vec<(&DenseCloud, Se3)> = (kf - count..kf)
+            .rev()
+            .map(|k| {
+                (
+                    &self.store.get(k).dense,
+                    kf_from_world * self.graph.poses[k],
+                )
+            })
+            .collect();
+        let model = self.store.get(kf).dense.merged(&others);
+        if model.points.is_empty() {
+            return;
+        }
+        let config = &self.config.dense;
+        if let Some(a) = align_point_to_plane(
+            &model,
+            grid,
+            &self.camera,
+            &reg.current_from_keyframe,
+            config,
+        )
+        .filter(|a| acceptable(a, &reg.current_from_keyframe, config))
+        {
+            reg.current_from_keyframe = a.b_from_a;
             self.stats.dense_refined += 1;
         }
     }
