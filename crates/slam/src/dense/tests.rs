@@ -4,12 +4,25 @@
 use super::*;
 use pvmap_core::rng::Rng;
 
+/// The box room's planes `n · p = d` (room frame): walls at x = ±1, y = ±0.7, z = −1 and
+/// z = 2.5, plus a tilted panel across one corner.
+fn room_planes() -> [(Vector3<f64>, f64); 7] {
+    [
+        (Vector3::new(1.0, 0.0, 0.0), 1.0),
+        (Vector3::new(-1.0, 0.0, 0.0), 1.0),
+        (Vector3::new(0.0, 1.0, 0.0), 0.7),
+        (Vector3::new(0.0, -1.0, 0.0), 0.7),
+        (Vector3::new(0.0, 0.0, 1.0), 2.5),
+        (Vector3::new(0.0, 0.0, -1.0), 1.0),
+        (Vector3::new(0.6, 0.0, 0.8), 2.2),
+    ]
+}
+
 /// A box-shaped room seen from inside: depth of the nearest wall along each pixel ray.
 fn room_depth(camera: &PinholeCamera, camera_from_room: &Se3) -> DepthImage {
     let room_from_camera = camera_from_room.inverse();
     let origin = room_from_camera.translation.vector;
-    // Walls at x = ±1, y = ±0.7, z = −1 and z = 2.5 (room frame), all in view, plus a
-    // tilted panel across one corner.
+    // Every wall in view (`room_planes`).
     DepthImage::from_fn(camera.width, camera.height, |u, v| {
         let ray_c = Vector3::new(
             (f64::from(u) - camera.cx) / camera.fx,
@@ -18,16 +31,7 @@ fn room_depth(camera: &PinholeCamera, camera_from_room: &Se3) -> DepthImage {
         );
         let dir = room_from_camera.rotation * ray_c;
         let mut best = f64::INFINITY;
-        let planes = [
-            (Vector3::new(1.0, 0.0, 0.0), 1.0),
-            (Vector3::new(-1.0, 0.0, 0.0), 1.0),
-            (Vector3::new(0.0, 1.0, 0.0), 0.7),
-            (Vector3::new(0.0, -1.0, 0.0), 0.7),
-            (Vector3::new(0.0, 0.0, 1.0), 2.5),
-            (Vector3::new(0.0, 0.0, -1.0), 1.0),
-            (Vector3::new(0.6, 0.0, 0.8), 2.2),
-        ];
-        for (n, d) in planes {
+        for (n, d) in room_planes() {
             let denom = n.dot(&dir);
             if denom > 1e-9 {
                 let s = (d - n.dot(&origin)) / denom;
@@ -39,6 +43,21 @@ fn room_depth(camera: &PinholeCamera, camera_from_room: &Se3) -> DepthImage {
         // Depth is the camera-frame z of the hit: s along a ray whose z is 1.
         best as f32
     })
+}
+
+/// Asserts that `estimate` is within `max_m` metres and `max_deg` degrees of `truth`.
+fn assert_within(truth: &Se3, estimate: &Se3, max_m: f64, max_deg: f64) {
+    let err = truth.inverse() * estimate;
+    assert!(
+        err.translation.vector.norm() < max_m,
+        "{:?}",
+        err.translation
+    );
+    assert!(
+        err.rotation.angle().to_degrees() < max_deg,
+        "{}",
+        err.rotation.angle()
+    );
 }
 
 fn camera() -> PinholeCamera {
@@ -58,17 +77,7 @@ fn recovers_a_known_motion_from_exact_depth() {
     let target = DepthGrid::new(&room_depth(&cam, &b_from_room), &cam, 1, 10.0);
     let start = lie::exp(&Vector6::new(0.012, 0.01, -0.012, 0.01, 0.008, -0.01)) * truth_b_from_a;
     let result = align_point_to_plane(&source, &target, &cam, &start, &config).unwrap();
-    let err = truth_b_from_a.inverse() * result.b_from_a;
-    assert!(
-        err.translation.vector.norm() < 1e-4,
-        "{:?}",
-        err.translation
-    );
-    assert!(
-        err.rotation.angle().to_degrees() < 5e-3,
-        "{}",
-        err.rotation.angle()
-    );
+    assert_within(&truth_b_from_a, &result.b_from_a, 1e-4, 5e-3);
     assert!(
         result.inlier_fraction > 0.8 && result.conditioning > 1e-3,
         "{result:?}"
@@ -204,19 +213,9 @@ fn a_model_of_two_views_lies_on_the_surfaces_the_reference_sees() {
     let model = a.merged(&[(&b, a_from_b)]);
     assert_eq!(model.points.len(), a.points.len() + b.points.len());
     assert!(model.intensities.is_empty());
-    // The room's planes (n · p = d, room frame = a's frame), as `room_depth` lays them.
-    let planes = [
-        (Vector3::new(1.0, 0.0, 0.0), 1.0),
-        (Vector3::new(-1.0, 0.0, 0.0), 1.0),
-        (Vector3::new(0.0, 1.0, 0.0), 0.7),
-        (Vector3::new(0.0, -1.0, 0.0), 0.7),
-        (Vector3::new(0.0, 0.0, 1.0), 2.5),
-        (Vector3::new(0.0, 0.0, -1.0), 1.0),
-        (Vector3::new(0.6, 0.0, 0.8), 2.2),
-    ];
     for p in &model.points[a.points.len()..] {
         let p = Vector3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z));
-        let off = planes
+        let off = room_planes()
             .iter()
             .map(|(n, d)| (n.dot(&p) - d).abs())
             .fold(f64::INFINITY, f64::min);
@@ -232,17 +231,7 @@ fn a_model_of_two_views_lies_on_the_surfaces_the_reference_sees() {
     let start = lie::exp(&Vector6::new(0.012, 0.01, -0.012, 0.01, 0.008, -0.01)) * truth_c_from_a;
     let config = DenseConfig::default();
     let result = align_point_to_plane(&model, &target, &cam, &start, &config).unwrap();
-    let err = truth_c_from_a.inverse() * result.b_from_a;
-    assert!(
-        err.translation.vector.norm() < 1e-4,
-        "{:?}",
-        err.translation
-    );
-    assert!(
-        err.rotation.angle().to_degrees() < 5e-3,
-        "{}",
-        err.rotation.angle()
-    );
+    assert_within(&truth_c_from_a, &result.b_from_a, 1e-4, 5e-3);
 }
 
 #[test]

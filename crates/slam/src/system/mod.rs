@@ -605,10 +605,8 @@ impl Slam {
     /// Replaces the registration's pose against keyframe `kf` by the dense one where that is
     /// acceptable (see [`crate::dense::acceptable`]).
     fn densify(&mut self, kf: usize, reg: &mut Registration, grid: Option<&DepthGrid>) {
-        if let Some(pose) = self.dense_pose(kf, reg, grid) {
-            reg.current_from_keyframe = pose;
-            self.stats.dense_refined += 1;
-        }
+        let pose = self.dense_pose_from(&self.store.get(kf).dense, reg, grid);
+        self.take_dense(pose, reg);
     }
 
     /// [`Self::densify`] against the model of `kf` and the
@@ -620,12 +618,9 @@ impl Slam {
         grid: Option<&DepthGrid>,
     ) {
         let count = self.config.dense.model_keyframes.min(kf);
-        if count == 0 {
+        if count == 0 || grid.is_none() {
             return self.densify(kf, reg, grid);
         }
-        let Some(grid) = grid else {
-            return;
-        };
         let kf_from_world = self.graph.poses[kf].inverse();
         let others: Vec<(&DenseCloud, Se3)> = (kf - count..kf)
             .rev()
@@ -637,28 +632,31 @@ impl Slam {
             })
             .collect();
         let model = self.store.get(kf).dense.merged(&others);
-        if model.points.is_empty() {
-            return;
-        }
-        let config = &self.config.dense;
-        if let Some(a) = align_point_to_plane(
-            &model,
-            grid,
-            &self.camera,
-            &reg.current_from_keyframe,
-            config,
-        )
-        .filter(|a| acceptable(a, &reg.current_from_keyframe, config))
-        {
-            reg.current_from_keyframe = a.b_from_a;
+        let pose = self.dense_pose_from(&model, reg, grid);
+        self.take_dense(pose, reg);
+    }
+
+    fn take_dense(&mut self, pose: Option<Se3>, reg: &mut Registration) {
+        if let Some(pose) = pose {
+            reg.current_from_keyframe = pose;
             self.stats.dense_refined += 1;
         }
     }
 
     /// The dense `current_from_keyframe` against keyframe `kf`, if acceptable.
     fn dense_pose(&self, kf: usize, reg: &Registration, grid: Option<&DepthGrid>) -> Option<Se3> {
+        self.dense_pose_from(&self.store.get(kf).dense, reg, grid)
+    }
+
+    /// The dense `current_from_keyframe` from `source` (points in the keyframe's frame), if
+    /// acceptable.
+    fn dense_pose_from(
+        &self,
+        source: &DenseCloud,
+        reg: &Registration,
+        grid: Option<&DepthGrid>,
+    ) -> Option<Se3> {
         let grid = grid?;
-        let source = &self.store.get(kf).dense;
         if source.points.is_empty() {
             return None;
         }
